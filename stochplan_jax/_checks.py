@@ -1,0 +1,93 @@
+"""Construction-time checks: shapes, finiteness and the convexity condition (2.3).
+
+Value checks run only on concrete arrays; inside `jax.jit` or `jax.grad` the arrays
+are tracers and the checks that need values are skipped (the invariants are then kept
+by parametrisation, and value-dependent failures are caught in the solve itself).
+"""
+
+import numpy as np
+
+from ._custom_types import is_concrete, is_function
+
+
+def check_shape(value_shape: tuple, expected: tuple, name: str, why: str = "") -> None:
+    """Raise a `ValueError` if `value_shape` differs from `expected`.
+
+    **Arguments:**
+
+    - `value_shape`: the shape received.
+    - `expected`: the shape required.
+    - `name`: the argument's name.
+    - `why`: optional reason, e.g. "to match `B` (4, 2)".
+    """
+    if tuple(value_shape) != tuple(expected):
+        reason = f" {why}" if why else ""
+        raise ValueError(
+            f"`{name}` must have shape {tuple(expected)}{reason}; got {tuple(value_shape)}."
+        )
+
+
+def concrete_numpy(x) -> np.ndarray | None:
+    """The values of a constant concrete array, or None for a function or a tracer."""
+    if x is None or is_function(x) or not is_concrete(x):
+        return None
+    return np.asarray(x, dtype=float)
+
+
+def check_finite(x, name: str) -> None:
+    """Raise if a concrete array holds NaN or infinity."""
+    arr = concrete_numpy(x)
+    if arr is not None and not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(arr))[0]
+        raise ValueError(
+            f"`{name}` must be finite; got {arr[tuple(bad)]} at index {tuple(int(i) for i in bad)}."
+        )
+
+
+def check_symmetric(x, name: str) -> None:
+    """Raise if a concrete square matrix is not symmetric (to rounding)."""
+    arr = concrete_numpy(x)
+    if arr is None:
+        return
+    scale = max(1.0, float(np.max(np.abs(arr), initial=0.0)))
+    if np.max(np.abs(arr - arr.T), initial=0.0) > 1e-10 * scale:
+        raise ValueError(f"`{name}` must be symmetric; got {arr.tolist()}.")
+
+
+def check_convexity(Q, S, R) -> None:
+    """Condition (2.3) for constant matrices: `R > 0` and `[[Q, S], [S^T, R]] >= 0`."""
+    Rv = concrete_numpy(R)
+    if Rv is not None:
+        check_symmetric(R, "R")
+        eig = np.linalg.eigvalsh(Rv)
+        if eig[0] <= 1e-12 * max(1.0, abs(eig[-1])):
+            raise ValueError(
+                f"`R` must be positive definite (condition (2.3)); its smallest "
+                f"eigenvalue is {eig[0]:.3g}."
+            )
+    Qv, Sv = concrete_numpy(Q), concrete_numpy(S)
+    if Rv is None or Qv is None or Sv is None:
+        return
+    check_symmetric(Q, "Q")
+    big = np.block([[Qv, Sv], [Sv.T, Rv]])
+    eig = np.linalg.eigvalsh(big)
+    if eig[0] < -1e-10 * max(1.0, abs(eig[-1])):
+        raise ValueError(
+            "`[[Q, S], [S^T, R]]` must be positive semidefinite (condition (2.3)); its "
+            f"smallest eigenvalue is {eig[0]:.3g}."
+        )
+
+
+def check_full_row_rank(C, name: str) -> None:
+    """Raise if a concrete constraint matrix lacks full row rank."""
+    Cv = concrete_numpy(C)
+    if Cv is None:
+        return
+    p, n = Cv.shape
+    rank = np.linalg.matrix_rank(Cv)
+    if rank < p:
+        raise ValueError(
+            f"`{name}` must have full row rank (rank {p}, one independent row per "
+            f"constrained output); got rank {rank} for shape {(p, n)}. Remove the "
+            "repeated or dependent rows."
+        )

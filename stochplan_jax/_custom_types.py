@@ -1,0 +1,87 @@
+"""Array types and the helpers that turn user input into coefficients."""
+
+from collections.abc import Callable
+from typing import Any, TypeAlias
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+Scalar: TypeAlias = Float[Array, ""]
+# A coefficient of the dynamics or the cost: a constant array, or a function of time
+# returning one. A function may be an `eqx.Module` with array fields, which then
+# differentiates like any other leaf.
+Coefficient: TypeAlias = Float[Array, "..."] | Callable[[Scalar], Float[Array, "..."]]
+
+
+def is_function(x: Any) -> bool:
+    """True for a time-dependent coefficient (a callable that is not an array)."""
+    return callable(x) and not isinstance(x, (jax.Array, np.ndarray))
+
+
+def is_concrete(x: Any) -> bool:
+    """True when `x` holds values that can be inspected now (not a tracer)."""
+    return not isinstance(x, jax.core.Tracer)
+
+
+def as_float_array(x: ArrayLike, name: str) -> Float[Array, "..."]:
+    """Convert `x` to a floating JAX array, or raise a `ValueError` naming `name`.
+
+    **Arguments:**
+
+    - `x`: a number, nested list, numpy or JAX array.
+    - `name`: the argument's name, used in the error message.
+
+    **Returns:**
+
+    A JAX array of a floating dtype (the default float dtype for integer input).
+    """
+    if isinstance(x, jax.core.Tracer):
+        arr = x
+    else:
+        try:
+            arr = jnp.asarray(x)
+        except (TypeError, ValueError) as e:
+            raise ValueError(
+                f"`{name}` must be an array of real numbers; got {type(x).__name__} "
+                f"({e})."
+            ) from None
+    if jnp.issubdtype(arr.dtype, jnp.complexfloating):
+        raise ValueError(f"`{name}` must be real; got dtype {arr.dtype}.")
+    if not jnp.issubdtype(arr.dtype, jnp.floating):
+        if not (
+            jnp.issubdtype(arr.dtype, jnp.integer) or jnp.issubdtype(arr.dtype, jnp.bool_)
+        ):
+            raise ValueError(f"`{name}` must be an array of real numbers; got {arr.dtype}.")
+        arr = arr.astype(jnp.result_type(float))
+    return arr
+
+
+def as_coefficient(x: Any, name: str) -> Coefficient:
+    """Keep a function of time as it is; convert anything else to a float array."""
+    return x if is_function(x) else as_float_array(x, name)
+
+
+def evaluate(coefficient: Coefficient, t: Scalar) -> Float[Array, "..."]:
+    """The value of a coefficient at time `t`."""
+    return coefficient(t) if is_function(coefficient) else coefficient
+
+
+def shape_of(coefficient: Coefficient, t: Scalar, name: str) -> tuple[int, ...]:
+    """The shape of a coefficient, tracing a function of time abstractly at `t`."""
+    if not is_function(coefficient):
+        return tuple(coefficient.shape)
+    t_struct = jax.ShapeDtypeStruct((), jnp.result_type(t))
+    try:
+        out = jax.eval_shape(coefficient, t_struct)
+    except Exception as e:  # noqa: BLE001 - re-raised with the field named
+        raise ValueError(
+            f"`{name}` is a function of time but calling it on a scalar time failed: "
+            f"{type(e).__name__}: {e}"
+        ) from None
+    if not hasattr(out, "shape"):
+        raise ValueError(
+            f"`{name}` is a function of time and must return one array; got {out!r}."
+        )
+    return tuple(out.shape)

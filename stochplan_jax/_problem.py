@@ -1,0 +1,307 @@
+"""The problem class: stages with dynamics, costs, waypoint constraints and penalties.
+
+On stage $k$, $t \\in [t_k, t_{k+1}]$,
+
+$$dX = (A(t) X + B(t) u)\\,dt + \\sum_{i=1}^n X_i G_i(t)\\,dZ,$$
+
+with running cost $x^T Q x + 2 x^T S u + u^T R u + 2 q^T x + 2 r^T u + \\rho$, an
+optional constraint $E\\{C X(t_{k+1})\\} = \\alpha$ and an optional penalty
+$w |C X(t_{k+1}) - \\beta|^2$.
+"""
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+from ._checks import (
+    check_convexity,
+    check_finite,
+    check_full_row_rank,
+    check_shape,
+    concrete_numpy,
+)
+from ._custom_types import (
+    Coefficient,
+    Scalar,
+    as_coefficient,
+    as_float_array,
+    is_function,
+    shape_of,
+)
+
+
+class Constraint(eqx.Module):
+    """A waypoint constraint $E\\{C X(t_{k+1})\\} = \\alpha$ at the end of a stage.
+
+    **Arguments:**
+
+    - `C`: the output matrix, shape `(p, n)`, of full row rank.
+    - `alpha`: the target of the expected output, shape `(p,)`.
+    """
+
+    C: Float[Array, "p n"]
+    alpha: Float[Array, " p"]
+
+    def __init__(self, C: ArrayLike, alpha: ArrayLike):
+        self.C = as_float_array(C, "C")
+        self.alpha = as_float_array(alpha, "alpha")
+        if self.C.ndim != 2 or self.C.shape[0] == 0:
+            raise ValueError(f"`C` must be a (p, n) matrix with p >= 1; got {self.C.shape}.")
+        check_shape(self.alpha.shape, (self.C.shape[0],), "alpha", f"to match `C` {self.C.shape}")
+        check_finite(self.C, "C")
+        check_finite(self.alpha, "alpha")
+        check_full_row_rank(self.C, "C")
+
+
+class Penalty(eqx.Module):
+    """A waypoint penalty $w |C X(t_{k+1}) - \\beta|^2$ at the end of a stage.
+
+    With `C` and `beta` left out they are taken from the stage's constraint, and the
+    penalty is then the variance of the constrained output. With `C` given and `beta`
+    left out, `beta` is zero.
+
+    **Arguments:**
+
+    - `weight`: $w \\ge 0$, a scalar.
+    - `C`: the penalised output, shape `(p, n)`, or None.
+    - `beta`: the penalty's centre, shape `(p,)`, or None.
+    """
+
+    weight: Scalar
+    C: Float[Array, "p n"] | None = None
+    beta: Float[Array, " p"] | None = None
+
+    def __init__(self, weight: ArrayLike, C: ArrayLike | None = None, beta: ArrayLike | None = None):
+        self.weight = as_float_array(weight, "weight")
+        check_shape(self.weight.shape, (), "weight", "(a scalar)")
+        check_finite(self.weight, "weight")
+        w = concrete_numpy(self.weight)
+        if w is not None and w < 0:
+            raise ValueError(f"`weight` must be >= 0; got {float(w)}.")
+        self.C = None if C is None else as_float_array(C, "C")
+        if self.C is not None and self.C.ndim != 2:
+            raise ValueError(f"`C` must be a (p, n) matrix; got shape {self.C.shape}.")
+        if beta is not None and C is None:
+            raise ValueError("`beta` was given without `C`: give both, or neither.")
+        if self.C is not None and beta is None:
+            beta = jnp.zeros(self.C.shape[0], self.C.dtype)
+        self.beta = None if beta is None else as_float_array(beta, "beta")
+        if self.C is not None:
+            check_shape(self.beta.shape, (self.C.shape[0],), "beta", f"to match `C` {self.C.shape}")
+            check_finite(self.C, "C")
+            check_finite(self.beta, "beta")
+
+
+class Stage(eqx.Module):
+    """One stage $[t_k, t_{k+1}]$ of the problem, ending at `t1` $= t_{k+1}$.
+
+    Each of `A, B, G, Q, S, R, q, r, rho` is a constant array or a function of time
+    returning one (a plain function, or an `eqx.Module` whose array fields are then
+    differentiable).
+
+    **Arguments:**
+
+    - `t1`: the stage's end time $t_{k+1}$.
+    - `A`: drift, `(n, n)`.
+    - `B`: control matrix, `(n, m)`.
+    - `G`: noise matrices, `(n, n, d)`: `G[i]` multiplies `x_i`. None: no noise.
+    - `Q`, `S`, `R`, `q`, `r`, `rho`: running cost, shapes `(n, n)`, `(n, m)`,
+      `(m, m)`, `(n,)`, `(m,)`, `()`. Defaults: `R = I`, the rest zero.
+    - `constraint`: a [`stochplan_jax.Constraint`][] at `t1`, or None.
+    - `penalty`: a [`stochplan_jax.Penalty`][] at `t1`, or None.
+    """
+
+    t1: Scalar
+    A: Coefficient
+    B: Coefficient
+    G: Coefficient
+    Q: Coefficient
+    S: Coefficient
+    R: Coefficient
+    q: Coefficient
+    r: Coefficient
+    rho: Coefficient
+    constraint: Constraint | None
+    penalty: Penalty | None
+
+    def __init__(
+        self,
+        t1: ArrayLike,
+        A: Coefficient,
+        B: Coefficient,
+        G: Coefficient | None = None,
+        Q: Coefficient | None = None,
+        S: Coefficient | None = None,
+        R: Coefficient | None = None,
+        q: Coefficient | None = None,
+        r: Coefficient | None = None,
+        rho: Coefficient | None = None,
+        constraint: Constraint | None = None,
+        penalty: Penalty | None = None,
+    ):
+        self.t1 = as_float_array(t1, "t1")
+        check_shape(self.t1.shape, (), "t1", "(a scalar time)")
+        check_finite(self.t1, "t1")
+        self.A = as_coefficient(A, "A")
+        self.B = as_coefficient(B, "B")
+        a_shape = shape_of(self.A, self.t1, "A")
+        if len(a_shape) != 2 or a_shape[0] != a_shape[1] or a_shape[0] == 0:
+            raise ValueError(f"`A` must be a square (n, n) matrix; got shape {a_shape}.")
+        n = a_shape[0]
+        b_shape = shape_of(self.B, self.t1, "B")
+        if len(b_shape) != 2 or b_shape[0] != n or b_shape[1] == 0:
+            raise ValueError(
+                f"`B` must have shape (n, m) = ({n}, m) with m >= 1 to match `A` {a_shape}; "
+                f"got {b_shape}."
+            )
+        m = b_shape[1]
+        dtype = jnp.result_type(float)
+        defaults = {
+            "G": jnp.zeros((n, n, 1), dtype),
+            "Q": jnp.zeros((n, n), dtype),
+            "S": jnp.zeros((n, m), dtype),
+            "R": jnp.eye(m, dtype=dtype),
+            "q": jnp.zeros((n,), dtype),
+            "r": jnp.zeros((m,), dtype),
+            "rho": jnp.zeros((), dtype),
+        }
+        given = {"G": G, "Q": Q, "S": S, "R": R, "q": q, "r": r, "rho": rho}
+        for name, value in given.items():
+            setattr(self, name, defaults[name] if value is None else as_coefficient(value, name))
+        g_shape = shape_of(self.G, self.t1, "G")
+        if len(g_shape) != 3 or g_shape[:2] != (n, n) or g_shape[2] == 0:
+            raise ValueError(
+                f"`G` must have shape (n, n, d) = ({n}, {n}, d) to match `A` {a_shape} "
+                f"(G[i] is the n x d matrix multiplying x_i); got {g_shape}."
+            )
+        expected = {"Q": (n, n), "S": (n, m), "R": (m, m), "q": (n,), "r": (m,), "rho": ()}
+        for name, shape in expected.items():
+            check_shape(
+                shape_of(getattr(self, name), self.t1, name), shape, name,
+                f"to match `A` {a_shape} and `B` {b_shape}",
+            )
+        for name in ("A", "B", "G", *expected):
+            check_finite(getattr(self, name), name)
+        if not any(is_function(getattr(self, k)) for k in ("Q", "S", "R")):
+            check_convexity(self.Q, self.S, self.R)
+        self.constraint = _checked_constraint(constraint, n)
+        self.penalty = _resolved_penalty(penalty, self.constraint, n)
+
+    @property
+    def n(self) -> int:
+        """State dimension."""
+        return shape_of(self.A, self.t1, "A")[0]
+
+    @property
+    def m(self) -> int:
+        """Control dimension."""
+        return shape_of(self.B, self.t1, "B")[1]
+
+    @property
+    def d(self) -> int:
+        """Noise dimension."""
+        return shape_of(self.G, self.t1, "G")[2]
+
+    @property
+    def p(self) -> int:
+        """Number of constrained outputs (0 without a constraint)."""
+        return 0 if self.constraint is None else self.constraint.C.shape[0]
+
+
+def _checked_constraint(constraint, n: int) -> Constraint | None:
+    if constraint is None:
+        return None
+    if not isinstance(constraint, Constraint):
+        raise ValueError(
+            f"`constraint` must be a Constraint or None; got {type(constraint).__name__}."
+        )
+    p, cols = constraint.C.shape
+    if cols != n:
+        raise ValueError(
+            f"`constraint.C` must have shape (p, n) = ({p}, {n}) to match `A`; got {(p, cols)}."
+        )
+    return constraint
+
+
+def _resolved_penalty(penalty, constraint: Constraint | None, n: int) -> Penalty | None:
+    """Fill in a penalty's `C` and `beta` from the constraint, and check its shape."""
+    if penalty is None:
+        return None
+    if not isinstance(penalty, Penalty):
+        raise ValueError(f"`penalty` must be a Penalty or None; got {type(penalty).__name__}.")
+    if penalty.C is None:
+        if constraint is None:
+            raise ValueError(
+                "`penalty` has no `C` and the stage has no constraint to take it from: "
+                "give `Penalty(weight, C, beta)` or add a constraint."
+            )
+        penalty = Penalty(penalty.weight, constraint.C, constraint.alpha)
+    p, cols = penalty.C.shape
+    if cols != n:
+        raise ValueError(
+            f"`penalty.C` must have shape (p, n) = ({p}, {n}) to match `A`; got {(p, cols)}."
+        )
+    return penalty
+
+
+class Problem(eqx.Module):
+    """A multi-stage stochastic trajectory planning problem.
+
+    **Arguments:**
+
+    - `x0`: the initial state, shape `(n,)`.
+    - `t0`: the initial time.
+    - `stages`: a tuple of [`stochplan_jax.Stage`][], with strictly increasing end times
+      after `t0`, all of state dimension `n`.
+    """
+
+    x0: Float[Array, " n"]
+    t0: Scalar
+    stages: tuple[Stage, ...]
+
+    def __init__(self, x0: ArrayLike, t0: ArrayLike, stages):
+        if isinstance(stages, Stage):
+            stages = (stages,)
+        if not isinstance(stages, (tuple, list)) or len(stages) == 0:
+            raise ValueError(f"`stages` must be a non-empty tuple of Stage; got {stages!r}.")
+        for k, stage in enumerate(stages):
+            if not isinstance(stage, Stage):
+                raise ValueError(f"`stages[{k}]` must be a Stage; got {type(stage).__name__}.")
+        self.stages = tuple(stages)
+        self.x0 = as_float_array(x0, "x0")
+        self.t0 = as_float_array(t0, "t0")
+        check_shape(self.t0.shape, (), "t0", "(a scalar time)")
+        check_finite(self.t0, "t0")
+        check_finite(self.x0, "x0")
+        n = self.stages[0].n
+        check_shape(self.x0.shape, (n,), "x0", f"to match stages[0].A ({n}, {n})")
+        for k, stage in enumerate(self.stages[1:], start=1):
+            if stage.n != n:
+                raise ValueError(
+                    f"`stages[{k}]` has state dimension {stage.n}; every stage must have "
+                    f"n = {n} (the dimension of `x0`)."
+                )
+        _check_times(self.t0, [s.t1 for s in self.stages])
+
+    @property
+    def n(self) -> int:
+        """State dimension."""
+        return self.x0.shape[0]
+
+    @property
+    def times(self) -> Float[Array, " N+1"]:
+        """The waypoint times $(t_0, t_1, \\ldots, t_N)$."""
+        return jnp.stack([self.t0, *(s.t1 for s in self.stages)])
+
+
+def _check_times(t0, t1s) -> None:
+    values = [concrete_numpy(t) for t in (t0, *t1s)]
+    if any(v is None for v in values):
+        return
+    for k in range(1, len(values)):
+        if not values[k] > values[k - 1]:
+            before = "t0" if k == 1 else f"stages[{k - 2}].t1"
+            raise ValueError(
+                f"Stage times must be strictly increasing: `stages[{k - 1}].t1` = "
+                f"{float(values[k])} must be > `{before}` = {float(values[k - 1])}."
+            )

@@ -1,0 +1,198 @@
+"""The result of a solve: the plan, its stage solutions and the result codes."""
+
+import diffrax as dfx
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float, Int
+
+from ._augmented import coefficients, hat
+from ._custom_types import Scalar
+from ._problem import Problem
+
+
+class RESULTS(dfx.RESULTS):
+    """Result codes of [`stochplan_jax.solve`][] and [`stochplan_jax.moments`][]."""
+
+    singular_gramian = (
+        "The Gramian W(t_k) of a constrained stage is singular: the constrained output "
+        "cannot be steered to its waypoint over that stage. Likely causes: the pair "
+        "(A, B) is not controllable on the stage, the constraint C has dependent rows, "
+        "or the stage is too short to resolve at the chosen tolerances."
+    )
+
+
+class StageSolution(eqx.Module):
+    """The backward sweep on one stage $[t_k, t_{k+1}]$.
+
+    **Fields:**
+
+    - `t0`, `t1`: the stage's start and end times.
+    - `terminal`: $\\hat P_k(t_{k+1})$, after the jump (next cost-to-go plus penalty).
+    - `Phat0`: $\\hat P_k(t_k)$, shape `(n+1, n+1)`.
+    - `Nhat0`: $\\hat N_k(t_k)$, `(n+1, p)`, or None without a constraint.
+    - `W0`: $W_k(t_k)$, `(p, p)`, or None.
+    - `Jhat`: the cost-to-go matrix, $J_k(x) = \\hat x^T \\hat J_k \\hat x$.
+    - `multiplier_map`: $\\Lambda_k = W_k(t_k)^{-1} \\hat N_k(t_k)^T$, so that
+      $\\lambda_k = \\Lambda_k \\hat x(t_k)$; or None.
+    - `riccati`: the diffrax solution of $(\\hat P, \\hat N, W)$ with dense output, or None
+      if solved with `dense=False`.
+    - `result`: a [`stochplan_jax.RESULTS`][] code for this stage.
+    - `num_steps`: the number of accepted ODE steps.
+    """
+
+    t0: Scalar
+    t1: Scalar
+    terminal: Float[Array, "n+1 n+1"]
+    Phat0: Float[Array, "n+1 n+1"]
+    Nhat0: Float[Array, "n+1 p"] | None
+    W0: Float[Array, "p p"] | None
+    Jhat: Float[Array, "n+1 n+1"]
+    multiplier_map: Float[Array, "p n+1"] | None
+    riccati: dfx.Solution | None
+    result: RESULTS
+    num_steps: Int[Array, ""]
+
+    def _dense(self, t: ArrayLike):
+        if self.riccati is None:
+            raise ValueError(
+                "This plan has no dense solution: call `solve(problem, dense=True)` "
+                "(the default) to evaluate P(t), N(t), W(t), the policy or the moments."
+            )
+        return self.riccati.evaluate(jnp.asarray(t))
+
+    def Phat(self, t: ArrayLike) -> Float[Array, "n+1 n+1"]:
+        """$\\hat P_k(t) = [[P, p], [p^T, \\rho]]$ at time `t` in the stage."""
+        return self._dense(t)[0]
+
+    def Nhat(self, t: ArrayLike) -> Float[Array, "n+1 p"] | None:
+        """$\\hat N_k(t) = [N; m^T]$ at time `t`, or None without a constraint."""
+        return None if self.Nhat0 is None else self._dense(t)[1]
+
+    def W(self, t: ArrayLike) -> Float[Array, "p p"] | None:
+        """The Gramian $W_k(t)$, or None without a constraint."""
+        return None if self.W0 is None else self._dense(t)[2]
+
+    def P(self, t: ArrayLike) -> Float[Array, "n n"]:
+        """The Riccati solution $P_k(t)$ of (2.6)."""
+        return self.Phat(t)[:-1, :-1]
+
+    def p(self, t: ArrayLike) -> Float[Array, " n"]:
+        """The linear term $p_k(t)$ of (2.6)."""
+        return self.Phat(t)[:-1, -1]
+
+    def rho(self, t: ArrayLike) -> Scalar:
+        """The constant term $\\rho_k(t)$ of (2.6)."""
+        return self.Phat(t)[-1, -1]
+
+    def N(self, t: ArrayLike) -> Float[Array, "n p"] | None:
+        """The closed-loop adjoint $N_k(t)$ of (2.6), or None."""
+        Nh = self.Nhat(t)
+        return None if Nh is None else Nh[:-1]
+
+    def m(self, t: ArrayLike) -> Float[Array, " p"] | None:
+        """The term $m_k(t)$ of (2.6), or None."""
+        Nh = self.Nhat(t)
+        return None if Nh is None else Nh[-1]
+
+
+class Plan(eqx.Module):
+    """The optimal stagewise plan returned by [`stochplan_jax.solve`][].
+
+    **Fields:**
+
+    - `problem`: the [`stochplan_jax.Problem`][] solved.
+    - `stages`: a tuple of [`stochplan_jax.StageSolution`][], one per stage.
+    - `value`: $J_0(x_0)$, the optimal expected cost.
+    - `result`: the first failing stage's [`stochplan_jax.RESULTS`][] code, or
+      `RESULTS.successful`.
+    - `formulation`: `"stagewise"`: each waypoint constraint holds conditionally on the
+      state at the previous waypoint (the paper's dynamic programme).
+    """
+
+    problem: Problem
+    stages: tuple[StageSolution, ...]
+    value: Scalar
+    result: RESULTS
+    formulation: str = eqx.field(static=True, default="stagewise")
+
+    def _stage(self, k: int) -> StageSolution:
+        if not isinstance(k, int) or not 0 <= k < len(self.stages):
+            raise ValueError(
+                f"`k` must be a stage index in 0..{len(self.stages) - 1}; got {k!r}."
+            )
+        return self.stages[k]
+
+    def cost_to_go(self, k: int, x: ArrayLike) -> Scalar:
+        """$J_k(x)$: the optimal expected cost from state `x` at $t_k$.
+
+        **Arguments:**
+
+        - `k`: the stage index, `0 <= k < N`.
+        - `x`: the state at $t_k$, shape `(n,)`.
+
+        **Returns:**
+
+        The scalar cost-to-go.
+        """
+        xh = hat(jnp.asarray(x))
+        return xh @ self._stage(k).Jhat @ xh
+
+    def multiplier(self, k: int, x: ArrayLike) -> Float[Array, " p"] | None:
+        """$\\lambda_k = W_k(t_k)^{-1} \\hat N_k(t_k)^T \\hat x(t_k)$ from the realised state.
+
+        **Arguments:**
+
+        - `k`: the stage index.
+        - `x`: the realised state $X(t_k)$, shape `(n,)`.
+
+        **Returns:**
+
+        The multiplier, shape `(p,)`, held until $t_{k+1}$; None if stage `k` has no
+        constraint.
+        """
+        Lam = self._stage(k).multiplier_map
+        return None if Lam is None else Lam @ hat(jnp.asarray(x))
+
+    def gains(
+        self, k: int, t: ArrayLike
+    ) -> tuple[Float[Array, "m n+1"], Float[Array, "m p"] | None]:
+        """The feedback gains at time `t` of stage `k`: $u = -K \\hat x - L \\lambda_k$.
+
+        **Returns:**
+
+        `(K, L)` with $K = R^{-1}(\\hat B^T \\hat P + \\hat S^T)$ and
+        $L = R^{-1} \\hat B^T \\hat N$ (None without a constraint).
+        """
+        sol = self._stage(k)
+        c = coefficients(self.problem.stages[k], jnp.asarray(t))
+        K = jnp.linalg.solve(c.R, c.Bhat.T @ sol.Phat(t) + c.Shat.T)
+        Nh = sol.Nhat(t)
+        L = None if Nh is None else jnp.linalg.solve(c.R, c.Bhat.T @ Nh)
+        return K, L
+
+    def control(
+        self, k: int, t: ArrayLike, x: ArrayLike, lam: ArrayLike | None = None
+    ) -> Float[Array, " m"]:
+        """The optimal control $u(t, x, \\lambda_k)$ on stage `k`.
+
+        **Arguments:**
+
+        - `k`: the stage index.
+        - `t`: a time in $[t_k, t_{k+1}]$.
+        - `x`: the current state, `(n,)`.
+        - `lam`: the multiplier from [`stochplan_jax.Plan.multiplier`][] at $t_k$
+          (required when the stage has a constraint).
+
+        **Returns:**
+
+        The control, shape `(m,)`.
+        """
+        K, L = self.gains(k, t)
+        u = -K @ hat(jnp.asarray(x))
+        if L is not None:
+            if lam is None:
+                raise ValueError(
+                    f"stage {k} has a constraint: pass `lam = plan.multiplier({k}, x_k)`."
+                )
+            u = u - L @ jnp.asarray(lam)
+        return u

@@ -1,0 +1,87 @@
+"""The paper's examples as problems (Sec. 3 and 4, as read in the math notes)."""
+
+import jax.numpy as jnp
+import numpy as np
+
+from ._problem import Constraint, Penalty, Problem, Stage
+
+
+def robot(w1: float = 7.0, w2: float = 1.0) -> Problem:
+    """The mobile robot of Sec. 4: a planar double integrator with velocity noise.
+
+    State $(x, \\dot x, y, \\dot y)$ from $(-5, 0, 1, 0)$ at rest. Stage 1 ($[0, 3]$)
+    constrains $E\\{x + y\\} = 0$ (the switching line) and penalises
+    $w_1 |(x, y) - (-1, 1)|^2$; stage 2 ($[3, 6]$) constrains $E\\{X(6)\\} = (-1, 0, 5, 0)$
+    and penalises its variance with weight $w_2$. Noise: $G(x)$ has $x_2$ at (2, 1)
+    and $x_4$ at (4, 2).
+
+    **Arguments:**
+
+    - `w1`, `w2`: the waypoint weights (paper: 7 and 1).
+
+    **Returns:**
+
+    The [`stochplan_jax.Problem`][].
+    """
+    A = np.zeros((4, 4))
+    A[0, 1] = A[2, 3] = 1.0
+    B = np.zeros((4, 2))
+    B[1, 0] = B[3, 1] = 1.0
+    G = np.zeros((4, 4, 2))
+    G[1, 1, 0] = 1.0  # x_2 drives noise 1 into the x-velocity
+    G[3, 3, 1] = 1.0  # x_4 drives noise 2 into the y-velocity
+    position = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
+    stage1 = Stage(
+        3.0, A, B, G,
+        constraint=Constraint([[1.0, 0, 1.0, 0]], [0.0]),
+        penalty=Penalty(w1, position, [-1.0, 1.0]),
+    )
+    goal = np.array([-1.0, 0, 5.0, 0])
+    stage2 = Stage(6.0, A, B, G, constraint=Constraint(np.eye(4), goal), penalty=Penalty(w2))
+    return Problem(jnp.array([-5.0, 0.0, 1.0, 0.0]), 0.0, (stage1, stage2))
+
+
+def investment_targets(P0: float = 1e5, horizon: float = 30.0, n_targets: int = 3) -> np.ndarray:
+    """The cash-value targets $P_0(e^{\\beta t_k} - 1)$ with $e^{\\beta T} = 3$.
+
+    The paper's curve $2 P_0 (e^{\\beta t} - 1)$ would give $4 P_0$ at $T$, contradicting
+    its $E\\{Y(30)\\} = 2 P_0$; $P_0 (e^{\\beta t} - 1)$ satisfies both (math notes 7).
+    """
+    t = horizon * np.arange(1, n_targets + 1) / n_targets
+    beta = np.log(3.0) / horizon
+    return P0 * (np.exp(beta * t) - 1.0)
+
+
+def investment(
+    interest: float = 0.075, P0: float = 1e5, weight: float = 0.01, volatility: float = 1.0
+) -> Problem:
+    """The home-investment problem of Sec. 3 (Problem 3.1).
+
+    States $(P, V)$ (principal, market value), controls $(u_1, u_2)$ (payment rate,
+    borrowing for improvements), one shared Brownian motion:
+    $dP = (iP + u_2 - u_1)dt + \\sigma P\\,dZ$, $dV = u_2\\,dt + \\sigma V\\,dZ$. The cash
+    value $Y = V - P$ must have $E\\{Y(10k)\\}$ on the targets of
+    [`stochplan_jax.examples.investment_targets`][], $k = 1, 2, 3$, with variance weight
+    `weight` at each.
+
+    **Arguments:**
+
+    - `interest`: the nominal rate $i$.
+    - `P0`: the initial principal and home value.
+    - `weight`: the variance weight $w_k$.
+    - `volatility`: $\\sigma$ (unit per year as printed).
+
+    **Returns:**
+
+    The [`stochplan_jax.Problem`][].
+    """
+    A = np.array([[interest, 0.0], [0.0, 0.0]])
+    B = np.array([[-1.0, 1.0], [0.0, 1.0]])
+    G = np.zeros((2, 2, 1))
+    G[0, 0, 0] = G[1, 1, 0] = volatility
+    C = np.array([[-1.0, 1.0]])
+    stages = tuple(
+        Stage(10.0 * (k + 1), A, B, G, constraint=Constraint(C, [a]), penalty=Penalty(weight))
+        for k, a in enumerate(investment_targets(P0))
+    )
+    return Problem(jnp.array([P0, P0]), 0.0, stages)
