@@ -1,0 +1,219 @@
+"""Problem files (JSON or TOML) in, result JSON out. Files are data: no eval, no pickle."""
+
+import json
+import math
+import os
+import tempfile
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._problem import Constraint, Penalty, Problem, Stage
+
+_TOP_KEYS = {"name", "x0", "t0", "dynamics", "cost", "stages"}
+_DYNAMICS_KEYS = {"A", "B", "G"}
+_COST_KEYS = {"Q", "S", "R", "q", "r", "rho"}
+_STAGE_KEYS = {"t", "constraint", "penalty", "dynamics", "cost"}
+_CONSTRAINT_KEYS = {"C", "alpha"}
+_PENALTY_KEYS = {"weight", "C", "beta"}
+
+
+def load_problem(path: str | os.PathLike) -> Problem:
+    """Read a problem file (`.json`, or `.toml` with the same structure).
+
+    **Arguments:**
+
+    - `path`: the file's path.
+
+    **Returns:**
+
+    The [`stochplan_jax.Problem`][]; its name, if any, is not part of it (see
+    [`stochplan_jax.read_problem_file`][]).
+    """
+    return read_problem_file(path)[1]
+
+
+def read_problem_file(path: str | os.PathLike) -> tuple[str, Problem]:
+    """Like [`stochplan_jax.load_problem`][], returning `(name, problem)`."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"Problem file `{path}` does not exist (or is not a file).")
+    text = path.read_text()
+    if path.suffix.lower() == ".toml":
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as e:
+            raise ValueError(f"`{path}` is not valid TOML: {e}") from None
+    else:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"`{path}` is not valid JSON: {e}") from None
+    return problem_from_dict(data, default_name=path.stem)
+
+
+def _check_keys(data: Any, allowed: set, path: str) -> dict:
+    where = path or "the top level"
+    if not isinstance(data, dict):
+        raise ValueError(f"`{where}` must be a table/object; got {type(data).__name__}.")
+    unknown = sorted(set(data) - allowed)
+    if unknown:
+        prefix = f"{path}." if path else ""
+        raise ValueError(
+            f"Unknown key `{prefix}{unknown[0]}`; allowed keys at `{where}` are "
+            f"{sorted(allowed)}."
+        )
+    return data
+
+
+def _array(value: Any, path: str) -> np.ndarray:
+    """A nested list of numbers as a float array, or an error naming the key path."""
+
+    def bad(v) -> bool:
+        if isinstance(v, list):
+            return any(bad(x) for x in v)
+        return isinstance(v, bool) or not isinstance(v, (int, float))
+
+    if bad(value):
+        raise ValueError(
+            f"`{path}` must be a number or a nested list of numbers; got {value!r}."
+        )
+    try:
+        arr = np.asarray(value, dtype=float)
+    except ValueError:
+        raise ValueError(f"`{path}` must be a rectangular nested list; got {value!r}.") from None
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"`{path}` must be finite; got {value!r}.")
+    return arr
+
+
+def _rethrow(path: str, build, *args, **kwargs):
+    try:
+        return build(*args, **kwargs)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+
+
+def problem_from_dict(data: dict, default_name: str = "problem") -> tuple[str, Problem]:
+    """Build `(name, problem)` from the parsed contents of a problem file."""
+    _check_keys(data, _TOP_KEYS, "")
+    name = data.get("name", default_name)
+    if not isinstance(name, str):
+        raise ValueError(f"`name` must be a string; got {name!r}.")
+    for key in ("x0", "stages"):
+        if key not in data:
+            raise ValueError(f"Missing required key `{key}`.")
+    x0 = _array(data["x0"], "x0")
+    t0 = _array(data.get("t0", 0.0), "t0")
+    dynamics = _check_keys(data.get("dynamics", {}), _DYNAMICS_KEYS, "dynamics")
+    cost = _check_keys(data.get("cost", {}), _COST_KEYS, "cost")
+    base = {k: (v, f"dynamics.{k}") for k, v in dynamics.items()}
+    base |= {k: (v, f"cost.{k}") for k, v in cost.items()}
+    stages = data["stages"]
+    if not isinstance(stages, list) or not stages:
+        raise ValueError(f"`stages` must be a non-empty list; got {stages!r}.")
+    built = tuple(_stage_from_dict(s, base, f"stages[{k}]") for k, s in enumerate(stages))
+    return name, _rethrow("problem", Problem, x0, t0, built)
+
+
+def _stage_from_dict(data: Any, base: dict, path: str) -> Stage:
+    _check_keys(data, _STAGE_KEYS, path)
+    if "t" not in data:
+        raise ValueError(f"Missing required key `{path}.t` (the stage's end time).")
+    fields = dict(base)
+    overrides = (
+        ("dynamics", _DYNAMICS_KEYS),
+        ("cost", _COST_KEYS),
+    )
+    for group, keys in overrides:
+        local = _check_keys(data.get(group, {}), keys, f"{path}.{group}")
+        fields |= {k: (v, f"{path}.{group}.{k}") for k, v in local.items()}
+    for key in ("A", "B"):
+        if key not in fields:
+            raise ValueError(
+                f"Missing `{path}.dynamics.{key}`: give `dynamics.{key}` at the top level "
+                "or in the stage."
+            )
+    arrays = {k: _array(v, where) for k, (v, where) in fields.items()}
+    constraint = penalty = None
+    if "constraint" in data:
+        c = _check_keys(data["constraint"], _CONSTRAINT_KEYS, f"{path}.constraint")
+        for key in ("C", "alpha"):
+            if key not in c:
+                raise ValueError(f"Missing required key `{path}.constraint.{key}`.")
+        constraint = _rethrow(
+            f"{path}.constraint",
+            Constraint,
+            _array(c["C"], f"{path}.constraint.C"),
+            _array(c["alpha"], f"{path}.constraint.alpha"),
+        )
+    if "penalty" in data:
+        pen = _check_keys(data["penalty"], _PENALTY_KEYS, f"{path}.penalty")
+        if "weight" not in pen:
+            raise ValueError(f"Missing required key `{path}.penalty.weight`.")
+        opt = {k: _array(pen[k], f"{path}.penalty.{k}") for k in ("C", "beta") if k in pen}
+        penalty = _rethrow(
+            f"{path}.penalty", Penalty, _array(pen["weight"], f"{path}.penalty.weight"), **opt
+        )
+    t1 = _array(data["t"], f"{path}.t")
+    return _rethrow(path, Stage, t1, constraint=constraint, penalty=penalty, **arrays)
+
+
+def _tolist(x) -> Any:
+    return None if x is None else np.asarray(x).tolist()
+
+
+def result_dict(name: str, plan, moments) -> dict:
+    """The result JSON of `stochplan solve`: value, expected cost and per-stage moments.
+
+    **Arguments:**
+
+    - `name`: the problem's name.
+    - `plan`: a [`stochplan_jax.Plan`][].
+    - `moments`: its [`stochplan_jax.Moments`][].
+
+    **Returns:**
+
+    A JSON-serialisable dict.
+    """
+    stages = []
+    for k, stage in enumerate(plan.problem.stages):
+        stages.append(
+            {
+                "t": float(stage.t1),
+                "mean": _tolist(moments.mean[k + 1]),
+                "cov": _tolist(moments.cov[k + 1]),
+                "constraint_residual": _tolist(moments.residuals[k]),
+                "output_variance": _tolist(moments.output_variance[k]),
+                "running_cost": float(moments.running_cost[k]),
+                "penalty_cost": float(moments.penalty_cost[k]),
+                "energy": float(moments.energy[k]),
+            }
+        )
+    value, cost = float(plan.value), float(moments.expected_cost)
+    return {
+        "name": name,
+        "formulation": plan.formulation,
+        "value": value,
+        "expected_cost": cost,
+        "relative_identity_error": abs(cost - value) / max(abs(value), math.ulp(1.0)),
+        "t0": float(plan.problem.t0),
+        "x0": _tolist(plan.problem.x0),
+        "stages": stages,
+    }
+
+
+def write_json_atomic(data: dict, path: str | os.PathLike) -> None:
+    """Write JSON to `path` through a temporary file and a rename, never half a file."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

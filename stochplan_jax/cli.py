@@ -1,0 +1,96 @@
+"""The `stochplan` command line: `stochplan solve [FILE] [--out RESULT.json]`."""
+
+import argparse
+import sys
+
+import jax
+
+# The CLI is an entry point, so it may choose the precision: the examples need float64.
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+from . import examples  # noqa: E402
+from ._io import read_problem_file, result_dict, write_json_atomic  # noqa: E402
+from ._moments import moments  # noqa: E402
+from ._sweep import solve  # noqa: E402
+
+
+def _fmt(x) -> str:
+    if x is None:
+        return "-"
+    arr = np.atleast_1d(np.asarray(x, dtype=float))
+    return "[" + ", ".join(f"{v:.6g}" for v in arr) + "]"
+
+
+def summary(result: dict, problem) -> str:
+    """A short human-readable summary of a result dict from `result_dict`."""
+    s0 = problem.stages[0]
+    lines = [
+        f"problem      {result['name']}  (n={problem.n}, m={s0.m}, d={s0.d}, "
+        f"{len(problem.stages)} stage{'s' if len(problem.stages) > 1 else ''})",
+        f"formulation  {result['formulation']} (each waypoint constraint holds given the "
+        "state at the previous waypoint)",
+        f"value        J_0(x0) = {result['value']:.10g}",
+        f"expected     cost of the policy (exact moments) = {result['expected_cost']:.10g}"
+        f"  (relative difference {result['relative_identity_error']:.1e})",
+        "",
+        f"{'stage':>5}  {'t':>8}  {'constraint residual':>22}  {'output std':>22}  E{{X(t)}}",
+    ]
+    for k, st in enumerate(result["stages"]):
+        var = st["output_variance"]
+        std = None if var is None else np.sqrt(np.clip(np.diag(np.asarray(var)), 0, None))
+        lines.append(
+            f"{k + 1:>5}  {st['t']:>8.4g}  {_fmt(st['constraint_residual']):>22}  "
+            f"{_fmt(std):>22}  {_fmt(st['mean'])}"
+        )
+    return "\n".join(lines)
+
+
+def _solve_command(args) -> int:
+    if args.file is None:
+        name, problem = "robot (built-in example, paper Sec. 4)", examples.robot()
+    else:
+        name, problem = read_problem_file(args.file)
+    plan = solve(problem)
+    mom = moments(plan)
+    result = result_dict(name, plan, mom)
+    print(summary(result, problem))
+    if args.out is not None:
+        write_json_atomic(result, args.out)
+        print(f"\nwrote {args.out}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the `stochplan` command line.
+
+    **Arguments:**
+
+    - `argv`: the arguments (default: `sys.argv[1:]`).
+
+    **Returns:**
+
+    The exit status: 0 on success, 2 on bad input.
+    """
+    parser = argparse.ArgumentParser(
+        prog="stochplan", description="Stochastic trajectory planning (stochplan_jax)."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    p_solve = sub.add_parser("solve", help="solve a problem file and print a summary")
+    p_solve.add_argument(
+        "file", nargs="?", default=None,
+        help="problem file (.json or .toml); default: the built-in robot example",
+    )
+    p_solve.add_argument("--out", default=None, help="write the result as JSON here")
+    args = parser.parse_args(argv)
+    try:
+        return _solve_command(args)
+    except (ValueError, FileNotFoundError, RuntimeError) as e:
+        message = str(e).split("\n\n-------------------")[0]
+        print(f"stochplan: error: {message}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,81 @@
+"""The exact-moment identity (value = expected cost), residuals, and Monte Carlo."""
+
+import numpy as np
+import pytest
+from hypothesis import given, strategies as st
+from helpers import euler_maruyama, random_problem
+
+import stochplan_jax as sp
+
+
+def _identity_holds(plan, mom, rel=1e-6):
+    assert float(mom.expected_cost) == pytest.approx(float(plan.value), rel=rel)
+
+
+@pytest.mark.parametrize("name", ["robot", "investment"])
+def test_identity_and_residuals_on_examples(name, request):
+    problem = request.getfixturevalue(name)
+    plan = sp.solve(problem)
+    mom = sp.moments(plan)
+    _identity_holds(plan, mom)
+    for k, stage in enumerate(problem.stages):
+        scale = max(1.0, float(np.max(np.abs(stage.constraint.alpha))))
+        np.testing.assert_allclose(mom.residuals[k], 0.0, atol=1e-7 * scale)
+
+
+def test_investment_targets_as_documented(investment):
+    mom = sp.moments(sp.solve(investment))
+    P0 = 1e5
+    y = mom.mean[1:, 1] - mom.mean[1:, 0]  # E{V - P} at t = 10, 20, 30
+    np.testing.assert_allclose(y, P0 * (3.0 ** (np.arange(1, 4) / 3) - 1), rtol=1e-9)
+    assert y[-1] == pytest.approx(2 * P0, rel=1e-9)
+
+
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(1, 3),
+    m=st.integers(1, 2),
+    d=st.integers(1, 2),
+    n_stages=st.integers(1, 3),
+    per_stage=st.booleans(),
+)
+def test_identity_on_random_problems(seed, n, m, d, n_stages, per_stage):
+    problem = random_problem(seed, n, m, d, n_stages, per_stage_dynamics=per_stage)
+    plan = sp.solve(problem)
+    mom = sp.moments(plan)
+    _identity_holds(plan, mom)
+    for k, stage in enumerate(problem.stages):
+        if stage.constraint is not None:
+            np.testing.assert_allclose(mom.residuals[k], 0.0, atol=1e-7)
+        else:
+            assert mom.residuals[k] is None
+
+
+def test_moments_on_a_time_grid(robot):
+    plan = sp.solve(robot)
+    ts = np.array([0.0, 1.0, 3.0, 4.5, 6.0])
+    mom = sp.moments(plan, ts)
+    np.testing.assert_allclose(mom.ts_mean[0], robot.x0, atol=1e-12)
+    np.testing.assert_allclose(mom.ts_mean[2], mom.mean[1], rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(mom.ts_cov[4], mom.cov[2], rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(mom.ts_mean[4], mom.mean[2], rtol=1e-10, atol=1e-12)
+    assert np.all(np.linalg.eigvalsh(np.asarray(mom.ts_cov)) > -1e-12)
+
+
+@pytest.mark.parametrize("name", ["robot", "random"])
+def test_monte_carlo_agrees_with_exact_moments(name, request):
+    """A numpy Euler-Maruyama run: mean and cost within 4 standard errors."""
+    if name == "robot":
+        problem, dt = request.getfixturevalue("robot"), 2e-3
+    else:
+        problem, dt = random_problem(7, 2, 1, 2, 2, constraint_ranks=[1, 2]), 2e-3
+    plan = sp.solve(problem)
+    mom = sp.moments(plan)
+    n_paths = 4000
+    sim = euler_maruyama(plan, n_paths, dt, seed=1)
+    for k in range(1, len(problem.stages) + 1):
+        xs = sim["x"][k]
+        se = xs.std(axis=0, ddof=1) / np.sqrt(n_paths)
+        assert np.all(np.abs(xs.mean(axis=0) - mom.mean[k]) <= 4 * se + 1e-9), (k, xs.mean(0), mom.mean[k], se)
+    se_cost = sim["cost"].std(ddof=1) / np.sqrt(n_paths)
+    assert abs(sim["cost"].mean() - float(mom.expected_cost)) <= 4 * se_cost
