@@ -3,8 +3,10 @@
 On stage $k$ the vector $z = (x, \\lambda_k, 1)$ obeys the linear SDE
 $dz = F(t) z\\,dt + \\sum_i x_i H_i\\,dZ$ with $H_i = [G_i; 0; 0]$, so its second moment
 $M = E\\{z z^T\\}$ satisfies $M' = F M + M F^T + \\sum_{ij} M_{ij} H_i H_j^T$ exactly.
-At $t_k$ the multiplier is reset from the realised state, $\\lambda_k = \\Lambda_k \\hat x$,
-which maps $E\\{\\hat x \\hat x^T\\}$ linearly into the next stage's $M$.
+At each segment start (the first stage, or after a constrained waypoint) the multiplier
+is reset from the realised state, $\\lambda = \\Lambda_k \\hat x$, which maps
+$E\\{\\hat x \\hat x^T\\}$ linearly into the next stage's $M$; at a boundary without a
+constraint $M$ runs on unchanged.
 """
 
 import diffrax as dfx
@@ -104,7 +106,6 @@ def _check_grid(ts, t0, tN):
     return ts
 
 
-@eqx.filter_jit
 def moments(
     plan: Plan,
     ts: ArrayLike | None = None,
@@ -132,11 +133,18 @@ def moments(
 
     A [`stochplan_jax.Moments`][].
     """
+    if ts is not None:  # checked here, outside jit, while the values are visible
+        ts = _check_grid(ts, plan.problem.t0, plan.problem.stages[-1].t1)
+    for sol in plan.stages:
+        sol._dense(sol.t1)  # a clear error now if the plan has no dense solution
+    return _moments(plan, ts, solver, stepsize_controller, max_steps, throw)
+
+
+@eqx.filter_jit
+def _moments(plan, ts, solver, stepsize_controller, max_steps, throw) -> Moments:
     problem = plan.problem
     n, dtype = problem.n, problem.x0.dtype
     times = problem.times
-    if ts is not None:
-        ts = _check_grid(ts, times[0], times[-1])
     xh0 = hat(problem.x0)
     S = jnp.outer(xh0, xh0)  # E{xhat xhat^T} at the current waypoint
     means, covs = [xh0[:n]], [jnp.zeros((n, n), dtype)]
@@ -146,7 +154,9 @@ def moments(
     result = RESULTS.successful
     for k, stage in enumerate(problem.stages):
         ta, tb = times[k], times[k + 1]
-        T = _reset_map(plan.stages[k].multiplier_map, n, dtype)
+        if plan.stages[k].segment_start:  # the multiplier is reset from X(t_k)
+            T = _reset_map(plan.stages[k].multiplier_map, n, dtype)
+            M = T @ S @ T.T
         save = jnp.array([tb], dtype) if ts is None else jnp.append(jnp.clip(ts, ta, tb), tb)
         zero = jnp.zeros((), dtype)
         sol = dfx.diffeqsolve(
@@ -155,7 +165,7 @@ def moments(
             t0=ta,
             t1=tb,
             dt0=None,
-            y0=(T @ S @ T.T, zero, zero),
+            y0=(M, zero, zero),
             args=(plan, k),
             saveat=dfx.SaveAt(ts=save),
             stepsize_controller=stepsize_controller,
@@ -165,7 +175,8 @@ def moments(
         result = RESULTS.where(result == RESULTS.successful, RESULTS.promote(sol.result), result)
         Ms = sol.ys[0]
         idx = jnp.array([*range(n), Ms.shape[-1] - 1])
-        S = Ms[-1][idx][:, idx]
+        M = Ms[-1]
+        S = M[idx][:, idx]
         mean = S[:n, n]
         cov = S[:n, :n] - jnp.outer(mean, mean)
         means.append(mean)

@@ -31,13 +31,19 @@ class StageSolution(eqx.Module):
     - `Phat0`: $\\hat P_k(t_k)$, shape `(n+1, n+1)`.
     - `Nhat0`: $\\hat N_k(t_k)$, `(n+1, p)`, or None without a constraint.
     - `W0`: $W_k(t_k)$, `(p, p)`, or None.
-    - `Jhat`: the cost-to-go matrix, $J_k(x) = \\hat x^T \\hat J_k \\hat x$.
-    - `multiplier_map`: $\\Lambda_k = W_k(t_k)^{-1} \\hat N_k(t_k)^T$, so that
-      $\\lambda_k = \\Lambda_k \\hat x(t_k)$; or None.
+    - `Jhat`: at a segment start, the cost-to-go matrix,
+      $J_k(x) = \\hat x^T \\hat J_k \\hat x$; None inside a segment.
+    - `multiplier_map`: at the start of a constrained segment,
+      $\\Lambda_k = W_k(t_k)^{-1} \\hat N_k(t_k)^T$, so that
+      $\\lambda = \\Lambda_k \\hat x(t_k)$; otherwise None.
     - `riccati`: the diffrax solution of $(\\hat P, \\hat N, W)$ with dense output, or None
       if solved with `dense=False`.
     - `result`: a [`stochplan_jax.RESULTS`][] code for this stage.
     - `num_steps`: the number of accepted ODE steps.
+    - `segment_start`: whether a multiplier is computed at $t_k$: true for the first
+      stage and for every stage that follows a constrained waypoint. A stage that
+      follows an unconstrained boundary continues the previous stage's multiplier, and
+      its $\\hat N$, $W$ continue the previous stage's too.
     """
 
     t0: Scalar
@@ -46,11 +52,12 @@ class StageSolution(eqx.Module):
     Phat0: Float[Array, "n+1 n+1"]
     Nhat0: Float[Array, "n+1 p"] | None
     W0: Float[Array, "p p"] | None
-    Jhat: Float[Array, "n+1 n+1"]
+    Jhat: Float[Array, "n+1 n+1"] | None
     multiplier_map: Float[Array, "p n+1"] | None
     riccati: dfx.Solution | None
     result: RESULTS
     num_steps: Int[Array, ""]
+    segment_start: bool = eqx.field(static=True)
 
     def _dense(self, t: ArrayLike):
         if self.riccati is None:
@@ -103,8 +110,9 @@ class Plan(eqx.Module):
     - `problem`: the [`stochplan_jax.Problem`][] solved.
     - `stages`: a tuple of [`stochplan_jax.StageSolution`][], one per stage.
     - `value`: $J_0(x_0)$, the optimal expected cost.
-    - `result`: the first failing stage's [`stochplan_jax.RESULTS`][] code, or
-      `RESULTS.successful`.
+    - `result`: `RESULTS.successful`, or the code of the first failure in the backward
+      sweep, i.e. of the latest failing stage (earlier stages then inherit non-finite
+      values); `stages[k].result` has each stage's own code.
     - `formulation`: `"stagewise"`: each waypoint constraint holds conditionally on the
       state at the previous waypoint (the paper's dynamic programme).
     """
@@ -122,35 +130,58 @@ class Plan(eqx.Module):
             )
         return self.stages[k]
 
-    def cost_to_go(self, k: int, x: ArrayLike) -> Scalar:
-        """$J_k(x)$: the optimal expected cost from state `x` at $t_k$.
+    def cost_to_go(self, k: int, x: ArrayLike, lam: ArrayLike | None = None) -> Scalar:
+        """$J_k$: the optimal expected cost from state `x` at $t_k$ onward.
+
+        At a segment start (see `StageSolution.segment_start`) this is
+        $J_k(x) = \\hat x^T \\hat J_k \\hat x$. Inside a constrained segment the cost
+        also depends on the held multiplier: $\\hat x^T \\hat P \\hat x + \\lambda^T W \\lambda$
+        (the Lagrangian term drops out of the expected cost).
 
         **Arguments:**
 
         - `k`: the stage index, `0 <= k < N`.
         - `x`: the state at $t_k$, shape `(n,)`.
+        - `lam`: the held multiplier, needed inside a constrained segment only.
 
         **Returns:**
 
-        The scalar cost-to-go.
+        The scalar expected cost-to-go.
         """
+        sol = self._stage(k)
         xh = hat(jnp.asarray(x))
-        return xh @ self._stage(k).Jhat @ xh
+        if sol.segment_start:
+            return xh @ sol.Jhat @ xh
+        value = xh @ sol.Phat0 @ xh
+        if sol.W0 is not None:
+            if lam is None:
+                raise ValueError(
+                    f"stage {k} continues the multiplier of an earlier stage: pass `lam`."
+                )
+            lam = jnp.asarray(lam)
+            value = value + lam @ sol.W0 @ lam
+        return value
 
     def multiplier(self, k: int, x: ArrayLike) -> Float[Array, " p"] | None:
-        """$\\lambda_k = W_k(t_k)^{-1} \\hat N_k(t_k)^T \\hat x(t_k)$ from the realised state.
+        """$\\lambda = W_k(t_k)^{-1} \\hat N_k(t_k)^T \\hat x(t_k)$ from the realised state.
 
         **Arguments:**
 
-        - `k`: the stage index.
+        - `k`: the index of a stage that starts a segment (`stages[k].segment_start`).
         - `x`: the realised state $X(t_k)$, shape `(n,)`.
 
         **Returns:**
 
-        The multiplier, shape `(p,)`, held until $t_{k+1}$; None if stage `k` has no
-        constraint.
+        The multiplier, shape `(p,)`, held until the next constrained waypoint; None if
+        no constraint follows before the next re-planning point.
         """
-        Lam = self._stage(k).multiplier_map
+        sol = self._stage(k)
+        if not sol.segment_start:
+            raise ValueError(
+                f"stage {k} follows a boundary without a constraint: it keeps the "
+                "multiplier computed at the previous constrained waypoint."
+            )
+        Lam = sol.multiplier_map
         return None if Lam is None else Lam @ hat(jnp.asarray(x))
 
     def gains(
@@ -180,8 +211,8 @@ class Plan(eqx.Module):
         - `k`: the stage index.
         - `t`: a time in $[t_k, t_{k+1}]$.
         - `x`: the current state, `(n,)`.
-        - `lam`: the multiplier from [`stochplan_jax.Plan.multiplier`][] at $t_k$
-          (required when the stage has a constraint).
+        - `lam`: the held multiplier from [`stochplan_jax.Plan.multiplier`][] (required
+          when a constraint lies ahead in the segment).
 
         **Returns:**
 
@@ -192,7 +223,8 @@ class Plan(eqx.Module):
         if L is not None:
             if lam is None:
                 raise ValueError(
-                    f"stage {k} has a constraint: pass `lam = plan.multiplier({k}, x_k)`."
+                    f"stage {k} works towards a constraint: pass the held multiplier `lam` "
+                    "(from `plan.multiplier` at the segment's start)."
                 )
             u = u - L @ jnp.asarray(lam)
         return u

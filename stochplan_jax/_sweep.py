@@ -39,13 +39,14 @@ def _gramian_is_singular(W: Float[Array, "p p"]):
     return ~ok
 
 
-def _sweep_stage(k, stage, t_start, terminal, options) -> StageSolution:
-    """Integrate one stage backward from its end `stage.t1` to `t_start`."""
-    y1 = (terminal,)
-    if stage.constraint is not None:
-        Chat = hat_output(stage.constraint.C, stage.constraint.alpha)
-        p = Chat.shape[0]
-        y1 = (terminal, Chat.T, jnp.zeros((p, p), terminal.dtype))
+def _sweep_stage(k, stage, t_start, y1, segment_start, constraint_stage, options):
+    r"""Integrate stage `k` backward from its end `stage.t1` to `t_start`.
+
+    `y1` holds the values at the stage's end: $(\hat P,)$ or $(\hat P, \hat N, W)$.
+    At the start of a segment (the first stage after a constrained waypoint, or the
+    first stage) the multiplier map and the cost-to-go matrix are formed; the Gramian is
+    checked there, naming `constraint_stage`, the stage whose constraint it serves.
+    """
     dt0 = options["dt0"]
     sol = dfx.diffeqsolve(
         dfx.ODETerm(_riccati_rhs),
@@ -63,31 +64,36 @@ def _sweep_stage(k, stage, t_start, terminal, options) -> StageSolution:
     )
     y0 = tuple(leaf[-1] for leaf in sol.ys)
     Ph0 = y0[0]
+    Nh0, W0 = (y0[1], y0[2]) if len(y0) == 3 else (None, None)
     result = RESULTS.promote(sol.result)
-    Nh0 = W0 = Lam = None
-    Jhat = Ph0
-    if stage.constraint is not None:
-        Nh0, W0 = y0[1], y0[2]
-        singular = _gramian_is_singular(W0)
-        if options["throw"]:
-            W0 = eqx.error_if(W0, singular, f"stages[{k}]: " + _SINGULAR_MESSAGE)
-        result = RESULTS.where(
-            singular & (result == RESULTS.successful), RESULTS.singular_gramian, result
-        )
-        Lam = jnp.linalg.solve(W0, Nh0.T)
-        Jhat = Ph0 + Nh0 @ Lam
+    Jhat = Lam = None
+    if segment_start:
+        Jhat = Ph0
+        if Nh0 is not None:
+            singular = _gramian_is_singular(W0)
+            if options["throw"]:
+                W0 = eqx.error_if(
+                    W0, singular, f"stages[{constraint_stage}]: " + _SINGULAR_MESSAGE
+                )
+            result = RESULTS.where(
+                singular & (result == RESULTS.successful), RESULTS.singular_gramian, result
+            )
+            Lam = jnp.linalg.solve(W0, Nh0.T)
+            Jhat = Ph0 + Nh0 @ Lam
+        Jhat = 0.5 * (Jhat + Jhat.T)
     return StageSolution(
         t0=t_start,
         t1=stage.t1,
-        terminal=terminal,
+        terminal=y1[0],
         Phat0=Ph0,
         Nhat0=Nh0,
         W0=W0,
-        Jhat=0.5 * (Jhat + Jhat.T),
+        Jhat=Jhat,
         multiplier_map=Lam,
         riccati=sol if options["dense"] else None,
         result=result,
         num_steps=sol.stats["num_steps"],
+        segment_start=segment_start,
     )
 
 
@@ -126,10 +132,14 @@ def solve(
 
     On each stage, from $t_{k+1}$ back to $t_k$, diffrax integrates the perturbed
     Riccati equation for $\\hat P$ (with $\\Pi(P)_{kl} = \\mathrm{tr}(G_k^T P G_l)$), the
-    closed-loop adjoint $\\hat N$ and the Gramian $W$. At each waypoint the cost-to-go
-    $\\hat J_{k+1} = \\hat P_{k+1} + \\hat N_{k+1} W_{k+1}^{-1} \\hat N_{k+1}^T$ (at
-    $t_{k+1}$) plus the penalty $w \\hat C(\\beta)^T \\hat C(\\beta)$ gives the terminal
-    value of the previous stage.
+    closed-loop adjoint $\\hat N$ and the Gramian $W$. At a constrained waypoint the
+    cost-to-go $\\hat J_{k+1} = \\hat P_{k+1} + \\hat N_{k+1} W_{k+1}^{-1} \\hat N_{k+1}^T$
+    (at $t_{k+1}$) plus the penalty $w \\hat C(\\beta)^T \\hat C(\\beta)$ gives the
+    terminal value of the previous stage, and $\\hat N = \\hat C(\\alpha)^T$, $W = 0$ start
+    afresh. A stage boundary without a constraint is not a re-planning point: $\\hat P$
+    takes the penalty jump only and $\\hat N$, $W$ run on, so the multiplier is computed
+    at the previous constrained waypoint (or $t_0$) and held until the next one. Splitting
+    a stage without adding a constraint therefore leaves the problem unchanged.
 
     **Arguments:**
 
@@ -157,18 +167,33 @@ def solve(
         throw=throw,
     )
     n, dtype = problem.n, problem.x0.dtype
-    starts = [problem.t0, *(s.t1 for s in problem.stages[:-1])]
-    Jnext = jnp.zeros((n + 1, n + 1), dtype)
+    stages = problem.stages
+    starts = [problem.t0, *(s.t1 for s in stages[:-1])]
     solutions = []
-    for k in reversed(range(len(problem.stages))):
-        stage = problem.stages[k]
-        terminal = Jnext + _penalty_matrix(stage, n, dtype)
-        sol = _sweep_stage(k, stage, starts[k], terminal, options)
+    constraint_stage = None  # the stage whose constraint the current segment serves
+    for k in reversed(range(len(stages))):
+        stage, pen = stages[k], _penalty_matrix(stages[k], n, dtype)
+        if stage.constraint is not None:
+            # a constrained waypoint: the next stage starts a segment, jump by J_{k+1}
+            Jnext = solutions[-1].Jhat if solutions else jnp.zeros((n + 1, n + 1), dtype)
+            Chat = hat_output(stage.constraint.C, stage.constraint.alpha)
+            p = Chat.shape[0]
+            y1 = (Jnext + pen, Chat.T, jnp.zeros((p, p), dtype))
+            constraint_stage = k
+        elif solutions:
+            # no constraint here: P, N and W run on through the boundary (penalty only)
+            nxt = solutions[-1]
+            y1 = (nxt.Phat0 + pen,) if nxt.Nhat0 is None else (nxt.Phat0 + pen, nxt.Nhat0, nxt.W0)
+        else:
+            y1 = (pen,)
+        segment_start = k == 0 or stages[k - 1].constraint is not None
+        sol = _sweep_stage(k, stage, starts[k], y1, segment_start, constraint_stage, options)
         solutions.append(sol)
-        Jnext = sol.Jhat
     solutions = tuple(reversed(solutions))
     result = RESULTS.successful
-    for sol in reversed(solutions):  # report the earliest failing stage
+    # Report the first failure of the backward sweep (the latest failing stage): the
+    # stages before it inherit non-finite terminal values and fail as a consequence.
+    for sol in solutions:
         result = RESULTS.where(sol.result != RESULTS.successful, sol.result, result)
     xh0 = hat(problem.x0)
     return Plan(problem=problem, stages=solutions, value=xh0 @ solutions[0].Jhat @ xh0, result=result)

@@ -79,8 +79,8 @@ def _coeff(stage, name, t):
 def euler_maruyama(plan: sp.Plan, n_paths: int, dt: float, seed: int) -> dict:
     """Simulate the optimal stagewise policy with a plain numpy Euler-Maruyama loop.
 
-    The multiplier is recomputed from each path's own X(t_k) at each waypoint and
-    held until the next. Costs use the left-point rule.
+    The multiplier is recomputed from each path's own X(t_k) at each segment start
+    (t0 and every constrained waypoint) and held until the next. Costs use the left-point rule.
 
     **Returns:**
 
@@ -101,8 +101,9 @@ def euler_maruyama(plan: sp.Plan, n_paths: int, dt: float, seed: int) -> dict:
         K_all, L_all = _gains_on_grid(plan, k, jnp.asarray(ts))
         K_all = np.asarray(K_all)
         xh = np.concatenate([x, np.ones((n_paths, 1))], axis=1)
-        Lam = plan.stages[k].multiplier_map
-        lam = None if Lam is None else xh @ np.asarray(Lam).T
+        if plan.stages[k].segment_start:  # else: keep the multiplier held so far
+            Lam = plan.stages[k].multiplier_map
+            lam = None if Lam is None else xh @ np.asarray(Lam).T
         for j, t in enumerate(ts):
             A, B, G = (_coeff(stage, s, t) for s in ("A", "B", "G"))
             Q, S, R = (_coeff(stage, s, t) for s in ("Q", "S", "R"))

@@ -1,0 +1,211 @@
+"""Bad input gets a clear error naming the argument, the expectation and what came."""
+
+import json
+
+import equinox as eqx
+import numpy as np
+import pytest
+
+import stochplan_jax as sp
+
+A2, B2 = np.zeros((2, 2)), np.array([[0.0], [1.0]])
+
+
+def stage(**kw):
+    base = dict(t1=1.0, A=A2, B=B2)
+    base.update(kw)
+    return sp.Stage(**base)
+
+
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        (dict(B=np.ones((3, 1))), r"`B` must have shape \(n, m\) = \(2, m\).*got \(3, 1\)"),
+        (dict(A=np.ones((2, 3))), r"`A` must be a square \(n, n\) matrix; got shape \(2, 3\)"),
+        (dict(R=np.eye(2)), r"`R` must have shape \(1, 1\).*got \(2, 2\)"),
+        (dict(Q=np.eye(3)), r"`Q` must have shape \(2, 2\).*got \(3, 3\)"),
+        (dict(S=np.ones((2, 2))), r"`S` must have shape \(2, 1\).*got \(2, 2\)"),
+        (dict(q=np.ones(3)), r"`q` must have shape \(2,\).*got \(3,\)"),
+        (dict(r=np.ones(2)), r"`r` must have shape \(1,\).*got \(2,\)"),
+        (dict(rho=np.ones(2)), r"`rho` must have shape \(\).*got \(2,\)"),
+        (dict(G=np.ones((2, 2))), r"`G` must have shape \(n, n, d\) = \(2, 2, d\).*got \(2, 2\)"),
+        (dict(t1=[1.0, 2.0]), r"`t1` must have shape \(\)"),
+        (dict(t1=np.nan), r"`t1` must be finite"),
+        (dict(A=[[np.nan, 0], [0, 0]]), r"`A` must be finite; got nan at index \(0, 0\)"),
+        (dict(G=np.full((2, 2, 1), np.inf)), r"`G` must be finite"),
+        (dict(R=[[0.0]]), r"`R` must be positive definite \(condition \(2.3\)\)"),
+        (dict(R=[[-1.0]]), r"`R` must be positive definite"),
+        (dict(Q=-np.eye(2)), r"`\[\[Q, S\], \[S\^T, R\]\]` must be positive semidefinite"),
+        (dict(Q=np.eye(2), S=[[3.0], [0.0]]), r"must be positive semidefinite \(condition \(2.3\)\)"),
+        (dict(Q=[[1.0, 2.0], [0.0, 1.0]]), r"`Q` must be symmetric"),
+        (dict(A="ab"), r"`A` must be an array of real numbers"),
+        (dict(constraint=sp.Constraint(np.eye(3), np.zeros(3))), r"`constraint.C` must have shape \(p, n\) = \(3, 2\)"),
+        (dict(penalty=sp.Penalty(1.0)), r"`penalty` has no `C` and the stage has no constraint"),
+        (dict(penalty=sp.Penalty(1.0, np.eye(3))), r"`penalty.C` must have shape \(p, n\) = \(3, 2\)"),
+        (dict(constraint="x"), r"`constraint` must be a Constraint or None; got str"),
+    ],
+)
+def test_stage_errors(kw, match):
+    with pytest.raises(ValueError, match=match):
+        stage(**kw)
+
+
+def test_time_function_shape_is_checked():
+    with pytest.raises(ValueError, match=r"`A` must be a square"):
+        stage(A=lambda t: t * np.ones((2, 3)))
+    with pytest.raises(ValueError, match=r"`Q` must have shape \(2, 2\)"):
+        stage(Q=lambda t: t * np.eye(3))
+
+
+@pytest.mark.parametrize(
+    "args,match",
+    [
+        (([[1.0, 1.0], [1.0, 1.0]], [1.0, 2.0]), r"`C` must have full row rank.*got rank 1"),
+        (([[1.0, 0.0]], [1.0, 2.0]), r"`alpha` must have shape \(1,\) to match `C` \(1, 2\); got \(2,\)"),
+        (([1.0, 0.0], [1.0]), r"`C` must be a \(p, n\) matrix"),
+        (([[np.inf, 0.0]], [1.0]), r"`C` must be finite"),
+        (([[1.0, 0.0]], [np.nan]), r"`alpha` must be finite"),
+    ],
+)
+def test_constraint_errors(args, match):
+    with pytest.raises(ValueError, match=match):
+        sp.Constraint(*args)
+
+
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        (dict(weight=-1.0), r"`weight` must be >= 0; got -1.0"),
+        (dict(weight=np.nan), r"`weight` must be finite"),
+        (dict(weight=[1.0, 2.0]), r"`weight` must have shape \(\)"),
+        (dict(weight=1.0, beta=[1.0]), r"`beta` was given without `C`"),
+        (dict(weight=1.0, C=[[1.0, 0.0]], beta=[1.0, 2.0]), r"`beta` must have shape \(1,\)"),
+    ],
+)
+def test_penalty_errors(kw, match):
+    with pytest.raises(ValueError, match=match):
+        sp.Penalty(**kw)
+
+
+def test_problem_errors():
+    s1, s2 = stage(t1=1.0), stage(t1=2.0)
+    with pytest.raises(ValueError, match=r"strictly increasing: `stages\[1\].t1` = 1.0 must be > `stages\[0\].t1` = 2.0"):
+        sp.Problem([0.0, 0.0], 0.0, (s2, s1))
+    with pytest.raises(ValueError, match=r"`stages\[0\].t1` = 1.0 must be > `t0` = 1.0"):
+        sp.Problem([0.0, 0.0], 1.0, (s1,))
+    with pytest.raises(ValueError, match=r"`t0` must be finite"):
+        sp.Problem([0.0, 0.0], np.inf, (s1,))
+    with pytest.raises(ValueError, match=r"`x0` must have shape \(2,\) to match stages\[0\].A"):
+        sp.Problem([0.0, 0.0, 0.0], 0.0, (s1,))
+    with pytest.raises(ValueError, match=r"`x0` must be finite"):
+        sp.Problem([0.0, np.nan], 0.0, (s1,))
+    with pytest.raises(ValueError, match=r"`stages` must be a non-empty tuple"):
+        sp.Problem([0.0, 0.0], 0.0, ())
+    with pytest.raises(ValueError, match=r"`stages\[1\]` must be a Stage; got int"):
+        sp.Problem([0.0, 0.0], 0.0, (s1, 3))
+    s3 = sp.Stage(3.0, np.zeros((3, 3)), np.ones((3, 1)))
+    with pytest.raises(ValueError, match=r"`stages\[1\]` has state dimension 3; every stage must have n = 2"):
+        sp.Problem([0.0, 0.0], 0.0, (s1, s3))
+
+
+def _uncontrollable_problem():
+    # x2 is not driven by the control, yet the second stage constrains it
+    B = np.array([[1.0], [0.0]])
+    s1 = sp.Stage(1.0, A2, B, constraint=sp.Constraint([[1.0, 0.0]], [1.0]))
+    s2 = sp.Stage(2.0, A2, B, constraint=sp.Constraint([[0.0, 1.0]], [1.0]))
+    return sp.Problem([0.0, 0.0], 0.0, (s1, s2))
+
+
+def test_singular_gramian_raises_inside_jit_naming_the_stage():
+    with pytest.raises(eqx.EquinoxRuntimeError, match=r"stages\[1\]: the Gramian W\(t_k\) of this stage's constraint is singular"):
+        sp.solve(_uncontrollable_problem())
+
+
+def test_singular_gramian_result_code_with_throw_false():
+    plan = sp.solve(_uncontrollable_problem(), throw=False)
+    assert plan.result == sp.RESULTS.singular_gramian
+    assert plan.stages[1].result == sp.RESULTS.singular_gramian
+    assert plan.stages[0].result != sp.RESULTS.successful  # inherits non-finite values
+    good = sp.solve(sp.examples.robot(), throw=False)
+    assert good.result == sp.RESULTS.successful
+
+
+def test_moments_needs_dense_plan(robot):
+    plan = sp.solve(robot, dense=False)
+    with pytest.raises(ValueError, match=r"no dense solution: call `solve\(problem, dense=True\)`"):
+        sp.moments(plan)
+
+
+def test_moments_grid_errors(robot):
+    plan = sp.solve(robot)
+    with pytest.raises(ValueError, match=r"`ts` must be non-decreasing times within \[t0, t_N\] = \[0.0, 6.0\]"):
+        sp.moments(plan, np.array([0.0, 7.0]))
+    with pytest.raises(ValueError, match=r"`ts` must be a 1-D array"):
+        sp.moments(plan, np.zeros((2, 2)))
+
+
+def test_plan_method_errors(robot):
+    plan = sp.solve(robot)
+    with pytest.raises(ValueError, match=r"`k` must be a stage index in 0..1; got 2"):
+        plan.cost_to_go(2, robot.x0)
+    with pytest.raises(ValueError, match=r"stage 0 works towards a constraint: pass the held multiplier `lam`"):
+        plan.control(0, 0.5, robot.x0)
+
+
+# ---- problem files -------------------------------------------------------------------
+
+GOOD = {
+    "x0": [0.0, 0.0],
+    "dynamics": {"A": [[0, 1], [0, 0]], "B": [[0], [1]]},
+    "stages": [{"t": 1.0, "constraint": {"C": [[1, 0]], "alpha": [1.0]}}],
+}
+
+
+def _write(tmp_path, data, name="p.json"):
+    path = tmp_path / name
+    path.write_text(data if isinstance(data, str) else json.dumps(data))
+    return path
+
+
+def _with(path_keys, value):
+    data = json.loads(json.dumps(GOOD))
+    target = data
+    for key in path_keys[:-1]:
+        target = target[key]
+    target[path_keys[-1]] = value
+    return data
+
+
+@pytest.mark.parametrize(
+    "data,match",
+    [
+        (_with(["bogus"], 1), r"Unknown key `bogus`"),
+        (_with(["stages", 0, "constraint", "gamma"], 1), r"Unknown key `stages\[0\].constraint.gamma`"),
+        (_with(["dynamics", "C"], 1), r"Unknown key `dynamics.C`"),
+        (_with(["stages", 0, "constraint", "alpha"], ["a"]), r"`stages\[0\].constraint.alpha` must be a number or a nested list of numbers"),
+        (_with(["stages", 0, "constraint", "alpha"], [1.0, 2.0]), r"stages\[0\].constraint: `alpha` must have shape \(1,\)"),
+        (_with(["dynamics", "A"], [[0, 1], [0]]), r"`dynamics.A` must be a rectangular nested list"),
+        (_with(["stages", 0, "t"], True), r"`stages\[0\].t` must be a number"),
+        (_with(["stages", 0, "penalty"], {"weight": -2.0}), r"stages\[0\].penalty: `weight` must be >= 0"),
+        (_with(["stages", 0, "cost"], {"R": [[0.0]]}), r"stages\[0\]: `R` must be positive definite"),
+        (_with(["stages"], []), r"`stages` must be a non-empty list"),
+        (_with(["stages"], [{"constraint": {"C": [[1, 0]], "alpha": [1.0]}}]), r"Missing required key `stages\[0\].t`"),
+        (_with(["stages", 0, "constraint"], {"C": [[1, 0]]}), r"Missing required key `stages\[0\].constraint.alpha`"),
+        (_with(["x0"], [0.0, 0.0, 1.0]), r"problem: `x0` must have shape \(2,\)"),
+        ({k: v for k, v in GOOD.items() if k != "dynamics"}, r"Missing `stages\[0\].dynamics.A`"),
+        (_with(["stages", 0, "dynamics"], {"A": [[0, 1], [0, 0]], "B": [[0, 1], [1, 0]], "X": 1}), r"Unknown key `stages\[0\].dynamics.X`"),
+        (_with(["name"], 3), r"`name` must be a string"),
+    ],
+)
+def test_problem_file_errors(tmp_path, data, match):
+    with pytest.raises(ValueError, match=match):
+        sp.load_problem(_write(tmp_path, data))
+
+
+def test_problem_file_not_found_and_not_parsable(tmp_path):
+    with pytest.raises(FileNotFoundError, match=r"Problem file `.*nope.json` does not exist"):
+        sp.load_problem(tmp_path / "nope.json")
+    with pytest.raises(ValueError, match=r"is not valid JSON"):
+        sp.load_problem(_write(tmp_path, "{x0: [1"))
+    with pytest.raises(ValueError, match=r"is not valid TOML"):
+        sp.load_problem(_write(tmp_path, "x0 = [1", name="p.toml"))

@@ -1,0 +1,105 @@
+"""Structural properties: stage splitting, sub-problems, time-varying data, jit and grad."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import random_problem
+
+import stochplan_jax as sp
+
+
+def test_splitting_a_stage_leaves_the_value_unchanged():
+    problem = random_problem(3, 3, 2, 2, 2, constraint_ranks=[2, 1])
+    s0, s1 = problem.stages
+    t_mid = 0.5 * (float(problem.t0) + float(s0.t1))
+    fields = {k: getattr(s0, k) for k in ("A", "B", "G", "Q", "S", "R", "q", "r", "rho")}
+    first = sp.Stage(t_mid, **fields)  # no constraint, no penalty in between
+    split = sp.Problem(problem.x0, problem.t0, (first, s0, s1))
+    v, v_split = sp.solve(problem).value, sp.solve(split).value
+    assert float(v_split) == pytest.approx(float(v), rel=1e-9)
+    mom = sp.moments(sp.solve(split))
+    assert float(mom.expected_cost) == pytest.approx(float(v), rel=1e-7)
+
+
+def test_cost_to_go_equals_the_value_of_the_tail_problem(robot):
+    plan = sp.solve(robot)
+    assert float(plan.cost_to_go(0, robot.x0)) == pytest.approx(float(plan.value), rel=1e-14)
+    x1 = jnp.array([-1.2, 0.4, 1.1, 0.9])
+    tail = sp.Problem(x1, robot.stages[0].t1, robot.stages[1:])
+    assert float(plan.cost_to_go(1, x1)) == pytest.approx(float(sp.solve(tail).value), rel=1e-9)
+
+
+def test_constant_functions_of_time_match_arrays(robot):
+    def const(a):
+        return lambda t: jnp.asarray(a) + 0.0 * t
+
+    stages = tuple(
+        sp.Stage(
+            s.t1, const(s.A), const(s.B), const(s.G),
+            R=const(s.R), constraint=s.constraint, penalty=s.penalty,
+        )
+        for s in robot.stages
+    )
+    timed = sp.Problem(robot.x0, robot.t0, stages)
+    assert float(sp.solve(timed).value) == pytest.approx(float(sp.solve(robot).value), rel=1e-12)
+
+
+class Oscillating(eqx.Module):
+    """A differentiable time-varying coefficient: base + amp * sin(omega t) * E."""
+
+    base: jax.Array
+    amp: jax.Array
+    direction: jax.Array
+
+    def __call__(self, t):
+        return self.base + self.amp * jnp.sin(3.0 * t) * self.direction
+
+
+def _time_varying_problem(amp=0.7):
+    rng = np.random.default_rng(11)
+    n, m = 2, 1
+    A = Oscillating(jnp.array(rng.standard_normal((n, n))), jnp.array(amp), jnp.eye(n))
+    B = lambda t: jnp.array([[0.0], [1.0 + 0.5 * jnp.cos(t)]])  # noqa: E731
+    Q = lambda t: (1.0 + t) * jnp.eye(n)  # noqa: E731
+    G = 0.3 * rng.standard_normal((n, n, 1))
+    s0 = sp.Stage(1.0, A, B, G, Q=Q, constraint=sp.Constraint([[1.0, 0.0]], [0.5]))
+    s1 = sp.Stage(2.0, A, B, G, constraint=sp.Constraint(np.eye(2), [0.0, 0.0]),
+                  penalty=sp.Penalty(0.5))
+    return sp.Problem(jnp.array([1.0, -0.5]), 0.0, (s0, s1))
+
+
+def test_time_varying_identity_and_monotone_in_noise():
+    problem = _time_varying_problem()
+    plan = sp.solve(problem)
+    mom = sp.moments(plan)
+    assert float(mom.expected_cost) == pytest.approx(float(plan.value), rel=1e-7)
+    np.testing.assert_allclose(mom.residuals[1], 0.0, atol=1e-8)
+
+
+def test_jit_and_grad_through_the_value(robot):
+    def value(problem):
+        return sp.solve(problem).value
+
+    grads = jax.jit(jax.grad(value))(robot)
+    w = robot.stages[0].penalty.weight
+    g_w = grads.stages[0].penalty.weight
+    h = 1e-4
+    bump = lambda d: eqx.tree_at(lambda p: p.stages[0].penalty.weight, robot, w + d)  # noqa: E731
+    fd = (value(bump(h)) - value(bump(-h))) / (2 * h)
+    assert float(g_w) == pytest.approx(float(fd), rel=1e-6)
+    assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree_util.tree_leaves(grads))
+
+
+def test_grad_reaches_a_time_function_module():
+    problem = _time_varying_problem()
+
+    def value(amp):
+        p = eqx.tree_at(lambda p: [s.A.amp for s in p.stages], problem, [amp, amp])
+        return sp.solve(p).value
+
+    g = eqx.filter_grad(value)(jnp.array(0.7))
+    h = 1e-4
+    fd = (value(jnp.array(0.7 + h)) - value(jnp.array(0.7 - h))) / (2 * h)
+    assert float(g) == pytest.approx(float(fd), rel=1e-5)
