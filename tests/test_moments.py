@@ -68,7 +68,7 @@ def test_monte_carlo_agrees_with_exact_moments(name, request):
     if name == "robot":
         problem, dt = request.getfixturevalue("robot"), 2e-3
     else:
-        problem, dt = random_problem(7, 2, 1, 2, 2, constraint_ranks=[1, 2]), 2e-3
+        problem, dt = random_problem(7, 2, 1, 2, 2, constraint_ranks=[0, 2]), 2e-3
     plan = sp.solve(problem)
     mom = sp.moments(plan)
     n_paths = 4000
