@@ -1,15 +1,17 @@
 """stochplan_jax: stochastic trajectory planning for linear SDEs with multiplicative noise."""
 
-from ._io import load_problem as load_problem, read_problem_file as read_problem_file
-from ._moments import Moments as Moments, moments as moments
-from ._problem import (
-    Constraint as Constraint,
-    Penalty as Penalty,
-    Problem as Problem,
-    Stage as Stage,
-)
-from ._solution import RESULTS as RESULTS, Plan as Plan, StageSolution as StageSolution
-from ._sweep import solve as solve
 from . import examples as examples
+from ._io import load_problem as load_problem
+from ._io import read_problem_file as read_problem_file
+from ._moments import Moments as Moments
+from ._moments import moments as moments
+from ._problem import Constraint as Constraint
+from ._problem import Penalty as Penalty
+from ._problem import Problem as Problem
+from ._problem import Stage as Stage
+from ._solution import RESULTS as RESULTS
+from ._solution import Plan as Plan
+from ._solution import StageSolution as StageSolution
+from ._sweep import solve as solve
 
 __version__ = "0.1.0"

@@ -44,15 +44,12 @@ def as_float_array(x: ArrayLike, name: str) -> Float[Array, "..."]:
             arr = jnp.asarray(x)
         except (TypeError, ValueError) as e:
             raise ValueError(
-                f"`{name}` must be an array of real numbers; got {type(x).__name__} "
-                f"({e})."
+                f"`{name}` must be an array of real numbers; got {type(x).__name__} ({e})."
             ) from None
     if jnp.issubdtype(arr.dtype, jnp.complexfloating):
         raise ValueError(f"`{name}` must be real; got dtype {arr.dtype}.")
     if not jnp.issubdtype(arr.dtype, jnp.floating):
-        if not (
-            jnp.issubdtype(arr.dtype, jnp.integer) or jnp.issubdtype(arr.dtype, jnp.bool_)
-        ):
+        if not (jnp.issubdtype(arr.dtype, jnp.integer) or jnp.issubdtype(arr.dtype, jnp.bool_)):
             raise ValueError(f"`{name}` must be an array of real numbers; got {arr.dtype}.")
         arr = arr.astype(jnp.result_type(float))
     return arr
@@ -81,7 +78,5 @@ def shape_of(coefficient: Coefficient, t: Scalar, name: str) -> tuple[int, ...]:
             f"{type(e).__name__}: {e}"
         ) from None
     if not hasattr(out, "shape"):
-        raise ValueError(
-            f"`{name}` is a function of time and must return one array; got {out!r}."
-        )
+        raise ValueError(f"`{name}` is a function of time and must return one array; got {out!r}.")
     return tuple(out.shape)

@@ -62,8 +62,7 @@ def _check_keys(data: Any, allowed: set, path: str) -> dict:
     if unknown:
         prefix = f"{path}." if path else ""
         raise ValueError(
-            f"Unknown key `{prefix}{unknown[0]}`; allowed keys at `{where}` are "
-            f"{sorted(allowed)}."
+            f"Unknown key `{prefix}{unknown[0]}`; allowed keys at `{where}` are {sorted(allowed)}."
         )
     return data
 
@@ -77,9 +76,7 @@ def _array(value: Any, path: str) -> np.ndarray:
         return isinstance(v, bool) or not isinstance(v, (int, float))
 
     if bad(value):
-        raise ValueError(
-            f"`{path}` must be a number or a nested list of numbers; got {value!r}."
-        )
+        raise ValueError(f"`{path}` must be a number or a nested list of numbers; got {value!r}.")
     try:
         arr = np.asarray(value, dtype=float)
     except ValueError:

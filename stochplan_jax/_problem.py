@@ -71,7 +71,9 @@ class Penalty(eqx.Module):
     C: Float[Array, "p n"] | None = None
     beta: Float[Array, " p"] | None = None
 
-    def __init__(self, weight: ArrayLike, C: ArrayLike | None = None, beta: ArrayLike | None = None):
+    def __init__(
+        self, weight: ArrayLike, C: ArrayLike | None = None, beta: ArrayLike | None = None
+    ):
         self.weight = as_float_array(weight, "weight")
         check_shape(self.weight.shape, (), "weight", "(a scalar)")
         check_finite(self.weight, "weight")
@@ -177,7 +179,9 @@ class Stage(eqx.Module):
         expected = {"Q": (n, n), "S": (n, m), "R": (m, m), "q": (n,), "r": (m,), "rho": ()}
         for name, shape in expected.items():
             check_shape(
-                shape_of(getattr(self, name), self.t1, name), shape, name,
+                shape_of(getattr(self, name), self.t1, name),
+                shape,
+                name,
                 f"to match `A` {a_shape} and `B` {b_shape}",
             )
         for name in ("A", "B", "G", *expected):

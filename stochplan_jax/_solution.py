@@ -125,9 +125,7 @@ class Plan(eqx.Module):
 
     def _stage(self, k: int) -> StageSolution:
         if not isinstance(k, int) or not 0 <= k < len(self.stages):
-            raise ValueError(
-                f"`k` must be a stage index in 0..{len(self.stages) - 1}; got {k!r}."
-            )
+            raise ValueError(f"`k` must be a stage index in 0..{len(self.stages) - 1}; got {k!r}.")
         return self.stages[k]
 
     def cost_to_go(self, k: int, x: ArrayLike, lam: ArrayLike | None = None) -> Scalar:

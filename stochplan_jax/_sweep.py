@@ -72,9 +72,7 @@ def _sweep_stage(k, stage, t_start, y1, segment_start, constraint_stage, options
         if Nh0 is not None:
             singular = _gramian_is_singular(W0)
             if options["throw"]:
-                W0 = eqx.error_if(
-                    W0, singular, f"stages[{constraint_stage}]: " + _SINGULAR_MESSAGE
-                )
+                W0 = eqx.error_if(W0, singular, f"stages[{constraint_stage}]: " + _SINGULAR_MESSAGE)
             result = RESULTS.where(
                 singular & (result == RESULTS.successful), RESULTS.singular_gramian, result
             )
@@ -119,9 +117,7 @@ def solve(
     problem: Problem,
     *,
     solver: dfx.AbstractSolver = dfx.Tsit5(),
-    stepsize_controller: dfx.AbstractStepSizeController = dfx.PIDController(
-        rtol=1e-10, atol=1e-12
-    ),
+    stepsize_controller: dfx.AbstractStepSizeController = dfx.PIDController(rtol=1e-10, atol=1e-12),
     adjoint: dfx.AbstractAdjoint = dfx.RecursiveCheckpointAdjoint(),
     dt0: float | None = None,
     max_steps: int | None = 4096,
@@ -196,4 +192,5 @@ def solve(
     for sol in solutions:
         result = RESULTS.where(sol.result != RESULTS.successful, sol.result, result)
     xh0 = hat(problem.x0)
-    return Plan(problem=problem, stages=solutions, value=xh0 @ solutions[0].Jhat @ xh0, result=result)
+    value = xh0 @ solutions[0].Jhat @ xh0
+    return Plan(problem=problem, stages=solutions, value=value, result=result)

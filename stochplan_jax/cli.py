@@ -79,7 +79,9 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     p_solve = sub.add_parser("solve", help="solve a problem file and print a summary")
     p_solve.add_argument(
-        "file", nargs="?", default=None,
+        "file",
+        nargs="?",
+        default=None,
         help="problem file (.json or .toml); default: the built-in robot example",
     )
     p_solve.add_argument("--out", default=None, help="write the result as JSON here")

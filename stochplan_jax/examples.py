@@ -32,7 +32,10 @@ def robot(w1: float = 7.0, w2: float = 1.0) -> Problem:
     G[3, 3, 1] = 1.0  # x_4 drives noise 2 into the y-velocity
     position = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
     stage1 = Stage(
-        3.0, A, B, G,
+        3.0,
+        A,
+        B,
+        G,
         constraint=Constraint([[1.0, 0, 1.0, 0]], [0.0]),
         penalty=Penalty(w1, position, [-1.0, 1.0]),
     )

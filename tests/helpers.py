@@ -88,7 +88,6 @@ def euler_maruyama(plan: sp.Plan, n_paths: int, dt: float, seed: int) -> dict:
     """
     rng = np.random.default_rng(seed)
     problem = plan.problem
-    n = problem.n
     x = np.tile(np.asarray(problem.x0), (n_paths, 1))
     cost = np.zeros(n_paths)
     samples = [x.copy()]

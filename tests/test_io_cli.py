@@ -19,7 +19,7 @@ def test_example_files_match_the_builders(name):
     from_file = sp.load_problem(ROOT / "examples" / f"{name}.json")
     built = getattr(examples, name)()
     assert float(sp.solve(from_file).value) == pytest.approx(float(sp.solve(built).value), rel=1e-12)
-    for a, b in zip(from_file.stages, built.stages):
+    for a, b in zip(from_file.stages, built.stages, strict=True):
         np.testing.assert_allclose(a.G, b.G)
         np.testing.assert_allclose(a.constraint.alpha, b.constraint.alpha, rtol=1e-14)
         np.testing.assert_allclose(a.penalty.C, b.penalty.C)

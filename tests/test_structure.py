@@ -59,7 +59,7 @@ class Oscillating(eqx.Module):
 
 def _time_varying_problem(amp=0.7):
     rng = np.random.default_rng(11)
-    n, m = 2, 1
+    n = 2
     A = Oscillating(jnp.array(rng.standard_normal((n, n))), jnp.array(amp), jnp.eye(n))
     B = lambda t: jnp.array([[0.0], [1.0 + 0.5 * jnp.cos(t)]])  # noqa: E731
     Q = lambda t: (1.0 + t) * jnp.eye(n)  # noqa: E731
