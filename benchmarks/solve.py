@@ -46,11 +46,19 @@ RTOL, ATOL = 1e-10, 1e-12
 CONTROLLER = dfx.PIDController(rtol=RTOL, atol=ATOL)
 
 
-def median_time(fn: Callable[[], object], repeats: int, min_total: float) -> float:
-    """Median wall time of `fn()` over at least `repeats` calls (and `min_total` s)."""
+def median_time(
+    fn: Callable[[], object], repeats: int, min_total: float, max_total: float = 20.0
+) -> float:
+    """Median wall time of `fn()`: at least `repeats` calls and `min_total` seconds, but
+    stop after 3 calls once `max_total` seconds are spent (for the slow cases)."""
     times = []
     start = time.perf_counter()
-    while len(times) < repeats or (time.perf_counter() - start < min_total and len(times) < 1000):
+    while True:
+        elapsed = time.perf_counter() - start
+        if len(times) >= 3 and elapsed > max_total:
+            break
+        if len(times) >= repeats and (elapsed >= min_total or len(times) >= 1000):
+            break
         t = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t)
@@ -62,7 +70,7 @@ def time_jax(problem: sj.Problem, dense: bool, repeats: int, min_total: float):
 
     def run():
         return jax.block_until_ready(
-            sj.solve(problem, stepsize_controller=CONTROLLER, dense=dense, max_steps=100_000)
+            sj.solve(problem, stepsize_controller=CONTROLLER, dense=dense)
         )
 
     t = time.perf_counter()
@@ -121,7 +129,8 @@ def rel(a: float, b: float) -> str:
 
 def header() -> None:
     print("## Environment\n")
-    print(f"- machine: {platform.machine()}, {os.cpu_count()} CPUs ({platform.processor() or 'n/a'})")
+    cpu = platform.processor() or "n/a"
+    print(f"- machine: {platform.machine()}, {os.cpu_count()} CPUs ({cpu})")
     print(f"- python {platform.python_version()}, jax {jax.__version__}, "
           f"diffrax {dfx.__version__ if hasattr(dfx, '__version__') else 'n/a'}, "
           f"numpy {np.__version__}, scipy {scipy.__version__}")

@@ -4,15 +4,16 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._custom_types import Scalar, evaluate
+from ._custom_types import Scalar, evaluate, is_function
 from ._problem import Stage
 
 
 class Coefficients(eqx.Module):
-    """A stage's coefficients at one time, in the augmented notation (2.7).
+    """A stage's coefficients at one time, with the augmented ones of (2.7) formed.
 
     `Ahat = [[A, 0], [0, 0]]`, `Bhat = [B; 0]`, `Qhat = [[Q, q], [q^T, rho]]`,
-    `Shat = [S; r^T]`; `G` acts on the first `n` components only.
+    `Shat = [S; r^T]`, `Rinv` $= R^{-1}$; `G` acts on the first `n` components only.
+    Build it with [`coefficients`][].
     """
 
     A: Float[Array, "n n"]
@@ -24,24 +25,11 @@ class Coefficients(eqx.Module):
     q: Float[Array, " n"]
     r: Float[Array, " m"]
     rho: Scalar
-
-    @property
-    def Ahat(self) -> Float[Array, "n+1 n+1"]:
-        return jnp.pad(self.A, ((0, 1), (0, 1)))
-
-    @property
-    def Bhat(self) -> Float[Array, "n+1 m"]:
-        return jnp.pad(self.B, ((0, 1), (0, 0)))
-
-    @property
-    def Qhat(self) -> Float[Array, "n+1 n+1"]:
-        top = jnp.concatenate([self.Q, self.q[:, None]], axis=1)
-        bottom = jnp.concatenate([self.q, self.rho[None]])[None, :]
-        return jnp.concatenate([top, bottom], axis=0)
-
-    @property
-    def Shat(self) -> Float[Array, "n+1 m"]:
-        return jnp.concatenate([self.S, self.r[None, :]], axis=0)
+    Rinv: Float[Array, "m m"]
+    Ahat: Float[Array, "n+1 n+1"]
+    Bhat: Float[Array, "n+1 m"]
+    Qhat: Float[Array, "n+1 n+1"]
+    Shat: Float[Array, "n+1 m"]
 
     def Pi(self, P: Float[Array, "n n"]) -> Float[Array, "n n"]:
         """The Itô term $\\Pi(P)_{kl} = \\mathrm{tr}(G_k^T P G_l)$ (no factor 1/2)."""
@@ -52,10 +40,60 @@ class Coefficients(eqx.Module):
         return jnp.einsum("ij,iac,jbc->ab", X, self.G, self.G)
 
 
+_NAMES = ("A", "B", "G", "Q", "S", "R", "q", "r", "rho")
+
+
 def coefficients(stage: Stage, t: Scalar) -> Coefficients:
-    """Evaluate every coefficient of `stage` at time `t`."""
-    names = ("A", "B", "G", "Q", "S", "R", "q", "r", "rho")
-    return Coefficients(*(jnp.asarray(evaluate(getattr(stage, k), t)) for k in names))
+    """Evaluate every coefficient of `stage` at time `t` and form the augmented ones.
+
+    **Arguments:**
+
+    - `stage`: the stage.
+    - `t`: the time.
+
+    **Returns:**
+
+    The [`Coefficients`][] at `t`.
+    """
+    A, B, G, Q, S, R, q, r, rho = (jnp.asarray(evaluate(getattr(stage, k), t)) for k in _NAMES)
+    Qhat = jnp.block([[Q, q[:, None]], [q[None, :], rho[None, None]]])
+    return Coefficients(
+        A,
+        B,
+        G,
+        Q,
+        S,
+        R,
+        q,
+        r,
+        rho,
+        Rinv=jnp.linalg.inv(R),
+        Ahat=jnp.pad(A, ((0, 1), (0, 1))),
+        Bhat=jnp.pad(B, ((0, 1), (0, 0))),
+        Qhat=Qhat,
+        Shat=jnp.concatenate([S, r[None, :]], axis=0),
+    )
+
+
+class CoefficientSource(eqx.Module):
+    """The coefficients of one stage as a function of time, evaluated once if constant.
+
+    A stage whose coefficients are all constant arrays is evaluated (and `R` inverted)
+    once, outside the ODE, so that every right-hand-side evaluation is matrix products
+    only: small linear solves are a LAPACK call each, slow inside a loop on CPU.
+    """
+
+    stage: Stage
+    frozen: Coefficients | None
+
+    def __call__(self, t: Scalar) -> Coefficients:
+        return self.frozen if self.frozen is not None else coefficients(self.stage, t)
+
+
+def coefficient_source(stage: Stage) -> CoefficientSource:
+    """A [`CoefficientSource`][] for `stage`."""
+    constant = not any(is_function(getattr(stage, k)) for k in _NAMES)
+    return CoefficientSource(stage, coefficients(stage, stage.t1) if constant else None)
 
 
 def hat(x: Float[Array, " n"]) -> Float[Array, " n+1"]:

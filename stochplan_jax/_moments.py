@@ -14,10 +14,10 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ._augmented import coefficients, hat, hat_output
+from ._augmented import coefficient_source, hat, hat_output
 from ._checks import concrete_numpy
 from ._custom_types import Scalar, as_float_array
-from ._solution import RESULTS, Plan
+from ._solution import RESULTS, Plan, stage_gains
 
 
 class Moments(eqx.Module):
@@ -56,12 +56,11 @@ class Moments(eqx.Module):
 
 def _moment_rhs(t, y, args):
     """$d/dt$ of $(M, \\text{running cost}, \\text{energy})$ on one stage."""
-    plan, k = args
+    plan, k, source = args
     M = y[0]
-    stage = plan.problem.stages[k]
-    c = coefficients(stage, t)
+    c = source(t)
     n = c.A.shape[0]
-    K, L = plan.gains(k, t)
+    K, L = stage_gains(plan.stages[k], c, t)
     # u = Uu z with z = (x, lambda, 1)
     parts = [-K[:, :n]] + ([] if L is None else [-L]) + [-K[:, n:]]
     Uu = jnp.concatenate(parts, axis=1)
@@ -110,7 +109,7 @@ def moments(
     plan: Plan,
     ts: ArrayLike | None = None,
     *,
-    solver: dfx.AbstractSolver = dfx.Tsit5(),
+    solver: dfx.AbstractSolver = dfx.Dopri8(),
     stepsize_controller: dfx.AbstractStepSizeController = dfx.PIDController(rtol=1e-10, atol=1e-12),
     max_steps: int | None = 4096,
     throw: bool = True,
@@ -164,7 +163,7 @@ def _moments(plan, ts, solver, stepsize_controller, max_steps, throw) -> Moments
             t1=tb,
             dt0=None,
             y0=(M, zero, zero),
-            args=(plan, k),
+            args=(plan, k, coefficient_source(stage)),
             saveat=dfx.SaveAt(ts=save),
             stepsize_controller=stepsize_controller,
             max_steps=max_steps,

@@ -21,6 +21,21 @@ class RESULTS(dfx.RESULTS):
     )
 
 
+def pack_riccati(Ph, Nh=None, W=None) -> Float[Array, " size"]:
+    """$(\\hat P, \\hat N, W)$ as one flat vector (the ODE state of the sweep)."""
+    parts = [Ph.ravel()] + ([] if Nh is None else [Nh.ravel(), W.ravel()])
+    return jnp.concatenate(parts)
+
+
+def unpack_riccati(y: Float[Array, " size"], n1: int, p: int):
+    """Invert [`pack_riccati`][]: `(Phat, Nhat, W)`, the last two None when `p = 0`."""
+    Ph = y[: n1 * n1].reshape(n1, n1)
+    if p == 0:
+        return Ph, None, None
+    Nh = y[n1 * n1 : n1 * (n1 + p)].reshape(n1, p)
+    return Ph, Nh, y[n1 * (n1 + p) :].reshape(p, p)
+
+
 class StageSolution(eqx.Module):
     """The backward sweep on one stage $[t_k, t_{k+1}]$.
 
@@ -65,7 +80,8 @@ class StageSolution(eqx.Module):
                 "This plan has no dense solution: call `solve(problem, dense=True)` "
                 "(the default) to evaluate P(t), N(t), W(t), the policy or the moments."
             )
-        return self.riccati.evaluate(jnp.asarray(t))
+        p = 0 if self.Nhat0 is None else self.Nhat0.shape[1]
+        return unpack_riccati(self.riccati.evaluate(jnp.asarray(t)), self.Phat0.shape[0], p)
 
     def Phat(self, t: ArrayLike) -> Float[Array, "n+1 n+1"]:
         """$\\hat P_k(t) = [[P, p], [p^T, \\rho]]$ at time `t` in the stage."""
@@ -100,6 +116,14 @@ class StageSolution(eqx.Module):
         """The term $m_k(t)$ of (2.6), or None."""
         Nh = self.Nhat(t)
         return None if Nh is None else Nh[-1]
+
+
+def stage_gains(sol: StageSolution, c, t: ArrayLike):
+    """The gains $(K, L)$ of [`Plan.gains`][] from a stage solution and its coefficients."""
+    K = c.Rinv @ (c.Bhat.T @ sol.Phat(t) + c.Shat.T)
+    Nh = sol.Nhat(t)
+    L = None if Nh is None else c.Rinv @ (c.Bhat.T @ Nh)
+    return K, L
 
 
 class Plan(eqx.Module):
@@ -192,12 +216,8 @@ class Plan(eqx.Module):
         `(K, L)` with $K = R^{-1}(\\hat B^T \\hat P + \\hat S^T)$ and
         $L = R^{-1} \\hat B^T \\hat N$ (None without a constraint).
         """
-        sol = self._stage(k)
         c = coefficients(self.problem.stages[k], jnp.asarray(t))
-        K = jnp.linalg.solve(c.R, c.Bhat.T @ sol.Phat(t) + c.Shat.T)
-        Nh = sol.Nhat(t)
-        L = None if Nh is None else jnp.linalg.solve(c.R, c.Bhat.T @ Nh)
-        return K, L
+        return stage_gains(self._stage(k), c, t)
 
     def control(
         self, k: int, t: ArrayLike, x: ArrayLike, lam: ArrayLike | None = None

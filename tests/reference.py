@@ -17,7 +17,9 @@ $A_{cl} = A - B K$:
   $W' = -N^T B R^{-1} B^T N$, $W(t_{k+1}) = 0$.
 
 The cost-to-go at $t_k$ is $J_k(x) = x^T P x + 2 p^T x + \\rho + (N^T x + m)^T W^{-1}
-(N^T x + m)$, which (plus stage $k-1$'s penalty) is stage $k-1$'s terminal value.
+(N^T x + m)$, which (plus stage $k-1$'s penalty) is stage $k-1$'s terminal value when
+stage $k-1$ ends in a constraint. After a boundary without a constraint the multiplier
+is not re-planned: $P, p, \\rho$ take the penalty jump only and $N, m, W$ run on.
 """
 
 from __future__ import annotations
@@ -149,7 +151,8 @@ def reference_solve(
 
     A dict with `value` ($J_0(x_0)$) and per-stage lists (index k is stage k, values at
     $t_k$): `P0, p0, rho0, N0, m0, W0` (the last three None without a constraint),
-    `J` (the cost-to-go triple `(P, p, rho)` of $J_k$), `terminal` (the triple at
+    `J` (the cost-to-go triple `(P, p, rho)` of $J_k$ where stage k starts a segment,
+    else None), `terminal` (the triple at
     $t_{k+1}$ after the jump), `multiplier_map` (`(W^{-1} N^T, W^{-1} m)` so that
     $\\lambda_k = W^{-1} N^T x + W^{-1} m$, or None), `nfev`, `ode` (the `solve_ivp`
     results) and `times`.
@@ -168,8 +171,11 @@ def reference_solve(
     out: dict[str, Any] = {k: [None] * N_st for k in keys}
     out["times"] = np.asarray(times)
 
-    # Cost-to-go of the stage after the current one, at the current stage's end.
+    # Values at the current stage's end: the next stage's cost-to-go (after a
+    # constrained waypoint) or its (P, p, rho) and (N, m, W) at its start (after a
+    # boundary without a constraint, where the multiplier is not re-planned).
     J_P, J_p, J_rho = np.zeros((n, n)), np.zeros(n), 0.0
+    carry = None
     for k in reversed(range(N_st)):
         stage = stages[k]
         pen_P, pen_p, pen_rho = _penalty_terms(stage, n)
@@ -182,6 +188,10 @@ def reference_solve(
             alpha = np.asarray(stage.constraint.alpha, dtype=float)
             pc = C.shape[0]
             blocks += [C.T.ravel(), -alpha, np.zeros(pc * pc)]
+        elif carry is not None:
+            N1, m1, W1 = carry
+            pc = N1.shape[1]
+            blocks += [N1.ravel(), m1, W1.ravel()]
         rhs, unpack = _make_rhs(stage, n, pc)
         sol = solve_ivp(rhs, (times[k + 1], times[k]), np.concatenate(blocks),
                         method=method, rtol=rtol, atol=atol, dense_output=dense_output)
@@ -192,7 +202,9 @@ def reference_solve(
         out["N0"][k], out["m0"][k], out["W0"][k] = Nm, mv, W
         out["nfev"][k], out["ode"][k] = sol.nfev, sol
         J_P, J_p, J_rho = P, pv.copy(), float(rho)
-        if pc:
+        segment_start = k == 0 or stages[k - 1].constraint is not None
+        carry = None if (segment_start or not pc) else (Nm, mv, W)
+        if segment_start and pc:
             WiNT = np.linalg.solve(W, Nm.T)  # (p, n)
             Wim = np.linalg.solve(W, mv)  # (p,)
             out["multiplier_map"][k] = (WiNT, Wim)
@@ -200,6 +212,6 @@ def reference_solve(
             J_P = 0.5 * (J_P + J_P.T)
             J_p = J_p + Nm @ Wim
             J_rho = J_rho + float(mv @ Wim)
-        out["J"][k] = (J_P, J_p, J_rho)
+        out["J"][k] = (J_P, J_p, J_rho) if segment_start else None
     out["value"] = float(x0 @ J_P @ x0 + 2.0 * J_p @ x0 + J_rho)
     return out

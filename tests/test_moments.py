@@ -2,8 +2,9 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, strategies as st
 from helpers import euler_maruyama, random_problem
+from hypothesis import given
+from hypothesis import strategies as st
 
 import stochplan_jax as sp
 
