@@ -11,12 +11,14 @@ constraint $M$ runs on unchanged.
 
 import diffrax as dfx
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from ._augmented import coefficient_source, hat, hat_output
 from ._checks import concrete_numpy
 from ._custom_types import Scalar, as_float_array
+from ._runs import runs as _runs
 from ._solution import RESULTS, Plan, stage_gains
 
 
@@ -56,11 +58,11 @@ class Moments(eqx.Module):
 
 def _moment_rhs(t, y, args):
     """$d/dt$ of $(M, \\text{running cost}, \\text{energy})$ on one stage."""
-    plan, k, source = args
+    sol, source = args
     M = y[0]
     c = source(t)
     n = c.A.shape[0]
-    K, L = stage_gains(plan.stages[k], c, t)
+    K, L = stage_gains(sol, c, t)
     # u = Uu z with z = (x, lambda, 1)
     parts = [-K[:, :n]] + ([] if L is None else [-L]) + [-K[:, n:]]
     Uu = jnp.concatenate(parts, axis=1)
@@ -143,75 +145,133 @@ def _moments(plan, ts, solver, stepsize_controller, max_steps, throw) -> Moments
     n, dtype = problem.n, problem.x0.dtype
     times = problem.times
     xh0 = hat(problem.x0)
-    S = jnp.outer(xh0, xh0)  # E{xhat xhat^T} at the current waypoint
-    means, covs = [xh0[:n]], [jnp.zeros((n, n), dtype)]
-    residuals, out_vars, running, penalties, energies = [], [], [], [], []
-    ts_mean = jnp.zeros((0 if ts is None else ts.shape[0], n), dtype)
-    ts_cov = jnp.zeros((ts_mean.shape[0], n, n), dtype)
-    result = RESULTS.successful
-    for k, stage in enumerate(problem.stages):
-        ta, tb = times[k], times[k + 1]
-        if plan.stages[k].segment_start:  # the multiplier is reset from X(t_k)
-            T = _reset_map(plan.stages[k].multiplier_map, n, dtype)
-            M = T @ S @ T.T
-        save = jnp.array([tb], dtype) if ts is None else jnp.append(jnp.clip(ts, ta, tb), tb)
-        zero = jnp.zeros((), dtype)
-        sol = dfx.diffeqsolve(
-            dfx.ODETerm(_moment_rhs),
-            solver,
-            t0=ta,
-            t1=tb,
-            dt0=None,
-            y0=(M, zero, zero),
-            args=(plan, k, coefficient_source(stage)),
-            saveat=dfx.SaveAt(ts=save),
-            stepsize_controller=stepsize_controller,
-            max_steps=max_steps,
-            throw=throw,
-        )
-        result = RESULTS.where(result == RESULTS.successful, RESULTS.promote(sol.result), result)
-        Ms = sol.ys[0]
-        idx = jnp.array([*range(n), Ms.shape[-1] - 1])
-        M = Ms[-1]
-        S = M[idx][:, idx]
-        mean = S[:n, n]
-        cov = S[:n, :n] - jnp.outer(mean, mean)
-        means.append(mean)
-        covs.append(0.5 * (cov + cov.T))
-        running.append(sol.ys[1][-1])
-        energies.append(sol.ys[2][-1])
-        if stage.penalty is None:
-            penalties.append(jnp.zeros((), dtype))
+    n_grid = 0 if ts is None else ts.shape[0]
+    options = dict(solver=solver, controller=stepsize_controller, max_steps=max_steps, throw=throw)
+    # carry: E{xhat xhat^T} at the last waypoint, M = E{z z^T}, the grid moments, result
+    carry = (
+        jnp.outer(xh0, xh0),
+        None,
+        jnp.zeros((n_grid, n), dtype),
+        jnp.zeros((n_grid, n, n), dtype),
+        RESULTS.successful,
+    )
+    outs = []
+    for run in reversed(_runs(problem.stages)):
+        run = run[::-1]  # forward in time
+        if len(run) == 1:
+            k = run[0]
+            args = (problem.stages[k], plan.stages[k], times[k], times[k + 1], k == 0)
+            carry, out = _stage_moments(carry, args, ts, options)
+            outs.append(out)
         else:
-            Ch = hat_output(stage.penalty.C, stage.penalty.beta)
-            penalties.append(stage.penalty.weight * jnp.sum((Ch.T @ Ch) * S))
-        if stage.constraint is None:
-            residuals.append(None)
-            out_vars.append(None)
-        else:
-            C = stage.constraint.C
-            residuals.append(C @ mean - stage.constraint.alpha)
-            out_vars.append(C @ covs[-1] @ C.T)
-        if ts is not None:
-            grid_mean = Ms[:-1, :n, -1]
-            grid_cov = Ms[:-1, :n, :n] - grid_mean[:, :, None] * grid_mean[:, None, :]
-            lower = (ts >= ta) if k == 0 else (ts > ta)
-            inside = lower & (ts <= tb)
-            ts_mean = jnp.where(inside[:, None], grid_mean, ts_mean)
-            ts_cov = jnp.where(inside[:, None, None], grid_cov, ts_cov)
-    running, penalties = jnp.stack(running), jnp.stack(penalties)
+            carry, run_outs = _run_moments(plan, run, carry, ts, options)
+            outs.extend(run_outs)
+    _, _, ts_mean, ts_cov, result = carry
+    running = jnp.stack([o["running"] for o in outs])
+    penalties = jnp.stack([o["penalty"] for o in outs])
     return Moments(
         times=times,
-        mean=jnp.stack(means),
-        cov=jnp.stack(covs),
-        residuals=tuple(residuals),
-        output_variance=tuple(out_vars),
+        mean=jnp.stack([xh0[:n]] + [o["mean"] for o in outs]),
+        cov=jnp.stack([jnp.zeros((n, n), dtype)] + [o["cov"] for o in outs]),
+        residuals=tuple(o["residual"] for o in outs),
+        output_variance=tuple(o["output_variance"] for o in outs),
         running_cost=running,
         penalty_cost=penalties,
-        energy=jnp.stack(energies),
+        energy=jnp.stack([o["energy"] for o in outs]),
         expected_cost=jnp.sum(running) + jnp.sum(penalties),
         ts=ts,
         ts_mean=None if ts is None else ts_mean,
         ts_cov=None if ts is None else ts_cov,
         result=result,
     )
+
+
+def _stage_moments(carry, args, ts, options):
+    """Propagate the moments over one stage; return the new carry and its outputs."""
+    S, M, ts_mean, ts_cov, result = carry
+    stage, sol, ta, tb, is_first = args
+    n, dtype = S.shape[0] - 1, S.dtype
+    if sol.segment_start:  # the multiplier is reset from X(t_k)
+        T = _reset_map(sol.multiplier_map, n, dtype)
+        M = T @ S @ T.T
+    save = jnp.array([tb], dtype) if ts is None else jnp.append(jnp.clip(ts, ta, tb), tb)
+    zero = jnp.zeros((), dtype)
+    ode = dfx.diffeqsolve(
+        dfx.ODETerm(_moment_rhs),
+        options["solver"],
+        t0=ta,
+        t1=tb,
+        dt0=None,
+        y0=(M, zero, zero),
+        args=(sol, coefficient_source(stage)),
+        saveat=dfx.SaveAt(ts=save),
+        stepsize_controller=options["controller"],
+        max_steps=options["max_steps"],
+        throw=options["throw"],
+    )
+    result = RESULTS.where(result == RESULTS.successful, RESULTS.promote(ode.result), result)
+    Ms = ode.ys[0]
+    M = Ms[-1]
+    idx = jnp.array([*range(n), M.shape[-1] - 1])
+    S = M[idx][:, idx]
+    mean = S[:n, n]
+    cov = S[:n, :n] - jnp.outer(mean, mean)
+    cov = 0.5 * (cov + cov.T)
+    out = dict(mean=mean, cov=cov, running=ode.ys[1][-1], energy=ode.ys[2][-1])
+    out["penalty"] = jnp.zeros((), dtype)
+    if stage.penalty is not None:
+        Ch = hat_output(stage.penalty.C, stage.penalty.beta)
+        out["penalty"] = stage.penalty.weight * jnp.sum((Ch.T @ Ch) * S)
+    out["residual"] = out["output_variance"] = None
+    if stage.constraint is not None:
+        C = stage.constraint.C
+        out["residual"] = C @ mean - stage.constraint.alpha
+        out["output_variance"] = C @ cov @ C.T
+    if ts is not None:
+        grid_mean = Ms[:-1, :n, -1]
+        grid_cov = Ms[:-1, :n, :n] - grid_mean[:, :, None] * grid_mean[:, None, :]
+        inside = jnp.where(is_first, ts >= ta, ts > ta) & (ts <= tb)
+        ts_mean = jnp.where(inside[:, None], grid_mean, ts_mean)
+        ts_cov = jnp.where(inside[:, None, None], grid_cov, ts_cov)
+    return (S, M, ts_mean, ts_cov, result), out
+
+
+def _run_moments(plan, run, carry, ts, options):
+    """`_stage_moments` over a run of structurally identical stages, with `lax.scan`."""
+    problem = plan.problem
+    times = problem.times
+    stage_static = eqx.partition(problem.stages[run[0]], eqx.is_array)[1]
+    sol_static = eqx.partition(plan.stages[run[0]], eqx.is_array)[1]
+    pick = lambda tree: eqx.partition(tree, eqx.is_array)[0]  # noqa: E731
+    xs = (
+        _stack([pick(problem.stages[k]) for k in run]),
+        _stack([pick(plan.stages[k]) for k in run]),
+        jnp.stack([times[k] for k in run]),
+        jnp.stack([times[k + 1] for k in run]),
+        jnp.array([k == 0 for k in run]),
+    )
+    if carry[1] is None or plan.stages[run[0]].segment_start:
+        # the M coming in is replaced at the segment start: give it the run's shape
+        Lam = plan.stages[run[0]].multiplier_map
+        nz = problem.n + 1 + (0 if Lam is None else Lam.shape[0])
+        carry = (carry[0], jnp.zeros((nz, nz), carry[0].dtype), *carry[2:])
+    out_static = []
+
+    def body(carry, x):
+        stage = eqx.combine(x[0], stage_static)
+        sol = eqx.combine(x[1], sol_static)
+        carry, out = _stage_moments(carry, (stage, sol, x[2], x[3], x[4]), ts, options)
+        out_arrays, static = eqx.partition(out, eqx.is_array)
+        out_static.append(static)
+        return carry, out_arrays
+
+    carry, stacked = jax.lax.scan(body, carry, xs)
+    outs = [
+        eqx.combine(jax.tree_util.tree_map(lambda a, i=i: a[i], stacked), out_static[0])
+        for i in range(len(run))
+    ]
+    return carry, outs
+
+
+def _stack(trees):
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)

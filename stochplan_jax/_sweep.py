@@ -9,6 +9,8 @@ from jaxtyping import Array, Float
 from ._augmented import coefficient_source, hat, hat_output
 from ._custom_types import Scalar
 from ._problem import Problem, Stage
+from ._runs import runs as _runs
+from ._runs import starts_segment as _starts_segment
 from ._solution import RESULTS, Plan, StageSolution, pack_riccati, unpack_riccati
 
 # A Gramian whose smallest eigenvalue is below this fraction of its largest is treated
@@ -206,11 +208,6 @@ def _singular_message(stages, k: int) -> str:
     return f"stages[{j}]: " + _SINGULAR_MESSAGE
 
 
-def _starts_segment(stages, k: int) -> bool:
-    """A multiplier is computed at $t_k$: the first stage, or after a constraint."""
-    return k == 0 or stages[k - 1].constraint is not None
-
-
 def _terminal(stage: Stage, carry: tuple, n: int, dtype) -> tuple:
     """The values at a stage's end from those at the next stage's start (`_carry`)."""
     P, Nh, W = carry
@@ -227,35 +224,6 @@ def _terminal(stage: Stage, carry: tuple, n: int, dtype) -> tuple:
 def _carry(sol: StageSolution, constrained: bool) -> tuple:
     """What the previous stage needs from `sol`: $\\hat J$, or $(\\hat P, \\hat N, W)$."""
     return (sol.Jhat, None, None) if constrained else (sol.Phat0, sol.Nhat0, sol.W0)
-
-
-def _signature(stages, k: int):
-    arrays, static = eqx.partition(stages[k], eqx.is_array)
-    shapes = [(a.shape, a.dtype) for a in jax.tree_util.tree_leaves(arrays)]
-    return jax.tree_util.tree_structure(arrays), shapes, static, _starts_segment(stages, k)
-
-
-def _same(a, b) -> bool:
-    return a[0] == b[0] and a[1] == b[1] and a[3] == b[3] and eqx.tree_equal(a[2], b[2]) is True
-
-
-def _runs(stages) -> list[list[int]]:
-    """Stage indices from last to first, in runs of consecutive stages of one structure.
-
-    Each run is swept by one `lax.scan`, so compilation does not grow with the number
-    of stages when they share a structure (same shapes, same functions of time, same
-    kind of waypoint).
-    """
-    runs: list[list[int]] = []
-    signatures = []
-    for k in reversed(range(len(stages))):
-        sig = _signature(stages, k)
-        if runs and _same(sig, signatures[-1]):
-            runs[-1].append(k)
-        else:
-            runs.append([k])
-            signatures.append(sig)
-    return runs
 
 
 def _sweep_run(stages, starts, run, carry, options, n, dtype) -> list[StageSolution]:

@@ -209,3 +209,21 @@ def test_problem_file_not_found_and_not_parsable(tmp_path):
         sp.load_problem(_write(tmp_path, "{x0: [1"))
     with pytest.raises(ValueError, match=r"is not valid TOML"):
         sp.load_problem(_write(tmp_path, "x0 = [1", name="p.toml"))
+
+
+def test_singular_gramian_inside_a_scanned_run_names_its_stage():
+    # four identical stages (one lax.scan); only stage 2's constraint is unreachable,
+    # because the second state is driven only on the other stages
+    B_on, B_off = np.array([[1.0], [1.0]]), np.array([[1.0], [0.0]])
+    A = np.array([[0.0, 0.0], [0.0, 0.0]])
+    stages = tuple(
+        sp.Stage(k + 1.0, A, B_off if k == 2 else B_on,
+                 constraint=sp.Constraint([[0.0, 1.0]] if k == 2 else [[1.0, 0.5]], [0.3]))
+        for k in range(4)
+    )
+    problem = sp.Problem([0.0, 0.0], 0.0, stages)
+    from stochplan_jax._runs import runs
+
+    assert runs(problem.stages) == [[3, 2, 1, 0]]
+    with pytest.raises(eqx.EquinoxRuntimeError, match=r"stages\[2\]: the Gramian"):
+        sp.solve(problem)

@@ -103,3 +103,31 @@ def test_grad_reaches_a_time_function_module():
     h = 1e-4
     fd = (value(jnp.array(0.7 + h)) - value(jnp.array(0.7 - h))) / (2 * h)
     assert float(g) == pytest.approx(float(fd), rel=1e-5)
+
+
+def test_identical_stages_share_one_scan_and_match_the_reference():
+    from reference import reference_solve
+
+    from stochplan_jax._runs import runs
+
+    rng = np.random.default_rng(4)
+    A, B = rng.standard_normal((3, 3)) * 0.5, rng.standard_normal((3, 2))
+    G = 0.2 * rng.standard_normal((3, 3, 2))
+    stages = tuple(
+        sp.Stage(0.5 * (k + 1), A, B, G,
+                 constraint=sp.Constraint(rng.standard_normal((1, 3)), rng.standard_normal(1)),
+                 penalty=sp.Penalty(0.3))
+        for k in range(6)
+    )
+    problem = sp.Problem(rng.standard_normal(3), 0.0, stages)
+    assert runs(problem.stages) == [[5, 4, 3, 2, 1, 0]]
+    plan = sp.solve(problem)
+    ref = reference_solve(problem, rtol=1e-13, atol=1e-13)
+    assert float(plan.value) == pytest.approx(ref["value"], rel=1e-9)
+    for k in range(6):
+        np.testing.assert_allclose(plan.stages[k].W0, ref["W0"][k], rtol=1e-8)
+    mom = sp.moments(plan, np.linspace(0.0, 3.0, 13))
+    assert float(mom.expected_cost) == pytest.approx(float(plan.value), rel=1e-7)
+    for k in range(6):
+        np.testing.assert_allclose(mom.residuals[k], 0.0, atol=1e-8)
+        assert mom.ts_mean[2 * (k + 1)] == pytest.approx(np.asarray(mom.mean[k + 1]), rel=1e-9, abs=1e-12)
