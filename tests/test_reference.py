@@ -58,3 +58,12 @@ def test_unconstrained_boundaries_carry_the_multiplier():
     problem = random_problem(5, 3, 2, 1, 4, constraint_ranks=[0, 2, 0, 1])
     plan = _compare(problem)
     assert [s.segment_start for s in plan.stages] == [True, False, True, False]
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_default_tolerances_give_1e8_relative_accuracy(seed, robot):
+    """The defaults reach 1e-8 on well-scaled problems (reference: scipy at 1e-13)."""
+    problem = robot if seed == 0 else random_problem(seed, 3, 2, 2, 3)
+    value = float(sp.solve(problem).value)
+    ref = reference_solve(problem, rtol=1e-13, atol=1e-13)["value"]
+    assert abs(value - ref) <= 1e-8 * abs(ref)

@@ -131,3 +131,18 @@ def test_identical_stages_share_one_scan_and_match_the_reference():
     for k in range(6):
         np.testing.assert_allclose(mom.residuals[k], 0.0, atol=1e-8)
         assert mom.ts_mean[2 * (k + 1)] == pytest.approx(np.asarray(mom.mean[k + 1]), rel=1e-9, abs=1e-12)
+
+
+def test_grad_through_a_scanned_run_matches_finite_differences():
+    """The investment's three identical stages are swept by one scan."""
+    base = sp.examples.investment(P0=1.0, weight=0.5)
+
+    def value(w):
+        p = eqx.tree_at(lambda p: p.stages[1].penalty.weight, base, w)
+        return sp.solve(p).value
+
+    w = jnp.array(0.5)
+    g = jax.grad(value)(w)
+    h = 1e-5
+    fd = (value(w + h) - value(w - h)) / (2 * h)
+    assert float(g) == pytest.approx(float(fd), rel=1e-6)
