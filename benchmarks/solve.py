@@ -3,19 +3,26 @@
 Run from the repository root:
 
     python benchmarks/solve.py            # full run
-    python benchmarks/solve.py --quick    # fewer repeats, for a smoke test
+    python benchmarks/solve.py --quick    # fewer repeats and small scaling cases (smoke test)
 
-Prints markdown tables to stdout:
+Prints markdown tables to stdout, all in float64:
 
-1. The paper's examples (robot, investment): the first call of `solve` (trace +
-   compile + one run), the steady-state time per solve (median over repeated calls)
-   with `dense=True` and `dense=False`, and `tests/reference.py`'s scipy sweep with
-   DOP853 and RK45 at the same tolerances (rtol=1e-10, atol=1e-12), with the ratio
-   scipy / jax and the relative difference of the values.
+1. The paper's examples (robot, investment). JAX with its defaults (Dopri8,
+   `PIDController(rtol=1e-12, atol=1e-12)`) against `tests/reference.py`'s scipy
+   sweep with DOP853 and RK45 at rtol=atol=1e-12; and JAX Tsit5 and Dopri8 at
+   rtol=1e-10, atol=1e-12 against scipy DOP853 and RK45 at the same tolerances.
+   For JAX: the first call of `solve` (trace + compile + one run) and the steady time
+   per solve (median over repeated calls), with `dense=True` and `dense=False`, and
+   the number of steps. For scipy: the time per solve and the number of right-hand-side
+   evaluations. Every value is compared with a tight reference value (JAX Dopri8 at
+   rtol=atol=1e-14, `max_steps=100_000`, `dense=False`; cross-checked against scipy
+   DOP853 at rtol=atol=1e-14), so the tables show each method's actual accuracy.
+   Ratios are scipy time / JAX time, against JAX `dense=False` and `dense=True`.
 2. Scaling in the state dimension n (2 stages) and in the number of stages N (n = 4),
-   on random problems, with `dense=False`.
-
-All in float64. JAX uses its default solver, Tsit5, with a PID controller.
+   on random problems, JAX defaults with `dense=False` against scipy DOP853 at the same
+   tolerances (rtol=atol=1e-12). The N-scaling problems have identically shaped stages
+   (same array shapes, one constraint row count, a penalty on every stage), so `solve`
+   sweeps them with one `lax.scan`; the table prints the number of scanned runs.
 """
 
 import jax
@@ -29,6 +36,7 @@ import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
+from importlib.metadata import version  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import diffrax as dfx  # noqa: E402
@@ -42,8 +50,16 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
 from reference import reference_solve  # noqa: E402
 
-RTOL, ATOL = 1e-10, 1e-12
-CONTROLLER = dfx.PIDController(rtol=RTOL, atol=ATOL)
+# (rtol, atol) blocks of the examples table, with the JAX solvers and scipy methods run
+# at each. The first block is `solve`'s default (Dopri8 at 1e-12/1e-12).
+DEFAULT_TOL = (1e-12, 1e-12)
+LOOSE_TOL = (1e-10, 1e-12)
+BLOCKS = (
+    (DEFAULT_TOL, ("Dopri8",), ("DOP853", "RK45")),
+    (LOOSE_TOL, ("Tsit5", "Dopri8"), ("DOP853", "RK45")),
+)
+REF_TOL = (1e-14, 1e-14)
+SOLVERS = {"Tsit5": dfx.Tsit5, "Dopri8": dfx.Dopri8}
 
 
 def median_time(
@@ -65,13 +81,21 @@ def median_time(
     return statistics.median(times)
 
 
-def time_jax(problem: sj.Problem, dense: bool, repeats: int, min_total: float):
+def jax_options(solver: str | None, tol: tuple[float, float] | None) -> dict:
+    """Keyword arguments of `sj.solve`; None for both means `solve`'s own defaults."""
+    if solver is None and tol is None:
+        return {}
+    return dict(
+        solver=SOLVERS[solver](),
+        stepsize_controller=dfx.PIDController(rtol=tol[0], atol=tol[1]),
+    )
+
+
+def time_jax(problem: sj.Problem, dense: bool, repeats: int, min_total: float, **options):
     """First-call time, steady median time, value and total steps of `sj.solve`."""
 
     def run():
-        return jax.block_until_ready(
-            sj.solve(problem, stepsize_controller=CONTROLLER, dense=dense)
-        )
+        return jax.block_until_ready(sj.solve(problem, dense=dense, **options))
 
     t = time.perf_counter()
     plan = run()
@@ -81,21 +105,38 @@ def time_jax(problem: sj.Problem, dense: bool, repeats: int, min_total: float):
     return first, steady, float(plan.value), steps
 
 
-def time_ref(problem: sj.Problem, method: str, repeats: int, min_total: float):
+def time_ref(problem: sj.Problem, method: str, tol, repeats: int, min_total: float):
     """Median time, value and total right-hand-side evaluations of the scipy sweep."""
-    out = reference_solve(problem, method=method, rtol=RTOL, atol=ATOL)
-    steady = median_time(
-        lambda: reference_solve(problem, method=method, rtol=RTOL, atol=ATOL), repeats, min_total
+
+    def run():
+        return reference_solve(problem, method=method, rtol=tol[0], atol=tol[1])
+
+    out = run()
+    steady = median_time(run, repeats, min_total)
+    return steady, float(out["value"]), int(sum(out["nfev"]))
+
+
+def reference_value(problem: sj.Problem) -> tuple[float, float]:
+    """JAX Dopri8 at rtol=atol=1e-14 (max_steps=100_000, dense=False), and its relative
+    difference from scipy DOP853 at the same tolerances."""
+    plan = sj.solve(
+        problem, solver=dfx.Dopri8(),
+        stepsize_controller=dfx.PIDController(rtol=REF_TOL[0], atol=REF_TOL[1]),
+        max_steps=100_000, dense=False,
     )
-    return steady, out["value"], int(sum(out["nfev"]))
+    v = float(plan.value)
+    v_sp = float(reference_solve(problem, method="DOP853", rtol=REF_TOL[0], atol=REF_TOL[1])["value"])
+    return v, abs(v_sp - v) / abs(v)
 
 
 def random_problem(n: int, n_stages: int, stage_length: float = 1.0, seed: int = 0) -> sj.Problem:
-    """A random stable-ish, controllable problem.
+    """A random stable-ish, controllable problem with identically shaped stages.
 
     `A = randn/sqrt(n) - 0.5 I`, `B` random `n x max(1, n//2)`, `G` small random with
-    d = 2, `Q = I`, `R = I`; every stage has the constraint `E{X[:p](t_{k+1})} = alpha_k`
-    (p = min(2, n), alpha_k random) and a variance penalty of weight 0.1 on it.
+    d = 2, `Q = I`, `R = I` (the same matrices on every stage); every stage has the
+    constraint `E{X[:p](t_{k+1})} = alpha_k` (p = min(2, n), alpha_k random) and a
+    variance penalty of weight 0.1 on it. Only `t1` and `alpha` differ between stages,
+    so all stages share one structure and `solve` sweeps them with one `lax.scan`.
     """
     rng = np.random.default_rng(seed)
     m, p = max(1, n // 2), min(2, n)
@@ -114,6 +155,18 @@ def random_problem(n: int, n_stages: int, stage_length: float = 1.0, seed: int =
     return sj.Problem(rng.normal(size=n), 0.0, stages)
 
 
+def scan_runs(problem: sj.Problem) -> str:
+    """How many runs `solve` sweeps (one `lax.scan` per run of more than one stage).
+
+    Uses the private `_sweep._runs`, so it reports "n/a" if that changes."""
+    try:
+        from stochplan_jax._sweep import _runs
+
+        return str(len(_runs(problem.stages)))
+    except Exception:  # noqa: BLE001 - informative only
+        return "n/a"
+
+
 def fmt_s(t: float) -> str:
     """A time in seconds, with a unit that keeps 3 significant figures readable."""
     if t < 1e-3:
@@ -121,6 +174,10 @@ def fmt_s(t: float) -> str:
     if t < 1.0:
         return f"{t * 1e3:.2f} ms"
     return f"{t:.2f} s"
+
+
+def fmt_tol(tol: tuple[float, float]) -> str:
+    return f"{tol[0]:.0e}/{tol[1]:.0e}"
 
 
 def rel(a: float, b: float) -> str:
@@ -132,63 +189,112 @@ def header() -> None:
     cpu = platform.processor() or "n/a"
     print(f"- machine: {platform.machine()}, {os.cpu_count()} CPUs ({cpu})")
     print(f"- python {platform.python_version()}, jax {jax.__version__}, "
-          f"diffrax {dfx.__version__ if hasattr(dfx, '__version__') else 'n/a'}, "
+          f"diffrax {version('diffrax')}, equinox {version('equinox')}, "
           f"numpy {np.__version__}, scipy {scipy.__version__}")
     print(f"- jax devices: {jax.devices()}; float64 enabled")
-    print(f"- tolerances: rtol={RTOL}, atol={ATOL} (JAX: Tsit5 + PIDController; "
-          f"scipy: solve_ivp)\n")
+    print(f"- load average at start: {os.getloadavg()}\n", flush=True)
 
 
-def examples_table(repeats: int, min_total: float) -> None:
-    print("## Paper examples\n")
-    print("Times per solve; 'first call' = trace + compile + one run. Ratio = scipy time / "
-          "JAX time (dense=False). rel. diff = |value_jax - value_scipy| / |value_jax|.\n")
-    print("| problem | JAX first call (dense) | JAX first call (no dense) | JAX dense=True "
-          "| JAX dense=False | JAX steps | scipy DOP853 | scipy RK45 | DOP853 / JAX "
-          "| RK45 / JAX | value (JAX) | rel. diff DOP853 | rel. diff RK45 |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+def examples_tables(repeats: int, min_total: float) -> None:
+    jax_rows, sp_rows, ratio_rows, ref_rows = [], [], [], []
     for name in ("robot", "investment"):
         problem = getattr(examples, name)()
-        f_d, t_d, v_d, steps = time_jax(problem, True, repeats, min_total)
-        f_n, t_n, _, _ = time_jax(problem, False, repeats, min_total)
-        t_dop, v_dop, _ = time_ref(problem, "DOP853", repeats, min_total)
-        t_rk, v_rk, _ = time_ref(problem, "RK45", repeats, min_total)
-        print(f"| {name} | {fmt_s(f_d)} | {fmt_s(f_n)} | {fmt_s(t_d)} | {fmt_s(t_n)} | {steps} "
-              f"| {fmt_s(t_dop)} | {fmt_s(t_rk)} | {t_dop / t_n:.1f}x | {t_rk / t_n:.1f}x "
-              f"| {v_d:.10g} | {rel(v_dop, v_d)} | {rel(v_rk, v_d)} |", flush=True)
-    print()
+        v_ref, ref_check = reference_value(problem)
+        ref_rows.append(f"| {name} | {v_ref:.15g} | {ref_check:.1e} |")
+        for tol, solvers, methods in BLOCKS:
+            jax_times = {}
+            for solver in solvers:
+                default = tol == DEFAULT_TOL and solver == "Dopri8"
+                opts = jax_options(None, None) if default else jax_options(solver, tol)
+                f_d, t_d, v_d, steps = time_jax(problem, True, repeats, min_total, **opts)
+                f_n, t_n, v_n, _ = time_jax(problem, False, repeats, min_total, **opts)
+                label = f"{solver}{' (default)' if default else ''}"
+                jax_times[solver] = (t_d, t_n)
+                jax_rows.append(
+                    f"| {name} | {fmt_tol(tol)} | {label} | {fmt_s(f_d)} | {fmt_s(f_n)} "
+                    f"| {fmt_s(t_d)} | {fmt_s(t_n)} | {steps} | {v_n:.12g} | {rel(v_n, v_ref)} |"
+                )
+                print(jax_rows[-1], flush=True, file=sys.stderr)
+            for method in methods:
+                t_sp, v_sp, nfev = time_ref(problem, method, tol, repeats, min_total)
+                sp_rows.append(
+                    f"| {name} | {fmt_tol(tol)} | {method} | {fmt_s(t_sp)} | {nfev} "
+                    f"| {v_sp:.12g} | {rel(v_sp, v_ref)} |"
+                )
+                print(sp_rows[-1], flush=True, file=sys.stderr)
+                for solver, (t_d, t_n) in jax_times.items():
+                    ratio_rows.append(
+                        f"| {name} | {fmt_tol(tol)} | {solver} | {method} "
+                        f"| {t_sp / t_n:.1f}x | {t_sp / t_d:.1f}x |"
+                    )
+
+    print("## Paper examples\n")
+    print(f"Reference values: JAX Dopri8 at rtol=atol={REF_TOL[0]:.0e}, max_steps=100_000, "
+          "dense=False; 'check' = its relative difference from scipy DOP853 at the same "
+          "tolerances.\n")
+    print("| problem | reference value | check (scipy DOP853 1e-14) |")
+    print("|---|---|---|")
+    print("\n".join(ref_rows) + "\n")
+    print("### JAX (`stochplan_jax.solve`)\n")
+    print("'first call' = trace + compile + one run; 'per solve' = steady median. "
+          "rel. error = |value - reference| / |reference| (value from dense=False).\n")
+    print("| problem | rtol/atol | solver | first call dense=True | first call dense=False "
+          "| per solve dense=True | per solve dense=False | steps | value | rel. error |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("\n".join(jax_rows) + "\n")
+    print("### scipy (`tests/reference.py`, `solve_ivp`)\n")
+    print("| problem | rtol/atol | method | per solve | nfev | value | rel. error |")
+    print("|---|---|---|---|---|---|---|")
+    print("\n".join(sp_rows) + "\n")
+    print("### Ratios scipy time / JAX time (same tolerances)\n")
+    print("| problem | rtol/atol | JAX solver | scipy method | vs JAX dense=False "
+          "| vs JAX dense=True |")
+    print("|---|---|---|---|---|---|")
+    print("\n".join(ratio_rows) + "\n", flush=True)
 
 
 def scaling_table(title: str, cases, repeats: int, min_total: float) -> None:
-    print(f"## {title}\n")
-    print("dense=False. 'first call' = trace + compile + one run. Ratio = scipy DOP853 "
-          "time / JAX time.\n")
-    print("| n | N | m | JAX first call | JAX per solve | JAX steps | scipy DOP853 "
-          "| DOP853 / JAX | rel. diff |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    rows = []
     for n, n_stages in cases:
         problem = random_problem(n, n_stages)
         first, steady, v, steps = time_jax(problem, False, repeats, min_total)
-        t_dop, v_dop, _ = time_ref(problem, "DOP853", max(1, repeats // 2), min_total / 2)
-        print(f"| {n} | {n_stages} | {max(1, n // 2)} | {fmt_s(first)} | {fmt_s(steady)} "
-              f"| {steps} | {fmt_s(t_dop)} | {t_dop / steady:.1f}x | {rel(v_dop, v)} |",
-              flush=True)
-    print()
+        t_dop, v_dop, _ = time_ref(
+            problem, "DOP853", DEFAULT_TOL, max(1, repeats // 2), min_total / 2
+        )
+        rows.append(
+            f"| {n} | {n_stages} | {max(1, n // 2)} | {scan_runs(problem)} | {fmt_s(first)} "
+            f"| {fmt_s(steady)} | {steps} | {fmt_s(t_dop)} | {t_dop / steady:.1f}x "
+            f"| {rel(v_dop, v)} |"
+        )
+        print(rows[-1], flush=True, file=sys.stderr)
+    print(f"## {title}\n")
+    print("JAX defaults (Dopri8, rtol=atol=1e-12), dense=False; scipy DOP853 at "
+          "rtol=atol=1e-12. 'runs' = stage runs swept (one `lax.scan` per run of >1 "
+          "stage). 'first call' = trace + compile + one run. Ratio = scipy / JAX. "
+          "rel. diff = |value_scipy - value_jax| / |value_jax|.\n")
+    print("| n | N | m | runs | JAX first call | JAX per solve | JAX steps | scipy DOP853 "
+          "| DOP853 / JAX | rel. diff |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("\n".join(rows) + "\n", flush=True)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="fewer repeats")
+    parser.add_argument("--quick", action="store_true",
+                        help="fewer repeats and small scaling cases (smoke test)")
     parser.add_argument("--no-scaling", action="store_true", help="only the paper examples")
+    parser.add_argument("--only-scaling", action="store_true", help="only the scaling tables")
     args = parser.parse_args()
     repeats, min_total = (3, 0.2) if args.quick else (15, 2.0)
+    ns, Ns = ((2, 8), (1, 10)) if args.quick else ((2, 4, 8, 16, 32, 50), (1, 10, 100))
     header()
-    examples_table(repeats, min_total)
+    if not args.only_scaling:
+        examples_tables(repeats, min_total)
     if not args.no_scaling:
         scaling_table("Scaling in the state dimension n (2 stages)",
-                      [(n, 2) for n in (2, 4, 8, 16, 32, 50)], repeats, min_total)
+                      [(n, 2) for n in ns], repeats, min_total)
         scaling_table("Scaling in the number of stages N (n = 4)",
-                      [(4, N) for N in (1, 10, 100)], repeats, min_total)
+                      [(4, N) for N in Ns], repeats, min_total)
 
 
 if __name__ == "__main__":

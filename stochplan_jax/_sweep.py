@@ -40,6 +40,8 @@ def _riccati_rhs(t: Scalar, y: Float[Array, " size"], args: tuple) -> Float[Arra
 
 
 def _gramian_is_singular(W: Float[Array, "p p"]):
+    # a yes/no test: keep eigh's derivative (undefined at repeated eigenvalues) out of grad
+    W = jax.lax.stop_gradient(W)
     eig = jnp.linalg.eigvalsh(W)
     ok = jnp.all(jnp.isfinite(W)) & (eig[0] > _GRAMIAN_RCOND * jnp.abs(eig[-1]))
     return ~ok
