@@ -125,7 +125,8 @@ def reference_value(problem: sj.Problem) -> tuple[float, float]:
         max_steps=100_000, dense=False,
     )
     v = float(plan.value)
-    v_sp = float(reference_solve(problem, method="DOP853", rtol=REF_TOL[0], atol=REF_TOL[1])["value"])
+    out = reference_solve(problem, method="DOP853", rtol=REF_TOL[0], atol=REF_TOL[1])
+    v_sp = float(out["value"])
     return v, abs(v_sp - v) / abs(v)
 
 
@@ -158,9 +159,13 @@ def random_problem(n: int, n_stages: int, stage_length: float = 1.0, seed: int =
 def scan_runs(problem: sj.Problem) -> str:
     """How many runs `solve` sweeps (one `lax.scan` per run of more than one stage).
 
-    Uses the private `_sweep._runs`, so it reports "n/a" if that changes."""
+    Uses the private run detection (`stochplan_jax._runs.runs`, formerly
+    `_sweep._runs`), so it reports "n/a" if that changes."""
     try:
-        from stochplan_jax._sweep import _runs
+        try:
+            from stochplan_jax._runs import runs as _runs
+        except ImportError:
+            from stochplan_jax._sweep import _runs
 
         return str(len(_runs(problem.stages)))
     except Exception:  # noqa: BLE001 - informative only
