@@ -146,3 +146,25 @@ def test_grad_through_a_scanned_run_matches_finite_differences():
     h = 1e-5
     fd = (value(w + h) - value(w - h)) / (2 * h)
     assert float(g) == pytest.approx(float(fd), rel=1e-6)
+
+
+def test_diffrax_options_pass_through(robot):
+    import diffrax as dfx
+
+    ref = float(sp.solve(robot).value)
+    tsit = sp.solve(robot, solver=dfx.Tsit5(), stepsize_controller=dfx.PIDController(rtol=1e-11, atol=1e-12))
+    assert float(tsit.value) == pytest.approx(ref, rel=1e-9)
+    assert sum(int(s.num_steps) for s in tsit.stages) > sum(int(s.num_steps) for s in sp.solve(robot).stages)
+    fixed = sp.solve(robot, stepsize_controller=dfx.ConstantStepSize(), dt0=0.05, dense=False)
+    assert [int(s.num_steps) for s in fixed.stages] == [60, 60]
+    assert float(fixed.value) == pytest.approx(ref, rel=1e-8)
+    with pytest.raises(Exception, match="max_steps"):
+        sp.solve(robot, max_steps=5)
+
+    def value(problem, adjoint):
+        return sp.solve(problem, adjoint=adjoint, dense=False).value
+
+    g_default = jax.grad(value)(robot, dfx.RecursiveCheckpointAdjoint())
+    g_direct = jax.grad(value)(robot, dfx.DirectAdjoint())
+    for a, b in zip(jax.tree_util.tree_leaves(g_default), jax.tree_util.tree_leaves(g_direct), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-10)
