@@ -112,7 +112,7 @@ def moments(
     ts: ArrayLike | None = None,
     *,
     solver: dfx.AbstractSolver = dfx.Dopri8(),
-    stepsize_controller: dfx.AbstractStepSizeController = dfx.PIDController(rtol=1e-10, atol=1e-12),
+    stepsize_controller: dfx.AbstractStepSizeController = dfx.PIDController(rtol=1e-12, atol=1e-12),
     max_steps: int | None = 4096,
     throw: bool = True,
 ) -> Moments:

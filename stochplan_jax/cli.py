@@ -34,16 +34,18 @@ def summary(result: dict, problem) -> str:
         f"value        J_0(x0) = {result['value']:.10g}",
         f"expected     cost of the policy (exact moments) = {result['expected_cost']:.10g}"
         f"  (relative difference {result['relative_identity_error']:.1e})",
-        "",
-        f"{'stage':>5}  {'t':>8}  {'constraint residual':>22}  {'output std':>22}  E{{X(t)}}",
     ]
     for k, st in enumerate(result["stages"]):
         var = st["output_variance"]
         std = None if var is None else np.sqrt(np.clip(np.diag(np.asarray(var)), 0, None))
-        lines.append(
-            f"{k + 1:>5}  {st['t']:>8.4g}  {_fmt(st['constraint_residual']):>22}  "
-            f"{_fmt(std):>22}  {_fmt(st['mean'])}"
-        )
+        lines += [
+            "",
+            f"stage {k + 1}, ending at t = {st['t']:.6g}",
+            f"  E{{X(t)}}               {_fmt(st['mean'])}",
+            f"  constraint residual    {_fmt(st['constraint_residual'])}",
+            f"  constrained output std {_fmt(std)}",
+            f"  expected running cost  {st['running_cost']:.6g}   penalty {st['penalty_cost']:.6g}",
+        ]
     return "\n".join(lines)
 
 
@@ -88,6 +90,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return _solve_command(args)
+    except BrokenPipeError:  # e.g. piped into `head`: not an error of ours
+        sys.stderr.close()
+        return 0
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         message = str(e).split("\n\n-------------------")[0]
         print(f"stochplan: error: {message}", file=sys.stderr)
