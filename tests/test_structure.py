@@ -168,3 +168,24 @@ def test_diffrax_options_pass_through(robot):
     g_direct = jax.grad(value)(robot, dfx.DirectAdjoint())
     for a, b in zip(jax.tree_util.tree_leaves(g_default), jax.tree_util.tree_leaves(g_direct), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-10)
+
+
+def test_moments_jit_grad_and_vmap(robot):
+    ts = jnp.linspace(0.0, 6.0, 7)
+    cost = jax.jit(lambda p, ts: sp.moments(sp.solve(p), ts).expected_cost)(robot, ts)
+    assert float(cost) == pytest.approx(float(sp.solve(robot).value), rel=1e-8)
+
+    def var_x(w):  # variance of x(3) as a function of the first waypoint weight
+        p = eqx.tree_at(lambda p: p.stages[0].penalty.weight, robot, w)
+        return sp.moments(sp.solve(p)).cov[1][0, 0]
+
+    w, h = jnp.array(7.0), 1e-4
+    fd = (var_x(w + h) - var_x(w - h)) / (2 * h)
+    assert float(jax.grad(var_x)(w)) == pytest.approx(float(fd), rel=1e-5)
+
+    ws = jnp.array([1.0, 7.0, 20.0])
+    batched = jax.vmap(
+        lambda w: sp.solve(eqx.tree_at(lambda p: p.stages[0].penalty.weight, robot, w), dense=False).value
+    )(ws)
+    looped = [float(sp.solve(eqx.tree_at(lambda p: p.stages[0].penalty.weight, robot, w)).value) for w in ws]
+    np.testing.assert_allclose(batched, looped, rtol=1e-10)
