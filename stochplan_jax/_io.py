@@ -3,6 +3,7 @@
 import json
 import math
 import os
+import re
 import tempfile
 import tomllib
 from pathlib import Path
@@ -155,7 +156,14 @@ def _stage_from_dict(data: Any, base: dict, path: str) -> Stage:
             f"{path}.penalty", Penalty, _array(pen["weight"], f"{path}.penalty.weight"), **opt
         )
     t1 = _array(data["t"], f"{path}.t")
-    return _rethrow(path, Stage, t1, constraint=constraint, penalty=penalty, **arrays)
+    try:
+        return Stage(t1, constraint=constraint, penalty=penalty, **arrays)
+    except ValueError as e:
+        # name the key the value came from: `cost.Q` at the top level, `stages[1].t`, ...
+        named = re.match(r"`(\w+)`", str(e))
+        key = named.group(1) if named else None
+        where = fields[key][1] if key in fields else f"{path}.t" if key == "t1" else path
+        raise ValueError(f"{path} ({where}): {e}" if where != path else f"{path}: {e}") from None
 
 
 def _tolist(x) -> Any:

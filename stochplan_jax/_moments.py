@@ -17,7 +17,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from ._augmented import coefficient_source, hat, hat_output
 from ._checks import concrete_numpy
-from ._custom_types import Scalar, as_float_array
+from ._custom_types import Scalar, as_float_array, is_concrete
 from ._runs import runs as _runs
 from ._solution import RESULTS, Plan, stage_gains
 
@@ -99,11 +99,15 @@ def _check_grid(ts, t0, tN):
         raise ValueError(f"`ts` must be a 1-D array of times; got shape {ts.shape}.")
     tv, a, b = concrete_numpy(ts), concrete_numpy(t0), concrete_numpy(tN)
     if tv is not None and a is not None and b is not None:
-        if tv.size and (tv.min() < a or tv.max() > b or not (tv[1:] >= tv[:-1]).all()):
+        slack = 1e-12 * max(1.0, abs(float(a)), abs(float(b)))  # 0.7 * 3 != 2.1 exactly
+        if tv.size and (
+            tv.min() < a - slack or tv.max() > b + slack or not (tv[1:] >= tv[:-1]).all()
+        ):
             raise ValueError(
                 f"`ts` must be non-decreasing times within [t0, t_N] = [{float(a)}, "
                 f"{float(b)}]; got {tv.tolist()}."
             )
+        ts = jnp.clip(ts, a, b)
     return ts
 
 
@@ -132,6 +136,11 @@ def moments(
 
     A [`stochplan_jax.Moments`][].
     """
+    failed = plan.result != RESULTS.successful
+    if is_concrete(failed) and bool(failed):
+        raise ValueError(
+            f"`plan` did not solve, so its policy has no moments: {RESULTS[plan.result]}"
+        )
     if ts is not None:  # checked here, outside jit, while the values are visible
         ts = _check_grid(ts, plan.problem.t0, plan.problem.stages[-1].t1)
     for sol in plan.stages:

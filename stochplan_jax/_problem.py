@@ -25,6 +25,7 @@ from ._custom_types import (
     Scalar,
     as_coefficient,
     as_float_array,
+    evaluate,
     is_function,
     shape_of,
 )
@@ -186,8 +187,18 @@ class Stage(eqx.Module):
             )
         for name in ("A", "B", "G", *expected):
             check_finite(getattr(self, name), name)
-        if not any(is_function(getattr(self, k)) for k in ("Q", "S", "R")):
+        timed = [k for k in ("Q", "S", "R") if is_function(getattr(self, k))]
+        if not timed:
             check_convexity(self.Q, self.S, self.R)
+        elif concrete_numpy(self.t1) is not None:
+            # functions of time are checked where they can be: at the stage's end
+            Q, S, R = (jnp.asarray(evaluate(getattr(self, k), self.t1)) for k in "QSR")
+            try:
+                check_convexity(Q, S, R)
+            except ValueError as e:
+                verb = "depends" if len(timed) == 1 else "depend"
+                where = f"at t1 = {float(self.t1)}; {', '.join(timed)} {verb} on time"
+                raise ValueError(f"{e} ({where})") from None
         self.constraint = _checked_constraint(constraint, n)
         self.penalty = _resolved_penalty(penalty, self.constraint, n)
 

@@ -1,11 +1,14 @@
 """The result of a solve: the plan, its stage solutions and the result codes."""
 
+import operator
+
 import diffrax as dfx
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._augmented import coefficients, hat
+from ._checks import concrete_numpy
 from ._custom_types import Scalar
 from ._problem import Problem
 
@@ -21,19 +24,22 @@ class RESULTS(dfx.RESULTS):
     )
 
 
-def pack_riccati(Ph, Nh=None, W=None) -> Float[Array, " size"]:
-    """$(\\hat P, \\hat N, W)$ as one flat vector (the ODE state of the sweep)."""
-    parts = [Ph.ravel()] + ([] if Nh is None else [Nh.ravel(), W.ravel()])
+def pack_riccati(Ph, Nh=None, W=None, V=None) -> Float[Array, " size"]:
+    """$(\\hat P, \\hat N, W, V)$ as one flat vector (the ODE state of the sweep).
+
+    `V` is the Gramian's scale, see [`StageSolution`][].
+    """
+    parts = [Ph.ravel()] + ([] if Nh is None else [Nh.ravel(), W.ravel(), V])
     return jnp.concatenate(parts)
 
 
 def unpack_riccati(y: Float[Array, " size"], n1: int, p: int):
-    """Invert [`pack_riccati`][]: `(Phat, Nhat, W)`, the last two None when `p = 0`."""
+    """Invert [`pack_riccati`][]: `(Phat, Nhat, W, V)`, the last three None if `p = 0`."""
     Ph = y[: n1 * n1].reshape(n1, n1)
     if p == 0:
-        return Ph, None, None
-    Nh = y[n1 * n1 : n1 * (n1 + p)].reshape(n1, p)
-    return Ph, Nh, y[n1 * (n1 + p) :].reshape(p, p)
+        return Ph, None, None, None
+    a, b = n1 * (n1 + p), n1 * (n1 + p) + p * p
+    return Ph, y[n1 * n1 : a].reshape(n1, p), y[a:b].reshape(p, p), y[b:]
 
 
 class StageSolution(eqx.Module):
@@ -46,6 +52,9 @@ class StageSolution(eqx.Module):
     - `Phat0`: $\\hat P_k(t_k)$, shape `(n+1, n+1)`.
     - `Nhat0`: $\\hat N_k(t_k)$, `(n+1, p)`, or None without a constraint.
     - `W0`: $W_k(t_k)$, `(p, p)`, or None.
+    - `W_scale`: $V_k(t_k) = \\int |N_{:,i}|^2 \\mathrm{tr}(B R^{-1} B^T) dt$, `(p,)`: an
+      upper bound of $W_{ii}$ reached when $N_{:,i}$ lies in the range of $B$; the
+      Gramian is singular when $D W D$, $D = \\mathrm{diag}(V)^{-1/2}$, is. Or None.
     - `Jhat`: at a segment start, the cost-to-go matrix,
       $J_k(x) = \\hat x^T \\hat J_k \\hat x$; None inside a segment.
     - `multiplier_map`: at the start of a constrained segment,
@@ -67,6 +76,7 @@ class StageSolution(eqx.Module):
     Phat0: Float[Array, "n+1 n+1"]
     Nhat0: Float[Array, "n+1 p"] | None
     W0: Float[Array, "p p"] | None
+    W_scale: Float[Array, " p"] | None
     Jhat: Float[Array, "n+1 n+1"] | None
     multiplier_map: Float[Array, "p n+1"] | None
     riccati: dfx.Solution | None
@@ -148,9 +158,32 @@ class Plan(eqx.Module):
     formulation: str = eqx.field(static=True, default="stagewise")
 
     def _stage(self, k: int) -> StageSolution:
-        if not isinstance(k, int) or not 0 <= k < len(self.stages):
+        try:
+            index = operator.index(k)
+        except TypeError:
+            index = None
+        if index is None or not 0 <= index < len(self.stages):
             raise ValueError(f"`k` must be a stage index in 0..{len(self.stages) - 1}; got {k!r}.")
-        return self.stages[k]
+        return self.stages[index]
+
+    def _state(self, x: ArrayLike, name: str = "x") -> Float[Array, " n"]:
+        x = jnp.asarray(x)
+        n = self.problem.n
+        if x.shape != (n,):
+            raise ValueError(f"`{name}` must be a state of shape ({n},); got {x.shape}.")
+        return x
+
+    def _multiplier_arg(self, sol: StageSolution, k: int, lam) -> Float[Array, " p"]:
+        if lam is None:
+            raise ValueError(
+                f"stage {k} works towards a constraint: pass the held multiplier `lam` "
+                "(from `plan.multiplier` at the segment's start)."
+            )
+        lam = jnp.asarray(lam)
+        p = sol.W0.shape[0]
+        if lam.shape != (p,):
+            raise ValueError(f"`lam` must have shape ({p},) on stage {k}; got {lam.shape}.")
+        return lam
 
     def cost_to_go(self, k: int, x: ArrayLike, lam: ArrayLike | None = None) -> Scalar:
         """$J_k$: the optimal expected cost from state `x` at $t_k$ onward.
@@ -171,16 +204,12 @@ class Plan(eqx.Module):
         The scalar expected cost-to-go.
         """
         sol = self._stage(k)
-        xh = hat(jnp.asarray(x))
+        xh = hat(self._state(x))
         if sol.segment_start:
             return xh @ sol.Jhat @ xh
         value = xh @ sol.Phat0 @ xh
         if sol.W0 is not None:
-            if lam is None:
-                raise ValueError(
-                    f"stage {k} continues the multiplier of an earlier stage: pass `lam`."
-                )
-            lam = jnp.asarray(lam)
+            lam = self._multiplier_arg(sol, k, lam)
             value = value + lam @ sol.W0 @ lam
         return value
 
@@ -204,7 +233,7 @@ class Plan(eqx.Module):
                 "multiplier computed at the previous constrained waypoint."
             )
         Lam = sol.multiplier_map
-        return None if Lam is None else Lam @ hat(jnp.asarray(x))
+        return None if Lam is None else Lam @ hat(self._state(x))
 
     def gains(
         self, k: int, t: ArrayLike
@@ -216,8 +245,15 @@ class Plan(eqx.Module):
         `(K, L)` with $K = R^{-1}(\\hat B^T \\hat P + \\hat S^T)$ and
         $L = R^{-1} \\hat B^T \\hat N$ (None without a constraint).
         """
-        c = coefficients(self.problem.stages[k], jnp.asarray(t))
-        return stage_gains(self._stage(k), c, t)
+        sol = self._stage(k)
+        t = jnp.asarray(t)
+        a, b, tv = concrete_numpy(sol.t0), concrete_numpy(sol.t1), concrete_numpy(t)
+        if a is not None and b is not None and tv is not None and not a <= tv <= b:
+            raise ValueError(
+                f"`t` must lie in stage {k}'s interval [{float(a)}, {float(b)}]; got {float(tv)}."
+            )
+        c = coefficients(self.problem.stages[operator.index(k)], t)
+        return stage_gains(sol, c, t)
 
     def control(
         self, k: int, t: ArrayLike, x: ArrayLike, lam: ArrayLike | None = None
@@ -237,12 +273,7 @@ class Plan(eqx.Module):
         The control, shape `(m,)`.
         """
         K, L = self.gains(k, t)
-        u = -K @ hat(jnp.asarray(x))
+        u = -K @ hat(self._state(x))
         if L is not None:
-            if lam is None:
-                raise ValueError(
-                    f"stage {k} works towards a constraint: pass the held multiplier `lam` "
-                    "(from `plan.multiplier` at the segment's start)."
-                )
-            u = u - L @ jnp.asarray(lam)
+            u = u - L @ self._multiplier_arg(self._stage(k), k, lam)
         return u

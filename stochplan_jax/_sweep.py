@@ -7,22 +7,24 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._augmented import coefficient_source, hat, hat_output
+from ._checks import concrete_numpy
 from ._custom_types import Scalar
 from ._problem import Problem, Stage
 from ._runs import runs as _runs
 from ._runs import starts_segment as _starts_segment
 from ._solution import RESULTS, Plan, StageSolution, pack_riccati, unpack_riccati
 
-# A Gramian whose smallest eigenvalue is below this fraction of its largest is treated
-# as singular: in float64 the rounding floor of an exactly singular W is ~1e-16.
-_GRAMIAN_RCOND = 1e-12
+# The scaled Gramian D W D has eigenvalues in (0, p]; below this it is treated as
+# singular. An exactly singular W comes out at the integration tolerance (~1e-12) or
+# below; a genuinely steerable output is many orders of magnitude above.
+_GRAMIAN_RCOND = 1e-9
 
 
 def _riccati_rhs(t: Scalar, y: Float[Array, " size"], args: tuple) -> Float[Array, " size"]:
     """$d/dt$ of the packed $(\\hat P, \\hat N, W)$ on one stage (run backward in time)."""
     source, n1, p = args
     c = source(t)
-    Ph, Nh, W = unpack_riccati(y, n1, p)
+    Ph, Nh, _, _ = unpack_riccati(y, n1, p)
     PB_S = Ph @ c.Bhat + c.Shat
     K = c.Rinv @ PB_S.T  # R^{-1}(Bhat^T Phat + Shat^T)
     # dP = -(A^T P + P A + Q + Pi(P) - (PB + S) K), written as -(D + D^T): symmetric by
@@ -36,14 +38,22 @@ def _riccati_rhs(t: Scalar, y: Float[Array, " size"], args: tuple) -> Float[Arra
     dN = K.T @ BN - c.Ahat.T @ Nh  # -(Ahat - Bhat K)^T Nhat
     L = c.Rinv @ BN
     dW = -0.5 * (BN.T @ L + L.T @ BN)
-    return pack_riccati(dP, dN, dW)
+    # the scale of W: what W_ii would grow by if N_i lay in the range of B
+    dV = -jnp.sum(Nh[:-1] ** 2, axis=0) * jnp.sum(c.Bhat * (c.Bhat @ c.Rinv))
+    return pack_riccati(dP, dN, dW, dV)
 
 
-def _gramian_is_singular(W: Float[Array, "p p"]):
+def _gramian_is_singular(W: Float[Array, "p p"], V: Float[Array, " p"]):
+    """Whether $D W D$, $D = \\mathrm{diag}(V)^{-1/2}$, is numerically singular.
+
+    Scaling by `V` makes the test independent of how the rows of `C` are scaled, and
+    meaningful for one row, where a test relative to W's own largest eigenvalue is not.
+    """
     # a yes/no test: keep eigh's derivative (undefined at repeated eigenvalues) out of grad
-    W = jax.lax.stop_gradient(W)
-    eig = jnp.linalg.eigvalsh(W)
-    ok = jnp.all(jnp.isfinite(W)) & (eig[0] > _GRAMIAN_RCOND * jnp.abs(eig[-1]))
+    W, V = jax.lax.stop_gradient(W), jax.lax.stop_gradient(V)
+    d = 1.0 / jnp.sqrt(jnp.where(V > 0, V, 1.0))
+    eig = jnp.linalg.eigvalsh(d[:, None] * W * d[None, :])
+    ok = jnp.all(jnp.isfinite(W)) & jnp.all(V > 0) & (eig[0] > _GRAMIAN_RCOND)
     return ~ok
 
 
@@ -74,13 +84,13 @@ def _sweep_stage(stage, t_start, y1, segment_start, options, check) -> StageSolu
         max_steps=options["max_steps"],
         throw=options["throw"],
     )
-    Ph0, Nh0, W0 = unpack_riccati(sol.ys[-1], n1, p)
+    Ph0, Nh0, W0, V0 = unpack_riccati(sol.ys[-1], n1, p)
     result = RESULTS.promote(sol.result)
     Jhat = Lam = None
     if segment_start:
         Jhat = Ph0
         if Nh0 is not None:
-            singular = _gramian_is_singular(W0)
+            singular = _gramian_is_singular(W0, V0)
             if options["throw"]:
                 W0 = eqx.branched_error_if(W0, singular, *check)
             result = RESULTS.where(
@@ -96,6 +106,7 @@ def _sweep_stage(stage, t_start, y1, segment_start, options, check) -> StageSolu
         Phat0=Ph0,
         Nhat0=Nh0,
         W0=W0,
+        W_scale=V0,
         Jhat=Jhat,
         multiplier_map=Lam,
         riccati=sol if options["dense"] else None,
@@ -122,7 +133,6 @@ def _penalty_matrix(stage: Stage, n: int, dtype) -> Float[Array, "n+1 n+1"]:
     return stage.penalty.weight * Ch.T @ Ch
 
 
-@eqx.filter_jit
 def solve(
     problem: Problem,
     *,
@@ -153,7 +163,7 @@ def solve(
     - `solver`, `stepsize_controller`, `adjoint`, `max_steps`: passed to
       `diffrax.diffeqsolve` for every stage. The default 8th-order Dopri8 at
       `rtol = atol = 1e-12` gives about 1e-14 relative error on the robot's value and
-      2e-10 on the (badly scaled, ~1e10) investment problem; Tsit5 needs several times
+      about 1e-9 on the (badly scaled, ~3e10) investment problem; Tsit5 needs several times
       more steps for the same accuracy.
     - `dt0`: the initial step size (its magnitude; the sweep runs backward). None lets
       the step-size controller choose; a `ConstantStepSize` needs it.
@@ -166,6 +176,25 @@ def solve(
 
     A [`stochplan_jax.Plan`][].
     """
+    _check_precision(problem, stepsize_controller)
+    return _solve(problem, solver, stepsize_controller, adjoint, dt0, max_steps, dense, throw)
+
+
+def _check_precision(problem: Problem, controller) -> None:
+    """Tolerances below what the dtype can resolve end in `max_steps`: say so first."""
+    eps = float(jnp.finfo(problem.x0.dtype).eps)
+    rtol = concrete_numpy(getattr(controller, "rtol", None))
+    if rtol is not None and rtol < 10 * eps:
+        raise ValueError(
+            f"`stepsize_controller` asks for rtol = {float(rtol):g}, below what "
+            f"{problem.x0.dtype} resolves (eps = {eps:.1e}). Enable float64 with "
+            "`jax.config.update('jax_enable_x64', True)` before building the problem, or "
+            "pass a looser `stepsize_controller`."
+        )
+
+
+@eqx.filter_jit
+def _solve(problem, solver, stepsize_controller, adjoint, dt0, max_steps, dense, throw):
     options = dict(
         solver=solver,
         stepsize_controller=stepsize_controller,
@@ -184,7 +213,7 @@ def solve(
         if solutions:
             carry = _carry(solutions[-1], constrained)
         else:
-            carry = (jnp.zeros((n + 1, n + 1), dtype), None, None)
+            carry = (jnp.zeros((n + 1, n + 1), dtype), None, None, None)
         if len(run) == 1:
             k = run[0]
             y1 = _terminal(stages[k], carry, n, dtype)
@@ -212,20 +241,22 @@ def _singular_message(stages, k: int) -> str:
 
 def _terminal(stage: Stage, carry: tuple, n: int, dtype) -> tuple:
     """The values at a stage's end from those at the next stage's start (`_carry`)."""
-    P, Nh, W = carry
+    P, Nh, W, V = carry
     P = P + _penalty_matrix(stage, n, dtype)
     if stage.constraint is not None:
         # a constrained waypoint: jump by the next cost-to-go, start N and W afresh
         Chat = hat_output(stage.constraint.C, stage.constraint.alpha)
         p = Chat.shape[0]
-        return P, Chat.T, jnp.zeros((p, p), dtype)
+        return P, Chat.T, jnp.zeros((p, p), dtype), jnp.zeros((p,), dtype)
     # no constraint: P takes the penalty jump only, N and W run on through the boundary
-    return (P,) if Nh is None else (P, Nh, W)
+    return (P,) if Nh is None else (P, Nh, W, V)
 
 
 def _carry(sol: StageSolution, constrained: bool) -> tuple:
     """What the previous stage needs from `sol`: $\\hat J$, or $(\\hat P, \\hat N, W)$."""
-    return (sol.Jhat, None, None) if constrained else (sol.Phat0, sol.Nhat0, sol.W0)
+    if constrained:
+        return sol.Jhat, None, None, None
+    return sol.Phat0, sol.Nhat0, sol.W0, sol.W_scale
 
 
 def _sweep_run(stages, starts, run, carry, options, n, dtype) -> list[StageSolution]:

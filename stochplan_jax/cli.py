@@ -64,6 +64,14 @@ def _solve_command(args) -> int:
     return 0
 
 
+def _clean_message(text: str) -> str:
+    """The library's own words from an error raised inside jit (no JAX stack frames)."""
+    marker = "EquinoxRuntimeError: "
+    if marker in text:
+        text = text.rsplit(marker, 1)[1]
+    return text.split("\n\n-------------------")[0].strip()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the `stochplan` command line.
 
@@ -94,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.close()
         return 0
     except (ValueError, FileNotFoundError, RuntimeError) as e:
-        message = str(e).split("\n\n-------------------")[0]
+        message = _clean_message(str(e))
         print(f"stochplan: error: {message}", file=sys.stderr)
         return 2
 

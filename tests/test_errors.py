@@ -187,7 +187,7 @@ def _with(path_keys, value):
         (_with(["dynamics", "A"], [[0, 1], [0]]), r"`dynamics.A` must be a rectangular nested list"),
         (_with(["stages", 0, "t"], True), r"`stages\[0\].t` must be a number"),
         (_with(["stages", 0, "penalty"], {"weight": -2.0}), r"stages\[0\].penalty: `weight` must be >= 0"),
-        (_with(["stages", 0, "cost"], {"R": [[0.0]]}), r"stages\[0\]: `R` must be positive definite"),
+        (_with(["stages", 0, "cost"], {"R": [[0.0]]}), r"stages\[0\] \(stages\[0\].cost.R\): `R` must be positive definite"),
         (_with(["stages"], []), r"`stages` must be a non-empty list"),
         (_with(["stages"], [{"constraint": {"C": [[1, 0]], "alpha": [1.0]}}]), r"Missing required key `stages\[0\].t`"),
         (_with(["stages", 0, "constraint"], {"C": [[1, 0]]}), r"Missing required key `stages\[0\].constraint.alpha`"),
@@ -227,3 +227,93 @@ def test_singular_gramian_inside_a_scanned_run_names_its_stage():
     assert runs(problem.stages) == [[3, 2, 1, 0]]
     with pytest.raises(eqx.EquinoxRuntimeError, match=r"stages\[2\]: the Gramian"):
         sp.solve(problem)
+
+
+def _rotated_uncontrollable(p_rows):
+    """A rotated system whose second mode is not driven; C asks for that mode."""
+    c, s = np.cos(0.7), np.sin(0.7)
+    T = np.array([[c, -s], [s, c]])
+    A = T @ np.diag([0.3, -1.0]) @ T.T
+    B = T @ np.array([[1.0], [0.0]])
+    C = (np.array([[0.0, 1.0]]) @ T.T) if p_rows == 1 else np.eye(2)
+    stage = sp.Stage(1.0, A, B, constraint=sp.Constraint(C, np.ones(p_rows)))
+    return sp.Problem([0.2, -0.1], 0.0, (stage,))
+
+
+@pytest.mark.parametrize("p_rows", [1, 2])
+def test_singular_gramian_without_structural_zeros(p_rows):
+    with pytest.raises(eqx.EquinoxRuntimeError, match=r"stages\[0\]: the Gramian"):
+        sp.solve(_rotated_uncontrollable(p_rows))
+    plan = sp.solve(_rotated_uncontrollable(p_rows), throw=False)
+    assert plan.result == sp.RESULTS.singular_gramian
+
+
+def test_badly_scaled_constraint_rows_are_not_singular():
+    """The check does not depend on how the rows of C are scaled."""
+    A, B = np.array([[0.0, 1.0], [0.0, 0.0]]), np.array([[0.0], [1.0]])
+    for scale in (1.0, 1e7):
+        C = np.diag([scale, 1.0])
+        stage = sp.Stage(1.0, A, B, constraint=sp.Constraint(C, C @ np.array([1.0, 0.0])))
+        plan = sp.solve(sp.Problem([0.0, 0.0], 0.0, (stage,)))
+        assert float(plan.value) == pytest.approx(12.0, rel=1e-9)  # x(1) = 1 at rest: 12
+
+
+def test_convexity_is_checked_when_cost_depends_on_time():
+    with pytest.raises(ValueError, match=r"`R` must be positive definite.*at t1 = 1.0; Q depends on time"):
+        stage(Q=lambda t: t * np.eye(2), R=[[0.0]])
+    with pytest.raises(ValueError, match=r"`R` must be positive definite.*R depends on time"):
+        stage(R=lambda t: -np.eye(1) * (1.0 + t))
+
+
+def test_plan_method_argument_errors(robot):
+    plan = sp.solve(robot)
+    with pytest.raises(ValueError, match=r"`x` must be a state of shape \(4,\); got \(3,\)"):
+        plan.cost_to_go(0, np.ones(3))
+    with pytest.raises(ValueError, match=r"`x` must be a state of shape \(4,\); got \(5,\)"):
+        plan.multiplier(0, np.ones(5))
+    with pytest.raises(ValueError, match=r"`t` must lie in stage 0's interval \[0.0, 3.0\]; got 10.0"):
+        plan.control(0, 10.0, robot.x0, np.zeros(1))
+    with pytest.raises(ValueError, match=r"`lam` must have shape \(1,\) on stage 0; got \(2,\)"):
+        plan.control(0, 1.0, robot.x0, np.zeros(2))
+    assert float(plan.cost_to_go(np.int64(0), robot.x0)) == pytest.approx(float(plan.value))
+
+
+def test_float32_with_float64_tolerances_is_a_clear_error(robot):
+    import jax
+
+    problem32 = jax.tree_util.tree_map(lambda a: a.astype(np.float32), robot)
+    with pytest.raises(ValueError, match=r"`stepsize_controller` asks for rtol = 1e-12, below what float32 resolves"):
+        sp.solve(problem32)
+
+
+def test_moments_of_a_failed_plan_is_a_clear_error():
+    plan = sp.solve(_uncontrollable_problem(), throw=False)
+    with pytest.raises(ValueError, match=r"`plan` did not solve, so its policy has no moments: The Gramian"):
+        sp.moments(plan)
+
+
+def test_grid_may_end_at_the_horizon_up_to_rounding():
+    A, B = np.zeros((1, 1)), np.ones((1, 1))
+    stages = tuple(sp.Stage(0.7 * (k + 1), A, B, constraint=sp.Constraint([[1.0]], [1.0])) for k in range(3))
+    problem = sp.Problem([0.0], 0.0, stages)
+    assert float(problem.stages[-1].t1) != 2.1
+    mom = sp.moments(sp.solve(problem), np.linspace(0.0, 2.1, 8))
+    assert float(mom.ts_mean[-1][0]) == pytest.approx(1.0, abs=1e-9)
+
+
+def test_top_level_file_values_are_named_by_key_path(tmp_path):
+    data = _with(["cost"], {"Q": [[1.0]]})
+    with pytest.raises(ValueError, match=r"stages\[0\] \(cost.Q\): `Q` must have shape \(2, 2\)"):
+        sp.load_problem(_write(tmp_path, data))
+
+
+def test_cli_reports_a_singular_gramian_without_jax_frames(tmp_path, capsys):
+    from stochplan_jax import cli
+
+    data = {"x0": [0.0, 0.0], "dynamics": {"A": [[0, 0], [0, 0]], "B": [[1], [0]]},
+            "stages": [{"t": 1.0, "constraint": {"C": [[0, 1]], "alpha": [1.0]}}]}
+    path = _write(tmp_path, data)
+    assert cli.main(["solve", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("stochplan: error: stages[0]: the Gramian W(t_k)")
+    assert "File " not in err and "JIT" not in err

@@ -53,14 +53,24 @@ def test_identity_on_random_problems(seed, n, m, d, n_stages, per_stage):
 
 
 def test_moments_on_a_time_grid(robot):
+    """Grid moments equal the waypoint moments of the same problem split at the grid.
+
+    Splitting a stage without a constraint leaves the problem unchanged, so the split
+    problem's stage-end moments (another code path) are the reference.
+    """
     plan = sp.solve(robot)
     ts = np.array([0.0, 1.0, 3.0, 4.5, 6.0])
     mom = sp.moments(plan, ts)
+    s0, s1 = robot.stages
+    fields = ("A", "B", "G", "Q", "S", "R", "q", "r", "rho")
+    bare = lambda s, t: sp.Stage(t, **{k: getattr(s, k) for k in fields})  # noqa: E731
+    split = sp.Problem(robot.x0, robot.t0, (bare(s0, 1.0), s0, bare(s1, 4.5), s1))
+    ref = sp.moments(sp.solve(split))
+    for j, k in [(1, 1), (2, 2), (3, 3), (4, 4)]:
+        np.testing.assert_allclose(mom.ts_mean[j], ref.mean[k], rtol=1e-8, atol=1e-9)
+        np.testing.assert_allclose(mom.ts_cov[j], ref.cov[k], rtol=1e-8, atol=1e-9)
     np.testing.assert_allclose(mom.ts_mean[0], robot.x0, atol=1e-12)
-    np.testing.assert_allclose(mom.ts_mean[2], mom.mean[1], rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(mom.ts_cov[4], mom.cov[2], rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(mom.ts_mean[4], mom.mean[2], rtol=1e-10, atol=1e-12)
-    assert np.all(np.linalg.eigvalsh(np.asarray(mom.ts_cov)) > -1e-12)
+    assert float(ref.expected_cost) == pytest.approx(float(plan.value), rel=1e-8)
 
 
 @pytest.mark.parametrize("name", ["robot", "random"])
