@@ -11,7 +11,6 @@ constraint $M$ runs on unchanged.
 
 import diffrax as dfx
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
@@ -19,6 +18,7 @@ from ._augmented import coefficient_source, hat, hat_output
 from ._checks import concrete_numpy
 from ._custom_types import Scalar, as_float_array, is_concrete
 from ._runs import runs as _runs
+from ._runs import scan_trees as _scan_trees
 from ._solution import RESULTS, Plan, stage_gains
 
 
@@ -246,41 +246,16 @@ def _stage_moments(carry, args, ts, options):
 
 
 def _run_moments(plan, run, carry, ts, options):
-    """`_stage_moments` over a run of structurally identical stages, with `lax.scan`."""
+    """`_stage_moments` over a run of structurally identical stages, with one scan."""
     problem = plan.problem
     times = problem.times
-    stage_static = eqx.partition(problem.stages[run[0]], eqx.is_array)[1]
-    sol_static = eqx.partition(plan.stages[run[0]], eqx.is_array)[1]
-    pick = lambda tree: eqx.partition(tree, eqx.is_array)[0]  # noqa: E731
-    xs = (
-        _stack([pick(problem.stages[k]) for k in run]),
-        _stack([pick(plan.stages[k]) for k in run]),
-        jnp.stack([times[k] for k in run]),
-        jnp.stack([times[k + 1] for k in run]),
-        jnp.array([k == 0 for k in run]),
-    )
     if carry[1] is None or plan.stages[run[0]].segment_start:
         # the M coming in is replaced at the segment start: give it the run's shape
         Lam = plan.stages[run[0]].multiplier_map
         nz = problem.n + 1 + (0 if Lam is None else Lam.shape[0])
         carry = (carry[0], jnp.zeros((nz, nz), carry[0].dtype), *carry[2:])
-    out_static = []
-
-    def body(carry, x):
-        stage = eqx.combine(x[0], stage_static)
-        sol = eqx.combine(x[1], sol_static)
-        carry, out = _stage_moments(carry, (stage, sol, x[2], x[3], x[4]), ts, options)
-        out_arrays, static = eqx.partition(out, eqx.is_array)
-        out_static.append(static)
-        return carry, out_arrays
-
-    carry, stacked = jax.lax.scan(body, carry, xs)
-    outs = [
-        eqx.combine(jax.tree_util.tree_map(lambda a, i=i: a[i], stacked), out_static[0])
-        for i in range(len(run))
+    xs = [
+        (problem.stages[k], plan.stages[k], times[k], times[k + 1], jnp.asarray(k == 0))
+        for k in run
     ]
-    return carry, outs
-
-
-def _stack(trees):
-    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)
+    return _scan_trees(lambda c, x: _stage_moments(c, x, ts, options), carry, xs)

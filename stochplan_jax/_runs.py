@@ -38,3 +38,36 @@ def runs(stages) -> list[list[int]]:
             runs.append([k])
             signatures.append(sig)
     return runs
+
+
+def scan_trees(f, carry, xs: list):
+    """`lax.scan` of `f(carry, x)` over a list of pytrees of one structure.
+
+    Unlike `lax.scan` itself, the elements of `xs` and the outputs of `f` may hold
+    non-array parts (equinox Modules with static fields, None): those are taken from
+    the first element, and the arrays are stacked and unstacked around the scan.
+
+    **Arguments:**
+
+    - `f`: `(carry, x) -> (carry, out)`.
+    - `carry`: the initial carry (arrays only).
+    - `xs`: a list of pytrees whose array leaves have equal shapes.
+
+    **Returns:**
+
+    `(carry, outs)` with `outs` a list, one output per element of `xs`.
+    """
+    static = eqx.partition(xs[0], eqx.is_array)[1]
+    arrays = [eqx.partition(x, eqx.is_array)[0] for x in xs]
+    stacked = jax.tree_util.tree_map(lambda *a: jax.numpy.stack(a), *arrays)
+    out_static = []
+
+    def body(carry, x):
+        carry, out = f(carry, eqx.combine(x, static))
+        out_arrays, out_rest = eqx.partition(out, eqx.is_array)
+        out_static.append(out_rest)
+        return carry, out_arrays
+
+    carry, outs = jax.lax.scan(body, carry, stacked)
+    unstack = [jax.tree_util.tree_map(lambda a, i=i: a[i], outs) for i in range(len(xs))]
+    return carry, [eqx.combine(o, out_static[0]) for o in unstack]

@@ -11,6 +11,7 @@ from ._checks import concrete_numpy
 from ._custom_types import Scalar
 from ._problem import Problem, Stage
 from ._runs import runs as _runs
+from ._runs import scan_trees as _scan_trees
 from ._runs import starts_segment as _starts_segment
 from ._solution import RESULTS, Plan, StageSolution, pack_riccati, unpack_riccati
 
@@ -260,30 +261,16 @@ def _carry(sol: StageSolution, constrained: bool) -> tuple:
 
 
 def _sweep_run(stages, starts, run, carry, options, n, dtype) -> list[StageSolution]:
-    """Sweep a run of structurally identical stages (last first) with `lax.scan`."""
-    static = eqx.partition(stages[run[0]], eqx.is_array)[1]
-    arrays = [eqx.partition(stages[k], eqx.is_array)[0] for k in run]
-    xs = (
-        jax.tree_util.tree_map(lambda *a: jnp.stack(a), *arrays),
-        jnp.stack([starts[k] for k in run]),
-        jnp.arange(len(run)),
-    )
+    """Sweep a run of structurally identical stages (last first) with one scan."""
     messages = tuple(_singular_message(stages, k) for k in run)
     constrained = stages[run[0]].constraint is not None
     segment_start = _starts_segment(stages, run[0])
-    out_static = []
 
     def body(carry, x):
-        stage = eqx.combine(x[0], static)
+        stage, t_start, i = x
         y1 = _terminal(stage, carry, n, dtype)
-        sol = _sweep_stage(stage, x[1], y1, segment_start, options, (x[2], messages))
-        sol_arrays, sol_static = eqx.partition(sol, eqx.is_array)
-        out_static.append(sol_static)
-        return _carry(sol, constrained), sol_arrays
+        sol = _sweep_stage(stage, t_start, y1, segment_start, options, (i, messages))
+        return _carry(sol, constrained), sol
 
-    _, stacked = jax.lax.scan(body, carry, xs)
-    return [eqx.combine(_index(stacked, i), out_static[0]) for i in range(len(run))]
-
-
-def _index(tree, i: int):
-    return jax.tree_util.tree_map(lambda a: a[i], tree)
+    xs = [(stages[k], starts[k], jnp.asarray(i)) for i, k in enumerate(run)]
+    return _scan_trees(body, carry, xs)[1]
