@@ -158,7 +158,7 @@ def test_diffrax_options_pass_through(robot):
     fixed = sp.solve(robot, stepsize_controller=dfx.ConstantStepSize(), dt0=0.05, dense=False)
     assert [int(s.num_steps) for s in fixed.stages] == [60, 60]
     assert float(fixed.value) == pytest.approx(ref, rel=1e-8)
-    with pytest.raises(Exception, match="max_steps"):
+    with pytest.raises(eqx.EquinoxRuntimeError, match="maximum number of solver steps"):
         sp.solve(robot, max_steps=5)
 
     def value(problem, adjoint):
