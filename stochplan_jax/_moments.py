@@ -16,10 +16,11 @@ from jaxtyping import Array, ArrayLike, Float
 
 from ._augmented import coefficient_source, hat, hat_output
 from ._checks import concrete_numpy
+from ._closed_loop import closed_loop
 from ._custom_types import Scalar, as_float_array, is_concrete
 from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
-from ._solution import RESULTS, Plan, stage_gains
+from ._solution import RESULTS, Plan
 
 
 class Moments(eqx.Module):
@@ -62,26 +63,13 @@ def _moment_rhs(t, y, args):
     M = y[0]
     c = source(t)
     n = c.A.shape[0]
-    K, L = stage_gains(sol, c, t)
-    # u = Uu z with z = (x, lambda, 1)
-    parts = [-K[:, :n]] + ([] if L is None else [-L]) + [-K[:, n:]]
-    Uu = jnp.concatenate(parts, axis=1)
-    nz = Uu.shape[1]
-    Ex = jnp.eye(n, nz, dtype=M.dtype)
-    F = jnp.zeros((nz, nz), M.dtype).at[:n].set(c.A @ Ex + c.B @ Uu)
+    loop = closed_loop(sol, c, t)
+    nz = loop.F.shape[1]
+    F = jnp.zeros((nz, nz), M.dtype).at[:n].set(loop.F)
     dM = F @ M + M @ F.T
     dM = dM.at[:n, :n].add(c.noise_covariance(M[:n, :n]))
-    # the running cost is y^T Sigma y with y = (x, u, 1) = U z
-    U = jnp.concatenate([Ex, Uu, jnp.eye(1, nz, nz - 1, dtype=M.dtype)], axis=0)
-    Sigma = jnp.block(
-        [
-            [c.Q, c.S, c.q[:, None]],
-            [c.S.T, c.R, c.r[:, None]],
-            [c.q[None, :], c.r[None, :], c.rho[None, None]],
-        ]
-    )
-    cost = jnp.sum(Sigma * (U @ M @ U.T))
-    energy = jnp.sum(Uu * (Uu @ M))
+    cost = jnp.sum(loop.cost * M)
+    energy = jnp.sum(loop.Uu * (loop.Uu @ M))
     return 0.5 * (dM + dM.T), cost, energy
 
 

@@ -1,0 +1,57 @@
+"""The closed loop on one stage as a linear system in $z = (x, \\lambda, 1)$."""
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._augmented import Coefficients
+from ._solution import StageSolution, stage_gains
+
+
+class ClosedLoop(eqx.Module):
+    """The optimal policy's closed loop at one time, in $z = (x, \\lambda, 1)$.
+
+    With the held multiplier $\\lambda$ (absent without a constraint ahead):
+
+    - `F`: the drift, $A x + B u = F z$, shape `(n, nz)`;
+    - `Uu`: the control, $u = U_u z$, shape `(m, nz)`;
+    - `cost`: the running cost $\\sigma = z^T \\Sigma_z z$, shape `(nz, nz)`
+      (symmetric), with `nz = n + p + 1`.
+    """
+
+    F: Float[Array, "n nz"]
+    Uu: Float[Array, "m nz"]
+    cost: Float[Array, "nz nz"]
+
+
+def closed_loop(sol: StageSolution, c: Coefficients, t) -> ClosedLoop:
+    """The [`ClosedLoop`][] of stage solution `sol` with coefficients `c` at time `t`.
+
+    **Arguments:**
+
+    - `sol`: the stage's solution (dense).
+    - `c`: the stage's coefficients at `t`.
+    - `t`: the time.
+
+    **Returns:**
+
+    The [`ClosedLoop`][].
+    """
+    n = c.A.shape[0]
+    K, L = stage_gains(sol, c, t)
+    parts = [-K[:, :n]] + ([] if L is None else [-L]) + [-K[:, n:]]
+    Uu = jnp.concatenate(parts, axis=1)
+    nz = Uu.shape[1]
+    Ex = jnp.eye(n, nz, dtype=Uu.dtype)
+    F = c.A @ Ex + c.B @ Uu
+    # sigma = y^T Sigma y with y = (x, u, 1) = U z
+    U = jnp.concatenate([Ex, Uu, jnp.eye(1, nz, nz - 1, dtype=Uu.dtype)], axis=0)
+    Sigma = jnp.block(
+        [
+            [c.Q, c.S, c.q[:, None]],
+            [c.S.T, c.R, c.r[:, None]],
+            [c.q[None, :], c.r[None, :], c.rho[None, None]],
+        ]
+    )
+    cost = U.T @ Sigma @ U
+    return ClosedLoop(F, Uu, 0.5 * (cost + cost.T))
