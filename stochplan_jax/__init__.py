@@ -1,6 +1,14 @@
 """stochplan_jax: stochastic trajectory planning for linear SDEs with multiplicative noise."""
 
 from . import examples as examples
+from ._engines import AbstractEngine as AbstractEngine
+from ._engines import DiffraxEngine as DiffraxEngine
+from ._engines import EulerMaruyama as EulerMaruyama
+from ._functionals import AbstractPathFunctional as AbstractPathFunctional
+from ._functionals import Event as Event
+from ._functionals import Integral as Integral
+from ._functionals import RunningMaximum as RunningMaximum
+from ._functionals import Terminal as Terminal
 from ._io import load_problem as load_problem
 from ._io import read_problem_file as read_problem_file
 from ._moments import Moments as Moments
@@ -9,6 +17,9 @@ from ._problem import Constraint as Constraint
 from ._problem import Penalty as Penalty
 from ._problem import Problem as Problem
 from ._problem import Stage as Stage
+from ._simulate import MonteCarlo as MonteCarlo
+from ._simulate import SavedPaths as SavedPaths
+from ._simulate import monte_carlo as monte_carlo
 from ._solution import RESULTS as RESULTS
 from ._solution import Plan as Plan
 from ._solution import StageSolution as StageSolution
