@@ -210,6 +210,54 @@ def result_dict(name: str, plan, moments) -> dict:
     }
 
 
+def monte_carlo_dict(mc, seed: int, dt: float, exact=None) -> dict:
+    """The `"monte_carlo"` block of the result JSON.
+
+    **Arguments:**
+
+    - `mc`: a [`stochplan_jax.MonteCarlo`][].
+    - `seed`: the seed of its key; `dt`: the nominal step asked for.
+    - `exact`: the [`stochplan_jax.Moments`][] to compare with (adds z-scores), or None.
+
+    **Returns:**
+
+    A JSON-serialisable dict.
+    """
+    stages = []
+    for k in range(len(mc.steps)):
+        entry = {
+            "t": float(mc.times[k + 1]),
+            "steps": mc.steps[k],
+            "step_size": float(mc.step_sizes[k]),
+            "mean": _tolist(mc.mean[k + 1]),
+            "mean_stderr": _tolist(mc.mean_stderr[k + 1]),
+            "var": _tolist(np.diag(np.asarray(mc.cov[k + 1]))),
+            "var_stderr": _tolist(mc.var_stderr[k + 1]),
+            "cov": _tolist(mc.cov[k + 1]),
+            "constraint_residual": _tolist(mc.residuals[k]),
+            "output_var": None
+            if mc.output_cov[k] is None
+            else _tolist(np.diag(np.asarray(mc.output_cov[k]))),
+        }
+        stages.append(entry)
+    out = {
+        "paths": mc.n_paths,
+        "dt": dt,
+        "seed": seed,
+        "engine": mc.engine,
+        "antithetic": mc.antithetic,
+        "chunks": mc.chunks,
+        "resumed_chunks": mc.resumed_chunks,
+        "cost_mean": float(mc.cost_mean),
+        "cost_stderr": float(mc.cost_stderr),
+        "cost_var": float(mc.cost_var),
+        "stages": stages,
+    }
+    if exact is not None:
+        out["cost_z"] = (float(mc.cost_mean) - float(exact.expected_cost)) / float(mc.cost_stderr)
+    return out
+
+
 def write_json_atomic(data: dict, path: str | os.PathLike) -> None:
     """Write JSON to `path` through a temporary file and a rename, never half a file."""
     path = Path(path)

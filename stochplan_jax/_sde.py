@@ -77,8 +77,19 @@ def sde_paths(
         signs = (jnp.tile(sign, keys.shape[0]) if antithetic else jnp.ones(paths)).astype(x0.dtype)
 
     def one(key, sign):
-        return _one_path(plan, tables, key, sign, functionals, save, solver,
-                         stepsize_controller, levy_area, tol_fraction, max_steps_factor)
+        return _one_path(
+            plan,
+            tables,
+            key,
+            sign,
+            functionals,
+            save,
+            solver,
+            stepsize_controller,
+            levy_area,
+            tol_fraction,
+            max_steps_factor,
+        )
 
     if path_keys is None:
         out = jax.vmap(lambda s: one(None, s))(signs)
@@ -115,16 +126,30 @@ class _Signed(dfx.AbstractPath):
         return jax.tree.map(lambda a: self.sign * a, out)
 
 
-def _one_path(plan, tables, key, sign, functionals, save, solver, controller, levy_area,
-              tol_fraction, max_steps_factor):
+def _one_path(
+    plan,
+    tables,
+    key,
+    sign,
+    functionals,
+    save,
+    solver,
+    controller,
+    levy_area,
+    tol_fraction,
+    max_steps_factor,
+):
     problem = plan.problem
     x = problem.x0
     dtype = x.dtype
     d = problem.stages[0].d
     t0, tN = problem.t0, problem.stages[-1].t1
     stratonovich = isinstance(solver, dfx.AbstractStratonovichSolver)
-    hmin = min(float(t.h) for t in tables) if all(
-        not isinstance(t.h, jax.core.Tracer) for t in tables) else None
+    hmin = (
+        min(float(t.h) for t in tables)
+        if all(not isinstance(t.h, jax.core.Tracer) for t in tables)
+        else None
+    )
     tol = tol_fraction * (hmin if hmin is not None else tables[0].h)
     bm = None
     if key is not None:

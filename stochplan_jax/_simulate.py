@@ -311,8 +311,14 @@ def _noise_free(plan, tables, engine, functionals):
         plan, tables = args
         engine, functionals = config
         out = engine.simulate(
-            plan, tables, None, paths=1, block=1, antithetic=False,
-            functionals=tuple(f for _, f in functionals), save=False,
+            plan,
+            tables,
+            None,
+            paths=1,
+            block=1,
+            antithetic=False,
+            functionals=tuple(f for _, f in functionals),
+            save=False,
         )
         wps, scalars = _quantities(plan, out, None)
         return [w[:, 0] for w in wps], scalars[:, 0]
@@ -326,8 +332,14 @@ def _saved_paths(plan, tables, engine, functionals, key, K, q):
         engine, functionals, q = config
         keys = jax.random.fold_in(key, 0)[None]
         out = engine.simulate(
-            plan, tables, keys, paths=BLOCK, block=BLOCK, antithetic=q == 2,
-            functionals=tuple(f for _, f in functionals), save=True,
+            plan,
+            tables,
+            keys,
+            paths=BLOCK,
+            block=BLOCK,
+            antithetic=q == 2,
+            functionals=tuple(f for _, f in functionals),
+            save=True,
         )
         return out["x"], out["u"]
 
@@ -338,6 +350,7 @@ def _saved_paths(plan, tables, engine, functionals, key, K, q):
 
 def _host(tree):
     """Bring a (replicated, possibly multi-host) result to numpy on this host."""
+
     def one(a):
         if isinstance(a, jax.Array) and not a.is_fully_addressable:
             a = a.addressable_data(0)
@@ -451,12 +464,21 @@ def monte_carlo(
     start = 0
     meta = None
     if checkpoint is not None:
-        meta = _checkpoint.fingerprint(plan, {
-            "n_paths": n_paths, "dt": dt, "steps": steps, "block": BLOCK,
-            "chunk_blocks": layout.chunk_blocks, "antithetic": bool(antithetic),
-            "engine": repr(engine), "functionals": [name for name, _ in functionals],
-            "key": np.asarray(key_data).tolist(), "impl": impl,
-        })
+        meta = _checkpoint.fingerprint(
+            plan,
+            {
+                "n_paths": n_paths,
+                "dt": dt,
+                "steps": steps,
+                "block": BLOCK,
+                "chunk_blocks": layout.chunk_blocks,
+                "antithetic": bool(antithetic),
+                "engine": repr(engine),
+                "functionals": [name for name, _ in functionals],
+                "key": np.asarray(key_data).tolist(),
+                "impl": impl,
+            },
+        )
         loaded = _checkpoint.load(checkpoint, total, meta)
         if loaded is not None:
             total, start = loaded

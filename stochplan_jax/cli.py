@@ -1,4 +1,4 @@
-"""The `stochplan` command line: `stochplan solve [FILE] [--out RESULT.json]`."""
+"""The `stochplan` command line: `stochplan solve [FILE] [--out RESULT.json] [--paths N ...]`."""
 
 import argparse
 import sys
@@ -11,8 +11,9 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 from . import examples  # noqa: E402
-from ._io import read_problem_file, result_dict, write_json_atomic  # noqa: E402
+from ._io import monte_carlo_dict, read_problem_file, result_dict, write_json_atomic  # noqa: E402
 from ._moments import moments  # noqa: E402
+from ._simulate import monte_carlo  # noqa: E402
 from ._sweep import solve  # noqa: E402
 
 
@@ -49,6 +50,33 @@ def summary(result: dict, problem) -> str:
     return "\n".join(lines)
 
 
+def monte_carlo_summary(mc: dict, result: dict) -> str:
+    """The Monte Carlo lines of the summary, against the exact moments in `result`."""
+    z = mc.get("cost_z")
+    lines = [
+        "",
+        f"Monte Carlo  {mc['paths']} paths, {mc['engine']}, dt = {mc['dt']:g}, seed {mc['seed']}"
+        + (", antithetic" if mc["antithetic"] else "")
+        + (
+            f"  (resumed {mc['resumed_chunks']} of {mc['chunks']} chunks)"
+            if mc["resumed_chunks"]
+            else ""
+        ),
+        f"  cost         {mc['cost_mean']:.6g} +- {mc['cost_stderr']:.2g} "
+        f"(exact {result['expected_cost']:.6g}" + (f", z = {z:+.2f})" if z is not None else ")"),
+        "  (z: Monte Carlo minus exact, in standard errors; includes the O(dt) bias of the steps)",
+    ]
+    for k, (st, ex) in enumerate(zip(mc["stages"], result["stages"], strict=True)):
+        zs = (np.asarray(st["mean"]) - np.asarray(ex["mean"])) / np.where(
+            np.asarray(st["mean_stderr"]) > 0, st["mean_stderr"], 1.0
+        )
+        lines.append(
+            f"  stage {k + 1}      E{{X}} {_fmt(st['mean'])}  z {_fmt(zs)}  "
+            f"({st['steps']} steps of {st['step_size']:.3g})"
+        )
+    return "\n".join(lines)
+
+
 def _solve_command(args) -> int:
     if args.file is None:
         name, problem = "robot (built-in example, paper Sec. 4)", examples.robot()
@@ -58,6 +86,19 @@ def _solve_command(args) -> int:
     mom = moments(plan)
     result = result_dict(name, plan, mom)
     print(summary(result, problem))
+    if args.paths is not None:
+        mc = monte_carlo(
+            plan,
+            jax.random.key(args.seed),
+            n_paths=args.paths,
+            dt=args.dt,
+            chunk=args.chunk,
+            antithetic=args.antithetic,
+            checkpoint=args.checkpoint,
+            progress=True,
+        )
+        result["monte_carlo"] = monte_carlo_dict(mc, args.seed, args.dt, exact=mom)
+        print(monte_carlo_summary(result["monte_carlo"], result))
     if args.out is not None:
         write_json_atomic(result, args.out)
         print(f"\nwrote {args.out}")
@@ -70,6 +111,17 @@ def _clean_message(text: str) -> str:
     if marker in text:
         text = text.rsplit(marker, 1)[1]
     return text.split("\n\n-------------------")[0].strip()
+
+
+def _count(text: str) -> int:
+    """A positive integer, also written as 1e6."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if not value.is_integer() or value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return int(value)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -95,6 +147,15 @@ def main(argv: list[str] | None = None) -> int:
         help="problem file (.json or .toml); default: the built-in robot example",
     )
     p_solve.add_argument("--out", default=None, help="write the result as JSON here")
+    mc = p_solve.add_argument_group("Monte Carlo (optional)")
+    mc.add_argument("--paths", type=_count, default=None, help="simulate this many paths")
+    mc.add_argument("--dt", type=float, default=1e-3, help="nominal step size (default 1e-3)")
+    mc.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    mc.add_argument("--chunk", type=_count, default=None, help="paths per chunk (memory bound)")
+    mc.add_argument("--antithetic", action="store_true", help="use antithetic pairs")
+    mc.add_argument(
+        "--checkpoint", default=None, help="save progress here after each chunk; resume from it"
+    )
     args = parser.parse_args(argv)
     try:
         return _solve_command(args)
