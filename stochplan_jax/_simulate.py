@@ -272,11 +272,20 @@ _JITS: dict = {}
 
 
 def _jitted(fn, devices, static_argnums=(1,)):
+    """`jax.jit(fn)` with `_compiler_options`, cached; plain `jit` inside a transform
+    (where JAX refuses compiler options on a nested jit)."""
     key = (fn, tuple(d.id for d in devices))
     if key not in _JITS:
-        _JITS[key] = jax.jit(
+        tuned = jax.jit(
             fn, static_argnums=static_argnums, compiler_options=_compiler_options(devices)
         )
+        plain = jax.jit(fn, static_argnums=static_argnums)
+
+        def call(*args):
+            traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(args[0]))
+            return (plain if traced else tuned)(*args)
+
+        _JITS[key] = call
     return _JITS[key]
 
 

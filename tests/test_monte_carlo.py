@@ -1,0 +1,405 @@
+"""The Monte Carlo engine against the exact moments, and its bookkeeping."""
+
+import math
+
+import diffrax as dfx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import random_problem
+
+import stochplan_jax as sp
+
+
+def _within(mc_value, exact, stderr, k=4.0, floor=1e-12):
+    mc_value, exact, stderr = (np.asarray(a, float) for a in (mc_value, exact, stderr))
+    z = np.abs(mc_value - exact) / np.maximum(stderr, floor)
+    assert np.all((z <= k) | (np.abs(mc_value - exact) <= floor)), z
+
+
+def _agrees_with_moments(mc, plan, mom, k=4.0):
+    _within(mc.cost_mean, plan.value, mc.cost_stderr, k)
+    _within(mc.mean, mom.mean, mc.mean_stderr, k)
+    var = np.diagonal(np.asarray(mc.cov), axis1=1, axis2=2)
+    _within(var, np.diagonal(np.asarray(mom.cov), axis1=1, axis2=2), mc.var_stderr, k)
+    for k_, (om, ov) in enumerate(zip(mc.output_mean, mc.output_cov, strict=True)):
+        if om is None:
+            assert mom.residuals[k_] is None
+            continue
+        C = plan.problem.stages[k_].constraint.C
+        _within(om, C @ mom.mean[k_ + 1], mc.output_mean_stderr[k_], k)
+        _within(np.diag(ov), np.diag(mom.output_variance[k_]), mc.output_var_stderr[k_], k)
+
+
+@pytest.fixture(scope="module")
+def robot_plan(robot):
+    plan = sp.solve(robot)
+    return plan, sp.moments(plan)
+
+
+def test_robot_agrees_with_exact_moments(robot_plan):
+    plan, mom = robot_plan
+    mc = sp.monte_carlo(plan, jax.random.key(0), n_paths=20000, dt=1e-3)
+    _agrees_with_moments(mc, plan, mom)
+    assert mc.steps == (3000, 3000)
+    np.testing.assert_allclose(mc.step_sizes, [1e-3, 1e-3], rtol=1e-12)
+    # the constrained means hold: C E{X(t_k)} = alpha within the MC error
+    for res, se in zip(mc.residuals, mc.output_mean_stderr, strict=True):
+        _within(res, 0.0, se)
+
+
+def test_investment_agrees_with_exact_moments():
+    # at the printed volatility (1.0) the wealth is so heavy-tailed over 30 years that
+    # no feasible sample estimates its variance (exact 9e15, typical sample 5e13);
+    # a calmer market keeps the fourth moments, hence the standard errors, meaningful
+    plan = sp.solve(sp.examples.investment(volatility=0.2))
+    mom = sp.moments(plan)
+    mc = sp.monte_carlo(plan, jax.random.key(1), n_paths=8192, dt=0.01)
+    _agrees_with_moments(mc, plan, mom)
+
+
+def test_investment_means_at_the_printed_volatility(investment):
+    plan = sp.solve(investment)
+    mom = sp.moments(plan)
+    mc = sp.monte_carlo(plan, jax.random.key(1), n_paths=8192, dt=0.01)
+    _within(mc.mean, mom.mean, mc.mean_stderr)
+
+
+@pytest.mark.parametrize("seed", [3, 11])
+def test_random_problems_agree_with_exact_moments(seed):
+    problem = random_problem(seed, 3, 2, 2, 3, constraint_ranks=[1, 0, 2])
+    plan = sp.solve(problem)
+    mom = sp.moments(plan)
+    mc = sp.monte_carlo(plan, jax.random.key(seed), n_paths=4096, dt=4e-3)
+    _agrees_with_moments(mc, plan, mom)
+
+
+def _scalar_problem():
+    stage = sp.Stage(
+        1.0,
+        [[0.5]],
+        [[1.0]],
+        [[[0.8]]],
+        Q=[[1.0]],
+        R=[[1.0]],
+        constraint=sp.Constraint([[1.0]], [2.0]),
+        penalty=sp.Penalty(1.0),
+    )
+    return sp.Problem(jnp.array([1.0]), 0.0, (stage,))
+
+
+def test_weak_error_is_first_order():
+    """Halving dt halves the bias of the cost and of the variance (Euler-Maruyama)."""
+    plan = sp.solve(_scalar_problem())
+    mom = sp.moments(plan)
+    dts = [0.1, 0.05, 0.025]
+    cost_err, var_err = [], []
+    for dt in dts:
+        mc = sp.monte_carlo(plan, jax.random.key(0), n_paths=2**18, dt=dt, chunk=2**17)
+        cost_err.append(float(mc.cost_mean - plan.value))
+        var_err.append(float(mc.cov[1, 0, 0] - mom.cov[1, 0, 0]))
+        # the bias dominates the MC error, so the order is measurable
+        assert abs(cost_err[-1]) > 10 * float(mc.cost_stderr)
+    for err in (cost_err, var_err):
+        order = np.polyfit(np.log(dts), np.log(np.abs(err)), 1)[0]
+        assert 0.8 < order < 1.2, (err, order)
+
+
+def test_chunking_does_not_change_the_result(robot_plan):
+    plan, _ = robot_plan
+    kw = dict(n_paths=5000, dt=0.05)  # 5 blocks, the last one partial
+    a = sp.monte_carlo(plan, jax.random.key(7), **kw)
+    b = sp.monte_carlo(plan, jax.random.key(7), chunk=2048, **kw)
+    assert (a.chunks, b.chunks) == (1, 3)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-14)
+
+
+def test_step_sizes_nearest_whole_number(robot_plan):
+    plan, _ = robot_plan
+    mc = sp.monte_carlo(plan, jax.random.key(0), n_paths=16, dt=0.7)
+    assert mc.steps == (4, 4)  # 3 / 0.7 = 4.29
+    np.testing.assert_allclose(mc.step_sizes, [0.75, 0.75])
+    mc = sp.monte_carlo(plan, jax.random.key(0), n_paths=16, dt=3.0)
+    assert mc.steps == (1, 1)
+
+
+def test_functionals_and_saved_paths_agree(robot_plan):
+    """With every path saved, each functional equals its value computed from the paths."""
+    plan, mom = robot_plan
+    K = 64
+
+    def corridor(t, x):
+        return jnp.abs(x[2] - 3.0) - 2.5  # outside the band 0.5 <= y <= 5.5
+
+    fs = {
+        "max_speed": sp.RunningMaximum(lambda t, x: x[1] ** 2 + x[3] ** 2),
+        "left_corridor": sp.Event(corridor),
+        "energy": sp.Integral(lambda t, x, u: u @ u),
+        "miss": sp.Terminal(lambda x: x[jnp.array([0, 2])]),
+    }
+    mc = sp.monte_carlo(plan, jax.random.key(2), n_paths=K, dt=0.01, functionals=fs, save_paths=K)
+    x, u, t = np.asarray(mc.paths.x), np.asarray(mc.paths.u), np.asarray(mc.paths.t)
+    assert x.shape == (K, 601, 4) and u.shape == (K, 600, 2)
+    np.testing.assert_allclose(t[[0, 300, 600]], [0.0, 3.0, 6.0], atol=1e-12)
+    np.testing.assert_allclose(x[:, [0, 300, 600]].mean(0), mc.mean, rtol=1e-10, atol=1e-12)
+    speed = (x[:, :, 1] ** 2 + x[:, :, 3] ** 2).max(1)
+    left = (np.abs(x[:, :, 2] - 3.0) - 2.5 > 0).any(1)
+    energy = 0.01 * (u**2).sum((1, 2))
+    checks = {
+        "max_speed": speed,
+        "left_corridor": left.astype(float),
+        "energy": energy,
+        "miss": x[:, -1][:, [0, 2]],
+    }
+    for name, per_path in checks.items():
+        mean, se = mc.functionals[name]
+        np.testing.assert_allclose(mean, per_path.mean(0), rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(
+            se, per_path.std(0, ddof=1) / math.sqrt(K), rtol=1e-8, atol=1e-12
+        )
+
+
+def test_energy_functional_agrees_with_exact(robot_plan):
+    plan, mom = robot_plan
+    fs = {"energy": sp.Integral(lambda t, x, u: u @ u)}
+    mc = sp.monte_carlo(plan, jax.random.key(4), n_paths=8192, dt=1e-3, functionals=fs)
+    mean, se = mc.functionals["energy"]
+    _within(mean, float(jnp.sum(mom.energy)), se)
+
+
+def test_antithetic_reduces_the_error_of_the_means(robot_plan):
+    plan, mom = robot_plan
+    kw = dict(n_paths=4096, dt=1e-3)  # a fine step: the smaller errors would show its bias
+    plain = sp.monte_carlo(plan, jax.random.key(5), **kw)
+    anti = sp.monte_carlo(plan, jax.random.key(5), antithetic=True, **kw)
+    assert anti.antithetic and not plain.antithetic
+    _agrees_with_moments(anti, plan, mom)
+    # same number of paths: at t_1 the antithetic standard errors of the means are about
+    # halved; at t_2 the feedback has cancelled the part of X linear in the noise, and
+    # what is left (products x_i dZ) is even in the noise, so pairs do not help there
+    ratio = np.asarray(anti.mean_stderr[1]) / np.asarray(plain.mean_stderr[1])
+    assert np.all(ratio < 0.8), ratio
+
+
+def test_diffrax_engine_agrees(robot_plan):
+    plan, mom = robot_plan
+    kw = dict(n_paths=1024, dt=0.01, devices=jax.devices()[:1])
+    for engine in (sp.DiffraxEngine(), sp.DiffraxEngine(solver=dfx.Heun())):
+        mc = sp.monte_carlo(plan, jax.random.key(6), engine=engine, **kw)
+        assert mc.engine == "DiffraxEngine"
+        # Heun is a Stratonovich solver: without the drift correction its velocity
+        # means would be off by many standard errors
+        _agrees_with_moments(mc, plan, mom)
+
+
+def test_diffrax_euler_matches_the_fast_engine_noise_free():
+    """No noise: both engines integrate the same ODE by the same Euler steps."""
+    stage = sp.Stage(
+        1.0,
+        [[0.0, 1.0], [0.0, 0.0]],
+        [[0.0], [1.0]],
+        constraint=sp.Constraint([[1.0, 0.0]], [1.0]),
+        penalty=sp.Penalty(0.5),
+    )
+    plan = sp.solve(sp.Problem(jnp.array([0.0, 0.0]), 0.0, (stage,)))
+    kw = dict(n_paths=8, dt=0.01, devices=jax.devices()[:1])
+    a = sp.monte_carlo(plan, jax.random.key(0), **kw)
+    b = sp.monte_carlo(plan, jax.random.key(0), engine=sp.DiffraxEngine(), **kw)
+    np.testing.assert_allclose(a.mean, b.mean, rtol=1e-12, atol=1e-13)
+    np.testing.assert_allclose(a.cost_mean, b.cost_mean, rtol=1e-12)
+
+
+def test_pathwise_gradient_matches_finite_differences(robot_plan):
+    """Common random numbers: d/dx0 of the MC cost (policy fixed) equals central differences."""
+    import equinox as eqx
+
+    plan, _ = robot_plan
+    key = jax.random.key(8)
+
+    def mc_cost(x0):
+        moved = eqx.tree_at(lambda p: p.problem.x0, plan, x0)
+        return sp.monte_carlo(moved, key, n_paths=1024, dt=0.1).cost_mean
+
+    x0 = plan.problem.x0
+    g = jax.grad(mc_cost)(x0)
+    eps = 1e-5
+    for i in (0, 2):
+        e = jnp.zeros(4).at[i].set(eps)
+        fd = (mc_cost(x0 + e) - mc_cost(x0 - e)) / (2 * eps)
+        assert float(g[i]) == pytest.approx(float(fd), rel=1e-6)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(n_paths=0), "`n_paths` must be a positive integer"),
+        (dict(n_paths=-5), "`n_paths` must be a positive integer"),
+        (dict(n_paths=2.5), "`n_paths` must be a positive integer"),
+        (dict(n_paths=float("nan")), "`n_paths` must be a positive integer"),
+        (dict(dt=0.0), "`dt` must be a positive"),
+        (dict(dt=-1e-3), "`dt` must be a positive"),
+        (dict(dt=float("inf")), "`dt` must be a positive"),
+        (dict(dt=float("nan")), "`dt` must be a positive"),
+        (dict(dt=3.5), "`dt` must not exceed any stage's length; got dt=3.5 but stage 0"),
+        (dict(chunk=0), "`chunk` must be a positive integer"),
+        (dict(n_paths=10**12, chunk=10**12), "`chunk`: a chunk of .* GiB"),
+        (dict(antithetic=True, n_paths=101), "`n_paths` must be even"),
+        (dict(save_paths=2000), "`save_paths` must be between 0 and"),
+        (
+            dict(functionals={"f": lambda t, x: x}),
+            "`functionals\\['f'\\]` must be a path functional",
+        ),
+        (dict(engine="euler"), "`engine` must be"),
+    ],
+)
+def test_bad_input_is_refused_before_work(robot_plan, kwargs, match):
+    plan, _ = robot_plan
+    args = dict(n_paths=100, dt=0.01) | kwargs
+    with pytest.raises(ValueError, match=match):
+        sp.monte_carlo(plan, jax.random.key(0), **args)
+
+
+def test_bad_key_and_plan(robot):
+    plan = sp.solve(robot)
+    with pytest.raises(ValueError, match="`key` must be a PRNG key"):
+        sp.monte_carlo(plan, 3, n_paths=10, dt=0.1)
+    with pytest.raises(ValueError, match="no dense solution"):
+        sp.monte_carlo(sp.solve(robot, dense=False), jax.random.key(0), n_paths=10, dt=0.1)
+
+
+# -- devices and hosts: subprocesses, since the device count is fixed at JAX's start
+
+_SCRIPT = __import__("pathlib").Path(__file__).parent / "scripts" / "mc_run.py"
+
+
+def _run_script(tmp_path, name, args, host_devices, process=None):
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={host_devices}")
+    env["JAX_PLATFORMS"] = "cpu"
+    out = tmp_path / f"{name}.json"
+    cmd = [sys.executable, str(_SCRIPT), str(out), *args]
+    return out, subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+
+
+def _finish(out, proc, timeout=300):
+    import json
+
+    log, _ = proc.communicate(timeout=timeout)
+    assert proc.returncode == 0, log.decode()[-3000:]
+    return json.loads(out.read_text()) if out.exists() else None
+
+
+def _same(a, b):
+    for key in ("mean", "cov", "mean_stderr", "var_stderr", "cost", "cost_stderr", "vmax"):
+        np.testing.assert_allclose(a[key], b[key], rtol=1e-11, atol=1e-13, err_msg=key)
+
+
+def test_sharded_and_distributed_runs_equal_the_single_device_run(tmp_path):
+    import socket
+
+    with socket.socket() as s:  # a free port for the coordinator
+        s.bind(("localhost", 0))
+        port = str(s.getsockname()[1])
+    runs = {
+        "one": _run_script(tmp_path, "one", ["--devices", "1"], 4),
+        "one_chunked": _run_script(
+            tmp_path, "one_chunked", ["--devices", "1", "--chunk", "4096"], 4
+        ),
+        "four": _run_script(tmp_path, "four", ["--devices", "4"], 4),
+    }
+    results = {name: _finish(*r) for name, r in runs.items()}
+    # two processes with two CPU devices each: a 4-device jax.distributed mesh
+    p0 = _run_script(tmp_path, "dist", ["--process", "0", "--of", "2", "--port", port], 2)
+    p1 = _run_script(tmp_path, "dist1", ["--process", "1", "--of", "2", "--port", port], 2)
+    results["dist"] = _finish(*p0)
+    _finish(*p1)
+    assert results["four"]["devices"] == 4 and results["dist"]["processes"] == 2
+    assert results["one_chunked"]["chunks"] == 5
+    for name in ("one_chunked", "four", "dist"):
+        _same(results["one"], results[name])
+
+
+def test_interrupted_run_resumes_from_its_checkpoint(tmp_path):
+    """Kill a CLI run mid-way; the rerun resumes and equals an uninterrupted run."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    root = Path(__file__).parent.parent
+    problem_file = root / "examples" / "robot.json"
+    ckpt, out = tmp_path / "run.npz", tmp_path / "result.json"
+    n, dt, chunk, seed = 2**16, 0.01, 2048, 5
+    cmd = [
+        sys.executable,
+        "-m",
+        "stochplan_jax.cli",
+        "solve",
+        str(problem_file),
+        "--paths",
+        str(n),
+        "--dt",
+        str(dt),
+        "--chunk",
+        str(chunk),
+        "--seed",
+        str(seed),
+        "--checkpoint",
+        str(ckpt),
+        "--out",
+        str(out),
+    ]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    done = 0
+    while time.time() < deadline and proc.poll() is None:
+        if ckpt.exists():
+            try:
+                with np.load(ckpt) as data:
+                    done = int(data["next_chunk"])
+            except (OSError, ValueError, KeyError):  # pragma: no cover - never half-written
+                pytest.fail("the checkpoint was read half-written")
+            if done >= 2:
+                break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be interrupted"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    with np.load(ckpt) as data:
+        killed_at = int(data["next_chunk"])
+    assert 2 <= killed_at < n // chunk and not out.exists()
+
+    rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr[-2000:]
+    assert "resumed" in rerun.stdout
+    result = json.loads(out.read_text())["monte_carlo"]
+    assert result["resumed_chunks"] >= killed_at and result["chunks"] == n // chunk
+    assert {"paths", "dt", "seed", "cost_mean", "cost_stderr", "stages"} <= set(result)
+    assert (result["paths"], result["dt"], result["seed"]) == (n, dt, seed)
+
+    plan = sp.solve(sp.load_problem(problem_file))
+    ref = sp.monte_carlo(plan, jax.random.key(seed), n_paths=n, dt=dt, chunk=chunk)
+    assert result["cost_mean"] == pytest.approx(float(ref.cost_mean), rel=1e-12)
+    assert result["cost_stderr"] == pytest.approx(float(ref.cost_stderr), rel=1e-10)
+    for k, stage in enumerate(result["stages"]):
+        np.testing.assert_allclose(stage["mean"], ref.mean[k + 1], rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(stage["var"], np.diag(ref.cov[k + 1]), rtol=1e-10)
+        assert stage["steps"] == 300 and stage["step_size"] == pytest.approx(0.01)
+
+
+def test_checkpoint_of_another_run_is_refused(tmp_path, robot_plan):
+    plan, _ = robot_plan
+    ckpt = tmp_path / "c.npz"
+    sp.monte_carlo(plan, jax.random.key(0), n_paths=64, dt=0.5, checkpoint=ckpt)
+    again = sp.monte_carlo(plan, jax.random.key(0), n_paths=64, dt=0.5, checkpoint=ckpt)
+    assert again.resumed_chunks == again.chunks == 1
+    with pytest.raises(ValueError, match="belongs to another run .*n_paths"):
+        sp.monte_carlo(plan, jax.random.key(0), n_paths=128, dt=0.5, checkpoint=ckpt)
