@@ -99,7 +99,7 @@ def engine_rows(plan, n_paths, repeats):
         ("EulerMaruyama, float64", plan, {}, n_paths),
         ("EulerMaruyama, float32", to32(plan), {}, n_paths),
         ("EulerMaruyama, float64, antithetic", plan, {"antithetic": True}, n_paths),
-        ("DiffraxEngine (Euler), float64", plan, {"engine": sp.DiffraxEngine()}, 4096),
+        ("DiffraxEngine (Euler), float64", plan, {"engine": sp.DiffraxEngine()}, 2048),
     ]:
 
         def run(p=p, kw=kw, paths=paths):
@@ -130,7 +130,7 @@ def devices_child(n_paths):
             return sp.monte_carlo(plan, jax.random.key(0), n_paths=n_paths, dt=DT, devices=devs)
 
         timed(run)
-        wall, mc = timed(run, 2)
+        wall, mc = timed(run)
         rows.append([k, wall, n_paths * total_steps / wall, float(mc.cost_mean)])
     print(json.dumps(rows))
 
@@ -144,7 +144,7 @@ def main():
         return devices_child(args.devices_child)
     n_paths = 2**14 if args.quick else 2**17
     n_numpy = 2**12 if args.quick else 2**15
-    repeats = 1 if args.quick else 2
+    repeats = 1
     plan = sp.solve(sp.examples.robot())
     total_steps = sum(stage_steps(plan, DT))
     print(

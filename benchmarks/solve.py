@@ -120,9 +120,11 @@ def reference_value(problem: sj.Problem) -> tuple[float, float]:
     """JAX Dopri8 at rtol=atol=1e-14 (max_steps=100_000, dense=False), and its relative
     difference from scipy DOP853 at the same tolerances."""
     plan = sj.solve(
-        problem, solver=dfx.Dopri8(),
+        problem,
+        solver=dfx.Dopri8(),
         stepsize_controller=dfx.PIDController(rtol=REF_TOL[0], atol=REF_TOL[1]),
-        max_steps=100_000, dense=False,
+        max_steps=100_000,
+        dense=False,
     )
     v = float(plan.value)
     out = reference_solve(problem, method="DOP853", rtol=REF_TOL[0], atol=REF_TOL[1])
@@ -147,7 +149,11 @@ def random_problem(n: int, n_stages: int, stage_length: float = 1.0, seed: int =
     C = np.eye(n)[:p]
     stages = tuple(
         sj.Stage(
-            stage_length * (k + 1), A, B, G, Q=np.eye(n),
+            stage_length * (k + 1),
+            A,
+            B,
+            G,
+            Q=np.eye(n),
             constraint=sj.Constraint(C, rng.normal(size=p)),
             penalty=sj.Penalty(0.1),
         )
@@ -193,9 +199,11 @@ def header() -> None:
     print("## Environment\n")
     cpu = platform.processor() or "n/a"
     print(f"- machine: {platform.machine()}, {os.cpu_count()} CPUs ({cpu})")
-    print(f"- python {platform.python_version()}, jax {jax.__version__}, "
-          f"diffrax {version('diffrax')}, equinox {version('equinox')}, "
-          f"numpy {np.__version__}, scipy {scipy.__version__}")
+    print(
+        f"- python {platform.python_version()}, jax {jax.__version__}, "
+        f"diffrax {version('diffrax')}, equinox {version('equinox')}, "
+        f"numpy {np.__version__}, scipy {scipy.__version__}"
+    )
     print(f"- jax devices: {jax.devices()}; float64 enabled")
     print(f"- load average at start: {os.getloadavg()}\n", flush=True)
 
@@ -234,17 +242,23 @@ def examples_tables(repeats: int, min_total: float) -> None:
                     )
 
     print("## Paper examples\n")
-    print(f"Reference values: JAX Dopri8 at rtol=atol={REF_TOL[0]:.0e}, max_steps=100_000, "
-          "dense=False; 'check' = its relative difference from scipy DOP853 at the same "
-          "tolerances.\n")
+    print(
+        f"Reference values: JAX Dopri8 at rtol=atol={REF_TOL[0]:.0e}, max_steps=100_000, "
+        "dense=False; 'check' = its relative difference from scipy DOP853 at the same "
+        "tolerances.\n"
+    )
     print("| problem | reference value | check (scipy DOP853 1e-14) |")
     print("|---|---|---|")
     print("\n".join(ref_rows) + "\n")
     print("### JAX (`stochplan_jax.solve`)\n")
-    print("'first call' = trace + compile + one run; 'per solve' = steady median. "
-          "rel. error = |value - reference| / |reference| (value from dense=False).\n")
-    print("| problem | rtol/atol | solver | first call dense=True | first call dense=False "
-          "| per solve dense=True | per solve dense=False | steps | value | rel. error |")
+    print(
+        "'first call' = trace + compile + one run; 'per solve' = steady median. "
+        "rel. error = |value - reference| / |reference| (value from dense=False).\n"
+    )
+    print(
+        "| problem | rtol/atol | solver | first call dense=True | first call dense=False "
+        "| per solve dense=True | per solve dense=False | steps | value | rel. error |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     print("\n".join(jax_rows) + "\n")
     print("### scipy (`tests/reference.py`, `solve_ivp`)\n")
@@ -252,8 +266,10 @@ def examples_tables(repeats: int, min_total: float) -> None:
     print("|---|---|---|---|---|---|---|")
     print("\n".join(sp_rows) + "\n")
     print("### Ratios scipy time / JAX time (same tolerances)\n")
-    print("| problem | rtol/atol | JAX solver | scipy method | vs JAX dense=False "
-          "| vs JAX dense=True |")
+    print(
+        "| problem | rtol/atol | JAX solver | scipy method | vs JAX dense=False "
+        "| vs JAX dense=True |"
+    )
     print("|---|---|---|---|---|---|")
     print("\n".join(ratio_rows) + "\n", flush=True)
 
@@ -273,20 +289,25 @@ def scaling_table(title: str, cases, repeats: int, min_total: float) -> None:
         )
         print(rows[-1], flush=True, file=sys.stderr)
     print(f"## {title}\n")
-    print("JAX defaults (Dopri8, rtol=atol=1e-12), dense=False; scipy DOP853 at "
-          "rtol=atol=1e-12. 'runs' = stage runs swept (one `lax.scan` per run of >1 "
-          "stage). 'first call' = trace + compile + one run. Ratio = scipy / JAX. "
-          "rel. diff = |value_scipy - value_jax| / |value_jax|.\n")
-    print("| n | N | m | runs | JAX first call | JAX per solve | JAX steps | scipy DOP853 "
-          "| DOP853 / JAX | rel. diff |")
+    print(
+        "JAX defaults (Dopri8, rtol=atol=1e-12), dense=False; scipy DOP853 at "
+        "rtol=atol=1e-12. 'runs' = stage runs swept (one `lax.scan` per run of >1 "
+        "stage). 'first call' = trace + compile + one run. Ratio = scipy / JAX. "
+        "rel. diff = |value_scipy - value_jax| / |value_jax|.\n"
+    )
+    print(
+        "| n | N | m | runs | JAX first call | JAX per solve | JAX steps | scipy DOP853 "
+        "| DOP853 / JAX | rel. diff |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     print("\n".join(rows) + "\n", flush=True)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true",
-                        help="fewer repeats and small scaling cases (smoke test)")
+    parser.add_argument(
+        "--quick", action="store_true", help="fewer repeats and small scaling cases (smoke test)"
+    )
     parser.add_argument("--no-scaling", action="store_true", help="only the paper examples")
     parser.add_argument("--only-scaling", action="store_true", help="only the scaling tables")
     args = parser.parse_args()
@@ -296,10 +317,12 @@ def main() -> None:
     if not args.only_scaling:
         examples_tables(repeats, min_total)
     if not args.no_scaling:
-        scaling_table("Scaling in the state dimension n (2 stages)",
-                      [(n, 2) for n in ns], repeats, min_total)
-        scaling_table("Scaling in the number of stages N (n = 4)",
-                      [(4, N) for N in Ns], repeats, min_total)
+        scaling_table(
+            "Scaling in the state dimension n (2 stages)", [(n, 2) for n in ns], repeats, min_total
+        )
+        scaling_table(
+            "Scaling in the number of stages N (n = 4)", [(4, N) for N in Ns], repeats, min_total
+        )
 
 
 if __name__ == "__main__":

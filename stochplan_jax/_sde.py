@@ -145,12 +145,7 @@ def _one_path(
     d = problem.stages[0].d
     t0, tN = problem.t0, problem.stages[-1].t1
     stratonovich = isinstance(solver, dfx.AbstractStratonovichSolver)
-    hmin = (
-        min(float(t.h) for t in tables)
-        if all(not isinstance(t.h, jax.core.Tracer) for t in tables)
-        else None
-    )
-    tol = tol_fraction * (hmin if hmin is not None else tables[0].h)
+    tol = tol_fraction * jnp.min(jnp.stack([t.h for t in tables]))
     bm = None
     if key is not None:
         bm = dfx.VirtualBrownianTree(t0, tN, tol=tol, shape=(d,), key=key, levy_area=levy_area)

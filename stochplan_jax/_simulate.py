@@ -197,13 +197,14 @@ def _check_memory(layout, engine, plan, steps, functionals, devices):
     per_path += 8 * 4 * len(functionals) * (problem.n + 4)
     paths_per_device = layout.chunk_blocks // len(devices) * BLOCK
     need = per_path * paths_per_device
-    available = _available_bytes(devices[0])
+    local = [d for d in devices if d.process_index == jax.process_index()] or devices
+    available = _available_bytes(local[0])
     if available is not None and need > 0.7 * available:
         fits = max(1, int(0.7 * available / per_path) // BLOCK) * BLOCK * len(devices)
         raise ValueError(
             f"`chunk`: a chunk of {layout.chunk_blocks * BLOCK} paths needs about "
             f"{need / 2**30:.2f} GiB per device, but only {available / 2**30:.2f} GiB is "
-            f"available on {devices[0].platform}; pass `chunk={fits}` or less."
+            f"available on {local[0].platform}; pass `chunk={fits}` or less."
         )
 
 
@@ -243,20 +244,25 @@ def _chunk_sums(args, config):
         functionals=tuple(f for _, f in functionals),
         save=False,
     )
+    sums = _reduce(plan, out, block_ids, n_units, shifts, q)
+    if axis is not None:
+        sums = jax.lax.psum(sums, axis)
+    return sums
+
+
+def _reduce(plan, out, block_ids, n_units, shifts, q):
+    """The sums of one group of blocks' outputs."""
     wps, scalars = _quantities(plan, out, None)
     units = block_ids[:, None] * (BLOCK // q) + jnp.arange(BLOCK // q)
     mask = (units < n_units).reshape(-1)
     wp_shift, scalar_shift = shifts
-    sums = (
+    return (
         [
             unit_sums(_group(w - c[:, None], block_ids, q), mask)
             for w, c in zip(wps, wp_shift, strict=True)
         ],
         unit_sums(_group(scalars - scalar_shift[:, None], block_ids, q), mask),
     )
-    if axis is not None:
-        sums = jax.lax.psum(sums, axis)
-    return sums
 
 
 def _compiler_options(devices):
@@ -332,7 +338,7 @@ def _noise_free(plan, tables, engine, functionals):
         wps, scalars = _quantities(plan, out, None)
         return [w[:, 0] for w in wps], scalars[:, 0]
 
-    return _jitted(run, jax.devices()[:1])((plan, tables), (engine, functionals))
+    return _jitted(run, jax.local_devices()[:1])((plan, tables), (engine, functionals))
 
 
 def _saved_paths(plan, tables, engine, functionals, key, K, q):
@@ -352,7 +358,7 @@ def _saved_paths(plan, tables, engine, functionals, key, K, q):
         )
         return out["x"], out["u"]
 
-    x, u = _jitted(run, jax.devices()[:1])((plan, tables, key), (engine, functionals, q))
+    x, u = _jitted(run, jax.local_devices()[:1])((plan, tables, key), (engine, functionals, q))
     t = jnp.concatenate([tables[0].ts[:1]] + [tb.ts + tb.h for tb in tables])
     return SavedPaths(t=t, x=jnp.moveaxis(x[..., :K], -1, 0), u=jnp.moveaxis(u[..., :K], -1, 0))
 

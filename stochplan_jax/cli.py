@@ -1,9 +1,19 @@
 """The `stochplan` command line: `stochplan solve [FILE] [--out RESULT.json] [--paths N ...]`."""
 
 import argparse
+import os
 import sys
 
-import jax
+# One XLA CPU device per core, set before JAX starts: `monte_carlo` spreads its chunks
+# over the devices, and one CPU device does not keep two cores busy (measured: 1.6x on
+# 2 cores, benchmarks/README.md). It changes nothing for GPU devices or for `solve`.
+if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "")
+        + f" --xla_force_host_platform_device_count={os.cpu_count() or 1}"
+    ).strip()
+
+import jax  # noqa: E402
 
 # The CLI is an entry point, so it may choose the precision: the examples need float64.
 jax.config.update("jax_enable_x64", True)
