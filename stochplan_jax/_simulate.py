@@ -416,7 +416,8 @@ def monte_carlo(
     - `save_paths`: keep this many full paths (at most 1024) for plotting.
     - `devices`: the devices to spread each chunk over; default `jax.devices()`, i.e.
       all local devices, or all devices of all processes after
-      `jax.distributed.initialize()`. Differentiating needs a single device.
+      `jax.distributed.initialize()`. Under `jax.grad` (or another transform) the
+      default is one device: sharded runs read their sums back to the host.
     - `checkpoint`: a file (`.npz`) where the accumulated sums are saved atomically
       after each chunk; if it exists (from the same run) the run resumes from it, so an
       interrupted run loses at most one chunk.
@@ -448,10 +449,12 @@ def monte_carlo(
         )
     key = _check_key(key)
     functionals = _check_functionals(functionals)
-    devices = list(jax.devices() if devices is None else devices)
+    traced = not all(is_concrete(x) for x in jax.tree.leaves(plan))
+    if devices is None:  # differentiating runs on one device (see below)
+        devices = jax.local_devices()[:1] if traced else jax.devices()
+    devices = list(devices)
     if not devices:
         raise ValueError("`devices` must list at least one device; got an empty list.")
-    traced = not all(is_concrete(x) for x in jax.tree.leaves(plan))
     if traced and (len(devices) > 1 or checkpoint is not None):
         raise ValueError(
             "Differentiating through `monte_carlo` needs `devices=[one device]` and no "

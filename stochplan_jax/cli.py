@@ -4,16 +4,7 @@ import argparse
 import os
 import sys
 
-# One XLA CPU device per core, set before JAX starts: `monte_carlo` spreads its chunks
-# over the devices, and one CPU device does not keep two cores busy (measured: 1.6x on
-# 2 cores, benchmarks/README.md). It changes nothing for GPU devices or for `solve`.
-if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "")
-        + f" --xla_force_host_platform_device_count={os.cpu_count() or 1}"
-    ).strip()
-
-import jax  # noqa: E402
+import jax
 
 # The CLI is an entry point, so it may choose the precision: the examples need float64.
 jax.config.update("jax_enable_x64", True)
@@ -134,6 +125,24 @@ def _count(text: str) -> int:
     return int(value)
 
 
+def _one_cpu_device_per_core() -> None:
+    """Ask XLA for one CPU device per core, if JAX has not started its backends yet.
+
+    `monte_carlo` spreads its chunks over the devices, and a single XLA CPU device does
+    not keep two cores busy (measured 1.6x with 2 devices on 2 cores; see
+    benchmarks/README.md). Nothing changes for GPUs or for `solve`, and nothing happens
+    when the user has set the device count or JAX is already running.
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if (
+        "xla_force_host_platform_device_count" in flags
+        or jax._src.xla_bridge.backends_are_initialized()
+    ):
+        return
+    count = os.cpu_count() or 1
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the `stochplan` command line.
 
@@ -167,6 +176,7 @@ def main(argv: list[str] | None = None) -> int:
         "--checkpoint", default=None, help="save progress here after each chunk; resume from it"
     )
     args = parser.parse_args(argv)
+    _one_cpu_device_per_core()
     try:
         return _solve_command(args)
     except BrokenPipeError:  # e.g. piped into `head`: not an error of ours
