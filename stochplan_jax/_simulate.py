@@ -319,46 +319,50 @@ def _sharded_sums(devices):
     return _JITS[key]
 
 
+def _noise_free_run(args, config):
+    plan, tables = args
+    engine, functionals = config
+    out = engine.simulate(
+        plan,
+        tables,
+        None,
+        paths=1,
+        block=1,
+        antithetic=False,
+        functionals=tuple(f for _, f in functionals),
+        save=False,
+    )
+    wps, scalars = _quantities(plan, out, None)
+    return [w[:, 0] for w in wps], scalars[:, 0]
+
+
 def _noise_free(plan, tables, engine, functionals):
     """The noise-free path's quantities: the shift of every statistic."""
+    run = _jitted(_noise_free_run, jax.local_devices()[:1])
+    return run((plan, tables), (engine, functionals))
 
-    def run(args, config):
-        plan, tables = args
-        engine, functionals = config
-        out = engine.simulate(
-            plan,
-            tables,
-            None,
-            paths=1,
-            block=1,
-            antithetic=False,
-            functionals=tuple(f for _, f in functionals),
-            save=False,
-        )
-        wps, scalars = _quantities(plan, out, None)
-        return [w[:, 0] for w in wps], scalars[:, 0]
 
-    return _jitted(run, jax.local_devices()[:1])((plan, tables), (engine, functionals))
+def _saved_run(args, config):
+    plan, tables, key = args
+    engine, functionals, q = config
+    keys = jax.random.fold_in(key, 0)[None]
+    out = engine.simulate(
+        plan,
+        tables,
+        keys,
+        paths=BLOCK,
+        block=BLOCK,
+        antithetic=q == 2,
+        functionals=tuple(f for _, f in functionals),
+        save=True,
+    )
+    return out["x"], out["u"]
 
 
 def _saved_paths(plan, tables, engine, functionals, key, K, q):
-    def run(args, config):
-        plan, tables, key = args
-        engine, functionals, q = config
-        keys = jax.random.fold_in(key, 0)[None]
-        out = engine.simulate(
-            plan,
-            tables,
-            keys,
-            paths=BLOCK,
-            block=BLOCK,
-            antithetic=q == 2,
-            functionals=tuple(f for _, f in functionals),
-            save=True,
-        )
-        return out["x"], out["u"]
-
-    x, u = _jitted(run, jax.local_devices()[:1])((plan, tables, key), (engine, functionals, q))
+    """The first `K` paths of block 0, at every step (the same paths as in the run)."""
+    run = _jitted(_saved_run, jax.local_devices()[:1])
+    x, u = run((plan, tables, key), (engine, functionals, q))
     t = jnp.concatenate([tables[0].ts[:1]] + [tb.ts + tb.h for tb in tables])
     return SavedPaths(t=t, x=jnp.moveaxis(x[..., :K], -1, 0), u=jnp.moveaxis(u[..., :K], -1, 0))
 

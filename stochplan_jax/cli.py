@@ -134,10 +134,8 @@ def _one_cpu_device_per_core() -> None:
     when the user has set the device count or JAX is already running.
     """
     flags = os.environ.get("XLA_FLAGS", "")
-    if (
-        "xla_force_host_platform_device_count" in flags
-        or jax._src.xla_bridge.backends_are_initialized()
-    ):
+    started = getattr(getattr(jax._src, "xla_bridge", None), "backends_are_initialized", None)
+    if "xla_force_host_platform_device_count" in flags or started is None or started():
         return
     count = os.cpu_count() or 1
     os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
