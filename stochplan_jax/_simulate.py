@@ -208,7 +208,7 @@ def _check_memory(layout, engine, plan, steps, functionals, devices):
         )
 
 
-def _quantities(plan, out, functional_shapes):
+def _quantities(plan, out):
     """Per waypoint `(x, C x)` and the scalars `(cost, functionals...)`, paths last."""
     problem = plan.problem
     wps = [out["waypoints"][0]]
@@ -252,7 +252,7 @@ def _chunk_sums(args, config):
 
 def _reduce(plan, out, block_ids, n_units, shifts, q):
     """The sums of one group of blocks' outputs."""
-    wps, scalars = _quantities(plan, out, None)
+    wps, scalars = _quantities(plan, out)
     units = block_ids[:, None] * (BLOCK // q) + jnp.arange(BLOCK // q)
     mask = (units < n_units).reshape(-1)
     wp_shift, scalar_shift = shifts
@@ -332,7 +332,7 @@ def _noise_free_run(args, config):
         functionals=tuple(f for _, f in functionals),
         save=False,
     )
-    wps, scalars = _quantities(plan, out, None)
+    wps, scalars = _quantities(plan, out)
     return [w[:, 0] for w in wps], scalars[:, 0]
 
 

@@ -21,7 +21,8 @@ class Sums(eqx.Module):
     With $\\bar a_u$ the unit's average of $d$ and $\\bar b_u$ its average of $d^2$:
     `units` $= \\sum_u 1$, `s1` $= \\sum_u \\bar a_u$, `s2` $= \\sum_u
     \\overline{d d^T}_u$, `s11` $= \\sum_u \\bar a_u \\bar a_u^T$, `s22` $= \\sum_u \\bar
-    b_u^2$, `s12` $= \\sum_u \\bar a_u \\bar b_u$.
+    b_u^2$, `s12` $= \\sum_u \\bar a_u \\bar b_u$. Sums of disjoint sets of units add
+    leaf by leaf (`jax.tree.map(jnp.add, a, b)`, or `psum` across devices).
     """
 
     units: Scalar
@@ -30,13 +31,6 @@ class Sums(eqx.Module):
     s11: Float[Array, "k k"]
     s22: Float[Array, " k"]
     s12: Float[Array, " k"]
-
-    def __add__(self, other: "Sums") -> "Sums":
-        return Sums(*(a + b for a, b in zip(_fields(self), _fields(other), strict=True)))
-
-
-def _fields(s: Sums):
-    return (s.units, s.s1, s.s2, s.s11, s.s22, s.s12)
 
 
 def unit_sums(d: Float[Array, "k q U"], mask: Float[Array, " U"]) -> Sums:

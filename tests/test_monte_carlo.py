@@ -403,3 +403,35 @@ def test_checkpoint_of_another_run_is_refused(tmp_path, robot_plan):
     assert again.resumed_chunks == again.chunks == 1
     with pytest.raises(ValueError, match="belongs to another run .*n_paths"):
         sp.monte_carlo(plan, jax.random.key(0), n_paths=128, dt=0.5, checkpoint=ckpt)
+
+
+def test_streaming_sums_match_numpy():
+    """Sums -> estimates equal numpy's sample statistics, for paths and for pairs."""
+    from stochplan_jax._statistics import estimate, unit_sums
+
+    rng = np.random.default_rng(0)
+    x = 10.0 + rng.standard_normal((3, 2, 4000)) * np.array([1.0, 2.0, 0.5])[:, None, None]
+    shift = jnp.array([10.1, 9.9, 10.0])
+    mask = jnp.ones(4000).at[-7:].set(0.0)  # padding units do not count
+    kept = x[:, :, :-7]
+    # one path per unit: 8000 independent paths (both rows of axis 1 as separate units)
+    flat = kept.reshape(3, 1, -1)
+    e = estimate(
+        unit_sums(jnp.asarray(flat) - shift[:, None, None], jnp.ones(flat.shape[2])), 1, shift
+    )
+    N = flat.shape[2]
+    v = flat[:, 0]
+    np.testing.assert_allclose(e.mean, v.mean(1), rtol=1e-13)
+    np.testing.assert_allclose(e.cov, np.cov(v), rtol=1e-11)
+    np.testing.assert_allclose(e.mean_stderr, v.std(1, ddof=1) / np.sqrt(N), rtol=1e-11)
+    c = v - v.mean(1, keepdims=True)
+    m2, m4 = (c**2).mean(1), (c**4).mean(1)
+    np.testing.assert_allclose(e.var_stderr, np.sqrt((m4 - m2**2) / N), rtol=2e-3)
+    # two paths per unit (pairs): the mean's standard error counts pairs
+    e2 = estimate(unit_sums(jnp.asarray(x) - shift[:, None, None], mask), 2, shift)
+    pair = kept.mean(1)
+    np.testing.assert_allclose(e2.mean, kept.reshape(3, -1).mean(1), rtol=1e-13)
+    np.testing.assert_allclose(
+        e2.mean_stderr, pair.std(1, ddof=1) / np.sqrt(pair.shape[1]), rtol=1e-11
+    )
+    np.testing.assert_allclose(e2.cov, np.cov(kept.reshape(3, -1)), rtol=1e-11)
