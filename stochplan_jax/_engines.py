@@ -75,17 +75,7 @@ class DiffraxEngine(AbstractEngine):
     max_steps_factor: int = eqx.field(static=True, default=16)
 
     def simulate(self, plan, tables, keys, **kwargs):
-        return sde_paths(
-            plan,
-            tables,
-            keys,
-            solver=self.solver,
-            stepsize_controller=self.stepsize_controller,
-            levy_area=self.levy_area,
-            tol_fraction=self.tol_fraction,
-            max_steps_factor=self.max_steps_factor,
-            **kwargs,
-        )
+        return sde_paths(plan, tables, keys, engine=self, **kwargs)
 
     def bytes_per_path(self, n, nz, d, n_waypoints, steps):
         return 8 * 8 * ((n + 1) * (steps + 8) + 16 * nz * nz + n * n_waypoints)

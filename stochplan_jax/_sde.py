@@ -48,20 +48,16 @@ def sde_paths(
     antithetic: bool,
     functionals: tuple,
     save: bool,
-    solver,
-    stepsize_controller,
-    levy_area,
-    tol_fraction: float,
-    max_steps_factor: int,
+    engine,
 ):
     """Simulate `paths` closed-loop paths with `diffeqsolve`, one per path (vmapped).
 
-    Arguments as [`simulate_paths`][], plus the diffrax options of
-    [`stochplan_jax.DiffraxEngine`][]. Each path's Brownian motion is a
-    `VirtualBrownianTree` over $[t_0, t_N]$ keyed by its block key and its index in the
-    block; with `antithetic`, the second half of a block uses the first half's keys and
-    negated increments. Functionals and saved states are evaluated on the fixed grid of
-    the tables.
+    Arguments as [`simulate_paths`][], plus `engine`, the
+    [`stochplan_jax.DiffraxEngine`][] whose diffrax options are used. Each path's
+    Brownian motion is a `VirtualBrownianTree` over $[t_0, t_N]$ keyed by its block key
+    and its index in the block; with `antithetic`, the second half of a block uses the
+    first half's keys and negated increments. Functionals and saved states are
+    evaluated on the fixed grid of the tables.
     """
     problem = plan.problem
     x0 = problem.x0
@@ -77,19 +73,7 @@ def sde_paths(
         signs = (jnp.tile(sign, keys.shape[0]) if antithetic else jnp.ones(paths)).astype(x0.dtype)
 
     def one(key, sign):
-        return _one_path(
-            plan,
-            tables,
-            key,
-            sign,
-            functionals,
-            save,
-            solver,
-            stepsize_controller,
-            levy_area,
-            tol_fraction,
-            max_steps_factor,
-        )
+        return _one_path(plan, tables, key, sign, functionals, save, engine)
 
     if path_keys is None:
         out = jax.vmap(lambda s: one(None, s))(signs)
@@ -126,29 +110,19 @@ class _Signed(dfx.AbstractPath):
         return jax.tree.map(lambda a: self.sign * a, out)
 
 
-def _one_path(
-    plan,
-    tables,
-    key,
-    sign,
-    functionals,
-    save,
-    solver,
-    controller,
-    levy_area,
-    tol_fraction,
-    max_steps_factor,
-):
+def _one_path(plan, tables, key, sign, functionals, save, engine):
     problem = plan.problem
     x = problem.x0
     dtype = x.dtype
     d = problem.stages[0].d
     t0, tN = problem.t0, problem.stages[-1].t1
-    stratonovich = isinstance(solver, dfx.AbstractStratonovichSolver)
-    tol = tol_fraction * jnp.min(jnp.stack([t.h for t in tables]))
+    stratonovich = isinstance(engine.solver, dfx.AbstractStratonovichSolver)
+    tol = engine.tol_fraction * jnp.min(jnp.stack([t.h for t in tables]))
     bm = None
     if key is not None:
-        bm = dfx.VirtualBrownianTree(t0, tN, tol=tol, shape=(d,), key=key, levy_area=levy_area)
+        bm = dfx.VirtualBrownianTree(
+            t0, tN, tol=tol, shape=(d,), key=key, levy_area=engine.levy_area
+        )
         bm = _Signed(bm, sign)
     cost = jnp.zeros((), dtype)
     fstate = tuple(f.init(t0, x) for f in functionals)
@@ -166,15 +140,17 @@ def _one_path(
         on_grid = bool(functionals) or save  # else save the end only: memory per path
         sol_sde = dfx.diffeqsolve(
             terms,
-            solver if bm is not None else dfx.Euler(),
+            engine.solver if bm is not None else dfx.Euler(),
             t0=sol.t0,
             t1=sol.t1,
             dt0=table.h,
             y0=jnp.concatenate([x, cost[None]]),
             args=args,
             saveat=dfx.SaveAt(ts=grid) if on_grid else dfx.SaveAt(t1=True),
-            stepsize_controller=controller if bm is not None else dfx.ConstantStepSize(),
-            max_steps=max_steps_factor * table.ts.shape[0] + 16,
+            stepsize_controller=engine.stepsize_controller
+            if bm is not None
+            else dfx.ConstantStepSize(),
+            max_steps=engine.max_steps_factor * table.ts.shape[0] + 16,
         )
         ys = sol_sde.ys  # (steps, n + 1), or (1, n + 1)
         if on_grid:
