@@ -199,6 +199,13 @@ def solve(
     A [`stochplan_jax.Plan`][].
     """
     _check_precision(problem, stepsize_controller)
+    if dense and isinstance(adjoint, dfx.BacksolveAdjoint):
+        raise ValueError(
+            "`adjoint=BacksolveAdjoint()` cannot differentiate a dense solution (diffrax "
+            "supports it only for values at the end of each solve): pass `dense=False` "
+            "(the value, cost-to-go and multipliers need no dense output), or use the "
+            "default `RecursiveCheckpointAdjoint()`."
+        )
     return _solve(problem, solver, stepsize_controller, adjoint, dt0, max_steps, dense, throw)
 
 

@@ -68,7 +68,10 @@ def tune(
     The tuned leaves are `forward(u)` of unconstrained parameters $u$ (one
     parametrisation per leaf); each step evaluates the objective and its gradient with
     respect to $u$ by reverse-mode autodiff through the solves, and applies one optax
-    update. The step is compiled once (it is traced on the first call only) and reused.
+    update. The step is compiled on the first step of each call and reused for every
+    later step (a new `objective` or `optimizer` object is a new compilation). Optimisers
+    that need the objective itself in their update (`optax.lbfgs`'s line search) are not
+    supported.
 
     **Arguments:**
 
@@ -95,6 +98,11 @@ def tune(
         raise ValueError(
             "`params` must be a function `problem -> leaves` and `objective` a function "
             f"`problem -> scalar`; got params={params!r}, objective={objective!r}."
+        )
+    if not isinstance(optimizer, optax.GradientTransformation):
+        raise ValueError(
+            "`optimizer` must be an optax GradientTransformation (e.g. `optax.adam(1e-2)`); "
+            f"got {type(optimizer).__name__}."
         )
     if not (isinstance(steps, (int, np.integer)) and steps >= 0):
         raise ValueError(f"`steps` must be an integer >= 0; got {steps!r}.")

@@ -83,8 +83,17 @@ def test_two_adjoints_and_forward_mode_agree(robot):
     """Reverse through the steps, the continuous adjoint, and forward mode: one gradient."""
     recursive = jax.jit(jax.grad(_value))(robot)
     backsolve = jax.jit(jax.grad(lambda p: _value(p, dfx.BacksolveAdjoint())))(robot)
-    for a, b in zip(jax.tree_util.tree_leaves(recursive), jax.tree_util.tree_leaves(backsolve), strict=True):
-        np.testing.assert_allclose(b, a, rtol=1e-7, atol=1e-9 * max(1.0, float(jnp.max(jnp.abs(a)))))
+    for a, b in zip(
+        jax.tree_util.tree_leaves(recursive), jax.tree_util.tree_leaves(backsolve), strict=True
+    ):
+        np.testing.assert_allclose(
+            b, a, rtol=1e-7, atol=1e-9 * max(1.0, float(jnp.max(jnp.abs(a))))
+        )
+
+    with pytest.raises(
+        ValueError, match=r"`adjoint=BacksolveAdjoint\(\)` cannot differentiate a dense"
+    ):
+        sp.solve(robot, adjoint=dfx.BacksolveAdjoint())
 
     def of_times(t):  # forward mode needs ForwardMode: a while loop has no transpose
         p = eqx.tree_at(lambda p: (p.stages[0].t1, p.stages[1].t1), robot, (t[0], t[1]))
@@ -121,7 +130,12 @@ def test_vmap_of_grad_equals_grad_of_vmap(robot):
 def test_gradients_at_the_boundaries(robot):
     """A weight of exactly 0 and a stage without a constraint: finite, and = FD."""
     zero = eqx.tree_at(lambda p: p.stages[0].penalty.weight, robot, jnp.array(0.0))
-    free = sp.Problem(robot.x0, robot.t0, (eqx.tree_at(lambda s: s.constraint, robot.stages[0], None), robot.stages[1]))
+    free = sp.Problem(
+        robot.x0,
+        robot.t0,
+        (eqx.tree_at(lambda s: s.constraint, robot.stages[0], None), robot.stages[1]),
+    )
+
     def of_weight(problem, w):
         return _value(eqx.tree_at(lambda p: p.stages[0].penalty.weight, problem, w))
 
@@ -157,8 +171,11 @@ def test_moment_objectives_gradients_against_finite_differences(robot):
         g = where(jax.grad(f)(mom))
         v = [jnp.asarray(rng.standard_normal(x.shape)) for x in where(mom)]
         v[1] = v[1] + jnp.swapaxes(v[1], -1, -2)  # covariances stay symmetric
-        bump = lambda s: eqx.tree_at(where, mom, tuple(x + s * h * d for x, d in zip(where(mom), v, strict=True)))  # noqa: E731, B023
-        fd = (f(bump(1.0)) - f(bump(-1.0))) / (2 * h)
+        moved = [
+            eqx.tree_at(where, mom, tuple(x + s * h * d for x, d in zip(where(mom), v, strict=True)))
+            for s in (1.0, -1.0)
+        ]
+        fd = (f(moved[0]) - f(moved[1])) / (2 * h)
         gv = sum(float(jnp.sum(a * d)) for a, d in zip(g, v, strict=True))
         assert gv == pytest.approx(float(fd), rel=1e-6, abs=1e-9)
 
@@ -171,10 +188,17 @@ def test_tail_surrogates_against_monte_carlo_and_scipy(robot):
     mom = sp.moments(plan)
     c, level = jnp.array([1.0, 0, 0, 0]), -0.3
     mu, var = sp.output_mean_and_variance(mom, 1, c)
-    assert float(sp.gaussian_tail(mom, 1, c, level)) == pytest.approx(norm.sf(level, float(mu), np.sqrt(float(var))), rel=1e-12)
+    assert float(sp.gaussian_tail(mom, 1, c, level)) == pytest.approx(
+        norm.sf(level, float(mu), np.sqrt(float(var))), rel=1e-12
+    )
     mc = sp.monte_carlo(
-        plan, jax.random.key(3), n_paths=4096, dt=0.01,
-        functionals={"above": sp.Event(lambda t, x: jnp.where(jnp.abs(t - 3.0) < 0.005, x[0] - level, -1.0))},
+        plan,
+        jax.random.key(3),
+        n_paths=4096,
+        dt=0.01,
+        functionals={
+            "above": sp.Event(lambda t, x: jnp.where(jnp.abs(t - 3.0) < 0.005, x[0] - level, -1.0))
+        },
     )
     p, se = (float(v) for v in mc.functionals["above"])
     assert p <= float(sp.cantelli_tail(mom, 1, c, level)) + 4 * se

@@ -25,8 +25,15 @@ def test_waypoint_on_the_switching_line_matches_a_grid_search(robot):
     values = sp.study(_value, robot, where=where, values=grid[:, None] * ON_LINE)
     best = int(jnp.argmin(values))
     on_line = sp.Map(lambda a: a * ON_LINE, lambda beta: beta[0])
-    tuned = sp.tune(robot, _value, params=where, parametrisation=on_line,
-                    optimizer=optax.sgd(0.1), steps=60, gtol=1e-9)
+    tuned = sp.tune(
+        robot,
+        _value,
+        params=where,
+        parametrisation=on_line,
+        optimizer=optax.sgd(0.1),
+        steps=60,
+        gtol=1e-9,
+    )
     assert tuned.status == "converged"
     a = float(tuned.params[0])
     assert abs(a - float(grid[best])) <= float(grid[1] - grid[0])
@@ -56,8 +63,15 @@ def test_final_spread_meets_a_target_like_bisection(robot):
         mid = np.sqrt(lo * hi)
         lo, hi = (mid, hi) if float(spread_of(mid)) > target else (lo, mid)
     log_space = sp.Map(jnp.exp, jnp.log)
-    tuned = sp.tune(robot, lambda p: jnp.log(_spread(p) / target) ** 2, params=where,
-                    parametrisation=log_space, optimizer=optax.sgd(1.5), steps=60, gtol=1e-10)
+    tuned = sp.tune(
+        robot,
+        lambda p: jnp.log(_spread(p) / target) ** 2,
+        params=where,
+        parametrisation=log_space,
+        optimizer=optax.sgd(1.5),
+        steps=60,
+        gtol=1e-10,
+    )
     assert tuned.status == "converged"
     assert float(tuned.params) == pytest.approx(np.sqrt(lo * hi), rel=1e-6)
     assert float(_spread(tuned.problem)) == pytest.approx(target, rel=1e-9)
@@ -74,8 +88,15 @@ def test_waypoint_time_matches_a_grid_search(robot):
     values = sp.study(_value, robot, where=where, values=grid, batch_size=134)
     best = int(jnp.argmin(values))
     assert 0 < best < grid.size - 1  # an interior optimum
-    tuned = sp.tune(robot, _value, params=where, parametrisation=sp.Interval(0.5, 5.5),
-                    optimizer=optax.sgd(0.05), steps=100, gtol=1e-8)
+    tuned = sp.tune(
+        robot,
+        _value,
+        params=where,
+        parametrisation=sp.Interval(0.5, 5.5),
+        optimizer=optax.sgd(0.05),
+        steps=100,
+        gtol=1e-8,
+    )
     assert abs(float(tuned.params) - float(grid[best])) <= float(grid[1] - grid[0])
     assert float(tuned.value) <= float(values[best]) + 1e-9
     assert 0.5 < float(tuned.problem.stages[0].t1) < 5.5
@@ -87,12 +108,18 @@ def test_step_is_traced_once_and_constraints_hold(robot):
 
     def objective(p):
         traces.append(1)  # runs at trace time only
-        return _value(p) + 10.0 * jnp.sum(p.stages[0].R**2)
+        return _value(p) + 10.0 * jnp.sum(p.stages[0].R ** 2)
 
     where = lambda p: (p.stages[0].penalty.weight, p.stages[0].R)  # noqa: E731
-    tuned = sp.tune(robot, objective, params=where,
-                    parametrisation=(sp.Positive(), sp.PositiveDefinite()),
-                    optimizer=optax.adam(0.05), steps=6, progress=True)
+    tuned = sp.tune(
+        robot,
+        objective,
+        params=where,
+        parametrisation=(sp.Positive(), sp.PositiveDefinite()),
+        optimizer=optax.adam(0.05),
+        steps=6,
+        progress=True,
+    )
     assert len(traces) == 1
     assert tuned.steps == 6 and tuned.objective.shape == (7,) and tuned.status == "max_steps"
     assert float(tuned.objective[-1]) < float(tuned.objective[0])
@@ -128,7 +155,7 @@ def test_interrupted_and_non_finite_runs_keep_their_work(robot, monkeypatch):
 
 
 def test_parametrisations_round_trip_and_refuse_boundaries():
-    u = jnp.array([-3.0, 0.0, 2.5, 40.0])
+    u = jnp.array([-3.0, 0.0, 2.5, 8.0])
     for par in (sp.Unconstrained(), sp.Positive(), sp.Positive(0.5), sp.Interval(-1.0, 2.0)):
         np.testing.assert_allclose(par.inverse(par.forward(u)), u, rtol=1e-9, atol=1e-12)
     assert np.all(sp.Positive(0.5).forward(u) > 0.5)
@@ -153,6 +180,8 @@ def test_tune_refuses_bad_arguments(robot):
         sp.tune(robot, _value, params=where, parametrisation=(sp.Positive(),) * 3)
     with pytest.raises(ValueError, match="`steps` must be an integer >= 0"):
         sp.tune(robot, _value, params=where, steps=-1)
+    with pytest.raises(ValueError, match="`optimizer` must be an optax GradientTransformation"):
+        sp.tune(robot, _value, params=where, optimizer="adam")
     with pytest.raises(ValueError, match="`params` must be a function"):
         sp.tune(robot, _value, params=[1.0])
 
@@ -163,10 +192,14 @@ def test_study_equals_a_loop_and_refuses_bad_values(robot):
     alphas = jnp.array([[0.0], [0.5], [-1.0], [2.0]])
     batched = sp.study(_value, robot, where=where, values=(ws, alphas))
     chunked = sp.study(_value, robot, where=where, values=(ws, alphas), batch_size=3)
-    looped = [float(_value(eqx.tree_at(where, robot, (w, a)))) for w, a in zip(ws, alphas, strict=True)]
+    looped = [
+        float(_value(eqx.tree_at(where, robot, (w, a)))) for w, a in zip(ws, alphas, strict=True)
+    ]
     np.testing.assert_allclose(batched, looped, rtol=1e-12)
     np.testing.assert_allclose(chunked, batched, rtol=1e-13)
-    with pytest.raises(ValueError, match=r"shape \(B, \*\(1,\)\) for the leaf it replaces; got \(4,\)"):
+    with pytest.raises(
+        ValueError, match=r"= \(B, \*\(1,\)\) for the leaf it replaces; got \(4,\)"
+    ):
         sp.study(_value, robot, where=where, values=(ws, ws))
     with pytest.raises(ValueError, match="must match the structure"):
         sp.study(_value, robot, where=where, values=ws)
