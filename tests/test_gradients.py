@@ -168,7 +168,7 @@ def test_moment_objectives_gradients_against_finite_differences(robot):
     where = lambda m: (m.mean, m.cov, m.energy)  # noqa: E731
     h = 1e-6
     for f in objectives:
-        g = where(jax.grad(f)(mom))
+        g = where(eqx.filter_grad(f)(mom))
         v = [jnp.asarray(rng.standard_normal(x.shape)) for x in where(mom)]
         v[1] = v[1] + jnp.swapaxes(v[1], -1, -2)  # covariances stay symmetric
         moved = [
