@@ -11,6 +11,7 @@ constraint $M$ runs on unchanged.
 
 import diffrax as dfx
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
@@ -57,10 +58,20 @@ class Moments(eqx.Module):
     result: RESULTS
 
 
-def _moment_rhs(t, y, args):
-    """$d/dt$ of $(M, \\text{running cost}, \\text{energy})$ on one stage."""
-    sol, source = args
-    M = y[0]
+def _moment_rhs(s, y, args):
+    """$d/ds$ of $(M, \\text{running cost}, \\text{energy})$ on one stage.
+
+    As in the sweep, the stage is mapped onto $s \\in [0, 1]$, $t = t_k + s L$, so the
+    stage's times reach the solve through `args` and every adjoint differentiates them.
+    """
+    sol, source, t_start, length = args
+    t = t_start + s * length
+    rate = _moment_rate(t, y[0], sol, source)
+    return jax.tree_util.tree_map(lambda r: length * r, rate)
+
+
+def _moment_rate(t, M, sol, source):
+    """$d/dt$ of $(M, \\text{running cost}, \\text{energy})$ at time `t`."""
     c = source(t)
     n = c.A.shape[0]
     loop = closed_loop(sol, c, t)
@@ -105,6 +116,7 @@ def moments(
     *,
     solver: dfx.AbstractSolver = dfx.Dopri8(),
     stepsize_controller: dfx.AbstractStepSizeController = dfx.PIDController(rtol=1e-12, atol=1e-12),
+    adjoint: dfx.AbstractAdjoint = dfx.RecursiveCheckpointAdjoint(),
     max_steps: int | None = 4096,
     throw: bool = True,
 ) -> Moments:
@@ -118,7 +130,14 @@ def moments(
     - `plan`: a [`stochplan_jax.Plan`][] from `solve(..., dense=True)`.
     - `ts`: optional non-decreasing times in $[t_0, t_N]$ at which to report the mean and
       covariance of $X$.
-    - `solver`, `stepsize_controller`, `max_steps`, `throw`: passed to diffrax.
+    - `solver`, `stepsize_controller`, `adjoint`, `max_steps`, `throw`: passed to
+      `diffrax.diffeqsolve` on every stage. Each stage is integrated in its normalised
+      time $s = (t - t_k)/(t_{k+1} - t_k) \\in [0, 1]$, so a controller's `dtmin`,
+      `dtmax`, `step_ts` and `jump_ts` are read in $s$. The default adjoint
+      differentiates with respect to every leaf, the waypoint times included.
+      `BacksolveAdjoint` works too but is impractical here: its adjoint state carries
+      the cotangent of the plan's dense solution (the solver's whole interpolation
+      buffer), which makes it orders of magnitude slower and heavier.
 
     **Returns:**
 
@@ -133,17 +152,23 @@ def moments(
         ts = _check_grid(ts, plan.problem.t0, plan.problem.stages[-1].t1)
     for sol in plan.stages:
         sol._dense(sol.t1)  # a clear error now if the plan has no dense solution
-    return _moments(plan, ts, solver, stepsize_controller, max_steps, throw)
+    return _moments(plan, ts, solver, stepsize_controller, adjoint, max_steps, throw)
 
 
 @eqx.filter_jit
-def _moments(plan, ts, solver, stepsize_controller, max_steps, throw) -> Moments:
+def _moments(plan, ts, solver, stepsize_controller, adjoint, max_steps, throw) -> Moments:
     problem = plan.problem
     n, dtype = problem.n, problem.x0.dtype
     times = problem.times
     xh0 = hat(problem.x0)
     n_grid = 0 if ts is None else ts.shape[0]
-    options = dict(solver=solver, controller=stepsize_controller, max_steps=max_steps, throw=throw)
+    options = dict(
+        solver=solver,
+        controller=stepsize_controller,
+        adjoint=adjoint,
+        max_steps=max_steps,
+        throw=throw,
+    )
     # carry: E{xhat xhat^T} at the last waypoint, M = E{z z^T}, the grid moments, result
     carry = (
         jnp.outer(xh0, xh0),
@@ -191,18 +216,24 @@ def _stage_moments(carry, args, ts, options):
     if sol.segment_start:  # the multiplier is reset from X(t_k)
         T = _reset_map(sol.multiplier_map, n, dtype)
         M = T @ S @ T.T
-    save = jnp.array([tb], dtype) if ts is None else jnp.append(jnp.clip(ts, ta, tb), tb)
+    length = tb - ta
+    one = jnp.ones((), dtype)
+    if ts is None:
+        save = one[None]
+    else:  # the grid in the stage's normalised time, and its end
+        save = jnp.append(jnp.clip((ts - ta) / length, 0.0, 1.0), one)
     zero = jnp.zeros((), dtype)
     ode = dfx.diffeqsolve(
         dfx.ODETerm(_moment_rhs),
         options["solver"],
-        t0=ta,
-        t1=tb,
+        t0=zero,
+        t1=one,
         dt0=None,
         y0=(M, zero, zero),
-        args=(sol, coefficient_source(stage)),
+        args=(sol, coefficient_source(stage), ta, length),
         saveat=dfx.SaveAt(ts=save),
         stepsize_controller=options["controller"],
+        adjoint=options["adjoint"],
         max_steps=options["max_steps"],
         throw=options["throw"],
     )

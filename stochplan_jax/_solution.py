@@ -61,7 +61,8 @@ class StageSolution(eqx.Module):
       $\\Lambda_k = W_k(t_k)^{-1} \\hat N_k(t_k)^T$, so that
       $\\lambda = \\Lambda_k \\hat x(t_k)$; otherwise None.
     - `riccati`: the diffrax solution of $(\\hat P, \\hat N, W)$ with dense output, or None
-      if solved with `dense=False`.
+      if solved with `dense=False`. Its time is the stage's normalised time
+      $s = (t - t_k) / (t_{k+1} - t_k)$; the methods below take $t$.
     - `result`: a [`stochplan_jax.RESULTS`][] code for this stage.
     - `num_steps`: the number of accepted ODE steps.
     - `segment_start`: whether a multiplier is computed at $t_k$: true for the first
@@ -91,7 +92,8 @@ class StageSolution(eqx.Module):
                 "(the default) to evaluate P(t), N(t), W(t), the policy or the moments."
             )
         p = 0 if self.Nhat0 is None else self.Nhat0.shape[1]
-        return unpack_riccati(self.riccati.evaluate(jnp.asarray(t)), self.Phat0.shape[0], p)
+        s = (jnp.asarray(t) - self.t0) / (self.t1 - self.t0)  # the sweep's normalised time
+        return unpack_riccati(self.riccati.evaluate(s), self.Phat0.shape[0], p)
 
     def Phat(self, t: ArrayLike) -> Float[Array, "n+1 n+1"]:
         """$\\hat P_k(t) = [[P, p], [p^T, \\rho]]$ at time `t` in the stage."""

@@ -21,9 +21,21 @@ from ._solution import RESULTS, Plan, StageSolution, pack_riccati, unpack_riccat
 _GRAMIAN_RCOND = 1e-9
 
 
-def _riccati_rhs(t: Scalar, y: Float[Array, " size"], args: tuple) -> Float[Array, " size"]:
-    """$d/dt$ of the packed $(\\hat P, \\hat N, W)$ on one stage (run backward in time)."""
-    source, n1, p = args
+def _riccati_rhs(s: Scalar, y: Float[Array, " size"], args: tuple) -> Float[Array, " size"]:
+    """$d/ds$ of the packed $(\\hat P, \\hat N, W)$ on one stage (run backward in time).
+
+    The stage $[t_k, t_{k+1}]$ is mapped onto $s \\in [0, 1]$, $t = t_k + s\\,L$,
+    $L = t_{k+1} - t_k$, so the right-hand side is $L$ times the one in $t$. The times then
+    enter through `args` only, and every diffrax adjoint (BacksolveAdjoint included, which
+    does not differentiate the integration limits) gives gradients with respect to them.
+    """
+    source, n1, p, t_start, length = args
+    rate = _riccati_rate(t_start + s * length, y, source, n1, p)
+    return length * rate
+
+
+def _riccati_rate(t, y, source, n1: int, p: int) -> Float[Array, " size"]:
+    """$d/dt$ of the packed $(\\hat P, \\hat N, W)$ at time `t`."""
     c = source(t)
     Ph, Nh, _, _ = unpack_riccati(y, n1, p)
     PB_S = Ph @ c.Bhat + c.Shat
@@ -71,14 +83,16 @@ def _sweep_stage(stage, t_start, y1, segment_start, options, check) -> StageSolu
     n1 = y1[0].shape[0]
     p = 0 if len(y1) == 1 else y1[1].shape[1]
     # one flat state vector: fewer leaves, fewer small ops in every solver stage
+    length = stage.t1 - t_start
+    one = jnp.ones((), length.dtype)
     sol = dfx.diffeqsolve(
         dfx.ODETerm(_riccati_rhs),
         options["solver"],
-        t0=stage.t1,
-        t1=t_start,
-        dt0=None if dt0 is None else -abs(dt0),
+        t0=one,  # normalised time s: from the stage's end (s = 1) back to its start
+        t1=jnp.zeros_like(one),
+        dt0=None if dt0 is None else -abs(dt0) / length,
         y0=pack_riccati(*y1),
-        args=(coefficient_source(stage), n1, p),
+        args=(coefficient_source(stage), n1, p, t_start, length),
         saveat=dfx.SaveAt(t1=True, dense=options["dense"]),
         stepsize_controller=options["stepsize_controller"],
         adjoint=options["adjoint"],
@@ -162,7 +176,14 @@ def solve(
 
     - `problem`: the [`stochplan_jax.Problem`][].
     - `solver`, `stepsize_controller`, `adjoint`, `max_steps`: passed to
-      `diffrax.diffeqsolve` for every stage. The default 8th-order Dopri8 at
+      `diffrax.diffeqsolve` for every stage. Each stage is integrated in its normalised
+      time $s = (t - t_k)/(t_{k+1} - t_k)$, from 1 back to 0, so a controller's `dtmin`,
+      `dtmax`, `step_ts` and `jump_ts` are read in $s$ (`dt0` is in $t$ and converted).
+      The waypoint times therefore reach diffrax as arguments, and every adjoint gives
+      gradients with respect to every leaf of the problem, the times included: the
+      default `RecursiveCheckpointAdjoint` (discretise-then-optimise), `DirectAdjoint`,
+      `BacksolveAdjoint` (optimise-then-discretise, O(1) memory; needs `dense=False`),
+      and `ForwardMode` under `jax.jacfwd`. The default 8th-order Dopri8 at
       `rtol = atol = 1e-12` gives about 1e-14 relative error on the robot's value and
       about 1e-9 on the (badly scaled, ~3e10) investment problem; Tsit5 needs several times
       more steps for the same accuracy.
@@ -178,6 +199,13 @@ def solve(
     A [`stochplan_jax.Plan`][].
     """
     _check_precision(problem, stepsize_controller)
+    if dense and isinstance(adjoint, dfx.BacksolveAdjoint):
+        raise ValueError(
+            "`adjoint=BacksolveAdjoint()` cannot differentiate a dense solution (diffrax "
+            "supports it only for values at the end of each solve): pass `dense=False` "
+            "(the value, cost-to-go and multipliers need no dense output), or use the "
+            "default `RecursiveCheckpointAdjoint()`."
+        )
     return _solve(problem, solver, stepsize_controller, adjoint, dt0, max_steps, dense, throw)
 
 

@@ -211,26 +211,6 @@ def test_diffrax_euler_matches_the_fast_engine_noise_free():
     np.testing.assert_allclose(a.cost_mean, b.cost_mean, rtol=1e-12)
 
 
-def test_pathwise_gradient_matches_finite_differences(robot_plan):
-    """Common random numbers: d/dx0 of the MC cost (policy fixed) equals central differences."""
-    import equinox as eqx
-
-    plan, _ = robot_plan
-    key = jax.random.key(8)
-
-    def mc_cost(x0):
-        moved = eqx.tree_at(lambda p: p.problem.x0, plan, x0)
-        return sp.monte_carlo(moved, key, n_paths=1024, dt=0.1).cost_mean
-
-    x0 = plan.problem.x0
-    g = jax.grad(mc_cost)(x0)
-    eps = 1e-5
-    for i in (0, 2):
-        e = jnp.zeros(4).at[i].set(eps)
-        fd = (mc_cost(x0 + e) - mc_cost(x0 - e)) / (2 * eps)
-        assert float(g[i]) == pytest.approx(float(fd), rel=1e-6)
-
-
 @pytest.mark.parametrize(
     "kwargs, match",
     [

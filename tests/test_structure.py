@@ -173,11 +173,12 @@ def test_moments_jit_grad_and_vmap(robot):
 
     def var_x(w):  # variance of x(3) as a function of the first waypoint weight
         p = eqx.tree_at(lambda p: p.stages[0].penalty.weight, robot, w)
-        return sp.moments(sp.solve(p)).cov[1][0, 0]
+        # a small max_steps: reverse mode carries a cotangent for the whole dense buffer
+        return sp.moments(sp.solve(p, max_steps=256)).cov[1][0, 0]
 
     w, h = jnp.array(7.0), 1e-4
     fd = (var_x(w + h) - var_x(w - h)) / (2 * h)
-    assert float(jax.grad(var_x)(w)) == pytest.approx(float(fd), rel=1e-5)
+    assert float(jax.jit(jax.grad(var_x))(w)) == pytest.approx(float(fd), rel=1e-5)
 
     ws = jnp.array([1.0, 7.0, 20.0])
     batched = jax.vmap(

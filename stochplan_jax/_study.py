@@ -1,0 +1,76 @@
+"""Vectorised studies: one function of a problem over a batch of variants, in one call."""
+
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import numpy as np
+from jaxtyping import PyTree
+
+from ._problem import Problem
+
+
+def study(
+    fn: Callable[[Problem], PyTree],
+    problem: Problem,
+    *,
+    where: Callable[[Problem], PyTree],
+    values: PyTree,
+    batch_size: int | None = None,
+) -> PyTree:
+    """Evaluate `fn` on variants of `problem`, vectorised with `jax.vmap`.
+
+    Variant $i$ is `problem` with the leaves that `where` names replaced by `values`
+    sliced at $i$ on their leading axis (as `eqx.tree_at` would replace them). The whole
+    batch is one compiled computation; `batch_size` splits it into vmapped chunks run one
+    after another (`jax.lax.map`), bounding memory (a dense plan holds the solver's
+    interpolation buffers per variant). The call is `filter_jit`-compiled and
+    differentiable, so `jax.grad` of a sum over a study works too.
+
+    **Arguments:**
+
+    - `fn`: `problem -> pytree of arrays`, e.g. `lambda p: sp.solve(p, dense=False).value`.
+    - `problem`: the base [`stochplan_jax.Problem`][].
+    - `where`: `problem -> leaf or pytree of leaves`, as for `eqx.tree_at`.
+    - `values`: the new leaves, matching `where(problem)` with one leading batch axis on
+      every leaf (all of one length `B`).
+    - `batch_size`: the most variants vmapped at once (None: all `B`).
+
+    **Returns:**
+
+    `fn`'s output with a leading axis of length `B`.
+    """
+    old = where(problem)
+    if jax.tree_util.tree_structure(old) != jax.tree_util.tree_structure(values):
+        raise ValueError(
+            "`values` must match the structure of `where(problem)` "
+            f"({jax.tree_util.tree_structure(old)}); got {jax.tree_util.tree_structure(values)}."
+        )
+    sizes = set()
+    for leaf_old, leaf_new in zip(
+        jax.tree_util.tree_leaves(old), jax.tree_util.tree_leaves(values), strict=True
+    ):
+        shape_old, shape_new = np.shape(leaf_old), np.shape(leaf_new)
+        if shape_new[1:] != shape_old or len(shape_new) != len(shape_old) + 1:
+            raise ValueError(
+                f"each leaf of `values` must have shape (B, *leaf) = (B, *{shape_old}) "
+                f"for the leaf it replaces; got {shape_new}."
+            )
+        sizes.add(shape_new[0])
+    if len(sizes) != 1:
+        raise ValueError(
+            f"the leaves of `values` must share one batch length; got {sorted(sizes)}."
+        )
+    if batch_size is not None and not (isinstance(batch_size, int) and batch_size >= 1):
+        raise ValueError(f"`batch_size` must be a positive integer or None; got {batch_size!r}.")
+    return _study(fn, problem, where, values, batch_size)
+
+
+@eqx.filter_jit
+def _study(fn, problem, where, values, batch_size):
+    def one(v):
+        return fn(eqx.tree_at(where, problem, v))
+
+    if batch_size is None:
+        return jax.vmap(one)(values)
+    return jax.lax.map(one, values, batch_size=batch_size)
