@@ -28,3 +28,16 @@ def investment():
     from stochplan_jax import examples
 
     return examples.investment()
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_executables():
+    """Drop JAX's compiled executables after each test module.
+
+    Every XLA:CPU executable holds a dozen or so memory mappings for its JIT code. One
+    pytest process compiles thousands of programs, and without this the process crosses
+    Linux's `vm.max_map_count` (65530 by default) before the suite ends; XLA's compiler
+    then segfaults when its next mapping fails.
+    """
+    yield
+    jax.clear_caches()
