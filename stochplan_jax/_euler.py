@@ -119,6 +119,9 @@ def simulate_paths(
         if table.resets:
             Lam = table.multiplier_map
             lam = None if Lam is None else matvec(Lam, jnp.concatenate([x, ones]))
+        elif lam is not None:  # held: the first p_k entries (precommitted: fewer ahead)
+            p_k = table.F.shape[-1] - n - 1
+            lam = lam[:p_k] if p_k else None
         G = table.G
         d = G.shape[-1]
 

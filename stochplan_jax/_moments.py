@@ -92,6 +92,19 @@ def _reset_map(Lam, n: int, dtype) -> Float[Array, "n+p+1 n+1"]:
     return jnp.concatenate(rows, axis=0)
 
 
+def held_multipliers(sol) -> int:
+    """$p_k$: how many multiplier entries stage solution `sol`'s policy uses."""
+    return 0 if sol.Nhat0 is None else sol.Nhat0.shape[1]
+
+
+def _keep_multipliers(M, n: int, p: int):
+    r"""$E\{z z^T\}$ for $z = (x, \lambda_{:p}, 1)$ from that of $(x, \lambda, 1)$."""
+    if M.shape[0] == n + p + 1:
+        return M
+    idx = jnp.array([*range(n + p), M.shape[0] - 1])
+    return M[idx][:, idx]
+
+
 def _check_grid(ts, t0, tN):
     ts = as_float_array(ts, "ts")
     if ts.ndim != 1:
@@ -122,8 +135,10 @@ def moments(
 ) -> Moments:
     """Propagate the exact mean and covariance of the closed loop under the plan's policy.
 
-    The multiplier $\\lambda_k$ is computed from the realised $X(t_k)$ at each waypoint
-    and held until $t_{k+1}$ (the optimal stagewise policy).
+    Stagewise plan: the multiplier $\\lambda_k$ is computed from the realised $X(t_k)$ at
+    each constrained waypoint and held until the next (the optimal stagewise policy).
+    Precommitted plan: $\\lambda$ is computed once at $t_0$ and stage $k$ uses its
+    first $p_k$ entries.
 
     **Arguments:**
 
@@ -178,7 +193,10 @@ def _moments(plan, ts, solver, stepsize_controller, adjoint, max_steps, throw) -
         RESULTS.successful,
     )
     outs = []
-    for run in reversed(_runs(problem.stages)):
+    runs = _runs(problem.stages)
+    if plan.formulation == "precommitted":  # swept stage by stage: so are the moments
+        runs = [[k] for k in reversed(range(len(problem.stages)))]
+    for run in reversed(runs):
         run = run[::-1]  # forward in time
         if len(run) == 1:
             k = run[0]
@@ -216,6 +234,8 @@ def _stage_moments(carry, args, ts, options):
     if sol.segment_start:  # the multiplier is reset from X(t_k)
         T = _reset_map(sol.multiplier_map, n, dtype)
         M = T @ S @ T.T
+    else:  # the multiplier is held: its first p_k entries (precommitted: fewer ahead)
+        M = _keep_multipliers(M, n, held_multipliers(sol))
     length = tb - ta
     one = jnp.ones((), dtype)
     if ts is None:

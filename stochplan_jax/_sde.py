@@ -133,6 +133,9 @@ def _one_path(plan, tables, key, sign, functionals, save, engine):
         if table.resets:
             Lam = table.multiplier_map
             lam = None if Lam is None else Lam @ jnp.concatenate([x, jnp.ones((1,), dtype)])
+        elif lam is not None:  # held: the first p_k entries (precommitted: fewer ahead)
+            p_k = 0 if sol.Nhat0 is None else sol.Nhat0.shape[1]
+            lam = lam[:p_k] if p_k else None
         args = (sol, source, lam, stratonovich)
         ode = dfx.ODETerm(_drift)
         terms = ode if bm is None else dfx.MultiTerm(ode, dfx.ControlTerm(_diffusion, bm))

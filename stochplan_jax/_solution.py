@@ -150,7 +150,10 @@ class Plan(eqx.Module):
       sweep, i.e. of the latest failing stage (earlier stages then inherit non-finite
       values); `stages[k].result` has each stage's own code.
     - `formulation`: `"stagewise"`: each waypoint constraint holds conditionally on the
-      state at the previous waypoint (the paper's dynamic programme).
+      state at the previous constrained waypoint (the paper's dynamic programme), or
+      `"precommitted"`: each holds for the unconditional mean from $(t_0, x_0)$, with all
+      multipliers fixed at $t_0$ (only stage 0 starts a segment; stage $k$ holds the first
+      $p_k$ entries of $\\lambda$).
     """
 
     problem: Problem
@@ -207,6 +210,12 @@ class Plan(eqx.Module):
         """
         sol = self._stage(k)
         xh = hat(self._state(x))
+        if self.formulation == "precommitted" and not sol.segment_start:
+            raise ValueError(
+                f"a precommitted plan has a cost-to-go from t0 only (stage 0); got stage {k}. "
+                "Its multipliers are fixed at t0 for the mean from (t0, x0), so the "
+                "problem from a later (t_k, x) is a different one: solve it afresh."
+            )
         if sol.segment_start:
             return xh @ sol.Jhat @ xh
         value = xh @ sol.Phat0 @ xh
@@ -229,6 +238,12 @@ class Plan(eqx.Module):
         no constraint follows before the next re-planning point.
         """
         sol = self._stage(k)
+        if self.formulation == "precommitted" and not sol.segment_start:
+            raise ValueError(
+                f"a precommitted plan computes its multiplier at t0 only (stage 0); got "
+                f"stage {k}. Stage {k} holds the first p_k entries of "
+                "`plan.multiplier(0, x0)`."
+            )
         if not sol.segment_start:
             raise ValueError(
                 f"stage {k} follows a boundary without a constraint: it keeps the "

@@ -131,6 +131,8 @@ def _sweep_stage(stage, t_start, y1, segment_start, options, check) -> StageSolu
     )
 
 
+FORMULATIONS = ("stagewise", "precommitted")
+
 _SINGULAR_MESSAGE = (
     "the Gramian W(t_k) of this stage's constraint is singular, so the waypoint "
     "E{C X(t_{k+1})} = alpha cannot be reached from every state. Likely causes: the "
@@ -158,8 +160,9 @@ def solve(
     max_steps: int | None = 4096,
     dense: bool = True,
     throw: bool = True,
+    formulation: str = "stagewise",
 ) -> Plan:
-    """Solve the stagewise problem by the backward sweep of Prop. 2.3.
+    """Solve the problem by a backward sweep: stagewise (Prop. 2.3) or precommitted.
 
     On each stage, from $t_{k+1}$ back to $t_k$, diffrax integrates the perturbed
     Riccati equation for $\\hat P$ (with $\\Pi(P)_{kl} = \\mathrm{tr}(G_k^T P G_l)$), the
@@ -171,6 +174,18 @@ def solve(
     takes the penalty jump only and $\\hat N$, $W$ run on, so the multiplier is computed
     at the previous constrained waypoint (or $t_0$) and held until the next one. Splitting
     a stage without adding a constraint therefore leaves the problem unchanged.
+
+    With `formulation="precommitted"` the constraints hold for the unconditional mean,
+    $E^{t_0, x_0}\\{C X(t_{k+1})\\} = \\alpha_{k+1}$, as problems (2.1)/(2.2) are printed.
+    All multipliers are fixed at $t_0$: $\\hat P$ takes the penalty jumps only, each
+    waypoint's $\\hat N_j$ starts at $\\hat C_j^T$ at $t_j$ and runs back through every
+    earlier stage (stage $k$'s $\\hat N$ holds the columns of the waypoints after $t_k$,
+    the latest first), the joint Gramian $W$ has blocks
+    $W_{ij}' = -N_i^T \\hat B R^{-1} \\hat B^T N_j$, zero at $\\min(t_i, t_j)$, and
+    $\\lambda = W(t_0)^{-1} \\hat N(t_0)^T \\hat x_0$. On stage $k$ the policy uses the
+    first $p_k$ entries of $\\lambda$ (the waypoints still ahead). For two or more
+    constrained waypoints its value is lower than the stagewise one (which it
+    relaxes); it is not time-consistent.
 
     **Arguments:**
 
@@ -193,11 +208,19 @@ def solve(
       `dense=False` keeps only the values at the waypoints (less memory).
     - `throw`: raise on a singular Gramian or a failed ODE solve; with False, report it
       in `plan.result` and `plan.stages[k].result`.
+    - `formulation`: `"stagewise"` (the paper's dynamic programme: each constraint holds
+      given the state at the previous constrained waypoint) or `"precommitted"` (each
+      holds for the mean from $(t_0, x_0)$). `plan.formulation` records it.
 
     **Returns:**
 
     A [`stochplan_jax.Plan`][].
     """
+    if formulation not in FORMULATIONS:
+        raise ValueError(
+            f"`formulation` must be one of {', '.join(map(repr, FORMULATIONS))}; "
+            f"got {formulation!r}."
+        )
     _check_precision(problem, stepsize_controller)
     if dense and isinstance(adjoint, dfx.BacksolveAdjoint):
         raise ValueError(
@@ -205,6 +228,10 @@ def solve(
             "supports it only for values at the end of each solve): pass `dense=False` "
             "(the value, cost-to-go and multipliers need no dense output), or use the "
             "default `RecursiveCheckpointAdjoint()`."
+        )
+    if formulation == "precommitted":
+        return _solve_precommitted(
+            problem, solver, stepsize_controller, adjoint, dt0, max_steps, dense, throw
         )
     return _solve(problem, solver, stepsize_controller, adjoint, dt0, max_steps, dense, throw)
 
@@ -260,6 +287,68 @@ def _solve(problem, solver, stepsize_controller, adjoint, dt0, max_steps, dense,
     xh0 = hat(problem.x0)
     value = xh0 @ solutions[0].Jhat @ xh0
     return Plan(problem=problem, stages=solutions, value=value, result=result)
+
+
+@eqx.filter_jit
+def _solve_precommitted(
+    problem, solver, stepsize_controller, adjoint, dt0, max_steps, dense, throw
+):
+    r"""The precommitted sweep: one segment from $t_0$, every constraint's $\hat N$ kept."""
+    options = dict(
+        solver=solver,
+        stepsize_controller=stepsize_controller,
+        adjoint=adjoint,
+        dt0=dt0,
+        max_steps=max_steps,
+        dense=dense,
+        throw=throw,
+    )
+    n, dtype = problem.n, problem.x0.dtype
+    stages = problem.stages
+    starts = [problem.t0, *(s.t1 for s in stages[:-1])]
+    carry = (jnp.zeros((n + 1, n + 1), dtype), None, None, None)
+    message = (
+        "the joint Gramian W(t_0) of the waypoint constraints is singular, so the "
+        "unconditional means E{C_k X(t_k)} = alpha_k cannot all be reached from x0. "
+        "Likely causes: an output the control cannot move, or constraints at different "
+        "waypoints that ask for dependent things. Pass `throw=False` to get "
+        "`plan.result` instead of this error."
+    )
+    solutions: list[StageSolution] = []
+    # stage by stage (no scan): the width of N grows at every constrained waypoint
+    for k in reversed(range(len(stages))):
+        y1 = _terminal_precommitted(stages[k], carry, n, dtype)
+        sol = _sweep_stage(stages[k], starts[k], y1, k == 0, options, (0, (message,)))
+        solutions.append(sol)
+        carry = (sol.Phat0, sol.Nhat0, sol.W0, sol.W_scale)
+    solutions = tuple(reversed(solutions))
+    result = RESULTS.successful
+    for sol in solutions:
+        result = RESULTS.where(sol.result != RESULTS.successful, sol.result, result)
+    xh0 = hat(problem.x0)
+    value = xh0 @ solutions[0].Jhat @ xh0
+    return Plan(
+        problem=problem, stages=solutions, value=value, result=result, formulation="precommitted"
+    )
+
+
+def _terminal_precommitted(stage: Stage, carry: tuple, n: int, dtype) -> tuple:
+    r"""Precommitted jump at a stage's end: the penalty on $\hat P$; a new block of $\hat N$.
+
+    A constraint appends its $\hat C^T$ as new columns of $\hat N$, and zero rows and
+    columns to $W$ and its scale $V$: the new blocks $W_{ij}$ start at zero at $t_j$.
+    """
+    P, Nh, W, V = carry
+    P = P + _penalty_matrix(stage, n, dtype)
+    if stage.constraint is None:
+        return (P,) if Nh is None else (P, Nh, W, V)
+    Chat_T = hat_output(stage.constraint.C, stage.constraint.alpha).T
+    p = Chat_T.shape[1]
+    if Nh is None:
+        return P, Chat_T, jnp.zeros((p, p), dtype), jnp.zeros((p,), dtype)
+    q = Nh.shape[1]
+    W = jnp.zeros((q + p, q + p), dtype).at[:q, :q].set(W)
+    return P, jnp.concatenate([Nh, Chat_T], axis=1), W, jnp.concatenate([V, jnp.zeros(p, dtype)])
 
 
 def _singular_message(stages, k: int) -> str:

@@ -15,7 +15,7 @@ from . import examples  # noqa: E402
 from ._io import monte_carlo_dict, read_problem_file, result_dict, write_json_atomic  # noqa: E402
 from ._moments import moments  # noqa: E402
 from ._simulate import monte_carlo  # noqa: E402
-from ._sweep import solve  # noqa: E402
+from ._sweep import FORMULATIONS, solve  # noqa: E402
 
 
 def _fmt(x) -> str:
@@ -25,14 +25,19 @@ def _fmt(x) -> str:
     return "[" + ", ".join(f"{v:.6g}" for v in arr) + "]"
 
 
+_READINGS = {
+    "stagewise": "each waypoint constraint holds given the state at the previous waypoint",
+    "precommitted": "each waypoint constraint holds for the mean from (t0, x0)",
+}
+
+
 def summary(result: dict, problem) -> str:
     """A short human-readable summary of a result dict from `result_dict`."""
     s0 = problem.stages[0]
     lines = [
         f"problem      {result['name']}  (n={problem.n}, m={s0.m}, d={s0.d}, "
         f"{len(problem.stages)} stage{'s' if len(problem.stages) > 1 else ''})",
-        f"formulation  {result['formulation']} (each waypoint constraint holds given the "
-        "state at the previous waypoint)",
+        f"formulation  {result['formulation']} ({_READINGS[result['formulation']]})",
         f"value        J_0(x0) = {result['value']:.10g}",
         f"expected     cost of the policy (exact moments) = {result['expected_cost']:.10g}"
         f"  (relative difference {result['relative_identity_error']:.1e})",
@@ -83,7 +88,7 @@ def _solve_command(args) -> int:
         name, problem = "robot (built-in example, paper Sec. 4)", examples.robot()
     else:
         name, problem = read_problem_file(args.file)
-    plan = solve(problem)
+    plan = solve(problem, formulation=args.formulation)
     mom = moments(plan)
     result = result_dict(name, plan, mom)
     print(summary(result, problem))
@@ -164,6 +169,14 @@ def main(argv: list[str] | None = None) -> int:
         help="problem file (.json or .toml); default: the built-in robot example",
     )
     p_solve.add_argument("--out", default=None, help="write the result as JSON here")
+    p_solve.add_argument(
+        "--formulation",
+        choices=FORMULATIONS,
+        default="stagewise",
+        help="stagewise (default; the paper's dynamic programme: each constraint holds "
+        "given the state at the previous waypoint) or precommitted (each holds for the "
+        "mean from (t0, x0): the printed problem's exact optimum)",
+    )
     mc = p_solve.add_argument_group("Monte Carlo (optional)")
     mc.add_argument("--paths", type=_count, default=None, help="simulate this many paths")
     mc.add_argument("--dt", type=float, default=1e-3, help="nominal step size (default 1e-3)")

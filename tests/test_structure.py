@@ -166,20 +166,13 @@ def test_diffrax_options_pass_through(robot):
     assert float(direct.value) == pytest.approx(ref, rel=1e-12)
 
 
-def test_moments_jit_grad_and_vmap(robot):
+def test_moments_jit_and_vmap(robot):
     ts = jnp.linspace(0.0, 6.0, 7)
     cost = jax.jit(lambda p, ts: sp.moments(sp.solve(p), ts).expected_cost)(robot, ts)
     assert float(cost) == pytest.approx(float(sp.solve(robot).value), rel=1e-8)
 
-    def var_x(w):  # variance of x(3) as a function of the first waypoint weight
-        p = eqx.tree_at(lambda p: p.stages[0].penalty.weight, robot, w)
-        # a small max_steps: reverse mode carries a cotangent for the whole dense buffer
-        return sp.moments(sp.solve(p, max_steps=256)).cov[1][0, 0]
-
-    w, h = jnp.array(7.0), 1e-4
-    fd = (var_x(w + h) - var_x(w - h)) / (2 * h)
-    assert float(jax.jit(jax.grad(var_x))(w)) == pytest.approx(float(fd), rel=1e-5)
-
+    # the gradient through `moments` is checked against finite differences in
+    # test_tuning (the spread objective) and test_gradients (the objectives' chain)
     ws = jnp.array([1.0, 7.0, 20.0])
     batched = jax.vmap(
         lambda w: sp.solve(eqx.tree_at(lambda p: p.stages[0].penalty.weight, robot, w), dense=False).value

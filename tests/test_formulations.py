@@ -1,0 +1,147 @@
+"""The precommitted formulation against the stagewise one, exact moments, a brute-force
+dual, Monte Carlo and finite differences."""
+
+import json
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.optimize
+from helpers import random_problem
+
+import stochplan_jax as sp
+from stochplan_jax import cli
+
+PRE = "precommitted"
+
+
+def _scaled_investment():
+    return sp.examples.investment(P0=1.0, weight=0.5)
+
+
+@pytest.mark.parametrize("name", ["robot", "investment"])
+def test_identity_and_unconditional_residuals(name, robot):
+    problem = robot if name == "robot" else _scaled_investment()
+    plan = sp.solve(problem, formulation=PRE)
+    assert plan.formulation == PRE
+    mom = sp.moments(plan)
+    assert float(mom.expected_cost) == pytest.approx(float(plan.value), rel=1e-8)
+    for k, stage in enumerate(problem.stages):
+        if stage.constraint is not None:  # E{C X(t_k)} = alpha_k for the mean from x0
+            np.testing.assert_allclose(mom.residuals[k], 0.0, atol=1e-8)
+    stagewise = sp.solve(problem)
+    assert float(plan.value) < float(stagewise.value)  # two or more constraints: lower
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_never_above_stagewise_and_equal_for_one_stage(seed):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 4))
+    ranks = [int(rng.integers(0, n + 1)) for _ in range(3)]
+    multi = random_problem(seed, n, 2, 2, 3, constraint_ranks=ranks)
+    pre, stw = sp.solve(multi, formulation=PRE), sp.solve(multi)
+    assert float(pre.value) <= float(stw.value) * (1 + 1e-10)
+    mom = sp.moments(pre)
+    assert float(mom.expected_cost) == pytest.approx(float(pre.value), rel=1e-8)
+    for k, r in enumerate(mom.residuals):
+        if r is not None:
+            np.testing.assert_allclose(r, 0.0, atol=1e-8, err_msg=f"stage {k}")
+    one = random_problem(seed, n, 2, 2, 1, constraint_ranks=[max(1, ranks[0])])
+    assert float(sp.solve(one, formulation=PRE).value) == pytest.approx(
+        float(sp.solve(one).value), rel=1e-11
+    )
+    # constraints only at the end: one segment either way, the same problem
+    last_only = random_problem(seed, n, 2, 2, 3, constraint_ranks=[0, 0, n])
+    assert float(sp.solve(last_only, formulation=PRE).value) == pytest.approx(
+        float(sp.solve(last_only).value), rel=1e-11
+    )
+
+
+def _with_multiplier(plan, lam):
+    """The plan whose policy holds the multiplier `lam` (whatever x0 is)."""
+    Lam = plan.stages[0].multiplier_map
+    fixed = jnp.zeros_like(Lam).at[:, -1].set(lam)  # lam = fixed @ (x0, 1)
+    return eqx.tree_at(lambda p: p.stages[0].multiplier_map, plan, fixed)
+
+
+def test_multipliers_maximise_the_lagrangian_dual(robot):
+    """Brute force: g(lam) = E{cost} + 2 lam . r, from exact moments, maximised by scipy.
+
+    For a fixed multiplier the plan's policy minimises the Lagrangian, so g is the dual
+    function: concave, maximal where every residual r vanishes, its maximum the value.
+    """
+    plan = sp.solve(robot, formulation=PRE)
+    constrained = [k for k, s in enumerate(robot.stages) if s.constraint is not None]
+
+    @jax.jit
+    def dual(lam):
+        mom = sp.moments(_with_multiplier(plan, lam))
+        r = jnp.concatenate([mom.residuals[k] for k in reversed(constrained)])  # latest first
+        return mom.expected_cost + 2 * lam @ r, r
+
+    lam_star = np.asarray(plan.multiplier(0, robot.x0))
+    res = scipy.optimize.minimize(
+        lambda x: -float(dual(jnp.asarray(x))[0]),
+        np.zeros_like(lam_star),
+        method="BFGS",
+        options={"gtol": 1e-9},
+    )
+    assert -res.fun == pytest.approx(float(plan.value), rel=1e-8)
+    np.testing.assert_allclose(res.x, lam_star, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(dual(jnp.asarray(lam_star))[1], 0.0, atol=1e-8)
+    assert float(dual(jnp.asarray(lam_star) + 0.1)[0]) < float(plan.value)  # a maximum
+
+
+def test_monte_carlo_agrees(robot):
+    plan = sp.solve(robot, formulation=PRE)
+    mc = sp.monte_carlo(plan, jax.random.key(3), n_paths=20_000, dt=1e-3, progress=False)
+    mom = sp.moments(plan)
+    assert abs(float(mc.cost_mean) - float(mom.expected_cost)) <= 4 * float(mc.cost_stderr) + 0.05
+    for k in (1, 2):
+        err = np.abs(np.asarray(mc.mean[k]) - np.asarray(mom.mean[k]))
+        assert np.all(err <= 4 * np.asarray(mc.mean_stderr[k]) + 5e-3), (k, err)
+
+
+def test_value_gradients_match_finite_differences(robot):
+    def value(w, beta):
+        p = eqx.tree_at(
+            lambda p: (p.stages[0].penalty.weight, p.stages[1].constraint.alpha), robot, (w, beta)
+        )
+        return sp.solve(p, formulation=PRE, dense=False).value
+
+    w, beta = jnp.array(7.0), robot.stages[1].constraint.alpha
+    gw, gb = jax.grad(value, argnums=(0, 1))(w, beta)
+    h = 1e-5
+    fd_w = (value(w + h, beta) - value(w - h, beta)) / (2 * h)
+    assert float(gw) == pytest.approx(float(fd_w), rel=1e-6)
+    e = jnp.eye(beta.shape[0])[2]
+    fd_b = (value(w, beta + h * e) - value(w, beta - h * e)) / (2 * h)
+    assert float(gb[2]) == pytest.approx(float(fd_b), rel=1e-6)
+
+
+def test_precommitted_plan_refuses_what_it_does_not_have(robot):
+    plan = sp.solve(robot, formulation=PRE)
+    with pytest.raises(ValueError, match=r"cost-to-go from t0 only \(stage 0\); got stage 1"):
+        plan.cost_to_go(1, robot.x0)
+    with pytest.raises(ValueError, match=r"multiplier at t0 only \(stage 0\); got stage 1"):
+        plan.multiplier(1, robot.x0)
+    with pytest.raises(ValueError, match=r"`formulation` must be one of 'stagewise', "):
+        sp.solve(robot, formulation="pre")
+    lam = plan.multiplier(0, robot.x0)
+    p1 = plan.stages[1].W0.shape[0]  # stage 1 holds the first p_1 entries
+    u = plan.control(1, 4.0, robot.x0, lam[:p1])
+    assert u.shape == (2,) and bool(jnp.all(jnp.isfinite(u)))
+
+
+def test_cli_formulation_flag(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    assert cli.main(["solve", "--formulation", PRE, "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "precommitted (each waypoint constraint holds for the mean from (t0, x0))" in printed
+    result = json.loads(out.read_text())
+    assert result["formulation"] == PRE
+    assert result["value"] == pytest.approx(
+        float(sp.solve(sp.examples.robot(), formulation=PRE).value)
+    )
