@@ -1,6 +1,7 @@
 """stochplan_jax: stochastic trajectory planning for linear SDEs with multiplicative noise."""
 
 from . import examples as examples
+from ._compare import compare_policies as compare_policies
 from ._engines import AbstractEngine as AbstractEngine
 from ._engines import DiffraxEngine as DiffraxEngine
 from ._engines import EulerMaruyama as EulerMaruyama

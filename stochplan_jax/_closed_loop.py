@@ -40,7 +40,37 @@ def closed_loop(sol: StageSolution, c: Coefficients, t) -> ClosedLoop:
     n = c.A.shape[0]
     K, L = stage_gains(sol, c, t)
     parts = [-K[:, :n]] + ([] if L is None else [-L]) + [-K[:, n:]]
-    Uu = jnp.concatenate(parts, axis=1)
+    return _loop(c, jnp.concatenate(parts, axis=1))
+
+
+def replanning_loop(sol: StageSolution, c: Coefficients, t) -> ClosedLoop:
+    r"""The closed loop of the re-planning policy at time `t`, in $z = \hat x = (x, 1)$.
+
+    The multiplier is re-solved from the current state at every instant,
+    $\lambda(t) = W(t)^{-1} \hat N(t)^T \hat x(t)$, so
+    $u = -R^{-1}(\hat B^T(\hat P + \hat N W^{-1} \hat N^T) + \hat S^T)\hat x$: the
+    paper's "equivalent feedback form". Its gain grows like $1/(t_{k+1} - t)$ towards a
+    constrained waypoint, where $W \to 0$.
+
+    **Arguments:**
+
+    - `sol`: the stage's solution (dense, stagewise).
+    - `c`: the stage's coefficients at `t`.
+    - `t`: the time, before the stage's end if a constraint ends it.
+
+    **Returns:**
+
+    The [`ClosedLoop`][], with `nz = n + 1`.
+    """
+    K, L = stage_gains(sol, c, t)
+    if L is not None:
+        K = K + L @ jnp.linalg.solve(sol.W(t), sol.Nhat(t).T)
+    return _loop(c, -K)
+
+
+def _loop(c: Coefficients, Uu) -> ClosedLoop:
+    """Drift, control and cost matrices in $z$ from the control map $u = U_u z$."""
+    n = c.A.shape[0]
     nz = Uu.shape[1]
     Ex = jnp.eye(n, nz, dtype=Uu.dtype)
     F = c.A @ Ex + c.B @ Uu

@@ -17,7 +17,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from ._augmented import coefficient_source, hat, hat_output
 from ._checks import concrete_numpy
-from ._closed_loop import closed_loop
+from ._closed_loop import closed_loop, replanning_loop
 from ._custom_types import Scalar, as_float_array, is_concrete
 from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
@@ -64,17 +64,17 @@ def _moment_rhs(s, y, args):
     As in the sweep, the stage is mapped onto $s \\in [0, 1]$, $t = t_k + s L$, so the
     stage's times reach the solve through `args` and every adjoint differentiates them.
     """
-    sol, source, t_start, length = args
+    sol, source, t_start, length, loop_fn = args
     t = t_start + s * length
-    rate = _moment_rate(t, y[0], sol, source)
+    rate = _moment_rate(t, y[0], sol, source, loop_fn)
     return jax.tree_util.tree_map(lambda r: length * r, rate)
 
 
-def _moment_rate(t, M, sol, source):
+def _moment_rate(t, M, sol, source, loop_fn=closed_loop):
     """$d/dt$ of $(M, \\text{running cost}, \\text{energy})$ at time `t`."""
     c = source(t)
     n = c.A.shape[0]
-    loop = closed_loop(sol, c, t)
+    loop = loop_fn(sol, c, t)
     nz = loop.F.shape[1]
     F = jnp.zeros((nz, nz), M.dtype).at[:n].set(loop.F)
     dM = F @ M + M @ F.T
@@ -132,6 +132,8 @@ def moments(
     adjoint: dfx.AbstractAdjoint = dfx.RecursiveCheckpointAdjoint(),
     max_steps: int | None = 4096,
     throw: bool = True,
+    policy: str = "optimal",
+    replanning_cutoff: float = 1e-3,
 ) -> Moments:
     """Propagate the exact mean and covariance of the closed loop under the plan's policy.
 
@@ -154,10 +156,36 @@ def moments(
       the cotangent of the plan's dense solution (the solver's whole interpolation
       buffer), which makes it orders of magnitude slower and heavier.
 
+    - `policy`: `"optimal"` (the plan's own policy, above) or `"replanning"`: the
+      multiplier re-solved from the current state at every instant,
+      $\\lambda(t) = W(t)^{-1} \\hat N(t)^T \\hat x(t)$ (the paper's "equivalent
+      feedback form", stagewise plans only). Without noise it is the same policy; with
+      noise it is *not optimal*: it pins $C X(t_{k+1})$ itself near $\\alpha_{k+1}$, with
+      a gain that grows like $1/(t_{k+1} - t)$, at a higher expected cost.
+    - `replanning_cutoff`: $\\delta$. With `policy="replanning"` each stage that ends at
+      a constrained waypoint is integrated over $[t_k, t_{k+1} - \\delta L]$
+      ($L = t_{k+1} - t_k$), where $W > 0$; the moments reported at $t_{k+1}$ (and at
+      grid times beyond the cutoff) are those at $t_{k+1} - \\delta L$, and the running
+      cost and energy omit the last $\\delta L$. The adaptive solver resolves the growing
+      gain up to the cutoff to its tolerances. When noise acts on the pinned outputs at
+      the waypoint, the expected energy of this policy diverges like
+      $\\log(1/\\delta)$ as $\\delta \\to 0$ (a Brownian-bridge effect), so report it
+      with its $\\delta$.
+
     **Returns:**
 
     A [`stochplan_jax.Moments`][].
     """
+    if policy not in ("optimal", "replanning"):
+        raise ValueError(f"`policy` must be 'optimal' or 'replanning'; got {policy!r}.")
+    if policy == "replanning":
+        if plan.formulation != "stagewise":
+            raise ValueError(
+                "`policy='replanning'` re-solves the stagewise multiplier from the current "
+                f"state; it needs a stagewise plan, got a {plan.formulation} one."
+            )
+        if not 0.0 < float(replanning_cutoff) < 0.5:
+            raise ValueError(f"`replanning_cutoff` must be in (0, 0.5); got {replanning_cutoff!r}.")
     failed = plan.result != RESULTS.successful
     if is_concrete(failed) and bool(failed):
         raise ValueError(
@@ -167,11 +195,23 @@ def moments(
         ts = _check_grid(ts, plan.problem.t0, plan.problem.stages[-1].t1)
     for sol in plan.stages:
         sol._dense(sol.t1)  # a clear error now if the plan has no dense solution
-    return _moments(plan, ts, solver, stepsize_controller, adjoint, max_steps, throw)
+    return _moments(
+        plan,
+        ts,
+        solver,
+        stepsize_controller,
+        adjoint,
+        max_steps,
+        throw,
+        policy,
+        float(replanning_cutoff),
+    )
 
 
 @eqx.filter_jit
-def _moments(plan, ts, solver, stepsize_controller, adjoint, max_steps, throw) -> Moments:
+def _moments(
+    plan, ts, solver, stepsize_controller, adjoint, max_steps, throw, policy, cutoff
+) -> Moments:
     problem = plan.problem
     n, dtype = problem.n, problem.x0.dtype
     times = problem.times
@@ -183,6 +223,8 @@ def _moments(plan, ts, solver, stepsize_controller, adjoint, max_steps, throw) -
         adjoint=adjoint,
         max_steps=max_steps,
         throw=throw,
+        policy=policy,
+        cutoff=cutoff,
     )
     # carry: E{xhat xhat^T} at the last waypoint, M = E{z z^T}, the grid moments, result
     carry = (
@@ -194,7 +236,7 @@ def _moments(plan, ts, solver, stepsize_controller, adjoint, max_steps, throw) -
     )
     outs = []
     runs = _runs(problem.stages)
-    if plan.formulation == "precommitted":  # swept stage by stage: so are the moments
+    if plan.formulation == "precommitted" or policy == "replanning":  # stage by stage
         runs = [[k] for k in reversed(range(len(problem.stages)))]
     for run in reversed(runs):
         run = run[::-1]  # forward in time
@@ -231,13 +273,18 @@ def _stage_moments(carry, args, ts, options):
     S, M, ts_mean, ts_cov, result = carry
     stage, sol, ta, tb, is_first = args
     n, dtype = S.shape[0] - 1, S.dtype
-    if sol.segment_start:  # the multiplier is reset from X(t_k)
+    loop_fn, one = closed_loop, jnp.ones((), dtype)
+    end = one
+    if options["policy"] == "replanning":  # z = xhat: no held multiplier
+        loop_fn, M = replanning_loop, S
+        if stage.constraint is not None:  # W -> 0 at the waypoint: stop short of it
+            end = one - options["cutoff"]
+    elif sol.segment_start:  # the multiplier is reset from X(t_k)
         T = _reset_map(sol.multiplier_map, n, dtype)
         M = T @ S @ T.T
     else:  # the multiplier is held: its first p_k entries (precommitted: fewer ahead)
         M = _keep_multipliers(M, n, held_multipliers(sol))
     length = tb - ta
-    one = jnp.ones((), dtype)
     if ts is None:
         save = one[None]
     else:  # the grid in the stage's normalised time, and its end
@@ -247,11 +294,11 @@ def _stage_moments(carry, args, ts, options):
         dfx.ODETerm(_moment_rhs),
         options["solver"],
         t0=zero,
-        t1=one,
+        t1=end,
         dt0=None,
         y0=(M, zero, zero),
-        args=(sol, coefficient_source(stage), ta, length),
-        saveat=dfx.SaveAt(ts=save),
+        args=(sol, coefficient_source(stage), ta, length, loop_fn),
+        saveat=dfx.SaveAt(ts=jnp.minimum(save, end)),
         stepsize_controller=options["controller"],
         adjoint=options["adjoint"],
         max_steps=options["max_steps"],
@@ -260,12 +307,39 @@ def _stage_moments(carry, args, ts, options):
     result = RESULTS.where(result == RESULTS.successful, RESULTS.promote(ode.result), result)
     Ms = ode.ys[0]
     M = Ms[-1]
+    running, energy = ode.ys[1][-1], ode.ys[2][-1]
+    if options["policy"] == "replanning" and stage.constraint is not None:
+        # the last delta L: hold the multiplier re-solved at the cutoff (the optimal
+        # policy from there on), so E{C X(t_{k+1}) | X(cutoff)} = alpha exactly
+        tc = ta + end * length
+        T = _reset_map(jnp.linalg.solve(sol.W(tc), sol.Nhat(tc).T), n, dtype)
+        tail = dfx.diffeqsolve(
+            dfx.ODETerm(_moment_rhs),
+            options["solver"],
+            t0=end,
+            t1=one,
+            dt0=None,
+            y0=(T @ M @ T.T, zero, zero),
+            args=(sol, coefficient_source(stage), ta, length, closed_loop),
+            saveat=dfx.SaveAt(ts=jnp.clip(save, end, one).at[-1].set(one)),
+            stepsize_controller=options["controller"],
+            adjoint=options["adjoint"],
+            max_steps=options["max_steps"],
+            throw=options["throw"],
+        )
+        result = RESULTS.where(result == RESULTS.successful, RESULTS.promote(tail.result), result)
+        idx = jnp.array([*range(n), n + T.shape[0] - n - 1])
+        tail_Ms = tail.ys[0][:, idx][:, :, idx]
+        Ms = jnp.where((save < end)[:, None, None], Ms, tail_Ms)
+        Ms = Ms.at[-1].set(tail_Ms[-1])
+        M = Ms[-1]
+        running, energy = running + tail.ys[1][-1], energy + tail.ys[2][-1]
     idx = jnp.array([*range(n), M.shape[-1] - 1])
     S = M[idx][:, idx]
     mean = S[:n, n]
     cov = S[:n, :n] - jnp.outer(mean, mean)
     cov = 0.5 * (cov + cov.T)
-    out = dict(mean=mean, cov=cov, running=ode.ys[1][-1], energy=ode.ys[2][-1])
+    out = dict(mean=mean, cov=cov, running=running, energy=energy)
     out["penalty"] = jnp.zeros((), dtype)
     if stage.penalty is not None:
         Ch = hat_output(stage.penalty.C, stage.penalty.beta)

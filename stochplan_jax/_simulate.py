@@ -378,6 +378,23 @@ def _host(tree):
     return jax.tree.map(one, tree)
 
 
+def _check_policy(policy, plan: Plan, engine) -> None:
+    if policy not in ("optimal", "replanning"):
+        raise ValueError(f"`policy` must be 'optimal' or 'replanning'; got {policy!r}.")
+    if policy == "replanning":
+        if plan.formulation != "stagewise":
+            raise ValueError(
+                "`policy='replanning'` re-solves the stagewise multiplier from the current "
+                f"state; it needs a stagewise plan, got a {plan.formulation} one."
+            )
+        if not isinstance(engine, EulerMaruyama):
+            raise ValueError(
+                "`policy='replanning'` runs on the `EulerMaruyama` engine (its gain, "
+                "evaluated at each step's left end, stays finite); got "
+                f"{type(engine).__name__}."
+            )
+
+
 def monte_carlo(
     plan: Plan,
     key: PRNGKeyArray,
@@ -392,6 +409,7 @@ def monte_carlo(
     devices: list | None = None,
     checkpoint: str | os.PathLike | None = None,
     progress: bool = False,
+    policy: str = "optimal",
 ) -> MonteCarlo:
     """Simulate the optimal stagewise policy and estimate its statistics by Monte Carlo.
 
@@ -427,6 +445,15 @@ def monte_carlo(
       interrupted run loses at most one chunk.
     - `progress`: show a progress bar over chunks (tqdm).
 
+    - `policy`: `"optimal"` (the plan's policy) or `"replanning"` (stagewise plans, the
+      `EulerMaruyama` engine): the multiplier re-solved from the path's current state at
+      the left end of every step, the paper's "equivalent feedback form". It is not
+      optimal under noise; its gain grows like $1/(t_{k+1} - t)$ and is evaluated at
+      most one step before each waypoint, so the last step before a constrained
+      waypoint nearly pins the output there. Its expected cost depends on `dt` through
+      that last step (and diverges like $\\log(1/dt)$ where noise acts on a pinned
+      output at its waypoint): report it with its `dt`.
+
     **Returns:**
 
     A [`stochplan_jax.MonteCarlo`][].
@@ -453,6 +480,7 @@ def monte_carlo(
         )
     key = _check_key(key)
     functionals = _check_functionals(functionals)
+    _check_policy(policy, plan, engine)
     traced = not all(is_concrete(x) for x in jax.tree.leaves(plan))
     if devices is None:  # differentiating runs on one device (see below)
         devices = jax.local_devices()[:1] if traced else jax.devices()
@@ -469,7 +497,7 @@ def monte_carlo(
     _check_memory(layout, engine, plan, steps, functionals, devices)
 
     # -- the grid, the tables and the noise-free path (the statistics' shift)
-    tables = stage_tables(plan, steps)
+    tables = stage_tables(plan, steps, policy)
     shifts = _noise_free(plan, tables, engine, functionals)
     q = layout.units_per_path
     impl = str(jax.random.key_impl(key))
@@ -495,6 +523,7 @@ def monte_carlo(
                 "block": BLOCK,
                 "chunk_blocks": layout.chunk_blocks,
                 "antithetic": bool(antithetic),
+                "policy": policy,
                 "engine": repr(engine),
                 "functionals": [name for name, _ in functionals],
                 "key": np.asarray(key_data).tolist(),

@@ -10,7 +10,7 @@ from jaxtyping import Array, Float
 
 from ._augmented import coefficient_source
 from ._checks import concrete_numpy
-from ._closed_loop import closed_loop
+from ._closed_loop import closed_loop, replanning_loop
 from ._custom_types import Scalar, is_function
 from ._solution import Plan
 
@@ -75,13 +75,15 @@ def stage_steps(plan: Plan, dt: float) -> list[int]:
     return steps
 
 
-def stage_tables(plan: Plan, steps: list[int]) -> tuple[StageTable, ...]:
+def stage_tables(plan: Plan, steps: list[int], policy: str = "optimal") -> tuple[StageTable, ...]:
     """Tabulate the closed loop of every stage on its grid.
 
     **Arguments:**
 
     - `plan`: a successful dense plan.
     - `steps`: per stage, its number of steps (see [`stage_steps`][]).
+    - `policy`: `"optimal"`, or `"replanning"`: the multiplier re-solved from the
+      current state at every step's left end (see [`stochplan_jax.moments`][]).
 
     **Returns:**
 
@@ -91,11 +93,15 @@ def stage_tables(plan: Plan, steps: list[int]) -> tuple[StageTable, ...]:
     for stage in plan.problem.stages:
         G = None if is_function(stage.G) else concrete_numpy(stage.G)
         patterns.append(None if G is None else tuple(map(tuple, np.argwhere(G != 0).tolist())))
-    return _tables(plan, tuple(steps), tuple(patterns))
+    return _tables(plan, tuple(steps), tuple(patterns), policy)
 
 
 @eqx.filter_jit
-def _tables(plan: Plan, steps: tuple[int, ...], patterns: tuple) -> tuple[StageTable, ...]:
+def _tables(
+    plan: Plan, steps: tuple[int, ...], patterns: tuple, policy: str
+) -> tuple[StageTable, ...]:
+    replanning = policy == "replanning"
+    loop_fn = replanning_loop if replanning else closed_loop
     tables = []
     for stage, sol, n_steps, pattern in zip(
         plan.problem.stages, plan.stages, steps, patterns, strict=True
@@ -105,7 +111,7 @@ def _tables(plan: Plan, steps: tuple[int, ...], patterns: tuple) -> tuple[StageT
         source = coefficient_source(stage)
 
         def at(t, sol=sol, source=source):
-            return closed_loop(sol, source(t), t)
+            return loop_fn(sol, source(t), t)
 
         loop = jax.vmap(at)(ts)
         constant = source.frozen is not None
@@ -121,9 +127,11 @@ def _tables(plan: Plan, steps: tuple[int, ...], patterns: tuple) -> tuple[StageT
                 Uu=loop.Uu,
                 cost=loop.cost,
                 G=G,
-                multiplier_map=sol.multiplier_map if sol.segment_start else None,
+                multiplier_map=None
+                if replanning
+                else (sol.multiplier_map if sol.segment_start else None),
                 penalty=penalty,
-                resets=sol.segment_start,
+                resets=replanning or sol.segment_start,
                 constant_noise=constant,
                 noise_pattern=pattern if constant else None,
             )

@@ -1,4 +1,4 @@
-"""The `stochplan` command line: `stochplan solve [FILE] [--out RESULT.json] [--paths N ...]`."""
+"""The `stochplan` command line: `stochplan solve [FILE] ...` and `stochplan compare [FILE]`."""
 
 import argparse
 import os
@@ -12,6 +12,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 from . import examples  # noqa: E402
+from ._compare import compare_policies  # noqa: E402
 from ._io import monte_carlo_dict, read_problem_file, result_dict, write_json_atomic  # noqa: E402
 from ._moments import moments  # noqa: E402
 from ._simulate import monte_carlo  # noqa: E402
@@ -84,10 +85,7 @@ def monte_carlo_summary(mc: dict, result: dict) -> str:
 
 
 def _solve_command(args) -> int:
-    if args.file is None:
-        name, problem = "robot (built-in example, paper Sec. 4)", examples.robot()
-    else:
-        name, problem = read_problem_file(args.file)
+    name, problem = _problem_arg(args.file)
     plan = solve(problem, formulation=args.formulation)
     mom = moments(plan)
     result = result_dict(name, plan, mom)
@@ -109,6 +107,53 @@ def _solve_command(args) -> int:
         write_json_atomic(result, args.out)
         print(f"\nwrote {args.out}")
     return 0
+
+
+def compare_table(name: str, rows: list[dict], cutoff: float) -> str:
+    """The `stochplan compare` table from [`stochplan_jax.compare_policies`][] rows."""
+    stages = len(rows[0]["waypoint_variance"])
+    head = ["policy", "value", "expected cost", "energy E int u^2 dt", "max residual"]
+    head += [f"Var C X(t_{k + 1})" for k in range(stages)]
+    lines = [f"problem {name}: three policies, exact moments", ""]
+    lines.append("| " + " | ".join(head) + " |")
+    lines.append("|" + "---|" * len(head))
+    for r in rows:
+        cells = [
+            r["policy"] + (f" (cutoff {cutoff:g})" if r["policy"] == "replanning" else ""),
+            "-" if r["value"] is None else f"{r['value']:.8g}",
+            f"{r['expected_cost']:.8g}",
+            f"{r['energy']:.6g}",
+            f"{r['max_residual']:.1e}",
+        ]
+        cells += [_fmt(v) for v in r["waypoint_variance"]]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "stagewise: each constraint holds given the state at the previous waypoint (the "
+        "paper's DP); precommitted: each holds for the mean from (t0, x0), the printed "
+        "problem's optimum; replanning: the stagewise multiplier re-solved from the "
+        "current state at every instant, not optimal under noise (its cost grows as the "
+        "cutoff shrinks).",
+    ]
+    return "\n".join(lines)
+
+
+def _compare_command(args) -> int:
+    name, problem = _problem_arg(args.file)
+    rows = compare_policies(problem, replanning_cutoff=args.cutoff)
+    print(compare_table(name, rows, args.cutoff))
+    if args.out is not None:
+        write_json_atomic(
+            {"name": name, "replanning_cutoff": args.cutoff, "policies": rows}, args.out
+        )
+        print(f"\nwrote {args.out}")
+    return 0
+
+
+def _problem_arg(file):
+    if file is None:
+        return "robot (built-in example, paper Sec. 4)", examples.robot()
+    return read_problem_file(file)
 
 
 def _clean_message(text: str) -> str:
@@ -186,10 +231,21 @@ def main(argv: list[str] | None = None) -> int:
     mc.add_argument(
         "--checkpoint", default=None, help="save progress here after each chunk; resume from it"
     )
+    p_cmp = sub.add_parser(
+        "compare", help="the stagewise, precommitted and re-planning policies side by side"
+    )
+    p_cmp.add_argument("file", nargs="?", default=None, help="problem file; default: robot")
+    p_cmp.add_argument(
+        "--cutoff",
+        type=float,
+        default=1e-2,
+        help="the re-planning policy's cutoff delta, a fraction of each stage (default 1e-2)",
+    )
+    p_cmp.add_argument("--out", default=None, help="write the comparison as JSON here")
     args = parser.parse_args(argv)
     _one_cpu_device_per_core()
     try:
-        return _solve_command(args)
+        return _compare_command(args) if args.command == "compare" else _solve_command(args)
     except BrokenPipeError:  # e.g. piped into `head`: not an error of ours
         sys.stderr.close()
         return 0

@@ -145,3 +145,61 @@ def test_cli_formulation_flag(tmp_path, capsys):
     assert result["value"] == pytest.approx(
         float(sp.solve(sp.examples.robot(), formulation=PRE).value)
     )
+
+
+def test_compare_command_and_the_replanning_policy(tmp_path, capsys):
+    """`stochplan compare`: precommitted <= stagewise <= re-planning, constraints hold."""
+    out = tmp_path / "cmp.json"
+    assert cli.main(["compare", "--cutoff", "0.01", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "| replanning (cutoff 0.01) | - |" in printed
+    rows = {r["policy"]: r for r in json.loads(out.read_text())["policies"]}
+    stw, pre, rp = rows["stagewise"], rows["precommitted"], rows["replanning"]
+    assert stw["expected_cost"] == pytest.approx(stw["value"], rel=1e-8)
+    assert pre["expected_cost"] == pytest.approx(pre["value"], rel=1e-8)
+    assert pre["value"] < stw["value"] < rp["expected_cost"]
+    for r in rows.values():
+        assert r["max_residual"] < 1e-8, r["policy"]
+    # it pins the constrained outputs: far smaller waypoint variances than the optimum
+    assert rp["waypoint_variance"][0][0] < 1e-2 * stw["waypoint_variance"][0][0]
+
+
+def test_replanning_equals_the_optimum_without_noise_and_costs_more_with_it(robot):
+    quiet = eqx.tree_at(
+        lambda p: (p.stages[0].G, p.stages[1].G),
+        robot,
+        (jnp.zeros_like(robot.stages[0].G), jnp.zeros_like(robot.stages[1].G)),
+    )
+    plan = sp.solve(quiet)
+    mom = sp.moments(plan, policy="replanning", replanning_cutoff=1e-2)
+    assert float(mom.expected_cost) == pytest.approx(float(plan.value), rel=1e-7)
+    # with noise, by Monte Carlo (the fast engine; the gain at each step's left end).
+    # Euler's bias near a waypoint, where the gain is ~1/dt, is O(dt): at dt = 1e-2 the
+    # final velocity's mean is off by 0.04, at 1e-3 by 0.004 (measured)
+    noisy = sp.solve(robot)
+    mc = sp.monte_carlo(noisy, jax.random.key(4), n_paths=4096, dt=1e-3, policy="replanning")
+    assert float(mc.cost_mean) - 4 * float(mc.cost_stderr) > float(noisy.value)
+    for k in (1, 2):
+        C, alpha = robot.stages[k - 1].constraint.C, robot.stages[k - 1].constraint.alpha
+        mean = C @ mc.mean[k]
+        se = jnp.sqrt(jnp.diag(C @ jnp.diag(mc.mean_stderr[k] ** 2) @ C.T))
+        assert bool(jnp.all(jnp.abs(mean - alpha) <= 4 * se + 6e-3)), (k, mean, alpha, se)
+
+
+def test_policy_arguments_are_checked(robot):
+    plan = sp.solve(robot)
+    with pytest.raises(ValueError, match=r"`policy` must be 'optimal' or 'replanning'; got 'x'"):
+        sp.moments(plan, policy="x")
+    with pytest.raises(ValueError, match=r"needs a stagewise plan, got a precommitted one"):
+        sp.moments(sp.solve(robot, formulation=PRE), policy="replanning")
+    with pytest.raises(ValueError, match=r"`replanning_cutoff` must be in \(0, 0.5\); got 0.0"):
+        sp.moments(plan, policy="replanning", replanning_cutoff=0.0)
+    with pytest.raises(ValueError, match=r"runs on the `EulerMaruyama` engine.*DiffraxEngine"):
+        sp.monte_carlo(
+            plan,
+            jax.random.key(0),
+            n_paths=8,
+            dt=0.1,
+            policy="replanning",
+            engine=sp.DiffraxEngine(),
+        )
