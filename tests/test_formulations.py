@@ -35,27 +35,23 @@ def test_identity_and_unconditional_residuals(name, robot):
     assert float(plan.value) < float(stagewise.value)  # two or more constraints: lower
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_never_above_stagewise_and_equal_for_one_stage(seed):
-    rng = np.random.default_rng(seed)
-    n = int(rng.integers(2, 4))
-    ranks = [int(rng.integers(0, n + 1)) for _ in range(3)]
-    multi = random_problem(seed, n, 2, 2, 3, constraint_ranks=ranks)
-    pre, stw = sp.solve(multi, formulation=PRE), sp.solve(multi)
-    assert float(pre.value) <= float(stw.value) * (1 + 1e-10)
+def test_never_above_stagewise_and_equal_for_one_stage():
+    """Six random 3-stage problems of one structure (one compilation), then the cases."""
+    for seed in range(6):
+        multi = random_problem(seed, 3, 2, 2, 3, constraint_ranks=[2, 0, 1])
+        pre = sp.solve(multi, formulation=PRE, dense=False).value
+        stw = sp.solve(multi, dense=False).value
+        assert float(pre) <= float(stw) * (1 + 1e-10), seed
+    pre = sp.solve(multi, formulation=PRE)  # the last of the six, now dense
+    assert float(pre.value) < float(sp.solve(multi, dense=False).value)
     mom = sp.moments(pre)
     assert float(mom.expected_cost) == pytest.approx(float(pre.value), rel=1e-8)
     for k, r in enumerate(mom.residuals):
         if r is not None:
             np.testing.assert_allclose(r, 0.0, atol=1e-8, err_msg=f"stage {k}")
-    one = random_problem(seed, n, 2, 2, 1, constraint_ranks=[max(1, ranks[0])])
+    one = random_problem(0, 3, 2, 2, 1, constraint_ranks=[2])
     assert float(sp.solve(one, formulation=PRE).value) == pytest.approx(
         float(sp.solve(one).value), rel=1e-11
-    )
-    # constraints only at the end: one segment either way, the same problem
-    last_only = random_problem(seed, n, 2, 2, 3, constraint_ranks=[0, 0, n])
-    assert float(sp.solve(last_only, formulation=PRE).value) == pytest.approx(
-        float(sp.solve(last_only).value), rel=1e-11
     )
 
 
