@@ -139,7 +139,8 @@ def _one_path(plan, tables, key, sign, functionals, save, engine):
         args = (sol, source, lam, stratonovich)
         ode = dfx.ODETerm(_drift)
         terms = ode if bm is None else dfx.MultiTerm(ode, dfx.ControlTerm(_diffusion, bm))
-        grid = table.ts + table.h  # the right ends of the grid's steps
+        # the right ends of the grid's steps; t0 + k h can round past t1 on the last one
+        grid = jnp.minimum(table.ts + table.h, sol.t1)
         on_grid = bool(functionals) or save  # else save the end only: memory per path
         sol_sde = dfx.diffeqsolve(
             terms,

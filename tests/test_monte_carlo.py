@@ -415,3 +415,18 @@ def test_streaming_sums_match_numpy():
         e2.mean_stderr, pair.std(1, ddof=1) / np.sqrt(pair.shape[1]), rtol=1e-11
     )
     np.testing.assert_allclose(e2.cov, np.cov(kept.reshape(3, -1)), rtol=1e-11)
+
+
+def test_diffrax_engine_grid_that_rounds_past_the_stage_end():
+    """The save times t_k + j h could round above t_{k+1} (here on [12, 24] at h = 0.01),
+    and diffrax refused them ("saveat.ts must lie between t0 and t1")."""
+
+    def stage(t1):
+        return sp.Stage(t1, [[0.0]], [[1.0]], [[[0.5]]], constraint=sp.Constraint([[1.0]], [1.0]))
+
+    plan = sp.solve(sp.Problem([1.0], 12.0, (stage(24.0),)))
+    mc = sp.monte_carlo(
+        plan, jax.random.key(0), n_paths=4, dt=0.01, save_paths=2, engine=sp.DiffraxEngine()
+    )
+    assert mc.paths.x.shape == (2, 1201, 1)
+    assert bool(jnp.all(jnp.isfinite(mc.paths.x)))
