@@ -85,3 +85,17 @@ def _loop(c: Coefficients, Uu) -> ClosedLoop:
     )
     cost = U.T @ Sigma @ U
     return ClosedLoop(F, Uu, 0.5 * (cost + cost.T))
+
+
+POLICIES = ("optimal", "replanning")
+
+
+def check_policy(policy: str, plan) -> None:
+    """A clear error for a `policy` argument that is unknown or does not fit `plan`."""
+    if policy not in POLICIES:
+        raise ValueError(f"`policy` must be 'optimal' or 'replanning'; got {policy!r}.")
+    if policy == "replanning" and plan.formulation != "stagewise":
+        raise ValueError(
+            "`policy='replanning'` re-solves the stagewise multiplier from the current "
+            f"state; it needs a stagewise plan, got a {plan.formulation} one."
+        )

@@ -17,7 +17,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from ._augmented import coefficient_source, hat, hat_output
 from ._checks import concrete_numpy
-from ._closed_loop import closed_loop, replanning_loop
+from ._closed_loop import check_policy, closed_loop, replanning_loop
 from ._custom_types import Scalar, as_float_array, is_concrete
 from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
@@ -176,14 +176,8 @@ def moments(
 
     A [`stochplan_jax.Moments`][].
     """
-    if policy not in ("optimal", "replanning"):
-        raise ValueError(f"`policy` must be 'optimal' or 'replanning'; got {policy!r}.")
+    check_policy(policy, plan)
     if policy == "replanning":
-        if plan.formulation != "stagewise":
-            raise ValueError(
-                "`policy='replanning'` re-solves the stagewise multiplier from the current "
-                f"state; it needs a stagewise plan, got a {plan.formulation} one."
-            )
         if not 0.0 < float(replanning_cutoff) < 0.5:
             raise ValueError(f"`replanning_cutoff` must be in (0, 0.5); got {replanning_cutoff!r}.")
     failed = plan.result != RESULTS.successful
@@ -290,20 +284,25 @@ def _stage_moments(carry, args, ts, options):
     else:  # the grid in the stage's normalised time, and its end
         save = jnp.append(jnp.clip((ts - ta) / length, 0.0, 1.0), one)
     zero = jnp.zeros((), dtype)
-    ode = dfx.diffeqsolve(
-        dfx.ODETerm(_moment_rhs),
-        options["solver"],
-        t0=zero,
-        t1=end,
-        dt0=None,
-        y0=(M, zero, zero),
-        args=(sol, coefficient_source(stage), ta, length, loop_fn),
-        saveat=dfx.SaveAt(ts=jnp.minimum(save, end)),
-        stepsize_controller=options["controller"],
-        adjoint=options["adjoint"],
-        max_steps=options["max_steps"],
-        throw=options["throw"],
-    )
+    source = coefficient_source(stage)
+
+    def integrate(M, s0, s1, save_s, loop_fn):  # (M, cost, energy) from s0 to s1
+        return dfx.diffeqsolve(
+            dfx.ODETerm(_moment_rhs),
+            options["solver"],
+            t0=s0,
+            t1=s1,
+            dt0=None,
+            y0=(M, zero, zero),
+            args=(sol, source, ta, length, loop_fn),
+            saveat=dfx.SaveAt(ts=save_s),
+            stepsize_controller=options["controller"],
+            adjoint=options["adjoint"],
+            max_steps=options["max_steps"],
+            throw=options["throw"],
+        )
+
+    ode = integrate(M, zero, end, jnp.minimum(save, end), loop_fn)
     result = RESULTS.where(result == RESULTS.successful, RESULTS.promote(ode.result), result)
     Ms = ode.ys[0]
     M = Ms[-1]
@@ -313,19 +312,8 @@ def _stage_moments(carry, args, ts, options):
         # policy from there on), so E{C X(t_{k+1}) | X(cutoff)} = alpha exactly
         tc = ta + end * length
         T = _reset_map(jnp.linalg.solve(sol.W(tc), sol.Nhat(tc).T), n, dtype)
-        tail = dfx.diffeqsolve(
-            dfx.ODETerm(_moment_rhs),
-            options["solver"],
-            t0=end,
-            t1=one,
-            dt0=None,
-            y0=(T @ M @ T.T, zero, zero),
-            args=(sol, coefficient_source(stage), ta, length, closed_loop),
-            saveat=dfx.SaveAt(ts=jnp.clip(save, end, one).at[-1].set(one)),
-            stepsize_controller=options["controller"],
-            adjoint=options["adjoint"],
-            max_steps=options["max_steps"],
-            throw=options["throw"],
+        tail = integrate(
+            T @ M @ T.T, end, one, jnp.clip(save, end, one).at[-1].set(one), closed_loop
         )
         result = RESULTS.where(result == RESULTS.successful, RESULTS.promote(tail.result), result)
         idx = jnp.array([*range(n), n + T.shape[0] - n - 1])

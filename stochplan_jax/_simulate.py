@@ -20,6 +20,7 @@ from jax.sharding import PartitionSpec as P
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from . import _checkpoint
+from ._closed_loop import check_policy
 from ._custom_types import Scalar, is_concrete
 from ._engines import AbstractEngine, EulerMaruyama
 from ._functionals import AbstractPathFunctional
@@ -379,14 +380,8 @@ def _host(tree):
 
 
 def _check_policy(policy, plan: Plan, engine) -> None:
-    if policy not in ("optimal", "replanning"):
-        raise ValueError(f"`policy` must be 'optimal' or 'replanning'; got {policy!r}.")
+    check_policy(policy, plan)
     if policy == "replanning":
-        if plan.formulation != "stagewise":
-            raise ValueError(
-                "`policy='replanning'` re-solves the stagewise multiplier from the current "
-                f"state; it needs a stagewise plan, got a {plan.formulation} one."
-            )
         if not isinstance(engine, EulerMaruyama):
             raise ValueError(
                 "`policy='replanning'` runs on the `EulerMaruyama` engine (its gain, "

@@ -229,11 +229,9 @@ def solve(
             "(the value, cost-to-go and multipliers need no dense output), or use the "
             "default `RecursiveCheckpointAdjoint()`."
         )
-    if formulation == "precommitted":
-        return _solve_precommitted(
-            problem, solver, stepsize_controller, adjoint, dt0, max_steps, dense, throw
-        )
-    return _solve(problem, solver, stepsize_controller, adjoint, dt0, max_steps, dense, throw)
+    return _solve(
+        problem, solver, stepsize_controller, adjoint, dt0, max_steps, dense, throw, formulation
+    )
 
 
 def _check_precision(problem: Problem, controller) -> None:
@@ -250,7 +248,9 @@ def _check_precision(problem: Problem, controller) -> None:
 
 
 @eqx.filter_jit
-def _solve(problem, solver, stepsize_controller, adjoint, dt0, max_steps, dense, throw):
+def _solve(
+    problem, solver, stepsize_controller, adjoint, dt0, max_steps, dense, throw, formulation
+):
     options = dict(
         solver=solver,
         stepsize_controller=stepsize_controller,
@@ -260,6 +260,22 @@ def _solve(problem, solver, stepsize_controller, adjoint, dt0, max_steps, dense,
         dense=dense,
         throw=throw,
     )
+    sweep = _sweep_precommitted if formulation == "precommitted" else _sweep_stagewise
+    solutions = tuple(reversed(sweep(problem, options)))
+    result = RESULTS.successful
+    # Report the first failure of the backward sweep (the latest failing stage): the
+    # stages before it inherit non-finite terminal values and fail as a consequence.
+    for sol in solutions:
+        result = RESULTS.where(sol.result != RESULTS.successful, sol.result, result)
+    xh0 = hat(problem.x0)
+    value = xh0 @ solutions[0].Jhat @ xh0
+    return Plan(
+        problem=problem, stages=solutions, value=value, result=result, formulation=formulation
+    )
+
+
+def _sweep_stagewise(problem, options) -> list[StageSolution]:
+    """The stagewise sweep (Prop. 2.3); the stage solutions from the last stage back."""
     n, dtype = problem.n, problem.x0.dtype
     stages = problem.stages
     starts = [problem.t0, *(s.t1 for s in stages[:-1])]
@@ -278,31 +294,14 @@ def _solve(problem, solver, stepsize_controller, adjoint, dt0, max_steps, dense,
             solutions.append(_sweep_stage(stages[k], starts[k], y1, segment_start, options, check))
         else:
             solutions.extend(_sweep_run(stages, starts, run, carry, options, n, dtype))
-    solutions = tuple(reversed(solutions))
-    result = RESULTS.successful
-    # Report the first failure of the backward sweep (the latest failing stage): the
-    # stages before it inherit non-finite terminal values and fail as a consequence.
-    for sol in solutions:
-        result = RESULTS.where(sol.result != RESULTS.successful, sol.result, result)
-    xh0 = hat(problem.x0)
-    value = xh0 @ solutions[0].Jhat @ xh0
-    return Plan(problem=problem, stages=solutions, value=value, result=result)
+    return solutions
 
 
-@eqx.filter_jit
-def _solve_precommitted(
-    problem, solver, stepsize_controller, adjoint, dt0, max_steps, dense, throw
-):
-    r"""The precommitted sweep: one segment from $t_0$, every constraint's $\hat N$ kept."""
-    options = dict(
-        solver=solver,
-        stepsize_controller=stepsize_controller,
-        adjoint=adjoint,
-        dt0=dt0,
-        max_steps=max_steps,
-        dense=dense,
-        throw=throw,
-    )
+def _sweep_precommitted(problem, options) -> list[StageSolution]:
+    r"""The precommitted sweep: one segment from $t_0$, every constraint's $\hat N$ kept.
+
+    Returns the stage solutions from the last stage back.
+    """
     n, dtype = problem.n, problem.x0.dtype
     stages = problem.stages
     starts = [problem.t0, *(s.t1 for s in stages[:-1])]
@@ -321,15 +320,7 @@ def _solve_precommitted(
         sol = _sweep_stage(stages[k], starts[k], y1, k == 0, options, (0, (message,)))
         solutions.append(sol)
         carry = (sol.Phat0, sol.Nhat0, sol.W0, sol.W_scale)
-    solutions = tuple(reversed(solutions))
-    result = RESULTS.successful
-    for sol in solutions:
-        result = RESULTS.where(sol.result != RESULTS.successful, sol.result, result)
-    xh0 = hat(problem.x0)
-    value = xh0 @ solutions[0].Jhat @ xh0
-    return Plan(
-        problem=problem, stages=solutions, value=value, result=result, formulation="precommitted"
-    )
+    return solutions
 
 
 def _terminal_precommitted(stage: Stage, carry: tuple, n: int, dtype) -> tuple:
