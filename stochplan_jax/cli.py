@@ -150,6 +150,49 @@ def _compare_command(args) -> int:
     return 0
 
 
+_DEMOS = {
+    # name: (builder, title, dt, saved paths, grid points)
+    "robot": (examples.robot, "mobile robot (paper Sec. 4)", 1e-2, 100, 121),
+    "investment": (examples.investment, "home investment (paper Sec. 3)", 1e-2, 1000, 121),
+}
+
+
+def _demo_command(args) -> int:
+    from pathlib import Path
+
+    from . import plot
+
+    build, title, dt, saved, grid = _DEMOS[args.example]
+    problem = build()
+    print(f"demo: {title}", flush=True)
+    print("  solving the backward sweep ...", flush=True)
+    plan = solve(problem)
+    print("  exact moments ...", flush=True)
+    ts = np.linspace(float(problem.t0), float(problem.stages[-1].t1), grid)
+    mom = moments(plan, ts)
+    print(f"  Monte Carlo, {args.paths} paths, dt = {dt:g} ...", flush=True)
+    mc = monte_carlo(
+        plan,
+        jax.random.key(args.seed),
+        n_paths=args.paths,
+        dt=dt,
+        save_paths=min(saved, args.paths),
+        progress=True,
+    )
+    result = result_dict(title, plan, mom)
+    print()
+    print(summary(result, problem))
+    print(monte_carlo_summary(monte_carlo_dict(mc, args.seed, dt, exact=mom), result))
+    outdir = Path(args.outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    figure = plot.robot_figure if args.example == "robot" else plot.investment_figure
+    fig = figure(problem, mom, mc)
+    path = outdir / f"{args.example}.png"
+    fig.savefig(path, dpi=110)
+    print(f"\nwrote {path}")
+    return 0
+
+
 def _problem_arg(file):
     if file is None:
         return "robot (built-in example, paper Sec. 4)", examples.robot()
@@ -242,10 +285,18 @@ def main(argv: list[str] | None = None) -> int:
         help="the re-planning policy's cutoff delta, a fraction of each stage (default 1e-2)",
     )
     p_cmp.add_argument("--out", default=None, help="write the comparison as JSON here")
+    p_demo = sub.add_parser(
+        "demo", help="solve a paper example, check it by Monte Carlo, write its figure"
+    )
+    p_demo.add_argument("example", nargs="?", default="robot", choices=sorted(_DEMOS))
+    p_demo.add_argument("--paths", type=_count, default=10_000, help="Monte Carlo paths")
+    p_demo.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p_demo.add_argument("--outdir", default="stochplan-demo", help="where to write PNGs")
     args = parser.parse_args(argv)
     _one_cpu_device_per_core()
+    commands = {"compare": _compare_command, "demo": _demo_command, "solve": _solve_command}
     try:
-        return _compare_command(args) if args.command == "compare" else _solve_command(args)
+        return commands[args.command](args)
     except BrokenPipeError:  # e.g. piped into `head`: not an error of ours
         sys.stderr.close()
         return 0
