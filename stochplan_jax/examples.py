@@ -88,3 +88,90 @@ def investment(
         for k, a in enumerate(investment_targets(P0))
     )
     return Problem(jnp.array([P0, P0]), 0.0, stages)
+
+
+def chemostat(
+    sigma: float = 0.1,
+    mu_max: float = 0.5,
+    K_s: float = 0.2,
+    yield_: float = 0.5,
+    S_in: float = 10.0,
+    D_star: float = 0.3,
+    r: float = 100.0,
+    weight: float = 1.0,
+) -> Problem:
+    """A chemostat with a stochastic growth rate, linearised at a steady state (ours).
+
+    The paper names the chemostat as an application (Sec. 1) but gives no model; this
+    one is our own, built from the standard Monod chemostat: biomass $X$ and substrate
+    $S$ (g/L) in a stirred tank fed at dilution rate $D$ (1/h, the control) with feed
+    concentration $S_{in}$,
+
+    $dX = (\\mu(S) X - D X)\\,dt + \\sigma \\mu(S) X\\,dZ$,
+    $dS = (D (S_{in} - S) - \\mu(S) X / Y)\\,dt - \\sigma \\mu(S) X / Y\\,dZ$,
+
+    with $\\mu(S) = \\mu_{max} S / (K_s + S)$: the growth rate fluctuates by a relative
+    white noise of intensity $\\sigma$. At the steady state of $D^*$,
+    $S^* = K_s D^* / (\\mu_{max} - D^*)$ and $X^* = Y (S_{in} - S^*)$, the model is
+    linearised in the deviations $(x, s) = (X - X^*, S - S^*)$ and $u = D - D^*$. The
+    noise $\\sigma(\\mu^* X^* + \\mu^* x + \\mu'(S^*) X^* s)$ has a constant part, so the
+    state carries a third component fixed at 1 (no drift, no control): the noise is then
+    state-multiplicative in $(x, s, 1)$, as the problem class requires.
+
+    The task: lower the biomass by 1 g/L in mean at $t = 12$ h, then return it to the
+    steady state in mean at $t = 24$ h, penalising its variance at both with weight
+    `weight`. The running cost is $r\\,u^2$. Only the biomass is constrained: at first
+    order $x + Y s$ relaxes at the rate $D^*$ whatever the control does, so $(x, s)$
+    cannot be placed jointly (the solver's Gramian check says so if asked).
+
+    **Arguments:**
+
+    - `sigma`: the relative intensity of the growth-rate noise.
+    - `mu_max`, `K_s`, `yield_`, `S_in`: the Monod model (1/h, g/L, g/g, g/L).
+    - `D_star`: the steady-state dilution rate (1/h), below `mu_max`.
+    - `r`: the weight of $u^2$ in the running cost.
+    - `weight`: the variance-penalty weight at both waypoints.
+
+    **Returns:**
+
+    The [`stochplan_jax.Problem`][] in the state $(x, s, 1)$.
+    """
+    if not 0 < D_star < mu_max:
+        raise ValueError(f"`D_star` must be in (0, mu_max) = (0, {mu_max}); got {D_star}.")
+    S = K_s * D_star / (mu_max - D_star)
+    X = yield_ * (S_in - S)
+    mu, dmu = D_star, mu_max * K_s / (K_s + S) ** 2
+    A = np.array(
+        [
+            [mu - D_star, dmu * X, 0.0],
+            [-mu / yield_, -D_star - dmu * X / yield_, 0.0],
+            [0.0, 0.0, 0.0],
+        ]
+    )
+    B = np.array([[-X], [S_in - S], [0.0]])
+    g = sigma * np.array([mu, dmu * X, mu * X])  # sigma mu(S) X in (x, s, 1)
+    G = np.zeros((3, 3, 1))  # G[i, a, 0]: x_i's share of equation a's noise
+    G[:, 0, 0] = g
+    G[:, 1, 0] = -g / yield_
+    R = [[r]]
+    stage1 = Stage(
+        12.0,
+        A,
+        B,
+        G,
+        R=R,
+        constraint=Constraint([[1.0, 0.0, 0.0]], [-1.0]),
+        penalty=Penalty(weight),
+    )
+    # only the biomass: at first order X + Y S relaxes at rate D* whatever u does (the
+    # linearised pair (A, B) has a one-dimensional controllable subspace in (x, s))
+    stage2 = Stage(
+        24.0,
+        A,
+        B,
+        G,
+        R=R,
+        constraint=Constraint([[1.0, 0.0, 0.0]], [0.0]),
+        penalty=Penalty(weight),
+    )
+    return Problem(jnp.array([0.0, 0.0, 1.0]), 0.0, (stage1, stage2))
