@@ -151,8 +151,17 @@ def simulate_paths(
         idx = step0 + jnp.arange(n_steps)
         xs = (idx, table.ts, table.F, table.Uu, table.cost, None if table.constant_noise else G)
         Z = None if keys is None else normals(keys, step0, d, block, antithetic, dtype)
+        x_start = x
         (x, cost, fstate, _), out = jax.lax.scan(body, (x, cost, fstate, Z), xs)
         step0 += n_steps
+        if table.cost_end is not None:
+            # the left-point sums above plus this end correction are the trapezoidal
+            # rule: the left rule alone is off by (h/2)(f(t_k) - f(t_{k+1})), which
+            # dominates the error where the control grows towards a waypoint
+            held = [] if lam is None else [lam]
+            z0, z1 = (jnp.concatenate([y, *held, ones]) for y in (x_start, x))
+            end = quadratic(table.cost_end, z1) - quadratic(table.cost[0], z0)
+            cost = cost + 0.5 * table.h * end
         if table.penalty is not None:
             w, Cp, beta = table.penalty
             res = matvec(Cp, x) - beta[:, None]

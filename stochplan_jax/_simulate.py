@@ -55,8 +55,10 @@ class MonteCarlo(eqx.Module):
     - `output_mean`, `output_mean_stderr`, `output_cov`, `output_var_stderr`: the same
       for the constrained output $C_k X(t_{k+1})$, one entry per stage (None without a
       constraint); `residuals`: $C_k \\bar X(t_{k+1}) - \\alpha_k$.
-    - `cost_mean`, `cost_stderr`, `cost_var`: the per-path cost (running cost by the
-      left-point rule plus penalties).
+    - `cost_mean`, `cost_stderr`, `cost_var`: the per-path cost: the penalties plus the
+      running cost, by the trapezoidal rule on the step grid (`EulerMaruyama`; the
+      re-planning policy, whose gain is unbounded at a waypoint, by the left-point
+      rule) or integrated with the state by the SDE solver (`DiffraxEngine`).
     - `functionals`: `{name: (mean, stderr)}` of each path functional.
     - `step_sizes`: the step used on each stage, `(N,)`; `steps`: the number of steps.
     - `n_paths`, `antithetic`, `engine`: how the estimate was made; `chunks`: the number

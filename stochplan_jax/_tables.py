@@ -22,6 +22,9 @@ class StageTable(eqx.Module):
 
     - `ts`: the step start times, `(steps,)`; `h`: the step size.
     - `F`, `Uu`, `cost`: the [`ClosedLoop`][] at each `ts`, stacked.
+    - `cost_end`: the running-cost matrix at the stage end $t_{k+1}$ (for the
+      trapezoidal rule), or None where the policy's gain is unbounded there (the
+      re-planning policy at a constrained waypoint).
     - `G`: the noise matrices, `(n, n, d)` if constant, else `(steps, n, n, d)`.
     - `multiplier_map`: $\\Lambda_k$ if a multiplier is computed at $t_k$ and a
       constraint lies ahead, else None; `resets`: whether the stage starts a segment.
@@ -36,6 +39,7 @@ class StageTable(eqx.Module):
     F: Float[Array, "steps n nz"]
     Uu: Float[Array, "steps m nz"]
     cost: Float[Array, "steps nz nz"]
+    cost_end: Float[Array, "nz nz"] | None
     G: Float[Array, "..."]
     multiplier_map: Float[Array, "p n+1"] | None
     penalty: tuple | None
@@ -126,6 +130,7 @@ def _tables(
                 F=loop.F,
                 Uu=loop.Uu,
                 cost=loop.cost,
+                cost_end=None if replanning else at(sol.t1).cost,
                 G=G,
                 multiplier_map=None
                 if replanning
