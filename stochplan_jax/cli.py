@@ -17,6 +17,7 @@ from ._io import monte_carlo_dict, read_problem_file, result_dict, write_json_at
 from ._moments import moments  # noqa: E402
 from ._simulate import monte_carlo  # noqa: E402
 from ._sweep import FORMULATIONS, solve  # noqa: E402
+from .demo import DEMOS  # noqa: E402
 
 
 def _fmt(x) -> str:
@@ -150,47 +151,27 @@ def _compare_command(args) -> int:
     return 0
 
 
-_DEMOS = {
-    # name: (builder, title, dt, saved paths, grid points)
-    "robot": (examples.robot, "mobile robot (paper Sec. 4)", 1e-2, 100, 121),
-    "investment": (examples.investment, "home investment (paper Sec. 3)", 1e-2, 1000, 121),
-}
-
-
 def _demo_command(args) -> int:
-    from pathlib import Path
+    from .demo import run_demo
 
-    from . import plot
-
-    build, title, dt, saved, grid = _DEMOS[args.example]
-    problem = build()
-    print(f"demo: {title}", flush=True)
-    print("  solving the backward sweep ...", flush=True)
-    plan = solve(problem)
-    print("  exact moments ...", flush=True)
-    ts = np.linspace(float(problem.t0), float(problem.stages[-1].t1), grid)
-    mom = moments(plan, ts)
-    print(f"  Monte Carlo, {args.paths} paths, dt = {dt:g} ...", flush=True)
-    mc = monte_carlo(
-        plan,
-        jax.random.key(args.seed),
-        n_paths=args.paths,
-        dt=dt,
-        save_paths=min(saved, args.paths),
-        progress=True,
+    result = run_demo(
+        args.example, paths=args.paths, seed=args.seed, outdir=args.outdir, log=_flush_print
     )
-    result = result_dict(title, plan, mom)
     print()
-    print(summary(result, problem))
-    print(monte_carlo_summary(monte_carlo_dict(mc, args.seed, dt, exact=mom), result))
-    outdir = Path(args.outdir)
-    outdir.mkdir(parents=True, exist_ok=True)
-    figure = plot.robot_figure if args.example == "robot" else plot.investment_figure
-    fig = figure(problem, mom, mc)
-    path = outdir / f"{args.example}.png"
-    fig.savefig(path, dpi=110)
-    print(f"\nwrote {path}")
+    print(
+        summary(
+            result_dict(result.example.title, result.plan, result.moments), result.example.problem
+        )
+    )
+    print()
+    print("exact moments against Monte Carlo")
+    print(result.table)
+    print(f"\nwrote {result.figure}")
     return 0
+
+
+def _flush_print(line: str) -> None:
+    print(line, flush=True)
 
 
 def _problem_arg(file):
@@ -288,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     p_demo = sub.add_parser(
         "demo", help="solve a paper example, check it by Monte Carlo, write its figure"
     )
-    p_demo.add_argument("example", nargs="?", default="robot", choices=sorted(_DEMOS))
+    p_demo.add_argument("example", nargs="?", default="robot", choices=DEMOS)
     p_demo.add_argument("--paths", type=_count, default=10_000, help="Monte Carlo paths")
     p_demo.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p_demo.add_argument("--outdir", default="stochplan-demo", help="where to write PNGs")

@@ -1,5 +1,13 @@
-"""The paper's examples as problems (Sec. 3 and 4, as read in the math notes)."""
+"""The paper's examples as problems (Sec. 3 and 4, as read in the math notes), and ours.
 
+`robot`, `investment` and `chemostat` return the [`stochplan_jax.Problem`][] alone;
+[`stochplan_jax.examples.example`][] returns it with the metadata a figure or a table
+needs (names, units, the operating point, the robot's corridor).
+"""
+
+import inspect
+
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
@@ -138,8 +146,7 @@ def chemostat(
     """
     if not 0 < D_star < mu_max:
         raise ValueError(f"`D_star` must be in (0, mu_max) = (0, {mu_max}); got {D_star}.")
-    S = K_s * D_star / (mu_max - D_star)
-    X = yield_ * (S_in - S)
+    X, S = _chemostat_operating_point(mu_max, K_s, yield_, S_in, D_star)
     mu, dmu = D_star, mu_max * K_s / (K_s + S) ** 2
     A = np.array(
         [
@@ -175,3 +182,121 @@ def chemostat(
         penalty=Penalty(weight),
     )
     return Problem(jnp.array([0.0, 0.0, 1.0]), 0.0, (stage1, stage2))
+
+
+class Example(eqx.Module):
+    """A worked example: its problem and the metadata to label and draw it.
+
+    **Fields:**
+
+    - `problem`: the [`stochplan_jax.Problem`][].
+    - `name`, `title`: a short name (`"robot"`) and a title naming its source.
+    - `time_unit`: the unit of $t$.
+    - `state_labels`, `control_labels`: a label with unit for each state and control.
+    - `state_offset`, `control_offset`: what to add to the model's state and control to
+      get the physical quantity (the chemostat's operating point; zeros elsewhere).
+    - `dt`: the Euler–Maruyama step the demo uses (small enough that its O(dt) bias is
+      below the Monte Carlo error at $10^4$ paths).
+    - `walls`: the map's walls as polylines `((x, y), ...)` (the robot; empty elsewhere).
+    - `note`: what a reader of its Monte Carlo numbers should know (may be empty).
+    """
+
+    problem: Problem
+    name: str = eqx.field(static=True)
+    title: str = eqx.field(static=True)
+    time_unit: str = eqx.field(static=True)
+    state_labels: tuple[str, ...] = eqx.field(static=True)
+    control_labels: tuple[str, ...] = eqx.field(static=True)
+    state_offset: tuple[float, ...] = eqx.field(static=True)
+    control_offset: tuple[float, ...] = eqx.field(static=True)
+    dt: float = eqx.field(static=True)
+    walls: tuple = eqx.field(static=True, default=())
+    note: str = eqx.field(static=True, default="")
+
+
+def robot_corridor() -> tuple:
+    """Our reading of the corridor in the paper's Figure 2 (its geometry is not printed).
+
+    An L-shaped corridor of width 2 around the polyline (-5, 1) -> (-1, 1) -> (-1, 5):
+    a horizontal leg $y \\in [0, 2]$ for $x \\le 0$ and a vertical leg $x \\in [-2, 0]$
+    for $y \\ge 0$. The switching line $x + y = 0$ runs through its corner.
+
+    **Returns:**
+
+    The two walls, each a tuple of `(x, y)` points.
+    """
+    outer = ((-6.0, 0.0), (0.0, 0.0), (0.0, 6.0))
+    inner = ((-6.0, 2.0), (-2.0, 2.0), (-2.0, 6.0))
+    return (outer, inner)
+
+
+def _chemostat_operating_point(mu_max, K_s, yield_, S_in, D_star) -> tuple[float, float]:
+    """The steady state $(X^*, S^*)$ of the Monod chemostat at dilution rate $D^*$."""
+    S = K_s * D_star / (mu_max - D_star)
+    return yield_ * (S_in - S), S
+
+
+def example(name: str, **params) -> Example:
+    """A worked example with its metadata, by name.
+
+    **Arguments:**
+
+    - `name`: `"robot"`, `"investment"` or `"chemostat"`.
+    - `params`: keyword arguments of that builder ([`stochplan_jax.examples.robot`][],
+      [`stochplan_jax.examples.investment`][], [`stochplan_jax.examples.chemostat`][]).
+
+    **Returns:**
+
+    The [`stochplan_jax.examples.Example`][].
+    """
+    if name == "robot":
+        return Example(
+            robot(**params),
+            "robot",
+            "mobile robot (paper Sec. 4)",
+            "s",
+            ("x position (m)", "x velocity (m/s)", "y position (m)", "y velocity (m/s)"),
+            ("u1, x acceleration (m/s^2)", "u2, y acceleration (m/s^2)"),
+            (0.0,) * 4,
+            (0.0,) * 2,
+            1e-2,
+            robot_corridor(),
+        )
+    if name == "investment":
+        return Example(
+            investment(**params),
+            "investment",
+            "home investment (paper Sec. 3)",
+            "years",
+            ("P, principal", "V, home value"),
+            ("u1, amortisation rate (per year)", "u2, investment rate (per year)"),
+            (0.0, 0.0),
+            (0.0, 0.0),
+            1e-2,
+            note=(
+                "With unit volatility per year the state is close to log-normal with a "
+                "log-variance that grows like t: sample variances (and their standard "
+                "errors) of Y at t = 20 and 30 converge very slowly and are typically "
+                "underestimated, so a large |z| on those rows is expected and the exact "
+                "moments are the reference (use volatility < 0.3 for a sharp Monte Carlo "
+                "check)."
+            ),
+        )
+    if name == "chemostat":
+        problem = chemostat(**params)
+        bound = inspect.signature(chemostat).bind(**params)
+        bound.apply_defaults()
+        point = {k: bound.arguments[k] for k in ("mu_max", "K_s", "yield_", "S_in", "D_star")}
+        X, S = _chemostat_operating_point(**point)
+        return Example(
+            problem,
+            "chemostat",
+            "chemostat with a stochastic growth rate (our model; paper Sec. 1)",
+            "h",
+            ("biomass X (g/L)", "substrate S (g/L)", "constant 1"),
+            ("dilution rate D (1/h)",),
+            (X, S, 0.0),
+            (point["D_star"],),
+            1e-3,  # the substrate relaxes at ~4/h: Euler's bias is 8 SE at dt = 1e-2
+        )
+    raise ValueError(f"`name` must be one of 'robot', 'investment', 'chemostat'; got {name!r}.")
