@@ -1,4 +1,4 @@
-"""The README's API example and the notebooks run as written."""
+"""The python examples of the README and the docs pages, and the notebooks, run as written."""
 
 import json
 import re
@@ -13,15 +13,22 @@ def _run(code: str) -> None:
     exec(compile(code, "<doc>", "exec"), {"__name__": "__doc_example__"})
 
 
-def test_readme_python_example_runs():
-    blocks = re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), re.S)
-    assert blocks, "README has no python example"
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+@pytest.mark.parametrize("path", DOCS, ids=lambda p: p.name)
+def test_python_examples_in_the_docs_run(path):
+    blocks = re.findall(r"```python\n(.*?)```", path.read_text(), re.S)
+    if path.name in ("README.md", "getting-started.md", "monte-carlo.md", "tuning.md"):
+        assert blocks, f"{path.name} has no python example"
     for block in blocks:
         _run(block)
 
 
+@pytest.mark.notebooks
 @pytest.mark.parametrize("path", sorted((ROOT / "notebooks").glob("*.ipynb")), ids=lambda p: p.name)
 def test_notebook_code_cells_run(path):
+    """Every notebook's code cells run top to bottom (CI: `pytest -m notebooks`)."""
     cells = json.loads(path.read_text())["cells"]
     code = "\n".join("".join(c["source"]) for c in cells if c["cell_type"] == "code")
     assert code.strip()

@@ -1,0 +1,53 @@
+site_name: stochplan_jax
+site_description: Stochastic trajectory planning for linear SDEs with state-multiplicative noise, in JAX.
+repo_url: https://github.com/stochplan/stochplan_jax
+docs_dir: docs
+strict: true
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - content.code.copy
+
+nav:
+  - Home: index.md
+  - Getting started: getting-started.md
+  - The problem class: problem.md
+  - Corrections to the paper: corrections.md
+  - Worked examples: examples.md
+  - Monte Carlo: monte-carlo.md
+  - Gradients, tuning and studies: tuning.md
+  - Stagewise or precommitted: formulations.md
+  - Performance: performance.md
+  - API reference: api.md
+
+markdown_extensions:
+  - admonition
+  - pymdownx.arithmatex:
+      generic: true
+  - pymdownx.highlight
+  - pymdownx.superfences
+  - pymdownx.snippets:
+      base_path: ["."]
+      check_paths: true
+  - toc:
+      permalink: true
+
+extra_javascript:
+  - javascripts/mathjax.js
+  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: ["."]
+          options:
+            docstring_style: google
+            show_source: false
+            show_root_heading: true
+            show_root_full_path: false
+            members_order: source
+            heading_level: 3
