@@ -34,7 +34,8 @@ def test_demo_runs_and_prints_the_librarys_numbers(name, tmp_path, capsys):
         # the running cost (bias 0.127)
         assert abs(mc_mean - exact) <= 4 * mc_se
     residual = _printed_value(printed, "output residual E{CX} - alpha")
-    assert abs(residual[0]) < 1e-6  # exact: the constraint holds
+    alpha = next(s.constraint.alpha for s in example.problem.stages if s.constraint is not None)
+    assert abs(residual[0]) < 1e-9 * max(1.0, float(abs(alpha[0])))  # exact: it holds
     assert abs(residual[1]) <= 4 * residual[2]  # Monte Carlo: within 4 standard errors
 
 

@@ -99,8 +99,9 @@ def test_weak_error_is_first_order():
         mc = sp.monte_carlo(plan, jax.random.key(0), n_paths=2**18, dt=dt, chunk=2**17)
         cost_err.append(float(mc.cost_mean - plan.value))
         var_err.append(float(mc.cov[1, 0, 0] - mom.cov[1, 0, 0]))
-        # the bias dominates the MC error, so the order is measurable
-        assert abs(cost_err[-1]) > 10 * float(mc.cost_stderr)
+        # the bias dominates the MC error, so the order is measurable (the cost's bias
+        # comes from the states: the running cost itself is summed by the trapezoidal rule)
+        assert abs(cost_err[-1]) > 5 * float(mc.cost_stderr)
     for err in (cost_err, var_err):
         order = np.polyfit(np.log(dts), np.log(np.abs(err)), 1)[0]
         assert 0.8 < order < 1.2, (err, order)
@@ -208,7 +209,14 @@ def test_diffrax_euler_matches_the_fast_engine_noise_free():
     a = sp.monte_carlo(plan, jax.random.key(0), **kw)
     b = sp.monte_carlo(plan, jax.random.key(0), engine=sp.DiffraxEngine(), **kw)
     np.testing.assert_allclose(a.mean, b.mean, rtol=1e-12, atol=1e-13)
-    np.testing.assert_allclose(a.cost_mean, b.cost_mean, rtol=1e-12)
+    # diffrax's Euler step integrates the running cost u^2 by the left-point rule; the fast
+    # engine adds the trapezoidal end correction (h/2)(u(T-)^2 - u(0)^2)
+    x0, xT = plan.problem.x0, a.mean[1]
+    lam = plan.multiplier(0, x0)
+    u0, uT = (plan.control(0, t, x, lam) for t, x in ((0.0, x0), (1.0, xT)))
+    correction = 0.5 * 0.01 * float(uT[0] ** 2 - u0[0] ** 2)
+    assert abs(correction) > 1e-3
+    np.testing.assert_allclose(a.cost_mean, b.cost_mean + correction, rtol=1e-12)
 
 
 @pytest.mark.parametrize(
