@@ -287,6 +287,7 @@ def _same(a, b):
         np.testing.assert_allclose(a[key], b[key], rtol=1e-11, atol=1e-13, err_msg=key)
 
 
+@pytest.mark.processes
 def test_sharded_and_distributed_runs_equal_the_single_device_run(tmp_path):
     import socket
 
@@ -312,6 +313,7 @@ def test_sharded_and_distributed_runs_equal_the_single_device_run(tmp_path):
         _same(results["one"], results[name])
 
 
+@pytest.mark.processes
 def test_interrupted_run_resumes_from_its_checkpoint(tmp_path):
     """Kill a CLI run mid-way; the rerun resumes and equals an uninterrupted run."""
     import json
