@@ -30,6 +30,12 @@ from ._problem import Constraint as Constraint
 from ._problem import Penalty as Penalty
 from ._problem import Problem as Problem
 from ._problem import Stage as Stage
+from ._route_search import RouteResult as RouteResult
+from ._route_search import RouteTails as RouteTails
+from ._route_search import search_route as search_route
+from ._routes import RouteProblem as RouteProblem
+from ._routes import RouteStage as RouteStage
+from ._routes import sequence_problem as sequence_problem
 from ._simulate import MonteCarlo as MonteCarlo
 from ._simulate import SavedPaths as SavedPaths
 from ._simulate import monte_carlo as monte_carlo

@@ -1,0 +1,331 @@
+"""The open-loop optimal route: the node sequence minimising $J_0(x_0; j_0..j_{N-1})$.
+
+Four methods, one entry point ([`search_route`][]):
+
+- `"brute"`: every admissible sequence solved by [`stochplan_jax.solve`][], vmapped.
+  The reference; exponential in the number of stages.
+- `"dp"`: when every $C_k$ is square (a node is a full state), discrete dynamic
+  programming over nodes: the best tail after a node depends on the node alone.
+- `"exact"`: backward enumeration of tails with the exact pruning of `_route_prune`.
+- `"beam"`: as `"exact"`, then at most `beam_width` tails are kept after each node (the
+  smallest at the node's reference state): a heuristic for graphs too large for exact
+  search; with a width no smaller than the largest surviving group it is `"exact"`.
+
+All use the stagewise formulation.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from ._augmented import hat
+from ._route_prune import PRUNINGS, node_frame, prune
+from ._route_sweep import DEFAULT_OPTIONS, padded_size, stage_forms
+from ._routes import RouteProblem, sequence_batches, with_target
+from ._sweep import solve
+
+METHODS = ("exact", "brute", "dp", "beam")
+
+
+class RouteTails(eqx.Module):
+    """The tails kept from one stage $k$ on, with their cost-to-go forms at $t_k$.
+
+    **Fields:**
+
+    - `nodes`: `(T, N - k)` candidate indices of stages $k..N-1$, one row per tail.
+    - `forms`: $\\hat J_k$ of each tail, `(T, n+1, n+1)`: its cost-to-go from $x$ at
+      $t_k$ is $\\hat x^T \\hat J_k \\hat x$.
+    - `after`: for $k \\ge 1$, `after[j]` lists the tails (rows) that survived the
+      pruning after candidate $j$ of stage $k-1$; for $k = 0$, one list (after $x_0$).
+    """
+
+    nodes: Int[Array, "T N-k"]
+    forms: Float[Array, "T n+1 n+1"]
+    after: tuple[tuple[int, ...], ...] = eqx.field(static=True)
+
+
+class RouteResult(eqx.Module):
+    """The result of [`stochplan_jax.search_route`][].
+
+    **Fields:**
+
+    - `route`: the chosen candidate index per stage.
+    - `value`: its stagewise value $J_0(x_0; \\text{route})$.
+    - `method`: `"brute"`, `"dp"`, `"exact"` or `"beam"`; `beam_width` (or None).
+    - `sequences_total`: the number of admissible node sequences.
+    - `sequences_evaluated`: the number of complete sequences whose value at $x_0$ was
+      computed.
+    - `sweeps`: the number of single-stage backward sweeps (brute force: $N$ per sequence).
+    - `tails_total`: per stage, the number of admissible tails from that stage.
+    - `survivors`: per stage $k$, the number of tails from stage $k$ that were kept (and
+      swept); for `"brute"` all of them.
+    - `values`: the values at $x_0$ of the complete sequences evaluated
+      (`tails[0].nodes` in the same order).
+    - `tails`: one [`stochplan_jax.RouteTails`][] per stage (for `"brute"`, stage 0 only).
+    """
+
+    route: tuple[int, ...] = eqx.field(static=True)
+    value: float = eqx.field(static=True)
+    method: str = eqx.field(static=True)
+    beam_width: int | None = eqx.field(static=True)
+    sequences_total: int = eqx.field(static=True)
+    sequences_evaluated: int = eqx.field(static=True)
+    sweeps: int = eqx.field(static=True)
+    tails_total: tuple[int, ...] = eqx.field(static=True)
+    survivors: tuple[int, ...] = eqx.field(static=True)
+    values: Float[Array, " S"]
+    tails: tuple[RouteTails, ...]
+
+
+def search_route(
+    route: RouteProblem,
+    *,
+    method: str = "exact",
+    beam_width: int | None = None,
+    pruning: str = "node",
+    rtol: float = 1e-9,
+    options: dict = DEFAULT_OPTIONS,
+) -> RouteResult:
+    """Find the node sequence minimising the stagewise value from $x_0$.
+
+    **Arguments:**
+
+    - `route`: the [`stochplan_jax.RouteProblem`][].
+    - `method`: `"exact"` (pruned backward search, the default), `"brute"` (enumerate
+      and solve every sequence), `"dp"` (dynamic programming over nodes, for square
+      $C_k$ only) or `"beam"` (pruned search keeping at most `beam_width` tails after
+      each node).
+    - `beam_width`: the beam's width $K \\ge 1$ (`"beam"` only).
+    - `pruning`: `"node"` (the default) or `"form"`: which dominance test removes tails
+      (see `_route_prune`); both are exact.
+    - `rtol`: the relative tolerance of the dominance certificate.
+    - `options`: the diffrax options of the sweeps (`solve`'s defaults).
+
+    **Returns:**
+
+    A [`stochplan_jax.RouteResult`][]. Among sequences of equal value (to rounding) the
+    one found first is returned: ties may be broken differently by different methods.
+    """
+    if method not in METHODS:
+        raise ValueError(
+            f"`method` must be one of {', '.join(map(repr, METHODS))}; got {method!r}."
+        )
+    if pruning not in PRUNINGS:
+        raise ValueError(
+            f"`pruning` must be one of {', '.join(map(repr, PRUNINGS))}; got {pruning!r}."
+        )
+    if method == "beam":
+        if (
+            isinstance(beam_width, bool)
+            or not isinstance(beam_width, (int, np.integer))
+            or beam_width < 1
+        ):
+            raise ValueError(
+                f"`beam_width` must be a positive integer for method 'beam'; got {beam_width!r}."
+            )
+    elif beam_width is not None:
+        raise ValueError(f"`beam_width` applies to method 'beam' only; got method {method!r}.")
+    if method == "dp":
+        for k, s in enumerate(route.stages):
+            p, n = s.C.shape
+            if p != n:
+                raise ValueError(
+                    f"method 'dp' needs every `C_k` square (a node is a full state); "
+                    f"`stages[{k}].C` has shape {(p, n)}. Use method 'exact'."
+                )
+    if method == "brute":
+        return _brute_force(route, options)
+    return _backward(route, method, beam_width, pruning, rtol, options)
+
+
+def tails_total(route: RouteProblem) -> tuple[int, ...]:
+    """The number of admissible tails from each stage."""
+    counts = [np.ones(route.stages[-1].n_candidates, dtype=object)]
+    for k in reversed(range(len(route.stages) - 1)):
+        nxt = counts[0]
+        counts.insert(
+            0,
+            np.array(
+                [
+                    sum(nxt[i] for i in route.successors(k, j))
+                    for j in range(route.stages[k].n_candidates)
+                ],
+                dtype=object,
+            ),
+        )
+    return tuple(int(sum(c)) for c in counts)
+
+
+# -- brute force ---------------------------------------------------------------------------
+
+
+def _where(problem):
+    leaves = [s.constraint.alpha for s in problem.stages]
+    leaves += [s.penalty.beta for s in problem.stages if s.penalty is not None]
+    return tuple(leaves)
+
+
+@eqx.filter_jit
+def _brute_chunk(problem, values, options):
+    opts = {k: v for k, v in options.items() if k != "dense"}
+
+    def one(v):
+        plan = solve(eqx.tree_at(_where, problem, v), dense=False, **opts)
+        return plan.value, plan.stages[0].Jhat
+
+    return jax.vmap(one)(values)
+
+
+def _brute_force(route, options) -> RouteResult:
+    seqs = sequence_batches(route)
+    problem0 = _problem_of(route, seqs[0])
+    chunk = padded_size(min(len(seqs), 256))
+    values, forms = [], []
+    for start in range(0, len(seqs), chunk):
+        block = seqs[start : start + chunk]
+        padded = np.concatenate([block, np.repeat(block[-1:], chunk - len(block), axis=0)])
+        alphas = [np.asarray(s.candidates)[padded[:, k]] for k, s in enumerate(route.stages)]
+        betas = [
+            a for a, s in zip(alphas, route.stages, strict=True) if s.template.penalty is not None
+        ]
+        v, f = _brute_chunk(problem0, tuple(jnp.asarray(a) for a in alphas + betas), options)
+        values.append(np.asarray(v[: len(block)]))
+        forms.append(np.asarray(f[: len(block)]))
+    values, forms = np.concatenate(values), np.concatenate(forms)
+    _check_finite_values(values, seqs)
+    best = int(np.argmin(values))
+    N = len(route.stages)
+    return RouteResult(
+        route=tuple(int(j) for j in seqs[best]),
+        value=float(values[best]),
+        method="brute",
+        beam_width=None,
+        sequences_total=len(seqs),
+        sequences_evaluated=len(seqs),
+        sweeps=N * len(seqs),
+        tails_total=tails_total(route),
+        survivors=tails_total(route),
+        values=jnp.asarray(values),
+        tails=(RouteTails(jnp.asarray(seqs), jnp.asarray(forms), (tuple(range(len(seqs))),)),),
+    )
+
+
+def _problem_of(route, seq):
+    from ._problem import Problem
+
+    stages = tuple(
+        with_target(s.template, s.candidates[j]) for s, j in zip(route.stages, seq, strict=True)
+    )
+    return Problem(route.x0, route.t0, stages)
+
+
+def _check_finite_values(values, seqs) -> None:
+    bad = np.flatnonzero(~np.isfinite(values))
+    if len(bad):
+        raise ValueError(
+            f"the sweep of node sequence {list(map(int, seqs[bad[0]]))} failed (non-finite "
+            "value): a singular Gramian or a failed ODE solve. Likely causes: an output "
+            "the control cannot move over a stage, or a stage too short for the tolerances."
+        )
+
+
+# -- backward search (exact, dp, beam) -----------------------------------------------------
+
+
+def _backward(route, method, beam_width, pruning, rtol, options) -> RouteResult:
+    N, n = len(route.stages), route.n
+    starts = [route.t0] + [s.t1 for s in route.stages[:-1]]
+    x0hat = np.asarray(hat(route.x0))
+    # the tails after the last stage: one empty tail with zero cost-to-go
+    nodes = np.zeros((1, 0), dtype=np.int64)
+    forms = np.zeros((1, n + 1, n + 1))
+    tails: list[RouteTails] = []
+    survivors, sweeps = [], 0
+    for k in reversed(range(N)):
+        stage = route.stages[k]
+        alphas = np.asarray(stage.candidates)
+        C = np.asarray(stage.C)
+        # the tails from stage k+1 valid (and kept) after each candidate j of stage k
+        after = []
+        for j in range(stage.n_candidates):
+            valid = _valid_after(route, k, j, nodes)
+            after.append(
+                tuple(
+                    int(i)
+                    for i in _select(
+                        forms[valid], C, alphas[j], valid, method, beam_width, pruning, rtol, x0hat
+                    )
+                )
+            )
+        if k + 1 < N:
+            tails[0] = RouteTails(tails[0].nodes, tails[0].forms, tuple(after))
+        pairs = [(j, i) for j in range(stage.n_candidates) for i in after[j]]
+        new_forms, failed = stage_forms(
+            stage.template,
+            starts[k],
+            alphas[[j for j, _ in pairs]],
+            forms[[i for _, i in pairs]],
+            options,
+        )
+        sweeps += len(pairs)
+        if np.any(failed):
+            j, i = pairs[int(np.flatnonzero(failed)[0])]
+            raise ValueError(
+                f"`stages[{k}]` candidate {j}: the stage's sweep failed (a singular Gramian "
+                f"W(t_{k}) or a failed ODE solve), with the tail {list(map(int, nodes[i]))} "
+                "after it. Likely causes: the output C cannot be steered over the stage, or "
+                "the stage is too short for the tolerances."
+            )
+        nodes = np.array([(j, *nodes[i]) for j, i in pairs], dtype=np.int64).reshape(
+            len(pairs), N - k
+        )
+        forms = new_forms
+        tails.insert(0, RouteTails(jnp.asarray(nodes), jnp.asarray(forms), ()))
+        survivors.insert(0, len(pairs))
+    values = np.einsum("a,rab,b->r", x0hat, forms, x0hat)
+    _check_finite_values(values, nodes)
+    tails[0] = RouteTails(tails[0].nodes, tails[0].forms, (tuple(range(len(nodes))),))
+    best = int(np.argmin(values))
+    return RouteResult(
+        route=tuple(int(j) for j in nodes[best]),
+        value=float(values[best]),
+        method=method,
+        beam_width=beam_width,
+        sequences_total=route.count_sequences(),
+        sequences_evaluated=len(nodes),
+        sweeps=sweeps,
+        tails_total=tails_total(route),
+        survivors=tuple(survivors),
+        values=jnp.asarray(values),
+        tails=tuple(tails),
+    )
+
+
+def _valid_after(route, k, j, nodes) -> np.ndarray:
+    """The rows of `nodes` (tails from stage k+1) whose first node may follow (k, j)."""
+    if k + 1 == len(route.stages):
+        return np.arange(1)
+    succ = np.asarray(route.successors(k, j))
+    return np.flatnonzero(np.isin(nodes[:, 0], succ))
+
+
+def _select(forms, C, alpha, valid, method, beam_width, pruning, rtol, x0hat) -> np.ndarray:
+    """The tails kept after one candidate: indices into the stage's tails."""
+    if len(valid) <= 1:
+        return valid
+    if method == "dp":
+        # a node is a full state: compare the tails' cost-to-go at it
+        xhat = np.append(np.linalg.solve(C, alpha), 1.0)
+        scores = np.einsum("a,rab,b->r", xhat, forms, xhat)
+        return valid[[int(np.argmin(scores))]]
+    kept = prune(forms, node_frame(C, alpha, pruning), rtol)
+    if method == "beam" and len(kept) > beam_width:
+        # the reference state: x0 moved onto the node's subspace {C x = alpha}
+        x0 = x0hat[:-1]
+        xref = x0 + np.linalg.pinv(C) @ (alpha - C @ x0)
+        xhat = np.append(xref, 1.0)
+        scores = np.einsum("a,rab,b->r", xhat, forms[kept], xhat)
+        kept = np.sort(kept[np.argsort(scores, kind="stable")[:beam_width]])
+    return valid[kept]

@@ -1,0 +1,145 @@
+"""One stage of the stagewise sweep for a batch of (target, terminal form) pairs.
+
+The route search builds tails backward one stage at a time: a tail from stage $k$ is a
+candidate $j$ of stage $k$ followed by a tail from stage $k+1$ with cost-to-go form
+$\\hat J_{k+1}$ at $t_{k+1}$. Its own form at $t_k$ comes from sweeping stage $k$ alone
+with the terminal value $\\hat J_{k+1} + w_k \\hat C(\\alpha_{k,j})^T \\hat C(\\alpha_{k,j})$
+and the constraint $E\\{C_k X(t_{k+1})\\} = \\alpha_{k,j}$: exactly what the full
+sweep of [`stochplan_jax.solve`][] does at that waypoint (`_sweep._terminal`).
+"""
+
+import diffrax as dfx
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._augmented import coefficients
+from ._problem import Stage
+from ._routes import with_target
+from ._solution import RESULTS, stage_gains
+from ._sweep import _sweep_stage, _terminal
+
+# solve()'s defaults, so that route values agree with solve() on the sequence problems
+DEFAULT_OPTIONS = dict(
+    solver=dfx.Dopri8(),
+    stepsize_controller=dfx.PIDController(rtol=1e-12, atol=1e-12),
+    adjoint=dfx.RecursiveCheckpointAdjoint(),
+    dt0=None,
+    max_steps=4096,
+    dense=False,
+    throw=False,
+)
+
+_MIN_BATCH = 32  # batches are padded to a power of two >= this: few distinct compiles
+
+
+def padded_size(size: int) -> int:
+    """The batch size a batch of `size` is padded to."""
+    return max(_MIN_BATCH, 1 << max(size - 1, 0).bit_length())
+
+
+def _pad(x: np.ndarray, size: int) -> np.ndarray:
+    """Repeat the last entry of `x` up to `size` rows (real data: no spurious failures)."""
+    return np.concatenate([x, np.repeat(x[-1:], size - len(x), axis=0)]) if size > len(x) else x
+
+
+def _one_stage(stage: Stage, t_start, alpha, Pi, options):
+    st = with_target(stage, alpha)
+    y1 = _terminal(st, (Pi, None, None, None), stage.n, Pi.dtype)
+    return st, _sweep_stage(st, t_start, y1, True, options, (0, ("",)))
+
+
+@eqx.filter_jit
+def _forms(stage, t_start, alphas, terminals, options):
+    def one(alpha, Pi):
+        sol = _one_stage(stage, t_start, alpha, Pi, options)[1]
+        return sol.Jhat, sol.result != RESULTS.successful
+
+    return jax.vmap(one)(alphas, terminals)
+
+
+def stage_forms(
+    stage: Stage,
+    t_start,
+    alphas: Float[Array, "B p"],
+    terminals: Float[Array, "B n+1 n+1"],
+    options: dict = DEFAULT_OPTIONS,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The cost-to-go forms $\\hat J_k(t_k)$ of one stage for a batch of targets.
+
+    **Arguments:**
+
+    - `stage`: the stage (any target; it is replaced by each of `alphas`).
+    - `t_start`: the stage's start time $t_k$.
+    - `alphas`: the targets, `(B, p)`.
+    - `terminals`: the next stage's forms $\\hat J_{k+1}(t_{k+1})$, `(B, n+1, n+1)`
+      (zeros after the last stage); the stage's penalty is added here.
+    - `options`: the diffrax options of the sweep (`solve`'s defaults).
+
+    **Returns:**
+
+    `(forms, failed)`: the forms `(B, n+1, n+1)` and a boolean `(B,)` that flags a
+    singular Gramian or a failed ODE solve.
+    """
+    B = len(alphas)
+    size = padded_size(B)
+    forms, failed = _forms(
+        stage,
+        jnp.asarray(t_start),
+        jnp.asarray(_pad(np.asarray(alphas), size)),
+        jnp.asarray(_pad(np.asarray(terminals), size)),
+        options,
+    )
+    return np.asarray(forms[:B]), np.asarray(failed[:B])
+
+
+@eqx.filter_jit
+def _tables(stage, t_start, alphas, terminals, grid, options):
+    options = dict(options, dense=True)
+
+    def one(alpha, Pi):
+        st, sol = _one_stage(stage, t_start, alpha, Pi, options)
+
+        def at(t):
+            return stage_gains(sol, coefficients(st, t), t)
+
+        K, L = jax.vmap(at)(grid)
+        return K, L, sol.multiplier_map, sol.Jhat, sol.result != RESULTS.successful
+
+    return jax.vmap(one)(alphas, terminals)
+
+
+def stage_gain_tables(
+    stage: Stage,
+    t_start,
+    alphas: Float[Array, "B p"],
+    terminals: Float[Array, "B n+1 n+1"],
+    grid: Float[Array, " T"],
+    options: dict = DEFAULT_OPTIONS,
+):
+    """The stagewise policy of one stage for a batch of targets, on a time grid.
+
+    **Arguments:**
+
+    - `stage`, `t_start`, `alphas`, `terminals`, `options`: as for [`stage_forms`][].
+    - `grid`: the times in $[t_k, t_{k+1}]$ at which to tabulate the gains.
+
+    **Returns:**
+
+    `(K, L, Lam, forms, failed)`: the gains $K$ `(B, T, m, n+1)` and $L$ `(B, T, m, p)`
+    of $u = -K \\hat x - L \\lambda$, the multiplier maps $\\Lambda$ `(B, p, n+1)`
+    ($\\lambda = \\Lambda \\hat x(t_k)$), the forms `(B, n+1, n+1)` and the failure flags.
+    """
+    B = len(alphas)
+    size = padded_size(B)
+    out = _tables(
+        stage,
+        jnp.asarray(t_start),
+        jnp.asarray(_pad(np.asarray(alphas), size)),
+        jnp.asarray(_pad(np.asarray(terminals), size)),
+        jnp.asarray(grid),
+        options,
+    )
+    return tuple(o[:B] for o in out)
