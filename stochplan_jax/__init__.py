@@ -30,6 +30,8 @@ from ._problem import Constraint as Constraint
 from ._problem import Penalty as Penalty
 from ._problem import Problem as Problem
 from ._problem import Stage as Stage
+from ._route_feedback import RouteMonteCarlo as RouteMonteCarlo
+from ._route_feedback import reselect_route as reselect_route
 from ._route_search import RouteResult as RouteResult
 from ._route_search import RouteTails as RouteTails
 from ._route_search import search_route as search_route

@@ -37,12 +37,15 @@ class RouteTails(eqx.Module):
     - `nodes`: `(T, N - k)` candidate indices of stages $k..N-1$, one row per tail.
     - `forms`: $\\hat J_k$ of each tail, `(T, n+1, n+1)`: its cost-to-go from $x$ at
       $t_k$ is $\\hat x^T \\hat J_k \\hat x$.
+    - `child`: for each tail, the row of its remainder (from stage $k+1$) in the next
+      stage's tails; -1 on the last stage (and for brute force, which keeps stage 0 only).
     - `after`: for $k \\ge 1$, `after[j]` lists the tails (rows) that survived the
       pruning after candidate $j$ of stage $k-1$; for $k = 0$, one list (after $x_0$).
     """
 
     nodes: Int[Array, "T N-k"]
     forms: Float[Array, "T n+1 n+1"]
+    child: Int[Array, " T"]
     after: tuple[tuple[int, ...], ...] = eqx.field(static=True)
 
 
@@ -208,7 +211,14 @@ def _brute_force(route, options) -> RouteResult:
         tails_total=tails_total(route),
         survivors=tails_total(route),
         values=jnp.asarray(values),
-        tails=(RouteTails(jnp.asarray(seqs), jnp.asarray(forms), (tuple(range(len(seqs))),)),),
+        tails=(
+            RouteTails(
+                jnp.asarray(seqs),
+                jnp.asarray(forms),
+                -jnp.ones(len(seqs), dtype=int),
+                (tuple(range(len(seqs))),),
+            ),
+        ),
     )
 
 
@@ -260,7 +270,7 @@ def _backward(route, method, beam_width, pruning, rtol, options) -> RouteResult:
                 )
             )
         if k + 1 < N:
-            tails[0] = RouteTails(tails[0].nodes, tails[0].forms, tuple(after))
+            tails[0] = _with_after(tails[0], tuple(after))
         pairs = [(j, i) for j in range(stage.n_candidates) for i in after[j]]
         new_forms, failed = stage_forms(
             stage.template,
@@ -282,11 +292,12 @@ def _backward(route, method, beam_width, pruning, rtol, options) -> RouteResult:
             len(pairs), N - k
         )
         forms = new_forms
-        tails.insert(0, RouteTails(jnp.asarray(nodes), jnp.asarray(forms), ()))
+        child = [i if k + 1 < N else -1 for _, i in pairs]
+        tails.insert(0, RouteTails(jnp.asarray(nodes), jnp.asarray(forms), jnp.asarray(child), ()))
         survivors.insert(0, len(pairs))
     values = np.einsum("a,rab,b->r", x0hat, forms, x0hat)
     _check_finite_values(values, nodes)
-    tails[0] = RouteTails(tails[0].nodes, tails[0].forms, (tuple(range(len(nodes))),))
+    tails[0] = _with_after(tails[0], (tuple(range(len(nodes))),))
     best = int(np.argmin(values))
     return RouteResult(
         route=tuple(int(j) for j in nodes[best]),
@@ -301,6 +312,10 @@ def _backward(route, method, beam_width, pruning, rtol, options) -> RouteResult:
         values=jnp.asarray(values),
         tails=tuple(tails),
     )
+
+
+def _with_after(tails: RouteTails, after) -> RouteTails:
+    return RouteTails(tails.nodes, tails.forms, tails.child, after)
 
 
 def _valid_after(route, k, j, nodes) -> np.ndarray:

@@ -175,3 +175,56 @@ def chemostat(
         penalty=Penalty(weight),
     )
     return Problem(jnp.array([0.0, 0.0, 1.0]), 0.0, (stage1, stage2))
+
+
+def robot_route_gates() -> list[tuple[float, list[float]]]:
+    """The gates of [`stochplan_jax.examples.robot_route`][]: `(x, [y, ...])` per wall."""
+    return [(-2.5, [-2.0, 0.5, 2.5]), (0.0, [-1.5, 1.5]), (2.5, [-2.0, 0.0, 2.0])]
+
+
+def robot_route(weight: float = 1.0, noise: float = 1.0):
+    """A robot route through a corridor map with alternative gates (ours; cf. Figure 3).
+
+    The robot of [`stochplan_jax.examples.robot`][] (a planar double integrator whose
+    velocity noise is proportional to the velocity, intensity `noise`) starts at rest at
+    $(-5, 0)$ and must stop at $(5, 0)$ at $t = 8$. On its way it crosses three walls, at
+    $x = -2.5, 0, 2.5$ at $t = 2, 4, 6$, each through one of its gates (the candidates
+    $E\\{(x, y)(t_k)\\} = $ gate, with a variance penalty of weight `weight`). Corridors
+    join neighbouring gates only: from the low gate of the first wall only the low gate
+    of the second is reachable, and so on (see `successors` below); the last stage
+    constrains the full state to the goal (one candidate).
+
+    **Arguments:**
+
+    - `weight`: the variance-penalty weight at each gate.
+    - `noise`: the intensity of the velocity-proportional noise.
+
+    **Returns:**
+
+    The [`stochplan_jax.RouteProblem`][].
+    """
+    from ._routes import RouteProblem, RouteStage
+
+    A = np.zeros((4, 4))
+    A[0, 1] = A[2, 3] = 1.0
+    B = np.zeros((4, 2))
+    B[1, 0] = B[3, 1] = 1.0
+    G = np.zeros((4, 4, 2))
+    G[1, 1, 0] = G[3, 3, 1] = noise
+    position = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
+    successors = [[[0], [0, 1], [1]], [[0, 1], [1, 2]], None]
+    stages = [
+        RouteStage(
+            2.0 * (k + 1),
+            A,
+            B,
+            position,
+            [[x, y] for y in ys],
+            G=G,
+            successors=successors[k],
+            weight=weight,
+        )
+        for k, (x, ys) in enumerate(robot_route_gates())
+    ]
+    stages.append(RouteStage(8.0, A, B, np.eye(4), [[5.0, 0.0, 0.0, 0.0]], G=G))
+    return RouteProblem(jnp.array([-5.0, 0.0, 0.0, 0.0]), 0.0, tuple(stages))
