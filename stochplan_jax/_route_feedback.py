@@ -120,18 +120,19 @@ def _quad(forms, xhat):
 
 
 @eqx.filter_jit
-def _simulate(route, policies, sel0, key, n_paths: int, save: int, feedback: bool):
+def _simulate(route, policies, sel0, key, n_paths: int, save: int, feedback):
     x = jnp.broadcast_to(route.x0, (n_paths, route.n))
     ones = jnp.ones((n_paths, 1), x.dtype)
     cost = jnp.zeros(n_paths, x.dtype)
-    sel = jnp.full(n_paths, sel0)
+    sel = jnp.full(n_paths, sel0, dtype=int)
     node_prev = jnp.zeros(n_paths, dtype=int)
     saved, nodes, step0 = [x[:save]], [], 0
     for k, (stage, pol) in enumerate(zip(route.stages, policies, strict=True)):
         xhat = jnp.concatenate([x, ones], axis=1)
-        if k > 0 and feedback:
+        if k > 0:
+            # a traced switch: both policies share one compiled simulation
             scores = jnp.einsum("pa,tab,pb->pt", xhat, pol.forms, xhat)
-            sel = jnp.argmin(scores + pol.allowed[node_prev], axis=1)
+            sel = jnp.where(feedback, jnp.argmin(scores + pol.allowed[node_prev], axis=1), sel)
         lam = jnp.einsum("pia,pa->pi", pol.Lam[sel], xhat)
         d = stage.template.d
 
@@ -207,8 +208,9 @@ def reselect_route(
     policies = _policies(route, result, float(dt), options)
     sel0 = int(np.argmin(np.asarray(result.values)))
     save = int(min(max(save_paths, 1), n_paths))
-    fb, nodes, paths = _simulate(route, policies, sel0, key, int(n_paths), save, True)
-    ol, _, ol_paths = _simulate(route, policies, sel0, key, int(n_paths), save, False)
+    args = (route, policies, jnp.asarray(sel0), key, int(n_paths), save)
+    fb, nodes, paths = _simulate(*args, jnp.asarray(True))
+    ol, _, ol_paths = _simulate(*args, jnp.asarray(False))
     fb, ol = np.asarray(fb), np.asarray(ol)
     se = lambda v: float(np.std(v, ddof=1) / math.sqrt(len(v)))  # noqa: E731
     nodes_all = np.asarray(nodes)

@@ -13,8 +13,17 @@ import numpy as np  # noqa: E402
 
 from . import examples  # noqa: E402
 from ._compare import compare_policies  # noqa: E402
-from ._io import monte_carlo_dict, read_problem_file, result_dict, write_json_atomic  # noqa: E402
+from ._io import (  # noqa: E402
+    monte_carlo_dict,
+    read_problem_file,
+    read_route_file,
+    result_dict,
+    route_result_dict,
+    write_json_atomic,
+)
 from ._moments import moments  # noqa: E402
+from ._route_feedback import reselect_route  # noqa: E402
+from ._route_search import METHODS, search_route  # noqa: E402
 from ._simulate import monte_carlo  # noqa: E402
 from ._sweep import FORMULATIONS, solve  # noqa: E402
 
@@ -146,6 +155,60 @@ def _compare_command(args) -> int:
         write_json_atomic(
             {"name": name, "replanning_cutoff": args.cutoff, "policies": rows}, args.out
         )
+        print(f"\nwrote {args.out}")
+    return 0
+
+
+def route_summary(result: dict) -> str:
+    """A short human-readable summary of a `route_result_dict`."""
+    lines = [
+        f"route problem  {result['name']}  (stagewise formulation)",
+        f"method         {result['method']}"
+        + (f" (beam width {result['beam_width']})" if result["beam_width"] else ""),
+        f"route          {result['route']}  (candidate index per stage)",
+        f"value          J_0(x0; route) = {result['value']:.10g}",
+        f"sequences      {result['sequences_evaluated']} evaluated of "
+        f"{result['sequences_total']} admissible; {result['sweeps']} single-stage sweeps",
+        f"tails kept     {result['survivors']} of {result['tails_total']} (per stage)",
+    ]
+    mc = result.get("reselection")
+    if mc is not None:
+        (ol, ol_se), (fb, fb_se), (df, df_se) = (
+            mc["open_loop_mc"],
+            mc["feedback_mc"],
+            mc["difference"],
+        )
+        lines += [
+            "",
+            f"Monte Carlo    {mc['paths']} paths, Euler-Maruyama dt = {mc['dt']:g}, same normals",
+            f"  open-loop route      {ol:.6g} +- {ol_se:.2g}  (exact {mc['open_loop_value']:.6g})",
+            f"  feedback reselection {fb:.6g} +- {fb_se:.2g}",
+            f"  difference           {df:+.4g} +- {df_se:.2g}  ({100 * mc['switched']:.1f}% of "
+            "paths switched route)",
+        ]
+    return "\n".join(lines)
+
+
+def _route_command(args) -> int:
+    if args.method == "beam" and args.beam_width is None:
+        raise ValueError("`--method beam` needs `--beam-width K` (a positive integer).")
+    if args.method != "beam" and args.beam_width is not None:
+        raise ValueError(
+            f"`--beam-width` applies to `--method beam` only; got --method {args.method}."
+        )
+    name, route = read_route_file(args.file)
+    result = search_route(route, method=args.method, beam_width=args.beam_width)
+    mc = None
+    if args.paths is not None:
+        if result.method == "brute":
+            result_for_mc = search_route(route)  # re-selection needs every stage's tails
+        else:
+            result_for_mc = result
+        mc = reselect_route(route, result_for_mc, jax.random.key(args.seed), args.paths, dt=args.dt)
+    out = route_result_dict(name, result, mc)
+    print(route_summary(out))
+    if args.out is not None:
+        write_json_atomic(out, args.out)
         print(f"\nwrote {args.out}")
     return 0
 
@@ -292,9 +355,32 @@ def main(argv: list[str] | None = None) -> int:
     p_demo.add_argument("--paths", type=_count, default=10_000, help="Monte Carlo paths")
     p_demo.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p_demo.add_argument("--outdir", default="stochplan-demo", help="where to write PNGs")
+    p_route = sub.add_parser(
+        "route", help="the optimal route through a layered graph of candidate waypoints"
+    )
+    p_route.add_argument("file", help="route file (.json or .toml)")
+    p_route.add_argument("--out", default=None, help="write the result as JSON here")
+    p_route.add_argument(
+        "--method",
+        choices=METHODS,
+        default="exact",
+        help="exact (pruned backward search, default), brute (every sequence), dp (square "
+        "C_k only) or beam (needs --beam-width)",
+    )
+    p_route.add_argument("--beam-width", type=_count, default=None, help="the beam's width K")
+    p_route.add_argument(
+        "--paths", type=_count, default=None, help="also compare feedback re-selection by MC"
+    )
+    p_route.add_argument("--dt", type=float, default=1e-2, help="MC step size (default 1e-2)")
+    p_route.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     args = parser.parse_args(argv)
     _one_cpu_device_per_core()
-    commands = {"compare": _compare_command, "demo": _demo_command, "solve": _solve_command}
+    commands = {
+        "compare": _compare_command,
+        "demo": _demo_command,
+        "route": _route_command,
+        "solve": _solve_command,
+    }
     try:
         return commands[args.command](args)
     except BrokenPipeError:  # e.g. piped into `head`: not an error of ours
