@@ -182,7 +182,7 @@ def robot_route_gates() -> list[tuple[float, list[float]]]:
     return [(-2.5, [-2.0, 0.5, 2.5]), (0.0, [-1.5, 1.5]), (2.5, [-2.0, 0.0, 2.0])]
 
 
-def robot_route(weight: float = 1.0, noise: float = 1.0):
+def robot_route(weight: float = 1.0, goal_weight: float = 0.1, noise: float = 1.0):
     """A robot route through a corridor map with alternative gates (ours; cf. Figure 3).
 
     The robot of [`stochplan_jax.examples.robot`][] (a planar double integrator whose
@@ -192,11 +192,13 @@ def robot_route(weight: float = 1.0, noise: float = 1.0):
     $E\\{(x, y)(t_k)\\} = $ gate, with a variance penalty of weight `weight`). Corridors
     join neighbouring gates only: from the low gate of the first wall only the low gate
     of the second is reachable, and so on (see `successors` below); the last stage
-    constrains the full state to the goal (one candidate).
+    constrains the full state to the goal (one candidate) and penalises its variance with
+    weight `goal_weight`.
 
     **Arguments:**
 
     - `weight`: the variance-penalty weight at each gate.
+    - `goal_weight`: the variance-penalty weight of the full state at the goal.
     - `noise`: the intensity of the velocity-proportional noise.
 
     **Returns:**
@@ -226,5 +228,6 @@ def robot_route(weight: float = 1.0, noise: float = 1.0):
         )
         for k, (x, ys) in enumerate(robot_route_gates())
     ]
-    stages.append(RouteStage(8.0, A, B, np.eye(4), [[5.0, 0.0, 0.0, 0.0]], G=G))
+    goal = [[5.0, 0.0, 0.0, 0.0]]
+    stages.append(RouteStage(8.0, A, B, np.eye(4), goal, G=G, weight=goal_weight))
     return RouteProblem(jnp.array([-5.0, 0.0, 0.0, 0.0]), 0.0, tuple(stages))

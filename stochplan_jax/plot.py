@@ -203,3 +203,129 @@ def investment_figure(problem, mom, mc, path: int = 0):
     ax.legend(fontsize=8)
     fig.tight_layout()
     return fig
+
+
+def _node_positions(route, plane) -> list[np.ndarray]:
+    """Each candidate as a point of the plane: the least-norm state with $C x = \\alpha$."""
+    out = []
+    for stage in route.stages:
+        pinv = np.linalg.pinv(np.asarray(stage.C))
+        out.append(np.asarray(stage.candidates) @ pinv.T[:, list(plane)])
+    return out
+
+
+def route_figure(route, result, mc, *, plane=(0, 2), walls=None, gap: float = 0.6):
+    """A route problem's graph, the chosen route and Monte Carlo paths (cf. Figure 3).
+
+    **Arguments:**
+
+    - `route`: the [`stochplan_jax.RouteProblem`][].
+    - `result`: its [`stochplan_jax.RouteResult`][].
+    - `mc`: a [`stochplan_jax.RouteMonteCarlo`][] of [`stochplan_jax.reselect_route`][].
+    - `plane`: the two state components drawn (default: the robot's $x$, $y$).
+    - `walls`: optional `[(x, [gate y, ...]), ...]`, drawn as vertical walls with gaps
+      of width `gap` at the gates (as in `examples.robot_route_gates()`).
+
+    **Returns:**
+
+    A matplotlib `Figure` with two panels: the graph (every candidate, every admissible
+    edge, the open-loop optimal route) with the saved paths under feedback re-selection
+    and under the open-loop route; and the value of each sequence evaluated, with the
+    Monte Carlo costs of both policies.
+    """
+    plt = _pyplot()
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(13, 5.2), gridspec_kw={"width_ratios": [1.5, 1]})
+    pos = _node_positions(route, plane)
+    x0 = np.asarray(route.x0)[list(plane)]
+    for x, ys in walls or ():
+        edges = [-np.inf, *sorted(ys), np.inf]
+        lo, hi = min(ys) - 1.5, max(ys) + 1.5
+        for a, b in zip(edges[:-1], edges[1:], strict=True):
+            a, b = max(a + gap / 2, lo), min(b - gap / 2, hi)
+            if a < b:
+                ax.plot([x, x], [a, b], color="0.3", lw=3, solid_capstyle="butt")
+    # the graph's edges: x0 to every first candidate, then the successor lists
+    for j in range(len(pos[0])):
+        ax.plot(*zip(x0, pos[0][j], strict=True), color="0.75", lw=1, zorder=1)
+    for k in range(len(pos) - 1):
+        for j in range(len(pos[k])):
+            for i in route.successors(k, j):
+                ax.plot(*zip(pos[k][j], pos[k + 1][i], strict=True), color="0.75", lw=1, zorder=1)
+    ax.plot([], [], color="0.75", lw=1, label="admissible edge")
+    t = np.asarray(mc.times)
+    # same normals: a path that kept the open-loop route is the same under both policies,
+    # so the open-loop version is drawn only for the paths that switched
+    switched = np.any(np.asarray(mc.nodes) != np.asarray(result.route)[None], axis=1)
+    for p, path in enumerate(np.asarray(mc.paths)):
+        ax.plot(
+            path[:, plane[0]],
+            path[:, plane[1]],
+            color="tab:blue",
+            lw=0.7,
+            alpha=0.7,
+            label="MC paths, feedback re-selection" if p == 0 else None,
+        )
+    for p, path in enumerate(np.asarray(mc.open_loop_paths)[switched]):
+        ax.plot(
+            path[:, plane[0]],
+            path[:, plane[1]],
+            "--",
+            color="tab:orange",
+            lw=0.8,
+            label="same paths (switched ones) on the open-loop route" if p == 0 else None,
+        )
+    best = [x0] + [pos[k][j] for k, j in enumerate(result.route)]
+    ax.plot(*np.array(best).T, color="tab:red", lw=2.5, zorder=3, label="optimal open-loop route")
+    for k, pts in enumerate(pos):
+        ax.plot(
+            pts[:, 0],
+            pts[:, 1],
+            "o",
+            color="k",
+            ms=6,
+            zorder=4,
+            label="candidate targets" if k == 0 else None,
+        )
+        for j, pt in enumerate(pts):
+            ax.annotate(f"{k},{j}", pt, textcoords="offset points", xytext=(5, 5), fontsize=8)
+    ax.plot(*x0, "s", color="tab:green", ms=8, zorder=4, label="start x0")
+    ax.set_xlabel(f"state component {plane[0]} (x position, m)")
+    ax.set_ylabel(f"state component {plane[1]} (y position, m)")
+    ax.set_title(
+        f"Graph (stage,candidate), route {list(result.route)}, {len(mc.paths)} paths each; "
+        f"t in [{t[0]:g}, {t[-1]:g}]",
+        fontsize=10,
+    )
+    ax.set_aspect("equal")
+    ax.legend(loc="lower right", fontsize=7)
+
+    values = np.asarray(result.values)
+    order = np.argsort(values)
+    labels = ["".join(map(str, np.asarray(result.tails[0].nodes)[i])) for i in order]
+    mcs = [
+        (mc.feedback_mean, mc.feedback_stderr, "tab:blue", "feedback re-selection, MC"),
+        (mc.open_loop_mean, mc.open_loop_stderr, "tab:orange", "open-loop route, MC"),
+    ]
+    for y, (m, se, c, name) in enumerate(mcs):
+        bx.errorbar([m], [y], xerr=[2 * se], fmt="o", color=c, capsize=3, label=f"{name} (+- 2 SE)")
+    rows = np.arange(len(order)) + len(mcs)
+    bx.barh(rows, values[order], color="0.7", label="exact value J_0(x0; sequence)")
+    bx.barh(rows[:1], values[order[:1]], color="tab:red", label="optimal open-loop route (exact)")
+    bx.set_yticks(
+        np.concatenate([np.arange(len(mcs)), rows]),
+        ["feedback MC", "open-loop MC", *labels],
+        fontsize=7,
+    )
+    bx.invert_yaxis()
+    lo = min(values.min(), mc.feedback_mean - 3 * mc.feedback_stderr)
+    bx.set_xlim(0.9 * lo, 1.02 * values.max())
+    bx.set_xlabel("expected cost")
+    bx.set_ylabel("node sequence (candidate per stage)")
+    bx.set_title(
+        f"{result.sequences_evaluated} of {result.sequences_total} sequences "
+        f"evaluated ({result.method}); {mc.n_paths} MC paths",
+        fontsize=10,
+    )
+    bx.legend(loc="upper right", fontsize=7)
+    fig.tight_layout()
+    return fig

@@ -156,14 +156,34 @@ def test_feedback_reselection_is_no_worse_than_the_open_loop_route():
     assert result.value == pytest.approx(brute.value, rel=1e-10)
     mc = sp.reselect_route(route, result, jax.random.key(0), 2000, dt=0.02, save_paths=5)
     assert mc.open_loop_value == pytest.approx(result.value)
-    # the open-loop Monte Carlo agrees with the exact value (Euler bias is small here)
-    assert abs(mc.open_loop_mean - mc.open_loop_value) < 4 * mc.open_loop_stderr
-    assert mc.feedback_mean <= mc.open_loop_value + 4 * mc.feedback_stderr
-    assert mc.difference_mean <= 4 * mc.difference_stderr  # same normals: paired
+    # re-selection is no worse: paired with the open-loop route (same normals, same
+    # bias), and against the exact open-loop cost within Monte Carlo error
+    assert mc.difference_mean <= 4 * mc.difference_stderr
+    assert mc.feedback_mean - 4 * mc.feedback_stderr <= mc.open_loop_value
     assert 0 < mc.switched < 1
     admissible = set(route.sequences())
     assert all(tuple(map(int, s)) in admissible for s in np.asarray(mc.nodes))
     assert mc.paths.shape == (5, len(mc.times), 4)
+    from stochplan_jax import plot
+
+    fig = plot.route_figure(route, result, mc, walls=examples.robot_route_gates())
+    assert len(fig.axes) == 2 and fig.axes[0].get_xlabel().startswith("state component 0")
+
+
+@pytest.mark.slow
+def test_open_loop_route_simulation_matches_the_library_monte_carlo():
+    """The route engine's open-loop paths against `monte_carlo` of the sequence problem.
+
+    Same dt, so the same O(dt) Euler bias (about +1.5% at dt = 0.02 here); independent
+    normals. Slow: the library engine compiles its own tables (about 17 s).
+    """
+    route = examples.robot_route()
+    result = sp.search_route(route)
+    mc = sp.reselect_route(route, result, jax.random.key(0), 4000, dt=0.02)
+    plan = sp.solve(sp.sequence_problem(route, result.route))
+    lib = sp.monte_carlo(plan, jax.random.key(1), n_paths=4000, dt=0.02)
+    se = np.hypot(mc.open_loop_stderr, float(lib.cost_stderr))
+    assert abs(mc.open_loop_mean - float(lib.cost_mean)) < 4 * se
 
 
 def _stage(**kw):
