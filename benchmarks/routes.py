@@ -30,7 +30,7 @@ GRAPHS = [(3, 3), (4, 4), (5, 4), (6, 5), (8, 6), (10, 6)]
 BEAMS = (1, 2, 4)
 
 
-def robot_graph(N: int, J: int, seed: int = 0) -> sp.RouteProblem:
+def robot_graph(N: int, J: int, seed: int = 0, full_state: bool = False) -> sp.RouteProblem:
     rng = np.random.default_rng(seed)
     A = np.zeros((4, 4))
     A[0, 1] = A[2, 3] = 1.0
@@ -38,14 +38,20 @@ def robot_graph(N: int, J: int, seed: int = 0) -> sp.RouteProblem:
     B[1, 0] = B[3, 1] = 1.0
     G = np.zeros((4, 4, 2))
     G[1, 1, 0] = G[3, 3, 1] = 1.0
-    C = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
+    C = np.eye(4) if full_state else np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
+    # full state: the gate, crossed at velocity (2, 0)
+    node = (
+        (lambda y, k: [2.0 * (k + 1), 2.0, y, 0.0])
+        if full_state
+        else (lambda y, k: [2.0 * (k + 1), y])
+    )
     stages = [
         sp.RouteStage(
             k + 1.0,
             A,
             B,
             C,
-            [[2.0 * (k + 1), y] for y in np.sort(rng.uniform(-3, 3, J))],
+            [node(y, k) for y in np.sort(rng.uniform(-3, 3, J))],
             G=G,
             weight=1.0,
         )
@@ -55,55 +61,77 @@ def robot_graph(N: int, J: int, seed: int = 0) -> sp.RouteProblem:
 
 
 def timed(fn):
-    fn()  # compile (same shapes)
+    t = time.perf_counter()
+    fn()  # the first call compiles (for these shapes)
+    first = time.perf_counter() - t
     t = time.perf_counter()
     out = fn()
-    return out, time.perf_counter() - t
+    return out, first, time.perf_counter() - t
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="the three smallest graphs only")
-    parser.add_argument("--brute-max", type=int, default=5000, help="largest brute-force run")
+    parser.add_argument("--brute-max", type=int, default=20000, help="largest brute-force run")
     args = parser.parse_args()
     graphs = GRAPHS[:3] if args.quick else GRAPHS
     print(f"# {platform.processor() or platform.machine()}, jax {jax.__version__}, float64")
     head = [
         "graph N x J",
+        "C",
         "sequences",
         "method",
-        "wall time",
+        "first call",
+        "warm call",
         "evaluated",
         "sweeps",
-        "tails kept per stage (of all)",
+        "tails kept per stage",
         "value",
         "gap to exact",
     ]
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
-    for N, J in graphs:
-        route = robot_graph(N, J)
+    cases = (
+        [(N, J, False) for N, J in graphs]
+        + [(5, 4, True)]
+        + ([] if args.quick else [(10, 6, True)])
+    )
+    for N, J, full in cases:
+        route = robot_graph(N, J, full_state=full)
         total = route.count_sequences()
         runs = []
         if total <= args.brute_max:
             runs.append(("brute", lambda r=route: sp.search_route(r, method="brute")))
         runs.append(("exact", lambda r=route: sp.search_route(r)))
-        runs += [
-            (f"beam K={K}", lambda r=route, K=K: sp.search_route(r, method="beam", beam_width=K))
-            for K in BEAMS
-        ]
-        exact = None
+        if full:
+            runs.append(("dp", lambda r=route: sp.search_route(r, method="dp")))
+        else:
+            runs += [
+                (
+                    f"beam K={K}",
+                    lambda r=route, K=K: sp.search_route(r, method="beam", beam_width=K),
+                )
+                for K in BEAMS
+            ]
+        results = {}
         for name, fn in runs:
-            res, seconds = timed(fn)
-            if name == "exact":
-                exact = res
-            gap = "-" if exact is None else f"{(res.value - exact.value) / exact.value:.1e}"
-            kept = "-" if name == "brute" else f"{list(res.survivors)} (of {list(res.tails_total)})"
+            res, first, warm = timed(fn)
+            results[name] = res
+            ref = results.get("exact")
+            if ref is None:
+                gap = "-"
+            elif res.route == ref.route:
+                gap = "0 (same route)"
+            else:
+                gap = f"{(res.value - ref.value) / ref.value:.1e}"
+            kept = "all" if name == "brute" else str(list(res.survivors))
             cells = [
                 f"{N} x {J}",
+                "I (full state)" if full else "position",
                 f"{total:,}",
                 name,
-                f"{seconds:.2f} s",
+                f"{first:.2f} s",
+                f"{warm:.2f} s",
                 f"{res.sequences_evaluated:,}",
                 f"{res.sweeps:,}",
                 kept,
@@ -111,6 +139,10 @@ def main() -> None:
                 gap,
             ]
             print("| " + " | ".join(cells) + " |", flush=True)
+        if "brute" in results:
+            # the baseline agrees with the exact search
+            b, e = results["brute"], results["exact"]
+            assert abs(b.value - e.value) <= 1e-9 * abs(b.value), (b.value, e.value)
 
 
 if __name__ == "__main__":

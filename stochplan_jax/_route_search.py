@@ -21,6 +21,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._augmented import hat
+from ._problem import Problem
 from ._route_prune import PRUNINGS, node_frame, prune
 from ._route_sweep import DEFAULT_OPTIONS, padded_size, stage_forms
 from ._routes import RouteProblem, sequence_batches, with_target
@@ -223,8 +224,6 @@ def _brute_force(route, options) -> RouteResult:
 
 
 def _problem_of(route, seq):
-    from ._problem import Problem
-
     stages = tuple(
         with_target(s.template, s.candidates[j]) for s, j in zip(route.stages, seq, strict=True)
     )
