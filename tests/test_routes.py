@@ -229,7 +229,10 @@ def test_bad_input_names_the_stage_and_candidate():
     with pytest.raises(ValueError, match=r"`method` must be one of"):
         sp.search_route(route, method="greedy")
     stuck = sp.RouteProblem([0.0, 0.0], 0.0, [_stage(A=np.zeros((2, 2))), _stage(t1=2.0)])
-    with pytest.raises(ValueError, match=r"`stages\[0\]` candidate 0: the stage's sweep failed \(a singular Gramian"):
+    with pytest.raises(
+        ValueError,
+        match=r"`stages\[0\]` candidate 0: the stage's sweep failed \(a singular Gramian",
+    ):
         sp.search_route(stuck)  # x' = 0: the control cannot move the position
     with pytest.raises(ValueError, match=r"`sequence\[1\]` = 1 is not a successor"):
         sp.sequence_problem(
