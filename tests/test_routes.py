@@ -174,8 +174,8 @@ def test_feedback_reselection_is_no_worse_than_the_open_loop_route():
 def test_open_loop_route_simulation_matches_the_library_monte_carlo():
     """The route engine's open-loop paths against `monte_carlo` of the sequence problem.
 
-    Same dt, so the same O(dt) Euler bias (about +1.5% at dt = 0.02 here); independent
-    normals. Slow: the library engine compiles its own tables (about 17 s).
+    Same dt, so the same O(dt) Euler bias; independent normals. Slow: the library engine
+    compiles its own tables (about 17 s).
     """
     route = examples.robot_route()
     result = sp.search_route(route)
