@@ -12,6 +12,7 @@ from ._functionals import RunningMaximum as RunningMaximum
 from ._functionals import Terminal as Terminal
 from ._io import load_problem as load_problem
 from ._io import read_problem_file as read_problem_file
+from ._io import read_route_file as read_route_file
 from ._moments import Moments as Moments
 from ._moments import moments as moments
 from ._objectives import ball_exit_bound as ball_exit_bound
