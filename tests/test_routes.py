@@ -107,6 +107,20 @@ def test_identity_C_dynamic_programming_equals_brute_force(graph):
     assert exact.survivors == dp.survivors  # the node test reduces to DP for C = I
 
 
+def test_ties_duplicate_candidates_give_equal_values_and_are_pruned():
+    cands = [[[1.0], [1.0], [-1.0]]] * 3  # candidates 0 and 1 coincide at every stage
+    route = _route([[1.0, 0.0]], cands, [[[0, 1, 2]] * 3] * 2, [0.2, 0.1], 0.5)
+    brute = sp.search_route(route, method="brute")
+    table = _table(brute)
+    exact = sp.search_route(route)
+    _assert_same_optimum(exact, brute, table)
+    ties = [s for s, v in table.items() if v == pytest.approx(brute.value, rel=1e-9)]
+    assert len(ties) >= 2 and exact.route in ties and brute.route in ties
+    # after each candidate, one copy of each duplicated tail survives
+    assert exact.survivors[0] < exact.tails_total[0]
+    assert all(len(a) <= 2 * 2 for a in exact.tails[1].after)
+
+
 def test_tail_forms_are_the_plan_cost_to_go():
     route = _route(
         [[1.0, 0.0]],
