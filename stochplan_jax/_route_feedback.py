@@ -15,6 +15,7 @@ every path at once: the per-tail gain tables are gathered per path at every step
 
 import math
 
+import diffrax as dfx
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -23,7 +24,7 @@ from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from ._augmented import coefficients
 from ._route_search import RouteResult
-from ._route_sweep import DEFAULT_OPTIONS, stage_gain_tables
+from ._route_sweep import stage_gain_tables, sweep_options
 from ._routes import RouteProblem
 
 
@@ -177,7 +178,9 @@ def reselect_route(
     *,
     dt: float = 1e-2,
     save_paths: int = 20,
-    options: dict = DEFAULT_OPTIONS,
+    solver: dfx.AbstractSolver = dfx.Dopri8(),
+    stepsize_controller: dfx.AbstractStepSizeController = dfx.PIDController(rtol=1e-12, atol=1e-12),
+    max_steps: int | None = 4096,
 ) -> RouteMonteCarlo:
     """Feedback re-selection against the open-loop route, by Monte Carlo.
 
@@ -190,7 +193,8 @@ def reselect_route(
     - `n_paths`: the number of paths.
     - `dt`: the nominal Euler-Maruyama step (each stage is split into equal steps).
     - `save_paths`: how many paths to keep for plotting.
-    - `options`: the diffrax options of the (dense) sweeps of the kept tails.
+    - `solver`, `stepsize_controller`, `max_steps`: passed to diffrax for the dense
+      sweeps of the kept tails (`solve`'s defaults).
 
     **Returns:**
 
@@ -205,6 +209,7 @@ def reselect_route(
         raise ValueError(f"`n_paths` must be an integer >= 2; got {n_paths!r}.")
     if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
         raise ValueError(f"`dt` must be a positive step size; got {dt!r}.")
+    options = sweep_options(solver, stepsize_controller, max_steps)
     policies = _policies(route, result, float(dt), options)
     sel0 = int(np.argmin(np.asarray(result.values)))
     save = int(min(max(save_paths, 1), n_paths))

@@ -14,6 +14,7 @@ Four methods, one entry point ([`search_route`][]):
 All use the stagewise formulation.
 """
 
+import diffrax as dfx
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -23,7 +24,7 @@ from jaxtyping import Array, Float, Int
 from ._augmented import hat
 from ._problem import Problem
 from ._route_prune import PRUNINGS, node_frame, prune
-from ._route_sweep import DEFAULT_OPTIONS, padded_size, stage_forms
+from ._route_sweep import padded_size, stage_forms, sweep_options
 from ._routes import RouteProblem, sequence_batches, with_target
 from ._sweep import solve
 
@@ -90,7 +91,9 @@ def search_route(
     beam_width: int | None = None,
     pruning: str = "node",
     rtol: float = 1e-9,
-    options: dict = DEFAULT_OPTIONS,
+    solver: dfx.AbstractSolver = dfx.Dopri8(),
+    stepsize_controller: dfx.AbstractStepSizeController = dfx.PIDController(rtol=1e-12, atol=1e-12),
+    max_steps: int | None = 4096,
 ) -> RouteResult:
     """Find the node sequence minimising the stagewise value from $x_0$.
 
@@ -105,7 +108,8 @@ def search_route(
     - `pruning`: `"node"` (the default) or `"form"`: which dominance test removes tails
       (see `_route_prune`); both are exact.
     - `rtol`: the relative tolerance of the dominance certificate.
-    - `options`: the diffrax options of the sweeps (`solve`'s defaults).
+    - `solver`, `stepsize_controller`, `max_steps`: passed to diffrax for the sweeps
+      (`solve`'s defaults, so that values agree with `solve` on the sequence problems).
 
     **Returns:**
 
@@ -139,6 +143,7 @@ def search_route(
                     f"method 'dp' needs every `C_k` square (a node is a full state); "
                     f"`stages[{k}].C` has shape {(p, n)}. Use method 'exact'."
                 )
+    options = sweep_options(solver, stepsize_controller, max_steps)
     if method == "brute":
         return _brute_force(route, options)
     return _backward(route, method, beam_width, pruning, rtol, options)

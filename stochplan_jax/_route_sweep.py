@@ -32,6 +32,14 @@ DEFAULT_OPTIONS = dict(
     throw=False,
 )
 
+
+def sweep_options(solver, stepsize_controller, max_steps) -> dict:
+    """The options of the one-stage sweeps, as `solve` passes them to `_sweep_stage`."""
+    return dict(
+        DEFAULT_OPTIONS, solver=solver, stepsize_controller=stepsize_controller, max_steps=max_steps
+    )
+
+
 _MIN_BATCH = 32  # batches are padded to a power of two >= this: few distinct compiles
 
 
