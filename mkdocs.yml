@@ -19,6 +19,7 @@ nav:
   - Monte Carlo: monte-carlo.md
   - Gradients, tuning and studies: tuning.md
   - Stagewise or precommitted: formulations.md
+  - Route optimisation: routes.md
   - Performance: performance.md
   - API reference: api.md
 

@@ -12,6 +12,7 @@ from ._functionals import RunningMaximum as RunningMaximum
 from ._functionals import Terminal as Terminal
 from ._io import load_problem as load_problem
 from ._io import read_problem_file as read_problem_file
+from ._io import read_route_file as read_route_file
 from ._moments import Moments as Moments
 from ._moments import moments as moments
 from ._objectives import ball_exit_bound as ball_exit_bound
@@ -30,6 +31,14 @@ from ._problem import Constraint as Constraint
 from ._problem import Penalty as Penalty
 from ._problem import Problem as Problem
 from ._problem import Stage as Stage
+from ._route_feedback import RouteMonteCarlo as RouteMonteCarlo
+from ._route_feedback import reselect_route as reselect_route
+from ._route_search import RouteResult as RouteResult
+from ._route_search import RouteTails as RouteTails
+from ._route_search import search_route as search_route
+from ._routes import RouteProblem as RouteProblem
+from ._routes import RouteStage as RouteStage
+from ._routes import sequence_problem as sequence_problem
 from ._simulate import MonteCarlo as MonteCarlo
 from ._simulate import SavedPaths as SavedPaths
 from ._simulate import monte_carlo as monte_carlo

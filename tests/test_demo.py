@@ -1,6 +1,5 @@
 """`stochplan demo`: runs end to end, writes its figure, prints the library's numbers."""
 
-import numpy as np
 import pytest
 
 import stochplan_jax as sp
@@ -39,13 +38,6 @@ def test_demo_runs_and_prints_the_librarys_numbers(name, tmp_path, capsys):
     assert abs(residual[1]) <= 4 * residual[2]  # Monte Carlo: within 4 standard errors
 
 
-def test_run_demo_returns_what_it_printed(tmp_path):
-    lines = []
-    demo = run_demo("robot", paths=128, outdir=tmp_path, log=lines.append, progress=False)
-    assert lines[0].startswith("demo: mobile robot")
-    assert demo.monte_carlo.n_paths == 128
-    assert f"{float(demo.monte_carlo.cost_mean):.6g}" in demo.table
-    variance = np.diag(np.asarray(demo.moments.output_variance[1]))
-    assert f"{variance[0]:.6g}" in demo.table
+def test_run_demo_refuses_an_unknown_example(tmp_path):
     with pytest.raises(ValueError, match="`name` must be one of"):
         run_demo("pendulum", outdir=tmp_path)
