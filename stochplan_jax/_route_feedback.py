@@ -67,8 +67,8 @@ class _StagePolicy(eqx.Module):
 
     ts: Float[Array, " S"]
     h: Float[Array, ""]
-    K: Float[Array, "T S m n+1"]
-    L: Float[Array, "T S m p"]
+    K: Float[Array, "T S+1 m n+1"]  # at the S step starts and the stage end
+    L: Float[Array, "T S+1 m p"]
     Lam: Float[Array, "T p n+1"]
     forms: Float[Array, "T n+1 n+1"]
     first: Int[Array, " T"]  # the tail's node at this stage
@@ -82,8 +82,9 @@ def _policies(route: RouteProblem, result: RouteResult, dt: float, options) -> l
     for k, stage in enumerate(route.stages):
         tails = result.tails[k]
         L = float(stage.t1) - starts[k]
-        steps = max(1, math.ceil(L / dt - 1e-9))
-        ts = starts[k] + L * np.arange(steps) / steps
+        steps = max(1, math.floor(L / dt + 0.5))  # as `monte_carlo` lays out its grid
+        # the step starts and the stage end: the gain there closes the trapezoidal rule
+        ts = starts[k] + L * np.arange(steps + 1) / steps
         first = np.asarray(tails.nodes[:, 0])
         nxt = result.tails[k + 1].forms if k + 1 < len(route.stages) else None
         child = np.asarray(tails.child)
@@ -102,7 +103,7 @@ def _policies(route: RouteProblem, result: RouteResult, dt: float, options) -> l
             allowed[j, list(rows)] = 0.0
         out.append(
             _StagePolicy(
-                jnp.asarray(ts),
+                jnp.asarray(ts[:-1]),
                 jnp.asarray(L / steps),
                 K,
                 Lg,
@@ -114,6 +115,18 @@ def _policies(route: RouteProblem, result: RouteResult, dt: float, options) -> l
             )
         )
     return out
+
+
+def _running_cost(stage, pol, sel, lam, i, t, x, ones):
+    """The coefficients, the control and the running cost per path at grid point `i`."""
+    c = coefficients(stage.template, t)
+    xhat = jnp.concatenate([x, ones], axis=1)
+    u = -jnp.einsum("pma,pa->pm", pol.K[sel, i], xhat)
+    u = u - jnp.einsum("pmi,pi->pm", pol.L[sel, i], lam)
+    running = jnp.einsum("pa,ab,pb->p", xhat, c.Qhat, xhat)
+    running += 2 * jnp.einsum("pa,am,pm->p", xhat, c.Shat, u)
+    running += jnp.einsum("pm,mn,pn->p", u, c.R, u)
+    return c, u, running
 
 
 def _quad(forms, xhat):
@@ -140,13 +153,7 @@ def _simulate(route, policies, sel0, key, n_paths: int, save: int, feedback):
         def body(carry, xs, stage=stage, pol=pol, sel=sel, lam=lam, d=d, s0=step0):
             x, cost = carry
             i, t = xs
-            c = coefficients(stage.template, t)
-            xhat = jnp.concatenate([x, ones], axis=1)
-            u = -jnp.einsum("pma,pa->pm", pol.K[sel, i], xhat)
-            u = u - jnp.einsum("pmi,pi->pm", pol.L[sel, i], lam)
-            running = jnp.einsum("pa,ab,pb->p", xhat, c.Qhat, xhat)
-            running += 2 * jnp.einsum("pa,am,pm->p", xhat, c.Shat, u)
-            running += jnp.einsum("pm,mn,pn->p", u, c.R, u)
+            c, u, running = _running_cost(stage, pol, sel, lam, i, t, x, ones)
             dZ = jnp.sqrt(pol.h) * jax.random.normal(
                 jax.random.fold_in(key, s0 + i), (n_paths, d), x.dtype
             )
@@ -155,7 +162,14 @@ def _simulate(route, policies, sel0, key, n_paths: int, save: int, feedback):
             return (x, cost + pol.h * running), x[:save]
 
         steps = pol.ts.shape[0]
+        x_start = x
         (x, cost), xs_saved = jax.lax.scan(body, (x, cost), (jnp.arange(steps), pol.ts))
+        # the left-point sums plus this end correction are the trapezoidal rule, as in
+        # `monte_carlo` (the held multiplier's gains are finite at the waypoint)
+        f0 = _running_cost(stage, pol, sel, lam, 0, pol.ts[0], x_start, ones)[2]
+        t1 = pol.ts[0] + steps * pol.h
+        f1 = _running_cost(stage, pol, sel, lam, steps, t1, x, ones)[2]
+        cost = cost + 0.5 * pol.h * (f1 - f0)
         step0 += steps
         node = pol.first[sel]
         penalty = stage.template.penalty

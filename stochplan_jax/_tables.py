@@ -23,8 +23,8 @@ class StageTable(eqx.Module):
     - `ts`: the step start times, `(steps,)`; `h`: the step size.
     - `F`, `Uu`, `cost`: the [`ClosedLoop`][] at each `ts`, stacked.
     - `cost_end`: the running-cost matrix at the stage end $t_{k+1}$ (for the
-      trapezoidal rule), or None where the policy's gain is unbounded there (the
-      re-planning policy at a constrained waypoint).
+      trapezoidal rule), or None under the re-planning policy (its gain is unbounded at
+      a constrained waypoint; it keeps the left-point rule on every stage).
     - `G`: the noise matrices, `(n, n, d)` if constant, else `(steps, n, n, d)`.
     - `multiplier_map`: $\\Lambda_k$ if a multiplier is computed at $t_k$ and a
       constraint lies ahead, else None; `resets`: whether the stage starts a segment.

@@ -1,4 +1,4 @@
-"""The `stochplan` command line: `stochplan solve [FILE] ...` and `stochplan compare [FILE]`."""
+"""The `stochplan` command line: `demo` (the main job), `solve`, `compare` and `route`."""
 
 import argparse
 import os

@@ -124,6 +124,9 @@ def run_demo(
     """
     if name not in DEMOS:
         raise ValueError(f"`name` must be one of {DEMOS}; got {name!r}.")
+    if isinstance(paths, bool) or not isinstance(paths, int) or paths < 2:
+        # the figures' standard-error bands need two saved paths at least
+        raise ValueError(f"`paths` must be an integer >= 2; got {paths!r}.")
     from . import plot  # matplotlib only when a figure is drawn
 
     example = examples.example(name)

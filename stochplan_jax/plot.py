@@ -157,7 +157,7 @@ def investment_figure(example, mom, mc, path: int = 0):
     scale = 1e3
     ax = axes[0, 0]
     ax.plot(t, Y[path] / scale, color="tab:blue", lw=1)
-    ax.set_title("One realisation of the cost value Y = V - P")
+    ax.set_title("One realisation of the cash value Y = V - P")
     ax.set_xlabel(f"time t ({example.time_unit})")
     ax.set_ylabel("Y (thousands)")
 

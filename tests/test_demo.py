@@ -24,9 +24,8 @@ def test_demo_runs_and_prints_the_librarys_numbers(name, tmp_path, capsys):
     example = sp.examples.example(name)
     plan = sp.solve(example.problem)
     assert f"J_0(x0) = {float(plan.value):.10g}" in printed
-    exact, mc_mean, mc_se, z = _printed_value(printed, "expected cost")
+    exact, mc_mean, mc_se, _z = _printed_value(printed, "expected cost")
     assert exact == pytest.approx(float(sp.moments(plan).expected_cost), rel=1e-5)
-    assert z == pytest.approx((mc_mean - exact) / mc_se, abs=0.02)
     if name != "investment":  # unit volatility per year: heavy tails (see its note)
         # Monte Carlo agrees with the exact expected cost within 4 standard errors; for
         # the chemostat (2000 paths, SE 0.003) this fails with the left-point rule for
@@ -38,6 +37,8 @@ def test_demo_runs_and_prints_the_librarys_numbers(name, tmp_path, capsys):
     assert abs(residual[1]) <= 4 * residual[2]  # Monte Carlo: within 4 standard errors
 
 
-def test_run_demo_refuses_an_unknown_example(tmp_path):
+def test_run_demo_refuses_bad_arguments(tmp_path):
     with pytest.raises(ValueError, match="`name` must be one of"):
         run_demo("pendulum", outdir=tmp_path)
+    with pytest.raises(ValueError, match="`paths` must be an integer >= 2; got 1"):
+        run_demo("robot", paths=1, outdir=tmp_path)

@@ -195,26 +195,34 @@ def test_diffrax_engine_agrees(robot_plan):
         _agrees_with_moments(mc, plan, mom)
 
 
-def test_diffrax_euler_matches_the_fast_engine_noise_free():
-    """No noise: both engines integrate the same ODE by the same Euler steps."""
-    stage = sp.Stage(
-        1.0,
-        [[0.0, 1.0], [0.0, 0.0]],
-        [[0.0], [1.0]],
-        constraint=sp.Constraint([[1.0, 0.0]], [1.0]),
-        penalty=sp.Penalty(0.5),
+@pytest.mark.parametrize("formulation", ["stagewise", "precommitted"])
+def test_diffrax_euler_matches_the_fast_engine_noise_free(formulation):
+    """No noise: both engines take the same Euler steps; only the cost rule differs.
+
+    Two constrained waypoints, so the multiplier is re-solved at t_1 (stagewise) or held
+    from t_0 and sliced to the stage's rows (precommitted).
+    """
+    A, B = [[0.0, 1.0], [0.0, 0.0]], [[0.0], [1.0]]
+    stages = (
+        sp.Stage(1.0, A, B, constraint=sp.Constraint([[1.0, 0.0]], [1.0]), penalty=sp.Penalty(0.5)),
+        sp.Stage(2.0, A, B, constraint=sp.Constraint([[1.0, 0.0]], [0.0])),
     )
-    plan = sp.solve(sp.Problem(jnp.array([0.0, 0.0]), 0.0, (stage,)))
+    plan = sp.solve(sp.Problem(jnp.array([0.0, 0.0]), 0.0, stages), formulation=formulation)
     kw = dict(n_paths=8, dt=0.01, devices=jax.devices()[:1])
     a = sp.monte_carlo(plan, jax.random.key(0), **kw)
     b = sp.monte_carlo(plan, jax.random.key(0), engine=sp.DiffraxEngine(), **kw)
     np.testing.assert_allclose(a.mean, b.mean, rtol=1e-12, atol=1e-13)
     # diffrax's Euler step integrates the running cost u^2 by the left-point rule; the fast
-    # engine adds the trapezoidal end correction (h/2)(u(T-)^2 - u(0)^2)
-    x0, xT = plan.problem.x0, a.mean[1]
-    lam = plan.multiplier(0, x0)
-    u0, uT = (plan.control(0, t, x, lam) for t, x in ((0.0, x0), (1.0, xT)))
-    correction = 0.5 * 0.01 * float(uT[0] ** 2 - u0[0] ** 2)
+    # engine adds the trapezoidal end correction (h/2)(u(t_{k+1}-)^2 - u(t_k)^2) per stage
+    lam = plan.multiplier(0, plan.problem.x0)
+    correction = 0.0
+    for k in range(2):
+        if formulation == "stagewise":
+            lam = plan.multiplier(k, a.mean[k])
+        held = lam[: plan.stages[k].Nhat0.shape[-1]]
+        u0 = plan.control(k, float(k), a.mean[k], held)
+        u1 = plan.control(k, float(k + 1), a.mean[k + 1], held)
+        correction += 0.5 * 0.01 * float(u1[0] ** 2 - u0[0] ** 2)
     assert abs(correction) > 1e-3
     np.testing.assert_allclose(a.cost_mean, b.cost_mean + correction, rtol=1e-12)
 
