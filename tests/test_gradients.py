@@ -205,6 +205,7 @@ def test_tail_surrogates_against_monte_carlo_and_scipy(robot):
     assert float(sp.cantelli_tail(mom, 1, c, -50.0)) == 1.0
 
 
+@pytest.mark.extended
 def test_monte_carlo_gradient_through_the_solve(robot):
     """d/dw of an MC estimate, policy re-solved: common random numbers make it = FD."""
     key = jax.random.key(5)

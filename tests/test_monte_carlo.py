@@ -49,6 +49,7 @@ def test_robot_agrees_with_exact_moments(robot_plan):
         _within(res, 0.0, se)
 
 
+@pytest.mark.extended
 def test_investment_agrees_with_exact_moments():
     # at the printed volatility (1.0) the wealth is so heavy-tailed over 30 years that
     # no feasible sample estimates its variance (exact 9e15, typical sample 5e13);
@@ -66,7 +67,7 @@ def test_investment_means_at_the_printed_volatility(investment):
     _within(mc.mean, mom.mean, mc.mean_stderr)
 
 
-@pytest.mark.parametrize("seed", [3, 11])
+@pytest.mark.parametrize("seed", [pytest.param(3, marks=pytest.mark.extended), 11])
 def test_random_problems_agree_with_exact_moments(seed):
     problem = random_problem(seed, 3, 2, 2, 3, constraint_ranks=[1, 0, 2])
     plan = sp.solve(problem)
@@ -184,6 +185,7 @@ def test_antithetic_reduces_the_error_of_the_means(robot_plan):
     assert np.all(ratio < 0.8), ratio
 
 
+@pytest.mark.extended
 def test_diffrax_engine_agrees(robot_plan):
     plan, mom = robot_plan
     kw = dict(n_paths=1024, dt=0.01, devices=jax.devices()[:1])
