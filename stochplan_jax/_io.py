@@ -94,8 +94,12 @@ def _rethrow(path: str, build, *args, **kwargs):
         raise ValueError(f"{path}: {e}") from None
 
 
-def problem_from_dict(data: dict, default_name: str = "problem") -> tuple[str, Problem]:
-    """Build `(name, problem)` from the parsed contents of a problem file."""
+def _file_header(data: dict, default_name: str) -> tuple:
+    """The parts shared by problem and route files: `(name, x0, t0, base, stages)`.
+
+    `base` maps each top-level dynamics or cost key to `(value, key path)`, the defaults
+    of every stage; `stages` is the raw, non-empty list of stage dicts.
+    """
     _check_keys(data, _TOP_KEYS, "")
     name = data.get("name", default_name)
     if not isinstance(name, str):
@@ -112,6 +116,12 @@ def problem_from_dict(data: dict, default_name: str = "problem") -> tuple[str, P
     stages = data["stages"]
     if not isinstance(stages, list) or not stages:
         raise ValueError(f"`stages` must be a non-empty list; got {stages!r}.")
+    return name, x0, t0, base, stages
+
+
+def problem_from_dict(data: dict, default_name: str = "problem") -> tuple[str, Problem]:
+    """Build `(name, problem)` from the parsed contents of a problem file."""
+    name, x0, t0, base, stages = _file_header(data, default_name)
     built = tuple(_stage_from_dict(s, base, f"stages[{k}]") for k, s in enumerate(stages))
     return name, _rethrow("problem", Problem, x0, t0, built)
 
@@ -306,22 +316,7 @@ def route_from_dict(data: dict, default_name: str = "route"):
     """Build `(name, route)` from the parsed contents of a route file."""
     from ._routes import RouteProblem
 
-    _check_keys(data, _TOP_KEYS, "")
-    name = data.get("name", default_name)
-    if not isinstance(name, str):
-        raise ValueError(f"`name` must be a string; got {name!r}.")
-    for key in ("x0", "stages"):
-        if key not in data:
-            raise ValueError(f"Missing required key `{key}`.")
-    x0 = _array(data["x0"], "x0")
-    t0 = _array(data.get("t0", 0.0), "t0")
-    dynamics = _check_keys(data.get("dynamics", {}), _DYNAMICS_KEYS, "dynamics")
-    cost = _check_keys(data.get("cost", {}), _COST_KEYS, "cost")
-    base = {k: (v, f"dynamics.{k}") for k, v in dynamics.items()}
-    base |= {k: (v, f"cost.{k}") for k, v in cost.items()}
-    stages = data["stages"]
-    if not isinstance(stages, list) or not stages:
-        raise ValueError(f"`stages` must be a non-empty list; got {stages!r}.")
+    name, x0, t0, base, stages = _file_header(data, default_name)
     built = tuple(_route_stage_from_dict(s, base, f"stages[{k}]") for k, s in enumerate(stages))
     return name, _rethrow("route", RouteProblem, x0, t0, built)
 

@@ -275,14 +275,7 @@ class Problem(eqx.Module):
     stages: tuple[Stage, ...]
 
     def __init__(self, x0: ArrayLike, t0: ArrayLike, stages):
-        if isinstance(stages, Stage):
-            stages = (stages,)
-        if not isinstance(stages, (tuple, list)) or len(stages) == 0:
-            raise ValueError(f"`stages` must be a non-empty tuple of Stage; got {stages!r}.")
-        for k, stage in enumerate(stages):
-            if not isinstance(stage, Stage):
-                raise ValueError(f"`stages[{k}]` must be a Stage; got {type(stage).__name__}.")
-        self.stages = tuple(stages)
+        self.stages = checked_stages(stages, Stage)
         self.x0 = as_float_array(x0, "x0")
         self.t0 = as_float_array(t0, "t0")
         check_shape(self.t0.shape, (), "t0", "(a scalar time)")
@@ -307,6 +300,30 @@ class Problem(eqx.Module):
     def times(self) -> Float[Array, " N+1"]:
         """The waypoint times $(t_0, t_1, \\ldots, t_N)$."""
         return jnp.stack([self.t0, *(s.t1 for s in self.stages)])
+
+
+def checked_stages(stages, kind: type) -> tuple:
+    """`stages` as a non-empty tuple of `kind` (one bare stage is accepted too).
+
+    **Arguments:**
+
+    - `stages`: the `stages` argument of a problem.
+    - `kind`: the stage class expected (`Stage`, or `RouteStage` for a route).
+
+    **Returns:**
+
+    The tuple of stages.
+    """
+    if isinstance(stages, kind):
+        stages = (stages,)
+    if not isinstance(stages, (tuple, list)) or len(stages) == 0:
+        raise ValueError(f"`stages` must be a non-empty tuple of {kind.__name__}; got {stages!r}.")
+    for k, stage in enumerate(stages):
+        if not isinstance(stage, kind):
+            raise ValueError(
+                f"`stages[{k}]` must be a {kind.__name__}; got {type(stage).__name__}."
+            )
+    return tuple(stages)
 
 
 def _check_times(t0, t1s) -> None:

@@ -14,7 +14,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._custom_types import Coefficient, Scalar, as_float_array
-from ._problem import Constraint, Penalty, Problem, Stage
+from ._problem import Constraint, Penalty, Problem, Stage, checked_stages
 
 
 def _candidate_array(candidates, p: int) -> np.ndarray:
@@ -157,14 +157,7 @@ class RouteProblem(eqx.Module):
     stages: tuple[RouteStage, ...]
 
     def __init__(self, x0: ArrayLike, t0: ArrayLike, stages):
-        if isinstance(stages, RouteStage):
-            stages = (stages,)
-        if not isinstance(stages, (tuple, list)) or len(stages) == 0:
-            raise ValueError(f"`stages` must be a non-empty tuple of RouteStage; got {stages!r}.")
-        for k, stage in enumerate(stages):
-            if not isinstance(stage, RouteStage):
-                raise ValueError(f"`stages[{k}]` must be a RouteStage; got {type(stage).__name__}.")
-        self.stages = tuple(stages)
+        self.stages = checked_stages(stages, RouteStage)
         # the ordinary problem checks x0, t0, the times and the dimensions
         Problem(x0, t0, tuple(s.template for s in self.stages))
         self.x0 = as_float_array(x0, "x0")
