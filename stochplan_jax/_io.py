@@ -126,16 +126,14 @@ def problem_from_dict(data: dict, default_name: str = "problem") -> tuple[str, P
     return name, _rethrow("problem", Problem, x0, t0, built)
 
 
-def _stage_from_dict(data: Any, base: dict, path: str) -> Stage:
-    _check_keys(data, _STAGE_KEYS, path)
-    if "t" not in data:
-        raise ValueError(f"Missing required key `{path}.t` (the stage's end time).")
+def _stage_arrays(data: dict, base: dict, path: str) -> tuple[dict, dict]:
+    """A stage's dynamics and cost: the file's defaults, then the stage's overrides.
+
+    Returns `(fields, arrays)`: each key's `(value, key path)` (to name the key in a later
+    error) and its array.
+    """
     fields = dict(base)
-    overrides = (
-        ("dynamics", _DYNAMICS_KEYS),
-        ("cost", _COST_KEYS),
-    )
-    for group, keys in overrides:
+    for group, keys in (("dynamics", _DYNAMICS_KEYS), ("cost", _COST_KEYS)):
         local = _check_keys(data.get(group, {}), keys, f"{path}.{group}")
         fields |= {k: (v, f"{path}.{group}.{k}") for k, v in local.items()}
     for key in ("A", "B"):
@@ -144,7 +142,14 @@ def _stage_from_dict(data: Any, base: dict, path: str) -> Stage:
                 f"Missing `{path}.dynamics.{key}`: give `dynamics.{key}` at the top level "
                 "or in the stage."
             )
-    arrays = {k: _array(v, where) for k, (v, where) in fields.items()}
+    return fields, {k: _array(v, where) for k, (v, where) in fields.items()}
+
+
+def _stage_from_dict(data: Any, base: dict, path: str) -> Stage:
+    _check_keys(data, _STAGE_KEYS, path)
+    if "t" not in data:
+        raise ValueError(f"Missing required key `{path}.t` (the stage's end time).")
+    fields, arrays = _stage_arrays(data, base, path)
     constraint = penalty = None
     if "constraint" in data:
         c = _check_keys(data["constraint"], _CONSTRAINT_KEYS, f"{path}.constraint")
@@ -328,17 +333,7 @@ def _route_stage_from_dict(data: Any, base: dict, path: str):
     for key in ("t", "C", "candidates"):
         if key not in data:
             raise ValueError(f"Missing required key `{path}.{key}`.")
-    fields = dict(base)
-    for group, keys in (("dynamics", _DYNAMICS_KEYS), ("cost", _COST_KEYS)):
-        local = _check_keys(data.get(group, {}), keys, f"{path}.{group}")
-        fields |= {k: (v, f"{path}.{group}.{k}") for k, v in local.items()}
-    for key in ("A", "B"):
-        if key not in fields:
-            raise ValueError(
-                f"Missing `{path}.dynamics.{key}`: give `dynamics.{key}` at the top level "
-                "or in the stage."
-            )
-    arrays = {k: _array(v, where) for k, (v, where) in fields.items()}
+    fields, arrays = _stage_arrays(data, base, path)
     candidates = data["candidates"]
     if not isinstance(candidates, list) or not candidates:
         raise ValueError(
