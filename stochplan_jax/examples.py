@@ -14,6 +14,18 @@ import numpy as np
 from ._problem import Constraint, Penalty, Problem, Stage
 
 
+def _robot_dynamics(noise: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The robot's planar double integrator: `(A, B, G)`, velocity-proportional noise."""
+    A = np.zeros((4, 4))
+    A[0, 1] = A[2, 3] = 1.0
+    B = np.zeros((4, 2))
+    B[1, 0] = B[3, 1] = 1.0
+    G = np.zeros((4, 4, 2))
+    G[1, 1, 0] = noise  # x_2 drives noise 1 into the x-velocity
+    G[3, 3, 1] = noise  # x_4 drives noise 2 into the y-velocity
+    return A, B, G
+
+
 def robot(w1: float = 7.0, w2: float = 1.0) -> Problem:
     """The mobile robot of Sec. 4: a planar double integrator with velocity noise.
 
@@ -31,13 +43,7 @@ def robot(w1: float = 7.0, w2: float = 1.0) -> Problem:
 
     The [`stochplan_jax.Problem`][].
     """
-    A = np.zeros((4, 4))
-    A[0, 1] = A[2, 3] = 1.0
-    B = np.zeros((4, 2))
-    B[1, 0] = B[3, 1] = 1.0
-    G = np.zeros((4, 4, 2))
-    G[1, 1, 0] = 1.0  # x_2 drives noise 1 into the x-velocity
-    G[3, 3, 1] = 1.0  # x_4 drives noise 2 into the y-velocity
+    A, B, G = _robot_dynamics()
     position = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
     stage1 = Stage(
         3.0,
@@ -332,12 +338,7 @@ def robot_route(weight: float = 1.0, goal_weight: float = 0.1, noise: float = 1.
     """
     from ._routes import RouteProblem, RouteStage
 
-    A = np.zeros((4, 4))
-    A[0, 1] = A[2, 3] = 1.0
-    B = np.zeros((4, 2))
-    B[1, 0] = B[3, 1] = 1.0
-    G = np.zeros((4, 4, 2))
-    G[1, 1, 0] = G[3, 3, 1] = noise
+    A, B, G = _robot_dynamics(noise)
     position = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
     successors = [[[0], [0, 1], [1]], [[0, 1], [1, 2]], None]
     stages = [
