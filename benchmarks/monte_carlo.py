@@ -37,7 +37,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import stochplan_jax as sp  # noqa: E402
-from stochplan_jax._tables import stage_steps, stage_tables  # noqa: E402
+from stochplan_jax._monte_carlo._tables import stage_steps, stage_tables  # noqa: E402
 
 DT = 1e-3
 

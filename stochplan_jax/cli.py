@@ -16,15 +16,14 @@ from ._compare import compare_policies  # noqa: E402
 from ._io import (  # noqa: E402
     monte_carlo_dict,
     read_problem_file,
-    read_route_file,
     result_dict,
-    route_result_dict,
     write_json_atomic,
 )
 from ._moments import moments  # noqa: E402
-from ._route_feedback import reselect_route  # noqa: E402
-from ._route_search import METHODS, search_route  # noqa: E402
-from ._simulate import monte_carlo  # noqa: E402
+from ._monte_carlo._run import monte_carlo  # noqa: E402
+from ._routes._feedback import reselect_route  # noqa: E402
+from ._routes._files import read_route_file, route_result_dict  # noqa: E402
+from ._routes._search import METHODS, search_route  # noqa: E402
 from ._sweep import FORMULATIONS, solve  # noqa: E402
 from .demo import DEMOS  # noqa: E402
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from . import examples
 from ._moments import Moments, moments
-from ._simulate import MonteCarlo, monte_carlo
+from ._monte_carlo._run import MonteCarlo, monte_carlo
 from ._solution import Plan
 from ._sweep import solve
 

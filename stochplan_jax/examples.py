@@ -336,7 +336,7 @@ def robot_route(weight: float = 1.0, goal_weight: float = 0.1, noise: float = 1.
 
     The [`stochplan_jax.RouteProblem`][].
     """
-    from ._routes import RouteProblem, RouteStage
+    from ._routes._problem import RouteProblem, RouteStage
 
     A, B, G = _robot_dynamics(noise)
     position = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])

@@ -407,7 +407,7 @@ def test_checkpoint_of_another_run_is_refused(tmp_path, robot_plan):
 
 def test_streaming_sums_match_numpy():
     """Sums -> estimates equal numpy's sample statistics, for paths and for pairs."""
-    from stochplan_jax._statistics import estimate, unit_sums
+    from stochplan_jax._monte_carlo._statistics import estimate, unit_sums
 
     rng = np.random.default_rng(0)
     x = 10.0 + rng.standard_normal((3, 2, 4000)) * np.array([1.0, 2.0, 0.5])[:, None, None]

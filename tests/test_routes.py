@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 import stochplan_jax as sp
 from stochplan_jax import cli, examples
-from stochplan_jax._route_prune import node_frame, prune
+from stochplan_jax._routes._prune import node_frame, prune
 
 ROOT = Path(__file__).resolve().parents[1]
 A = np.array([[0.0, 1.0], [0.0, 0.0]])

@@ -13,7 +13,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PyTree
 
-from ._custom_types import Scalar
+from .._custom_types import Scalar
 
 
 class AbstractPathFunctional(eqx.Module):

@@ -12,10 +12,10 @@ import diffrax as dfx
 import jax
 import jax.numpy as jnp
 
-from ._augmented import coefficient_source
-from ._closed_loop import closed_loop
-from ._solution import Plan
-from ._tables import StageTable
+from ..._augmented import coefficient_source
+from ..._closed_loop import closed_loop
+from ..._solution import Plan
+from .._tables import StageTable
 
 
 def _drift(t, y, args):

@@ -5,8 +5,8 @@ import abc
 import diffrax as dfx
 import equinox as eqx
 
-from ._euler import simulate_paths
-from ._sde import sde_paths
+from .diffrax import sde_paths
+from .euler import simulate_paths
 
 
 class AbstractEngine(eqx.Module):

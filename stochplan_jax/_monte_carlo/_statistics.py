@@ -12,7 +12,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._custom_types import Scalar
+from .._custom_types import Scalar
 
 
 class Sums(eqx.Module):

@@ -15,11 +15,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._augmented import coefficients
-from ._problem import Stage
-from ._routes import with_target
-from ._solution import RESULTS, stage_gains
-from ._sweep import _sweep_stage, _terminal
+from .._augmented import coefficients
+from .._problem import Stage
+from .._solution import RESULTS, stage_gains
+from .._sweep import _sweep_stage, _terminal
+from ._problem import with_target
 
 # solve()'s defaults, so that route values agree with solve() on the sequence problems
 DEFAULT_OPTIONS = dict(

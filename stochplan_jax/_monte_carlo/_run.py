@@ -19,12 +19,12 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 from jaxtyping import Array, Float, PRNGKeyArray
 
+from .._closed_loop import check_policy
+from .._custom_types import Scalar, is_concrete
+from .._solution import RESULTS, Plan
 from . import _checkpoint
-from ._closed_loop import check_policy
-from ._custom_types import Scalar, is_concrete
-from ._engines import AbstractEngine, EulerMaruyama
+from ._engine.base import AbstractEngine, EulerMaruyama
 from ._functionals import AbstractPathFunctional
-from ._solution import RESULTS, Plan
 from ._statistics import Estimate, estimate, unit_sums, zero_sums
 from ._tables import stage_steps, stage_tables
 

@@ -21,12 +21,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from ._augmented import hat
-from ._problem import Problem
-from ._route_prune import PRUNINGS, node_frame, prune
-from ._route_sweep import padded_size, stage_forms, sweep_options
-from ._routes import RouteProblem, sequence_batches, with_target
-from ._sweep import solve
+from .._augmented import hat
+from .._problem import Problem
+from .._sweep import solve
+from ._problem import RouteProblem, sequence_batches, with_target
+from ._prune import PRUNINGS, node_frame, prune
+from ._sweep import padded_size, stage_forms, sweep_options
 
 METHODS = ("exact", "brute", "dp", "beam")
 

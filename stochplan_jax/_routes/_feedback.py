@@ -22,10 +22,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
-from ._augmented import coefficients
-from ._route_search import RouteResult
-from ._route_sweep import stage_gain_tables, sweep_options
-from ._routes import RouteProblem
+from .._augmented import coefficients
+from ._problem import RouteProblem
+from ._search import RouteResult
+from ._sweep import stage_gain_tables, sweep_options
 
 
 class RouteMonteCarlo(eqx.Module):

@@ -8,11 +8,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._augmented import coefficient_source
-from ._checks import concrete_numpy
-from ._closed_loop import closed_loop, replanning_loop
-from ._custom_types import Scalar, is_function
-from ._solution import Plan
+from .._augmented import coefficient_source
+from .._checks import concrete_numpy
+from .._closed_loop import closed_loop, replanning_loop
+from .._custom_types import Scalar, is_function
+from .._solution import Plan
 
 
 class StageTable(eqx.Module):

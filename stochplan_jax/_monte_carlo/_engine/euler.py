@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PRNGKeyArray
 
-from ._tables import StageTable
+from .._tables import StageTable
 
 _UNROLL = 16  # widest contraction written out term by term
 

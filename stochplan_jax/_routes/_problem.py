@@ -13,8 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._custom_types import Coefficient, Scalar, as_float_array
-from ._problem import Constraint, Penalty, Problem, Stage, checked_stages
+from .._custom_types import Coefficient, Scalar, as_float_array
+from .._problem import Constraint, Penalty, Problem, Stage, checked_stages
 
 
 def _candidate_array(candidates, p: int) -> np.ndarray:

@@ -1,0 +1,107 @@
+"""Route files (`.json` or `.toml`): reading them, and the result JSON of `stochplan route`."""
+
+import os
+from pathlib import Path
+from typing import Any
+
+from .._io import _array, _check_keys, _file_header, _rethrow, _stage_arrays, read_data_file
+from ._problem import RouteProblem, RouteStage
+
+_ROUTE_STAGE_KEYS = {"t", "C", "candidates", "successors", "penalty", "dynamics", "cost"}
+
+
+def read_route_file(path: str | os.PathLike):
+    """Read a route file (`.json`, or `.toml` with the same structure).
+
+    Like a problem file, but each stage has `"t"`, `"C"`, `"candidates"` (a list of
+    targets), optional `"successors"` (per candidate, indices into the next stage's
+    candidates), optional `"penalty": {"weight": w}` and optional `"dynamics"` / `"cost"`
+    overrides.
+
+    **Arguments:**
+
+    - `path`: the file's path.
+
+    **Returns:**
+
+    `(name, route)` with `route` a [`stochplan_jax.RouteProblem`][].
+    """
+    path = Path(path)
+    return route_from_dict(read_data_file(path, "Route"), default_name=path.stem)
+
+
+def route_from_dict(data: dict, default_name: str = "route"):
+    """Build `(name, route)` from the parsed contents of a route file."""
+    name, x0, t0, base, stages = _file_header(data, default_name)
+    built = tuple(_route_stage_from_dict(s, base, f"stages[{k}]") for k, s in enumerate(stages))
+    return name, _rethrow("route", RouteProblem, x0, t0, built)
+
+
+def _route_stage_from_dict(data: Any, base: dict, path: str):
+    _check_keys(data, _ROUTE_STAGE_KEYS, path)
+    for key in ("t", "C", "candidates"):
+        if key not in data:
+            raise ValueError(f"Missing required key `{path}.{key}`.")
+    fields, arrays = _stage_arrays(data, base, path)
+    candidates = data["candidates"]
+    if not isinstance(candidates, list) or not candidates:
+        raise ValueError(
+            f"`{path}.candidates` must be a non-empty list of targets; got {candidates!r}."
+        )
+    cands = [_array(c, f"{path}.candidates[{j}]") for j, c in enumerate(candidates)]
+    weight = None
+    if "penalty" in data:
+        pen = _check_keys(data["penalty"], {"weight"}, f"{path}.penalty")
+        if "weight" not in pen:
+            raise ValueError(f"Missing required key `{path}.penalty.weight`.")
+        weight = _array(pen["weight"], f"{path}.penalty.weight")
+    return _rethrow(
+        path,
+        RouteStage,
+        _array(data["t"], f"{path}.t"),
+        C=_array(data["C"], f"{path}.C"),
+        candidates=cands,
+        successors=data.get("successors"),
+        weight=weight,
+        **arrays,
+    )
+
+
+def route_result_dict(name: str, result, mc=None) -> dict:
+    """The result JSON of `stochplan route`.
+
+    **Arguments:**
+
+    - `name`: the route problem's name.
+    - `result`: a [`stochplan_jax.RouteResult`][].
+    - `mc`: a [`stochplan_jax.RouteMonteCarlo`][], or None.
+
+    **Returns:**
+
+    A JSON-serialisable dict with `"route"`, `"value"`, `"method"`,
+    `"sequences_total"`, `"sequences_evaluated"` and the search's statistics.
+    """
+    out = {
+        "name": name,
+        "formulation": "stagewise",
+        "route": list(result.route),
+        "value": result.value,
+        "method": result.method,
+        "beam_width": result.beam_width,
+        "sequences_total": result.sequences_total,
+        "sequences_evaluated": result.sequences_evaluated,
+        "sweeps": result.sweeps,
+        "tails_total": list(result.tails_total),
+        "survivors": list(result.survivors),
+    }
+    if mc is not None:
+        out["reselection"] = {
+            "paths": mc.n_paths,
+            "dt": mc.dt,
+            "open_loop_value": mc.open_loop_value,
+            "open_loop_mc": [mc.open_loop_mean, mc.open_loop_stderr],
+            "feedback_mc": [mc.feedback_mean, mc.feedback_stderr],
+            "difference": [mc.difference_mean, mc.difference_stderr],
+            "switched": mc.switched,
+        }
+    return out
