@@ -1,18 +1,75 @@
-"""The simulation grid and the policy tabulated on it, formed once for all paths."""
+"""The simulation grid and the policy tabulated on it: what a Monte Carlo engine reads.
 
+A [`StageTable`][] is the whole interface between a plan (or a route's kept tails) and
+an engine: the grid, the closed loop on it, the noise, the multiplier map, the penalty,
+and for engines that integrate in continuous time the policy as a function of time. A
+table may hold several *branches* (alternative closed loops on one stage, stacked on a
+leading axis), of which every path follows one, chosen at the stage's start by the
+table's [`AbstractBranching`][] rule: the routes' feedback re-selection is written so.
+"""
+
+import abc
 import math
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, Float, Int
 
-from .._augmented import coefficient_source
+from .._augmented import CoefficientSource, coefficient_source
 from .._checks import concrete_numpy
-from .._closed_loop import closed_loop, replanning_loop
+from .._closed_loop import ClosedLoop, closed_loop, replanning_loop
 from .._custom_types import Scalar, is_function
-from .._solution import Plan
+from .._solution import Plan, StageSolution
+
+
+class AbstractBranching(eqx.Module):
+    """How each path picks a branch of a branched [`StageTable`][] at the stage's start."""
+
+    @abc.abstractmethod
+    def select(
+        self, xhat: Float[Array, "n+1 P"], previous: Int[Array, " P"]
+    ) -> Int[Array, " P"]:
+        """The branch index of every path.
+
+        **Arguments:**
+
+        - `xhat`: the paths' augmented states $(x, 1)$ at the stage's start.
+        - `previous`: the branch each path followed on the previous stage (zeros on the
+          first stage).
+
+        **Returns:**
+
+        The branch indices, `(P,)`.
+        """
+
+
+class WaypointPenalty(eqx.Module):
+    """The penalty $w |C x - \\beta|^2$ added at a stage's end (`beta`: `(B, p)` if branched)."""
+
+    weight: Scalar
+    C: Float[Array, "p n"]
+    beta: Float[Array, "*B p"]
+
+
+class StagePolicy(eqx.Module):
+    """The policy of one stage in continuous time, for engines that step adaptively.
+
+    **Fields:** `solution`, the stage's dense [`stochplan_jax.StageSolution`][];
+    `source`, its coefficients as a function of time.
+    """
+
+    solution: StageSolution
+    source: CoefficientSource
+
+    def closed_loop(self, t: Scalar) -> ClosedLoop:
+        """The [`ClosedLoop`][] at time `t`."""
+        return closed_loop(self.solution, self.source(t), t)
+
+    def G(self, t: Scalar) -> Float[Array, "n n d"]:
+        """The noise matrices at time `t`."""
+        return self.source(t).G
 
 
 class StageTable(eqx.Module):
@@ -21,39 +78,51 @@ class StageTable(eqx.Module):
     **Fields:**
 
     - `ts`: the step start times, `(steps,)`; `h`: the step size.
-    - `F`, `Uu`, `cost`: the [`ClosedLoop`][] at each `ts`, stacked.
+    - `F`, `Uu`, `cost`: the [`ClosedLoop`][] at each `ts`, stacked: the drift
+      $F z$, the control $U_u z$ and the running cost $z^T \\Sigma_z z$ in
+      $z = (x, \\lambda, 1)$, with `nz = n + p + 1` ($\\lambda$ the held multiplier).
+      Branched: `(steps, B, ...)`.
     - `cost_end`: the running-cost matrix at the stage end $t_{k+1}$ (for the
       trapezoidal rule), or None under the re-planning policy (its gain is unbounded at
       a constrained waypoint; it keeps the left-point rule on every stage).
     - `G`: the noise matrices, `(n, n, d)` if constant, else `(steps, n, n, d)`.
-    - `multiplier_map`: $\\Lambda_k$ if a multiplier is computed at $t_k$ and a
-      constraint lies ahead, else None; `resets`: whether the stage starts a segment.
-    - `penalty`: `(weight, C, beta)` at $t_{k+1}$, or None.
-    - `noise_pattern`: for a constant, concrete `G`, the `(i, a, c)` of its nonzero
-      entries (the simulation skips the rest); None otherwise (e.g. under `grad`, where
-      a zero entry still has a derivative).
+    - `multiplier_map`: $\\Lambda_k$, `(p, n+1)` (branched: `(B, p, n+1)`), if a
+      multiplier is computed at $t_k$ and a constraint lies ahead, else None;
+      `segment_start`: whether the stage starts a segment (the multiplier is then
+      computed from the path's $\\hat x(t_k)$; otherwise the previous one is held).
+    - `penalty`: a [`WaypointPenalty`][] at $t_{k+1}$, or None.
+    - `policy`: the stage's [`StagePolicy`][] in continuous time (None for branched
+      tables and under the re-planning policy).
+    - `branching`: None, or the rule by which each path picks a branch.
+    - `constant_noise`: whether `G` is constant; `noise_pattern`: for a constant,
+      concrete `G`, the `(i, a, c)` of its nonzero entries (the simulation skips the
+      rest); None otherwise (e.g. under `grad`, where a zero entry has a derivative).
     """
 
     ts: Float[Array, " steps"]
     h: Scalar
-    F: Float[Array, "steps n nz"]
-    Uu: Float[Array, "steps m nz"]
-    cost: Float[Array, "steps nz nz"]
-    cost_end: Float[Array, "nz nz"] | None
+    F: Float[Array, "steps *B n nz"]
+    Uu: Float[Array, "steps *B m nz"]
+    cost: Float[Array, "steps *B nz nz"]
+    cost_end: Float[Array, "*B nz nz"] | None
     G: Float[Array, "..."]
-    multiplier_map: Float[Array, "p n+1"] | None
-    penalty: tuple | None
-    resets: bool = eqx.field(static=True)
+    multiplier_map: Float[Array, "*B p n+1"] | None
+    penalty: WaypointPenalty | None
+    policy: StagePolicy | None
+    branching: AbstractBranching | None
+    segment_start: bool = eqx.field(static=True)
     constant_noise: bool = eqx.field(static=True)
     noise_pattern: tuple[tuple[int, int, int], ...] | None = eqx.field(static=True)
 
 
-def stage_steps(plan: Plan, dt: float) -> list[int]:
+def grid_steps(starts, ends, dt: float) -> list[int]:
     """Per stage, the whole number of steps nearest to its length / `dt`, at least one.
+
+    The one grid rule of the library's simulations.
 
     **Arguments:**
 
-    - `plan`: the plan (its stage times must be concrete).
+    - `starts`, `ends`: the stages' start and end times (concrete).
     - `dt`: the nominal step size, positive.
 
     **Returns:**
@@ -61,14 +130,7 @@ def stage_steps(plan: Plan, dt: float) -> list[int]:
     The step counts, one per stage.
     """
     steps = []
-    for k, sol in enumerate(plan.stages):
-        a, b = concrete_numpy(sol.t0), concrete_numpy(sol.t1)
-        if a is None or b is None:
-            raise ValueError(
-                "Monte Carlo needs concrete stage times to lay out its grid; got traced "
-                f"times for stage {k} (differentiate with respect to other leaves, or "
-                "call `monte_carlo` outside `jit`)."
-            )
+    for k, (a, b) in enumerate(zip(starts, ends, strict=True)):
         length = float(b) - float(a)
         if dt > length * (1 + 1e-9):
             raise ValueError(
@@ -79,32 +141,61 @@ def stage_steps(plan: Plan, dt: float) -> list[int]:
     return steps
 
 
-def stage_tables(plan: Plan, steps: list[int], policy: str = "optimal") -> tuple[StageTable, ...]:
-    """Tabulate the closed loop of every stage on its grid.
+def stage_steps(plan: Plan, dt: float) -> list[int]:
+    """[`grid_steps`][] for the stages of `plan` (its stage times must be concrete).
+
+    **Arguments:**
+
+    - `plan`: the plan.
+    - `dt`: the nominal step size, positive.
+
+    **Returns:**
+
+    The step counts, one per stage.
+    """
+    starts, ends = [], []
+    for k, sol in enumerate(plan.stages):
+        a, b = concrete_numpy(sol.t0), concrete_numpy(sol.t1)
+        if a is None or b is None:
+            raise ValueError(
+                "Monte Carlo needs concrete stage times to lay out its grid; got traced "
+                f"times for stage {k} (differentiate with respect to other leaves, or "
+                "call `monte_carlo` outside `jit`)."
+            )
+        starts.append(a)
+        ends.append(b)
+    return grid_steps(starts, ends, dt)
+
+
+def noise_pattern(G) -> tuple[tuple[int, int, int], ...] | None:
+    """The `(i, a, c)` of the nonzero entries of a concrete, constant `G`, else None."""
+    G = None if is_function(G) else concrete_numpy(G)
+    return None if G is None else tuple(map(tuple, np.argwhere(G != 0).tolist()))
+
+
+def stage_tables(plan: Plan, steps: list[int], replanning: bool = False) -> tuple[StageTable, ...]:
+    """Tabulate the closed loop of every stage of `plan` on its grid.
 
     **Arguments:**
 
     - `plan`: a successful dense plan.
     - `steps`: per stage, its number of steps (see [`stage_steps`][]).
-    - `policy`: `"optimal"`, or `"replanning"`: the multiplier re-solved from the
-      current state at every step's left end (see [`stochplan_jax.moments`][]).
+    - `replanning`: tabulate the re-planning policy instead of the plan's: the
+      multiplier re-solved from the current state at every step's left end (see
+      [`stochplan_jax.moments`][]).
 
     **Returns:**
 
     One [`StageTable`][] per stage.
     """
-    patterns = []
-    for stage in plan.problem.stages:
-        G = None if is_function(stage.G) else concrete_numpy(stage.G)
-        patterns.append(None if G is None else tuple(map(tuple, np.argwhere(G != 0).tolist())))
-    return _tables(plan, tuple(steps), tuple(patterns), policy)
+    patterns = tuple(noise_pattern(stage.G) for stage in plan.problem.stages)
+    return _plan_tables(plan, tuple(steps), patterns, replanning)
 
 
 @eqx.filter_jit
-def _tables(
-    plan: Plan, steps: tuple[int, ...], patterns: tuple, policy: str
+def _plan_tables(
+    plan: Plan, steps: tuple[int, ...], patterns: tuple, replanning: bool
 ) -> tuple[StageTable, ...]:
-    replanning = policy == "replanning"
     loop_fn = replanning_loop if replanning else closed_loop
     tables = []
     for stage, sol, n_steps, pattern in zip(
@@ -122,7 +213,8 @@ def _tables(
         G = source.frozen.G if constant else jax.vmap(lambda t, s=source: s(t).G)(ts)
         penalty = None
         if stage.penalty is not None:
-            penalty = (stage.penalty.weight, stage.penalty.C, stage.penalty.beta)
+            p = stage.penalty
+            penalty = WaypointPenalty(p.weight, p.C, p.beta)
         tables.append(
             StageTable(
                 ts=ts,
@@ -136,7 +228,9 @@ def _tables(
                 if replanning
                 else (sol.multiplier_map if sol.segment_start else None),
                 penalty=penalty,
-                resets=replanning or sol.segment_start,
+                policy=None if replanning else StagePolicy(sol, source),
+                branching=None,
+                segment_start=replanning or sol.segment_start,
                 constant_noise=constant,
                 noise_pattern=pattern if constant else None,
             )

@@ -1,81 +1,115 @@
-"""The Monte Carlo engines: how one chunk of paths is simulated."""
+"""The contract of a Monte Carlo engine: what it receives, what it returns, its traits.
+
+An engine simulates one group of paths of the closed loop described by a tuple of
+[`StageTable`][]s. It needs nothing else: a new engine is written from this module and
+`_tables.py` alone (see `tests/test_monte_carlo.py`, which defines one).
+"""
 
 import abc
 
-import diffrax as dfx
 import equinox as eqx
+from jaxtyping import Array, Float, Int, PRNGKeyArray, PyTree
 
-from .diffrax import sde_paths
-from .euler import simulate_paths
+from .._functionals import AbstractPathFunctional
+from .._tables import StageTable
+
+
+class Paths(eqx.Module):
+    """What an engine returns for `P` paths (paths on the last axis).
+
+    **Fields:**
+
+    - `waypoints`: the states at $t_0, \\ldots, t_N$, each `(n, P)`.
+    - `cost`: each path's cost, `(P,)`: the running cost (by the trapezoidal rule on a
+      fixed grid, or integrated with the state) plus the waypoint penalties.
+    - `values`: one per functional, the functional's value with paths first.
+    - `branches`: for branched tables, the branch each path followed on each stage
+      (`(P,)` each); else None.
+    - `x`, `u`: with `save`, the state `(steps+1, n, P)` and the control `(steps, m, P)`
+      on the tables' grid; else None.
+    """
+
+    waypoints: tuple[Float[Array, "n P"], ...]
+    cost: Float[Array, " P"]
+    values: tuple[PyTree, ...]
+    branches: tuple[Int[Array, " P"], ...] | None = None
+    x: Float[Array, "T+1 n P"] | None = None
+    u: Float[Array, "T m P"] | None = None
 
 
 class AbstractEngine(eqx.Module):
-    """How [`stochplan_jax.monte_carlo`][] simulates a chunk of paths.
+    """How [`stochplan_jax.monte_carlo`][] simulates a group of paths.
 
-    `simulate(plan, tables, keys, *, paths, block, antithetic, functionals, save)`
-    returns the per-path waypoint states, costs and functional values (see
-    `stochplan_jax._euler.simulate_paths`). `bytes_per_path` estimates the working
-    memory of one path, for the chunk-size check.
+    An engine is an `eqx.Module` (its options are its fields) with three class-level
+    traits and two methods:
+
+    - `supports_replanning`: whether it can run the re-planning policy (whose gain is
+      unbounded at a constrained waypoint: only fixed left-point steps keep it finite).
+    - `supports_branches`: whether it can follow branched tables (per-path closed
+      loops, as the routes' feedback re-selection needs).
+    - `blocks_per_device`: how many blocks of paths a chunk gives each CPU device by
+      default (32 times more on an accelerator): a fast engine wants wide chunks, a
+      memory-hungry one narrow chunks.
+    - `simulate(...)`: the paths' waypoint states, costs and functionals.
+    - `bytes_per_path(...)`: an upper estimate of one path's working memory, for the
+      check that a chunk fits in memory.
+
+    The noise must depend on `keys` and on the path's index within its block only (not
+    on how many blocks are simulated together), so that a run's result does not depend
+    on its chunk size or device count.
     """
 
-    @abc.abstractmethod
-    def simulate(self, plan, tables, keys, **kwargs) -> dict:
-        """Simulate one chunk of paths."""
+    supports_replanning: eqx.AbstractClassVar[bool]
+    supports_branches: eqx.AbstractClassVar[bool]
+    blocks_per_device: eqx.AbstractClassVar[int]
 
     @abc.abstractmethod
-    def bytes_per_path(self, n: int, nz: int, d: int, n_waypoints: int, steps: int) -> int:
-        """An upper estimate of the working memory of one path, in bytes (float64)."""
+    def simulate(
+        self,
+        *,
+        x0: Float[Array, " n"],
+        t0: Float[Array, ""],
+        tables: tuple[StageTable, ...],
+        keys: PRNGKeyArray | None,
+        block: int,
+        antithetic: bool,
+        functionals: tuple[AbstractPathFunctional, ...],
+        save: bool,
+    ) -> Paths:
+        """Simulate `len(keys) * block` closed-loop paths from `x0` at `t0`.
+
+        **Arguments:**
+
+        - `x0`, `t0`: the initial state and time.
+        - `tables`: the policy on each stage (see [`StageTable`][]).
+        - `keys`: one PRNG key per block of `block` paths; None for the single
+          noise-free path (the statistics' shift).
+        - `block`: paths per key.
+        - `antithetic`: the second half of each block mirrors the first half's noise.
+        - `functionals`: path functionals, updated after every step of the grid.
+        - `save`: also return the state and control on the grid.
+
+        **Returns:**
+
+        A [`Paths`][].
+        """
+
+    @abc.abstractmethod
+    def bytes_per_path(self, *, n: int, nz: int, d: int, n_waypoints: int, steps: int) -> int:
+        """An upper estimate of the working memory of one path, in bytes (float64).
+
+        **Arguments:**
+
+        - `n`, `d`: the state and noise dimensions; `nz`: the width of $z = (x,
+          \\lambda, 1)$ at its widest.
+        - `n_waypoints`: $N + 1$; `steps`: the most grid steps of one stage.
+
+        **Returns:**
+
+        The estimate in bytes.
+        """
 
     @property
     def name(self) -> str:
+        """The engine's class name (recorded in results and checkpoints)."""
         return type(self).__name__
-
-
-class EulerMaruyama(AbstractEngine):
-    """Fixed-step Euler-Maruyama with the policy tabulated on the grid (the default).
-
-    All paths of a chunk advance together, paths on the vectorised axis; the gains,
-    drift and cost matrices are computed once per step for all paths, and the normals
-    are drawn per step for a whole chunk. Weak order 1 in the step size. Use it for
-    throughput: it is the fastest way to simulate many paths.
-    """
-
-    def simulate(self, plan, tables, keys, **kwargs):
-        x0, t0 = plan.problem.x0, plan.problem.t0
-        return simulate_paths(tables, x0, t0, keys, **kwargs)
-
-    def bytes_per_path(self, n, nz, d, n_waypoints, steps):
-        return 8 * 4 * (4 * nz + n * n_waypoints + 3 * d + 8)
-
-
-class DiffraxEngine(AbstractEngine):
-    """Each path solved by `diffrax.diffeqsolve` with a `VirtualBrownianTree`.
-
-    Pick it to use another SDE solver (e.g. `diffrax.ItoMilstein()`, or a Stratonovich
-    solver such as `diffrax.Heun()`, which gets the Itô correction automatically), an
-    adaptive step (`stepsize_controller=diffrax.PIDController(...)`, with a solver that
-    has an error estimate), or to differentiate through each path's solve. It is much
-    slower per path than [`stochplan_jax.EulerMaruyama`][] and its Brownian paths are
-    different draws, so the two engines agree in distribution, not path by path.
-
-    **Arguments:**
-
-    - `solver`: a diffrax SDE solver (default `diffrax.Euler()`).
-    - `stepsize_controller`: default `diffrax.ConstantStepSize()` (steps of `dt`).
-    - `levy_area`: the Brownian path's Lévy area (some solvers need
-      `diffrax.SpaceTimeLevyArea`).
-    - `tol_fraction`: the Brownian tree's tolerance, as a fraction of the step.
-    - `max_steps_factor`: at most this many steps per grid step.
-    """
-
-    solver: dfx.AbstractSolver = dfx.Euler()
-    stepsize_controller: dfx.AbstractStepSizeController = dfx.ConstantStepSize()
-    levy_area: type = eqx.field(static=True, default=dfx.BrownianIncrement)
-    tol_fraction: float = eqx.field(static=True, default=0.5)
-    max_steps_factor: int = eqx.field(static=True, default=16)
-
-    def simulate(self, plan, tables, keys, **kwargs):
-        return sde_paths(plan, tables, keys, engine=self, **kwargs)
-
-    def bytes_per_path(self, n, nz, d, n_waypoints, steps):
-        return 8 * 8 * ((n + 1) * (steps + 8) + 16 * nz * nz + n * n_waypoints)

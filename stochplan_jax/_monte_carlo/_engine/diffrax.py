@@ -9,58 +9,86 @@ converge to the same (Itô) process.
 """
 
 import diffrax as dfx
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ..._augmented import coefficient_source
-from ..._closed_loop import closed_loop
-from ..._solution import Plan
 from .._tables import StageTable
+from .base import AbstractEngine, Paths
+
+
+class DiffraxEngine(AbstractEngine):
+    """Each path solved by `diffrax.diffeqsolve` with a `VirtualBrownianTree`.
+
+    Pick it to use another SDE solver (e.g. `diffrax.ItoMilstein()`, or a Stratonovich
+    solver such as `diffrax.Heun()`, which gets the Itô correction automatically), an
+    adaptive step (`stepsize_controller=diffrax.PIDController(...)`, with a solver that
+    has an error estimate), or to differentiate through each path's solve. It is much
+    slower per path than [`stochplan_jax.EulerMaruyama`][] and its Brownian paths are
+    different draws, so the two engines agree in distribution, not path by path. It
+    reads each stage's policy in continuous time (`StageTable.policy`), so it runs the
+    plan's optimal policy only (not the re-planning policy, nor branched tables).
+
+    **Arguments:**
+
+    - `solver`: a diffrax SDE solver (default `diffrax.Euler()`).
+    - `stepsize_controller`: default `diffrax.ConstantStepSize()` (steps of `dt`).
+    - `levy_area`: the Brownian path's Lévy area (some solvers need
+      `diffrax.SpaceTimeLevyArea`).
+    - `tol_fraction`: the Brownian tree's tolerance, as a fraction of the step.
+    - `max_steps_factor`: at most this many steps per grid step.
+    """
+
+    solver: dfx.AbstractSolver = dfx.Euler()
+    stepsize_controller: dfx.AbstractStepSizeController = dfx.ConstantStepSize()
+    levy_area: type = eqx.field(static=True, default=dfx.BrownianIncrement)
+    tol_fraction: float = eqx.field(static=True, default=0.5)
+    max_steps_factor: int = eqx.field(static=True, default=16)
+
+    supports_replanning = False
+    supports_branches = False
+    blocks_per_device = 4
+
+    def simulate(self, *, x0, t0, tables, keys, block, antithetic, functionals, save) -> Paths:
+        if any(t.policy is None for t in tables):
+            raise ValueError(
+                "`DiffraxEngine` needs each stage's policy in continuous time; these "
+                "tables have none (the re-planning policy, or branched tables): use "
+                "`EulerMaruyama()`."
+            )
+        return _simulate(self, x0, t0, tables, keys, block, antithetic, functionals, save)
+
+    def bytes_per_path(self, *, n, nz, d, n_waypoints, steps):
+        return 8 * 8 * ((n + 1) * (steps + 8) + 16 * nz * nz + n * n_waypoints)
 
 
 def _drift(t, y, args):
-    sol, source, lam, stratonovich = args
+    policy, lam, stratonovich = args
     x = y[:-1]
-    c = source(t)
-    loop = closed_loop(sol, c, t)
+    loop = policy.closed_loop(t)
     z = jnp.concatenate([x] + ([] if lam is None else [lam]) + [jnp.ones((1,), x.dtype)])
     dx = loop.F @ z
     if stratonovich:
-        D = jnp.transpose(c.G, (2, 1, 0))  # D[c] = (G_i)_{a c} as a matrix in (a, i)
+        D = jnp.transpose(policy.G(t), (2, 1, 0))  # D[c] = (G_i)_{a c} in (a, i)
         dx = dx - 0.5 * jnp.einsum("cab,cbi,i->a", D, D, x)
     return jnp.concatenate([dx, (z @ loop.cost @ z)[None]])
 
 
 def _diffusion(t, y, args):
-    _, source, _, _ = args
+    policy, _, _ = args
     x = y[:-1]
-    b = jnp.einsum("i,iac->ac", x, source(t).G)
+    b = jnp.einsum("i,iac->ac", x, policy.G(t))
     return jnp.concatenate([b, jnp.zeros((1, b.shape[1]), b.dtype)])
 
 
-def sde_paths(
-    plan: Plan,
-    tables: tuple[StageTable, ...],
-    keys,
-    *,
-    paths: int,
-    block: int,
-    antithetic: bool,
-    functionals: tuple,
-    save: bool,
-    engine,
-):
-    """Simulate `paths` closed-loop paths with `diffeqsolve`, one per path (vmapped).
+def _simulate(engine, x0, t0, tables, keys, block, antithetic, functionals, save) -> Paths:
+    """Simulate the paths with `diffeqsolve`, one per path (vmapped).
 
-    Arguments as [`simulate_paths`][], plus `engine`, the
-    [`stochplan_jax.DiffraxEngine`][] whose diffrax options are used. Each path's
-    Brownian motion is a `VirtualBrownianTree` over $[t_0, t_N]$ keyed by its block key
-    and its index in the block; with `antithetic`, the second half of a block uses the
-    first half's keys and negated increments. Functionals and saved states are
-    evaluated on the fixed grid of the tables.
+    Each path's Brownian motion is a `VirtualBrownianTree` over $[t_0, t_N]$ keyed by
+    its block key and its index in the block; with `antithetic`, the second half of a
+    block uses the first half's keys and negated increments. Functionals and saved
+    states are evaluated on the fixed grid of the tables.
     """
-    problem = plan.problem
-    x0 = problem.x0
     if keys is None:  # the noise-free path
         path_keys, signs = None, jnp.ones((1,), x0.dtype)
     else:
@@ -69,26 +97,25 @@ def sde_paths(
         if antithetic:
             ks = jnp.concatenate([ks, ks], axis=1)
         path_keys = ks.reshape(-1)
+        paths = keys.shape[0] * block
         sign = jnp.concatenate([jnp.ones(width), -jnp.ones(width)]) if antithetic else None
         signs = (jnp.tile(sign, keys.shape[0]) if antithetic else jnp.ones(paths)).astype(x0.dtype)
 
     def one(key, sign):
-        return _one_path(plan, tables, key, sign, functionals, save, engine)
+        return _one_path(engine, x0, t0, tables, key, sign, functionals, save)
 
     if path_keys is None:
         out = jax.vmap(lambda s: one(None, s))(signs)
     else:
         out = jax.vmap(one)(path_keys, signs)
     # paths first -> paths last, the layout of the Euler engine
-    result = {
-        "waypoints": [w.T for w in out["waypoints"]],
-        "cost": out["cost"],
-        "values": out["values"],
-    }
-    if save:
-        result["x"] = jnp.moveaxis(out["x"], 0, -1)
-        result["u"] = jnp.moveaxis(out["u"], 0, -1)
-    return result
+    return Paths(
+        waypoints=tuple(w.T for w in out["waypoints"]),
+        cost=out["cost"],
+        values=out["values"],
+        x=jnp.moveaxis(out["x"], 0, -1) if save else None,
+        u=jnp.moveaxis(out["u"], 0, -1) if save else None,
+    )
 
 
 class _Signed(dfx.AbstractPath):
@@ -110,12 +137,11 @@ class _Signed(dfx.AbstractPath):
         return jax.tree.map(lambda a: self.sign * a, out)
 
 
-def _one_path(plan, tables, key, sign, functionals, save, engine):
-    problem = plan.problem
-    x = problem.x0
+def _one_path(engine, x0, t0, tables: tuple[StageTable, ...], key, sign, functionals, save):
+    x = x0
     dtype = x.dtype
-    d = problem.stages[0].d
-    t0, tN = problem.t0, problem.stages[-1].t1
+    d = tables[0].G.shape[-1]
+    tN = tables[-1].policy.solution.t1
     stratonovich = isinstance(engine.solver, dfx.AbstractStratonovichSolver)
     tol = engine.tol_fraction * jnp.min(jnp.stack([t.h for t in tables]))
     bm = None
@@ -128,15 +154,15 @@ def _one_path(plan, tables, key, sign, functionals, save, engine):
     fstate = tuple(f.init(t0, x) for f in functionals)
     waypoints, xs_saved, us_saved = [x], [x[None]], []
     lam = None
-    for stage, sol, table in zip(problem.stages, plan.stages, tables, strict=True):
-        source = coefficient_source(stage)
-        if table.resets:
+    for table in tables:
+        sol = table.policy.solution
+        if table.segment_start:
             Lam = table.multiplier_map
             lam = None if Lam is None else Lam @ jnp.concatenate([x, jnp.ones((1,), dtype)])
         elif lam is not None:  # held: the first p_k entries (precommitted: fewer ahead)
-            p_k = 0 if sol.Nhat0 is None else sol.Nhat0.shape[1]
+            p_k = table.F.shape[-1] - x.shape[0] - 1
             lam = lam[:p_k] if p_k else None
-        args = (sol, source, lam, stratonovich)
+        args = (table.policy, lam, stratonovich)
         ode = dfx.ODETerm(_drift)
         terms = ode if bm is None else dfx.MultiTerm(ode, dfx.ControlTerm(_diffusion, bm))
         # the right ends of the grid's steps; t0 + k h can round past t1 on the last one
@@ -161,9 +187,9 @@ def _one_path(plan, tables, key, sign, functionals, save, engine):
             fstate, xs_grid, us = _on_grid(table, functionals, fstate, x, lam, ys[:, :-1])
         x, cost = ys[-1, :-1], ys[-1, -1]
         if table.penalty is not None:
-            w, Cp, beta = table.penalty
-            res = Cp @ x - beta
-            cost = cost + w * jnp.sum(res * res)
+            pen = table.penalty
+            res = pen.C @ x - pen.beta
+            cost = cost + pen.weight * jnp.sum(res * res)
         waypoints.append(x)
         if save:
             xs_saved.append(xs_grid)

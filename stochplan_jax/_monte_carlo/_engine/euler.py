@@ -5,32 +5,37 @@ The state is held as `(n, paths)`, paths on the last (vectorised) axis. For the 
 dimensions of typical problems the products with the tables are written as sums of
 broadcast rows rather than matrix products: XLA then fuses a whole step, normals
 included, into a few loops over the paths instead of calling a matrix kernel per term.
+A branched table's matrices are gathered per path (`(r, k, paths)`); the same sums
+then apply entry by entry.
 """
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, PRNGKeyArray
+from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from .._tables import StageTable
+from .base import AbstractEngine, Paths
 
 _UNROLL = 16  # widest contraction written out term by term
 
 
-def matvec(A: Float[Array, "r k"], z: Float[Array, "k P"]) -> Float[Array, "r P"]:
-    """$A z$ for a small matrix and many columns."""
+def matvec(A: Float[Array, "r k *P"], z: Float[Array, "k P"]) -> Float[Array, "r P"]:
+    """$A z$ for a small matrix (or one per path, on a last axis) and many columns."""
+    per_path = A.ndim == 3
     if A.shape[1] > _UNROLL:
-        return A @ z
-    out = A[:, 0, None] * z[0]
+        return jnp.einsum("rkp,kp->rp", A, z) if per_path else A @ z
+    col = (lambda l: A[:, l]) if per_path else (lambda l: A[:, l, None])
+    out = col(0) * z[0]
     for l in range(1, A.shape[1]):
-        out = out + A[:, l, None] * z[l]
+        out = out + col(l) * z[l]
     return out
 
 
-def quadratic(C: Float[Array, "k k"], z: Float[Array, "k P"]) -> Float[Array, " P"]:
-    """$z^T C z$ per column, for a small symmetric `C` (its upper triangle only)."""
+def quadratic(C: Float[Array, "k k *P"], z: Float[Array, "k P"]) -> Float[Array, " P"]:
+    """$z^T C z$ per column, for a small symmetric `C` (or one per path; upper triangle)."""
     k = C.shape[0]
     if k > _UNROLL:
-        return jnp.sum(z * (C @ z), axis=0)
+        return jnp.sum(z * matvec(C, z), axis=0)
     out = C[0, 0] * z[0] * z[0]
     for a in range(k):
         for b in range(a, k):
@@ -63,9 +68,10 @@ def noise(G: Float[Array, "n n d"], x: Float[Array, "n P"], dZ: Float[Array, "d 
 def normals(keys: PRNGKeyArray, step, d: int, block: int, antithetic: bool, dtype):
     """Standard normals `(d, blocks * block)` for one step, drawn per block of paths.
 
-    Block `b`'s normals depend on its key and the global step index only, so a path's
-    noise does not depend on how the blocks are grouped into chunks or over devices.
-    With `antithetic`, the second half of each block gets the negated first half.
+    The library's one noise scheme. Block `b`'s normals depend on its key and the
+    global step index only, so a path's noise does not depend on how the blocks are
+    grouped into chunks or over devices. With `antithetic`, the second half of each
+    block gets the negated first half.
     """
     width = block // 2 if antithetic else block
 
@@ -76,60 +82,79 @@ def normals(keys: PRNGKeyArray, step, d: int, block: int, antithetic: bool, dtyp
     return jax.vmap(one, out_axes=1)(keys).reshape(d, -1)  # (d, blocks * block)
 
 
-def simulate_paths(
-    tables: tuple[StageTable, ...],
+def _per_path(M, sel: Int[Array, " P"] | None):
+    """A table entry for every path: `M` itself, or branch `sel[p]` of `M`, paths last."""
+    if sel is None:
+        return M
+    return jnp.moveaxis(jnp.take(M, sel, axis=0), 0, -1)
+
+
+class EulerMaruyama(AbstractEngine):
+    """Fixed-step Euler-Maruyama with the policy tabulated on the grid (the default).
+
+    All paths of a chunk advance together, paths on the vectorised axis; the gains,
+    drift and cost matrices are computed once per step for all paths, and the normals
+    are drawn per step for a whole chunk. Weak order 1 in the step size. The running
+    cost is summed by the trapezoidal rule on the grid (the re-planning policy, whose
+    gain is unbounded at a waypoint, by the left-point rule). Use it for throughput: it
+    is the fastest way to simulate many paths.
+    """
+
+    supports_replanning = True
+    supports_branches = True
+    blocks_per_device = 32
+
+    def simulate(self, *, x0, t0, tables, keys, block, antithetic, functionals, save) -> Paths:
+        return _simulate(x0, t0, tables, keys, block, antithetic, functionals, save)
+
+    def bytes_per_path(self, *, n, nz, d, n_waypoints, steps):
+        return 8 * 4 * (4 * nz + n * n_waypoints + 3 * d + 8)
+
+
+def _simulate(
     x0: Float[Array, " n"],
     t0,
+    tables: tuple[StageTable, ...],
     keys: PRNGKeyArray | None,
-    *,
-    paths: int,
     block: int,
     antithetic: bool,
     functionals: tuple,
     save: bool,
-):
-    """Simulate `paths` closed-loop paths from `x0` by Euler-Maruyama.
-
-    **Arguments:**
-
-    - `tables`: the policy per stage, from [`stage_tables`][].
-    - `x0`, `t0`: the initial state and time.
-    - `keys`: one key per block of `block` paths (`paths = len(keys) * block`); None
-      for the noise-free path.
-    - `antithetic`: negate the normals of each block's second half.
-    - `functionals`: [`AbstractPathFunctional`][] objects, updated after every step.
-    - `save`: also return the state and control at every step.
-
-    **Returns:**
-
-    A dict: `"waypoints"` (the states at $t_0, \\ldots, t_N$, each `(n, paths)`),
-    `"cost"` (`(paths,)`), `"values"` (one array per functional, paths first), and with
-    `save`, `"x"` `(steps+1, n, paths)` and `"u"` `(steps, m, paths)`.
-    """
+) -> Paths:
+    """The Euler-Maruyama kernel of [`EulerMaruyama.simulate`][] (arguments as there)."""
     dtype = x0.dtype
     n = x0.shape[0]
+    paths = 1 if keys is None else keys.shape[0] * block
     x = jnp.broadcast_to(x0[:, None], (n, paths))
     ones = jnp.ones((1, paths), dtype)
     cost = jnp.zeros((paths,), dtype)
     fstate = tuple(jax.vmap(f.init, in_axes=(None, 1))(t0, x) for f in functionals)
-    waypoints, xs_saved, us_saved = [x], [x[None]], []
+    waypoints, xs_saved, us_saved, branches = [x], [x[None]], [], []
     lam = None
+    sel = jnp.zeros((paths,), jnp.int32)
     step0 = 0
     for table in tables:
-        if table.resets:
+        branched = table.branching is not None
+        if branched:
+            sel = table.branching.select(jnp.concatenate([x, ones]), sel).astype(jnp.int32)
+            branches.append(sel)
+        here = sel if branched else None
+        if table.segment_start:
             Lam = table.multiplier_map
-            lam = None if Lam is None else matvec(Lam, jnp.concatenate([x, ones]))
+            lam = None if Lam is None else matvec(_per_path(Lam, here), jnp.concatenate([x, ones]))
         elif lam is not None:  # held: the first p_k entries (precommitted: fewer ahead)
             p_k = table.F.shape[-1] - n - 1
             lam = lam[:p_k] if p_k else None
+        held = [] if lam is None else [lam]
         G = table.G
         d = G.shape[-1]
 
-        def body(carry, xs, table=table, lam=lam, d=d):
+        def body(carry, xs, table=table, held=held, d=d, here=here):
             x, cost, fstate, Z = carry
             j, t, F, Uu, C, Gj = xs
+            F, Uu, C = (_per_path(M, here) for M in (F, Uu, C))
             Gj = table.G if table.constant_noise else Gj
-            z = jnp.concatenate([x] + ([] if lam is None else [lam]) + [ones])
+            z = jnp.concatenate([x, *held, ones])
             h = table.h
             cost = cost + h * quadratic(C, z)
             x_new = x + h * matvec(F, z)
@@ -158,21 +183,25 @@ def simulate_paths(
             # the left-point sums above plus this end correction are the trapezoidal
             # rule: the left rule alone is off by (h/2)(f(t_k) - f(t_{k+1})), which
             # dominates the error where the control grows towards a waypoint
-            held = [] if lam is None else [lam]
             z0, z1 = (jnp.concatenate([y, *held, ones]) for y in (x_start, x))
-            end = quadratic(table.cost_end, z1) - quadratic(table.cost[0], z0)
+            C0 = _per_path(table.cost[0], here)
+            end = quadratic(_per_path(table.cost_end, here), z1) - quadratic(C0, z0)
             cost = cost + 0.5 * table.h * end
         if table.penalty is not None:
-            w, Cp, beta = table.penalty
-            res = matvec(Cp, x) - beta[:, None]
-            cost = cost + w * jnp.sum(res * res, axis=0)
+            pen = table.penalty
+            beta = pen.beta[here].T if branched else pen.beta[:, None]
+            res = matvec(pen.C, x) - beta
+            cost = cost + pen.weight * jnp.sum(res * res, axis=0)
         waypoints.append(x)
         if save:
             xs_saved.append(out[0])
             us_saved.append(out[1])
     values = tuple(jax.vmap(f.value)(s) for f, s in zip(functionals, fstate, strict=True))
-    result = {"waypoints": waypoints, "cost": cost, "values": values}
-    if save:
-        result["x"] = jnp.concatenate(xs_saved)
-        result["u"] = jnp.concatenate(us_saved)
-    return result
+    return Paths(
+        waypoints=tuple(waypoints),
+        cost=cost,
+        values=values,
+        branches=tuple(branches) if branches else None,
+        x=jnp.concatenate(xs_saved) if save else None,
+        u=jnp.concatenate(us_saved) if save else None,
+    )

@@ -1,0 +1,88 @@
+"""The checks of `monte_carlo`'s arguments, made before any work starts."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import PRNGKeyArray
+
+from .._closed_loop import check_policy
+from ._engine.base import AbstractEngine
+from ._functionals import AbstractPathFunctional
+
+
+def positive_int(value, name: str) -> int:
+    """`value` as a positive `int` (an integral float is accepted), else an error naming `name`."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer, float, np.floating)):
+        raise ValueError(f"`{name}` must be a positive integer; got {value!r}.")
+    if not math.isfinite(value) or value <= 0 or int(value) != value:
+        raise ValueError(f"`{name}` must be a positive integer; got {value!r}.")
+    return int(value)
+
+
+def check_dt(dt) -> float:
+    """The nominal step `dt` as a positive, finite float."""
+    try:
+        value = float(dt)
+    except (TypeError, ValueError):
+        raise ValueError(f"`dt` must be a positive number; got {dt!r}.") from None
+    if not math.isfinite(value) or value <= 0:
+        raise ValueError(f"`dt` must be a positive, finite step size; got {dt!r}.")
+    return value
+
+
+def check_key(key) -> PRNGKeyArray:
+    """A single typed PRNG key (a raw `jax.random.PRNGKey` is wrapped)."""
+    key = jnp.asarray(key) if not isinstance(key, jax.Array) else key
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        if key.shape != ():
+            raise ValueError(f"`key` must be a single PRNG key; got shape {key.shape}.")
+        return key
+    if key.dtype == jnp.uint32 and key.shape == (2,):  # a raw `jax.random.PRNGKey`
+        return jax.random.wrap_key_data(key)
+    raise ValueError(
+        "`key` must be a PRNG key from `jax.random.key(seed)`; "
+        f"got an array of dtype {key.dtype} and shape {key.shape}."
+    )
+
+
+def check_functionals(functionals) -> tuple[tuple[str, AbstractPathFunctional], ...]:
+    """`{name: functional}` as a tuple of pairs, each value checked."""
+    if functionals is None:
+        return ()
+    if not isinstance(functionals, dict):
+        raise ValueError(
+            "`functionals` must be a dict {name: path functional}; "
+            f"got {type(functionals).__name__}."
+        )
+    for name, f in functionals.items():
+        if not isinstance(f, AbstractPathFunctional):
+            raise ValueError(
+                f"`functionals[{name!r}]` must be a path functional (e.g. "
+                f"`stochplan_jax.RunningMaximum(fn)`); got {type(f).__name__}."
+            )
+    return tuple(functionals.items())
+
+
+def check_engine(engine) -> AbstractEngine:
+    """`engine`, if it is an engine."""
+    if not isinstance(engine, AbstractEngine):
+        raise ValueError(
+            "`engine` must be a Monte Carlo engine such as `stochplan_jax.EulerMaruyama()` "
+            f"or `stochplan_jax.DiffraxEngine(...)`; got {type(engine).__name__}."
+        )
+    return engine
+
+
+def check_run_policy(policy, plan, engine: AbstractEngine) -> bool:
+    """Check `policy` against the plan and the engine; whether it is the re-planning one."""
+    check_policy(policy, plan)
+    replanning = policy == "replanning"
+    if replanning and not engine.supports_replanning:
+        raise ValueError(
+            "`policy='replanning'` needs an engine that supports it, such as "
+            "`EulerMaruyama` (its gain, evaluated at each step's left end, stays finite); "
+            f"got {engine.name}."
+        )
+    return replanning

@@ -1,0 +1,121 @@
+"""Running chunk programs on one device or a mesh of them, and reading results back."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from ._chunks import ChunkSpec, RunInputs, chunk_sums
+
+
+def compiler_options(devices):
+    """XLA options for the chunk programs on `devices`."""
+    # XLA:CPU's YNNPACK fusions make this small-matrix, many-column kernel several times
+    # slower (and slower to compile) than its own loop fusions; measured, see
+    # benchmarks/README.md.
+    if devices[0].platform == "cpu":
+        return {"xla_cpu_experimental_ynn_fusion_type": ""}
+    return None
+
+
+_JITS: dict = {}
+
+
+def is_traced(tree) -> bool:
+    """Whether any leaf of `tree` is a tracer (we are inside a transform)."""
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tree))
+
+
+def split_static(tree):
+    """`(arrays, static)`: the array leaves of `tree`, and a hashable rest (see [`join`][])."""
+    leaves, treedef = jax.tree.flatten(tree)
+    arrays = [x if eqx.is_array(x) else None for x in leaves]
+    return arrays, (treedef, tuple(None if eqx.is_array(x) else x for x in leaves))
+
+
+def join(arrays, static):
+    """The tree split by [`split_static`][]."""
+    treedef, rest = static
+    return jax.tree.unflatten(treedef, [a if r is None else r for a, r in zip(arrays, rest, strict=True)])
+
+
+def jitted(fn, devices, static_argnums):
+    """`jax.jit(fn)` with [`compiler_options`][], cached; plain `jit` inside a transform
+    (where JAX refuses compiler options on a nested jit).
+
+    The first argument may hold non-array leaves (e.g. coefficients given as Python
+    functions): they are split off and passed as static, as `eqx.filter_jit` does.
+    """
+    key = (fn, tuple(d.id for d in devices), static_argnums)
+    if key not in _JITS:
+
+        def split(dynamic, static, *rest):
+            return fn(join(dynamic, static), *rest)
+
+        statics = (1,) + tuple(i + 1 for i in static_argnums)
+        tuned = jax.jit(split, static_argnums=statics, compiler_options=compiler_options(devices))
+        plain = jax.jit(split, static_argnums=statics)
+
+        def call(first, *rest):
+            dynamic, static = split_static(first)
+            return (plain if is_traced(first) else tuned)(dynamic, static, *rest)
+
+        _JITS[key] = call
+    return _JITS[key]
+
+
+def host(tree):
+    """Bring a (replicated, possibly multi-host) result to numpy on this host."""
+
+    def one(a):
+        if not isinstance(a, jax.Array):
+            return a
+        if not a.is_fully_addressable:
+            a = a.addressable_data(0)
+        return np.asarray(a)
+
+    return jax.tree.map(one, tree)
+
+
+def _sharded(devices):
+    """[`chunk_sums`][] over a mesh of `devices`, the chunk's blocks split across them."""
+    key = ("sharded", tuple(d.id for d in devices))
+    if key not in _JITS:
+        mesh = Mesh(np.array(devices), ("paths",))
+
+        def run(dynamic, ids, static, spec):
+            body = jax.shard_map(
+                lambda d, b: chunk_sums(join(d, static), b, spec, axis="paths"),
+                mesh=mesh,
+                in_specs=(P(), P("paths")),
+                out_specs=P(),
+                check_vma=False,
+            )
+            return body(dynamic, ids)
+
+        compiled = jax.jit(run, static_argnums=(2, 3), compiler_options=compiler_options(devices))
+        _JITS[key] = (compiled, mesh)
+    return _JITS[key]
+
+
+def chunk_runner(inputs: RunInputs, spec: ChunkSpec, devices):
+    """A function of a chunk's block ids (numpy) returning its sums, on `devices`."""
+    if len(devices) == 1:
+        fn = jitted(chunk_sums, devices, static_argnums=(2,))
+        device = devices[0]
+
+        def run(ids):
+            return fn(inputs, jax.device_put(jnp.asarray(ids), device), spec)
+
+        return run
+    fn, mesh = _sharded(devices)
+    dynamic, static = split_static(host(inputs))
+    sharding = NamedSharding(mesh, P("paths"))
+
+    def run(ids):
+        ids_global = jax.make_array_from_callback(ids.shape, sharding, lambda idx: ids[idx])
+        return jax.tree.map(jnp.asarray, host(fn(dynamic, ids_global, static, spec)))
+
+    return run

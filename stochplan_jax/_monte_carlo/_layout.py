@@ -1,0 +1,105 @@
+"""How a run is split into blocks, chunks and devices, and whether a chunk fits in memory.
+
+Paths are grouped in fixed blocks of `BLOCK` paths; block `b` draws its noise from
+`fold_in(key, b)`, so every path's noise depends on the key and its index only. A chunk
+is the group of blocks simulated at once, spread over the devices.
+"""
+
+import os
+
+import equinox as eqx
+import jax
+
+from ._checks import positive_int
+from ._engine.base import AbstractEngine
+
+BLOCK = 1024  # paths per key; fixed, since it defines which path gets which noise
+
+
+class Layout(eqx.Module):
+    """How the run is split: blocks per chunk, chunks, paths per unit (all static)."""
+
+    n_paths: int = eqx.field(static=True)
+    n_blocks: int = eqx.field(static=True)
+    chunk_blocks: int = eqx.field(static=True)
+    n_chunks: int = eqx.field(static=True)
+    units_per_path: int = eqx.field(static=True)  # 1, or 2 paths per antithetic pair
+
+
+def layout(n_paths: int, chunk, n_devices: int, antithetic: bool, engine: AbstractEngine) -> Layout:
+    """The [`Layout`][] of a run.
+
+    **Arguments:**
+
+    - `n_paths`: the number of paths.
+    - `chunk`: paths per chunk (rounded up to whole blocks), or None for the engine's
+      default (`blocks_per_device` per device, 32 times more on an accelerator).
+    - `n_devices`: the devices a chunk is spread over.
+    - `antithetic`: whether paths come in antithetic pairs.
+    - `engine`: the engine.
+
+    **Returns:**
+
+    The [`Layout`][].
+    """
+    n_blocks = -(-n_paths // BLOCK)
+    if chunk is None:
+        per_device = engine.blocks_per_device
+        if jax.devices()[0].platform != "cpu":
+            per_device *= 32
+        chunk_blocks = per_device * n_devices
+    else:
+        chunk_blocks = -(-positive_int(chunk, "chunk") // BLOCK)
+    chunk_blocks = -(-min(chunk_blocks, n_blocks) // n_devices) * n_devices
+    return Layout(
+        n_paths=n_paths,
+        n_blocks=n_blocks,
+        chunk_blocks=chunk_blocks,
+        n_chunks=-(-n_blocks // chunk_blocks),
+        units_per_path=2 if antithetic else 1,
+    )
+
+
+def available_bytes(device) -> int | None:
+    """Free memory on `device`: the allocator's limit on accelerators, else the host's."""
+    if device.platform != "cpu":
+        stats = device.memory_stats() or {}
+        if "bytes_limit" in stats:
+            return int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0))
+        return None
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(lay: Layout, engine: AbstractEngine, plan, steps, functionals, devices) -> None:
+    """Refuse a chunk that would not fit in 70% of a device's free memory, naming `chunk`."""
+    problem = plan.problem
+    nz = problem.n + 1 + max(s.p for s in problem.stages)
+    per_path = engine.bytes_per_path(
+        n=problem.n,
+        nz=nz,
+        d=problem.stages[0].d,
+        n_waypoints=len(problem.stages) + 1,
+        steps=max(steps),
+    )
+    per_path += 8 * 4 * len(functionals) * (problem.n + 4)
+    paths_per_device = lay.chunk_blocks // len(devices) * BLOCK
+    need = per_path * paths_per_device
+    local = [d for d in devices if d.process_index == jax.process_index()] or devices
+    available = available_bytes(local[0])
+    if available is not None and need > 0.7 * available:
+        fits = max(1, int(0.7 * available / per_path) // BLOCK) * BLOCK * len(devices)
+        raise ValueError(
+            f"`chunk`: a chunk of {lay.chunk_blocks * BLOCK} paths needs about "
+            f"{need / 2**30:.2f} GiB per device, but only {available / 2**30:.2f} GiB is "
+            f"available on {local[0].platform}; pass `chunk={fits}` or less."
+        )

@@ -1,0 +1,160 @@
+"""The results of a Monte Carlo run, and their assembly from the accumulated sums."""
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from .._custom_types import Scalar
+from ._chunks import ChunkSums, Shifts
+from ._layout import Layout
+from ._statistics import Estimate, estimate
+from ._tables import StageTable
+
+
+class SavedPaths(eqx.Module):
+    """A few full paths on the simulation grid (for plotting).
+
+    **Fields:** `t` `(T+1,)`, `x` `(K, T+1, n)`, `u` `(K, T, m)` (the control applied on
+    each step), for the first `K` paths of the run.
+    """
+
+    t: Float[Array, " T+1"]
+    x: Float[Array, "K T+1 n"]
+    u: Float[Array, "K T m"]
+
+
+class MonteCarlo(eqx.Module):
+    """Monte Carlo estimates from [`stochplan_jax.monte_carlo`][].
+
+    **Fields:**
+
+    - `times`: $(t_0, \\ldots, t_N)$.
+    - `mean`, `mean_stderr`: the sample mean of $X(t_k)$ and its standard error,
+      `(N+1, n)`; `cov`: the sample covariance, `(N+1, n, n)`; `var_stderr`: the
+      standard error of its diagonal.
+    - `output_mean`, `output_mean_stderr`, `output_cov`, `output_var_stderr`: the same
+      for the constrained output $C_k X(t_{k+1})$, one entry per stage (None without a
+      constraint); `residuals`: $C_k \\bar X(t_{k+1}) - \\alpha_k$.
+    - `cost_mean`, `cost_stderr`, `cost_var`: the per-path cost: the penalties plus the
+      running cost, by the trapezoidal rule on the step grid (`EulerMaruyama`; the
+      re-planning policy, whose gain is unbounded at a waypoint, by the left-point
+      rule) or integrated with the state by the SDE solver (`DiffraxEngine`).
+    - `functionals`: `{name: (mean, stderr)}` of each path functional.
+    - `step_sizes`: the step used on each stage, `(N,)`; `steps`: the number of steps.
+    - `n_paths`, `antithetic`, `engine`: how the estimate was made; `chunks`: the number
+      of chunks; `resumed_chunks`: how many of them came from a checkpoint.
+    - `paths`: [`stochplan_jax.SavedPaths`][], or None.
+
+    With antithetic variates a pair of paths is one sample: the standard errors are
+    computed over pairs.
+    """
+
+    times: Float[Array, " N+1"]
+    mean: Float[Array, "N+1 n"]
+    mean_stderr: Float[Array, "N+1 n"]
+    cov: Float[Array, "N+1 n n"]
+    var_stderr: Float[Array, "N+1 n"]
+    output_mean: tuple
+    output_mean_stderr: tuple
+    output_cov: tuple
+    output_var_stderr: tuple
+    residuals: tuple
+    cost_mean: Scalar
+    cost_stderr: Scalar
+    cost_var: Scalar
+    functionals: dict
+    step_sizes: Float[Array, " N"]
+    paths: SavedPaths | None
+    steps: tuple[int, ...] = eqx.field(static=True)
+    n_paths: int = eqx.field(static=True)
+    antithetic: bool = eqx.field(static=True)
+    engine: str = eqx.field(static=True)
+    chunks: int = eqx.field(static=True)
+    resumed_chunks: int = eqx.field(static=True)
+
+
+class RunRecord(eqx.Module):
+    """How a run was made: what [`assemble`][] needs besides the sums (all static)."""
+
+    layout: Layout = eqx.field(static=True)
+    steps: tuple[int, ...] = eqx.field(static=True)
+    functionals: tuple = eqx.field(static=True)  # ((name, functional), ...)
+    engine: str = eqx.field(static=True)
+    resumed_chunks: int = eqx.field(static=True)
+
+
+def _output(e: Estimate, n: int, stage):
+    if stage.constraint is None:
+        return None
+    return (e.mean[n:], e.mean_stderr[n:], e.cov[n:, n:], e.var_stderr[n:])
+
+
+def _functional_values(problem, functionals, sc: Estimate) -> dict:
+    """`{name: (mean, stderr)}`, each functional's entries cut from the scalars (after the cost)."""
+    values, offset = {}, 1
+    for name, f in functionals:
+        shape = jax.eval_shape(lambda f=f: f.value(f.init(problem.t0, problem.x0))).shape
+        size = math.prod(shape)
+        sl = slice(offset, offset + size)
+        values[name] = (sc.mean[sl].reshape(shape), sc.mean_stderr[sl].reshape(shape))
+        offset += size
+    return values
+
+
+def assemble(
+    problem,
+    tables: tuple[StageTable, ...],
+    total: ChunkSums,
+    shifts: Shifts,
+    record: RunRecord,
+    saved: SavedPaths | None,
+) -> MonteCarlo:
+    """The [`MonteCarlo`][] result from a run's accumulated sums.
+
+    **Arguments:**
+
+    - `problem`: the problem simulated.
+    - `tables`: its stage tables (for the step sizes).
+    - `total`: the sums over all units; `shifts`: the noise-free path's quantities.
+    - `record`: how the run was made.
+    - `saved`: the saved paths, or None.
+
+    **Returns:**
+
+    The [`MonteCarlo`][].
+    """
+    n = problem.n
+    q = record.layout.units_per_path
+    wp = [estimate(s, q, c) for s, c in zip(total.waypoints, shifts.waypoints, strict=True)]
+    sc = estimate(total.scalars, q, shifts.scalars)
+    outputs = [_output(e, n, stage) for e, stage in zip(wp[1:], problem.stages, strict=True)]
+    return MonteCarlo(
+        times=problem.times,
+        mean=jnp.stack([e.mean[:n] for e in wp]),
+        mean_stderr=jnp.stack([e.mean_stderr[:n] for e in wp]),
+        cov=jnp.stack([e.cov[:n, :n] for e in wp]),
+        var_stderr=jnp.stack([e.var_stderr[:n] for e in wp]),
+        output_mean=tuple(o and o[0] for o in outputs),
+        output_mean_stderr=tuple(o and o[1] for o in outputs),
+        output_cov=tuple(o and o[2] for o in outputs),
+        output_var_stderr=tuple(o and o[3] for o in outputs),
+        residuals=tuple(
+            None if s.constraint is None else o[0] - s.constraint.alpha
+            for o, s in zip(outputs, problem.stages, strict=True)
+        ),
+        cost_mean=sc.mean[0],
+        cost_stderr=sc.mean_stderr[0],
+        cost_var=sc.cov[0, 0],
+        functionals=_functional_values(problem, record.functionals, sc),
+        step_sizes=jnp.stack([t.h for t in tables]),
+        paths=saved,
+        steps=record.steps,
+        n_paths=record.layout.n_paths,
+        antithetic=q == 2,
+        engine=record.engine,
+        chunks=record.layout.n_chunks,
+        resumed_chunks=record.resumed_chunks,
+    )
