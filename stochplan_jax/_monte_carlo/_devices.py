@@ -38,7 +38,8 @@ def split_static(tree):
 def join(arrays, static):
     """The tree split by [`split_static`][]."""
     treedef, rest = static
-    return jax.tree.unflatten(treedef, [a if r is None else r for a, r in zip(arrays, rest, strict=True)])
+    leaves = [a if r is None else r for a, r in zip(arrays, rest, strict=True)]
+    return jax.tree.unflatten(treedef, leaves)
 
 
 def jitted(fn, devices, static_argnums):

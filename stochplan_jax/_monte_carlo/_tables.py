@@ -28,9 +28,7 @@ class AbstractBranching(eqx.Module):
     """How each path picks a branch of a branched [`StageTable`][] at the stage's start."""
 
     @abc.abstractmethod
-    def select(
-        self, xhat: Float[Array, "n+1 P"], previous: Int[Array, " P"]
-    ) -> Int[Array, " P"]:
+    def select(self, xhat: Float[Array, "n+1 P"], previous: Int[Array, " P"]) -> Int[Array, " P"]:
         """The branch index of every path.
 
         **Arguments:**
