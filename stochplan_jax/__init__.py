@@ -7,6 +7,7 @@ from ._io import read_problem_file as read_problem_file
 from ._moments import Moments as Moments
 from ._moments import moments as moments
 from ._monte_carlo._engine.base import AbstractEngine as AbstractEngine
+from ._monte_carlo._engine.base import SimulatedPaths as SimulatedPaths
 from ._monte_carlo._engine.diffrax import DiffraxEngine as DiffraxEngine
 from ._monte_carlo._engine.euler import EulerMaruyama as EulerMaruyama
 from ._monte_carlo._functionals import AbstractPathFunctional as AbstractPathFunctional
@@ -17,6 +18,10 @@ from ._monte_carlo._functionals import Terminal as Terminal
 from ._monte_carlo._results import MonteCarlo as MonteCarlo
 from ._monte_carlo._results import SavedPaths as SavedPaths
 from ._monte_carlo._run import monte_carlo as monte_carlo
+from ._monte_carlo._tables import AbstractBranching as AbstractBranching
+from ._monte_carlo._tables import StagePolicy as StagePolicy
+from ._monte_carlo._tables import StageTable as StageTable
+from ._monte_carlo._tables import WaypointPenalty as WaypointPenalty
 from ._objectives import ball_exit_bound as ball_exit_bound
 from ._objectives import cantelli_tail as cantelli_tail
 from ._objectives import expected_energy as expected_energy

@@ -229,6 +229,74 @@ def test_diffrax_euler_matches_the_fast_engine_noise_free(formulation):
     np.testing.assert_allclose(a.cost_mean, b.cost_mean + correction, rtol=1e-12)
 
 
+class _PathByPath(sp.AbstractEngine):
+    """A third engine, written from the base class and the table's documented fields only.
+
+    Each path is a separate Euler-Maruyama recursion (vmapped), paths first, with its own
+    normals (`normal(fold_in(key, step), (block, d))`, unlike `EulerMaruyama`'s) and the
+    left-point rule for the running cost.
+    """
+
+    supports_replanning = False
+    supports_branches = False
+    blocks_per_device = 2
+
+    def simulate(self, *, x0, t0, tables, keys, block, antithetic, functionals, save):
+        assert not antithetic and not functionals and not save
+        n_paths = 1 if keys is None else keys.shape[0] * block
+        x = jnp.broadcast_to(x0, (n_paths, x0.shape[0]))
+        cost = jnp.zeros(n_paths, x0.dtype)
+        waypoints, lam, step = [x.T], None, 0
+        ones = jnp.ones((n_paths, 1), x0.dtype)
+        for tb in tables:
+            if tb.segment_start:
+                lam = None if tb.multiplier_map is None else jnp.concatenate([x, ones], 1) @ tb.multiplier_map.T
+            elif lam is not None:
+                lam = lam[:, : tb.F.shape[-1] - x0.shape[0] - 1]
+            for j in range(tb.ts.shape[0]):
+                z = jnp.concatenate([x] + ([] if lam is None or lam.shape[1] == 0 else [lam]) + [ones], 1)
+                cost = cost + tb.h * jnp.einsum("pa,ab,pb->p", z, tb.cost[j], z)
+                dx = tb.h * z @ tb.F[j].T
+                if keys is not None:
+                    dZ = jax.vmap(lambda k, s=step: jax.random.normal(jax.random.fold_in(k, s), (block, tb.G.shape[-1])))(keys)
+                    dx = dx + jnp.sqrt(tb.h) * jnp.einsum("pi,iac,pc->pa", x, tb.G, dZ.reshape(n_paths, -1))
+                x, step = x + dx, step + 1
+            if tb.penalty is not None:
+                res = x @ tb.penalty.C.T - tb.penalty.beta
+                cost = cost + tb.penalty.weight * jnp.sum(res * res, axis=1)
+            waypoints.append(x.T)
+        return sp.SimulatedPaths(waypoints=tuple(waypoints), cost=cost, values=())
+
+    def bytes_per_path(self, *, n, nz, d, n_waypoints, steps):
+        return 8 * (4 * nz + n * n_waypoints + d)
+
+
+def test_a_third_engine_from_the_base_class_alone():
+    # noise free: the same Euler steps and the same (left-point) cost rule as diffrax's Euler
+    A, B = [[0.0, 1.0], [0.0, 0.0]], [[0.0], [1.0]]
+    stages = (
+        sp.Stage(0.4, A, B, constraint=sp.Constraint([[1.0, 0.0]], [1.0]), penalty=sp.Penalty(0.5)),
+        sp.Stage(0.8, A, B, constraint=sp.Constraint([[1.0, 0.0]], [0.0])),
+    )
+    plan = sp.solve(sp.Problem(jnp.array([0.0, 0.0]), 0.0, stages))
+    kw = dict(n_paths=8, dt=0.1, devices=jax.devices()[:1])
+    mine = sp.monte_carlo(plan, jax.random.key(0), engine=_PathByPath(), **kw)
+    ref = sp.monte_carlo(plan, jax.random.key(0), engine=sp.DiffraxEngine(), **kw)
+    np.testing.assert_allclose(mine.mean, ref.mean, rtol=1e-12, atol=1e-13)
+    np.testing.assert_allclose(mine.cost_mean, ref.cost_mean, rtol=1e-12)
+    # with noise (its own normals): the distribution of the fast engine's paths
+    robot = sp.solve(sp.examples.robot())
+    kw = dict(n_paths=2048, dt=0.2, devices=jax.devices()[:1])
+    mine = sp.monte_carlo(robot, jax.random.key(1), engine=_PathByPath(), **kw)
+    fast = sp.monte_carlo(robot, jax.random.key(2), **kw)
+    assert mine.engine == "_PathByPath" and mine.chunks == 1
+    se = np.hypot(mine.mean_stderr, fast.mean_stderr)
+    assert np.all(np.abs(mine.mean - fast.mean) <= 4 * se + 1e-12)
+    # the traits are enforced: this engine cannot run the re-planning policy
+    with pytest.raises(ValueError, match="needs an engine that supports it.*got _PathByPath"):
+        sp.monte_carlo(robot, jax.random.key(0), engine=_PathByPath(), policy="replanning", **kw)
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [

@@ -184,20 +184,21 @@ def test_feedback_reselection_is_no_worse_than_the_open_loop_route():
     assert len(fig.axes) == 2 and fig.axes[0].get_xlabel().startswith("state component 0")
 
 
-@pytest.mark.slow
-def test_open_loop_route_simulation_matches_the_library_monte_carlo():
-    """The route engine's open-loop paths against `monte_carlo` of the sequence problem.
+def test_open_loop_route_simulation_is_the_library_monte_carlo():
+    """The route's open-loop paths are `monte_carlo`'s paths of the sequence problem.
 
-    Same dt, so the same O(dt) Euler bias; independent normals. Slow: the library engine
-    compiles its own tables (about 17 s).
+    One simulator: the same engine, grid, cost rule and normals (the same key), so the
+    two agree path by path, to the rounding of two separately solved sweeps.
     """
     route = examples.robot_route()
     result = sp.search_route(route)
-    mc = sp.reselect_route(route, result, jax.random.key(0), 4000, dt=0.02)
+    mc = sp.reselect_route(route, result, jax.random.key(0), 2000, dt=0.02, save_paths=5)
     plan = sp.solve(sp.sequence_problem(route, result.route))
-    lib = sp.monte_carlo(plan, jax.random.key(1), n_paths=4000, dt=0.02)
-    se = np.hypot(mc.open_loop_stderr, float(lib.cost_stderr))
-    assert abs(mc.open_loop_mean - float(lib.cost_mean)) < 4 * se
+    lib = sp.monte_carlo(plan, jax.random.key(0), n_paths=2000, dt=0.02, save_paths=5)
+    np.testing.assert_allclose(mc.open_loop_paths, lib.paths.x, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(mc.times, lib.paths.t, rtol=1e-14)
+    assert float(mc.open_loop_mean) == pytest.approx(float(lib.cost_mean), rel=1e-10)
+    assert float(mc.open_loop_stderr) == pytest.approx(float(lib.cost_stderr), rel=1e-8)
 
 
 def _stage(**kw):

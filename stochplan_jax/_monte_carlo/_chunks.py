@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
-from ._engine.base import AbstractEngine, Paths
+from ._engine.base import AbstractEngine, SimulatedPaths
 from ._layout import BLOCK
 from ._statistics import Sums, unit_sums
 from ._tables import StageTable
@@ -56,7 +56,7 @@ def block_keys(key: PRNGKeyArray, block_ids: Int[Array, " b"]) -> PRNGKeyArray:
     return jax.vmap(lambda b: jax.random.fold_in(key, b))(block_ids)
 
 
-def quantities(outputs, paths: Paths):
+def quantities(outputs, paths: SimulatedPaths):
     """Per waypoint `(x, C x)` and the scalars `(cost, functionals...)`, paths last."""
     wps = [paths.waypoints[0]]
     for C, x in zip(outputs, paths.waypoints[1:], strict=True):
@@ -66,7 +66,7 @@ def quantities(outputs, paths: Paths):
     return tuple(wps), jnp.concatenate(scalars)
 
 
-def _simulate(inputs: RunInputs, spec: ChunkSpec, keys, save: bool) -> Paths:
+def _simulate(inputs: RunInputs, spec: ChunkSpec, keys, save: bool) -> SimulatedPaths:
     return spec.engine.simulate(
         x0=inputs.x0,
         t0=inputs.t0,

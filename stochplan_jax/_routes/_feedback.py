@@ -9,23 +9,38 @@ among those kept, so by induction backward over the waypoints the expected cost 
 re-selection is never above the open-loop route's: at $t_k$ the cost-to-go of the chosen
 tail is at most the open-loop tail's at every realised state.
 
-Both policies are simulated by Euler-Maruyama on the same grid with the same normals,
-every path at once: the per-tail gain tables are gathered per path at every step.
+Both policies run on the library's Monte Carlo engine (`EulerMaruyama`): each stage is
+a branched [`StageTable`][] (one branch per kept tail) whose branching rule is the
+re-selection (or, for the open-loop route, the tail's fixed child). Both use the same
+grid rule, cost rule (trapezoidal) and noise (the same keys, so the same normals path by
+path) as [`stochplan_jax.monte_carlo`][]; the open-loop route's paths are exactly those
+of `monte_carlo` on the sequence problem with the same key.
 """
-
-import math
 
 import diffrax as dfx
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Int, PRNGKeyArray
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
-from .._augmented import coefficients
+from .._augmented import coefficient_source
+from .._monte_carlo._checks import check_dt, check_key
+from .._monte_carlo._chunks import block_keys, group
+from .._monte_carlo._devices import jitted
+from .._monte_carlo._engine.euler import EulerMaruyama
+from .._monte_carlo._layout import BLOCK
+from .._monte_carlo._statistics import estimate, unit_sums, zero_sums
+from .._monte_carlo._tables import (
+    AbstractBranching,
+    StageTable,
+    WaypointPenalty,
+    grid_steps,
+    noise_pattern,
+)
 from ._problem import RouteProblem
 from ._search import RouteResult
-from ._sweep import stage_gain_tables, sweep_options
+from ._sweep import stage_loop_tables, sweep_options
 
 
 class RouteMonteCarlo(eqx.Module):
@@ -46,14 +61,14 @@ class RouteMonteCarlo(eqx.Module):
     - `n_paths`, `dt`: the sample size and the nominal step.
     """
 
-    open_loop_value: float = eqx.field(static=True)
-    open_loop_mean: float = eqx.field(static=True)
-    open_loop_stderr: float = eqx.field(static=True)
-    feedback_mean: float = eqx.field(static=True)
-    feedback_stderr: float = eqx.field(static=True)
-    difference_mean: float = eqx.field(static=True)
-    difference_stderr: float = eqx.field(static=True)
-    switched: float = eqx.field(static=True)
+    open_loop_value: Float[Array, ""]
+    open_loop_mean: Float[Array, ""]
+    open_loop_stderr: Float[Array, ""]
+    feedback_mean: Float[Array, ""]
+    feedback_stderr: Float[Array, ""]
+    difference_mean: Float[Array, ""]
+    difference_stderr: Float[Array, ""]
+    switched: Float[Array, ""]
     times: Float[Array, " T+1"]
     paths: Float[Array, "K T+1 n"]
     open_loop_paths: Float[Array, "K T+1 n"]
@@ -62,126 +77,145 @@ class RouteMonteCarlo(eqx.Module):
     dt: float = eqx.field(static=True)
 
 
-class _StagePolicy(eqx.Module):
-    """The kept tails from one stage: gains on the grid, multiplier maps and forms."""
+class _Reselection(AbstractBranching):
+    """At a stage's start: the kept tail of least cost-to-go among those valid after
+    the node just reached (`feedback`), or the previous tail's own child (open loop)."""
 
-    ts: Float[Array, " S"]
-    h: Float[Array, ""]
-    K: Float[Array, "T S+1 m n+1"]  # at the S step starts and the stage end
-    L: Float[Array, "T S+1 m p"]
-    Lam: Float[Array, "T p n+1"]
     forms: Float[Array, "T n+1 n+1"]
-    first: Int[Array, " T"]  # the tail's node at this stage
-    child: Int[Array, " T"]
-    allowed: Float[Array, "J T"]  # 0 where tail t may follow candidate j of stage k-1
+    allowed: Float[Array, "J T"]  # 0 where tail t may follow node j of the previous stage
+    previous_node: Int[Array, " S"]  # the node of each tail of the previous stage
+    previous_child: Int[Array, " S"]  # its own continuation among this stage's tails
+    feedback: Bool[Array, ""]
+
+    def select(self, xhat, previous):
+        scores = jnp.einsum("ap,tab,bp->pt", xhat, self.forms, xhat)
+        scores = scores + self.allowed[self.previous_node[previous]]
+        chosen = jnp.argmin(scores, axis=1)
+        return jnp.where(self.feedback, chosen, self.previous_child[previous])
 
 
-def _policies(route: RouteProblem, result: RouteResult, dt: float, options) -> list:
+def _stage_table(route, k, start, steps, result, options) -> tuple[StageTable, np.ndarray]:
+    """Stage `k`'s kept tails as one branched table (open loop); and their nodes."""
+    stage = route.stages[k]
+    tails = result.tails[k]
+    length = float(stage.t1) - start
+    ts = start + length * np.arange(steps + 1) / steps  # the step starts and the stage end
+    first = np.asarray(tails.nodes[:, 0])
+    child = np.asarray(tails.child)
+    nxt = result.tails[k + 1].forms if k + 1 < len(route.stages) else None
+    zeros = np.zeros_like(np.asarray(tails.forms))
+    terminals = zeros if nxt is None else np.asarray(nxt)[child]
+    alphas = np.asarray(stage.candidates)[first]
+    loop, Lam, forms, failed = stage_loop_tables(
+        stage.template, start, alphas, terminals, ts, options
+    )
+    if np.any(np.asarray(failed)):
+        raise ValueError(f"`stages[{k}]`: the dense sweep of a kept tail failed.")
+    source = coefficient_source(stage.template)
+    constant = source.frozen is not None
+    pen = stage.template.penalty
+    by_step = lambda a: jnp.swapaxes(a[:, :-1], 0, 1)  # noqa: E731 (B, S+1, ...) -> (S, B, ...)
+    table = StageTable(
+        ts=jnp.asarray(ts[:-1]),
+        h=jnp.asarray(length / steps),
+        F=by_step(loop.F),
+        Uu=by_step(loop.Uu),
+        cost=by_step(loop.cost),
+        cost_end=loop.cost[:, -1],
+        G=source.frozen.G if constant else jax.vmap(lambda t: source(t).G)(jnp.asarray(ts[:-1])),
+        multiplier_map=Lam,
+        penalty=None if pen is None else WaypointPenalty(pen.weight, pen.C, jnp.asarray(alphas)),
+        policy=None,
+        branching=None,
+        segment_start=True,
+        constant_noise=constant,
+        noise_pattern=noise_pattern(stage.template.G) if constant else None,
+    )
+    return table, first
+
+
+def _route_tables(route, result, dt, options) -> tuple[tuple[StageTable, ...], tuple, list]:
+    """The branched tables of every stage, their branching data, and the grid steps."""
     starts = [float(route.t0)] + [float(s.t1) for s in route.stages[:-1]]
-    out = []
-    for k, stage in enumerate(route.stages):
+    ends = [float(s.t1) for s in route.stages]
+    steps = grid_steps(starts, ends, dt)  # as `monte_carlo` lays out its grid
+    sel0 = int(np.argmin(np.asarray(result.values)))
+    tables, rules = [], []
+    prev_node, prev_child = np.zeros(1, int), np.array([sel0])
+    for k in range(len(route.stages)):
+        table, first = _stage_table(route, k, starts[k], steps[k], result, options)
         tails = result.tails[k]
-        L = float(stage.t1) - starts[k]
-        steps = max(1, math.floor(L / dt + 0.5))  # as `monte_carlo` lays out its grid
-        # the step starts and the stage end: the gain there closes the trapezoidal rule
-        ts = starts[k] + L * np.arange(steps + 1) / steps
-        first = np.asarray(tails.nodes[:, 0])
-        nxt = result.tails[k + 1].forms if k + 1 < len(route.stages) else None
-        child = np.asarray(tails.child)
-        terminals = (
-            np.zeros_like(np.asarray(tails.forms)) if nxt is None else np.asarray(nxt)[child]
-        )
-        alphas = np.asarray(stage.candidates)[first]
-        K, Lg, Lam, forms, failed = stage_gain_tables(
-            stage.template, starts[k], alphas, terminals, ts, options
-        )
-        if np.any(np.asarray(failed)):
-            raise ValueError(f"`stages[{k}]`: the dense sweep of a kept tail failed.")
         J_prev = 1 if k == 0 else route.stages[k - 1].n_candidates
         allowed = np.full((J_prev, len(first)), np.inf)
         for j, rows in enumerate(tails.after):
             allowed[j, list(rows)] = 0.0
-        out.append(
-            _StagePolicy(
-                jnp.asarray(ts[:-1]),
-                jnp.asarray(L / steps),
-                K,
-                Lg,
-                Lam,
-                forms,
-                jnp.asarray(first),
-                jnp.asarray(child),
-                jnp.asarray(allowed),
-            )
+        rules.append((tails.forms, allowed, prev_node, prev_child, k > 0))
+        tables.append(table)
+        prev_node, prev_child = first, np.asarray(tails.child)
+    return tuple(tables), tuple(rules), steps
+
+
+def _with_rules(tables, rules, feedback: bool) -> tuple[StageTable, ...]:
+    out = []
+    for table, (forms, allowed, node, child, reselect) in zip(tables, rules, strict=True):
+        rule = _Reselection(
+            jnp.asarray(forms),
+            jnp.asarray(allowed),
+            jnp.asarray(node),
+            jnp.asarray(child),
+            jnp.asarray(feedback and reselect),
         )
-    return out
+        out.append(eqx.tree_at(lambda t: t.branching, table, rule, is_leaf=lambda x: x is None))
+    return tuple(out)
 
 
-def _running_cost(stage, pol, sel, lam, i, t, x, ones):
-    """The coefficients, the control and the running cost per path at grid point `i`."""
-    c = coefficients(stage.template, t)
-    xhat = jnp.concatenate([x, ones], axis=1)
-    u = -jnp.einsum("pma,pa->pm", pol.K[sel, i], xhat)
-    u = u - jnp.einsum("pmi,pi->pm", pol.L[sel, i], lam)
-    running = jnp.einsum("pa,ab,pb->p", xhat, c.Qhat, xhat)
-    running += 2 * jnp.einsum("pa,am,pm->p", xhat, c.Shat, u)
-    running += jnp.einsum("pm,mn,pn->p", u, c.R, u)
-    return c, u, running
+class _Pair(eqx.Module):
+    """Both policies' tables (the same but for the branching rule) and the start."""
+
+    x0: Float[Array, " n"]
+    t0: Float[Array, ""]
+    feedback: tuple[StageTable, ...]
+    open_loop: tuple[StageTable, ...]
+    first_nodes: tuple[Int[Array, " T"], ...]
+    route: Int[Array, " N"]
 
 
-def _quad(forms, xhat):
-    return jnp.einsum("pa,pab,pb->p", xhat, forms, xhat)
+def _both(pair: _Pair, keys, save: bool):
+    engine = EulerMaruyama()
+    run = lambda tables: engine.simulate(  # noqa: E731
+        x0=pair.x0,
+        t0=pair.t0,
+        tables=tables,
+        keys=keys,
+        block=BLOCK,
+        antithetic=False,
+        functionals=(),
+        save=save,
+    )
+    return run(pair.feedback), run(pair.open_loop)
 
 
-@eqx.filter_jit
-def _simulate(route, policies, sel0, key, n_paths: int, save: int, feedback):
-    x = jnp.broadcast_to(route.x0, (n_paths, route.n))
-    ones = jnp.ones((n_paths, 1), x.dtype)
-    cost = jnp.zeros(n_paths, x.dtype)
-    sel = jnp.full(n_paths, sel0, dtype=int)
-    node_prev = jnp.zeros(n_paths, dtype=int)
-    saved, nodes, step0 = [x[:save]], [], 0
-    for k, (stage, pol) in enumerate(zip(route.stages, policies, strict=True)):
-        xhat = jnp.concatenate([x, ones], axis=1)
-        if k > 0:
-            # a traced switch: both policies share one compiled simulation
-            scores = jnp.einsum("pa,tab,pb->pt", xhat, pol.forms, xhat)
-            sel = jnp.where(feedback, jnp.argmin(scores + pol.allowed[node_prev], axis=1), sel)
-        lam = jnp.einsum("pia,pa->pi", pol.Lam[sel], xhat)
-        d = stage.template.d
+def _scalars(pair: _Pair, fb, ol):
+    """Per path: feedback cost, open-loop cost, their difference, whether it switched."""
+    nodes = jnp.stack([f[b] for f, b in zip(pair.first_nodes, fb.branches, strict=True)])
+    switched = jnp.any(nodes != pair.route[:, None], axis=0).astype(fb.cost.dtype)
+    return jnp.stack([fb.cost, ol.cost, fb.cost - ol.cost, switched]), nodes
 
-        def body(carry, xs, stage=stage, pol=pol, sel=sel, lam=lam, d=d, s0=step0):
-            x, cost = carry
-            i, t = xs
-            c, u, running = _running_cost(stage, pol, sel, lam, i, t, x, ones)
-            dZ = jnp.sqrt(pol.h) * jax.random.normal(
-                jax.random.fold_in(key, s0 + i), (n_paths, d), x.dtype
-            )
-            dx = pol.h * (x @ c.A.T + u @ c.B.T) + jnp.einsum("pi,iac,pc->pa", x, c.G, dZ)
-            x = x + dx
-            return (x, cost + pol.h * running), x[:save]
 
-        steps = pol.ts.shape[0]
-        x_start = x
-        (x, cost), xs_saved = jax.lax.scan(body, (x, cost), (jnp.arange(steps), pol.ts))
-        # the left-point sums plus this end correction are the trapezoidal rule, as in
-        # `monte_carlo` (the held multiplier's gains are finite at the waypoint)
-        f0 = _running_cost(stage, pol, sel, lam, 0, pol.ts[0], x_start, ones)[2]
-        t1 = pol.ts[0] + steps * pol.h
-        f1 = _running_cost(stage, pol, sel, lam, steps, t1, x, ones)[2]
-        cost = cost + 0.5 * pol.h * (f1 - f0)
-        step0 += steps
-        node = pol.first[sel]
-        penalty = stage.template.penalty
-        if penalty is not None:
-            res = x @ stage.C.T - stage.candidates[node]
-            cost = cost + penalty.weight * jnp.sum(res * res, axis=1)
-        saved.append(jnp.swapaxes(xs_saved, 0, 1))
-        nodes.append(node)
-        node_prev = node
-        sel = pol.child[sel]
-    paths = jnp.concatenate([saved[0][:, None]] + saved[1:], axis=1)
-    return cost, jnp.stack(nodes, axis=1), paths
+def _chunk(pair: _Pair, key, block_ids, shift, n_paths):
+    fb, ol = _both(pair, block_keys(key, block_ids), save=False)
+    scalars, _ = _scalars(pair, fb, ol)
+    paths = block_ids[:, None] * BLOCK + jnp.arange(BLOCK)
+    return unit_sums(group(scalars - shift[:, None], 1), (paths < n_paths).reshape(-1))
+
+
+def _noise_free(pair: _Pair):
+    return _scalars(pair, *_both(pair, None, save=False))[0][:, 0]
+
+
+def _saved(pair: _Pair, key):
+    fb, ol = _both(pair, jax.random.fold_in(key, 0)[None], save=True)
+    return fb.x, ol.x, _scalars(pair, fb, ol)[1]
 
 
 def reselect_route(
@@ -203,10 +237,13 @@ def reselect_route(
     - `route`: the [`stochplan_jax.RouteProblem`][].
     - `result`: a [`stochplan_jax.RouteResult`][] of a backward search (`"exact"`,
       `"dp"` or `"beam"`): its kept tails are the tails re-selection chooses from.
-    - `key`: a PRNG key; both policies use the same normals.
-    - `n_paths`: the number of paths.
-    - `dt`: the nominal Euler-Maruyama step (each stage is split into equal steps).
-    - `save_paths`: how many paths to keep for plotting.
+    - `key`: a PRNG key; both policies use the same normals, path by path, and the
+      open-loop route's paths are those of [`stochplan_jax.monte_carlo`][] on the
+      sequence problem with this key.
+    - `n_paths`: the number of paths (at least 2).
+    - `dt`: the nominal Euler-Maruyama step: each stage takes the whole number of steps
+      nearest to its length / `dt`, as in `monte_carlo`.
+    - `save_paths`: how many paths to keep for plotting (at most 1024).
     - `solver`, `stepsize_controller`, `max_steps`: passed to diffrax for the dense
       sweeps of the kept tails (`solve`'s defaults).
 
@@ -221,32 +258,46 @@ def reselect_route(
         )
     if isinstance(n_paths, bool) or not isinstance(n_paths, (int, np.integer)) or n_paths < 2:
         raise ValueError(f"`n_paths` must be an integer >= 2; got {n_paths!r}.")
-    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
-        raise ValueError(f"`dt` must be a positive step size; got {dt!r}.")
+    dt = check_dt(dt)
+    key = check_key(key)
+    save = int(min(max(save_paths, 1), n_paths, BLOCK))
     options = sweep_options(solver, stepsize_controller, max_steps)
-    policies = _policies(route, result, float(dt), options)
-    sel0 = int(np.argmin(np.asarray(result.values)))
-    save = int(min(max(save_paths, 1), n_paths))
-    args = (route, policies, jnp.asarray(sel0), key, int(n_paths), save)
-    fb, nodes, paths = _simulate(*args, jnp.asarray(True))
-    ol, _, ol_paths = _simulate(*args, jnp.asarray(False))
-    fb, ol = np.asarray(fb), np.asarray(ol)
-    se = lambda v: float(np.std(v, ddof=1) / math.sqrt(len(v)))  # noqa: E731
-    nodes_all = np.asarray(nodes)
-    times = np.concatenate([np.asarray(p.ts) for p in policies] + [[float(route.stages[-1].t1)]])
+    tables, rules, _ = _route_tables(route, result, dt, options)
+    pair = _Pair(
+        x0=route.x0,
+        t0=jnp.asarray(route.t0),
+        feedback=_with_rules(tables, rules, True),
+        open_loop=_with_rules(tables, rules, False),
+        first_nodes=tuple(jnp.asarray(np.asarray(t.nodes[:, 0])) for t in result.tails),
+        route=jnp.asarray(np.asarray(result.route)),
+    )
+    device = jax.local_devices()[:1]
+
+    # -- the paths, in chunks of blocks, reduced to sums (the same statistics as monte_carlo)
+    shift = jitted(_noise_free, device, static_argnums=())(pair)
+    n_blocks = -(-int(n_paths) // BLOCK)
+    chunk_blocks = min(n_blocks, EulerMaruyama.blocks_per_device)
+    total = zero_sums(4, shift.dtype)
+    run = jitted(_chunk, device, static_argnums=())
+    for i in range(0, n_blocks, chunk_blocks):
+        ids = jnp.arange(i, min(i + chunk_blocks, n_blocks))
+        total = jax.tree.map(jnp.add, total, run(pair, key, ids, shift, int(n_paths)))
+    est = estimate(total, 1, shift)
+    fb_x, ol_x, nodes = jitted(_saved, device, static_argnums=())(pair, key)
+    times = np.concatenate([np.asarray(t.ts) for t in tables] + [[float(route.stages[-1].t1)]])
     return RouteMonteCarlo(
-        open_loop_value=float(result.value),
-        open_loop_mean=float(np.mean(ol)),
-        open_loop_stderr=se(ol),
-        feedback_mean=float(np.mean(fb)),
-        feedback_stderr=se(fb),
-        difference_mean=float(np.mean(fb - ol)),
-        difference_stderr=se(fb - ol),
-        switched=float(np.mean(np.any(nodes_all != np.asarray(result.route)[None], axis=1))),
+        open_loop_value=jnp.asarray(result.value),
+        open_loop_mean=est.mean[1],
+        open_loop_stderr=est.mean_stderr[1],
+        feedback_mean=est.mean[0],
+        feedback_stderr=est.mean_stderr[0],
+        difference_mean=est.mean[2],
+        difference_stderr=est.mean_stderr[2],
+        switched=est.mean[3],
         times=jnp.asarray(times),
-        paths=paths,
-        open_loop_paths=ol_paths,
-        nodes=jnp.asarray(nodes_all[:save]),
+        paths=jnp.moveaxis(fb_x[..., :save], -1, 0),
+        open_loop_paths=jnp.moveaxis(ol_x[..., :save], -1, 0),
+        nodes=jnp.moveaxis(nodes[:, :save], -1, 0),
         n_paths=int(n_paths),
         dt=float(dt),
     )

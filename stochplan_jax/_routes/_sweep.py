@@ -16,8 +16,9 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._augmented import coefficients
+from .._closed_loop import closed_loop
 from .._problem import Stage
-from .._solution import RESULTS, stage_gains
+from .._solution import RESULTS
 from .._sweep import _sweep_stage, _terminal
 from ._problem import with_target
 
@@ -104,22 +105,18 @@ def stage_forms(
 
 
 @eqx.filter_jit
-def _tables(stage, t_start, alphas, terminals, grid, options):
+def _loop_tables(stage, t_start, alphas, terminals, grid, options):
     options = dict(options, dense=True)
 
     def one(alpha, Pi):
         st, sol = _one_stage(stage, t_start, alpha, Pi, options)
-
-        def at(t):
-            return stage_gains(sol, coefficients(st, t), t)
-
-        K, L = jax.vmap(at)(grid)
-        return K, L, sol.multiplier_map, sol.Jhat, sol.result != RESULTS.successful
+        loop = jax.vmap(lambda t: closed_loop(sol, coefficients(st, t), t))(grid)
+        return loop, sol.multiplier_map, sol.Jhat, sol.result != RESULTS.successful
 
     return jax.vmap(one)(alphas, terminals)
 
 
-def stage_gain_tables(
+def stage_loop_tables(
     stage: Stage,
     t_start,
     alphas: Float[Array, "B p"],
@@ -127,22 +124,22 @@ def stage_gain_tables(
     grid: Float[Array, " T"],
     options: dict = DEFAULT_OPTIONS,
 ):
-    """The stagewise policy of one stage for a batch of targets, on a time grid.
+    """The stagewise closed loop of one stage for a batch of targets, on a time grid.
 
     **Arguments:**
 
     - `stage`, `t_start`, `alphas`, `terminals`, `options`: as for [`stage_forms`][].
-    - `grid`: the times in $[t_k, t_{k+1}]$ at which to tabulate the gains.
+    - `grid`: the times in $[t_k, t_{k+1}]$ at which to tabulate the closed loop.
 
     **Returns:**
 
-    `(K, L, Lam, forms, failed)`: the gains $K$ `(B, T, m, n+1)` and $L$ `(B, T, m, p)`
-    of $u = -K \\hat x - L \\lambda$, the multiplier maps $\\Lambda$ `(B, p, n+1)`
-    ($\\lambda = \\Lambda \\hat x(t_k)$), the forms `(B, n+1, n+1)` and the failure flags.
+    `(loop, Lam, forms, failed)`: the [`ClosedLoop`][] with leaves `(B, T, ...)`, the
+    multiplier maps $\\Lambda$ `(B, p, n+1)` ($\\lambda = \\Lambda \\hat x(t_k)$), the
+    forms `(B, n+1, n+1)` and the failure flags `(B,)`.
     """
     B = len(alphas)
     size = padded_size(B)
-    out = _tables(
+    out = _loop_tables(
         stage,
         jnp.asarray(t_start),
         jnp.asarray(_pad(np.asarray(alphas), size)),
@@ -150,4 +147,4 @@ def stage_gain_tables(
         jnp.asarray(grid),
         options,
     )
-    return tuple(o[:B] for o in out)
+    return jax.tree.map(lambda o: o[:B], out)

@@ -14,7 +14,7 @@ from .._functionals import AbstractPathFunctional
 from .._tables import StageTable
 
 
-class Paths(eqx.Module):
+class SimulatedPaths(eqx.Module):
     """What an engine returns for `P` paths (paths on the last axis).
 
     **Fields:**
@@ -75,7 +75,7 @@ class AbstractEngine(eqx.Module):
         antithetic: bool,
         functionals: tuple[AbstractPathFunctional, ...],
         save: bool,
-    ) -> Paths:
+    ) -> SimulatedPaths:
         """Simulate `len(keys) * block` closed-loop paths from `x0` at `t0`.
 
         **Arguments:**
@@ -91,7 +91,7 @@ class AbstractEngine(eqx.Module):
 
         **Returns:**
 
-        A [`Paths`][].
+        A [`SimulatedPaths`][].
         """
 
     @abc.abstractmethod

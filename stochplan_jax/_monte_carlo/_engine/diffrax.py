@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from .._tables import StageTable
-from .base import AbstractEngine, Paths
+from .base import AbstractEngine, SimulatedPaths
 
 
 class DiffraxEngine(AbstractEngine):
@@ -49,7 +49,9 @@ class DiffraxEngine(AbstractEngine):
     supports_branches = False
     blocks_per_device = 4
 
-    def simulate(self, *, x0, t0, tables, keys, block, antithetic, functionals, save) -> Paths:
+    def simulate(
+        self, *, x0, t0, tables, keys, block, antithetic, functionals, save
+    ) -> SimulatedPaths:
         if any(t.policy is None for t in tables):
             raise ValueError(
                 "`DiffraxEngine` needs each stage's policy in continuous time; these "
@@ -81,7 +83,7 @@ def _diffusion(t, y, args):
     return jnp.concatenate([b, jnp.zeros((1, b.shape[1]), b.dtype)])
 
 
-def _simulate(engine, x0, t0, tables, keys, block, antithetic, functionals, save) -> Paths:
+def _simulate(engine, x0, t0, tables, keys, block, antithetic, functionals, save) -> SimulatedPaths:
     """Simulate the paths with `diffeqsolve`, one per path (vmapped).
 
     Each path's Brownian motion is a `VirtualBrownianTree` over $[t_0, t_N]$ keyed by
@@ -109,7 +111,7 @@ def _simulate(engine, x0, t0, tables, keys, block, antithetic, functionals, save
     else:
         out = jax.vmap(one)(path_keys, signs)
     # paths first -> paths last, the layout of the Euler engine
-    return Paths(
+    return SimulatedPaths(
         waypoints=tuple(w.T for w in out["waypoints"]),
         cost=out["cost"],
         values=out["values"],

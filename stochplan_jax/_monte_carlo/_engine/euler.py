@@ -14,7 +14,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from .._tables import StageTable
-from .base import AbstractEngine, Paths
+from .base import AbstractEngine, SimulatedPaths
 
 _UNROLL = 16  # widest contraction written out term by term
 
@@ -104,7 +104,9 @@ class EulerMaruyama(AbstractEngine):
     supports_branches = True
     blocks_per_device = 32
 
-    def simulate(self, *, x0, t0, tables, keys, block, antithetic, functionals, save) -> Paths:
+    def simulate(
+        self, *, x0, t0, tables, keys, block, antithetic, functionals, save
+    ) -> SimulatedPaths:
         return _simulate(x0, t0, tables, keys, block, antithetic, functionals, save)
 
     def bytes_per_path(self, *, n, nz, d, n_waypoints, steps):
@@ -120,7 +122,7 @@ def _simulate(
     antithetic: bool,
     functionals: tuple,
     save: bool,
-) -> Paths:
+) -> SimulatedPaths:
     """The Euler-Maruyama kernel of [`EulerMaruyama.simulate`][] (arguments as there)."""
     dtype = x0.dtype
     n = x0.shape[0]
@@ -197,7 +199,7 @@ def _simulate(
             xs_saved.append(out[0])
             us_saved.append(out[1])
     values = tuple(jax.vmap(f.value)(s) for f, s in zip(functionals, fstate, strict=True))
-    return Paths(
+    return SimulatedPaths(
         waypoints=tuple(waypoints),
         cost=cost,
         values=values,
