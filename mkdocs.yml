@@ -21,6 +21,7 @@ nav:
   - Stagewise or precommitted: formulations.md
   - Route optimisation: routes.md
   - Performance: performance.md
+  - Architecture: architecture.md
   - API reference: api.md
 
 markdown_extensions:
