@@ -45,7 +45,7 @@ DT = 1e-3
 def numpy_em(plan, n_paths, dt, seed=0):
     """Euler-Maruyama in numpy with the engine's tables (gains precomputed per step)."""
     steps = stage_steps(plan, dt)
-    tables = [jax.tree.map(np.asarray, t) for t in stage_tables(plan, steps)]
+    tables = [jax.tree.map(np.asarray, t) for t in stage_tables(plan, steps)]  # numpy copies
     rng = np.random.default_rng(seed)
     n = plan.problem.n
     x = np.tile(np.asarray(plan.problem.x0), (n_paths, 1))
@@ -53,7 +53,7 @@ def numpy_em(plan, n_paths, dt, seed=0):
     ones = np.ones((n_paths, 1))
     lam = None
     for tb in tables:
-        if tb.resets:
+        if tb.segment_start:
             Lam = tb.multiplier_map
             lam = None if Lam is None else np.hstack([x, ones]) @ Lam.T
         G = tb.G
@@ -68,9 +68,9 @@ def numpy_em(plan, n_paths, dt, seed=0):
             noise = np.einsum("pac,pc->pa", (x @ Gm).reshape(n_paths, n, d), dZ)
             x = x + h * (z @ tb.F[j].T) + noise
         if tb.penalty is not None:
-            w, Cp, beta = tb.penalty
-            r = x @ Cp.T - beta
-            cost += w * (r * r).sum(1)
+            pen = tb.penalty
+            r = x @ pen.C.T - pen.beta
+            cost += pen.weight * (r * r).sum(1)
     return cost.mean(), x.mean(0)
 
 
