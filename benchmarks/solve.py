@@ -165,15 +165,12 @@ def random_problem(n: int, n_stages: int, stage_length: float = 1.0, seed: int =
 def scan_runs(problem: sj.Problem) -> str:
     """How many runs `solve` sweeps (one `lax.scan` per run of more than one stage).
 
-    Uses the private run detection (`stochplan_jax._runs.runs`, formerly
-    `_sweep._runs`), so it reports "n/a" if that changes."""
+    Uses the internal run detection (`stochplan_jax._runs.runs`), so it reports "n/a"
+    if that changes."""
     try:
-        try:
-            from stochplan_jax._runs import runs as _runs
-        except ImportError:
-            from stochplan_jax._sweep import _runs
+        from stochplan_jax._runs import runs
 
-        return str(len(_runs(problem.stages)))
+        return str(len(runs(problem.stages)))
     except Exception:  # noqa: BLE001 - informative only
         return "n/a"
 

@@ -9,6 +9,7 @@ from jaxtyping import Array, Float
 from ._augmented import coefficient_source, hat, hat_output
 from ._checks import concrete_numpy
 from ._custom_types import Scalar
+from ._ode_options import ODEOptions
 from ._problem import Problem, Stage
 from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
@@ -70,16 +71,37 @@ def _gramian_is_singular(W: Float[Array, "p p"], V: Float[Array, " p"]):
     return ~ok
 
 
-def _sweep_stage(stage, t_start, y1, segment_start, options, check) -> StageSolution:
+def sweep_stage(
+    stage: Stage,
+    t_start: Scalar,
+    y1: tuple,
+    segment_start: bool,
+    options: ODEOptions,
+    check: tuple,
+) -> StageSolution:
     r"""Integrate one stage backward from its end `stage.t1` to `t_start`.
 
-    `y1` holds the values at the stage's end: $(\hat P,)$ or $(\hat P, \hat N, W)$.
     At the start of a segment (the first stage after a constrained waypoint, or the
     first stage) the multiplier map and the cost-to-go matrix are formed, and a singular
-    Gramian is recorded in the stage's result code; with `throw`, it raises
-    `check = (index, messages)`'s message (the index may be traced, inside a scan).
+    Gramian is recorded in the stage's result code (and raised, with `options.throw`).
+
+    **Arguments:**
+
+    - `stage`: the [`stochplan_jax.Stage`][].
+    - `t_start`: the stage's start time $t_k$.
+    - `y1`: the values at the stage's end, $(\hat P,)$ or $(\hat P, \hat N, W, V)$, as
+      [`terminal_values`][] returns them.
+    - `segment_start`: whether a multiplier is computed at $t_k$
+      (`StageSolution.segment_start`).
+    - `options`: the [`ODEOptions`][] of the solve.
+    - `check`: `(index, messages)`: with `options.throw`, a singular Gramian raises
+      `messages[index]` (the index may be traced, inside a scan).
+
+    **Returns:**
+
+    The stage's [`stochplan_jax.StageSolution`][].
     """
-    dt0 = options["dt0"]
+    dt0 = options.dt0
     n1 = y1[0].shape[0]
     p = 0 if len(y1) == 1 else y1[1].shape[1]
     # one flat state vector: fewer leaves, fewer small ops in every solver stage
@@ -87,17 +109,17 @@ def _sweep_stage(stage, t_start, y1, segment_start, options, check) -> StageSolu
     one = jnp.ones((), length.dtype)
     sol = dfx.diffeqsolve(
         dfx.ODETerm(_riccati_rhs),
-        options["solver"],
+        options.solver,
         t0=one,  # normalised time s: from the stage's end (s = 1) back to its start
         t1=jnp.zeros_like(one),
         dt0=None if dt0 is None else -abs(dt0) / length,
         y0=pack_riccati(*y1),
         args=(coefficient_source(stage), n1, p, t_start, length),
-        saveat=dfx.SaveAt(t1=True, dense=options["dense"]),
-        stepsize_controller=options["stepsize_controller"],
-        adjoint=options["adjoint"],
-        max_steps=options["max_steps"],
-        throw=options["throw"],
+        saveat=dfx.SaveAt(t1=True, dense=options.dense),
+        stepsize_controller=options.stepsize_controller,
+        adjoint=options.adjoint,
+        max_steps=options.max_steps,
+        throw=options.throw,
     )
     Ph0, Nh0, W0, V0 = unpack_riccati(sol.ys[-1], n1, p)
     result = RESULTS.promote(sol.result)
@@ -106,7 +128,7 @@ def _sweep_stage(stage, t_start, y1, segment_start, options, check) -> StageSolu
         Jhat = Ph0
         if Nh0 is not None:
             singular = _gramian_is_singular(W0, V0)
-            if options["throw"]:
+            if options.throw:
                 W0 = eqx.branched_error_if(W0, singular, *check)
             result = RESULTS.where(
                 singular & (result == RESULTS.successful), RESULTS.singular_gramian, result
@@ -124,7 +146,7 @@ def _sweep_stage(stage, t_start, y1, segment_start, options, check) -> StageSolu
         W_scale=V0,
         Jhat=Jhat,
         multiplier_map=Lam,
-        riccati=sol if options["dense"] else None,
+        riccati=sol if options.dense else None,
         result=result,
         num_steps=sol.stats["num_steps"],
         segment_start=segment_start,
@@ -153,13 +175,13 @@ def _penalty_matrix(stage: Stage, n: int, dtype) -> Float[Array, "n+1 n+1"]:
 def solve(
     problem: Problem,
     *,
-    solver: dfx.AbstractSolver = dfx.Dopri8(),
-    stepsize_controller: dfx.AbstractStepSizeController = dfx.PIDController(rtol=1e-12, atol=1e-12),
-    adjoint: dfx.AbstractAdjoint = dfx.RecursiveCheckpointAdjoint(),
-    dt0: float | None = None,
-    max_steps: int | None = 4096,
-    dense: bool = True,
-    throw: bool = True,
+    solver: dfx.AbstractSolver = ODEOptions.solver,
+    stepsize_controller: dfx.AbstractStepSizeController = ODEOptions.stepsize_controller,
+    adjoint: dfx.AbstractAdjoint = ODEOptions.adjoint,
+    dt0: float | None = ODEOptions.dt0,
+    max_steps: int | None = ODEOptions.max_steps,
+    dense: bool = ODEOptions.dense,
+    throw: bool = ODEOptions.throw,
     formulation: str = "stagewise",
 ) -> Plan:
     """Solve the problem by a backward sweep: stagewise (Prop. 2.3) or precommitted.
@@ -229,15 +251,22 @@ def solve(
             "(the value, cost-to-go and multipliers need no dense output), or use the "
             "default `RecursiveCheckpointAdjoint()`."
         )
-    return _solve(
-        problem, solver, stepsize_controller, adjoint, dt0, max_steps, dense, throw, formulation
+    options = ODEOptions(
+        solver=solver,
+        stepsize_controller=stepsize_controller,
+        adjoint=adjoint,
+        dt0=dt0,
+        max_steps=max_steps,
+        dense=dense,
+        throw=throw,
     )
+    return _solve(problem, options, formulation)
 
 
-def _check_precision(problem: Problem, controller) -> None:
+def _check_precision(problem: Problem, stepsize_controller) -> None:
     """Tolerances below what the dtype can resolve end in `max_steps`: say so first."""
     eps = float(jnp.finfo(problem.x0.dtype).eps)
-    rtol = concrete_numpy(getattr(controller, "rtol", None))
+    rtol = concrete_numpy(getattr(stepsize_controller, "rtol", None))
     if rtol is not None and rtol < 10 * eps:
         raise ValueError(
             f"`stepsize_controller` asks for rtol = {float(rtol):g}, below what "
@@ -248,18 +277,7 @@ def _check_precision(problem: Problem, controller) -> None:
 
 
 @eqx.filter_jit
-def _solve(
-    problem, solver, stepsize_controller, adjoint, dt0, max_steps, dense, throw, formulation
-):
-    options = dict(
-        solver=solver,
-        stepsize_controller=stepsize_controller,
-        adjoint=adjoint,
-        dt0=dt0,
-        max_steps=max_steps,
-        dense=dense,
-        throw=throw,
-    )
+def _solve(problem: Problem, options: ODEOptions, formulation: str) -> Plan:
     sweep = _sweep_precommitted if formulation == "precommitted" else _sweep_stagewise
     solutions = tuple(reversed(sweep(problem, options)))
     result = RESULTS.successful
@@ -288,10 +306,10 @@ def _sweep_stagewise(problem, options) -> list[StageSolution]:
             carry = (jnp.zeros((n + 1, n + 1), dtype), None, None, None)
         if len(run) == 1:
             k = run[0]
-            y1 = _terminal(stages[k], carry, n, dtype)
+            y1 = terminal_values(stages[k], carry, n, dtype)
             check = (0, (_singular_message(stages, k),))
             segment_start = _starts_segment(stages, k)
-            solutions.append(_sweep_stage(stages[k], starts[k], y1, segment_start, options, check))
+            solutions.append(sweep_stage(stages[k], starts[k], y1, segment_start, options, check))
         else:
             solutions.extend(_sweep_run(stages, starts, run, carry, options, n, dtype))
     return solutions
@@ -317,7 +335,7 @@ def _sweep_precommitted(problem, options) -> list[StageSolution]:
     # stage by stage (no scan): the width of N grows at every constrained waypoint
     for k in reversed(range(len(stages))):
         y1 = _terminal_precommitted(stages[k], carry, n, dtype)
-        sol = _sweep_stage(stages[k], starts[k], y1, k == 0, options, (0, (message,)))
+        sol = sweep_stage(stages[k], starts[k], y1, k == 0, options, (0, (message,)))
         solutions.append(sol)
         carry = (sol.Phat0, sol.Nhat0, sol.W0, sol.W_scale)
     return solutions
@@ -348,8 +366,24 @@ def _singular_message(stages, k: int) -> str:
     return f"stages[{j}]: " + _SINGULAR_MESSAGE
 
 
-def _terminal(stage: Stage, carry: tuple, n: int, dtype) -> tuple:
-    """The values at a stage's end from those at the next stage's start (`_carry`)."""
+def terminal_values(stage: Stage, carry: tuple, n: int, dtype) -> tuple:
+    r"""The stagewise values at a stage's end from those at the next stage's start.
+
+    **Arguments:**
+
+    - `stage`: the stage whose end $t_{k+1}$ this is.
+    - `carry`: what the next stage left at $t_{k+1}$ (see `_carry`): its cost-to-go
+      $(\hat J, None, None, None)$ if `stage` ends at a constrained waypoint (zeros
+      after the last stage), else its $(\hat P, \hat N, W, V)$ at its start.
+    - `n`: the state dimension.
+    - `dtype`: the float dtype of the problem.
+
+    **Returns:**
+
+    `y1` for [`sweep_stage`][]: $\hat P$ plus the stage's penalty; at a constrained
+    waypoint with $\hat N = \hat C(\alpha)^T$, $W = 0$, $V = 0$ started afresh;
+    otherwise with $\hat N$, $W$, $V$ run on through the boundary.
+    """
     P, Nh, W, V = carry
     P = P + _penalty_matrix(stage, n, dtype)
     if stage.constraint is not None:
@@ -376,8 +410,8 @@ def _sweep_run(stages, starts, run, carry, options, n, dtype) -> list[StageSolut
 
     def body(carry, x):
         stage, t_start, i = x
-        y1 = _terminal(stage, carry, n, dtype)
-        sol = _sweep_stage(stage, t_start, y1, segment_start, options, (i, messages))
+        y1 = terminal_values(stage, carry, n, dtype)
+        sol = sweep_stage(stage, t_start, y1, segment_start, options, (i, messages))
         return _carry(sol, constrained), sol
 
     xs = [(stages[k], starts[k], jnp.asarray(i)) for i, k in enumerate(run)]

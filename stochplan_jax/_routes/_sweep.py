@@ -5,8 +5,10 @@ candidate $j$ of stage $k$ followed by a tail from stage $k+1$ with cost-to-go f
 $\\hat J_{k+1}$ at $t_{k+1}$. Its own form at $t_k$ comes from sweeping stage $k$ alone
 with the terminal value $\\hat J_{k+1} + w_k \\hat C(\\alpha_{k,j})^T \\hat C(\\alpha_{k,j})$
 and the constraint $E\\{C_k X(t_{k+1})\\} = \\alpha_{k,j}$: exactly what the full
-sweep of [`stochplan_jax.solve`][] does at that waypoint (`_sweep._terminal`).
+sweep of [`stochplan_jax.solve`][] does at that waypoint (`_sweep.terminal_values`).
 """
+
+import dataclasses
 
 import diffrax as dfx
 import equinox as eqx
@@ -16,28 +18,49 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._augmented import coefficients
+from .._ode_options import ODEOptions
 from .._problem import Stage
 from .._solution import RESULTS, stage_gains
-from .._sweep import _sweep_stage, _terminal
+from .._sweep import sweep_stage, terminal_values
 from ._problem import with_target
 
-# solve()'s defaults, so that route values agree with solve() on the sequence problems
-DEFAULT_OPTIONS = dict(
-    solver=dfx.Dopri8(),
-    stepsize_controller=dfx.PIDController(rtol=1e-12, atol=1e-12),
-    adjoint=dfx.RecursiveCheckpointAdjoint(),
-    dt0=None,
-    max_steps=4096,
-    dense=False,
-    throw=False,
-)
+# solve()'s defaults, so that route values agree with solve() on the sequence problems;
+# no dense output, and failures are flagged per target instead of raised
+ROUTE_OPTIONS = ODEOptions(dense=False, throw=False)
+
+
+def route_options(
+    solver: dfx.AbstractSolver, stepsize_controller: dfx.AbstractStepSizeController, max_steps
+) -> ODEOptions:
+    """The options of the one-stage sweeps: [`ROUTE_OPTIONS`][] with these three replaced.
+
+    **Arguments:**
+
+    - `solver`, `stepsize_controller`, `max_steps`: as for [`stochplan_jax.solve`][].
+
+    **Returns:**
+
+    The [`ODEOptions`][].
+    """
+    return dataclasses.replace(
+        ROUTE_OPTIONS, solver=solver, stepsize_controller=stepsize_controller, max_steps=max_steps
+    )
+
+
+def _options_dict(options: ODEOptions) -> dict:
+    return {f.name: getattr(options, f.name) for f in dataclasses.fields(options)}
+
+
+# Transitional (issue 14): `reselect_route` and `_tables` below still pass the options
+# as a dict (`_tables` adds `dense=True` with `dict(options, ...)`). Once they take
+# `ODEOptions` (`route_options`, `dataclasses.replace(options, dense=True)`), remove
+# `DEFAULT_OPTIONS`, `sweep_options` and the dict case of `_one_stage`.
+DEFAULT_OPTIONS = _options_dict(ROUTE_OPTIONS)
 
 
 def sweep_options(solver, stepsize_controller, max_steps) -> dict:
-    """The options of the one-stage sweeps, as `solve` passes them to `_sweep_stage`."""
-    return dict(
-        DEFAULT_OPTIONS, solver=solver, stepsize_controller=stepsize_controller, max_steps=max_steps
-    )
+    """[`route_options`][] as a dict (transitional; see `DEFAULT_OPTIONS`)."""
+    return _options_dict(route_options(solver, stepsize_controller, max_steps))
 
 
 _MIN_BATCH = 32  # batches are padded to a power of two >= this: few distinct compiles
@@ -53,10 +76,12 @@ def _pad(x: np.ndarray, size: int) -> np.ndarray:
     return np.concatenate([x, np.repeat(x[-1:], size - len(x), axis=0)]) if size > len(x) else x
 
 
-def _one_stage(stage: Stage, t_start, alpha, Pi, options):
+def _one_stage(stage: Stage, t_start, alpha, Pi, options: ODEOptions | dict):
+    if isinstance(options, dict):  # transitional: from `_tables`
+        options = ODEOptions(**options)
     st = with_target(stage, alpha)
-    y1 = _terminal(st, (Pi, None, None, None), stage.n, Pi.dtype)
-    return st, _sweep_stage(st, t_start, y1, True, options, (0, ("",)))
+    y1 = terminal_values(st, (Pi, None, None, None), stage.n, Pi.dtype)
+    return st, sweep_stage(st, t_start, y1, True, options, (0, ("",)))
 
 
 @eqx.filter_jit
@@ -73,7 +98,7 @@ def stage_forms(
     t_start,
     alphas: Float[Array, "B p"],
     terminals: Float[Array, "B n+1 n+1"],
-    options: dict = DEFAULT_OPTIONS,
+    options: ODEOptions = ROUTE_OPTIONS,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The cost-to-go forms $\\hat J_k(t_k)$ of one stage for a batch of targets.
 
@@ -84,7 +109,8 @@ def stage_forms(
     - `alphas`: the targets, `(B, p)`.
     - `terminals`: the next stage's forms $\\hat J_{k+1}(t_{k+1})$, `(B, n+1, n+1)`
       (zeros after the last stage); the stage's penalty is added here.
-    - `options`: the diffrax options of the sweep (`solve`'s defaults).
+    - `options`: the [`ODEOptions`][] of the sweep (default [`ROUTE_OPTIONS`][]:
+      `solve`'s, without dense output or raising).
 
     **Returns:**
 
