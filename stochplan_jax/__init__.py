@@ -29,6 +29,9 @@ from ._parametrisations import Map as Map
 from ._parametrisations import Positive as Positive
 from ._parametrisations import PositiveDefinite as PositiveDefinite
 from ._parametrisations import Unconstrained as Unconstrained
+from ._policies import AbstractPolicy as AbstractPolicy
+from ._policies import Optimal as Optimal
+from ._policies import Replanning as Replanning
 from ._problem import Constraint as Constraint
 from ._problem import Penalty as Penalty
 from ._problem import Problem as Problem

@@ -87,12 +87,14 @@ def _loop(c: Coefficients, Uu) -> ClosedLoop:
     return ClosedLoop(F, Uu, 0.5 * (cost + cost.T))
 
 
-POLICIES = ("optimal", "replanning")
+# Transitional (issue 14): `monte_carlo` still names its policy by a string. Once it
+# takes the objects of `_policies` (and calls `_policies.check_policy`), remove these two.
+POLICY_NAMES = ("optimal", "replanning")
 
 
 def check_policy(policy: str, plan) -> None:
-    """A clear error for a `policy` argument that is unknown or does not fit `plan`."""
-    if policy not in POLICIES:
+    """A clear error for a policy name that is unknown or does not fit `plan`."""
+    if policy not in POLICY_NAMES:
         raise ValueError(f"`policy` must be 'optimal' or 'replanning'; got {policy!r}.")
     if policy == "replanning" and plan.formulation != "stagewise":
         raise ValueError(

@@ -3,13 +3,17 @@
 import numpy as np
 
 from ._moments import moments
+from ._policies import Replanning
 from ._problem import Problem
 from ._sweep import solve
 
-POLICIES = ("stagewise", "precommitted", "replanning")
+# the rows of the comparison: a formulation's optimal policy, or the re-planning policy
+ROWS = ("stagewise", "precommitted", "replanning")
 
 
-def compare_policies(problem: Problem, *, replanning_cutoff: float = 1e-2) -> list[dict]:
+def compare_policies(
+    problem: Problem, *, replanning: Replanning = Replanning(cutoff=1e-2)
+) -> list[dict]:
     """Solve `problem` both ways and evaluate the three policies by exact moments.
 
     - `stagewise`: the optimal policy of the paper's dynamic programme (each constraint
@@ -18,12 +22,13 @@ def compare_policies(problem: Problem, *, replanning_cutoff: float = 1e-2) -> li
       mean from $(t_0, x_0)$; multipliers fixed at $t_0$);
     - `replanning`: the stagewise multiplier re-solved from the current state at every
       instant (not optimal under noise), evaluated with
-      [`stochplan_jax.moments`][]`(..., policy="replanning")` and its cutoff.
+      [`stochplan_jax.moments`][]`(..., policy=replanning)`.
 
     **Arguments:**
 
     - `problem`: the [`stochplan_jax.Problem`][].
-    - `replanning_cutoff`: the re-planning policy's $\\delta$ (see `moments`).
+    - `replanning`: the [`stochplan_jax.Replanning`][] policy to evaluate, with its
+      cutoff $\\delta$ (default $10^{-2}$).
 
     **Returns:**
 
@@ -33,18 +38,19 @@ def compare_policies(problem: Problem, *, replanning_cutoff: float = 1e-2) -> li
     constrained stage, the diagonal of $\\mathrm{Cov}\\{C X(t_k)\\}$) and
     `"max_residual"` ($\\max_k |C E\\{X(t_k)\\} - \\alpha_k|$).
     """
+    if not isinstance(replanning, Replanning):
+        raise ValueError(
+            f"`replanning` must be a `stochplan_jax.Replanning(cutoff)`; got {replanning!r}."
+        )
     stagewise = solve(problem)
     precommitted = solve(problem, formulation="precommitted")
     rows = []
-    for name, plan, mom in (
-        ("stagewise", stagewise, moments(stagewise)),
-        ("precommitted", precommitted, moments(precommitted)),
-        (
-            "replanning",
-            None,
-            moments(stagewise, policy="replanning", replanning_cutoff=replanning_cutoff),
-        ),
-    ):
+    evaluated = (
+        (stagewise, moments(stagewise)),
+        (precommitted, moments(precommitted)),
+        (None, moments(stagewise, policy=replanning)),
+    )
+    for name, (plan, mom) in zip(ROWS, evaluated, strict=True):
         residuals = [np.abs(np.asarray(r)).max() for r in mom.residuals if r is not None]
         rows.append(
             {

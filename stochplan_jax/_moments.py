@@ -17,8 +17,10 @@ from jaxtyping import Array, ArrayLike, Float
 
 from ._augmented import coefficient_source, hat, hat_output
 from ._checks import concrete_numpy
-from ._closed_loop import check_policy, closed_loop, replanning_loop
+from ._closed_loop import closed_loop
 from ._custom_types import Scalar, as_float_array, is_concrete
+from ._ode_options import ODEOptions
+from ._policies import AbstractPolicy, Optimal, Replanning, check_policy
 from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
 from ._solution import RESULTS, Plan
@@ -127,20 +129,19 @@ def moments(
     plan: Plan,
     ts: ArrayLike | None = None,
     *,
-    solver: dfx.AbstractSolver = dfx.Dopri8(),
-    stepsize_controller: dfx.AbstractStepSizeController = dfx.PIDController(rtol=1e-12, atol=1e-12),
-    adjoint: dfx.AbstractAdjoint = dfx.RecursiveCheckpointAdjoint(),
-    max_steps: int | None = 4096,
-    throw: bool = True,
-    policy: str = "optimal",
-    replanning_cutoff: float = 1e-3,
+    solver: dfx.AbstractSolver = ODEOptions.solver,
+    stepsize_controller: dfx.AbstractStepSizeController = ODEOptions.stepsize_controller,
+    adjoint: dfx.AbstractAdjoint = ODEOptions.adjoint,
+    max_steps: int | None = ODEOptions.max_steps,
+    throw: bool = ODEOptions.throw,
+    policy: AbstractPolicy = Optimal(),
 ) -> Moments:
-    """Propagate the exact mean and covariance of the closed loop under the plan's policy.
+    """Propagate the exact mean and covariance of the closed loop under a policy of the plan.
 
-    Stagewise plan: the multiplier $\\lambda_k$ is computed from the realised $X(t_k)$ at
-    each constrained waypoint and held until the next (the optimal stagewise policy).
-    Precommitted plan: $\\lambda$ is computed once at $t_0$ and stage $k$ uses its
-    first $p_k$ entries.
+    With the default `policy=Optimal()`, the plan's own policy: for a stagewise plan the
+    multiplier $\\lambda_k$ is computed from the realised $X(t_k)$ at each constrained
+    waypoint and held until the next (the optimal stagewise policy); for a precommitted
+    plan $\\lambda$ is computed once at $t_0$ and stage $k$ uses its first $p_k$ entries.
 
     **Arguments:**
 
@@ -148,27 +149,26 @@ def moments(
     - `ts`: optional non-decreasing times in $[t_0, t_N]$ at which to report the mean and
       covariance of $X$.
     - `solver`, `stepsize_controller`, `adjoint`, `max_steps`, `throw`: passed to
-      `diffrax.diffeqsolve` on every stage. Each stage is integrated in its normalised
-      time $s = (t - t_k)/(t_{k+1} - t_k) \\in [0, 1]$, so a controller's `dtmin`,
-      `dtmax`, `step_ts` and `jump_ts` are read in $s$. The default adjoint
-      differentiates with respect to every leaf, the waypoint times included.
-      `BacksolveAdjoint` works too but is impractical here: its adjoint state carries
-      the cotangent of the plan's dense solution (the solver's whole interpolation
-      buffer), which makes it orders of magnitude slower and heavier.
+      `diffrax.diffeqsolve` on every stage (the defaults are `solve`'s). Each stage is
+      integrated in its normalised time $s = (t - t_k)/(t_{k+1} - t_k) \\in [0, 1]$, so
+      a controller's `dtmin`, `dtmax`, `step_ts` and `jump_ts` are read in $s$. The
+      default adjoint differentiates with respect to every leaf, the waypoint times
+      included. `BacksolveAdjoint` works too but is impractical here: its adjoint state
+      carries the cotangent of the plan's dense solution (the solver's whole
+      interpolation buffer), which makes it orders of magnitude slower and heavier.
 
-    - `policy`: `"optimal"` (the plan's own policy, above) or `"replanning"`: the
-      multiplier re-solved from the current state at every instant,
-      $\\lambda(t) = W(t)^{-1} \\hat N(t)^T \\hat x(t)$ (the paper's "equivalent
-      feedback form", stagewise plans only). Without noise it is the same policy; with
-      noise it is *not optimal*: it pins $C X(t_{k+1})$ itself near $\\alpha_{k+1}$, with
-      a gain that grows like $1/(t_{k+1} - t)$, at a higher expected cost.
-    - `replanning_cutoff`: $\\delta$. With `policy="replanning"` each stage that ends at
-      a constrained waypoint is integrated over $[t_k, t_{k+1} - \\delta L]$
-      ($L = t_{k+1} - t_k$), where $W > 0$; the moments reported at $t_{k+1}$ (and at
-      grid times beyond the cutoff) are those at $t_{k+1} - \\delta L$, and the running
-      cost and energy omit the last $\\delta L$. The adaptive solver resolves the growing
-      gain up to the cutoff to its tolerances. When noise acts on the pinned outputs at
-      the waypoint, the expected energy of this policy diverges like
+    - `policy`: [`stochplan_jax.Optimal`][]`()` (the plan's own policy, above) or
+      [`stochplan_jax.Replanning`][]`(cutoff)`: the multiplier re-solved from the
+      current state at every instant, $\\lambda(t) = W(t)^{-1} \\hat N(t)^T \\hat x(t)$
+      (the paper's "equivalent feedback form", stagewise plans only). Without noise it
+      is the same policy; with noise it is *not optimal*: it pins $C X(t_{k+1})$ itself
+      near $\\alpha_{k+1}$, with a gain that grows like $1/(t_{k+1} - t)$, at a higher
+      expected cost. With its cutoff $\\delta$ each stage that ends at a constrained
+      waypoint is integrated over $[t_k, t_{k+1} - \\delta L]$ ($L = t_{k+1} - t_k$),
+      where $W > 0$, and the multiplier re-solved there is held for the last
+      $\\delta L$ (so the constraint holds exactly). The adaptive solver resolves the
+      growing gain up to the cutoff to its tolerances. When noise acts on the pinned
+      outputs at the waypoint, the expected energy of this policy diverges like
       $\\log(1/\\delta)$ as $\\delta \\to 0$ (a Brownian-bridge effect), so report it
       with its $\\delta$.
 
@@ -177,9 +177,6 @@ def moments(
     A [`stochplan_jax.Moments`][].
     """
     check_policy(policy, plan)
-    if policy == "replanning":
-        if not 0.0 < float(replanning_cutoff) < 0.5:
-            raise ValueError(f"`replanning_cutoff` must be in (0, 0.5); got {replanning_cutoff!r}.")
     failed = plan.result != RESULTS.successful
     if is_concrete(failed) and bool(failed):
         raise ValueError(
@@ -189,37 +186,23 @@ def moments(
         ts = _check_grid(ts, plan.problem.t0, plan.problem.stages[-1].t1)
     for sol in plan.stages:
         sol._dense(sol.t1)  # a clear error now if the plan has no dense solution
-    return _moments(
-        plan,
-        ts,
-        solver,
-        stepsize_controller,
-        adjoint,
-        max_steps,
-        throw,
-        policy,
-        float(replanning_cutoff),
+    options = ODEOptions(
+        solver=solver,
+        stepsize_controller=stepsize_controller,
+        adjoint=adjoint,
+        max_steps=max_steps,
+        throw=throw,
     )
+    return _moments(plan, ts, options, policy)
 
 
 @eqx.filter_jit
-def _moments(
-    plan, ts, solver, stepsize_controller, adjoint, max_steps, throw, policy, cutoff
-) -> Moments:
+def _moments(plan: Plan, ts, options: ODEOptions, policy: AbstractPolicy) -> Moments:
     problem = plan.problem
     n, dtype = problem.n, problem.x0.dtype
     times = problem.times
     xh0 = hat(problem.x0)
     n_grid = 0 if ts is None else ts.shape[0]
-    options = dict(
-        solver=solver,
-        controller=stepsize_controller,
-        adjoint=adjoint,
-        max_steps=max_steps,
-        throw=throw,
-        policy=policy,
-        cutoff=cutoff,
-    )
     # carry: E{xhat xhat^T} at the last waypoint, M = E{z z^T}, the grid moments, result
     carry = (
         jnp.outer(xh0, xh0),
@@ -230,17 +213,17 @@ def _moments(
     )
     outs = []
     runs = _runs(problem.stages)
-    if plan.formulation == "precommitted" or policy == "replanning":  # stage by stage
+    if plan.formulation == "precommitted" or isinstance(policy, Replanning):  # stage by stage
         runs = [[k] for k in reversed(range(len(problem.stages)))]
     for run in reversed(runs):
         run = run[::-1]  # forward in time
         if len(run) == 1:
             k = run[0]
             args = (problem.stages[k], plan.stages[k], times[k], times[k + 1], k == 0)
-            carry, out = _stage_moments(carry, args, ts, options)
+            carry, out = _stage_moments(carry, args, ts, options, policy)
             outs.append(out)
         else:
-            carry, run_outs = _run_moments(plan, run, carry, ts, options)
+            carry, run_outs = _run_moments(plan, run, carry, ts, options, policy)
             outs.extend(run_outs)
     _, _, ts_mean, ts_cov, result = carry
     running = jnp.stack([o["running"] for o in outs])
@@ -262,17 +245,18 @@ def _moments(
     )
 
 
-def _stage_moments(carry, args, ts, options):
+def _stage_moments(carry, args, ts, options: ODEOptions, policy: AbstractPolicy):
     """Propagate the moments over one stage; return the new carry and its outputs."""
     S, M, ts_mean, ts_cov, result = carry
     stage, sol, ta, tb, is_first = args
     n, dtype = S.shape[0] - 1, S.dtype
-    loop_fn, one = closed_loop, jnp.ones((), dtype)
+    replanning = isinstance(policy, Replanning)
+    loop_fn, one = policy.loop, jnp.ones((), dtype)
     end = one
-    if options["policy"] == "replanning":  # z = xhat: no held multiplier
-        loop_fn, M = replanning_loop, S
+    if replanning:  # z = xhat: no held multiplier
+        M = S
         if stage.constraint is not None:  # W -> 0 at the waypoint: stop short of it
-            end = one - options["cutoff"]
+            end = one - policy.cutoff
     elif sol.segment_start:  # the multiplier is reset from X(t_k)
         T = _reset_map(sol.multiplier_map, n, dtype)
         M = T @ S @ T.T
@@ -289,17 +273,17 @@ def _stage_moments(carry, args, ts, options):
     def integrate(M, s0, s1, save_s, loop_fn):  # (M, cost, energy) from s0 to s1
         return dfx.diffeqsolve(
             dfx.ODETerm(_moment_rhs),
-            options["solver"],
+            options.solver,
             t0=s0,
             t1=s1,
             dt0=None,
             y0=(M, zero, zero),
             args=(sol, source, ta, length, loop_fn),
             saveat=dfx.SaveAt(ts=save_s),
-            stepsize_controller=options["controller"],
-            adjoint=options["adjoint"],
-            max_steps=options["max_steps"],
-            throw=options["throw"],
+            stepsize_controller=options.stepsize_controller,
+            adjoint=options.adjoint,
+            max_steps=options.max_steps,
+            throw=options.throw,
         )
 
     ode = integrate(M, zero, end, jnp.minimum(save, end), loop_fn)
@@ -307,7 +291,7 @@ def _stage_moments(carry, args, ts, options):
     Ms = ode.ys[0]
     M = Ms[-1]
     running, energy = ode.ys[1][-1], ode.ys[2][-1]
-    if options["policy"] == "replanning" and stage.constraint is not None:
+    if replanning and stage.constraint is not None:
         # the last delta L: hold the multiplier re-solved at the cutoff (the optimal
         # policy from there on), so E{C X(t_{k+1}) | X(cutoff)} = alpha exactly
         tc = ta + end * length
@@ -346,7 +330,7 @@ def _stage_moments(carry, args, ts, options):
     return (S, M, ts_mean, ts_cov, result), out
 
 
-def _run_moments(plan, run, carry, ts, options):
+def _run_moments(plan, run, carry, ts, options, policy):
     """`_stage_moments` over a run of structurally identical stages, with one scan."""
     problem = plan.problem
     times = problem.times
@@ -359,4 +343,4 @@ def _run_moments(plan, run, carry, ts, options):
         (problem.stages[k], plan.stages[k], times[k], times[k + 1], jnp.asarray(k == 0))
         for k in run
     ]
-    return _scan_trees(lambda c, x: _stage_moments(c, x, ts, options), carry, xs)
+    return _scan_trees(lambda c, x: _stage_moments(c, x, ts, options, policy), carry, xs)

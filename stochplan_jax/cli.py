@@ -21,6 +21,7 @@ from ._io import (  # noqa: E402
 )
 from ._moments import moments  # noqa: E402
 from ._monte_carlo._run import monte_carlo  # noqa: E402
+from ._policies import Replanning  # noqa: E402
 from ._routes._feedback import reselect_route  # noqa: E402
 from ._routes._files import read_route_file, route_result_dict  # noqa: E402
 from ._routes._search import METHODS, search_route  # noqa: E402
@@ -149,7 +150,7 @@ def compare_table(name: str, rows: list[dict], cutoff: float) -> str:
 
 def _compare_command(args) -> int:
     name, problem = _problem_arg(args.file)
-    rows = compare_policies(problem, replanning_cutoff=args.cutoff)
+    rows = compare_policies(problem, replanning=Replanning(cutoff=args.cutoff))
     print(compare_table(name, rows, args.cutoff))
     if args.out is not None:
         write_json_atomic(

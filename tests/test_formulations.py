@@ -168,7 +168,7 @@ def test_replanning_equals_the_optimum_without_noise_and_costs_more_with_it(robo
         (jnp.zeros_like(robot.stages[0].G), jnp.zeros_like(robot.stages[1].G)),
     )
     plan = sp.solve(quiet)
-    mom = sp.moments(plan, policy="replanning", replanning_cutoff=1e-2)
+    mom = sp.moments(plan, policy=sp.Replanning(cutoff=1e-2))
     assert float(mom.expected_cost) == pytest.approx(float(plan.value), rel=1e-7)
     # with noise, by Monte Carlo (the fast engine; the gain at each step's left end).
     # Euler's bias near a waypoint, where the gain is ~1/dt, is O(dt): at dt = 1e-2 the
@@ -185,12 +185,15 @@ def test_replanning_equals_the_optimum_without_noise_and_costs_more_with_it(robo
 
 def test_policy_arguments_are_checked(robot):
     plan = sp.solve(robot)
-    with pytest.raises(ValueError, match=r"`policy` must be 'optimal' or 'replanning'; got 'x'"):
+    with pytest.raises(
+        ValueError,
+        match=r"`policy` must be `stochplan_jax.Optimal\(\)` or `stochplan_jax.Replanning\(cutoff\)`; got 'x'",
+    ):
         sp.moments(plan, policy="x")
     with pytest.raises(ValueError, match=r"needs a stagewise plan, got a precommitted one"):
-        sp.moments(sp.solve(robot, formulation=PRE), policy="replanning")
-    with pytest.raises(ValueError, match=r"`replanning_cutoff` must be in \(0, 0.5\); got 0.0"):
-        sp.moments(plan, policy="replanning", replanning_cutoff=0.0)
+        sp.moments(sp.solve(robot, formulation=PRE), policy=sp.Replanning())
+    with pytest.raises(ValueError, match=r"`cutoff` must be in \(0, 0.5\); got 0.0"):
+        sp.Replanning(cutoff=0.0)
     with pytest.raises(ValueError, match=r"runs on the `EulerMaruyama` engine.*DiffraxEngine"):
         sp.monte_carlo(
             plan,

@@ -1,0 +1,128 @@
+"""The policies a plan can be run with, as strategy objects: `Optimal` and `Replanning`.
+
+[`stochplan_jax.moments`][] takes one as `policy=...`, as diffrax takes
+`adjoint=BacksolveAdjoint()`: the object carries the policy's parameters and its closed
+loop on a stage.
+"""
+
+import abc
+from typing import ClassVar
+
+import equinox as eqx
+
+from ._augmented import Coefficients
+from ._checks import concrete_numpy
+from ._closed_loop import ClosedLoop, closed_loop, replanning_loop
+from ._custom_types import Scalar
+from ._solution import Plan, StageSolution
+
+
+class AbstractPolicy(eqx.Module):
+    """A feedback policy derived from a [`stochplan_jax.Plan`][].
+
+    A policy is known by its closed loop on each stage, in the state
+    $z = (x, \\lambda, 1)$ or, without a held multiplier, $z = \\hat x = (x, 1)$.
+
+    **Class attributes:**
+
+    - `name`: the policy's name in files, tables and checkpoints (`"optimal"`,
+      `"replanning"`).
+    """
+
+    name: eqx.AbstractClassVar[str]
+
+    @abc.abstractmethod
+    def loop(self, sol: StageSolution, c: Coefficients, t: Scalar) -> ClosedLoop:
+        """The policy's closed loop on one stage at time `t`.
+
+        **Arguments:**
+
+        - `sol`: the stage's solution (dense).
+        - `c`: the stage's coefficients at `t`.
+        - `t`: the time.
+
+        **Returns:**
+
+        The closed loop, a `ClosedLoop` (drift, control and running cost in $z$).
+        """
+
+    @abc.abstractmethod
+    def check(self, plan: Plan) -> None:
+        """Raise a `ValueError` if this policy cannot run on `plan`.
+
+        **Arguments:**
+
+        - `plan`: the plan whose policy is evaluated.
+        """
+
+
+class Optimal(AbstractPolicy):
+    """The plan's own, optimal policy (the default).
+
+    Stagewise plan: the multiplier $\\lambda_k$ is computed from the realised $X(t_k)$ at
+    each constrained waypoint and held until the next. Precommitted plan: $\\lambda$ is
+    computed once at $t_0$ and stage $k$ uses its first $p_k$ entries.
+    """
+
+    name: ClassVar[str] = "optimal"
+
+    def loop(self, sol: StageSolution, c: Coefficients, t: Scalar) -> ClosedLoop:
+        return closed_loop(sol, c, t)
+
+    def check(self, plan: Plan) -> None:
+        pass
+
+
+class Replanning(AbstractPolicy):
+    """The multiplier re-solved from the current state at every instant.
+
+    $\\lambda(t) = W(t)^{-1} \\hat N(t)^T \\hat x(t)$: the paper's "equivalent feedback
+    form", for stagewise plans only. Without noise it is the optimal policy; with noise
+    it is *not optimal*: it pins $C X(t_{k+1})$ itself near $\\alpha_{k+1}$, with a gain
+    that grows like $1/(t_{k+1} - t)$, at a higher expected cost.
+
+    **Arguments:**
+
+    - `cutoff`: $\\delta \\in (0, 0.5)$, used by [`stochplan_jax.moments`][]: each stage
+      that ends at a constrained waypoint is integrated over $[t_k, t_{k+1} - \\delta L]$
+      ($L = t_{k+1} - t_k$), where $W > 0$, and the multiplier re-solved there is held
+      for the last $\\delta L$. When noise acts on the pinned outputs at the waypoint,
+      the expected energy of this policy diverges like $\\log(1/\\delta)$ as
+      $\\delta \\to 0$ (a Brownian-bridge effect), so report it with its $\\delta$. A
+      simulation on a grid needs no cutoff: it evaluates the gain at each step's left
+      end, at most one step before the waypoint.
+    """
+
+    cutoff: float | Scalar = 1e-3
+    name: ClassVar[str] = "replanning"
+
+    def __check_init__(self):
+        value = concrete_numpy(self.cutoff)
+        if value is not None and not (value.shape == () and 0.0 < value < 0.5):
+            raise ValueError(f"`cutoff` must be in (0, 0.5); got {self.cutoff!r}.")
+
+    def loop(self, sol: StageSolution, c: Coefficients, t: Scalar) -> ClosedLoop:
+        return replanning_loop(sol, c, t)
+
+    def check(self, plan: Plan) -> None:
+        if plan.formulation != "stagewise":
+            raise ValueError(
+                "`policy=Replanning()` re-solves the stagewise multiplier from the current "
+                f"state; it needs a stagewise plan, got a {plan.formulation} one."
+            )
+
+
+def check_policy(policy: AbstractPolicy, plan: Plan) -> None:
+    """A clear error for a `policy` argument that is not a policy or does not fit `plan`.
+
+    **Arguments:**
+
+    - `policy`: the `policy` argument received.
+    - `plan`: the plan it is to run on.
+    """
+    if not isinstance(policy, AbstractPolicy):
+        raise ValueError(
+            "`policy` must be `stochplan_jax.Optimal()` or "
+            f"`stochplan_jax.Replanning(cutoff)`; got {policy!r}."
+        )
+    policy.check(plan)
