@@ -18,12 +18,12 @@ from jaxtyping import Array, ArrayLike, Float
 from ._augmented import coefficient_source, hat, hat_output
 from ._checks import concrete_numpy
 from ._closed_loop import closed_loop
-from ._custom_types import Scalar, as_float_array, is_concrete
+from ._custom_types import Scalar, as_float_array
 from ._ode_options import ODEOptions
 from ._policies import AbstractPolicy, Optimal, Replanning, check_policy
 from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
-from ._solution import RESULTS, Plan
+from ._solution import RESULTS, Plan, check_plan
 
 
 class Moments(eqx.Module):
@@ -177,11 +177,7 @@ def moments(
     A [`stochplan_jax.Moments`][].
     """
     check_policy(policy, plan)
-    failed = plan.result != RESULTS.successful
-    if is_concrete(failed) and bool(failed):
-        raise ValueError(
-            f"`plan` did not solve, so its policy has no moments: {RESULTS[plan.result]}"
-        )
+    plan = check_plan(plan, "its policy has no moments")
     if ts is not None:  # checked here, outside jit, while the values are visible
         ts = _check_grid(ts, plan.problem.t0, plan.problem.stages[-1].t1)
     for sol in plan.stages:

@@ -9,7 +9,7 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._augmented import coefficients, hat
 from ._checks import concrete_numpy
-from ._custom_types import Scalar
+from ._custom_types import Scalar, is_concrete
 from ._problem import Problem
 
 
@@ -294,3 +294,30 @@ class Plan(eqx.Module):
         if L is not None:
             u = u - L @ self._multiplier_arg(self._stage(k), k, lam)
         return u
+
+
+def check_plan(plan: Plan, what: str) -> Plan:
+    """Refuse a plan that did not solve, before its policy is used.
+
+    A plan solved with `throw=False` may carry a failure in `plan.result` (a singular
+    Gramian, a failed ODE solve). With concrete values this raises a `ValueError` now;
+    under `jax.jit`, `jax.vmap` or `jax.grad` the check is threaded onto the plan's
+    leaves with `plan.result.error_if`, so it raises when the computation runs instead of
+    being skipped.
+
+    **Arguments:**
+
+    - `plan`: the [`stochplan_jax.Plan`][].
+    - `what`: what the caller cannot do with a failed plan, completing "`plan` did not
+      solve, so ...", e.g. `"its policy has no moments"`.
+
+    **Returns:**
+
+    `plan`, unchanged; use the returned plan, so that a traced check is not dropped.
+    """
+    failed = plan.result != RESULTS.successful
+    if is_concrete(failed):
+        if bool(failed):
+            raise ValueError(f"`plan` did not solve, so {what}: {RESULTS[plan.result]}")
+        return plan
+    return plan.result.error_if(plan, failed)

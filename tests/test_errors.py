@@ -292,6 +292,26 @@ def test_moments_of_a_failed_plan_is_a_clear_error():
         sp.moments(plan)
 
 
+def test_moments_of_a_failed_plan_is_refused_under_jit_and_grad():
+    """Traced, `plan.result` cannot be read: the check runs inside the computation."""
+    import jax
+
+    plan = sp.solve(_uncontrollable_problem(), throw=False)
+    message = r"The Gramian W\(t_k\) of a constrained stage is singular"
+    # under `jax.jit` the error surfaces as JAX's runtime error (eqx.filter_jit: Equinox's)
+    runtime = (eqx.EquinoxRuntimeError, jax.errors.JaxRuntimeError)
+    with pytest.raises(runtime, match=message):
+        jax.jit(lambda p: sp.moments(p).expected_cost)(plan)
+    target = lambda p: p.stages[0].constraint.alpha  # noqa: E731
+
+    def cost(alpha):
+        problem = eqx.tree_at(target, _uncontrollable_problem(), alpha)
+        return sp.moments(sp.solve(problem, throw=False)).expected_cost
+
+    with pytest.raises(runtime, match=message):
+        jax.jit(jax.grad(cost))(np.array([1.0]))
+
+
 def test_grid_may_end_at_the_horizon_up_to_rounding():
     A, B = np.zeros((1, 1)), np.ones((1, 1))
     stages = tuple(sp.Stage(0.7 * (k + 1), A, B, constraint=sp.Constraint([[1.0]], [1.0])) for k in range(3))
