@@ -101,15 +101,15 @@ def main() -> None:
         total = route.count_sequences()
         runs = []
         if total <= args.brute_max:
-            runs.append(("brute", lambda r=route: sp.search_route(r, method="brute")))
+            runs.append(("brute", lambda r=route: sp.search_route(r, method=sp.Brute())))
         runs.append(("exact", lambda r=route: sp.search_route(r)))
         if full:
-            runs.append(("dp", lambda r=route: sp.search_route(r, method="dp")))
+            runs.append(("dp", lambda r=route: sp.search_route(r, method=sp.DP())))
         else:
             runs += [
                 (
                     f"beam K={K}",
-                    lambda r=route, K=K: sp.search_route(r, method="beam", beam_width=K),
+                    lambda r=route, K=K: sp.search_route(r, method=sp.Beam(width=K)),
                 )
                 for K in BEAMS
             ]
@@ -123,7 +123,7 @@ def main() -> None:
             elif res.route == ref.route:
                 gap = "0 (same route)"
             else:
-                gap = f"{(res.value - ref.value) / ref.value:.1e}"
+                gap = f"{float((res.value - ref.value) / ref.value):.1e}"
             kept = "all" if name == "brute" else str(list(res.survivors))
             cells = [
                 f"{N} x {J}",
@@ -135,14 +135,14 @@ def main() -> None:
                 f"{res.sequences_evaluated:,}",
                 f"{res.sweeps:,}",
                 kept,
-                f"{res.value:.10g}",
+                f"{float(res.value):.10g}",
                 gap,
             ]
             print("| " + " | ".join(cells) + " |", flush=True)
         if "brute" in results:
             # the baseline agrees with the exact search
             b, e = results["brute"], results["exact"]
-            assert abs(b.value - e.value) <= 1e-9 * abs(b.value), (b.value, e.value)
+            assert abs(float(b.value - e.value)) <= 1e-9 * abs(float(b.value))
 
 
 if __name__ == "__main__":

@@ -42,6 +42,11 @@ from ._routes._files import read_route_file as read_route_file
 from ._routes._problem import RouteProblem as RouteProblem
 from ._routes._problem import RouteStage as RouteStage
 from ._routes._problem import sequence_problem as sequence_problem
+from ._routes._search import DP as DP
+from ._routes._search import AbstractRouteMethod as AbstractRouteMethod
+from ._routes._search import Beam as Beam
+from ._routes._search import Brute as Brute
+from ._routes._search import Exact as Exact
 from ._routes._search import RouteResult as RouteResult
 from ._routes._search import RouteTails as RouteTails
 from ._routes._search import search_route as search_route

@@ -24,9 +24,12 @@ from ._monte_carlo._run import monte_carlo  # noqa: E402
 from ._policies import Replanning  # noqa: E402
 from ._routes._feedback import reselect_route  # noqa: E402
 from ._routes._files import read_route_file, route_result_dict  # noqa: E402
-from ._routes._search import METHODS, search_route  # noqa: E402
+from ._routes._search import DP, Beam, Brute, Exact, search_route  # noqa: E402
 from ._sweep import FORMULATIONS, solve  # noqa: E402
 from .demo import DEMOS  # noqa: E402
+
+# `--method NAME`: the command line maps names to the library's method objects
+METHODS = {"exact": Exact, "brute": Brute, "dp": DP, "beam": Beam}
 
 
 def _fmt(x) -> str:
@@ -197,11 +200,15 @@ def _route_command(args) -> int:
         raise ValueError(
             f"`--beam-width` applies to `--method beam` only; got --method {args.method}."
         )
+    if args.method == "beam":
+        method = Beam(width=args.beam_width)
+    else:
+        method = METHODS[args.method]()
     name, route = read_route_file(args.file)
-    result = search_route(route, method=args.method, beam_width=args.beam_width)
+    result = search_route(route, method=method)
     mc = None
     if args.paths is not None:
-        if result.method == "brute":
+        if isinstance(result.method, Brute):
             result_for_mc = search_route(route)  # re-selection needs every stage's tails
         else:
             result_for_mc = result

@@ -424,7 +424,7 @@ def route_figure(route, result, mc, *, plane=(0, 2), walls=None, gap: float = 0.
     bx.set_ylabel("node sequence (candidate per stage)")
     bx.set_title(
         f"{result.sequences_evaluated} of {result.sequences_total} sequences "
-        f"evaluated ({result.method}); {mc.n_paths} MC paths",
+        f"evaluated ({result.method.name}); {mc.n_paths} MC paths",
         fontsize=10,
     )
     bx.legend(loc="upper right", fontsize=7)

@@ -66,7 +66,7 @@ def _assert_same_optimum(result, brute, table):
 def test_exact_search_equals_brute_force_and_pruning_keeps_every_prefix_optimum(graph):
     cands, masks, x0, w = graph
     route = _route([[1.0, 0.0]], cands, _lists(masks), x0, w)
-    brute = sp.search_route(route, method="brute")
+    brute = sp.search_route(route, method=sp.Brute())
     table = _table(brute)
     assert len(table) == brute.sequences_total == route.count_sequences()
     exact = sp.search_route(route)
@@ -81,13 +81,13 @@ def test_exact_search_equals_brute_force_and_pruning_keeps_every_prefix_optimum(
             kept = [tuple(map(int, tails.nodes[r])) for r in tails.after[prefix[-1]]]
             best_kept = min(table[prefix + t] for t in kept)
             assert best_kept == pytest.approx(best_all, rel=1e-9, abs=1e-12)
-    wide = sp.search_route(route, method="beam", beam_width=100)
+    wide = sp.search_route(route, method=sp.Beam(width=100))
     assert (wide.route, wide.survivors) == (exact.route, exact.survivors)
     assert wide.value == pytest.approx(exact.value, rel=1e-12)
-    form = sp.search_route(route, pruning="form")
+    form = sp.search_route(route, method=sp.Exact(pruning="form"))
     _assert_same_optimum(form, brute, table)
     assert all(a >= b for a, b in zip(form.survivors, exact.survivors, strict=True))
-    narrow = sp.search_route(route, method="beam", beam_width=1)
+    narrow = sp.search_route(route, method=sp.Beam(width=1))
     assert narrow.value >= brute.value * (1 - 1e-9) - 1e-12
     assert table[narrow.route] == pytest.approx(narrow.value, rel=1e-9, abs=1e-12)
 
@@ -96,9 +96,9 @@ def test_exact_search_equals_brute_force_and_pruning_keeps_every_prefix_optimum(
 def test_identity_C_dynamic_programming_equals_brute_force(graph):
     cands, masks, x0, w = graph
     route = _route(np.eye(2), cands, _lists(masks), x0, w)
-    brute = sp.search_route(route, method="brute")
+    brute = sp.search_route(route, method=sp.Brute())
     table = _table(brute)
-    dp = sp.search_route(route, method="dp")
+    dp = sp.search_route(route, method=sp.DP())
     _assert_same_optimum(dp, brute, table)
     # one tail per node: the cost-to-go depends on the node alone
     assert dp.survivors == (3, 3, 3)
@@ -110,7 +110,7 @@ def test_identity_C_dynamic_programming_equals_brute_force(graph):
 def test_ties_duplicate_candidates_give_equal_values_and_are_pruned():
     cands = [[[1.0], [1.0], [-1.0]]] * 3  # candidates 0 and 1 coincide at every stage
     route = _route([[1.0, 0.0]], cands, [[[0, 1, 2]] * 3] * 2, [0.2, 0.1], 0.5)
-    brute = sp.search_route(route, method="brute")
+    brute = sp.search_route(route, method=sp.Brute())
     table = _table(brute)
     exact = sp.search_route(route)
     _assert_same_optimum(exact, brute, table)
@@ -166,7 +166,7 @@ def test_prune_removes_only_dominated_convex_combinations():
 def test_feedback_reselection_is_no_worse_than_the_open_loop_route():
     route = examples.robot_route()
     result = sp.search_route(route)
-    brute = sp.search_route(route, method="brute")
+    brute = sp.search_route(route, method=sp.Brute())
     assert result.value == pytest.approx(brute.value, rel=1e-10)
     mc = sp.reselect_route(route, result, jax.random.key(0), 2000, dt=0.02, save_paths=5)
     assert mc.open_loop_value == pytest.approx(result.value)
@@ -235,11 +235,11 @@ def test_bad_input_names_the_stage_and_candidate():
         ValueError,
         match=r"method 'dp' needs every `C_k` square.*`stages\[0\].C` has shape \(1, 2\)",
     ):
-        sp.search_route(route, method="dp")
+        sp.search_route(route, method=sp.DP())
     with pytest.raises(
-        ValueError, match=r"`beam_width` must be a positive integer for method 'beam'; got None"
+        ValueError, match=r"`width` must be a positive integer for method 'beam'; got None"
     ):
-        sp.search_route(route, method="beam")
+        sp.Beam(width=None)
     with pytest.raises(ValueError, match=r"`method` must be one of"):
         sp.search_route(route, method="greedy")
     stuck = sp.RouteProblem([0.0, 0.0], 0.0, [_stage(A=np.zeros((2, 2))), _stage(t1=2.0)])

@@ -6,6 +6,7 @@ from typing import Any
 
 from .._io import _array, _check_keys, _file_header, _rethrow, _stage_arrays, read_data_file
 from ._problem import RouteProblem, RouteStage
+from ._search import Beam
 
 _ROUTE_STAGE_KEYS = {"t", "C", "candidates", "successors", "penalty", "dynamics", "cost"}
 
@@ -78,16 +79,18 @@ def route_result_dict(name: str, result, mc=None) -> dict:
 
     **Returns:**
 
-    A JSON-serialisable dict with `"route"`, `"value"`, `"method"`,
-    `"sequences_total"`, `"sequences_evaluated"` and the search's statistics.
+    A JSON-serialisable dict with `"route"`, `"value"`, `"method"` (the method's
+    name), `"beam_width"` (None but for `Beam`), `"sequences_total"`,
+    `"sequences_evaluated"` and the search's statistics.
     """
+    method = result.method
     out = {
         "name": name,
         "formulation": "stagewise",
         "route": list(result.route),
-        "value": result.value,
-        "method": result.method,
-        "beam_width": result.beam_width,
+        "value": float(result.value),
+        "method": method.name,
+        "beam_width": method.width if isinstance(method, Beam) else None,
         "sequences_total": result.sequences_total,
         "sequences_evaluated": result.sequences_evaluated,
         "sweeps": result.sweeps,

@@ -1,18 +1,24 @@
 """The open-loop optimal route: the node sequence minimising $J_0(x_0; j_0..j_{N-1})$.
 
-Four methods, one entry point ([`search_route`][]):
+Four methods, one entry point ([`search_route`][]), each a strategy object that carries
+its own parameters (as diffrax's `adjoint=BacksolveAdjoint()`):
 
-- `"brute"`: every admissible sequence solved by [`stochplan_jax.solve`][], vmapped.
-  The reference; exponential in the number of stages.
-- `"dp"`: when every $C_k$ is square (a node is a full state), discrete dynamic
-  programming over nodes: the best tail after a node depends on the node alone.
-- `"exact"`: backward enumeration of tails with the exact pruning of `_route_prune`.
-- `"beam"`: as `"exact"`, then at most `beam_width` tails are kept after each node (the
-  smallest at the node's reference state): a heuristic for graphs too large for exact
-  search; with a width no smaller than the largest surviving group it is `"exact"`.
+- [`Brute`][stochplan_jax.Brute]`()`: every admissible sequence solved by
+  [`stochplan_jax.solve`][], vmapped. The reference; exponential in the number of stages.
+- [`DP`][stochplan_jax.DP]`()`: when every $C_k$ is square (a node is a full state),
+  discrete dynamic programming over nodes: the best tail after a node depends on the
+  node alone.
+- [`Exact`][stochplan_jax.Exact]`(pruning, rtol)`: backward enumeration of tails with
+  the exact pruning of `_prune`.
+- [`Beam`][stochplan_jax.Beam]`(width, pruning, rtol)`: as `Exact`, then at most `width`
+  tails are kept after each node (the smallest at the node's reference state): a
+  heuristic for graphs too large for exact search; with a width no smaller than the
+  largest surviving group it is `Exact`.
 
 All use the stagewise formulation.
 """
+
+from typing import ClassVar
 
 import diffrax as dfx
 import equinox as eqx
@@ -22,13 +28,97 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from .._augmented import hat
+from .._ode_options import ODEOptions
 from .._problem import Problem
 from .._sweep import solve
 from ._problem import RouteProblem, sequence_batches, with_target
 from ._prune import PRUNINGS, node_frame, prune
-from ._sweep import padded_size, stage_forms, sweep_options
+from ._sweep import padded_size, route_options, stage_forms
 
-METHODS = ("exact", "brute", "dp", "beam")
+
+class AbstractRouteMethod(eqx.Module):
+    """How [`stochplan_jax.search_route`][] searches: `Exact`, `Beam`, `DP` or `Brute`.
+
+    **Class attributes:**
+
+    - `name`: the method's name on the command line and in the result JSON.
+    """
+
+    name: eqx.AbstractClassVar[str]
+
+
+def _check_pruning(pruning) -> None:
+    if pruning not in PRUNINGS:
+        raise ValueError(
+            f"`pruning` must be one of {', '.join(map(repr, PRUNINGS))}; got {pruning!r}."
+        )
+
+
+class Exact(AbstractRouteMethod):
+    """Pruned backward search: exact (the default method).
+
+    Tails are built backward one stage at a time, and a tail is removed after a node only
+    with a certificate that another kept tail (or a convex combination of them) is at
+    least as good for every prefix and every $x_0$.
+
+    **Arguments:**
+
+    - `pruning`: `"node"` (the default) or `"form"`: which dominance test removes tails
+      (see `_prune`); both are exact, `"node"` removes more.
+    - `rtol`: the relative tolerance of the dominance certificate.
+    """
+
+    pruning: str = eqx.field(static=True, default="node")
+    rtol: float = 1e-9
+    name: ClassVar[str] = "exact"
+
+    def __check_init__(self):
+        _check_pruning(self.pruning)
+
+
+class Beam(AbstractRouteMethod):
+    """Pruned backward search keeping at most `width` tails after each node: a heuristic.
+
+    After the exact pruning of [`stochplan_jax.Exact`][], the `width` tails with the
+    smallest cost-to-go at the node's reference state ($x_0$ moved onto
+    $\\{C_k x = \\alpha\\}$) are kept. With a width no smaller than the largest surviving
+    group it is `Exact`.
+
+    **Arguments:**
+
+    - `width`: the beam's width $K \\ge 1$.
+    - `pruning`, `rtol`: as for [`stochplan_jax.Exact`][].
+    """
+
+    width: int = eqx.field(static=True)
+    pruning: str = eqx.field(static=True, default="node")
+    rtol: float = 1e-9
+    name: ClassVar[str] = "beam"
+
+    def __check_init__(self):
+        w = self.width
+        if isinstance(w, bool) or not isinstance(w, (int, np.integer)) or w < 1:
+            raise ValueError(f"`width` must be a positive integer for method 'beam'; got {w!r}.")
+        _check_pruning(self.pruning)
+
+
+class DP(AbstractRouteMethod):
+    """Dynamic programming over nodes, when every $C_k$ is square (a node is a full state).
+
+    The best tail after a node then depends on the node alone: one tail is kept per node.
+    """
+
+    name: ClassVar[str] = "dp"
+
+
+class Brute(AbstractRouteMethod):
+    """Every admissible node sequence solved by [`stochplan_jax.solve`][] (vmapped).
+
+    The reference: exponential in the number of stages. Its result keeps the tails of
+    stage 0 only (the complete sequences).
+    """
+
+    name: ClassVar[str] = "brute"
 
 
 class RouteTails(eqx.Module):
@@ -57,24 +147,25 @@ class RouteResult(eqx.Module):
     **Fields:**
 
     - `route`: the chosen candidate index per stage.
-    - `value`: its stagewise value $J_0(x_0; \\text{route})$.
-    - `method`: `"brute"`, `"dp"`, `"exact"` or `"beam"`; `beam_width` (or None).
+    - `value`: its stagewise value $J_0(x_0; \\text{route})$, a 0-d numpy array (the
+      search compares values on the host; `float(result.value)` for a number).
+    - `method`: the method object used: [`stochplan_jax.Exact`][],
+      [`stochplan_jax.Beam`][], [`stochplan_jax.DP`][] or [`stochplan_jax.Brute`][].
     - `sequences_total`: the number of admissible node sequences.
     - `sequences_evaluated`: the number of complete sequences whose value at $x_0$ was
       computed.
     - `sweeps`: the number of single-stage backward sweeps (brute force: $N$ per sequence).
     - `tails_total`: per stage, the number of admissible tails from that stage.
     - `survivors`: per stage $k$, the number of tails from stage $k$ that were kept (and
-      swept); for `"brute"` all of them.
+      swept); for `Brute()` all of them.
     - `values`: the values at $x_0$ of the complete sequences evaluated
       (`tails[0].nodes` in the same order).
-    - `tails`: one [`stochplan_jax.RouteTails`][] per stage (for `"brute"`, stage 0 only).
+    - `tails`: one [`stochplan_jax.RouteTails`][] per stage (for `Brute()`, stage 0 only).
     """
 
     route: tuple[int, ...] = eqx.field(static=True)
-    value: float = eqx.field(static=True)
-    method: str = eqx.field(static=True)
-    beam_width: int | None = eqx.field(static=True)
+    value: Float[np.ndarray, ""]
+    method: AbstractRouteMethod
     sequences_total: int = eqx.field(static=True)
     sequences_evaluated: int = eqx.field(static=True)
     sweeps: int = eqx.field(static=True)
@@ -87,27 +178,21 @@ class RouteResult(eqx.Module):
 def search_route(
     route: RouteProblem,
     *,
-    method: str = "exact",
-    beam_width: int | None = None,
-    pruning: str = "node",
-    rtol: float = 1e-9,
-    solver: dfx.AbstractSolver = dfx.Dopri8(),
-    stepsize_controller: dfx.AbstractStepSizeController = dfx.PIDController(rtol=1e-12, atol=1e-12),
-    max_steps: int | None = 4096,
+    method: AbstractRouteMethod = Exact(),
+    solver: dfx.AbstractSolver = ODEOptions.solver,
+    stepsize_controller: dfx.AbstractStepSizeController = ODEOptions.stepsize_controller,
+    max_steps: int | None = ODEOptions.max_steps,
 ) -> RouteResult:
     """Find the node sequence minimising the stagewise value from $x_0$.
 
     **Arguments:**
 
     - `route`: the [`stochplan_jax.RouteProblem`][].
-    - `method`: `"exact"` (pruned backward search, the default), `"brute"` (enumerate
-      and solve every sequence), `"dp"` (dynamic programming over nodes, for square
-      $C_k$ only) or `"beam"` (pruned search keeping at most `beam_width` tails after
-      each node).
-    - `beam_width`: the beam's width $K \\ge 1$ (`"beam"` only).
-    - `pruning`: `"node"` (the default) or `"form"`: which dominance test removes tails
-      (see `_route_prune`); both are exact.
-    - `rtol`: the relative tolerance of the dominance certificate.
+    - `method`: [`stochplan_jax.Exact`][]`()` (pruned backward search, the default),
+      [`stochplan_jax.Brute`][]`()` (enumerate and solve every sequence),
+      [`stochplan_jax.DP`][]`()` (dynamic programming over nodes, for square $C_k$ only)
+      or [`stochplan_jax.Beam`][]`(width)` (pruned search keeping at most `width` tails
+      after each node). `Exact` and `Beam` carry the `pruning` test and its `rtol`.
     - `solver`, `stepsize_controller`, `max_steps`: passed to diffrax for the sweeps
       (`solve`'s defaults, so that values agree with `solve` on the sequence problems).
 
@@ -116,37 +201,23 @@ def search_route(
     A [`stochplan_jax.RouteResult`][]. Among sequences of equal value (to rounding) the
     one found first is returned: ties may be broken differently by different methods.
     """
-    if method not in METHODS:
+    if not isinstance(method, AbstractRouteMethod):
         raise ValueError(
-            f"`method` must be one of {', '.join(map(repr, METHODS))}; got {method!r}."
+            "`method` must be one of `stochplan_jax.Exact()`, `Brute()`, `DP()` or "
+            f"`Beam(width)`; got {method!r}."
         )
-    if pruning not in PRUNINGS:
-        raise ValueError(
-            f"`pruning` must be one of {', '.join(map(repr, PRUNINGS))}; got {pruning!r}."
-        )
-    if method == "beam":
-        if (
-            isinstance(beam_width, bool)
-            or not isinstance(beam_width, (int, np.integer))
-            or beam_width < 1
-        ):
-            raise ValueError(
-                f"`beam_width` must be a positive integer for method 'beam'; got {beam_width!r}."
-            )
-    elif beam_width is not None:
-        raise ValueError(f"`beam_width` applies to method 'beam' only; got method {method!r}.")
-    if method == "dp":
+    if isinstance(method, DP):
         for k, s in enumerate(route.stages):
             p, n = s.C.shape
             if p != n:
                 raise ValueError(
                     f"method 'dp' needs every `C_k` square (a node is a full state); "
-                    f"`stages[{k}].C` has shape {(p, n)}. Use method 'exact'."
+                    f"`stages[{k}].C` has shape {(p, n)}. Use `method=Exact()`."
                 )
-    options = sweep_options(solver, stepsize_controller, max_steps)
-    if method == "brute":
+    options = route_options(solver, stepsize_controller, max_steps)
+    if isinstance(method, Brute):
         return _brute_force(route, options)
-    return _backward(route, method, beam_width, pruning, rtol, options)
+    return _backward(route, method, options)
 
 
 def tails_total(route: RouteProblem) -> tuple[int, ...]:
@@ -177,11 +248,18 @@ def _where(problem):
 
 
 @eqx.filter_jit
-def _brute_chunk(problem, values, options):
-    opts = {k: v for k, v in options.items() if k != "dense"}
-
+def _brute_chunk(problem, values, options: ODEOptions):
     def one(v):
-        plan = solve(eqx.tree_at(_where, problem, v), dense=False, **opts)
+        plan = solve(
+            eqx.tree_at(_where, problem, v),
+            solver=options.solver,
+            stepsize_controller=options.stepsize_controller,
+            adjoint=options.adjoint,
+            dt0=options.dt0,
+            max_steps=options.max_steps,
+            dense=False,
+            throw=options.throw,
+        )
         return plan.value, plan.stages[0].Jhat
 
     return jax.vmap(one)(values)
@@ -208,9 +286,8 @@ def _brute_force(route, options) -> RouteResult:
     N = len(route.stages)
     return RouteResult(
         route=tuple(int(j) for j in seqs[best]),
-        value=float(values[best]),
-        method="brute",
-        beam_width=None,
+        value=np.asarray(values[best]),
+        method=Brute(),
         sequences_total=len(seqs),
         sequences_evaluated=len(seqs),
         sweeps=N * len(seqs),
@@ -248,7 +325,7 @@ def _check_finite_values(values, seqs) -> None:
 # -- backward search (exact, dp, beam) -----------------------------------------------------
 
 
-def _backward(route, method, beam_width, pruning, rtol, options) -> RouteResult:
+def _backward(route, method, options) -> RouteResult:
     N, n = len(route.stages), route.n
     starts = [route.t0] + [s.t1 for s in route.stages[:-1]]
     x0hat = np.asarray(hat(route.x0))
@@ -269,7 +346,7 @@ def _backward(route, method, beam_width, pruning, rtol, options) -> RouteResult:
                 tuple(
                     int(i)
                     for i in _select(
-                        forms[valid], C, alphas[j], valid, method, beam_width, pruning, rtol, x0hat
+                        forms[valid], C, alphas[j], valid, method, x0hat
                     )
                 )
             )
@@ -305,9 +382,8 @@ def _backward(route, method, beam_width, pruning, rtol, options) -> RouteResult:
     best = int(np.argmin(values))
     return RouteResult(
         route=tuple(int(j) for j in nodes[best]),
-        value=float(values[best]),
+        value=np.asarray(values[best]),
         method=method,
-        beam_width=beam_width,
         sequences_total=route.count_sequences(),
         sequences_evaluated=len(nodes),
         sweeps=sweeps,
@@ -330,21 +406,21 @@ def _valid_after(route, k, j, nodes) -> np.ndarray:
     return np.flatnonzero(np.isin(nodes[:, 0], succ))
 
 
-def _select(forms, C, alpha, valid, method, beam_width, pruning, rtol, x0hat) -> np.ndarray:
+def _select(forms, C, alpha, valid, method, x0hat) -> np.ndarray:
     """The tails kept after one candidate: indices into the stage's tails."""
     if len(valid) <= 1:
         return valid
-    if method == "dp":
+    if isinstance(method, DP):
         # a node is a full state: compare the tails' cost-to-go at it
         xhat = np.append(np.linalg.solve(C, alpha), 1.0)
         scores = np.einsum("a,rab,b->r", xhat, forms, xhat)
         return valid[[int(np.argmin(scores))]]
-    kept = prune(forms, node_frame(C, alpha, pruning), rtol)
-    if method == "beam" and len(kept) > beam_width:
+    kept = prune(forms, node_frame(C, alpha, method.pruning), method.rtol)
+    if isinstance(method, Beam) and len(kept) > method.width:
         # the reference state: x0 moved onto the node's subspace {C x = alpha}
         x0 = x0hat[:-1]
         xref = x0 + np.linalg.pinv(C) @ (alpha - C @ x0)
         xhat = np.append(xref, 1.0)
         scores = np.einsum("a,rab,b->r", xhat, forms[kept], xhat)
-        kept = np.sort(kept[np.argsort(scores, kind="stable")[:beam_width]])
+        kept = np.sort(kept[np.argsort(scores, kind="stable")[: method.width]])
     return valid[kept]
