@@ -50,8 +50,8 @@ def robot_graph(N: int, J: int, seed: int = 0, full_state: bool = False) -> sp.R
             k + 1.0,
             A,
             B,
-            C,
-            [node(y, k) for y in np.sort(rng.uniform(-3, 3, J))],
+            C=C,
+            candidates=[node(y, k) for y in np.sort(rng.uniform(-3, 3, J))],
             G=G,
             weight=1.0,
         )

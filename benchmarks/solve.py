@@ -152,7 +152,7 @@ def random_problem(n: int, n_stages: int, stage_length: float = 1.0, seed: int =
             stage_length * (k + 1),
             A,
             B,
-            G,
+            G=G,
             Q=np.eye(n),
             constraint=sj.Constraint(C, rng.normal(size=p)),
             penalty=sj.Penalty(0.1),

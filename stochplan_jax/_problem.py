@@ -100,7 +100,7 @@ class Stage(eqx.Module):
 
     Each of `A, B, G, Q, S, R, q, r, rho` is a constant array or a function of time
     returning one (a plain function, or an `eqx.Module` whose array fields are then
-    differentiable).
+    differentiable). Everything after `B` is keyword-only: `Stage(t1, A, B, G=G, R=R)`.
 
     **Arguments:**
 
@@ -132,6 +132,7 @@ class Stage(eqx.Module):
         t1: ArrayLike,
         A: Coefficient,
         B: Coefficient,
+        *,
         G: Coefficient | None = None,
         Q: Coefficient | None = None,
         S: Coefficient | None = None,

@@ -49,12 +49,12 @@ def robot(w1: float = 7.0, w2: float = 1.0) -> Problem:
         3.0,
         A,
         B,
-        G,
+        G=G,
         constraint=Constraint([[1.0, 0, 1.0, 0]], [0.0]),
         penalty=Penalty(w1, position, [-1.0, 1.0]),
     )
     goal = np.array([-1.0, 0, 5.0, 0])
-    stage2 = Stage(6.0, A, B, G, constraint=Constraint(np.eye(4), goal), penalty=Penalty(w2))
+    stage2 = Stage(6.0, A, B, G=G, constraint=Constraint(np.eye(4), goal), penalty=Penalty(w2))
     return Problem(jnp.array([-5.0, 0.0, 1.0, 0.0]), 0.0, (stage1, stage2))
 
 
@@ -98,7 +98,7 @@ def investment(
     G[0, 0, 0] = G[1, 1, 0] = volatility
     C = np.array([[-1.0, 1.0]])
     stages = tuple(
-        Stage(10.0 * (k + 1), A, B, G, constraint=Constraint(C, [a]), penalty=Penalty(weight))
+        Stage(10.0 * (k + 1), A, B, G=G, constraint=Constraint(C, [a]), penalty=Penalty(weight))
         for k, a in enumerate(investment_targets(P0))
     )
     return Problem(jnp.array([P0, P0]), 0.0, stages)
@@ -171,7 +171,7 @@ def chemostat(
         12.0,
         A,
         B,
-        G,
+        G=G,
         R=R,
         constraint=Constraint([[1.0, 0.0, 0.0]], [-1.0]),
         penalty=Penalty(weight),
@@ -182,7 +182,7 @@ def chemostat(
         24.0,
         A,
         B,
-        G,
+        G=G,
         R=R,
         constraint=Constraint([[1.0, 0.0, 0.0]], [0.0]),
         penalty=Penalty(weight),
@@ -346,8 +346,8 @@ def robot_route(weight: float = 1.0, goal_weight: float = 0.1, noise: float = 1.
             2.0 * (k + 1),
             A,
             B,
-            position,
-            [[x, y] for y in ys],
+            C=position,
+            candidates=[[x, y] for y in ys],
             G=G,
             successors=successors[k],
             weight=weight,
@@ -355,5 +355,7 @@ def robot_route(weight: float = 1.0, goal_weight: float = 0.1, noise: float = 1.
         for k, (x, ys) in enumerate(robot_route_gates())
     ]
     goal = [[5.0, 0.0, 0.0, 0.0]]
-    stages.append(RouteStage(8.0, A, B, np.eye(4), goal, G=G, weight=goal_weight))
+    stages.append(
+        RouteStage(8.0, A, B, C=np.eye(4), candidates=goal, G=G, weight=goal_weight)
+    )
     return RouteProblem(jnp.array([-5.0, 0.0, 0.0, 0.0]), 0.0, tuple(stages))

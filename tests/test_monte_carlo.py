@@ -81,7 +81,7 @@ def _scalar_problem():
         1.0,
         [[0.5]],
         [[1.0]],
-        [[[0.8]]],
+        G=[[[0.8]]],
         Q=[[1.0]],
         R=[[1.0]],
         constraint=sp.Constraint([[1.0]], [2.0]),
@@ -442,7 +442,7 @@ def test_diffrax_engine_grid_that_rounds_past_the_stage_end():
     and diffrax refused them ("saveat.ts must lie between t0 and t1")."""
 
     def stage(t1):
-        return sp.Stage(t1, [[0.0]], [[1.0]], [[[0.5]]], constraint=sp.Constraint([[1.0]], [1.0]))
+        return sp.Stage(t1, [[0.0]], [[1.0]], G=[[[0.5]]], constraint=sp.Constraint([[1.0]], [1.0]))
 
     plan = sp.solve(sp.Problem([1.0], 12.0, (stage(24.0),)))
     mc = sp.monte_carlo(

@@ -24,7 +24,8 @@ def _route(C, cands, succ, x0, weight):
     """3 stages x 3 candidates of a noisy double integrator (fixed shapes: one compile)."""
     stages = [
         sp.RouteStage(
-            k + 1.0, A, B, C, cands[k], G=G, successors=succ[k] if k < 2 else None, weight=weight
+            k + 1.0, A, B, C=C, candidates=cands[k], G=G, successors=succ[k] if k < 2 else None,
+            weight=weight,
         )
         for k in range(3)
     ]

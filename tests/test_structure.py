@@ -37,7 +37,7 @@ def test_constant_functions_of_time_match_arrays(robot):
 
     stages = tuple(
         sp.Stage(
-            s.t1, const(s.A), const(s.B), const(s.G),
+            s.t1, const(s.A), const(s.B), G=const(s.G),
             R=const(s.R), constraint=s.constraint, penalty=s.penalty,
         )
         for s in robot.stages
@@ -64,8 +64,8 @@ def _time_varying_problem(amp=0.7):
     B = lambda t: jnp.array([[0.0], [1.0 + 0.5 * jnp.cos(t)]])  # noqa: E731
     Q = lambda t: (1.0 + t) * jnp.eye(n)  # noqa: E731
     G = 0.3 * rng.standard_normal((n, n, 1))
-    s0 = sp.Stage(1.0, A, B, G, Q=Q, constraint=sp.Constraint([[1.0, 0.0]], [0.5]))
-    s1 = sp.Stage(2.0, A, B, G, constraint=sp.Constraint(np.eye(2), [0.0, 0.0]),
+    s0 = sp.Stage(1.0, A, B, G=G, Q=Q, constraint=sp.Constraint([[1.0, 0.0]], [0.5]))
+    s1 = sp.Stage(2.0, A, B, G=G, constraint=sp.Constraint(np.eye(2), [0.0, 0.0]),
                   penalty=sp.Penalty(0.5))
     return sp.Problem(jnp.array([1.0, -0.5]), 0.0, (s0, s1))
 
@@ -114,7 +114,7 @@ def test_identical_stages_share_one_scan_and_match_the_reference():
     A, B = rng.standard_normal((3, 3)) * 0.5, rng.standard_normal((3, 2))
     G = 0.2 * rng.standard_normal((3, 3, 2))
     stages = tuple(
-        sp.Stage(0.5 * (k + 1), A, B, G,
+        sp.Stage(0.5 * (k + 1), A, B, G=G,
                  constraint=sp.Constraint(rng.standard_normal((1, 3)), rng.standard_normal(1)),
                  penalty=sp.Penalty(0.3))
         for k in range(6)

@@ -43,6 +43,9 @@ def _candidate_array(candidates, p: int) -> np.ndarray:
 class RouteStage(eqx.Module):
     """One stage of a route problem: dynamics, cost, `C_k` and its candidate targets.
 
+    Everything after `B` is keyword-only, `C` and `candidates` required:
+    `RouteStage(t1, A, B, C=C, candidates=targets, G=G)`.
+
     **Arguments:**
 
     - `t1`: the stage's end time $t_{k+1}$ (the waypoint's time).
@@ -66,6 +69,7 @@ class RouteStage(eqx.Module):
         t1: ArrayLike,
         A: Coefficient,
         B: Coefficient,
+        *,
         C: ArrayLike,
         candidates,
         G: Coefficient | None = None,
@@ -85,7 +89,18 @@ class RouteStage(eqx.Module):
         constraint = Constraint(C, alphas[0])
         penalty = None if weight is None else Penalty(weight)
         self.template = Stage(
-            t1, A, B, G, Q, S, R, q, r, rho, constraint=constraint, penalty=penalty
+            t1,
+            A,
+            B,
+            G=G,
+            Q=Q,
+            S=S,
+            R=R,
+            q=q,
+            r=r,
+            rho=rho,
+            constraint=constraint,
+            penalty=penalty,
         )
         self.candidates = jnp.asarray(alphas)
         self.successors = None if successors is None else _successor_lists(successors, len(alphas))
