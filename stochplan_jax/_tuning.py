@@ -27,7 +27,8 @@ class Tuned(eqx.Module):
 
     - `problem`: the problem with the tuned leaves (the last iterate with a finite
       objective and gradient).
-    - `params`: the tuned leaves' values, in the structure `params(problem)` returns.
+    - `params`: the tuned leaves' values (not a selector), in the structure that
+      `where(problem)` returns.
     - `value`: the objective at `problem`.
     - `objective`, `grad_norm`: per iterate $0, 1, \\ldots$, the objective and the norm
       of its gradient with respect to the unconstrained parameters.
@@ -56,7 +57,7 @@ def tune(
     problem: Problem,
     objective: Callable[[Problem], Scalar],
     *,
-    params: Callable[[Problem], PyTree],
+    where: Callable[[Problem], PyTree],
     parametrisation: AbstractParametrisation | PyTree = Unconstrained(),
     optimizer: optax.GradientTransformation = optax.adam(1e-2),
     steps: int = 100,
@@ -79,10 +80,11 @@ def tune(
     - `objective`: `problem -> scalar`, differentiable: for instance
       `lambda p: sp.solve(p, dense=False).value`, or an expression in
       `sp.moments(sp.solve(p))`.
-    - `params`: `problem -> leaf or pytree of leaves` naming what to tune, as for
-      `eqx.tree_at`: `lambda p: [s.penalty.weight for s in p.stages]`.
+    - `where`: `problem -> leaf or pytree of leaves` naming what to tune, as for
+      `eqx.tree_at` (and [`stochplan_jax.study`][]):
+      `lambda p: [s.penalty.weight for s in p.stages]`.
     - `parametrisation`: one [`stochplan_jax.AbstractParametrisation`][] for all tuned
-      leaves, or a pytree of them matching `params(problem)`: `Positive()` for weights,
+      leaves, or a pytree of them matching `where(problem)`: `Positive()` for weights,
       `PositiveDefinite()` for `R`, `Interval(a, b)` for a time, `Map(f, f_inv)` for a
       waypoint on a constraint set. Default: unconstrained.
     - `optimizer`: an optax `GradientTransformation`.
@@ -94,10 +96,10 @@ def tune(
 
     A [`stochplan_jax.Tuned`][] with the tuned problem and the history.
     """
-    if not callable(params) or not callable(objective):
+    if not callable(where) or not callable(objective):
         raise ValueError(
-            "`params` must be a function `problem -> leaves` and `objective` a function "
-            f"`problem -> scalar`; got params={params!r}, objective={objective!r}."
+            "`where` must be a function `problem -> leaves` and `objective` a function "
+            f"`problem -> scalar`; got where={where!r}, objective={objective!r}."
         )
     if not isinstance(optimizer, optax.GradientTransformation):
         raise ValueError(
@@ -106,9 +108,9 @@ def tune(
         )
     if not (isinstance(steps, (int, np.integer)) and steps >= 0):
         raise ValueError(f"`steps` must be an integer >= 0; got {steps!r}.")
-    start = params(problem)
+    start = where(problem)
     maps = broadcast_parametrisations(parametrisation, start, "parametrisation")
-    spec = _Spec(params, jax.tree_util.tree_structure(start), tuple(maps))
+    spec = _Spec(where, jax.tree_util.tree_structure(start), tuple(maps))
     u = spec.inverse(start)
     state = optimizer.init(u)
     return _iterate(problem, objective, spec, optimizer, u, state, steps, gtol, progress)

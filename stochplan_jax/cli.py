@@ -225,7 +225,7 @@ def _demo_command(args) -> int:
     from .demo import run_demo
 
     result = run_demo(
-        args.example, paths=args.paths, seed=args.seed, outdir=args.outdir, log=_flush_print
+        args.example, n_paths=args.paths, seed=args.seed, outdir=args.outdir, log=_flush_print
     )
     print()
     print(

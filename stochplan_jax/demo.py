@@ -101,7 +101,7 @@ def comparison_table(example, plan: Plan, mom: Moments, mc: MonteCarlo) -> str:
 def run_demo(
     name: str = "robot",
     *,
-    paths: int = 10_000,
+    n_paths: int = 10_000,
     seed: int = 0,
     outdir: str | Path = "stochplan-demo",
     log: Callable[[str], None] = print,
@@ -112,7 +112,7 @@ def run_demo(
     **Arguments:**
 
     - `name`: `"robot"` (paper Sec. 4), `"investment"` (Sec. 3) or `"chemostat"` (ours).
-    - `paths`: Monte Carlo paths.
+    - `n_paths`: the number of Monte Carlo paths.
     - `seed`: the Monte Carlo seed.
     - `outdir`: where to write `{name}.png`.
     - `log`: called with each progress line and, at the end, the table.
@@ -124,9 +124,9 @@ def run_demo(
     """
     if name not in DEMOS:
         raise ValueError(f"`name` must be one of {DEMOS}; got {name!r}.")
-    if isinstance(paths, bool) or not isinstance(paths, int) or paths < 2:
+    if isinstance(n_paths, bool) or not isinstance(n_paths, int) or n_paths < 2:
         # the figures' standard-error bands need two saved paths at least
-        raise ValueError(f"`paths` must be an integer >= 2; got {paths!r}.")
+        raise ValueError(f"`n_paths` must be an integer >= 2; got {n_paths!r}.")
     from . import plot  # matplotlib only when a figure is drawn
 
     example = examples.example(name)
@@ -137,13 +137,13 @@ def run_demo(
     log("  exact closed-loop moments ...")
     ts = np.linspace(float(problem.t0), float(problem.stages[-1].t1), 121)
     mom = moments(plan, ts)
-    log(f"  Monte Carlo, {paths} paths, Euler-Maruyama, dt = {example.dt:g} ...")
+    log(f"  Monte Carlo, {n_paths} paths, Euler-Maruyama, dt = {example.dt:g} ...")
     mc = monte_carlo(
         plan,
         jax.random.key(seed),
-        n_paths=paths,
+        n_paths=n_paths,
         dt=example.dt,
-        save_paths=min(_SAVED[name], paths),
+        save_paths=min(_SAVED[name], n_paths),
         progress=progress,
     )
     table = comparison_table(example, plan, mom, mc)

@@ -40,5 +40,5 @@ def test_demo_runs_and_prints_the_librarys_numbers(name, tmp_path, capsys):
 def test_run_demo_refuses_bad_arguments(tmp_path):
     with pytest.raises(ValueError, match="`name` must be one of"):
         run_demo("pendulum", outdir=tmp_path)
-    with pytest.raises(ValueError, match="`paths` must be an integer >= 2; got 1"):
-        run_demo("robot", paths=1, outdir=tmp_path)
+    with pytest.raises(ValueError, match="`n_paths` must be an integer >= 2; got 1"):
+        run_demo("robot", n_paths=1, outdir=tmp_path)

@@ -28,7 +28,7 @@ def test_waypoint_on_the_switching_line_matches_a_grid_search(robot):
     tuned = sp.tune(
         robot,
         _value,
-        params=where,
+        where=where,
         parametrisation=on_line,
         optimizer=optax.sgd(0.1),
         steps=60,
@@ -67,7 +67,7 @@ def test_final_spread_meets_a_target_like_bisection(robot):
     tuned = sp.tune(
         robot,
         lambda p: jnp.log(_spread(p) / target) ** 2,
-        params=where,
+        where=where,
         parametrisation=log_space,
         optimizer=optax.sgd(1.5),
         steps=60,
@@ -92,7 +92,7 @@ def test_waypoint_time_matches_a_grid_search(robot):
     tuned = sp.tune(
         robot,
         _value,
-        params=where,
+        where=where,
         parametrisation=sp.Interval(0.5, 5.5),
         optimizer=optax.sgd(0.05),
         steps=100,
@@ -115,7 +115,7 @@ def test_step_is_traced_once_and_constraints_hold(robot):
     tuned = sp.tune(
         robot,
         objective,
-        params=where,
+        where=where,
         parametrisation=(sp.Positive(), sp.PositiveDefinite()),
         optimizer=optax.adam(0.05),
         steps=6,
@@ -143,16 +143,16 @@ def test_interrupted_and_non_finite_runs_keep_their_work(robot, monkeypatch):
         return real(*args)
 
     monkeypatch.setattr(_tuning, "_step", interrupting)
-    tuned = sp.tune(robot, _value, params=where, optimizer=optax.sgd(0.01), steps=10)
+    tuned = sp.tune(robot, _value, where=where, optimizer=optax.sgd(0.01), steps=10)
     assert tuned.status == "interrupted" and tuned.objective.shape == (2,)
     monkeypatch.undo()
 
     blow_up = lambda p: _value(p) + jnp.where(where(p) > 7.02, jnp.nan, 0.0)  # noqa: E731
-    tuned = sp.tune(robot, blow_up, params=where, optimizer=optax.sgd(-0.01), steps=10)
+    tuned = sp.tune(robot, blow_up, where=where, optimizer=optax.sgd(-0.01), steps=10)
     assert tuned.status == "non_finite" and np.all(np.isfinite(tuned.objective))
     assert 7.0 < float(tuned.params) <= 7.02
     with pytest.raises(ValueError, match="not finite at the starting point"):
-        sp.tune(robot, lambda p: jnp.nan * _value(p), params=where, steps=2)
+        sp.tune(robot, lambda p: jnp.nan * _value(p), where=where, steps=2)
 
 
 def test_parametrisations_round_trip_and_refuse_boundaries():
@@ -178,13 +178,13 @@ def test_parametrisations_round_trip_and_refuse_boundaries():
 def test_tune_refuses_bad_arguments(robot):
     where = lambda p: (p.stages[0].penalty.weight, p.stages[1].penalty.weight)  # noqa: E731
     with pytest.raises(ValueError, match=r"one per tuned leaf \(2 leaves\); got 3"):
-        sp.tune(robot, _value, params=where, parametrisation=(sp.Positive(),) * 3)
+        sp.tune(robot, _value, where=where, parametrisation=(sp.Positive(),) * 3)
     with pytest.raises(ValueError, match="`steps` must be an integer >= 0"):
-        sp.tune(robot, _value, params=where, steps=-1)
+        sp.tune(robot, _value, where=where, steps=-1)
     with pytest.raises(ValueError, match="`optimizer` must be an optax GradientTransformation"):
-        sp.tune(robot, _value, params=where, optimizer="adam")
-    with pytest.raises(ValueError, match="`params` must be a function"):
-        sp.tune(robot, _value, params=[1.0])
+        sp.tune(robot, _value, where=where, optimizer="adam")
+    with pytest.raises(ValueError, match="`where` must be a function"):
+        sp.tune(robot, _value, where=[1.0])
 
 
 def test_study_equals_a_loop_and_refuses_bad_values(robot):
