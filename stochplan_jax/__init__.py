@@ -1,5 +1,7 @@
 """stochplan_jax: stochastic trajectory planning for linear SDEs with multiplicative noise."""
 
+import importlib.metadata
+
 from . import examples as examples
 from ._compare import compare_policies as compare_policies
 from ._io import load_problem as load_problem
@@ -58,4 +60,7 @@ from ._sweep import solve as solve
 from ._tuning import Tuned as Tuned
 from ._tuning import tune as tune
 
-__version__ = "0.1.0"
+try:
+    __version__ = importlib.metadata.version("stochplan_jax")
+except importlib.metadata.PackageNotFoundError:  # run from a source tree, not installed
+    __version__ = "0.0.0+unknown"

@@ -5,28 +5,24 @@ import os
 import sys
 
 import jax
+import numpy as np
 
-# The CLI is an entry point, so it may choose the precision: the examples need float64.
-jax.config.update("jax_enable_x64", True)
-
-import numpy as np  # noqa: E402
-
-from . import examples  # noqa: E402
-from ._compare import compare_policies  # noqa: E402
-from ._io import (  # noqa: E402
+from . import examples
+from ._compare import compare_policies
+from ._io import (
     monte_carlo_dict,
     read_problem_file,
     result_dict,
     write_json_atomic,
 )
-from ._moments import moments  # noqa: E402
-from ._monte_carlo._run import monte_carlo  # noqa: E402
-from ._policies import Replanning  # noqa: E402
-from ._routes._feedback import reselect_route  # noqa: E402
-from ._routes._files import read_route_file, route_result_dict  # noqa: E402
-from ._routes._search import DP, Beam, Brute, Exact, search_route  # noqa: E402
-from ._sweep import FORMULATIONS, solve  # noqa: E402
-from .demo import DEMOS  # noqa: E402
+from ._moments import moments
+from ._monte_carlo._run import monte_carlo
+from ._policies import Replanning
+from ._routes._feedback import reselect_route
+from ._routes._files import read_route_file, route_result_dict
+from ._routes._search import DP, Beam, Brute, Exact, search_route
+from ._sweep import FORMULATIONS, solve
+from .demo import DEMOS
 
 # `--method NAME`: the command line maps names to the library's method objects
 METHODS = {"exact": Exact, "brute": Brute, "dp": DP, "beam": Beam}
@@ -270,19 +266,22 @@ def _count(text: str) -> int:
 
 
 def _one_cpu_device_per_core() -> None:
-    """Ask XLA for one CPU device per core, if JAX has not started its backends yet.
+    """Ask JAX for one CPU device per core, if it has not started its backends yet.
 
     `monte_carlo` spreads its chunks over the devices, and a single XLA CPU device does
     not keep two cores busy (measured 1.6x with 2 devices on 2 cores; see
     benchmarks/README.md). Nothing changes for GPUs or for `solve`, and nothing happens
-    when the user has set the device count or JAX is already running.
+    when the user has set the device count (`XLA_FLAGS` or `JAX_NUM_CPU_DEVICES`) or JAX
+    is already running (or too old to have the `jax_num_cpu_devices` option).
     """
     flags = os.environ.get("XLA_FLAGS", "")
-    started = getattr(getattr(jax._src, "xla_bridge", None), "backends_are_initialized", None)
-    if "xla_force_host_platform_device_count" in flags or started is None or started():
+    count = getattr(jax.config, "jax_num_cpu_devices", None)
+    if "xla_force_host_platform_device_count" in flags or count is None or count > 0:
         return
-    count = os.cpu_count() or 1
-    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
+    try:
+        jax.config.update("jax_num_cpu_devices", os.cpu_count() or 1)
+    except RuntimeError:  # the backends are running: the device count is fixed
+        pass
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -296,6 +295,9 @@ def main(argv: list[str] | None = None) -> int:
 
     The exit status: 0 on success, 2 on bad input.
     """
+    # an entry point chooses the precision (the library never does): the examples need
+    # float64. Here, not at import, so that importing this module changes nothing.
+    jax.config.update("jax_enable_x64", True)
     parser = argparse.ArgumentParser(
         prog="stochplan", description="Stochastic trajectory planning (stochplan_jax)."
     )

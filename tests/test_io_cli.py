@@ -100,3 +100,16 @@ def test_console_script_runs():
     )
     assert proc.returncode == 0, proc.stderr
     assert "robot" in proc.stdout and "value" in proc.stdout
+
+
+def test_importing_the_cli_changes_no_jax_setting_and_main_enables_float64(monkeypatch, tmp_path):
+    import importlib
+
+    import jax
+
+    calls = []
+    monkeypatch.setattr(jax.config, "update", lambda name, value: calls.append((name, value)))
+    importlib.reload(cli)  # the module's top level, run again: no setting may change
+    assert calls == []
+    assert cli.main(["solve", str(tmp_path / "missing.json")]) == 2
+    assert calls[0] == ("jax_enable_x64", True)  # the entry point, before any work
