@@ -1,5 +1,7 @@
 """stochplan_jax: stochastic trajectory planning for linear SDEs with multiplicative noise."""
 
+import importlib.metadata
+
 from . import examples as examples
 from ._compare import compare_policies as compare_policies
 from ._io import load_problem as load_problem
@@ -34,6 +36,9 @@ from ._parametrisations import Map as Map
 from ._parametrisations import Positive as Positive
 from ._parametrisations import PositiveDefinite as PositiveDefinite
 from ._parametrisations import Unconstrained as Unconstrained
+from ._policies import AbstractPolicy as AbstractPolicy
+from ._policies import Optimal as Optimal
+from ._policies import Replanning as Replanning
 from ._problem import Constraint as Constraint
 from ._problem import Penalty as Penalty
 from ._problem import Problem as Problem
@@ -44,6 +49,11 @@ from ._routes._files import read_route_file as read_route_file
 from ._routes._problem import RouteProblem as RouteProblem
 from ._routes._problem import RouteStage as RouteStage
 from ._routes._problem import sequence_problem as sequence_problem
+from ._routes._search import DP as DP
+from ._routes._search import AbstractRouteMethod as AbstractRouteMethod
+from ._routes._search import Beam as Beam
+from ._routes._search import Brute as Brute
+from ._routes._search import Exact as Exact
 from ._routes._search import RouteResult as RouteResult
 from ._routes._search import RouteTails as RouteTails
 from ._routes._search import search_route as search_route
@@ -55,4 +65,7 @@ from ._sweep import solve as solve
 from ._tuning import Tuned as Tuned
 from ._tuning import tune as tune
 
-__version__ = "0.1.0"
+try:
+    __version__ = importlib.metadata.version("stochplan_jax")
+except importlib.metadata.PackageNotFoundError:  # run from a source tree, not installed
+    __version__ = "0.0.0+unknown"

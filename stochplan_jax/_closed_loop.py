@@ -87,15 +87,5 @@ def _loop(c: Coefficients, Uu) -> ClosedLoop:
     return ClosedLoop(F, Uu, 0.5 * (cost + cost.T))
 
 
-POLICIES = ("optimal", "replanning")
-
-
-def check_policy(policy: str, plan) -> None:
-    """A clear error for a `policy` argument that is unknown or does not fit `plan`."""
-    if policy not in POLICIES:
-        raise ValueError(f"`policy` must be 'optimal' or 'replanning'; got {policy!r}.")
-    if policy == "replanning" and plan.formulation != "stagewise":
-        raise ValueError(
-            "`policy='replanning'` re-solves the stagewise multiplier from the current "
-            f"state; it needs a stagewise plan, got a {plan.formulation} one."
-        )
+# Transitional (issue 14): `monte_carlo` still names its policy by a string. Once it
+# takes the objects of `_policies` (and calls `_policies.check_policy`), remove these two.

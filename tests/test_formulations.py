@@ -168,13 +168,13 @@ def test_replanning_equals_the_optimum_without_noise_and_costs_more_with_it(robo
         (jnp.zeros_like(robot.stages[0].G), jnp.zeros_like(robot.stages[1].G)),
     )
     plan = sp.solve(quiet)
-    mom = sp.moments(plan, policy="replanning", replanning_cutoff=1e-2)
+    mom = sp.moments(plan, policy=sp.Replanning(cutoff=1e-2))
     assert float(mom.expected_cost) == pytest.approx(float(plan.value), rel=1e-7)
     # with noise, by Monte Carlo (the fast engine; the gain at each step's left end).
     # Euler's bias near a waypoint, where the gain is ~1/dt, is O(dt): at dt = 1e-2 the
     # final velocity's mean is off by 0.04, at 1e-3 by 0.004 (measured)
     noisy = sp.solve(robot)
-    mc = sp.monte_carlo(noisy, jax.random.key(4), n_paths=4096, dt=1e-3, policy="replanning")
+    mc = sp.monte_carlo(noisy, jax.random.key(4), n_paths=4096, dt=1e-3, policy=sp.Replanning())
     assert float(mc.cost_mean) - 4 * float(mc.cost_stderr) > float(noisy.value)
     for k in (1, 2):
         C, alpha = robot.stages[k - 1].constraint.C, robot.stages[k - 1].constraint.alpha
@@ -185,18 +185,21 @@ def test_replanning_equals_the_optimum_without_noise_and_costs_more_with_it(robo
 
 def test_policy_arguments_are_checked(robot):
     plan = sp.solve(robot)
-    with pytest.raises(ValueError, match=r"`policy` must be 'optimal' or 'replanning'; got 'x'"):
+    with pytest.raises(
+        ValueError,
+        match=r"`policy` must be `stochplan_jax.Optimal\(\)` or `stochplan_jax.Replanning\(cutoff\)`; got 'x'",
+    ):
         sp.moments(plan, policy="x")
     with pytest.raises(ValueError, match=r"needs a stagewise plan, got a precommitted one"):
-        sp.moments(sp.solve(robot, formulation=PRE), policy="replanning")
-    with pytest.raises(ValueError, match=r"`replanning_cutoff` must be in \(0, 0.5\); got 0.0"):
-        sp.moments(plan, policy="replanning", replanning_cutoff=0.0)
+        sp.moments(sp.solve(robot, formulation=PRE), policy=sp.Replanning())
+    with pytest.raises(ValueError, match=r"`cutoff` must be in \(0, 0.5\); got 0.0"):
+        sp.Replanning(cutoff=0.0)
     with pytest.raises(ValueError, match=r"runs on the `EulerMaruyama` engine.*DiffraxEngine"):
         sp.monte_carlo(
             plan,
             jax.random.key(0),
             n_paths=8,
             dt=0.1,
-            policy="replanning",
+            policy=sp.Replanning(),
             engine=sp.DiffraxEngine(),
         )

@@ -81,7 +81,7 @@ def _scalar_problem():
         1.0,
         [[0.5]],
         [[1.0]],
-        [[[0.8]]],
+        G=[[[0.8]]],
         Q=[[1.0]],
         R=[[1.0]],
         constraint=sp.Constraint([[1.0]], [2.0]),
@@ -258,7 +258,7 @@ class _PathByPath(sp.AbstractEngine):
                 cost = cost + tb.h * jnp.einsum("pa,ab,pb->p", z, tb.cost[j], z)
                 dx = tb.h * z @ tb.F[j].T
                 if keys is not None:
-                    dZ = jax.vmap(lambda k, s=step: jax.random.normal(jax.random.fold_in(k, s), (block, tb.G.shape[-1])))(keys)
+                    dZ = jax.vmap(lambda k, s=step, d=tb.G.shape[-1]: jax.random.normal(jax.random.fold_in(k, s), (block, d)))(keys)
                     dx = dx + jnp.sqrt(tb.h) * jnp.einsum("pi,iac,pc->pa", x, tb.G, dZ.reshape(n_paths, -1))
                 x, step = x + dx, step + 1
             if tb.penalty is not None:
@@ -294,7 +294,7 @@ def test_a_third_engine_from_the_base_class_alone():
     assert np.all(np.abs(mine.mean - fast.mean) <= 4 * se + 1e-12)
     # the traits are enforced: this engine cannot run the re-planning policy
     with pytest.raises(ValueError, match="needs an engine that supports it.*got _PathByPath"):
-        sp.monte_carlo(robot, jax.random.key(0), engine=_PathByPath(), policy="replanning", **kw)
+        sp.monte_carlo(robot, jax.random.key(0), engine=_PathByPath(), policy=sp.Replanning(), **kw)
 
 
 @pytest.mark.parametrize(
@@ -510,7 +510,7 @@ def test_diffrax_engine_grid_that_rounds_past_the_stage_end():
     and diffrax refused them ("saveat.ts must lie between t0 and t1")."""
 
     def stage(t1):
-        return sp.Stage(t1, [[0.0]], [[1.0]], [[[0.5]]], constraint=sp.Constraint([[1.0]], [1.0]))
+        return sp.Stage(t1, [[0.0]], [[1.0]], G=[[[0.5]]], constraint=sp.Constraint([[1.0]], [1.0]))
 
     plan = sp.solve(sp.Problem([1.0], 12.0, (stage(24.0),)))
     mc = sp.monte_carlo(

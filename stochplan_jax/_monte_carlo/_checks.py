@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import PRNGKeyArray
 
-from .._closed_loop import check_policy
+from .._policies import AbstractPolicy, Replanning, check_policy
 from ._engine.base import AbstractEngine
 from ._functionals import AbstractPathFunctional
 
@@ -75,14 +75,12 @@ def check_engine(engine) -> AbstractEngine:
     return engine
 
 
-def check_run_policy(policy, plan, engine: AbstractEngine) -> bool:
-    """Check `policy` against the plan and the engine; whether it is the re-planning one."""
+def check_run_policy(policy: AbstractPolicy, plan, engine: AbstractEngine) -> None:
+    """Check `policy` against the plan and the engine."""
     check_policy(policy, plan)
-    replanning = policy == "replanning"
-    if replanning and not engine.supports_replanning:
+    if isinstance(policy, Replanning) and not engine.supports_replanning:
         raise ValueError(
-            "`policy='replanning'` needs an engine that supports it, such as "
+            "`policy=Replanning()` needs an engine that supports it, such as "
             "`EulerMaruyama` (its gain, evaluated at each step's left end, stays finite); "
             f"got {engine.name}."
         )
-    return replanning

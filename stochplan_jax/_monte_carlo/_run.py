@@ -18,7 +18,8 @@ import numpy as np
 from jaxtyping import PRNGKeyArray
 
 from .._custom_types import is_concrete
-from .._solution import RESULTS, Plan
+from .._policies import AbstractPolicy, Optimal
+from .._solution import Plan, check_plan
 from . import _checkpoint
 from ._checks import (
     check_dt,
@@ -53,7 +54,7 @@ def monte_carlo(
     devices: list | None = None,
     checkpoint: str | os.PathLike | None = None,
     progress: bool = False,
-    policy: str = "optimal",
+    policy: AbstractPolicy = Optimal(),
 ) -> MonteCarlo:
     """Simulate the optimal stagewise policy and estimate its statistics by Monte Carlo.
 
@@ -89,23 +90,22 @@ def monte_carlo(
       interrupted run loses at most one chunk.
     - `progress`: show a progress bar over chunks (tqdm).
 
-    - `policy`: `"optimal"` (the plan's policy) or `"replanning"` (stagewise plans, the
-      `EulerMaruyama` engine): the multiplier re-solved from the path's current state at
-      the left end of every step, the paper's "equivalent feedback form". It is not
-      optimal under noise; its gain grows like $1/(t_{k+1} - t)$ and is evaluated at
-      most one step before each waypoint, so the last step before a constrained
-      waypoint nearly pins the output there. Its expected cost depends on `dt` through
-      that last step (and diverges like $\\log(1/dt)$ where noise acts on a pinned
-      output at its waypoint): report it with its `dt`.
-
+    - `policy`: [`stochplan_jax.Optimal`][]`()` (the plan's policy) or
+      [`stochplan_jax.Replanning`][]`()` (stagewise plans, an engine that supports it
+      such as `EulerMaruyama`; its `cutoff` is not used here): the multiplier re-solved
+      from the path's current state at the left end of every step, the paper's
+      "equivalent feedback form". It is not optimal under noise; its gain grows like
+      $1/(t_{k+1} - t)$ and is evaluated at most one step before each waypoint, so the
+      last step before a constrained waypoint nearly pins the output there. Its
+      expected cost depends on `dt` through that last step (and diverges like
+      $\\log(1/dt)$ where noise acts on a pinned output at its waypoint): report it
+      with its `dt`.
     **Returns:**
 
     A [`stochplan_jax.MonteCarlo`][].
     """
     # -- arguments, checked before any work
-    failed = plan.result != RESULTS.successful
-    if is_concrete(failed) and bool(failed):
-        raise ValueError(f"`plan` did not solve, so it has no policy: {RESULTS[plan.result]}")
+    plan = check_plan(plan, "it has no policy")
     for sol in plan.stages:
         sol._dense(sol.t1)
     n_paths = positive_int(n_paths, "n_paths")
@@ -120,7 +120,7 @@ def monte_carlo(
         )
     key = check_key(key)
     functionals = check_functionals(functionals)
-    replanning = check_run_policy(policy, plan, engine)
+    check_run_policy(policy, plan, engine)
     traced = not all(is_concrete(x) for x in jax.tree.leaves(plan))
     devices = _devices(devices, traced, checkpoint)
     steps = stage_steps(plan, dt)
@@ -129,7 +129,7 @@ def monte_carlo(
 
     # -- the grid, the tables and the noise-free path (the statistics' shift)
     problem = plan.problem
-    tables = stage_tables(plan, steps, replanning)
+    tables = stage_tables(plan, steps, policy)
     q = lay.units_per_path
     impl = str(jax.random.key_impl(key))
     spec = ChunkSpec(engine=engine, functionals=functionals, units_per_path=q, key_impl=impl)
@@ -162,7 +162,7 @@ def monte_carlo(
                 "block": BLOCK,
                 "chunk_blocks": lay.chunk_blocks,
                 "antithetic": bool(antithetic),
-                "policy": policy,
+                "policy": policy.name,
                 "engine": repr(engine),
                 "functionals": [name for name, _ in functionals],
                 "key": np.asarray(inputs.key_data).tolist(),

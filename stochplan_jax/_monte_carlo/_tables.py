@@ -19,8 +19,9 @@ from jaxtyping import Array, Float, Int
 
 from .._augmented import CoefficientSource, coefficient_source
 from .._checks import concrete_numpy
-from .._closed_loop import ClosedLoop, closed_loop, replanning_loop
+from .._closed_loop import ClosedLoop, closed_loop
 from .._custom_types import Scalar, is_function
+from .._policies import AbstractPolicy, Optimal, Replanning
 from .._solution import Plan, StageSolution
 
 
@@ -87,7 +88,8 @@ class StageTable(eqx.Module):
     - `multiplier_map`: $\\Lambda_k$, `(p, n+1)` (branched: `(B, p, n+1)`), if a
       multiplier is computed at $t_k$ and a constraint lies ahead, else None;
       `segment_start`: whether the stage starts a segment (the multiplier is then
-      computed from the path's $\\hat x(t_k)$; otherwise the previous one is held).
+      computed from the path's $\\hat x(t_k)$; otherwise the previous one is held;
+      under the re-planning policy every stage starts one, with no multiplier).
     - `penalty`: a [`WaypointPenalty`][] at $t_{k+1}$, or None.
     - `policy`: the stage's [`StagePolicy`][] in continuous time (None for branched
       tables and under the re-planning policy).
@@ -171,30 +173,33 @@ def noise_pattern(G) -> tuple[tuple[int, int, int], ...] | None:
     return None if G is None else tuple(map(tuple, np.argwhere(G != 0).tolist()))
 
 
-def stage_tables(plan: Plan, steps: list[int], replanning: bool = False) -> tuple[StageTable, ...]:
+def stage_tables(
+    plan: Plan, steps: list[int], policy: AbstractPolicy = Optimal()
+) -> tuple[StageTable, ...]:
     """Tabulate the closed loop of every stage of `plan` on its grid.
 
     **Arguments:**
 
     - `plan`: a successful dense plan.
     - `steps`: per stage, its number of steps (see [`stage_steps`][]).
-    - `replanning`: tabulate the re-planning policy instead of the plan's: the
-      multiplier re-solved from the current state at every step's left end (see
-      [`stochplan_jax.moments`][]).
+    - `policy`: the policy tabulated: the plan's own (`Optimal()`), or `Replanning()`,
+      the multiplier re-solved from the current state at every step's left end (see
+      [`stochplan_jax.moments`][]); every stage then starts a segment, with no held
+      multiplier.
 
     **Returns:**
 
     One [`StageTable`][] per stage.
     """
     patterns = tuple(noise_pattern(stage.G) for stage in plan.problem.stages)
-    return _plan_tables(plan, tuple(steps), patterns, replanning)
+    return _plan_tables(plan, tuple(steps), patterns, policy)
 
 
 @eqx.filter_jit
 def _plan_tables(
-    plan: Plan, steps: tuple[int, ...], patterns: tuple, replanning: bool
+    plan: Plan, steps: tuple[int, ...], patterns: tuple, policy: AbstractPolicy
 ) -> tuple[StageTable, ...]:
-    loop_fn = replanning_loop if replanning else closed_loop
+    replanning = isinstance(policy, Replanning)
     tables = []
     for stage, sol, n_steps, pattern in zip(
         plan.problem.stages, plan.stages, steps, patterns, strict=True
@@ -204,7 +209,7 @@ def _plan_tables(
         source = coefficient_source(stage)
 
         def at(t, sol=sol, source=source):
-            return loop_fn(sol, source(t), t)
+            return policy.loop(sol, source(t), t)
 
         loop = jax.vmap(at)(ts)
         constant = source.frozen is not None

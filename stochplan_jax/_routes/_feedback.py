@@ -38,9 +38,10 @@ from .._monte_carlo._tables import (
     grid_steps,
     noise_pattern,
 )
+from .._ode_options import ODEOptions
 from ._problem import RouteProblem
 from ._search import RouteResult
-from ._sweep import stage_loop_tables, sweep_options
+from ._sweep import route_options, stage_loop_tables
 
 
 class RouteMonteCarlo(eqx.Module):
@@ -226,17 +227,17 @@ def reselect_route(
     *,
     dt: float = 1e-2,
     save_paths: int = 20,
-    solver: dfx.AbstractSolver = dfx.Dopri8(),
-    stepsize_controller: dfx.AbstractStepSizeController = dfx.PIDController(rtol=1e-12, atol=1e-12),
-    max_steps: int | None = 4096,
+    solver: dfx.AbstractSolver = ODEOptions.solver,
+    stepsize_controller: dfx.AbstractStepSizeController = ODEOptions.stepsize_controller,
+    max_steps: int | None = ODEOptions.max_steps,
 ) -> RouteMonteCarlo:
     """Feedback re-selection against the open-loop route, by Monte Carlo.
 
     **Arguments:**
 
     - `route`: the [`stochplan_jax.RouteProblem`][].
-    - `result`: a [`stochplan_jax.RouteResult`][] of a backward search (`"exact"`,
-      `"dp"` or `"beam"`): its kept tails are the tails re-selection chooses from.
+    - `result`: a [`stochplan_jax.RouteResult`][] of a backward search (`Exact()`,
+      `DP()` or `Beam(width)`): its kept tails are the tails re-selection chooses from.
     - `key`: a PRNG key; both policies use the same normals, path by path, and the
       open-loop route's paths are those of [`stochplan_jax.monte_carlo`][] on the
       sequence problem with this key.
@@ -253,15 +254,15 @@ def reselect_route(
     """
     if len(result.tails) != len(route.stages):
         raise ValueError(
-            f"`result` must come from a backward search (method 'exact', 'dp' or 'beam'), "
-            f"which keeps the tails of every stage; got method {result.method!r}."
+            "`result` must come from a backward search (method `Exact()`, `DP()` or "
+            f"`Beam(width)`), which keeps the tails of every stage; got {result.method.name!r}."
         )
     if isinstance(n_paths, bool) or not isinstance(n_paths, (int, np.integer)) or n_paths < 2:
         raise ValueError(f"`n_paths` must be an integer >= 2; got {n_paths!r}.")
     dt = check_dt(dt)
     key = check_key(key)
     save = int(min(max(save_paths, 1), n_paths, BLOCK))
-    options = sweep_options(solver, stepsize_controller, max_steps)
+    options = route_options(solver, stepsize_controller, max_steps)
     tables, rules, _ = _route_tables(route, result, dt, options)
     pair = _Pair(
         x0=route.x0,
