@@ -68,7 +68,8 @@ def read_data_file(path: Path, kind: str) -> Any:
         raise ValueError(f"`{path}` is not valid JSON: {e}") from None
 
 
-def _check_keys(data: Any, allowed: set, path: str) -> dict:
+def check_keys(data: Any, allowed: set, path: str) -> dict:
+    """`data` as a dict whose keys are all in `allowed`, else an error naming `path`."""
     where = path or "the top level"
     if not isinstance(data, dict):
         raise ValueError(f"`{where}` must be a table/object; got {type(data).__name__}.")
@@ -81,7 +82,7 @@ def _check_keys(data: Any, allowed: set, path: str) -> dict:
     return data
 
 
-def _array(value: Any, path: str) -> np.ndarray:
+def file_array(value: Any, path: str) -> np.ndarray:
     """A nested list of numbers as a float array, or an error naming the key path."""
 
     def bad(v) -> bool:
@@ -100,30 +101,31 @@ def _array(value: Any, path: str) -> np.ndarray:
     return arr
 
 
-def _rethrow(path: str, build, *args, **kwargs):
+def rethrow(path: str, build, *args, **kwargs):
+    """`build(*args, **kwargs)`, its `ValueError` prefixed with the file's key `path`."""
     try:
         return build(*args, **kwargs)
     except ValueError as e:
         raise ValueError(f"{path}: {e}") from None
 
 
-def _file_header(data: dict, default_name: str) -> tuple:
+def file_header(data: dict, default_name: str) -> tuple:
     """The parts shared by problem and route files: `(name, x0, t0, base, stages)`.
 
     `base` maps each top-level dynamics or cost key to `(value, key path)`, the defaults
     of every stage; `stages` is the raw, non-empty list of stage dicts.
     """
-    _check_keys(data, _TOP_KEYS, "")
+    check_keys(data, _TOP_KEYS, "")
     name = data.get("name", default_name)
     if not isinstance(name, str):
         raise ValueError(f"`name` must be a string; got {name!r}.")
     for key in ("x0", "stages"):
         if key not in data:
             raise ValueError(f"Missing required key `{key}`.")
-    x0 = _array(data["x0"], "x0")
-    t0 = _array(data.get("t0", 0.0), "t0")
-    dynamics = _check_keys(data.get("dynamics", {}), _DYNAMICS_KEYS, "dynamics")
-    cost = _check_keys(data.get("cost", {}), _COST_KEYS, "cost")
+    x0 = file_array(data["x0"], "x0")
+    t0 = file_array(data.get("t0", 0.0), "t0")
+    dynamics = check_keys(data.get("dynamics", {}), _DYNAMICS_KEYS, "dynamics")
+    cost = check_keys(data.get("cost", {}), _COST_KEYS, "cost")
     base = {k: (v, f"dynamics.{k}") for k, v in dynamics.items()}
     base |= {k: (v, f"cost.{k}") for k, v in cost.items()}
     stages = data["stages"]
@@ -134,12 +136,12 @@ def _file_header(data: dict, default_name: str) -> tuple:
 
 def problem_from_dict(data: dict, default_name: str = "problem") -> tuple[str, Problem]:
     """Build `(name, problem)` from the parsed contents of a problem file."""
-    name, x0, t0, base, stages = _file_header(data, default_name)
+    name, x0, t0, base, stages = file_header(data, default_name)
     built = tuple(_stage_from_dict(s, base, f"stages[{k}]") for k, s in enumerate(stages))
-    return name, _rethrow("problem", Problem, x0, t0, built)
+    return name, rethrow("problem", Problem, x0, t0, built)
 
 
-def _stage_arrays(data: dict, base: dict, path: str) -> tuple[dict, dict]:
+def stage_arrays(data: dict, base: dict, path: str) -> tuple[dict, dict]:
     """A stage's dynamics and cost: the file's defaults, then the stage's overrides.
 
     Returns `(fields, arrays)`: each key's `(value, key path)` (to name the key in a later
@@ -147,7 +149,7 @@ def _stage_arrays(data: dict, base: dict, path: str) -> tuple[dict, dict]:
     """
     fields = dict(base)
     for group, keys in (("dynamics", _DYNAMICS_KEYS), ("cost", _COST_KEYS)):
-        local = _check_keys(data.get(group, {}), keys, f"{path}.{group}")
+        local = check_keys(data.get(group, {}), keys, f"{path}.{group}")
         fields |= {k: (v, f"{path}.{group}.{k}") for k, v in local.items()}
     for key in ("A", "B"):
         if key not in fields:
@@ -155,35 +157,35 @@ def _stage_arrays(data: dict, base: dict, path: str) -> tuple[dict, dict]:
                 f"Missing `{path}.dynamics.{key}`: give `dynamics.{key}` at the top level "
                 "or in the stage."
             )
-    return fields, {k: _array(v, where) for k, (v, where) in fields.items()}
+    return fields, {k: file_array(v, where) for k, (v, where) in fields.items()}
 
 
 def _stage_from_dict(data: Any, base: dict, path: str) -> Stage:
-    _check_keys(data, _STAGE_KEYS, path)
+    check_keys(data, _STAGE_KEYS, path)
     if "t" not in data:
         raise ValueError(f"Missing required key `{path}.t` (the stage's end time).")
-    fields, arrays = _stage_arrays(data, base, path)
+    fields, arrays = stage_arrays(data, base, path)
     constraint = penalty = None
     if "constraint" in data:
-        c = _check_keys(data["constraint"], _CONSTRAINT_KEYS, f"{path}.constraint")
+        c = check_keys(data["constraint"], _CONSTRAINT_KEYS, f"{path}.constraint")
         for key in ("C", "alpha"):
             if key not in c:
                 raise ValueError(f"Missing required key `{path}.constraint.{key}`.")
-        constraint = _rethrow(
+        constraint = rethrow(
             f"{path}.constraint",
             Constraint,
-            _array(c["C"], f"{path}.constraint.C"),
-            _array(c["alpha"], f"{path}.constraint.alpha"),
+            file_array(c["C"], f"{path}.constraint.C"),
+            file_array(c["alpha"], f"{path}.constraint.alpha"),
         )
     if "penalty" in data:
-        pen = _check_keys(data["penalty"], _PENALTY_KEYS, f"{path}.penalty")
+        pen = check_keys(data["penalty"], _PENALTY_KEYS, f"{path}.penalty")
         if "weight" not in pen:
             raise ValueError(f"Missing required key `{path}.penalty.weight`.")
-        opt = {k: _array(pen[k], f"{path}.penalty.{k}") for k in ("C", "beta") if k in pen}
-        penalty = _rethrow(
-            f"{path}.penalty", Penalty, _array(pen["weight"], f"{path}.penalty.weight"), **opt
+        opt = {k: file_array(pen[k], f"{path}.penalty.{k}") for k in ("C", "beta") if k in pen}
+        penalty = rethrow(
+            f"{path}.penalty", Penalty, file_array(pen["weight"], f"{path}.penalty.weight"), **opt
         )
-    t1 = _array(data["t"], f"{path}.t")
+    t1 = file_array(data["t"], f"{path}.t")
     try:
         return Stage(t1, constraint=constraint, penalty=penalty, **arrays)
     except ValueError as e:

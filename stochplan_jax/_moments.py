@@ -23,7 +23,7 @@ from ._ode_options import ODEOptions
 from ._policies import AbstractPolicy, Optimal, Replanning, check_policy
 from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
-from ._solution import RESULTS, Plan, check_plan
+from ._solution import RESULTS, Plan, check_dense, check_plan
 
 
 class Moments(eqx.Module):
@@ -180,8 +180,7 @@ def moments(
     plan = check_plan(plan, "its policy has no moments")
     if ts is not None:  # checked here, outside jit, while the values are visible
         ts = _check_grid(ts, plan.problem.t0, plan.problem.stages[-1].t1)
-    for sol in plan.stages:
-        sol._dense(sol.t1)  # a clear error now if the plan has no dense solution
+    check_dense(plan)  # a clear error now if the plan has no dense solution
     options = ODEOptions(
         solver=solver,
         stepsize_controller=stepsize_controller,

@@ -86,11 +86,7 @@ class StageSolution(eqx.Module):
     segment_start: bool = eqx.field(static=True)
 
     def _dense(self, t: ArrayLike):
-        if self.riccati is None:
-            raise ValueError(
-                "This plan has no dense solution: call `solve(problem, dense=True)` "
-                "(the default) to evaluate P(t), N(t), W(t), the policy or the moments."
-            )
+        check_dense(self)
         p = 0 if self.Nhat0 is None else self.Nhat0.shape[1]
         s = (jnp.asarray(t) - self.t0) / (self.t1 - self.t0)  # the sweep's normalised time
         return unpack_riccati(self.riccati.evaluate(s), self.Phat0.shape[0], p)
@@ -321,3 +317,18 @@ def check_plan(plan: Plan, what: str) -> Plan:
             raise ValueError(f"`plan` did not solve, so {what}: {RESULTS[plan.result]}")
         return plan
     return plan.result.error_if(plan, failed)
+
+
+def check_dense(solution: "Plan | StageSolution") -> None:
+    """Refuse a plan (or stage solution) solved with `dense=False` where `P(t)` is needed.
+
+    **Arguments:**
+
+    - `solution`: a [`stochplan_jax.Plan`][] or one of its stage solutions.
+    """
+    stages = solution.stages if isinstance(solution, Plan) else (solution,)
+    if any(sol.riccati is None for sol in stages):
+        raise ValueError(
+            "This plan has no dense solution: call `solve(problem, dense=True)` "
+            "(the default) to evaluate P(t), N(t), W(t), the policy or the moments."
+        )

@@ -19,7 +19,7 @@ from jaxtyping import PRNGKeyArray
 
 from .._custom_types import is_concrete
 from .._policies import AbstractPolicy, Optimal
-from .._solution import Plan, check_plan
+from .._solution import Plan, check_dense, check_plan
 from . import _checkpoint
 from ._checks import (
     check_dt,
@@ -106,8 +106,7 @@ def monte_carlo(
     """
     # -- arguments, checked before any work
     plan = check_plan(plan, "it has no policy")
-    for sol in plan.stages:
-        sol._dense(sol.t1)
+    check_dense(plan)
     n_paths = positive_int(n_paths, "n_paths")
     dt = check_dt(dt)
     engine = check_engine(engine)

@@ -4,7 +4,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from .._io import _array, _check_keys, _file_header, _rethrow, _stage_arrays, read_data_file
+from .._io import check_keys, file_array, file_header, read_data_file, rethrow, stage_arrays
 from ._problem import RouteProblem, RouteStage
 from ._search import Beam
 
@@ -33,34 +33,34 @@ def read_route_file(path: str | os.PathLike):
 
 def route_from_dict(data: dict, default_name: str = "route"):
     """Build `(name, route)` from the parsed contents of a route file."""
-    name, x0, t0, base, stages = _file_header(data, default_name)
+    name, x0, t0, base, stages = file_header(data, default_name)
     built = tuple(_route_stage_from_dict(s, base, f"stages[{k}]") for k, s in enumerate(stages))
-    return name, _rethrow("route", RouteProblem, x0, t0, built)
+    return name, rethrow("route", RouteProblem, x0, t0, built)
 
 
 def _route_stage_from_dict(data: Any, base: dict, path: str):
-    _check_keys(data, _ROUTE_STAGE_KEYS, path)
+    check_keys(data, _ROUTE_STAGE_KEYS, path)
     for key in ("t", "C", "candidates"):
         if key not in data:
             raise ValueError(f"Missing required key `{path}.{key}`.")
-    fields, arrays = _stage_arrays(data, base, path)
+    fields, arrays = stage_arrays(data, base, path)
     candidates = data["candidates"]
     if not isinstance(candidates, list) or not candidates:
         raise ValueError(
             f"`{path}.candidates` must be a non-empty list of targets; got {candidates!r}."
         )
-    cands = [_array(c, f"{path}.candidates[{j}]") for j, c in enumerate(candidates)]
+    cands = [file_array(c, f"{path}.candidates[{j}]") for j, c in enumerate(candidates)]
     weight = None
     if "penalty" in data:
-        pen = _check_keys(data["penalty"], {"weight"}, f"{path}.penalty")
+        pen = check_keys(data["penalty"], {"weight"}, f"{path}.penalty")
         if "weight" not in pen:
             raise ValueError(f"Missing required key `{path}.penalty.weight`.")
-        weight = _array(pen["weight"], f"{path}.penalty.weight")
-    return _rethrow(
+        weight = file_array(pen["weight"], f"{path}.penalty.weight")
+    return rethrow(
         path,
         RouteStage,
-        _array(data["t"], f"{path}.t"),
-        C=_array(data["C"], f"{path}.C"),
+        file_array(data["t"], f"{path}.t"),
+        C=file_array(data["C"], f"{path}.C"),
         candidates=cands,
         successors=data.get("successors"),
         weight=weight,
