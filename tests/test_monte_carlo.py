@@ -293,7 +293,7 @@ def test_a_third_engine_from_the_base_class_alone():
     se = np.hypot(mine.mean_stderr, fast.mean_stderr)
     assert np.all(np.abs(mine.mean - fast.mean) <= 4 * se + 1e-12)
     # the traits are enforced: this engine cannot run the re-planning policy
-    with pytest.raises(ValueError, match="needs an engine that supports it.*got _PathByPath"):
+    with pytest.raises(ValueError, match="runs on the `EulerMaruyama` engine, or another engine that supports it.*got _PathByPath"):
         sp.monte_carlo(robot, jax.random.key(0), engine=_PathByPath(), policy=sp.Replanning(), **kw)
 
 

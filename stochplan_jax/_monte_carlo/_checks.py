@@ -80,7 +80,7 @@ def check_run_policy(policy: AbstractPolicy, plan, engine: AbstractEngine) -> No
     check_policy(policy, plan)
     if isinstance(policy, Replanning) and not engine.supports_replanning:
         raise ValueError(
-            "`policy=Replanning()` needs an engine that supports it, such as "
-            "`EulerMaruyama` (its gain, evaluated at each step's left end, stays finite); "
+            "`policy=Replanning()` runs on the `EulerMaruyama` engine, or another engine "
+            "that supports it (its gain, evaluated at each step's left end, stays finite); "
             f"got {engine.name}."
         )
