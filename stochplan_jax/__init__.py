@@ -1,69 +1,110 @@
 """stochplan_jax: stochastic trajectory planning for linear SDEs with multiplicative noise."""
 
+import ast
+import importlib
 import importlib.metadata
+from typing import TYPE_CHECKING
 
-from . import examples as examples
-from ._compare import compare_policies as compare_policies
-from ._io import load_problem as load_problem
-from ._io import read_problem_file as read_problem_file
-from ._moments import Moments as Moments
-from ._moments import moments as moments
-from ._monte_carlo._engine.base import AbstractEngine as AbstractEngine
-from ._monte_carlo._engine.base import SimulatedPaths as SimulatedPaths
-from ._monte_carlo._engine.diffrax import DiffraxEngine as DiffraxEngine
-from ._monte_carlo._engine.euler import EulerMaruyama as EulerMaruyama
-from ._monte_carlo._functionals import AbstractPathFunctional as AbstractPathFunctional
-from ._monte_carlo._functionals import Event as Event
-from ._monte_carlo._functionals import Integral as Integral
-from ._monte_carlo._functionals import RunningMaximum as RunningMaximum
-from ._monte_carlo._functionals import Terminal as Terminal
-from ._monte_carlo._results import MonteCarlo as MonteCarlo
-from ._monte_carlo._results import SavedPaths as SavedPaths
-from ._monte_carlo._run import monte_carlo as monte_carlo
-from ._monte_carlo._tables import AbstractBranching as AbstractBranching
-from ._monte_carlo._tables import StagePolicy as StagePolicy
-from ._monte_carlo._tables import StageTable as StageTable
-from ._monte_carlo._tables import WaypointPenalty as WaypointPenalty
-from ._objectives import ball_exit_bound as ball_exit_bound
-from ._objectives import cantelli_tail as cantelli_tail
-from ._objectives import expected_energy as expected_energy
-from ._objectives import gaussian_tail as gaussian_tail
-from ._objectives import output_mean_and_variance as output_mean_and_variance
-from ._objectives import position_spread as position_spread
-from ._parametrisations import AbstractParametrisation as AbstractParametrisation
-from ._parametrisations import Interval as Interval
-from ._parametrisations import Map as Map
-from ._parametrisations import Positive as Positive
-from ._parametrisations import PositiveDefinite as PositiveDefinite
-from ._parametrisations import Unconstrained as Unconstrained
-from ._policies import AbstractPolicy as AbstractPolicy
-from ._policies import Optimal as Optimal
-from ._policies import Replanning as Replanning
-from ._problem import Constraint as Constraint
-from ._problem import Penalty as Penalty
-from ._problem import Problem as Problem
-from ._problem import Stage as Stage
-from ._routes._feedback import RouteMonteCarlo as RouteMonteCarlo
-from ._routes._feedback import reselect_route as reselect_route
-from ._routes._files import read_route_file as read_route_file
-from ._routes._problem import RouteProblem as RouteProblem
-from ._routes._problem import RouteStage as RouteStage
-from ._routes._problem import sequence_problem as sequence_problem
-from ._routes._search import DP as DP
-from ._routes._search import AbstractRouteMethod as AbstractRouteMethod
-from ._routes._search import Beam as Beam
-from ._routes._search import Brute as Brute
-from ._routes._search import Exact as Exact
-from ._routes._search import RouteResult as RouteResult
-from ._routes._search import RouteTails as RouteTails
-from ._routes._search import search_route as search_route
-from ._solution import RESULTS as RESULTS
-from ._solution import Plan as Plan
-from ._solution import StageSolution as StageSolution
-from ._study import study as study
-from ._sweep import solve as solve
-from ._tuning import Tuned as Tuned
-from ._tuning import tune as tune
+# The public names, imported lazily: `import stochplan_jax` (and so `stochplan --help`)
+# does not import JAX until a name is used. The block below is the one list of them: type
+# checkers and the API docs read it as written, and `__getattr__` reads it from this file.
+if TYPE_CHECKING:
+    from . import examples as examples
+    from ._compare import compare_policies as compare_policies
+    from ._io import load_problem as load_problem
+    from ._io import read_problem_file as read_problem_file
+    from ._moments import Moments as Moments
+    from ._moments import moments as moments
+    from ._monte_carlo._engine.base import AbstractEngine as AbstractEngine
+    from ._monte_carlo._engine.base import SimulatedPaths as SimulatedPaths
+    from ._monte_carlo._engine.diffrax import DiffraxEngine as DiffraxEngine
+    from ._monte_carlo._engine.euler import EulerMaruyama as EulerMaruyama
+    from ._monte_carlo._functionals import AbstractPathFunctional as AbstractPathFunctional
+    from ._monte_carlo._functionals import Event as Event
+    from ._monte_carlo._functionals import Integral as Integral
+    from ._monte_carlo._functionals import RunningMaximum as RunningMaximum
+    from ._monte_carlo._functionals import Terminal as Terminal
+    from ._monte_carlo._results import MonteCarlo as MonteCarlo
+    from ._monte_carlo._results import SavedPaths as SavedPaths
+    from ._monte_carlo._run import monte_carlo as monte_carlo
+    from ._monte_carlo._tables import AbstractBranching as AbstractBranching
+    from ._monte_carlo._tables import StagePolicy as StagePolicy
+    from ._monte_carlo._tables import StageTable as StageTable
+    from ._monte_carlo._tables import WaypointPenalty as WaypointPenalty
+    from ._objectives import ball_exit_bound as ball_exit_bound
+    from ._objectives import cantelli_tail as cantelli_tail
+    from ._objectives import expected_energy as expected_energy
+    from ._objectives import gaussian_tail as gaussian_tail
+    from ._objectives import output_mean_and_variance as output_mean_and_variance
+    from ._objectives import position_spread as position_spread
+    from ._parametrisations import AbstractParametrisation as AbstractParametrisation
+    from ._parametrisations import Interval as Interval
+    from ._parametrisations import Map as Map
+    from ._parametrisations import Positive as Positive
+    from ._parametrisations import PositiveDefinite as PositiveDefinite
+    from ._parametrisations import Unconstrained as Unconstrained
+    from ._policies import AbstractPolicy as AbstractPolicy
+    from ._policies import Optimal as Optimal
+    from ._policies import Replanning as Replanning
+    from ._problem import Constraint as Constraint
+    from ._problem import Penalty as Penalty
+    from ._problem import Problem as Problem
+    from ._problem import Stage as Stage
+    from ._routes._feedback import RouteMonteCarlo as RouteMonteCarlo
+    from ._routes._feedback import reselect_route as reselect_route
+    from ._routes._files import read_route_file as read_route_file
+    from ._routes._problem import RouteProblem as RouteProblem
+    from ._routes._problem import RouteStage as RouteStage
+    from ._routes._problem import sequence_problem as sequence_problem
+    from ._routes._search import DP as DP
+    from ._routes._search import AbstractRouteMethod as AbstractRouteMethod
+    from ._routes._search import Beam as Beam
+    from ._routes._search import Brute as Brute
+    from ._routes._search import Exact as Exact
+    from ._routes._search import RouteResult as RouteResult
+    from ._routes._search import RouteTails as RouteTails
+    from ._routes._search import search_route as search_route
+    from ._solution import RESULTS as RESULTS
+    from ._solution import Plan as Plan
+    from ._solution import StageSolution as StageSolution
+    from ._study import study as study
+    from ._sweep import solve as solve
+    from ._tuning import Tuned as Tuned
+    from ._tuning import tune as tune
+
+
+def _exports() -> dict[str, str]:
+    """Each public name and the module it comes from, read from the block above."""
+    with open(__file__, encoding="utf-8") as f:
+        tree = ast.parse(f.read())
+    block = next(node for node in tree.body if isinstance(node, ast.If))
+    return {
+        alias.asname: node.module or alias.name
+        for node in block.body
+        for alias in node.names
+        if isinstance(node, ast.ImportFrom)
+    }
+
+
+_EXPORTS = _exports()
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    module = _EXPORTS[name]
+    if module == name:  # `from . import examples`
+        value = importlib.import_module(f".{name}", __name__)
+    else:
+        value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))
+
 
 try:
     __version__ = importlib.metadata.version("stochplan_jax")

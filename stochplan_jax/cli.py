@@ -3,29 +3,27 @@
 import argparse
 import os
 import sys
+import textwrap
 
-import jax
 import numpy as np
 
-from . import examples
-from ._compare import compare_policies
-from ._io import (
-    monte_carlo_dict,
-    read_problem_file,
-    result_dict,
-    write_json_atomic,
-)
-from ._moments import moments
-from ._monte_carlo._run import monte_carlo
-from ._policies import Replanning
-from ._routes._feedback import reselect_route
-from ._routes._files import read_route_file, route_result_dict
-from ._routes._search import DP, Beam, Brute, Exact, search_route
-from ._sweep import FORMULATIONS, solve
-from .demo import DEMOS
+# Nothing here imports JAX at import time: `stochplan --help` answers at once, and each
+# command imports the numerical modules when its work starts.
 
 # `--method NAME`: the command line maps names to the library's method objects
-METHODS = {"exact": Exact, "brute": Brute, "dp": DP, "beam": Beam}
+METHODS = ("exact", "brute", "dp", "beam")
+# the library's `FORMULATIONS` (`_sweep.py`), named here so that parsing needs no JAX
+FORMULATIONS = ("stagewise", "precommitted")
+# `stochplan demo --help`: what each example is (`demo.DEMOS` holds the same names)
+DEMOS = {
+    "robot": "the mobile robot of the paper's Sec. 4: a planar double integrator with "
+    "velocity noise, steered through two waypoints in a corridor (4 states, 2 controls)",
+    "investment": "the home investment of the paper's Sec. 3: principal P and home value "
+    "V with one shared market noise; the cash value V - P meets targets at 10, 20, 30 years",
+    "chemostat": "a chemostat (our model, named in the paper's Sec. 1): biomass and "
+    "substrate steered by the dilution rate, the biomass lowered by 1 g/L at 12 h and "
+    "returned at 24 h",
+}
 
 
 def _fmt(x) -> str:
@@ -94,6 +92,13 @@ def monte_carlo_summary(mc: dict, result: dict) -> str:
 
 
 def _solve_command(args) -> int:
+    import jax
+
+    from ._io import monte_carlo_dict, result_dict, write_json_atomic
+    from ._moments import moments
+    from ._monte_carlo._run import monte_carlo
+    from ._sweep import solve
+
     name, problem = _problem_arg(args.file)
     plan = solve(problem, formulation=args.formulation)
     mom = moments(plan)
@@ -148,6 +153,10 @@ def compare_table(name: str, rows: list[dict], cutoff: float) -> str:
 
 
 def _compare_command(args) -> int:
+    from ._compare import compare_policies
+    from ._io import write_json_atomic
+    from ._policies import Replanning
+
     name, problem = _problem_arg(args.file)
     rows = compare_policies(problem, replanning=Replanning(cutoff=args.cutoff))
     print(compare_table(name, rows, args.cutoff))
@@ -190,6 +199,13 @@ def route_summary(result: dict) -> str:
 
 
 def _route_command(args) -> int:
+    import jax
+
+    from ._io import write_json_atomic
+    from ._routes._feedback import reselect_route
+    from ._routes._files import read_route_file, route_result_dict
+    from ._routes._search import DP, Beam, Brute, Exact, search_route
+
     if args.method == "beam" and args.beam_width is None:
         raise ValueError("`--method beam` needs `--beam-width K` (a positive integer).")
     if args.method != "beam" and args.beam_width is not None:
@@ -199,7 +215,7 @@ def _route_command(args) -> int:
     if args.method == "beam":
         method = Beam(width=args.beam_width)
     else:
-        method = METHODS[args.method]()
+        method = {"exact": Exact, "brute": Brute, "dp": DP}[args.method]()
     name, route = read_route_file(args.file)
     result = search_route(route, method=method)
     mc = None
@@ -218,6 +234,7 @@ def _route_command(args) -> int:
 
 
 def _demo_command(args) -> int:
+    from ._io import result_dict
     from .demo import run_demo
 
     result = run_demo(
@@ -241,6 +258,9 @@ def _flush_print(line: str) -> None:
 
 
 def _problem_arg(file):
+    from . import examples
+    from ._io import read_problem_file
+
     if file is None:
         return "robot (built-in example, paper Sec. 4)", examples.robot()
     return read_problem_file(file)
@@ -274,6 +294,8 @@ def _one_cpu_device_per_core() -> None:
     when the user has set the device count (`XLA_FLAGS` or `JAX_NUM_CPU_DEVICES`) or JAX
     is already running (or too old to have the `jax_num_cpu_devices` option).
     """
+    import jax
+
     flags = os.environ.get("XLA_FLAGS", "")
     count = getattr(jax.config, "jax_num_cpu_devices", None)
     if "xla_force_host_platform_device_count" in flags or count is None or count > 0:
@@ -295,9 +317,6 @@ def main(argv: list[str] | None = None) -> int:
 
     The exit status: 0 on success, 2 on bad input.
     """
-    # an entry point chooses the precision (the library never does): the examples need
-    # float64. Here, not at import, so that importing this module changes nothing.
-    jax.config.update("jax_enable_x64", True)
     parser = argparse.ArgumentParser(
         prog="stochplan", description="Stochastic trajectory planning (stochplan_jax)."
     )
@@ -339,10 +358,23 @@ def main(argv: list[str] | None = None) -> int:
     )
     p_cmp.add_argument("--out", default=None, help="write the comparison as JSON here")
     p_demo = sub.add_parser(
-        "demo", help="solve a paper example, check it by Monte Carlo, write its figure"
+        "demo",
+        help="solve a paper example, check it by Monte Carlo, write its figure",
+        description="Solve a worked example, check its exact moments by Monte Carlo,\n"
+        "print the comparison and write its figure (PNG).",
+        epilog="examples:\n"
+        + "\n".join(
+            textwrap.fill(f"{k}: {v}", 88, initial_indent="  ", subsequent_indent="    ")
+            for k, v in DEMOS.items()
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p_demo.add_argument("example", nargs="?", default="robot", choices=DEMOS)
-    p_demo.add_argument("--paths", type=_count, default=10_000, help="Monte Carlo paths")
+    p_demo.add_argument(
+        "example", nargs="?", default="robot", choices=DEMOS, help="which (default: robot)"
+    )
+    p_demo.add_argument(
+        "--paths", type=_count, default=10_000, help="Monte Carlo paths (default 10000)"
+    )
     p_demo.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p_demo.add_argument("--outdir", default="stochplan-demo", help="where to write PNGs")
     p_route = sub.add_parser(
@@ -364,6 +396,11 @@ def main(argv: list[str] | None = None) -> int:
     p_route.add_argument("--dt", type=float, default=1e-2, help="MC step size (default 1e-2)")
     p_route.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     args = parser.parse_args(argv)
+    # the work starts here, and JAX with it. An entry point chooses the precision (the
+    # library never does): the examples need float64.
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
     _one_cpu_device_per_core()
     commands = {
         "compare": _compare_command,

@@ -113,3 +113,34 @@ def test_importing_the_cli_changes_no_jax_setting_and_main_enables_float64(monke
     assert calls == []
     assert cli.main(["solve", str(tmp_path / "missing.json")]) == 2
     assert calls[0] == ("jax_enable_x64", True)  # the entry point, before any work
+
+
+def test_help_imports_no_jax_and_describes_each_demo():
+    """`stochplan --help` and each subcommand's help answer before JAX is imported."""
+    script = (
+        "import sys\n"
+        "from stochplan_jax import cli\n"
+        "for argv in (['--help'], ['demo', '--help'], ['solve', '--help'], ['route', '--help']):\n"
+        "    try:\n"
+        "        cli.main(argv)\n"
+        "    except SystemExit:\n"
+        "        pass\n"
+        "print('JAX IMPORTED' if 'jax' in sys.modules else 'NO JAX')\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip().endswith("NO JAX")
+    demo_help = proc.stdout.split("usage: stochplan demo", 1)[1].split("usage: stochplan solve")[0]
+    for name in ("robot", "investment", "chemostat"):
+        assert f"  {name}: " in demo_help
+    assert "Sec. 4" in demo_help and "dilution rate" in demo_help
+
+
+def test_cli_names_match_the_library():
+    """The names the parser knows without JAX are the library's."""
+    from stochplan_jax import demo
+    from stochplan_jax._sweep import FORMULATIONS
+
+    assert tuple(cli.DEMOS) == demo.DEMOS
+    assert cli.FORMULATIONS == tuple(FORMULATIONS)
+    assert set(cli.METHODS) == {"exact", "brute", "dp", "beam"}
