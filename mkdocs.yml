@@ -6,6 +6,7 @@ strict: true
 
 theme:
   name: material
+  font: false  # system fonts: the site loads nothing from the network
   features:
     - navigation.sections
     - content.code.copy
@@ -38,7 +39,16 @@ markdown_extensions:
 
 extra_javascript:
   - javascripts/mathjax.js
-  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+  - javascripts/mathjax/tex-svg-full.js  # served from the site (docs/hooks.py)
+
+extra_css:
+  - stylesheets/extra.css
+
+hooks:
+  - docs/hooks.py
+
+exclude_docs: |
+  hooks.py
 
 plugins:
   - search

@@ -1,11 +1,11 @@
 """The simulation grid and the policy tabulated on it: what a Monte Carlo engine reads.
 
-A [`StageTable`][] is the whole interface between a plan (or a route's kept tails) and
+A [`stochplan_jax.StageTable`][] is the whole interface between a plan (or a route's kept tails) and
 an engine: the grid, the closed loop on it, the noise, the multiplier map, the penalty,
 and for engines that integrate in continuous time the policy as a function of time. A
 table may hold several *branches* (alternative closed loops on one stage, stacked on a
 leading axis), of which every path follows one, chosen at the stage's start by the
-table's [`AbstractBranching`][] rule: the routes' feedback re-selection is written so.
+table's [`stochplan_jax.AbstractBranching`][] rule: the routes' feedback re-selection is written so.
 """
 
 import abc
@@ -26,7 +26,7 @@ from .._solution import Plan, StageSolution
 
 
 class AbstractBranching(eqx.Module):
-    """How each path picks a branch of a branched [`StageTable`][] at the stage's start."""
+    """How each path picks a branch of a branched [`stochplan_jax.StageTable`][] at the stage's start."""
 
     @abc.abstractmethod
     def select(self, xhat: Float[Array, "n+1 P"], previous: Int[Array, " P"]) -> Int[Array, " P"]:
@@ -63,7 +63,7 @@ class StagePolicy(eqx.Module):
     source: CoefficientSource
 
     def closed_loop(self, t: Scalar) -> ClosedLoop:
-        """The [`ClosedLoop`][] at time `t`."""
+        """The `ClosedLoop` at time `t`."""
         return closed_loop(self.solution, self.source(t), t)
 
     def G(self, t: Scalar) -> Float[Array, "n n d"]:
@@ -77,7 +77,7 @@ class StageTable(eqx.Module):
     **Fields:**
 
     - `ts`: the step start times, `(steps,)`; `h`: the step size.
-    - `F`, `Uu`, `cost`: the [`ClosedLoop`][] at each `ts`, stacked: the drift
+    - `F`, `Uu`, `cost`: the `ClosedLoop` at each `ts`, stacked: the drift
       $F z$, the control $U_u z$ and the running cost $z^T \\Sigma_z z$ in
       $z = (x, \\lambda, 1)$, with `nz = n + p + 1` ($\\lambda$ the held multiplier).
       Branched: `(steps, B, ...)`.
@@ -90,8 +90,8 @@ class StageTable(eqx.Module):
       `segment_start`: whether the stage starts a segment (the multiplier is then
       computed from the path's $\\hat x(t_k)$; otherwise the previous one is held;
       under the re-planning policy every stage starts one, with no multiplier).
-    - `penalty`: a [`WaypointPenalty`][] at $t_{k+1}$, or None.
-    - `policy`: the stage's [`StagePolicy`][] in continuous time (None for branched
+    - `penalty`: a [`stochplan_jax.WaypointPenalty`][] at $t_{k+1}$, or None.
+    - `policy`: the stage's [`stochplan_jax.StagePolicy`][] in continuous time (None for branched
       tables and under the re-planning policy).
     - `branching`: None, or the rule by which each path picks a branch.
     - `constant_noise`: whether `G` is constant; `noise_pattern`: for a constant,
@@ -189,7 +189,7 @@ def stage_tables(
 
     **Returns:**
 
-    One [`StageTable`][] per stage.
+    One [`stochplan_jax.StageTable`][] per stage.
     """
     patterns = tuple(noise_pattern(stage.G) for stage in plan.problem.stages)
     return _plan_tables(plan, tuple(steps), patterns, policy)

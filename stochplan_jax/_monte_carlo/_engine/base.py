@@ -1,7 +1,7 @@
 """The contract of a Monte Carlo engine: what it receives, what it returns, its traits.
 
 An engine simulates one group of paths of the closed loop described by a tuple of
-[`StageTable`][]s. It needs nothing else: a new engine is written from this module and
+[`stochplan_jax.StageTable`][]s. It needs nothing else: a new engine is written from this module and
 `_tables.py` alone (see `tests/test_monte_carlo.py`, which defines one).
 """
 
@@ -81,7 +81,7 @@ class AbstractEngine(eqx.Module):
         **Arguments:**
 
         - `x0`, `t0`: the initial state and time.
-        - `tables`: the policy on each stage (see [`StageTable`][]).
+        - `tables`: the policy on each stage (see [`stochplan_jax.StageTable`][]).
         - `keys`: one PRNG key per block of `block` paths; None for the single
           noise-free path (the statistics' shift).
         - `block`: paths per key.
@@ -91,7 +91,7 @@ class AbstractEngine(eqx.Module):
 
         **Returns:**
 
-        A [`SimulatedPaths`][].
+        A [`stochplan_jax.SimulatedPaths`][].
         """
 
     @abc.abstractmethod
