@@ -62,8 +62,8 @@ def check_convexity(Q, S, R) -> None:
         eig = np.linalg.eigvalsh(Rv)
         if eig[0] <= 1e-12 * max(1.0, abs(eig[-1])):
             raise ValueError(
-                f"`R` must be positive definite (condition (2.3)); its smallest "
-                f"eigenvalue is {eig[0]:.3g}."
+                "`R` must be positive definite (every control must cost: u^T R u > 0 "
+                f"for u != 0); its smallest eigenvalue is {eig[0]:.3g}."
             )
     Qv, Sv = concrete_numpy(Q), concrete_numpy(S)
     if Rv is None or Qv is None or Sv is None:

@@ -13,7 +13,7 @@ import numpy as np
 
 from ._problem import Constraint, Penalty, Problem, Stage
 
-_TOP_KEYS = {"name", "x0", "t0", "dynamics", "cost", "stages"}
+_TOP_KEYS = {"name", "x0", "t0", "dynamics", "cost", "stages", "state_names", "control_names"}
 _DYNAMICS_KEYS = {"A", "B", "G"}
 _COST_KEYS = {"Q", "S", "R", "q", "r", "rho"}
 _STAGE_KEYS = {"t", "constraint", "penalty", "dynamics", "cost"}
@@ -38,8 +38,14 @@ def load_problem(path: str | os.PathLike) -> Problem:
 
 def read_problem_file(path: str | os.PathLike) -> tuple[str, Problem]:
     """Like [`stochplan_jax.load_problem`][], returning `(name, problem)`."""
+    return read_problem(path)[:2]
+
+
+def read_problem(path: str | os.PathLike) -> tuple[str, Problem, dict]:
+    """`(name, problem, labels)`: `labels` holds the file's optional `state_names` and
+    `control_names` (lists of strings, or None), which tables, JSON and figures use."""
     path = Path(path)
-    return problem_from_dict(read_data_file(path, "Problem"), default_name=path.stem)
+    return labelled_problem_from_dict(read_data_file(path, "Problem"), default_name=path.stem)
 
 
 def read_data_file(path: Path, kind: str) -> Any:
@@ -68,18 +74,60 @@ def read_data_file(path: Path, kind: str) -> Any:
         raise ValueError(f"`{path}` is not valid JSON: {e}") from None
 
 
-def check_keys(data: Any, allowed: set, path: str) -> dict:
-    """`data` as a dict whose keys are all in `allowed`, else an error naming `path`."""
+class FileErrors:
+    """Every error found in one file, in the order of the file, raised together.
+
+    A file with three mistakes is reported in one run: each part of the file is checked
+    on its own (`attempt`), the parts that depend on a failed one are skipped, and
+    `raise_if_any` raises one `ValueError` that lists them all, the first one first.
+    """
+
+    def __init__(self, kind: str):
+        self.kind = kind
+        self.messages: list[str] = []
+        self.failures = 0  # every failed part, repeated messages included
+
+    def add(self, message: str) -> None:
+        self.failures += 1
+        if message not in self.messages:  # a top-level default is reported once
+            self.messages.append(message)
+
+    def attempt(self, build, *args, **kwargs):
+        """`build(*args, **kwargs)`, or None after recording its `ValueError`."""
+        try:
+            return build(*args, **kwargs)
+        except ValueError as e:
+            self.add(str(e))
+            return None
+
+    def raise_if_any(self) -> None:
+        if len(self.messages) == 1:
+            raise ValueError(self.messages[0])
+        if self.messages:
+            lines = "\n".join(f"  - {m}" for m in self.messages)
+            raise ValueError(f"{self.kind} file has {len(self.messages)} errors:\n{lines}")
+
+
+def check_keys(data: Any, allowed: set, path: str, errors: FileErrors | None = None) -> dict:
+    """`data` as a dict whose keys are all in `allowed`, else an error naming `path`.
+
+    With `errors`, every unknown key is recorded there and left out of the dict returned
+    (and a value that is not a table is recorded and read as an empty one).
+    """
     where = path or "the top level"
     if not isinstance(data, dict):
-        raise ValueError(f"`{where}` must be a table/object; got {type(data).__name__}.")
-    unknown = sorted(set(data) - allowed)
-    if unknown:
-        prefix = f"{path}." if path else ""
-        raise ValueError(
-            f"Unknown key `{prefix}{unknown[0]}`; allowed keys at `{where}` are {sorted(allowed)}."
-        )
-    return data
+        message = f"`{where}` must be a table/object; got {type(data).__name__}."
+        if errors is None:
+            raise ValueError(message)
+        errors.add(message)
+        return {}
+    prefix = f"{path}." if path else ""
+    for key in sorted(set(data) - allowed):
+        message = f"Unknown key `{prefix}{key}`; allowed keys at `{where}` are {sorted(allowed)}."
+        if errors is None:
+            raise ValueError(message)
+        errors.add(message)
+    return {k: v for k, v in data.items() if k in allowed}
 
 
 def file_array(value: Any, path: str) -> np.ndarray:
@@ -101,99 +149,172 @@ def file_array(value: Any, path: str) -> np.ndarray:
     return arr
 
 
+def file_names(message: str) -> str:
+    """A library message in the file's key names: a stage's `t1` is the file's `t`."""
+    message = re.sub(r"`(stages\[\d+\])\.t1`", r"`\1.t`", message)
+    return re.sub(r"`t1`|\bt1 =", lambda m: m.group(0).replace("t1", "t"), message)
+
+
 def rethrow(path: str, build, *args, **kwargs):
     """`build(*args, **kwargs)`, its `ValueError` prefixed with the file's key `path`."""
     try:
         return build(*args, **kwargs)
     except ValueError as e:
-        raise ValueError(f"{path}: {e}") from None
+        raise ValueError(f"{path}: {file_names(str(e))}") from None
 
 
-def file_header(data: dict, default_name: str) -> tuple:
+def file_header(data: dict, default_name: str, errors: FileErrors) -> tuple:
     """The parts shared by problem and route files: `(name, x0, t0, base, stages)`.
 
     `base` maps each top-level dynamics or cost key to `(value, key path)`, the defaults
-    of every stage; `stages` is the raw, non-empty list of stage dicts.
+    of every stage; `stages` is the raw list of stage dicts (empty after an error). Errors
+    go to `errors`; a part in error is None.
     """
-    check_keys(data, _TOP_KEYS, "")
+    data = check_keys(data, _TOP_KEYS, "", errors)
     name = data.get("name", default_name)
     if not isinstance(name, str):
-        raise ValueError(f"`name` must be a string; got {name!r}.")
+        errors.add(f"`name` must be a string; got {name!r}.")
     for key in ("x0", "stages"):
         if key not in data:
-            raise ValueError(f"Missing required key `{key}`.")
-    x0 = file_array(data["x0"], "x0")
-    t0 = file_array(data.get("t0", 0.0), "t0")
-    dynamics = check_keys(data.get("dynamics", {}), _DYNAMICS_KEYS, "dynamics")
-    cost = check_keys(data.get("cost", {}), _COST_KEYS, "cost")
+            errors.add(f"Missing required key `{key}`.")
+    x0 = errors.attempt(file_array, data["x0"], "x0") if "x0" in data else None
+    t0 = errors.attempt(file_array, data.get("t0", 0.0), "t0")
+    dynamics = check_keys(data.get("dynamics", {}), _DYNAMICS_KEYS, "dynamics", errors)
+    cost = check_keys(data.get("cost", {}), _COST_KEYS, "cost", errors)
     base = {k: (v, f"dynamics.{k}") for k, v in dynamics.items()}
     base |= {k: (v, f"cost.{k}") for k, v in cost.items()}
-    stages = data["stages"]
-    if not isinstance(stages, list) or not stages:
-        raise ValueError(f"`stages` must be a non-empty list; got {stages!r}.")
+    stages = data.get("stages", [])
+    if "stages" in data and (not isinstance(stages, list) or not stages):
+        errors.add(f"`stages` must be a non-empty list; got {stages!r}.")
+        stages = []
     return name, x0, t0, base, stages
 
 
 def problem_from_dict(data: dict, default_name: str = "problem") -> tuple[str, Problem]:
-    """Build `(name, problem)` from the parsed contents of a problem file."""
-    name, x0, t0, base, stages = file_header(data, default_name)
-    built = tuple(_stage_from_dict(s, base, f"stages[{k}]") for k, s in enumerate(stages))
-    return name, rethrow("problem", Problem, x0, t0, built)
+    """Build `(name, problem)` from the parsed contents of a problem file.
+
+    Every error of the file is reported at once, each with its key path (`stages[1].t`),
+    in the order of the file.
+    """
+    return labelled_problem_from_dict(data, default_name)[:2]
 
 
-def stage_arrays(data: dict, base: dict, path: str) -> tuple[dict, dict]:
+def labelled_problem_from_dict(data: dict, default_name: str = "problem") -> tuple:
+    """`(name, problem, labels)` from the parsed contents of a problem file."""
+    errors = FileErrors("Problem")
+    name, x0, t0, base, stages = file_header(data, default_name, errors)
+    built = [_stage_from_dict(s, base, f"stages[{k}]", errors) for k, s in enumerate(stages)]
+    check_times(t0, stages, errors)
+    errors.raise_if_any()
+    problem = errors.attempt(rethrow, "problem", Problem, x0, t0, tuple(built))
+    errors.raise_if_any()
+    labels = {}
+    sizes = {"state_names": problem.n, "control_names": problem.stages[0].m}
+    for key, size in sizes.items():
+        names = data.get(key) if isinstance(data, dict) else None
+        ok = isinstance(names, list) and all(isinstance(x, str) for x in names)
+        if names is not None and not (ok and len(names) == size):
+            errors.add(
+                f"`{key}` must be a list of {size} strings (one per component); got {names!r}."
+            )
+        labels[key] = names
+    errors.raise_if_any()
+    return name, problem, labels
+
+
+def check_times(t0, stages: list, errors: FileErrors) -> None:
+    """The stage times `stages[k].t` strictly increasing after `t0`, where they parse."""
+    times = [("t0", t0)] + [
+        (f"stages[{k}].t", s.get("t") if isinstance(s, dict) else None)
+        for k, s in enumerate(stages)
+    ]
+    known = []
+    for key, t in times:
+        t = np.asarray(t) if isinstance(t, (int, float, np.ndarray)) else None
+        if t is not None and t.shape == () and not isinstance(t, bool):
+            known.append((key, float(t)))
+    for (before, a), (key, b) in zip(known[:-1], known[1:], strict=True):
+        if not b > a:
+            errors.add(
+                f"problem: Stage times must be strictly increasing: `{key}` = {b} must be "
+                f"> `{before}` = {a}."
+            )
+
+
+def stage_arrays(data: dict, base: dict, path: str, errors: FileErrors) -> tuple[dict, dict]:
     """A stage's dynamics and cost: the file's defaults, then the stage's overrides.
 
     Returns `(fields, arrays)`: each key's `(value, key path)` (to name the key in a later
-    error) and its array.
+    error) and its array (None where in error, recorded in `errors`).
     """
     fields = dict(base)
     for group, keys in (("dynamics", _DYNAMICS_KEYS), ("cost", _COST_KEYS)):
-        local = check_keys(data.get(group, {}), keys, f"{path}.{group}")
+        local = check_keys(data.get(group, {}), keys, f"{path}.{group}", errors)
         fields |= {k: (v, f"{path}.{group}.{k}") for k, v in local.items()}
     for key in ("A", "B"):
         if key not in fields:
-            raise ValueError(
+            errors.add(
                 f"Missing `{path}.dynamics.{key}`: give `dynamics.{key}` at the top level "
                 "or in the stage."
             )
-    return fields, {k: file_array(v, where) for k, (v, where) in fields.items()}
+    arrays = {k: errors.attempt(file_array, v, where) for k, (v, where) in fields.items()}
+    return fields, arrays
 
 
-def _stage_from_dict(data: Any, base: dict, path: str) -> Stage:
-    check_keys(data, _STAGE_KEYS, path)
+def stage_error(e: ValueError, fields: dict, path: str) -> str:
+    """A stage's construction error, attributed to the file key its value came from.
+
+    A value from the top-level `dynamics` or `cost` is that key's error (`dynamics.G`),
+    not the stage's; a stage's own key is named in full (`stages[1].cost.R`).
+    """
+    message = file_names(str(e))
+    named = re.match(r"`(\w+)`", str(e))
+    key = named.group(1) if named else None
+    if key in fields:
+        return f"{fields[key][1]}: {message}"
+    if key == "t1":
+        return f"{path}.t: {message}"
+    return f"{path}: {message}"
+
+
+def _stage_from_dict(data: Any, base: dict, path: str, errors: FileErrors) -> Stage | None:
+    before = errors.failures
+    data = check_keys(data, _STAGE_KEYS, path, errors)
     if "t" not in data:
-        raise ValueError(f"Missing required key `{path}.t` (the stage's end time).")
-    fields, arrays = stage_arrays(data, base, path)
+        errors.add(f"Missing required key `{path}.t` (the stage's end time).")
+    fields, arrays = stage_arrays(data, base, path, errors)
     constraint = penalty = None
     if "constraint" in data:
-        c = check_keys(data["constraint"], _CONSTRAINT_KEYS, f"{path}.constraint")
+        c = check_keys(data["constraint"], _CONSTRAINT_KEYS, f"{path}.constraint", errors)
         for key in ("C", "alpha"):
             if key not in c:
-                raise ValueError(f"Missing required key `{path}.constraint.{key}`.")
-        constraint = rethrow(
-            f"{path}.constraint",
-            Constraint,
-            file_array(c["C"], f"{path}.constraint.C"),
-            file_array(c["alpha"], f"{path}.constraint.alpha"),
-        )
+                errors.add(f"Missing required key `{path}.constraint.{key}`.")
+        parts = {k: errors.attempt(file_array, v, f"{path}.constraint.{k}") for k, v in c.items()}
+        if len(parts) == 2 and all(v is not None for v in parts.values()):
+            constraint = errors.attempt(
+                rethrow, f"{path}.constraint", Constraint, parts["C"], parts["alpha"]
+            )
     if "penalty" in data:
-        pen = check_keys(data["penalty"], _PENALTY_KEYS, f"{path}.penalty")
+        pen = check_keys(data["penalty"], _PENALTY_KEYS, f"{path}.penalty", errors)
         if "weight" not in pen:
-            raise ValueError(f"Missing required key `{path}.penalty.weight`.")
-        opt = {k: file_array(pen[k], f"{path}.penalty.{k}") for k in ("C", "beta") if k in pen}
-        penalty = rethrow(
-            f"{path}.penalty", Penalty, file_array(pen["weight"], f"{path}.penalty.weight"), **opt
-        )
-    t1 = file_array(data["t"], f"{path}.t")
+            errors.add(f"Missing required key `{path}.penalty.weight`.")
+        opt = {k: errors.attempt(file_array, v, f"{path}.penalty.{k}") for k, v in pen.items()}
+        if "weight" in opt and all(v is not None for v in opt.values()):
+            weight = opt.pop("weight")
+            penalty = errors.attempt(rethrow, f"{path}.penalty", Penalty, weight, **opt)
+    t1 = errors.attempt(file_array, data["t"], f"{path}.t") if "t" in data else None
+    failed = errors.failures > before
+    arrays = {k: v for k, v in arrays.items() if v is not None}
+    if "A" not in arrays or "B" not in arrays:
+        return None  # nothing more to check without the dynamics
+    # the rest of the stage is checked even when a part failed: a stand-in end time, and
+    # no constraint or penalty where those failed (each failure is recorded already)
     try:
-        return Stage(t1, constraint=constraint, penalty=penalty, **arrays)
+        stage = Stage(0.0 if t1 is None else t1, constraint=constraint, penalty=penalty, **arrays)
     except ValueError as e:
-        # name the key the value came from: `cost.Q` at the top level, `stages[1].t`, ...
-        named = re.match(r"`(\w+)`", str(e))
-        key = named.group(1) if named else None
-        where = fields[key][1] if key in fields else f"{path}.t" if key == "t1" else path
-        raise ValueError(f"{path} ({where}): {e}" if where != path else f"{path}: {e}") from None
+        errors.add(stage_error(e, fields, path))
+        return None
+    return None if failed else stage
 
 
 def _tolist(x) -> Any:

@@ -271,7 +271,17 @@ def _clean_message(text: str) -> str:
     marker = "EquinoxRuntimeError: "
     if marker in text:
         text = text.rsplit(marker, 1)[1]
-    return text.split("\n\n-------------------")[0].strip()
+    text = text.split("\n\n-------------------")[0].strip()
+    # the library's advice is for its callers; a command-line user edits the file
+    return text.replace(_LIBRARY_ADVICE, _FILE_ADVICE)
+
+
+_LIBRARY_ADVICE = "Pass `throw=False` to get `plan.result` instead of this error."
+_FILE_ADVICE = (
+    "In the problem file: check that `dynamics.B` moves the outputs that "
+    "`stages[k].constraint.C` constrains, give the stage more time (`stages[k].t`), or "
+    "replace the constraint by a penalty (`stages[k].penalty`)."
+)
 
 
 def _count(text: str) -> int:

@@ -33,7 +33,7 @@ def stage(**kw):
         (dict(t1=np.nan), r"`t1` must be finite"),
         (dict(A=[[np.nan, 0], [0, 0]]), r"`A` must be finite; got nan at index \(0, 0\)"),
         (dict(G=np.full((2, 2, 1), np.inf)), r"`G` must be finite"),
-        (dict(R=[[0.0]]), r"`R` must be positive definite \(condition \(2.3\)\)"),
+        (dict(R=[[0.0]]), r"`R` must be positive definite \(every control must cost: u\^T R u > 0 for u != 0\)"),
         (dict(R=[[-1.0]]), r"`R` must be positive definite"),
         (dict(Q=-np.eye(2)), r"`\[\[Q, S\], \[S\^T, R\]\]` must be positive semidefinite"),
         (dict(Q=np.eye(2), S=[[3.0], [0.0]]), r"must be positive semidefinite \(condition \(2.3\)\)"),
@@ -187,7 +187,7 @@ def _with(path_keys, value):
         (_with(["dynamics", "A"], [[0, 1], [0]]), r"`dynamics.A` must be a rectangular nested list"),
         (_with(["stages", 0, "t"], True), r"`stages\[0\].t` must be a number"),
         (_with(["stages", 0, "penalty"], {"weight": -2.0}), r"stages\[0\].penalty: `weight` must be >= 0"),
-        (_with(["stages", 0, "cost"], {"R": [[0.0]]}), r"stages\[0\] \(stages\[0\].cost.R\): `R` must be positive definite"),
+        (_with(["stages", 0, "cost"], {"R": [[0.0]]}), r"^stages\[0\]\.cost\.R: `R` must be positive definite"),
         (_with(["stages"], []), r"`stages` must be a non-empty list"),
         (_with(["stages"], [{"constraint": {"C": [[1, 0]], "alpha": [1.0]}}]), r"Missing required key `stages\[0\].t`"),
         (_with(["stages", 0, "constraint"], {"C": [[1, 0]]}), r"Missing required key `stages\[0\].constraint.alpha`"),
@@ -323,7 +323,8 @@ def test_grid_may_end_at_the_horizon_up_to_rounding():
 
 def test_top_level_file_values_are_named_by_key_path(tmp_path):
     data = _with(["cost"], {"Q": [[1.0]]})
-    with pytest.raises(ValueError, match=r"stages\[0\] \(cost.Q\): `Q` must have shape \(2, 2\)"):
+    # a top-level default is the error of its own key, reported once (not per stage)
+    with pytest.raises(ValueError, match=r"^cost\.Q: `Q` must have shape \(2, 2\)"):
         sp.load_problem(_write(tmp_path, data))
 
 
@@ -337,3 +338,62 @@ def test_cli_reports_a_singular_gramian_without_jax_frames(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("stochplan: error: stages[0]: the Gramian W(t_k)")
     assert "File " not in err and "JIT" not in err
+
+
+def test_a_file_reports_every_error_at_once_first_first(tmp_path):
+    data = {
+        "x0": [0.0, "a"],
+        "dynamics": {"A": [[0, 1], [0, 0]], "B": [[0], [1]]},
+        "stages": [
+            {"t": 1.0, "penalty": {"weight": -1.0}, "constraint": {"C": [[1, 0]], "alpha": [1.0]}},
+            {"t": "two", "cost": {"R": [[0.0]]}, "constraint": {"C": [[1, 0]], "alpha": [2.0]}},
+        ],
+    }
+    with pytest.raises(ValueError) as info:
+        sp.load_problem(_write(tmp_path, data))
+    lines = str(info.value).splitlines()
+    assert lines[0] == "Problem file has 4 errors:"
+    assert lines[1].startswith("  - `x0` must be a number or a nested list of numbers")
+    assert lines[2].startswith("  - stages[0].penalty: `weight` must be >= 0")
+    assert lines[3].startswith("  - `stages[1].t` must be a number")
+    assert lines[4].startswith("  - stages[1].cost.R: `R` must be positive definite")
+    assert "(2.3)" not in lines[4]  # condition (2.3) is about Q - S R^-1 S^T
+    assert len(lines) == 5
+
+
+def test_file_errors_use_the_file_key_names(tmp_path):
+    two = [{"t": 2.0, "constraint": {"C": [[1, 0]], "alpha": [1.0]}}, {"t": 1.0}]
+    with pytest.raises(ValueError, match=r"`stages\[1\]\.t` = 1\.0 must be > `stages\[0\]\.t` = 2\.0"):
+        sp.load_problem(_write(tmp_path, _with(["stages"], two)))
+    with pytest.raises(ValueError, match=r"^stages\[0\]\.t: `t` must have shape \(\)"):
+        sp.load_problem(_write(tmp_path, _with(["stages", 0, "t"], [1.0, 2.0])))
+    # a wrong top-level `dynamics.G` is that key's error, once, whatever the stage count
+    data = _with(["dynamics", "G"], [[[0.0]], [[0.0]]])
+    data["stages"].append({"t": 2.0})
+    with pytest.raises(ValueError, match=r"^dynamics\.G: `G` must have shape \(n, n, d\) = \(2, 2, d\)") as info:
+        sp.load_problem(_write(tmp_path, data))
+    assert "stages[" not in str(info.value) and "\n" not in str(info.value)
+
+
+def test_the_cli_suggests_what_a_file_user_can_do_about_a_singular_gramian(tmp_path, capsys):
+    from stochplan_jax import cli
+
+    data = {"x0": [0.0, 0.0], "dynamics": {"A": [[0, 0], [0, 0]], "B": [[1], [0]]},
+            "stages": [{"t": 1.0, "constraint": {"C": [[0, 1]], "alpha": [1.0]}}]}
+    assert cli.main(["solve", str(_write(tmp_path, data))]) == 2
+    err = capsys.readouterr().err
+    assert "throw=False" not in err
+    assert "In the problem file:" in err and "`stages[k].penalty`" in err
+
+
+def test_the_toml_example_is_the_json_one():
+    from pathlib import Path
+
+    import jax
+
+    root = Path(__file__).resolve().parents[1] / "examples"
+    name, from_toml = sp.read_problem_file(root / "robot.toml")
+    from_json = sp.load_problem(root / "robot.json")
+    assert name == "robot"
+    for a, b in zip(jax.tree.leaves(from_toml), jax.tree.leaves(from_json), strict=True):
+        np.testing.assert_array_equal(a, b)

@@ -26,7 +26,7 @@ from .._solution import Plan, StageSolution
 
 
 class AbstractBranching(eqx.Module):
-    """How each path picks a branch of a branched [`stochplan_jax.StageTable`][] at the stage's start."""
+    """How each path picks a branch of a branched [`stochplan_jax.StageTable`][] at its start."""
 
     @abc.abstractmethod
     def select(self, xhat: Float[Array, "n+1 P"], previous: Int[Array, " P"]) -> Int[Array, " P"]:

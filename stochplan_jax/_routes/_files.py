@@ -4,7 +4,17 @@ import os
 from pathlib import Path
 from typing import Any
 
-from .._io import check_keys, file_array, file_header, read_data_file, rethrow, stage_arrays
+from .._io import (
+    FileErrors,
+    check_keys,
+    check_times,
+    file_array,
+    file_header,
+    read_data_file,
+    rethrow,
+    stage_arrays,
+    stage_error,
+)
 from ._problem import RouteProblem, RouteStage
 from ._search import Beam
 
@@ -33,39 +43,48 @@ def read_route_file(path: str | os.PathLike):
 
 def route_from_dict(data: dict, default_name: str = "route"):
     """Build `(name, route)` from the parsed contents of a route file."""
-    name, x0, t0, base, stages = file_header(data, default_name)
-    built = tuple(_route_stage_from_dict(s, base, f"stages[{k}]") for k, s in enumerate(stages))
-    return name, rethrow("route", RouteProblem, x0, t0, built)
+    errors = FileErrors("Route")
+    name, x0, t0, base, stages = file_header(data, default_name, errors)
+    built = [_route_stage_from_dict(s, base, f"stages[{k}]", errors) for k, s in enumerate(stages)]
+    check_times(t0, stages, errors)
+    errors.raise_if_any()
+    route = errors.attempt(rethrow, "route", RouteProblem, x0, t0, tuple(built))
+    errors.raise_if_any()
+    return name, route
 
 
-def _route_stage_from_dict(data: Any, base: dict, path: str):
-    check_keys(data, _ROUTE_STAGE_KEYS, path)
+def _route_stage_from_dict(data: Any, base: dict, path: str, errors: FileErrors):
+    before = errors.failures
+    data = check_keys(data, _ROUTE_STAGE_KEYS, path, errors)
     for key in ("t", "C", "candidates"):
         if key not in data:
-            raise ValueError(f"Missing required key `{path}.{key}`.")
-    fields, arrays = stage_arrays(data, base, path)
-    candidates = data["candidates"]
-    if not isinstance(candidates, list) or not candidates:
-        raise ValueError(
-            f"`{path}.candidates` must be a non-empty list of targets; got {candidates!r}."
-        )
-    cands = [file_array(c, f"{path}.candidates[{j}]") for j, c in enumerate(candidates)]
+            errors.add(f"Missing required key `{path}.{key}`.")
+    fields, arrays = stage_arrays(data, base, path, errors)
+    candidates = data.get("candidates", [])
+    if "candidates" in data and (not isinstance(candidates, list) or not candidates):
+        errors.add(f"`{path}.candidates` must be a non-empty list of targets; got {candidates!r}.")
+        candidates = []
+    cands = [
+        errors.attempt(file_array, c, f"{path}.candidates[{j}]") for j, c in enumerate(candidates)
+    ]
     weight = None
     if "penalty" in data:
-        pen = check_keys(data["penalty"], {"weight"}, f"{path}.penalty")
+        pen = check_keys(data["penalty"], {"weight"}, f"{path}.penalty", errors)
         if "weight" not in pen:
-            raise ValueError(f"Missing required key `{path}.penalty.weight`.")
-        weight = file_array(pen["weight"], f"{path}.penalty.weight")
-    return rethrow(
-        path,
-        RouteStage,
-        file_array(data["t"], f"{path}.t"),
-        C=file_array(data["C"], f"{path}.C"),
-        candidates=cands,
-        successors=data.get("successors"),
-        weight=weight,
-        **arrays,
-    )
+            errors.add(f"Missing required key `{path}.penalty.weight`.")
+        else:
+            weight = errors.attempt(file_array, pen["weight"], f"{path}.penalty.weight")
+    t1 = errors.attempt(file_array, data["t"], f"{path}.t") if "t" in data else None
+    C = errors.attempt(file_array, data["C"], f"{path}.C") if "C" in data else None
+    if errors.failures > before:
+        return None  # the stage cannot be built; its errors are recorded
+    try:
+        return RouteStage(
+            t1, C=C, candidates=cands, successors=data.get("successors"), weight=weight, **arrays
+        )
+    except ValueError as e:
+        errors.add(stage_error(e, fields, path))
+        return None
 
 
 def route_result_dict(name: str, result, mc=None) -> dict:
