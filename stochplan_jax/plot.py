@@ -27,13 +27,14 @@ def close(fig) -> None:
     _pyplot().close(fig)
 
 
-def _ellipse(ax, mean, cov, color, label=None):
+def _ellipse(ax, mean, cov, color, label=None, ls="-"):
     """The 2-sigma ellipse of a planar normal with this mean and covariance."""
     vals, vecs = np.linalg.eigh(np.asarray(cov))
     angle = np.linspace(0, 2 * np.pi, 200)
     circle = np.stack([np.cos(angle), np.sin(angle)])
     pts = np.asarray(mean)[:, None] + vecs @ (2 * np.sqrt(np.clip(vals, 0, None))[:, None] * circle)
-    ax.plot(pts[0], pts[1], color=color, lw=1.2, label=label)
+    ax.plot(pts[0], pts[1], color=color, lw=1.2, ls=ls, label=label)
+    return pts
 
 
 def robot_figure(example, mom, mc, path: int = 0):
@@ -55,7 +56,7 @@ def robot_figure(example, mom, mc, path: int = 0):
     """
     plt = _pyplot()
     problem = example.problem
-    fig, axes = plt.subplots(2, 2, figsize=(10, 8.5))
+    fig, axes = plt.subplots(2, 2, figsize=(10, 10.5))
     start, goal = (
         np.asarray(problem.x0)[[0, 2]],
         np.asarray(problem.stages[-1].constraint.alpha)[[0, 2]],
@@ -66,7 +67,8 @@ def robot_figure(example, mom, mc, path: int = 0):
     def draw_map(ax):
         for i, wall in enumerate(example.walls):
             wall = np.asarray(wall)
-            ax.plot(wall[:, 0], wall[:, 1], color="0.3", lw=2, label="walls" if i == 0 else None)
+            label = "walls (drawn only: not constraints of the planner)" if i == 0 else None
+            ax.plot(wall[:, 0], wall[:, 1], color="0.3", lw=2, label=label)
         line = np.linspace(-2.0, 0.0, 2)  # across the corridor's corner
         ax.plot(line, -line, ":", color="tab:purple", lw=1.2, label="switching line x + y = 0")
         ax.plot(*start, "o", color="tab:green", ms=8, label="start (-5, 1)")
@@ -77,10 +79,12 @@ def robot_figure(example, mom, mc, path: int = 0):
         ax.set_xlabel("x position (m)")
         ax.set_ylabel("y position (m)")
 
+    # the legends go below the maps, where they hide neither the goal nor an ellipse
+    below = {"loc": "upper center", "bbox_to_anchor": (0.5, -0.13), "ncol": 2, "fontsize": 7}
     ax = axes[0, 0]
     draw_map(ax)
     ax.set_title("Map: corridor, start and goal")
-    ax.legend(loc="upper left", fontsize=8)
+    ax.legend(**below)
 
     ax = axes[0, 1]
     draw_map(ax)
@@ -88,7 +92,7 @@ def robot_figure(example, mom, mc, path: int = 0):
     i3 = int(np.argmin(np.abs(t - float(problem.stages[0].t1))))
     ax.plot(x[i3, 0], x[i3, 2], "s", color="tab:blue", ms=6, label="position at t = 3")
     ax.set_title("One realisation of the optimal path")
-    ax.legend(loc="upper left", fontsize=8)
+    ax.legend(**below)
 
     ax = axes[1, 0]
     ax.plot(t[:-1], u[:, 0], "-", color="k", lw=1, label=example.control_labels[0])
@@ -108,7 +112,7 @@ def robot_figure(example, mom, mc, path: int = 0):
         mean_path[:, 2],
         color="tab:orange",
         lw=1.5,
-        label=f"mean of {k_paths} Monte Carlo paths",
+        label=f"mean of the {k_paths} saved paths (of {mc.n_paths})",
     )
     ax.plot(
         np.asarray(mom.ts_mean)[:, 0],
@@ -119,12 +123,32 @@ def robot_figure(example, mom, mc, path: int = 0):
         label="exact mean E{X(t)}",
     )
     pos = [0, 2]
+    extent = [ax.get_xlim(), ax.get_ylim()]
     for k in range(1, len(problem.stages) + 1):
         m = np.asarray(mc.mean[k])[pos]
         c = np.asarray(mc.cov[k])[np.ix_(pos, pos)]
-        _ellipse(ax, m, c, "tab:orange", label="2-sigma ellipse (MC)" if k == 1 else None)
-    ax.set_title(f"Expected path; 2-sigma ellipses from {mc.n_paths} paths")
-    ax.legend(loc="upper left", fontsize=8)
+        mc_label = f"2-sigma ellipse, all {mc.n_paths} MC paths" if k == 1 else None
+        pts = _ellipse(ax, m, c, "tab:orange", label=mc_label)
+        exact = np.asarray(mom.cov[k])[np.ix_(pos, pos)]
+        label = "exact 2-sigma ellipse" if k == 1 else None
+        pts = np.hstack([pts, _ellipse(ax, np.asarray(mom.mean[k])[pos], exact, "k", label, ":")])
+        t_k = float(problem.stages[k - 1].t1)
+        ax.annotate(
+            f"t = {t_k:g} {example.time_unit}",
+            (pts[0].max(), pts[1].mean()),
+            xytext=(4, 0),
+            textcoords="offset points",
+            fontsize=8,
+            va="center",
+        )
+        extent = [
+            (min(extent[0][0], pts[0].min() - 0.3), max(extent[0][1], pts[0].max() + 1.2)),
+            (min(extent[1][0], pts[1].min() - 0.3), max(extent[1][1], pts[1].max() + 0.3)),
+        ]
+    ax.set_xlim(*extent[0])
+    ax.set_ylim(*extent[1])  # the whole of every ellipse, the goal's included
+    ax.set_title(f"Mean path, 2-sigma ellipses ({mc.n_paths} paths)")
+    ax.legend(**below)
     fig.tight_layout()
     return fig
 
@@ -170,19 +194,49 @@ def investment_figure(example, mom, mc, path: int = 0):
         (m + 2 * se) / scale,
         color="tab:blue",
         alpha=0.25,
-        label="+- 2 standard errors",
+        label="+- 2 standard errors (sample std)",
     )
-    ax.plot(t, m / scale, color="tab:blue", lw=1, label=f"mean of {k} Monte Carlo paths")
+    ax.plot(t, m / scale, color="tab:blue", lw=1, label=f"mean of the {k} saved paths")
     ts = np.asarray(mom.ts)
     ey = np.asarray(mom.ts_mean)[:, 1] - np.asarray(mom.ts_mean)[:, 0]
     ax.plot(ts, ey / scale, "--", color="k", lw=1, label="exact E{Y(t)}")
     times = np.asarray(problem.times)[1:]
+    # every path of the run at the waypoints (the saved ones are a subset)
+    ym = [float(mc.output_mean[j][0]) for j in range(len(times))]
+    yse = [float(mc.output_mean_stderr[j][0]) for j in range(len(times))]
+    ax.errorbar(
+        times,
+        np.asarray(ym) / scale,
+        yerr=2 * np.asarray(yse) / scale,
+        fmt="s",
+        ms=4,
+        color="tab:purple",
+        capsize=3,
+        label=f"all {mc.n_paths} paths at t_k, +- 2 SE",
+    )
     targets = [float(s.constraint.alpha[0]) for s in problem.stages]
     ax.plot(times, np.asarray(targets) / scale, "o", color="tab:red", label="targets")
-    ax.set_title("Estimate of E{Y(t)}")
+    ax.set_title(f"Estimate of E{{Y(t)}} ({mc.n_paths} paths, {k} saved)")
     ax.set_xlabel(f"time t ({example.time_unit})")
     ax.set_ylabel("E{Y} (thousands)")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7, loc="upper left")
+    # where the exact mean leaves the band, say why on the figure
+    # on the exact grid (a coarse grid's interpolation would miss the curvature)
+    gap = np.abs(ey - np.interp(ts, t, m)) - 2 * np.interp(ts, t, se)
+    outside = gap > 1e-3 * np.abs(ey).max()  # not the Euler bias of the first steps
+    if outside.any():
+        ax.text(
+            0.02,
+            0.30,
+            f"exact mean outside the band on {100 * outside.mean():.0f}% of the grid\n"
+            f"(t in [{ts[outside].min():.0f}, {ts[outside].max():.0f}]): Y is heavy-tailed\n"
+            "(near log-normal), so the sample std and SE\nunderestimate the spread",
+            transform=ax.transAxes,
+            ha="left",
+            va="bottom",
+            fontsize=7,
+            bbox={"facecolor": "white", "alpha": 0.8, "lw": 0},
+        )
 
     ax = axes[1, 0]
     u = np.asarray(saved.u[path])
@@ -196,6 +250,18 @@ def investment_figure(example, mom, mc, path: int = 0):
     ax = axes[1, 1]
     ax.plot(t, xs[path, :, 0] / scale, "-", color="k", lw=1, label="P (principal)")
     ax.plot(t, xs[path, :, 1] / scale, "--", color="k", lw=1, label="V (home value)")
+    ax.axhline(0.0, color="0.6", lw=0.8)
+    if xs[path].min() < 0:
+        ax.text(
+            0.02,
+            0.03,
+            "P < 0 or V < 0: the model is linear and has no\npositivity constraint "
+            "(P < 0 is a prepayment, V < 0\nhas no physical meaning)",
+            transform=ax.transAxes,
+            fontsize=7,
+            va="bottom",
+            bbox={"facecolor": "white", "alpha": 0.8, "lw": 0},
+        )
     ax.set_title("P and V of that realisation")
     ax.set_xlabel(f"time t ({example.time_unit})")
     ax.set_ylabel("value (thousands)")
@@ -252,11 +318,11 @@ def chemostat_figure(example, mom, mc, path: int = 0):
     m, se = xs[:, :, 0].mean(axis=0), xs[:, :, 0].std(axis=0, ddof=1) / np.sqrt(k)
     _band(ax, ts, mean[:, 0], 2 * std[:, 0], "0.7", "exact E{X} +- 2 std")
     _band(ax, t, m, 2 * se, "tab:green", "+- 2 standard errors")
-    ax.plot(t, m, color="tab:green", lw=1, label=f"mean of {k} Monte Carlo paths")
+    ax.plot(t, m, color="tab:green", lw=1, label=f"mean of the {k} saved paths (of {mc.n_paths})")
     ax.plot(ts, mean[:, 0], "--", color="k", lw=1, label="exact E{X(t)}")
     targets = [float(s.constraint.alpha[0]) + off[0] for s in problem.stages]
     ax.plot(times, targets, "o", color="tab:red", label="targets")
-    ax.set_title("Estimate of the expected biomass E{X(t)}")
+    ax.set_title(f"Estimate of the expected biomass E{{X(t)}} ({mc.n_paths} paths)")
     ax.set_xlabel(f"time t ({unit})")
     ax.set_ylabel(X_label)
     lo, hi = min(targets + [float(mean[:, 0].min())]), float((mean[:, 0] + 2 * std[:, 0]).max())
@@ -264,17 +330,25 @@ def chemostat_figure(example, mom, mc, path: int = 0):
     ax.legend(loc="lower left", fontsize=8, ncol=2)
 
     ax = axes[1, 0]
-    D = np.asarray(saved.u[path])[:, 0] + example.control_offset[0]
-    ax.plot(t[:-1], D, color="k", lw=1, label="that realisation")
-    ax.axhline(example.control_offset[0], color="0.6", lw=0.8, label="steady state D*")
-    ax.set_title("Control: the dilution rate")
+    # D - D* on a symmetric log scale: the small feedback corrections and the large
+    # moves near the waypoint are both visible (a linear axis flattens the former)
+    dev = np.asarray(saved.u[path])[:, 0]
+    mean_dev = np.asarray(saved.u).mean(axis=0)[:, 0]
+    small = 1e-3 * float(np.abs(np.concatenate([dev, mean_dev])).max()) or 1e-6
+    ax.plot(t[:-1], dev, color="k", lw=0.8, label="that realisation")
+    ax.plot(t[:-1], mean_dev, color="tab:orange", lw=1, label=f"mean of the {k} saved paths")
+    ax.axhline(0.0, color="0.6", lw=0.8, label=f"steady state D* = {example.control_offset[0]:g}")
+    ax.set_yscale("symlog", linthresh=small)
+    ax.set_title("Control: the dilution rate, D - D* (symmetric log scale)")
     ax.set_xlabel(f"time t ({unit})")
-    ax.set_ylabel(example.control_labels[0])
-    ax.legend(fontsize=8)
+    ax.set_ylabel("D - D* (1/h)")
+    ax.legend(fontsize=8, loc="upper left")
 
     ax = axes[1, 1]
     _band(ax, ts, mean[:, 1], 2 * std[:, 1], "0.7", "exact E{S} +- 2 std")
-    ax.plot(t, xs[:, :, 1].mean(axis=0), color="tab:brown", lw=1, label="Monte Carlo mean")
+    ax.plot(
+        t, xs[:, :, 1].mean(axis=0), color="tab:brown", lw=1, label=f"mean of the {k} saved paths"
+    )
     ax.plot(ts, mean[:, 1], "--", color="k", lw=1, label="exact E{S(t)}")
     ax.set_title("Substrate: mean and spread (unconstrained)")
     ax.set_xlabel(f"time t ({unit})")

@@ -42,3 +42,41 @@ def test_run_demo_refuses_bad_arguments(tmp_path):
         run_demo("pendulum", outdir=tmp_path)
     with pytest.raises(ValueError, match="`n_paths` must be an integer >= 2; got 1"):
         run_demo("robot", n_paths=1, outdir=tmp_path)
+
+
+def _texts(fig) -> str:
+    """Every title, legend entry and annotation of a figure, one per line."""
+    out = []
+    for ax in fig.axes:
+        out.append(ax.get_title())
+        out += [t.get_text() for t in ax.texts]
+        legend = ax.get_legend()
+        out += [t.get_text() for t in legend.get_texts()] if legend else []
+    return "\n".join(out)
+
+
+@pytest.mark.parametrize("name", ["robot", "investment"])
+def test_figures_state_the_numbers_of_the_run(name, tmp_path):
+    """Titles and legends count the paths of this run, not a constant; nothing is cut off."""
+    import numpy as np
+
+    from stochplan_jax import plot
+
+    demo = run_demo(name, n_paths=48, outdir=tmp_path, log=lambda line: None, progress=False)
+    fig = plot.figure(demo.example, demo.moments, demo.monte_carlo)
+    text = _texts(fig)
+    plot.close(fig)
+    saved = demo.monte_carlo.paths.x.shape[0]
+    assert "10000" not in text and "1000 " not in text
+    if name == "robot":
+        assert f"mean of the {saved} saved paths (of 48)" in text
+        assert "2-sigma ellipse, all 48 MC paths" in text and "(48 paths)" in text
+        assert "t = 3 s" in text and "t = 6 s" in text
+        assert "not constraints of the planner" in text
+        ax = fig.axes[3]
+        for line in ax.lines:  # every ellipse and path lies inside the panel
+            x, y = (np.asarray(v, dtype=float) for v in line.get_data())
+            assert y.max() <= ax.get_ylim()[1] and y.min() >= ax.get_ylim()[0]
+    else:
+        assert f"(48 paths, {saved} saved)" in text and f"mean of the {saved} saved paths" in text
+        assert "all 48 paths at t_k" in text
