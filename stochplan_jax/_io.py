@@ -321,7 +321,7 @@ def _tolist(x) -> Any:
     return None if x is None else np.asarray(x).tolist()
 
 
-def result_dict(name: str, plan, moments) -> dict:
+def result_dict(name: str, plan, moments, labels: dict | None = None) -> dict:
     """The result JSON of `stochplan solve`: value, expected cost and per-stage moments.
 
     **Arguments:**
@@ -329,6 +329,8 @@ def result_dict(name: str, plan, moments) -> dict:
     - `name`: the problem's name.
     - `plan`: a [`stochplan_jax.Plan`][].
     - `moments`: its [`stochplan_jax.Moments`][].
+    - `labels`: optional `state_names` and `control_names` (from the problem file),
+      written beside the vectors they name.
 
     **Returns:**
 
@@ -357,6 +359,7 @@ def result_dict(name: str, plan, moments) -> dict:
         "relative_identity_error": abs(cost - value) / max(abs(value), math.ulp(1.0)),
         "t0": float(plan.problem.t0),
         "x0": _tolist(plan.problem.x0),
+        **{k: list(v) for k, v in (labels or {}).items() if v is not None},
         "stages": stages,
     }
 

@@ -39,9 +39,21 @@ _READINGS = {
 }
 
 
+def _named(x, names) -> str:
+    """A vector with its components named (`x=-1, vx=0`), or plain without names."""
+    if names is None or x is None:
+        return _fmt(x)
+    arr = np.atleast_1d(np.asarray(x, dtype=float))
+    return "[" + ", ".join(f"{n}={v:.6g}" for n, v in zip(names, arr, strict=True)) + "]"
+
+
 def summary(result: dict, problem) -> str:
-    """A short human-readable summary of a result dict from `result_dict`."""
+    """A short human-readable summary of a result dict from `result_dict`.
+
+    The state vectors are printed with the result's `state_names`, when it has them.
+    """
     s0 = problem.stages[0]
+    names = result.get("state_names")
     lines = [
         f"problem      {result['name']}  (n={problem.n}, m={s0.m}, d={s0.d}, "
         f"{len(problem.stages)} stage{'s' if len(problem.stages) > 1 else ''})",
@@ -56,7 +68,7 @@ def summary(result: dict, problem) -> str:
         lines += [
             "",
             f"stage {k + 1}, ending at t = {st['t']:.6g}",
-            f"  E{{X(t)}}               {_fmt(st['mean'])}",
+            f"  E{{X(t)}}               {_named(st['mean'], names)}",
             f"  constraint residual    {_fmt(st['constraint_residual'])}",
             f"  constrained output std {_fmt(std)}",
             f"  expected running cost  {st['running_cost']:.6g}   penalty {st['penalty_cost']:.6g}",
@@ -67,6 +79,7 @@ def summary(result: dict, problem) -> str:
 def monte_carlo_summary(mc: dict, result: dict) -> str:
     """The Monte Carlo lines of the summary, against the exact moments in `result`."""
     z = mc.get("cost_z")
+    names = result.get("state_names")
     lines = [
         "",
         f"Monte Carlo  {mc['paths']} paths, {mc['engine']}, dt = {mc['dt']:g}, seed {mc['seed']}"
@@ -85,7 +98,7 @@ def monte_carlo_summary(mc: dict, result: dict) -> str:
             np.asarray(st["mean_stderr"]) > 0, st["mean_stderr"], 1.0
         )
         lines.append(
-            f"  stage {k + 1}      E{{X}} {_fmt(st['mean'])}  z {_fmt(zs)}  "
+            f"  stage {k + 1}      E{{X}} {_named(st['mean'], names)}  z {_fmt(zs)}  "
             f"({st['steps']} steps of {st['step_size']:.3g})"
         )
     return "\n".join(lines)
@@ -99,10 +112,10 @@ def _solve_command(args) -> int:
     from ._monte_carlo._run import monte_carlo
     from ._sweep import solve
 
-    name, problem = _problem_arg(args.file)
+    name, problem, labels = _problem_arg(args.file)
     plan = solve(problem, formulation=args.formulation)
     mom = moments(plan)
-    result = result_dict(name, plan, mom)
+    result = result_dict(name, plan, mom, labels)
     print(summary(result, problem))
     if args.paths is not None:
         mc = monte_carlo(
@@ -143,6 +156,12 @@ def compare_table(name: str, rows: list[dict], cutoff: float) -> str:
         lines.append("| " + " | ".join(cells) + " |")
     lines += [
         "",
+        "value: J_0(x0), the optimal expected cost from x0 (- for re-planning, which has "
+        "none); expected cost: the policy's expected total cost, from its exact moments; "
+        "energy: the expected control energy E int |u|^2 dt; max residual: the largest "
+        "miss of a waypoint constraint in mean, max_k |E{C_k X(t_k)} - alpha_k|; "
+        "Var C X(t_k): the variance of each constrained output at waypoint k.",
+        "",
         "stagewise: each constraint holds given the state at the previous waypoint (the "
         "paper's DP); precommitted: each holds for the mean from (t0, x0), the printed "
         "problem's optimum; replanning: the stagewise multiplier re-solved from the "
@@ -157,7 +176,7 @@ def _compare_command(args) -> int:
     from ._io import write_json_atomic
     from ._policies import Replanning
 
-    name, problem = _problem_arg(args.file)
+    name, problem, _ = _problem_arg(args.file)
     rows = compare_policies(problem, replanning=Replanning(cutoff=args.cutoff))
     print(compare_table(name, rows, args.cutoff))
     if args.out is not None:
@@ -175,10 +194,16 @@ def route_summary(result: dict) -> str:
         f"method         {result['method']}"
         + (f" (beam width {result['beam_width']})" if result["beam_width"] else ""),
         f"route          {result['route']}  (candidate index per stage)",
+        *(
+            f"  waypoint {k + 1}   t = {w['t']:g}: candidate {w['candidate']}, "
+            f"C x = {_fmt(w['target'])}"
+            for k, w in enumerate(result.get("waypoints", []))
+        ),
         f"value          J_0(x0; route) = {result['value']:.10g}",
         f"sequences      {result['sequences_evaluated']} evaluated of "
         f"{result['sequences_total']} admissible; {result['sweeps']} single-stage sweeps",
-        f"tails kept     {result['survivors']} of {result['tails_total']} (per stage)",
+        "partial routes kept by the pruning, per stage (routes from that stage to the end "
+        f"that could still be optimal): {result['survivors']} of {result['tails_total']}",
     ]
     mc = result.get("reselection")
     if mc is not None:
@@ -225,7 +250,7 @@ def _route_command(args) -> int:
         else:
             result_for_mc = result
         mc = reselect_route(route, result_for_mc, jax.random.key(args.seed), args.paths, dt=args.dt)
-    out = route_result_dict(name, result, mc)
+    out = route_result_dict(name, result, mc, route)
     print(route_summary(out))
     if args.out is not None:
         write_json_atomic(out, args.out)
@@ -241,11 +266,9 @@ def _demo_command(args) -> int:
         args.example, n_paths=args.paths, seed=args.seed, outdir=args.outdir, log=_flush_print
     )
     print()
-    print(
-        summary(
-            result_dict(result.example.title, result.plan, result.moments), result.example.problem
-        )
-    )
+    names = {"state_names": result.example.state_labels}
+    example = result.example
+    print(summary(result_dict(example.title, result.plan, result.moments, names), example.problem))
     print()
     print("exact moments against Monte Carlo")
     print(result.table)
@@ -259,11 +282,13 @@ def _flush_print(line: str) -> None:
 
 def _problem_arg(file):
     from . import examples
-    from ._io import read_problem_file
+    from ._io import read_problem
 
     if file is None:
-        return "robot (built-in example, paper Sec. 4)", examples.robot()
-    return read_problem_file(file)
+        robot = examples.example("robot")
+        names = {"state_names": robot.state_labels, "control_names": robot.control_labels}
+        return "robot (built-in example, paper Sec. 4)", robot.problem, names
+    return read_problem(file)
 
 
 def _clean_message(text: str) -> str:

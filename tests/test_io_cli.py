@@ -144,3 +144,50 @@ def test_cli_names_match_the_library():
     assert tuple(cli.DEMOS) == demo.DEMOS
     assert cli.FORMULATIONS == tuple(FORMULATIONS)
     assert set(cli.METHODS) == {"exact", "brute", "dp", "beam"}
+
+
+def test_solve_names_the_state_components_from_the_file(capsys, tmp_path):
+    out = tmp_path / "r.json"
+    assert cli.main(["solve", str(ROOT / "examples" / "robot.toml"), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    result = json.loads(out.read_text())
+    assert result["state_names"] == ["x", "vx", "y", "vy"]
+    assert result["control_names"] == ["ax", "ay"]
+    mean = result["stages"][0]["mean"]
+    assert f"E{{X(t)}}               [x={mean[0]:.6g}, vx={mean[1]:.6g}," in printed
+
+
+def test_state_names_must_match_the_state(tmp_path):
+    data = {"x0": [0.0, 0.0], "state_names": ["x"], "control_names": ["u", 3],
+            "dynamics": {"A": [[0, 1], [0, 0]], "B": [[0], [1]]}, "stages": [{"t": 1.0}]}
+    path = tmp_path / "p.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(ValueError) as info:
+        sp.load_problem(path)
+    assert str(info.value).splitlines() == [
+        "Problem file has 2 errors:",
+        "  - `state_names` must be a list of 2 strings (one per component); got ['x'].",
+        "  - `control_names` must be a list of 1 strings (one per component); got ['u', 3].",
+    ]
+
+
+def test_compare_defines_its_columns():
+    row = {"policy": "stagewise", "value": 1.0, "expected_cost": 1.0, "energy": 2.0,
+           "max_residual": 1e-12, "waypoint_variance": [[0.1]]}
+    table = cli.compare_table("p", [row], 0.01)
+    assert "max residual: the largest miss of a waypoint constraint in mean, " \
+           "max_k |E{C_k X(t_k)} - alpha_k|" in table
+    assert "energy: the expected control energy E int |u|^2 dt" in table
+    assert "Var C X(t_k): the variance of each constrained output at waypoint k" in table
+
+
+def test_route_summary_prints_the_chosen_waypoints_in_words():
+    result = {"name": "r", "method": "exact", "beam_width": None, "route": [1, 0],
+              "value": 2.0, "sequences_evaluated": 3, "sequences_total": 4, "sweeps": 5,
+              "survivors": [2, 1], "tails_total": [4, 2],
+              "waypoints": [{"t": 1.0, "candidate": 1, "target": [0.5, -1.0]},
+                            {"t": 2.0, "candidate": 0, "target": [3.0]}]}
+    text = cli.route_summary(result)
+    assert "  waypoint 1   t = 1: candidate 1, C x = [0.5, -1]" in text
+    assert "  waypoint 2   t = 2: candidate 0, C x = [3]" in text
+    assert "partial routes kept by the pruning" in text and "tails kept" not in text

@@ -265,6 +265,10 @@ def test_cli_route_matches_the_builder_and_reports_bad_files(capsys, tmp_path):
     built = sp.search_route(examples.robot_route())
     assert result["value"] == pytest.approx(built.value, rel=1e-12)
     assert tuple(result["route"]) == built.route and result["method"] == "exact"
+    route = examples.robot_route()
+    for k, (w, j) in enumerate(zip(result["waypoints"], built.route, strict=True)):
+        assert w["candidate"] == j and w["t"] == float(route.stages[k].t1)
+        np.testing.assert_allclose(w["target"], route.stages[k].candidates[j])
     assert f"{result['value']:.10g}" in capsys.readouterr().out
     data = json.loads((ROOT / "examples" / "robot_route.json").read_text())
     data["stages"][0]["successors"][1] = [0, 7]

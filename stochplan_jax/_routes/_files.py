@@ -87,7 +87,7 @@ def _route_stage_from_dict(data: Any, base: dict, path: str, errors: FileErrors)
         return None
 
 
-def route_result_dict(name: str, result, mc=None) -> dict:
+def route_result_dict(name: str, result, mc=None, route=None) -> dict:
     """The result JSON of `stochplan route`.
 
     **Arguments:**
@@ -95,6 +95,8 @@ def route_result_dict(name: str, result, mc=None) -> dict:
     - `name`: the route problem's name.
     - `result`: a [`stochplan_jax.RouteResult`][].
     - `mc`: a [`stochplan_jax.RouteMonteCarlo`][], or None.
+    - `route`: the [`stochplan_jax.RouteProblem`][] searched; with it, `"waypoints"`
+      lists each stage's end time, chosen candidate and its target $C_k x = \alpha$.
 
     **Returns:**
 
@@ -116,6 +118,11 @@ def route_result_dict(name: str, result, mc=None) -> dict:
         "tails_total": list(result.tails_total),
         "survivors": list(result.survivors),
     }
+    if route is not None:
+        out["waypoints"] = [
+            {"t": float(stage.t1), "candidate": int(j), "target": stage.candidates[j].tolist()}
+            for stage, j in zip(route.stages, result.route, strict=True)
+        ]
     if mc is not None:
         out["reselection"] = {
             "paths": mc.n_paths,
