@@ -25,11 +25,15 @@ def test_python_examples_in_the_docs_run(path):
         _run(block)
 
 
-@pytest.mark.notebooks
-@pytest.mark.parametrize("path", sorted((ROOT / "notebooks").glob("*.ipynb")), ids=lambda p: p.name)
-def test_notebook_code_cells_run(path):
-    """Every notebook's code cells run top to bottom (CI: `pytest -m notebooks`)."""
-    cells = json.loads(path.read_text())["cells"]
-    code = "\n".join("".join(c["source"]) for c in cells if c["cell_type"] == "code")
-    assert code.strip()
-    _run(code)
+# The notebooks run with nbmake, as a user would run them (CI: `pytest --nbmake
+# notebooks/`); here, that each has code, and the quickstart a figure.
+NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
+
+
+def test_notebooks_have_code_and_the_quickstart_a_figure():
+    assert NOTEBOOKS
+    for path in NOTEBOOKS:
+        cells = json.loads(path.read_text())["cells"]
+        assert any(c["cell_type"] == "code" and "".join(c["source"]).strip() for c in cells)
+    quick = json.loads((ROOT / "notebooks" / "quickstart.ipynb").read_text())["cells"]
+    assert any("plt.show()" in "".join(c["source"]) for c in quick if c["cell_type"] == "code")
