@@ -3,6 +3,7 @@
 import ast
 import importlib
 import importlib.metadata
+import importlib.util
 from typing import TYPE_CHECKING
 
 # The public names, imported lazily: `import stochplan_jax` (and so `stochplan --help`)
@@ -92,6 +93,8 @@ __all__ = sorted(_EXPORTS)
 
 def __getattr__(name: str):
     if name not in _EXPORTS:
+        if importlib.util.find_spec(f"{__name__}.{name}") is not None:  # a submodule
+            return importlib.import_module(f".{name}", __name__)
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
     module = _EXPORTS[name]
     if module == name:  # `from . import examples`

@@ -230,8 +230,8 @@ def check_times(t0, stages: list, errors: FileErrors) -> None:
     ]
     known = []
     for key, t in times:
-        t = np.asarray(t) if isinstance(t, (int, float, np.ndarray)) else None
-        if t is not None and t.shape == () and not isinstance(t, bool):
+        number = isinstance(t, (int, float, np.ndarray)) and not isinstance(t, bool)
+        if number and np.shape(t) == () and np.isfinite(t):  # else: reported as malformed
             known.append((key, float(t)))
     for (before, a), (key, b) in zip(known[:-1], known[1:], strict=True):
         if not b > a:

@@ -191,3 +191,20 @@ def test_route_summary_prints_the_chosen_waypoints_in_words():
     assert "  waypoint 1   t = 1: candidate 1, C x = [0.5, -1]" in text
     assert "  waypoint 2   t = 2: candidate 0, C x = [3]" in text
     assert "partial routes kept by the pruning" in text and "tails kept" not in text
+
+
+def test_the_package_loads_its_public_names_lazily():
+    script = (
+        "import sys\n"
+        "import stochplan_jax as sp\n"
+        "assert 'jax' not in sys.modules, 'import stochplan_jax imported JAX'\n"
+        "from stochplan_jax import solve\n"
+        "from stochplan_jax._sweep import solve as direct\n"
+        "assert solve is direct and sp.examples.robot\n"
+        "missing = [n for n in sp.__all__ if getattr(sp, n, None) is None]\n"
+        "assert not missing, missing\n"
+        "assert len(sp.__all__) > 50 and set(sp.__all__) <= set(dir(sp))\n"
+        "print('ok')\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
