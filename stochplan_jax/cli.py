@@ -3,29 +3,27 @@
 import argparse
 import os
 import sys
+import textwrap
 
-import jax
 import numpy as np
 
-from . import examples
-from ._compare import compare_policies
-from ._io import (
-    monte_carlo_dict,
-    read_problem_file,
-    result_dict,
-    write_json_atomic,
-)
-from ._moments import moments
-from ._monte_carlo._run import monte_carlo
-from ._policies import Replanning
-from ._routes._feedback import reselect_route
-from ._routes._files import read_route_file, route_result_dict
-from ._routes._search import DP, Beam, Brute, Exact, search_route
-from ._sweep import FORMULATIONS, solve
-from .demo import DEMOS
+# Nothing here imports JAX at import time: `stochplan --help` answers at once, and each
+# command imports the numerical modules when its work starts.
 
 # `--method NAME`: the command line maps names to the library's method objects
-METHODS = {"exact": Exact, "brute": Brute, "dp": DP, "beam": Beam}
+METHODS = ("exact", "brute", "dp", "beam")
+# the library's `FORMULATIONS` (`_sweep.py`), named here so that parsing needs no JAX
+FORMULATIONS = ("stagewise", "precommitted")
+# `stochplan demo --help`: what each example is (`demo.DEMOS` holds the same names)
+DEMOS = {
+    "robot": "the mobile robot of the paper's Sec. 4: a planar double integrator with "
+    "velocity noise, steered through two waypoints in a corridor (4 states, 2 controls)",
+    "investment": "the home investment of the paper's Sec. 3: principal P and home value "
+    "V with one shared market noise; the cash value V - P meets targets at 10, 20, 30 years",
+    "chemostat": "a chemostat (our model, named in the paper's Sec. 1): biomass and "
+    "substrate steered by the dilution rate, the biomass lowered by 1 g/L at 12 h and "
+    "returned at 24 h",
+}
 
 
 def _fmt(x) -> str:
@@ -41,9 +39,21 @@ _READINGS = {
 }
 
 
+def _named(x, names) -> str:
+    """A vector with its components named (`x=-1, vx=0`), or plain without names."""
+    if names is None or x is None:
+        return _fmt(x)
+    arr = np.atleast_1d(np.asarray(x, dtype=float))
+    return "[" + ", ".join(f"{n}={v:.6g}" for n, v in zip(names, arr, strict=True)) + "]"
+
+
 def summary(result: dict, problem) -> str:
-    """A short human-readable summary of a result dict from `result_dict`."""
+    """A short human-readable summary of a result dict from `result_dict`.
+
+    The state vectors are printed with the result's `state_names`, when it has them.
+    """
     s0 = problem.stages[0]
+    names = result.get("state_names")
     lines = [
         f"problem      {result['name']}  (n={problem.n}, m={s0.m}, d={s0.d}, "
         f"{len(problem.stages)} stage{'s' if len(problem.stages) > 1 else ''})",
@@ -58,7 +68,7 @@ def summary(result: dict, problem) -> str:
         lines += [
             "",
             f"stage {k + 1}, ending at t = {st['t']:.6g}",
-            f"  E{{X(t)}}               {_fmt(st['mean'])}",
+            f"  E{{X(t)}}               {_named(st['mean'], names)}",
             f"  constraint residual    {_fmt(st['constraint_residual'])}",
             f"  constrained output std {_fmt(std)}",
             f"  expected running cost  {st['running_cost']:.6g}   penalty {st['penalty_cost']:.6g}",
@@ -69,6 +79,7 @@ def summary(result: dict, problem) -> str:
 def monte_carlo_summary(mc: dict, result: dict) -> str:
     """The Monte Carlo lines of the summary, against the exact moments in `result`."""
     z = mc.get("cost_z")
+    names = result.get("state_names")
     lines = [
         "",
         f"Monte Carlo  {mc['paths']} paths, {mc['engine']}, dt = {mc['dt']:g}, seed {mc['seed']}"
@@ -87,17 +98,24 @@ def monte_carlo_summary(mc: dict, result: dict) -> str:
             np.asarray(st["mean_stderr"]) > 0, st["mean_stderr"], 1.0
         )
         lines.append(
-            f"  stage {k + 1}      E{{X}} {_fmt(st['mean'])}  z {_fmt(zs)}  "
+            f"  stage {k + 1}      E{{X}} {_named(st['mean'], names)}  z {_fmt(zs)}  "
             f"({st['steps']} steps of {st['step_size']:.3g})"
         )
     return "\n".join(lines)
 
 
 def _solve_command(args) -> int:
-    name, problem = _problem_arg(args.file)
+    import jax
+
+    from ._io import monte_carlo_dict, result_dict, write_json_atomic
+    from ._moments import moments
+    from ._monte_carlo._run import monte_carlo
+    from ._sweep import solve
+
+    name, problem, labels = _problem_arg(args.file)
     plan = solve(problem, formulation=args.formulation)
     mom = moments(plan)
-    result = result_dict(name, plan, mom)
+    result = result_dict(name, plan, mom, labels)
     print(summary(result, problem))
     if args.paths is not None:
         mc = monte_carlo(
@@ -138,6 +156,12 @@ def compare_table(name: str, rows: list[dict], cutoff: float) -> str:
         lines.append("| " + " | ".join(cells) + " |")
     lines += [
         "",
+        "value: J_0(x0), the optimal expected cost from x0 (- for re-planning, which has "
+        "none); expected cost: the policy's expected total cost, from its exact moments; "
+        "energy: the expected control energy E int |u|^2 dt; max residual: the largest "
+        "miss of a waypoint constraint in mean, max_k |E{C_k X(t_k)} - alpha_k|; "
+        "Var C X(t_k): the variance of each constrained output at waypoint k.",
+        "",
         "stagewise: each constraint holds given the state at the previous waypoint (the "
         "paper's DP); precommitted: each holds for the mean from (t0, x0), the printed "
         "problem's optimum; replanning: the stagewise multiplier re-solved from the "
@@ -148,7 +172,11 @@ def compare_table(name: str, rows: list[dict], cutoff: float) -> str:
 
 
 def _compare_command(args) -> int:
-    name, problem = _problem_arg(args.file)
+    from ._compare import compare_policies
+    from ._io import write_json_atomic
+    from ._policies import Replanning
+
+    name, problem, _ = _problem_arg(args.file)
     rows = compare_policies(problem, replanning=Replanning(cutoff=args.cutoff))
     print(compare_table(name, rows, args.cutoff))
     if args.out is not None:
@@ -166,10 +194,16 @@ def route_summary(result: dict) -> str:
         f"method         {result['method']}"
         + (f" (beam width {result['beam_width']})" if result["beam_width"] else ""),
         f"route          {result['route']}  (candidate index per stage)",
+        *(
+            f"  waypoint {k + 1}   t = {w['t']:g}: candidate {w['candidate']}, "
+            f"C x = {_fmt(w['target'])}"
+            for k, w in enumerate(result.get("waypoints", []))
+        ),
         f"value          J_0(x0; route) = {result['value']:.10g}",
         f"sequences      {result['sequences_evaluated']} evaluated of "
         f"{result['sequences_total']} admissible; {result['sweeps']} single-stage sweeps",
-        f"tails kept     {result['survivors']} of {result['tails_total']} (per stage)",
+        "partial routes kept by the pruning, per stage (routes from that stage to the end "
+        f"that could still be optimal): {result['survivors']} of {result['tails_total']}",
     ]
     mc = result.get("reselection")
     if mc is not None:
@@ -190,6 +224,13 @@ def route_summary(result: dict) -> str:
 
 
 def _route_command(args) -> int:
+    import jax
+
+    from ._io import write_json_atomic
+    from ._routes._feedback import reselect_route
+    from ._routes._files import read_route_file, route_result_dict
+    from ._routes._search import DP, Beam, Brute, Exact, search_route
+
     if args.method == "beam" and args.beam_width is None:
         raise ValueError("`--method beam` needs `--beam-width K` (a positive integer).")
     if args.method != "beam" and args.beam_width is not None:
@@ -199,7 +240,7 @@ def _route_command(args) -> int:
     if args.method == "beam":
         method = Beam(width=args.beam_width)
     else:
-        method = METHODS[args.method]()
+        method = {"exact": Exact, "brute": Brute, "dp": DP}[args.method]()
     name, route = read_route_file(args.file)
     result = search_route(route, method=method)
     mc = None
@@ -209,7 +250,7 @@ def _route_command(args) -> int:
         else:
             result_for_mc = result
         mc = reselect_route(route, result_for_mc, jax.random.key(args.seed), args.paths, dt=args.dt)
-    out = route_result_dict(name, result, mc)
+    out = route_result_dict(name, result, mc, route)
     print(route_summary(out))
     if args.out is not None:
         write_json_atomic(out, args.out)
@@ -218,17 +259,16 @@ def _route_command(args) -> int:
 
 
 def _demo_command(args) -> int:
+    from ._io import result_dict
     from .demo import run_demo
 
     result = run_demo(
         args.example, n_paths=args.paths, seed=args.seed, outdir=args.outdir, log=_flush_print
     )
     print()
-    print(
-        summary(
-            result_dict(result.example.title, result.plan, result.moments), result.example.problem
-        )
-    )
+    names = {"state_names": result.example.state_labels}
+    example = result.example
+    print(summary(result_dict(example.title, result.plan, result.moments, names), example.problem))
     print()
     print("exact moments against Monte Carlo")
     print(result.table)
@@ -241,9 +281,14 @@ def _flush_print(line: str) -> None:
 
 
 def _problem_arg(file):
+    from . import examples
+    from ._io import read_problem
+
     if file is None:
-        return "robot (built-in example, paper Sec. 4)", examples.robot()
-    return read_problem_file(file)
+        robot = examples.example("robot")
+        names = {"state_names": robot.state_labels, "control_names": robot.control_labels}
+        return "robot (built-in example, paper Sec. 4)", robot.problem, names
+    return read_problem(file)
 
 
 def _clean_message(text: str) -> str:
@@ -251,7 +296,17 @@ def _clean_message(text: str) -> str:
     marker = "EquinoxRuntimeError: "
     if marker in text:
         text = text.rsplit(marker, 1)[1]
-    return text.split("\n\n-------------------")[0].strip()
+    text = text.split("\n\n-------------------")[0].strip()
+    # the library's advice is for its callers; a command-line user edits the file
+    return text.replace(_LIBRARY_ADVICE, _FILE_ADVICE)
+
+
+_LIBRARY_ADVICE = "Pass `throw=False` to get `plan.result` instead of this error."
+_FILE_ADVICE = (
+    "In the problem file: check that `dynamics.B` moves the outputs that "
+    "`stages[k].constraint.C` constrains, give the stage more time (`stages[k].t`), or "
+    "replace the constraint by a penalty (`stages[k].penalty`)."
+)
 
 
 def _count(text: str) -> int:
@@ -274,6 +329,8 @@ def _one_cpu_device_per_core() -> None:
     when the user has set the device count (`XLA_FLAGS` or `JAX_NUM_CPU_DEVICES`) or JAX
     is already running (or too old to have the `jax_num_cpu_devices` option).
     """
+    import jax
+
     flags = os.environ.get("XLA_FLAGS", "")
     count = getattr(jax.config, "jax_num_cpu_devices", None)
     if "xla_force_host_platform_device_count" in flags or count is None or count > 0:
@@ -295,9 +352,6 @@ def main(argv: list[str] | None = None) -> int:
 
     The exit status: 0 on success, 2 on bad input.
     """
-    # an entry point chooses the precision (the library never does): the examples need
-    # float64. Here, not at import, so that importing this module changes nothing.
-    jax.config.update("jax_enable_x64", True)
     parser = argparse.ArgumentParser(
         prog="stochplan", description="Stochastic trajectory planning (stochplan_jax)."
     )
@@ -339,10 +393,23 @@ def main(argv: list[str] | None = None) -> int:
     )
     p_cmp.add_argument("--out", default=None, help="write the comparison as JSON here")
     p_demo = sub.add_parser(
-        "demo", help="solve a paper example, check it by Monte Carlo, write its figure"
+        "demo",
+        help="solve a paper example, check it by Monte Carlo, write its figure",
+        description="Solve a worked example, check its exact moments by Monte Carlo,\n"
+        "print the comparison and write its figure (PNG).",
+        epilog="examples:\n"
+        + "\n".join(
+            textwrap.fill(f"{k}: {v}", 88, initial_indent="  ", subsequent_indent="    ")
+            for k, v in DEMOS.items()
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p_demo.add_argument("example", nargs="?", default="robot", choices=DEMOS)
-    p_demo.add_argument("--paths", type=_count, default=10_000, help="Monte Carlo paths")
+    p_demo.add_argument(
+        "example", nargs="?", default="robot", choices=DEMOS, help="which (default: robot)"
+    )
+    p_demo.add_argument(
+        "--paths", type=_count, default=10_000, help="Monte Carlo paths (default 10000)"
+    )
     p_demo.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p_demo.add_argument("--outdir", default="stochplan-demo", help="where to write PNGs")
     p_route = sub.add_parser(
@@ -364,6 +431,11 @@ def main(argv: list[str] | None = None) -> int:
     p_route.add_argument("--dt", type=float, default=1e-2, help="MC step size (default 1e-2)")
     p_route.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     args = parser.parse_args(argv)
+    # the work starts here, and JAX with it. An entry point chooses the precision (the
+    # library never does): the examples need float64.
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
     _one_cpu_device_per_core()
     commands = {
         "compare": _compare_command,

@@ -113,3 +113,98 @@ def test_importing_the_cli_changes_no_jax_setting_and_main_enables_float64(monke
     assert calls == []
     assert cli.main(["solve", str(tmp_path / "missing.json")]) == 2
     assert calls[0] == ("jax_enable_x64", True)  # the entry point, before any work
+
+
+def test_help_imports_no_jax_and_describes_each_demo():
+    """`stochplan --help` and each subcommand's help answer before JAX is imported."""
+    script = (
+        "import sys\n"
+        "from stochplan_jax import cli\n"
+        "for argv in (['--help'], ['demo', '--help'], ['solve', '--help'], ['route', '--help']):\n"
+        "    try:\n"
+        "        cli.main(argv)\n"
+        "    except SystemExit:\n"
+        "        pass\n"
+        "print('JAX IMPORTED' if 'jax' in sys.modules else 'NO JAX')\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip().endswith("NO JAX")
+    demo_help = proc.stdout.split("usage: stochplan demo", 1)[1].split("usage: stochplan solve")[0]
+    for name in ("robot", "investment", "chemostat"):
+        assert f"  {name}: " in demo_help
+    assert "Sec. 4" in demo_help and "dilution rate" in demo_help
+
+
+def test_cli_names_match_the_library():
+    """The names the parser knows without JAX are the library's."""
+    from stochplan_jax import demo
+    from stochplan_jax._sweep import FORMULATIONS
+
+    assert tuple(cli.DEMOS) == demo.DEMOS
+    assert cli.FORMULATIONS == tuple(FORMULATIONS)
+    assert set(cli.METHODS) == {"exact", "brute", "dp", "beam"}
+
+
+def test_solve_names_the_state_components_from_the_file(capsys, tmp_path):
+    out = tmp_path / "r.json"
+    assert cli.main(["solve", str(ROOT / "examples" / "robot.toml"), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    result = json.loads(out.read_text())
+    assert result["state_names"] == ["x", "vx", "y", "vy"]
+    assert result["control_names"] == ["ax", "ay"]
+    mean = result["stages"][0]["mean"]
+    assert f"E{{X(t)}}               [x={mean[0]:.6g}, vx={mean[1]:.6g}," in printed
+
+
+def test_state_names_must_match_the_state(tmp_path):
+    data = {"x0": [0.0, 0.0], "state_names": ["x"], "control_names": ["u", 3],
+            "dynamics": {"A": [[0, 1], [0, 0]], "B": [[0], [1]]}, "stages": [{"t": 1.0}]}
+    path = tmp_path / "p.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(ValueError) as info:
+        sp.load_problem(path)
+    assert str(info.value).splitlines() == [
+        "Problem file has 2 errors:",
+        "  - `state_names` must be a list of 2 strings (one per component); got ['x'].",
+        "  - `control_names` must be a list of 1 strings (one per component); got ['u', 3].",
+    ]
+
+
+def test_compare_defines_its_columns():
+    row = {"policy": "stagewise", "value": 1.0, "expected_cost": 1.0, "energy": 2.0,
+           "max_residual": 1e-12, "waypoint_variance": [[0.1]]}
+    table = cli.compare_table("p", [row], 0.01)
+    assert "max residual: the largest miss of a waypoint constraint in mean, " \
+           "max_k |E{C_k X(t_k)} - alpha_k|" in table
+    assert "energy: the expected control energy E int |u|^2 dt" in table
+    assert "Var C X(t_k): the variance of each constrained output at waypoint k" in table
+
+
+def test_route_summary_prints_the_chosen_waypoints_in_words():
+    result = {"name": "r", "method": "exact", "beam_width": None, "route": [1, 0],
+              "value": 2.0, "sequences_evaluated": 3, "sequences_total": 4, "sweeps": 5,
+              "survivors": [2, 1], "tails_total": [4, 2],
+              "waypoints": [{"t": 1.0, "candidate": 1, "target": [0.5, -1.0]},
+                            {"t": 2.0, "candidate": 0, "target": [3.0]}]}
+    text = cli.route_summary(result)
+    assert "  waypoint 1   t = 1: candidate 1, C x = [0.5, -1]" in text
+    assert "  waypoint 2   t = 2: candidate 0, C x = [3]" in text
+    assert "partial routes kept by the pruning" in text and "tails kept" not in text
+
+
+def test_the_package_loads_its_public_names_lazily():
+    script = (
+        "import sys\n"
+        "import stochplan_jax as sp\n"
+        "assert 'jax' not in sys.modules, 'import stochplan_jax imported JAX'\n"
+        "from stochplan_jax import solve\n"
+        "from stochplan_jax._sweep import solve as direct\n"
+        "assert solve is direct and sp.examples.robot\n"
+        "missing = [n for n in sp.__all__ if getattr(sp, n, None) is None]\n"
+        "assert not missing, missing\n"
+        "assert len(sp.__all__) > 50 and set(sp.__all__) <= set(dir(sp))\n"
+        "print('ok')\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
