@@ -16,12 +16,17 @@ def random_problem(
     n_stages: int,
     *,
     constraint_ranks: list[int] | None = None,
+    penalty_rows: list[int] | None = None,
     per_stage_dynamics: bool = True,
     cross_terms: bool = True,
 ) -> sp.Problem:
     """A random well-scaled problem; controllable with probability one.
 
     `constraint_ranks[k]` is the number of constrained outputs of stage k (0: none).
+    `penalty_rows[k]` is the number of rows of stage k's penalty `C` (where it equals
+    `constraint_ranks[k]`, half the seeds give the weight-only penalty on the constrained
+    outputs, which has the same shapes). Both fix the problem's structure (its shapes),
+    hence what `solve` compiles; left None, they are drawn from `seed` as before.
     """
     rng = np.random.default_rng(seed)
     ranks = constraint_ranks if constraint_ranks is not None else [
@@ -51,15 +56,31 @@ def random_problem(
         constraint = None
         if p:
             constraint = sp.Constraint(rng.standard_normal((p, n)), rng.standard_normal(p))
-        if p and rng.uniform() < 0.5:
+        if penalty_rows is None:
+            weight_only = bool(p) and rng.uniform() < 0.5
+        else:
+            weight_only = p == penalty_rows[k] and rng.uniform() < 0.5
+        if weight_only:
             penalty = sp.Penalty(float(rng.uniform(0.1, 2.0)))
         else:
-            pp = int(rng.integers(1, n + 1))
+            pp = int(rng.integers(1, n + 1)) if penalty_rows is None else penalty_rows[k]
             penalty = sp.Penalty(
                 float(rng.uniform(0.0, 2.0)), rng.standard_normal((pp, n)), rng.standard_normal(pp)
             )
         stages.append(sp.Stage(t, constraint=constraint, penalty=penalty, **coeffs))
     return sp.Problem(rng.standard_normal(n), 0.0, tuple(stages))
+
+
+def structure(problem: sp.Problem) -> dict:
+    """The arguments of `random_problem` that fix `problem`'s shapes: with them, another
+    seed draws new values on the same structure (and `solve` compiles nothing new)."""
+    s0 = problem.stages[0]
+    ranks = [0 if s.constraint is None else s.constraint.C.shape[0] for s in problem.stages]
+    rows = [0 if s.penalty.C is None else s.penalty.C.shape[0] for s in problem.stages]
+    return dict(
+        n=problem.n, m=s0.B.shape[1], d=s0.G.shape[2], n_stages=len(problem.stages),
+        constraint_ranks=ranks, penalty_rows=rows,
+    )
 
 
 @eqx.filter_jit
@@ -126,3 +147,26 @@ def euler_maruyama(plan: sp.Plan, n_paths: int, dt: float, seed: int) -> dict:
         samples.append(x.copy())
         t_start = t_end
     return {"x": samples, "cost": cost}
+
+
+# Fixed structures for the property tests: hypothesis draws the values (the seed) on
+# these shapes, so `solve` and `moments` compile once per structure and not once per
+# example. Each named "seedK" is the structure of a fixed-seed problem elsewhere in the
+# suite (same compiled programs); together they cover n = 1..3, m = 1..2, d = 1..2, one
+# to four stages, stages without a constraint (first, middle, last), partly and fully
+# constrained stages, penalties on other outputs than the constraint's, and a run of
+# structurally identical stages (one scan).
+STRUCTURES = {
+    # a scalar problem, one stage
+    "scalar": dict(n=1, m=1, d=1, n_stages=1, constraint_ranks=[1], penalty_rows=[1]),
+    # three identical constrained stages: one scan
+    "scan": dict(n=2, m=1, d=1, n_stages=3, constraint_ranks=[1, 1, 1], penalty_rows=[1, 1, 1]),
+    # random_problem(7, 2, 1, 2, 2, constraint_ranks=[0, 2]): a free first stage
+    "seed7": dict(n=2, m=1, d=2, n_stages=2, constraint_ranks=[0, 2], penalty_rows=[1, 2]),
+    # random_problem(1, 3, 2, 2, 3): up to a full-rank constraint
+    "seed1": dict(n=3, m=2, d=2, n_stages=3, constraint_ranks=[1, 2, 3], penalty_rows=[3, 2, 1]),
+    # random_problem(11, 3, 2, 2, 3, constraint_ranks=[1, 0, 2]): a free middle stage
+    "seed11": dict(n=3, m=2, d=2, n_stages=3, constraint_ranks=[1, 0, 2], penalty_rows=[3, 3, 2]),
+    # random_problem(5, 3, 2, 1, 4, constraint_ranks=[0, 2, 0, 1]): two free stages
+    "seed5": dict(n=3, m=2, d=1, n_stages=4, constraint_ranks=[0, 2, 0, 1], penalty_rows=[1, 2, 1, 1]),
+}

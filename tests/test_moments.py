@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
-from helpers import euler_maruyama, random_problem
-from hypothesis import given
+from helpers import STRUCTURES, euler_maruyama, random_problem
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import stochplan_jax as sp
@@ -13,6 +13,7 @@ def _identity_holds(plan, mom, rel=1e-6):
     assert float(mom.expected_cost) == pytest.approx(float(plan.value), rel=rel)
 
 
+@pytest.mark.strict
 @pytest.mark.parametrize("name", ["robot", "investment"])
 def test_identity_and_residuals_on_examples(name, request):
     problem = request.getfixturevalue(name)
@@ -24,6 +25,7 @@ def test_identity_and_residuals_on_examples(name, request):
         np.testing.assert_allclose(mom.residuals[k], 0.0, atol=1e-7 * scale)
 
 
+@pytest.mark.strict
 def test_investment_targets_as_documented(investment):
     mom = sp.moments(sp.solve(investment))
     P0 = 1e5
@@ -32,16 +34,13 @@ def test_investment_targets_as_documented(investment):
     assert y[-1] == pytest.approx(2 * P0, rel=1e-9)
 
 
-@given(
-    seed=st.integers(0, 2**31 - 1),
-    n=st.integers(1, 3),
-    m=st.integers(1, 2),
-    d=st.integers(1, 2),
-    n_stages=st.integers(1, 3),
-    per_stage=st.booleans(),
-)
-def test_identity_on_random_problems(seed, n, m, d, n_stages, per_stage):
-    problem = random_problem(seed, n, m, d, n_stages, per_stage_dynamics=per_stage)
+@pytest.mark.strict
+@pytest.mark.parametrize("shape", ["scalar", "scan", "seed7", "seed11"])
+@settings(max_examples=3)
+@given(seed=st.integers(0, 2**31 - 1), per_stage=st.booleans())
+def test_identity_on_random_problems(shape, seed, per_stage):
+    """Random values on fixed structures (helpers.STRUCTURES): one compilation each."""
+    problem = random_problem(seed, **STRUCTURES[shape], per_stage_dynamics=per_stage)
     plan = sp.solve(problem)
     mom = sp.moments(plan)
     _identity_holds(plan, mom)
@@ -52,6 +51,7 @@ def test_identity_on_random_problems(seed, n, m, d, n_stages, per_stage):
             assert mom.residuals[k] is None
 
 
+@pytest.mark.strict
 def test_moments_on_a_time_grid(robot):
     """Grid moments equal the waypoint moments of the same problem split at the grid.
 

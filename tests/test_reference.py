@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
-from helpers import random_problem
-from hypothesis import given
+from helpers import STRUCTURES, random_problem
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from reference import reference_solve
 
@@ -38,21 +38,21 @@ def _compare(problem, rel=1e-7):
     return plan
 
 
+@pytest.mark.strict
 @pytest.mark.parametrize("name", ["robot", "investment"])
 def test_examples_agree_with_the_split_form(name, request):
     _compare(request.getfixturevalue(name))
 
 
-@given(
-    seed=st.integers(0, 2**31 - 1),
-    n=st.integers(1, 3),
-    m=st.integers(1, 2),
-    n_stages=st.integers(1, 3),
-)
-def test_random_problems_agree_with_the_split_form(seed, n, m, n_stages):
-    _compare(random_problem(seed, n, m, 2, n_stages))
+@pytest.mark.parametrize("shape", ["scalar", "seed7", "seed1", "seed5"])
+@settings(max_examples=3)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_random_problems_agree_with_the_split_form(shape, seed):
+    """Random values on fixed structures (helpers.STRUCTURES): one compilation each."""
+    _compare(random_problem(seed, **STRUCTURES[shape]))
 
 
+@pytest.mark.strict
 def test_unconstrained_boundaries_carry_the_multiplier():
     """Constraint ranks (0, 2, 0, 1): two boundaries that are not re-planning points."""
     problem = random_problem(5, 3, 2, 1, 4, constraint_ranks=[0, 2, 0, 1])
@@ -60,6 +60,7 @@ def test_unconstrained_boundaries_carry_the_multiplier():
     assert [s.segment_start for s in plan.stages] == [True, False, True, False]
 
 
+@pytest.mark.strict
 @pytest.mark.parametrize("seed", [0, 1])
 def test_default_tolerances_give_1e8_relative_accuracy(seed, robot):
     """The defaults reach 1e-8 on well-scaled problems (reference: scipy at 1e-13)."""
