@@ -1,18 +1,24 @@
 """Array types and the helpers that turn user input into coefficients."""
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, TypeAlias
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, Float
 
+# What the library's constructors and methods accept for an array: jax's `ArrayLike`
+# (JAX and numpy arrays and scalars, Python numbers) and nested lists or tuples of
+# numbers, which `jnp.asarray` converts too (jaxtyping's `ArrayLike` has no lists).
+ArrayLike: TypeAlias = jax.typing.ArrayLike | Sequence[Any]
 Scalar: TypeAlias = Float[Array, ""]
 # A coefficient of the dynamics or the cost: a constant array, or a function of time
 # returning one. A function may be an `eqx.Module` with array fields, which then
 # differentiates like any other leaf.
 Coefficient: TypeAlias = Float[Array, "..."] | Callable[[Scalar], Float[Array, "..."]]
+# What a coefficient may be given as: anything array-like, or a function of time.
+CoefficientLike: TypeAlias = ArrayLike | Callable[[Scalar], Any]
 
 
 def is_function(x: Any) -> bool:
@@ -55,7 +61,7 @@ def as_float_array(x: ArrayLike, name: str) -> Float[Array, "..."]:
     return arr
 
 
-def as_coefficient(x: Any, name: str) -> Coefficient:
+def as_coefficient(x: CoefficientLike, name: str) -> Coefficient:
     """Keep a function of time as it is; convert anything else to a float array."""
     return x if is_function(x) else as_float_array(x, name)
 

@@ -13,12 +13,12 @@ import diffrax as dfx
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, Float
 
 from ._augmented import coefficient_source, hat, hat_output
 from ._checks import concrete_numpy
 from ._closed_loop import check_policy, closed_loop, replanning_loop
-from ._custom_types import Scalar, as_float_array, is_concrete
+from ._custom_types import ArrayLike, Scalar, as_float_array, is_concrete
 from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
 from ._solution import RESULTS, Plan
@@ -43,11 +43,14 @@ class Moments(eqx.Module):
     - `result`: a [`stochplan_jax.RESULTS`][] code.
     """
 
-    times: Float[Array, " N+1"]
-    mean: Float[Array, "N+1 n"]
-    cov: Float[Array, "N+1 n n"]
-    residuals: tuple[Float[Array, " p"] | None, ...]
-    output_variance: tuple[Float[Array, "p p"] | None, ...]
+    # `N1` is N + 1, the number of waypoint times: jaxtyping evaluates a symbolic "N+1"
+    # only once `N` is bound, and the first field to bind it comes later.
+    times: Float[Array, " N1"]
+    mean: Float[Array, "N1 n"]
+    cov: Float[Array, "N1 n n"]
+    # p differs from stage to stage: `_p` names the dimension without binding it
+    residuals: tuple[Float[Array, " _p"] | None, ...]
+    output_variance: tuple[Float[Array, "_p _p"] | None, ...]
     running_cost: Float[Array, " N"]
     penalty_cost: Float[Array, " N"]
     energy: Float[Array, " N"]
@@ -84,8 +87,12 @@ def _moment_rate(t, M, sol, source, loop_fn=closed_loop):
     return 0.5 * (dM + dM.T), cost, energy
 
 
-def _reset_map(Lam, n: int, dtype) -> Float[Array, "n+p+1 n+1"]:
-    """$z = T \\hat x$ at the start of a stage: $z = (x, \\Lambda \\hat x, 1)$."""
+def _reset_map(Lam, n: int, dtype) -> Float[Array, "nz n1"]:
+    """$z = T \\hat x$ at the start of a stage: $z = (x, \\Lambda \\hat x, 1)$.
+
+    Shape `(n+p+1, n+1)`; the dimensions have names of their own, since `n` is an
+    integer argument here, not a dimension jaxtyping has bound.
+    """
     top = jnp.eye(n, n + 1, dtype=dtype)
     last = jnp.eye(1, n + 1, n, dtype=dtype)
     rows = [top] + ([] if Lam is None else [Lam]) + [last]

@@ -7,9 +7,9 @@ Waypoint indices `k` count the times $t_0, \\ldots, t_N$ (`k = 0` is the start).
 
 import jax.numpy as jnp
 from jax.scipy.special import ndtr
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, Float
 
-from ._custom_types import Scalar
+from ._custom_types import ArrayLike, Scalar
 from ._moments import Moments
 
 

@@ -12,9 +12,9 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Float, PyTree
+from jaxtyping import Array, Float, PyTree
 
-from ._custom_types import as_float_array
+from ._custom_types import ArrayLike, as_float_array
 
 
 class AbstractParametrisation(eqx.Module):

@@ -11,7 +11,7 @@ $w |C X(t_{k+1}) - \\beta|^2$.
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, Float
 
 from ._checks import (
     check_convexity,
@@ -21,7 +21,9 @@ from ._checks import (
     concrete_numpy,
 )
 from ._custom_types import (
+    ArrayLike,
     Coefficient,
+    CoefficientLike,
     Scalar,
     as_coefficient,
     as_float_array,
@@ -130,15 +132,15 @@ class Stage(eqx.Module):
     def __init__(
         self,
         t1: ArrayLike,
-        A: Coefficient,
-        B: Coefficient,
-        G: Coefficient | None = None,
-        Q: Coefficient | None = None,
-        S: Coefficient | None = None,
-        R: Coefficient | None = None,
-        q: Coefficient | None = None,
-        r: Coefficient | None = None,
-        rho: Coefficient | None = None,
+        A: CoefficientLike,
+        B: CoefficientLike,
+        G: CoefficientLike | None = None,
+        Q: CoefficientLike | None = None,
+        S: CoefficientLike | None = None,
+        R: CoefficientLike | None = None,
+        q: CoefficientLike | None = None,
+        r: CoefficientLike | None = None,
+        rho: CoefficientLike | None = None,
         constraint: Constraint | None = None,
         penalty: Penalty | None = None,
     ):
@@ -297,8 +299,8 @@ class Problem(eqx.Module):
         return self.x0.shape[0]
 
     @property
-    def times(self) -> Float[Array, " N+1"]:
-        """The waypoint times $(t_0, t_1, \\ldots, t_N)$."""
+    def times(self) -> Float[Array, " N1"]:
+        """The waypoint times $(t_0, t_1, \\ldots, t_N)$ (`N1` = N + 1)."""
         return jnp.stack([self.t0, *(s.t1 for s in self.stages)])
 
 

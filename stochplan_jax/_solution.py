@@ -1,15 +1,16 @@
 """The result of a solve: the plan, its stage solutions and the result codes."""
 
 import operator
+from typing import SupportsIndex
 
 import diffrax as dfx
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import Array, Float, Int
 
 from ._augmented import coefficients, hat
 from ._checks import concrete_numpy
-from ._custom_types import Scalar
+from ._custom_types import ArrayLike, Scalar
 from ._problem import Problem
 
 
@@ -71,15 +72,18 @@ class StageSolution(eqx.Module):
       its $\\hat N$, $W$ continue the previous stage's too.
     """
 
+    # `n1` is n + 1, the size of the augmented state (x, 1). It is a dimension name of
+    # its own: jaxtyping evaluates a symbolic "n+1" only once `n` is bound by an earlier
+    # argument or field, and none binds it here.
     t0: Scalar
     t1: Scalar
-    terminal: Float[Array, "n+1 n+1"]
-    Phat0: Float[Array, "n+1 n+1"]
-    Nhat0: Float[Array, "n+1 p"] | None
+    terminal: Float[Array, "n1 n1"]
+    Phat0: Float[Array, "n1 n1"]
+    Nhat0: Float[Array, "n1 p"] | None
     W0: Float[Array, "p p"] | None
     W_scale: Float[Array, " p"] | None
-    Jhat: Float[Array, "n+1 n+1"] | None
-    multiplier_map: Float[Array, "p n+1"] | None
+    Jhat: Float[Array, "n1 n1"] | None
+    multiplier_map: Float[Array, "p n1"] | None
     riccati: dfx.Solution | None
     result: RESULTS
     num_steps: Int[Array, ""]
@@ -95,11 +99,11 @@ class StageSolution(eqx.Module):
         s = (jnp.asarray(t) - self.t0) / (self.t1 - self.t0)  # the sweep's normalised time
         return unpack_riccati(self.riccati.evaluate(s), self.Phat0.shape[0], p)
 
-    def Phat(self, t: ArrayLike) -> Float[Array, "n+1 n+1"]:
+    def Phat(self, t: ArrayLike) -> Float[Array, "n1 n1"]:
         """$\\hat P_k(t) = [[P, p], [p^T, \\rho]]$ at time `t` in the stage."""
         return self._dense(t)[0]
 
-    def Nhat(self, t: ArrayLike) -> Float[Array, "n+1 p"] | None:
+    def Nhat(self, t: ArrayLike) -> Float[Array, "n1 p"] | None:
         """$\\hat N_k(t) = [N; m^T]$ at time `t`, or None without a constraint."""
         return None if self.Nhat0 is None else self._dense(t)[1]
 
@@ -162,7 +166,7 @@ class Plan(eqx.Module):
     result: RESULTS
     formulation: str = eqx.field(static=True, default="stagewise")
 
-    def _stage(self, k: int) -> StageSolution:
+    def _stage(self, k: SupportsIndex) -> StageSolution:
         try:
             index = operator.index(k)
         except TypeError:
@@ -178,7 +182,7 @@ class Plan(eqx.Module):
             raise ValueError(f"`{name}` must be a state of shape ({n},); got {x.shape}.")
         return x
 
-    def _multiplier_arg(self, sol: StageSolution, k: int, lam) -> Float[Array, " p"]:
+    def _multiplier_arg(self, sol: StageSolution, k: SupportsIndex, lam) -> Float[Array, " p"]:
         if lam is None:
             raise ValueError(
                 f"stage {k} works towards a constraint: pass the held multiplier `lam` "
@@ -190,7 +194,7 @@ class Plan(eqx.Module):
             raise ValueError(f"`lam` must have shape ({p},) on stage {k}; got {lam.shape}.")
         return lam
 
-    def cost_to_go(self, k: int, x: ArrayLike, lam: ArrayLike | None = None) -> Scalar:
+    def cost_to_go(self, k: SupportsIndex, x: ArrayLike, lam: ArrayLike | None = None) -> Scalar:
         """$J_k$: the optimal expected cost from state `x` at $t_k$ onward.
 
         At a segment start (see `StageSolution.segment_start`) this is
@@ -224,7 +228,7 @@ class Plan(eqx.Module):
             value = value + lam @ sol.W0 @ lam
         return value
 
-    def multiplier(self, k: int, x: ArrayLike) -> Float[Array, " p"] | None:
+    def multiplier(self, k: SupportsIndex, x: ArrayLike) -> Float[Array, " p"] | None:
         """$\\lambda = W_k(t_k)^{-1} \\hat N_k(t_k)^T \\hat x(t_k)$ from the realised state.
 
         **Arguments:**
@@ -253,8 +257,8 @@ class Plan(eqx.Module):
         return None if Lam is None else Lam @ hat(self._state(x))
 
     def gains(
-        self, k: int, t: ArrayLike
-    ) -> tuple[Float[Array, "m n+1"], Float[Array, "m p"] | None]:
+        self, k: SupportsIndex, t: ArrayLike
+    ) -> tuple[Float[Array, "m n1"], Float[Array, "m p"] | None]:
         """The feedback gains at time `t` of stage `k`: $u = -K \\hat x - L \\lambda_k$.
 
         **Returns:**
@@ -273,7 +277,7 @@ class Plan(eqx.Module):
         return stage_gains(sol, c, t)
 
     def control(
-        self, k: int, t: ArrayLike, x: ArrayLike, lam: ArrayLike | None = None
+        self, k: SupportsIndex, t: ArrayLike, x: ArrayLike, lam: ArrayLike | None = None
     ) -> Float[Array, " m"]:
         """The optimal control $u(t, x, \\lambda_k)$ on stage `k`.
 
