@@ -1,8 +1,54 @@
+import os
+
 import jax
 import pytest
 
 # Tests run in float64 (the library itself never flips this flag).
 jax.config.update("jax_enable_x64", True)
+# Two CPU devices, so that sharded Monte Carlo runs in this process (the device count is
+# fixed when JAX starts its backends, which nothing here has done yet). `monte_carlo`'s
+# default `devices=jax.devices()` therefore spreads over both in the tests; results do
+# not depend on the device count (up to the rounding of the sums' order).
+jax.config.update("jax_num_cpu_devices", 2)
+
+# STOCHPLAN_STRICT=1 (a step of .ci/run, on the tests marked `strict`): no implicit dtype
+# promotion, no implicit rank promotion, and jaxtyping checks every annotated function
+# and dataclass of the library at run time (with beartype). The import hook must be in
+# place before anything imports `stochplan_jax`: conftest is imported first.
+STRICT = os.environ.get("STOCHPLAN_STRICT", "") == "1"
+# Not instrumented yet, being rewritten (issue 14), and their annotations need changes
+# first: symbolic dimensions such as "n+1" or "T+1" whose names no earlier argument or
+# field binds (jaxtyping cannot evaluate them), `Coefficient` on constructor arguments
+# that take numpy arrays and lists. For the same reason no test of the Monte Carlo
+# engine, of routes, of the demo or of the docs' examples is marked `strict` (the Monte
+# Carlo engine also relies on implicit rank promotion).
+UNCHECKED = ("stochplan_jax._sweep", "stochplan_jax._monte_carlo", "stochplan_jax._routes")
+
+
+def _checked_modules() -> list[str]:
+    from pathlib import Path
+
+    package = Path(__file__).resolve().parents[1] / "stochplan_jax"
+    names = []
+    for path in sorted(package.rglob("*.py")):
+        if path.name == "__init__.py":  # a package's name would take in all its modules
+            continue
+        name = ".".join(path.relative_to(package.parent).with_suffix("").parts)
+        if not any(name == u or name.startswith(u + ".") for u in UNCHECKED):
+            names.append(name)
+    return names
+
+
+if STRICT:
+    import sys
+
+    jax.config.update("jax_numpy_dtype_promotion", "strict")
+    jax.config.update("jax_numpy_rank_promotion", "raise")
+    if "stochplan_jax" in sys.modules:  # pragma: no cover - a plugin imported it first
+        raise RuntimeError("STOCHPLAN_STRICT=1: stochplan_jax was imported before conftest")
+    from jaxtyping import install_import_hook
+
+    install_import_hook(_checked_modules(), "beartype.beartype")
 
 from hypothesis import HealthCheck, settings  # noqa: E402
 
@@ -24,20 +70,45 @@ def robot():
 
 
 @pytest.fixture(scope="session")
+def robot_plan(robot):
+    """The robot's plan and its exact moments, shared by every module of a worker."""
+    import stochplan_jax as sp
+
+    plan = sp.solve(robot)
+    return plan, sp.moments(plan)
+
+
+@pytest.fixture(scope="session")
 def investment():
     from stochplan_jax import examples
 
     return examples.investment()
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _release_compiled_executables():
-    """Drop JAX's compiled executables after each test module.
+def _memory_maps_in_use() -> float:
+    """This process's memory mappings as a fraction of Linux's `vm.max_map_count`."""
+    try:
+        with open("/proc/sys/vm/max_map_count") as f:
+            limit = int(f.read())
+        with open("/proc/self/maps", "rb") as f:
+            return sum(1 for _ in f) / limit
+    except (OSError, ValueError):  # not Linux: no such limit to watch
+        return 0.0
+
+
+@pytest.fixture(autouse=True)
+def _release_compiled_executables_near_the_map_limit():
+    """Drop JAX's compiled executables once the process nears the memory-map limit.
 
     Every XLA:CPU executable holds a dozen or so memory mappings for its JIT code. One
     pytest process compiles thousands of programs, and without this the process crosses
     Linux's `vm.max_map_count` (65530 by default) before the suite ends; XLA's compiler
-    then segfaults when its next mapping fails.
+    then segfaults when its next mapping fails. Clearing after every module instead
+    would make every module compile the same programs again (the robot's sweep, the
+    moments, the Monte Carlo kernels), which was most of the suite's time; so the caches
+    are kept until 60% of the limit is in use.
     """
     yield
-    jax.clear_caches()
+    if _memory_maps_in_use() > 0.6:
+        jax.clear_caches()
+

@@ -8,6 +8,7 @@ import scipy.linalg
 import stochplan_jax as sp
 
 
+@pytest.mark.strict
 @pytest.mark.parametrize("x0,a,t0,T", [(0.0, 1.0, 0.0, 2.0), (1.5, -0.5, 0.5, 1.7)])
 def test_steer_integrator_to_a_point(x0, a, t0, T):
     """dx = u dt, x(T) = a: value (a - x0)^2 / (T - t0), constant control."""
@@ -23,6 +24,7 @@ def test_steer_integrator_to_a_point(x0, a, t0, T):
         assert float(u[0]) == pytest.approx(expected_u, rel=1e-8)
 
 
+@pytest.mark.strict
 def test_geometric_brownian_second_moment():
     """dx = x dZ, no control: E x(T)^2 = x0^2 e^{T - t0} (Pi without the factor 1/2)."""
     x0, T = 1.3, 1.5
@@ -36,6 +38,7 @@ def test_geometric_brownian_second_moment():
     assert mom.mean[-1][0] == pytest.approx(x0, rel=1e-12)
 
 
+@pytest.mark.strict
 def test_riccati_approaches_care():
     """G = 0, a long stage, no constraint: P(t0) -> solve_continuous_are."""
     rng = np.random.default_rng(0)

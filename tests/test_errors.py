@@ -17,6 +17,7 @@ def stage(**kw):
     return sp.Stage(**base)
 
 
+@pytest.mark.strict
 @pytest.mark.parametrize(
     "kw,match",
     [
@@ -42,7 +43,6 @@ def stage(**kw):
         (dict(constraint=sp.Constraint(np.eye(3), np.zeros(3))), r"`constraint.C` must have shape \(p, n\) = \(3, 2\)"),
         (dict(penalty=sp.Penalty(1.0)), r"`penalty` has no `C` and the stage has no constraint"),
         (dict(penalty=sp.Penalty(1.0, np.eye(3))), r"`penalty.C` must have shape \(p, n\) = \(3, 2\)"),
-        (dict(constraint="x"), r"`constraint` must be a Constraint or None; got str"),
     ],
 )
 def test_stage_errors(kw, match):
@@ -50,6 +50,13 @@ def test_stage_errors(kw, match):
         stage(**kw)
 
 
+def test_stage_refuses_a_constraint_of_another_type():
+    # not `strict`: there jaxtyping refuses the argument before the library's own check
+    with pytest.raises(ValueError, match=r"`constraint` must be a Constraint or None; got str"):
+        stage(constraint="x")
+
+
+@pytest.mark.strict
 def test_time_function_shape_is_checked():
     with pytest.raises(ValueError, match=r"`A` must be a square"):
         stage(A=lambda t: t * np.ones((2, 3)))
@@ -57,6 +64,7 @@ def test_time_function_shape_is_checked():
         stage(Q=lambda t: t * np.eye(3))
 
 
+@pytest.mark.strict
 @pytest.mark.parametrize(
     "args,match",
     [
@@ -72,6 +80,7 @@ def test_constraint_errors(args, match):
         sp.Constraint(*args)
 
 
+@pytest.mark.strict
 @pytest.mark.parametrize(
     "kw,match",
     [
@@ -87,6 +96,7 @@ def test_penalty_errors(kw, match):
         sp.Penalty(**kw)
 
 
+@pytest.mark.strict
 def test_problem_errors():
     s1, s2 = stage(t1=1.0), stage(t1=2.0)
     with pytest.raises(ValueError, match=r"strictly increasing: `stages\[1\].t1` = 1.0 must be > `stages\[0\].t1` = 2.0"):
@@ -121,6 +131,7 @@ def test_singular_gramian_raises_inside_jit_naming_the_stage():
         sp.solve(_uncontrollable_problem())
 
 
+@pytest.mark.strict
 def test_singular_gramian_result_code_with_throw_false():
     plan = sp.solve(_uncontrollable_problem(), throw=False)
     assert plan.result == sp.RESULTS.singular_gramian
@@ -176,6 +187,7 @@ def _with(path_keys, value):
     return data
 
 
+@pytest.mark.strict
 @pytest.mark.parametrize(
     "data,match",
     [
@@ -202,6 +214,7 @@ def test_problem_file_errors(tmp_path, data, match):
         sp.load_problem(_write(tmp_path, data))
 
 
+@pytest.mark.strict
 def test_problem_file_not_found_and_not_parsable(tmp_path):
     with pytest.raises(FileNotFoundError, match=r"Problem file `.*nope.json` does not exist"):
         sp.load_problem(tmp_path / "nope.json")
@@ -258,6 +271,7 @@ def test_badly_scaled_constraint_rows_are_not_singular():
         assert float(plan.value) == pytest.approx(12.0, rel=1e-9)  # x(1) = 1 at rest: 12
 
 
+@pytest.mark.strict
 def test_convexity_is_checked_when_cost_depends_on_time():
     with pytest.raises(ValueError, match=r"`R` must be positive definite.*at t1 = 1.0; Q depends on time"):
         stage(Q=lambda t: t * np.eye(2), R=[[0.0]])
@@ -265,6 +279,7 @@ def test_convexity_is_checked_when_cost_depends_on_time():
         stage(R=lambda t: -np.eye(1) * (1.0 + t))
 
 
+@pytest.mark.strict
 def test_plan_method_argument_errors(robot):
     plan = sp.solve(robot)
     with pytest.raises(ValueError, match=r"`x` must be a state of shape \(4,\); got \(3,\)"):
@@ -301,6 +316,7 @@ def test_grid_may_end_at_the_horizon_up_to_rounding():
     assert float(mom.ts_mean[-1][0]) == pytest.approx(1.0, abs=1e-9)
 
 
+@pytest.mark.strict
 def test_top_level_file_values_are_named_by_key_path(tmp_path):
     data = _with(["cost"], {"Q": [[1.0]]})
     with pytest.raises(ValueError, match=r"stages\[0\] \(cost.Q\): `Q` must have shape \(2, 2\)"):

@@ -17,6 +17,7 @@ def _monod(z, D, p):
     return drift, noise
 
 
+@pytest.mark.strict
 def test_chemostat_is_the_linearised_monod_model():
     """Central differences of the nonlinear model (no code shared with the builder)."""
     p = PARAMS
@@ -41,6 +42,7 @@ def test_chemostat_is_the_linearised_monod_model():
     assert float(ex.problem.x0[2]) == 1.0
 
 
+@pytest.mark.strict
 def test_chemostat_exact_moments_meet_the_targets():
     plan = sp.solve(sp.examples.chemostat())
     mom = sp.moments(plan)
@@ -51,6 +53,7 @@ def test_chemostat_exact_moments_meet_the_targets():
     np.testing.assert_allclose(mom.cov[1:, 2, :], 0.0, atol=1e-12)
 
 
+@pytest.mark.strict
 def test_example_metadata_and_errors():
     for name in ("robot", "investment", "chemostat"):
         ex = sp.examples.example(name)

@@ -21,6 +21,7 @@ def _scaled_investment():
     return sp.examples.investment(P0=1.0, weight=0.5)
 
 
+@pytest.mark.strict
 @pytest.mark.parametrize("name", ["robot", "investment"])
 def test_identity_and_unconditional_residuals(name, robot):
     problem = robot if name == "robot" else _scaled_investment()
@@ -118,6 +119,7 @@ def test_value_gradients_match_finite_differences(robot):
     assert float(gb[2]) == pytest.approx(float(fd_b), rel=1e-6)
 
 
+@pytest.mark.strict
 def test_precommitted_plan_refuses_what_it_does_not_have(robot):
     plan = sp.solve(robot, formulation=PRE)
     with pytest.raises(ValueError, match=r"cost-to-go from t0 only \(stage 0\); got stage 1"):

@@ -14,6 +14,7 @@ from stochplan_jax import cli, examples
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.strict
 @pytest.mark.parametrize("name", ["robot", "investment"])
 def test_example_files_match_the_builders(name):
     from_file = sp.load_problem(ROOT / "examples" / f"{name}.json")
@@ -25,6 +26,7 @@ def test_example_files_match_the_builders(name):
         np.testing.assert_allclose(a.penalty.C, b.penalty.C)
 
 
+@pytest.mark.strict
 def test_toml_with_per_stage_overrides(tmp_path):
     text = """
 name = "two-speed integrator"
@@ -59,6 +61,7 @@ constraint = { C = [[1.0, 0.0], [0.0, 1.0]], alpha = [0.0, 0.0] }
     np.testing.assert_allclose(mom.residuals[1], 0.0, atol=1e-9)
 
 
+@pytest.mark.strict
 def test_cli_default_solves_the_robot(capsys, tmp_path):
     out = tmp_path / "r.json"
     assert cli.main(["solve", "--out", str(out)]) == 0

@@ -32,12 +32,6 @@ def _agrees_with_moments(mc, plan, mom, k=4.0):
         _within(np.diag(ov), np.diag(mom.output_variance[k_]), mc.output_var_stderr[k_], k)
 
 
-@pytest.fixture(scope="module")
-def robot_plan(robot):
-    plan = sp.solve(robot)
-    return plan, sp.moments(plan)
-
-
 def test_robot_agrees_with_exact_moments(robot_plan):
     plan, mom = robot_plan
     mc = sp.monte_carlo(plan, jax.random.key(0), n_paths=20000, dt=1e-3)
@@ -267,7 +261,30 @@ def test_bad_key_and_plan(robot):
         sp.monte_carlo(sp.solve(robot, dense=False), jax.random.key(0), n_paths=10, dt=0.1)
 
 
-# -- devices and hosts: subprocesses, since the device count is fixed at JAX's start
+# -- devices: in this process, on the two CPU devices conftest asks JAX for
+
+
+def test_sharded_runs_equal_the_single_device_run(robot_plan):
+    """One device, one device in five chunks, and both devices: the same statistics up to
+    rounding (the multi-process `jax.distributed` run is checked below, in processes)."""
+    plan, _ = robot_plan
+    devices = jax.devices()
+    assert len(devices) == 2 and all(d.platform == "cpu" for d in devices)
+    vmax = {"vmax": sp.RunningMaximum(lambda t, x: x[1])}  # one functional: one compile
+    kw = dict(n_paths=20000, dt=0.05, functionals=vmax)
+    one = sp.monte_carlo(plan, jax.random.key(3), devices=devices[:1], **kw)
+    chunked = sp.monte_carlo(plan, jax.random.key(3), devices=devices[:1], chunk=4096, **kw)
+    two = sp.monte_carlo(plan, jax.random.key(3), devices=devices, **kw)
+    default = sp.monte_carlo(plan, jax.random.key(3), **kw)  # devices=jax.devices(): both
+    assert (one.chunks, chunked.chunks, two.chunks) == (1, 5, 1)
+    for run in (chunked, two, default):
+        for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(run), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-13)
+    for a, b in zip(jax.tree.leaves(two), jax.tree.leaves(default), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+# -- hosts: subprocesses, since the device count is fixed at JAX's start
 
 _SCRIPT = __import__("pathlib").Path(__file__).parent / "scripts" / "mc_run.py"
 

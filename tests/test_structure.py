@@ -23,6 +23,7 @@ def test_splitting_a_stage_leaves_the_value_unchanged():
     assert float(mom.expected_cost) == pytest.approx(float(v), rel=1e-7)
 
 
+@pytest.mark.strict
 def test_cost_to_go_equals_the_value_of_the_tail_problem(robot):
     plan = sp.solve(robot)
     assert float(plan.cost_to_go(0, robot.x0)) == pytest.approx(float(plan.value), rel=1e-14)
@@ -70,6 +71,7 @@ def _time_varying_problem(amp=0.7):
     return sp.Problem(jnp.array([1.0, -0.5]), 0.0, (s0, s1))
 
 
+@pytest.mark.strict
 def test_time_varying_identity_and_monotone_in_noise():
     problem = _time_varying_problem()
     plan = sp.solve(problem)
@@ -78,6 +80,7 @@ def test_time_varying_identity_and_monotone_in_noise():
     np.testing.assert_allclose(mom.residuals[1], 0.0, atol=1e-8)
 
 
+@pytest.mark.strict
 def test_jit_and_grad_through_the_value(robot):
     def value(problem):
         return sp.solve(problem).value
@@ -105,6 +108,7 @@ def test_grad_reaches_a_time_function_module():
     assert float(g) == pytest.approx(float(fd), rel=1e-5)
 
 
+@pytest.mark.strict
 def test_identical_stages_share_one_scan_and_match_the_reference():
     from reference import reference_solve
 

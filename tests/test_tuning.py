@@ -82,6 +82,7 @@ def test_final_spread_meets_a_target_like_bisection(robot):
     assert float(tuned.grad_norm[0]) == pytest.approx(abs(fd), rel=1e-6)
 
 
+@pytest.mark.strict
 def test_waypoint_time_matches_a_grid_search(robot):
     """(iii) Tune the intermediate waypoint time t_1 in (0.5, 5.5) to minimise J_0."""
     where = lambda p: p.stages[0].t1  # noqa: E731
@@ -187,6 +188,7 @@ def test_tune_refuses_bad_arguments(robot):
         sp.tune(robot, _value, params=[1.0])
 
 
+@pytest.mark.strict
 def test_study_equals_a_loop_and_refuses_bad_values(robot):
     where = lambda p: (p.stages[0].penalty.weight, p.stages[0].constraint.alpha)  # noqa: E731
     ws = jnp.array([0.0, 2.0, 7.0, 50.0])
