@@ -268,20 +268,21 @@ def test_sharded_runs_equal_the_single_device_run(robot_plan):
     """One device, one device in five chunks, and both devices: the same statistics up to
     rounding (the multi-process `jax.distributed` run is checked below, in processes)."""
     plan, _ = robot_plan
-    devices = jax.devices()
-    assert len(devices) == 2 and all(d.platform == "cpu" for d in devices)
+    devices = jax.devices("cpu")
+    assert len(devices) == 2
     vmax = {"vmax": sp.RunningMaximum(lambda t, x: x[1])}  # one functional: one compile
     kw = dict(n_paths=20000, dt=0.05, functionals=vmax)
     one = sp.monte_carlo(plan, jax.random.key(3), devices=devices[:1], **kw)
     chunked = sp.monte_carlo(plan, jax.random.key(3), devices=devices[:1], chunk=4096, **kw)
     two = sp.monte_carlo(plan, jax.random.key(3), devices=devices, **kw)
-    default = sp.monte_carlo(plan, jax.random.key(3), **kw)  # devices=jax.devices(): both
     assert (one.chunks, chunked.chunks, two.chunks) == (1, 5, 1)
-    for run in (chunked, two, default):
+    for run in (chunked, two):
         for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(run), strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-13)
-    for a, b in zip(jax.tree.leaves(two), jax.tree.leaves(default), strict=True):
-        np.testing.assert_array_equal(a, b)
+    if jax.default_backend() == "cpu":  # the default, devices=jax.devices(), is both
+        default = sp.monte_carlo(plan, jax.random.key(3), **kw)
+        for a, b in zip(jax.tree.leaves(two), jax.tree.leaves(default), strict=True):
+            np.testing.assert_array_equal(a, b)
 
 
 # -- hosts: subprocesses, since the device count is fixed at JAX's start
