@@ -64,7 +64,6 @@ def _check_every_leaf(problem, grads, value, seed=0, h=1e-4, rtol=1e-5, skip=())
     return checked
 
 
-@pytest.mark.strict
 def test_value_gradient_every_leaf_of_the_robot(robot):
     """Every leaf (x0, t0, each t_k, A, B, G, Q, S, R, q, r, rho, C, alpha, w, beta)."""
     grads = jax.jit(jax.grad(_value))(robot)
