@@ -12,20 +12,25 @@ class Coefficients(eqx.Module):
     """A stage's coefficients at one time, with the augmented ones of (2.7) formed.
 
     `Ahat = [[A, 0], [0, 0]]`, `Bhat = [B; 0]`, `Qhat = [[Q, q], [q^T, rho]]`,
-    `Shat = [S; r^T]`, `Rinv` $= R^{-1}$; `G` acts on the first `n` components only.
-    Build it with [`coefficients`][].
+    `Shat = [S; r^T]`, `Rinv` $= R^{-1}$ (None with control-dependent noise, where
+    the control weight $M(P) = R + \\Lambda(P)$ depends on $P$ and $R$ may be singular).
+    The noise is $\\sigma(\\hat x, u) = \\sum_i x_i G_i + G_0 + \\sum_j u_j H_j$: in the
+    augmented notation `G0` is the noise of the constant component. Build it with
+    [`coefficients`][].
     """
 
     A: Float[Array, "n n"]
     B: Float[Array, "n m"]
     G: Float[Array, "n n d"]
+    H: Float[Array, "m n d"] | None
+    G0: Float[Array, "n d"] | None
     Q: Float[Array, "n n"]
     S: Float[Array, "n m"]
     R: Float[Array, "m m"]
     q: Float[Array, " n"]
     r: Float[Array, " m"]
     rho: Scalar
-    Rinv: Float[Array, "m m"]
+    Rinv: Float[Array, "m m"] | None
     Ahat: Float[Array, "n+1 n+1"]
     Bhat: Float[Array, "n+1 m"]
     Qhat: Float[Array, "n+1 n+1"]
@@ -39,8 +44,64 @@ class Coefficients(eqx.Module):
         """$\\sum_{ij} X_{ij} G_i G_j^T$: the diffusion's contribution to $d E\\{x x^T\\}$."""
         return jnp.einsum("ij,iac,jbc->ab", X, self.G, self.G)
 
+    def ito_terms(self, P: Float[Array, "n n"]) -> "ItoTerms":
+        """The Itô term $\\mathrm{tr}(\\sigma^T P \\sigma)$ of the HJB, expanded (notes §9).
+
+        **Arguments:**
+
+        - `P`: the $x$ block of $\\hat P$.
+
+        **Returns:**
+
+        The [`ItoTerms`][]: $\\hat\\Pi$, $\\hat\\Gamma$ and the inverse control weight.
+        """
+        n = P.shape[0]
+        Pi = jnp.pad(self.Pi(P), ((0, 1), (0, 1)))
+        if self.G0 is not None:
+            cross = jnp.einsum("kac,ab,bc->k", self.G, P, self.G0)
+            Pi = Pi.at[:n, n].set(cross).at[n, :n].set(cross)
+            Pi = Pi.at[n, n].set(jnp.einsum("ac,ab,bc->", self.G0, P, self.G0))
+        if self.H is None:
+            return ItoTerms(Pi, None, self.Rinv)
+        # Gamma-hat_ij = tr(Ghat_i^T P H_j), its last row from G0; Lambda_jl = tr(H_j^T P H_l)
+        PH = jnp.einsum("ab,jbc->jac", P, self.H)
+        Gamma = jnp.einsum("iac,jac->ij", self.G, PH)
+        last = jnp.zeros((1, Gamma.shape[1]), P.dtype)
+        if self.G0 is not None:
+            last = jnp.einsum("ac,jac->j", self.G0, PH)[None, :]
+        M = self.R + _symmetric(jnp.einsum("kac,jac->kj", self.H, PH))
+        return ItoTerms(Pi, jnp.concatenate([Gamma, last], axis=0), jnp.linalg.inv(M))
+
+    def control_weight(self, P: Float[Array, "n n"]) -> Float[Array, "m m"]:
+        """The control weight $M(P) = R + \\Lambda(P)$ (just $R$ without `H`)."""
+        if self.H is None:
+            return self.R
+        return self.R + _symmetric(jnp.einsum("kac,ab,jbc->kj", self.H, P, self.H))
+
+
+def _symmetric(X):
+    return 0.5 * (X + X.T)
+
+
+class ItoTerms(eqx.Module):
+    """The Itô term $\\mathrm{tr}(\\sigma^T P \\sigma) = \\hat x^T \\hat\\Pi \\hat x
+    + 2 \\hat x^T \\hat\\Gamma u + u^T \\Lambda u$ at one $P$.
+
+    **Fields:**
+
+    - `Pi`: $\\hat\\Pi(P)$, `(n+1, n+1)`, $\\mathrm{tr}(\\hat G_i^T P \\hat G_k)$ with
+      $\\hat G_{n+1} = G_0$ (zero last row and column without additive noise).
+    - `Gamma`: $\\hat\\Gamma(P)$, `(n+1, m)`, or None without control-dependent noise.
+    - `Minv`: $M(P)^{-1} = (R + \\Lambda(P))^{-1}$ (just $R^{-1}$ without it).
+    """
+
+    Pi: Float[Array, "n1 n1"]
+    Gamma: Float[Array, "n1 m"] | None
+    Minv: Float[Array, "m m"]
+
 
 _NAMES = ("A", "B", "G", "Q", "S", "R", "q", "r", "rho")
+_OPTIONAL = ("H", "G0")  # None when the stage has no such noise
 
 
 def coefficients(stage: Stage, t: Scalar) -> Coefficients:
@@ -56,18 +117,24 @@ def coefficients(stage: Stage, t: Scalar) -> Coefficients:
     The [`Coefficients`][] at `t`.
     """
     A, B, G, Q, S, R, q, r, rho = (jnp.asarray(evaluate(getattr(stage, k), t)) for k in _NAMES)
+    H, G0 = (
+        None if getattr(stage, k) is None else jnp.asarray(evaluate(getattr(stage, k), t))
+        for k in _OPTIONAL
+    )
     Qhat = jnp.block([[Q, q[:, None]], [q[None, :], rho[None, None]]])
     return Coefficients(
         A,
         B,
         G,
+        H,
+        G0,
         Q,
         S,
         R,
         q,
         r,
         rho,
-        Rinv=jnp.linalg.inv(R),
+        Rinv=jnp.linalg.inv(R) if H is None else None,
         Ahat=jnp.pad(A, ((0, 1), (0, 1))),
         Bhat=jnp.pad(B, ((0, 1), (0, 0))),
         Qhat=Qhat,
@@ -92,7 +159,7 @@ class CoefficientSource(eqx.Module):
 
 def coefficient_source(stage: Stage) -> CoefficientSource:
     """A [`CoefficientSource`][] for `stage`."""
-    constant = not any(is_function(getattr(stage, k)) for k in _NAMES)
+    constant = not any(is_function(getattr(stage, k)) for k in (*_NAMES, *_OPTIONAL))
     return CoefficientSource(stage, coefficients(stage, stage.t1) if constant else None)
 
 

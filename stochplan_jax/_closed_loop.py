@@ -68,6 +68,31 @@ def replanning_loop(sol: StageSolution, c: Coefficients, t) -> ClosedLoop:
     return _loop(c, -K)
 
 
+def noise_map(c: Coefficients, Uu: Float[Array, "m nz"]) -> Float[Array, "nz n d"]:
+    r"""The closed loop's noise as linear in $z$: $\sigma = \sum_k z_k D_k$.
+
+    With $u = U_u z$, $\sigma(x, u) = \sum_i x_i G_i + \sum_j u_j H_j + G_0$ gives
+    $D_k = [k < n] G_k + \sum_j (U_u)_{jk} H_j + [k = n_z - 1] G_0$ (the last component
+    of $z$ is the constant 1).
+
+    **Arguments:**
+
+    - `c`: the coefficients at the time.
+    - `Uu`: the control map $u = U_u z$ of the [`ClosedLoop`][].
+
+    **Returns:**
+
+    `D`, shape `(nz, n, d)`.
+    """
+    n, nz = c.A.shape[0], Uu.shape[1]
+    D = jnp.zeros((nz, *c.G.shape[1:]), Uu.dtype).at[:n].set(c.G)
+    if c.H is not None:
+        D = D + jnp.einsum("jk,jad->kad", Uu, c.H)
+    if c.G0 is not None:
+        D = D.at[-1].add(c.G0)
+    return D
+
+
 def _loop(c: Coefficients, Uu) -> ClosedLoop:
     """Drift, control and cost matrices in $z$ from the control map $u = U_u z$."""
     n = c.A.shape[0]

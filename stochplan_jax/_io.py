@@ -14,7 +14,7 @@ import numpy as np
 from ._problem import Constraint, Penalty, Problem, Stage
 
 _TOP_KEYS = {"name", "x0", "t0", "dynamics", "cost", "stages", "state_names", "control_names"}
-_DYNAMICS_KEYS = {"A", "B", "G"}
+_DYNAMICS_KEYS = {"A", "B", "G", "H", "G0"}
 _COST_KEYS = {"Q", "S", "R", "q", "r", "rho"}
 _STAGE_KEYS = {"t", "constraint", "penalty", "dynamics", "cost"}
 _CONSTRAINT_KEYS = {"C", "alpha"}

@@ -1,8 +1,11 @@
 """Exact first and second moments of the closed loop under the stagewise policy.
 
 On stage $k$ the vector $z = (x, \\lambda_k, 1)$ obeys the linear SDE
-$dz = F(t) z\\,dt + \\sum_i x_i H_i\\,dZ$ with $H_i = [G_i; 0; 0]$, so its second moment
-$M = E\\{z z^T\\}$ satisfies $M' = F M + M F^T + \\sum_{ij} M_{ij} H_i H_j^T$ exactly.
+$dz = F(t) z\\,dt + \\sum_k z_k \\hat D_k\\,dZ$ with $\\hat D_k = [D_k; 0; 0]$, where
+$D_k = [k < n] G_k + \\sum_j (U_u)_{jk} H_j + [k = n_z - 1] G_0$ is the noise through the
+state, the control $u = U_u z$ and the constant (see `noise_map`), so its second moment
+$M = E\\{z z^T\\}$ satisfies $M' = F M + M F^T + \\sum_{kl} M_{kl} \\hat D_k \\hat D_l^T$
+exactly.
 At each segment start (the first stage, or after a constrained waypoint) the multiplier
 is reset from the realised state, $\\lambda = \\Lambda_k \\hat x$, which maps
 $E\\{\\hat x \\hat x^T\\}$ linearly into the next stage's $M$; at a boundary without a
@@ -17,7 +20,7 @@ from jaxtyping import Array, Float
 
 from ._augmented import coefficient_source, hat, hat_output
 from ._checks import concrete_numpy
-from ._closed_loop import closed_loop
+from ._closed_loop import closed_loop, noise_map
 from ._custom_types import ArrayLike, Scalar, as_float_array
 from ._ode_options import ODEOptions
 from ._policies import AbstractPolicy, Optimal, Replanning, check_policy
@@ -83,7 +86,11 @@ def _moment_rate(t, M, sol, source, loop_fn=closed_loop):
     nz = loop.F.shape[1]
     F = jnp.zeros((nz, nz), M.dtype).at[:n].set(loop.F)
     dM = F @ M + M @ F.T
-    dM = dM.at[:n, :n].add(c.noise_covariance(M[:n, :n]))
+    if c.H is None and c.G0 is None:  # noise on x only: sum_ij M_ij G_i G_j^T
+        dM = dM.at[:n, :n].add(c.noise_covariance(M[:n, :n]))
+    else:  # noise linear in z through u = U_u z and the constant: sum_kl M_kl D_k D_l^T
+        D = noise_map(c, loop.Uu)
+        dM = dM.at[:n, :n].add(jnp.einsum("kl,kac,lbc->ab", M, D, D))
     cost = jnp.sum(loop.cost * M)
     energy = jnp.sum(loop.Uu * (loop.Uu @ M))
     return 0.5 * (dM + dM.T), cost, energy

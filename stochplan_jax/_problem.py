@@ -2,7 +2,8 @@
 
 On stage $k$, $t \\in [t_k, t_{k+1}]$,
 
-$$dX = (A(t) X + B(t) u)\\,dt + \\sum_{i=1}^n X_i G_i(t)\\,dZ,$$
+$$dX = (A(t) X + B(t) u)\\,dt + \\Big(\\sum_{i=1}^n X_i G_i(t) + \\sum_{j=1}^m u_j H_j(t)
++ G_0(t)\\Big)\\,dZ,$$
 
 with running cost $x^T Q x + 2 x^T S u + u^T R u + 2 q^T x + 2 r^T u + \\rho$, an
 optional constraint $E\\{C X(t_{k+1})\\} = \\alpha$ and an optional penalty
@@ -18,6 +19,7 @@ from ._checks import (
     check_finite,
     check_full_row_rank,
     check_shape,
+    check_symmetric,
     concrete_numpy,
 )
 from ._custom_types import (
@@ -100,7 +102,7 @@ class Penalty(eqx.Module):
 class Stage(eqx.Module):
     """One stage $[t_k, t_{k+1}]$ of the problem, ending at `t1` $= t_{k+1}$.
 
-    Each of `A, B, G, Q, S, R, q, r, rho` is a constant array or a function of time
+    Each of `A, B, G, H, G0, Q, S, R, q, r, rho` is a constant array or a function of time
     returning one (a plain function, or an `eqx.Module` whose array fields are then
     differentiable). Everything after `B` is keyword-only: `Stage(t1, A, B, G=G, R=R)`.
 
@@ -109,7 +111,14 @@ class Stage(eqx.Module):
     - `t1`: the stage's end time $t_{k+1}$.
     - `A`: drift, `(n, n)`.
     - `B`: control matrix, `(n, m)`.
-    - `G`: noise matrices, `(n, n, d)`: `G[i]` multiplies `x_i`. None: no noise.
+    - `G`: state-dependent noise, `(n, n, d)`: `G[i]` multiplies `x_i`. None: none.
+    - `H`: control-dependent noise, `(m, n, d)`: `H[j]` is the `n x d` matrix that
+      control `u_j` scales (the convention of `G`). None: none. With `H`, `R` need only
+      be symmetric (it may be singular or indefinite): the sweep then requires the
+      control weight plus the control-noise term,
+      $M(P) = R + \\Lambda(P)$, $\\Lambda_{jl} = \\mathrm{tr}(H_j^T P H_l)$, to stay
+      positive definite along the solution, and reports the stage where it does not.
+    - `G0`: additive noise, `(n, d)`. None: none.
     - `Q`, `S`, `R`, `q`, `r`, `rho`: running cost, shapes `(n, n)`, `(n, m)`,
       `(m, m)`, `(n,)`, `(m,)`, `()`. Defaults: `R = I`, the rest zero.
     - `constraint`: a [`stochplan_jax.Constraint`][] at `t1`, or None.
@@ -120,6 +129,8 @@ class Stage(eqx.Module):
     A: Coefficient
     B: Coefficient
     G: Coefficient
+    H: Coefficient | None
+    G0: Coefficient | None
     Q: Coefficient
     S: Coefficient
     R: Coefficient
@@ -136,6 +147,8 @@ class Stage(eqx.Module):
         B: CoefficientLike,
         *,
         G: CoefficientLike | None = None,
+        H: CoefficientLike | None = None,
+        G0: CoefficientLike | None = None,
         Q: CoefficientLike | None = None,
         S: CoefficientLike | None = None,
         R: CoefficientLike | None = None,
@@ -162,8 +175,11 @@ class Stage(eqx.Module):
             )
         m = b_shape[1]
         dtype = jnp.result_type(float)
+        self.H = None if H is None else as_coefficient(H, "H")
+        self.G0 = None if G0 is None else as_coefficient(G0, "G0")
+        d = _noise_dimension(self.t1, n, m, G, self.H, self.G0)
         defaults = {
-            "G": jnp.zeros((n, n, 1), dtype),
+            "G": jnp.zeros((n, n, d), dtype),
             "Q": jnp.zeros((n, n), dtype),
             "S": jnp.zeros((n, m), dtype),
             "R": jnp.eye(m, dtype=dtype),
@@ -180,6 +196,15 @@ class Stage(eqx.Module):
                 f"`G` must have shape (n, n, d) = ({n}, {n}, d) to match `A` {a_shape} "
                 f"(G[i] is the n x d matrix multiplying x_i); got {g_shape}."
             )
+        noise_shapes = {"G": (n, n, d), "H": (m, n, d), "G0": (n, d)}
+        for name, shape in noise_shapes.items():
+            if getattr(self, name) is not None:
+                check_shape(
+                    shape_of(getattr(self, name), self.t1, name),
+                    shape,
+                    name,
+                    f"to match `A` {a_shape}, `B` {b_shape} and the noise dimension d = {d}",
+                )
         expected = {"Q": (n, n), "S": (n, m), "R": (m, m), "q": (n,), "r": (m,), "rho": ()}
         for name, shape in expected.items():
             check_shape(
@@ -188,10 +213,14 @@ class Stage(eqx.Module):
                 name,
                 f"to match `A` {a_shape} and `B` {b_shape}",
             )
-        for name in ("A", "B", "G", *expected):
+        for name in ("A", "B", "G", "H", "G0", *expected):
             check_finite(getattr(self, name), name)
         timed = [k for k in ("Q", "S", "R") if is_function(getattr(self, k))]
-        if not timed:
+        if self.H is not None:
+            # the control weight is R + Lambda(P(t)): the sweep checks its definiteness
+            check_symmetric(self.R, "R")
+            check_symmetric(self.Q, "Q")
+        elif not timed:
             check_convexity(self.Q, self.S, self.R)
         elif concrete_numpy(self.t1) is not None:
             # functions of time are checked where they can be: at the stage's end
@@ -224,6 +253,20 @@ class Stage(eqx.Module):
     def p(self) -> int:
         """Number of constrained outputs (0 without a constraint)."""
         return 0 if self.constraint is None else self.constraint.C.shape[0]
+
+
+def _noise_dimension(t1, n: int, m: int, G, H, G0) -> int:
+    """The noise dimension `d`: the last axis of whichever of `G`, `H`, `G0` is given."""
+    for name, value, rank in (("H", H, 3), ("G0", G0, 2), ("G", G, 3)):
+        if value is None:
+            continue
+        shape = shape_of(as_coefficient(value, name), t1, name)
+        if len(shape) != rank or shape[-1] == 0:
+            expected = {"H": f"(m, n, d) = ({m}, {n}, d)", "G0": f"(n, d) = ({n}, d)"}
+            expected["G"] = f"(n, n, d) = ({n}, {n}, d)"
+            raise ValueError(f"`{name}` must have shape {expected[name]} with d >= 1; got {shape}.")
+        return shape[-1]
+    return 1
 
 
 def _checked_constraint(constraint, n: int) -> Constraint | None:

@@ -23,6 +23,12 @@ class RESULTS(dfx.RESULTS):
         "(A, B) is not controllable on the stage, the constraint C has dependent rows, "
         "or the stage is too short to resolve at the chosen tolerances."
     )
+    control_weight_indefinite = (
+        "The control weight plus the control-noise term, M(P(t)) = R + Lambda(P(t)) with "
+        "Lambda_jl = tr(H_j^T P(t) H_l), lost positive definiteness on a stage: the "
+        "problem has no regular solution there (an indefinite or singular R that the "
+        "control-dependent noise H does not make positive)."
+    )
 
 
 def pack_riccati(Ph, Nh=None, W=None, V=None) -> Float[Array, " size"]:
@@ -132,9 +138,14 @@ class StageSolution(eqx.Module):
 
 def stage_gains(sol: StageSolution, c, t: ArrayLike):
     """The gains $(K, L)$ of [`Plan.gains`][] from a stage solution and its coefficients."""
-    K = c.Rinv @ (c.Bhat.T @ sol.Phat(t) + c.Shat.T)
+    Ph = sol.Phat(t)
+    ito = c.ito_terms(Ph[:-1, :-1])
+    PB_S = Ph @ c.Bhat + c.Shat
+    if ito.Gamma is not None:
+        PB_S = PB_S + ito.Gamma
+    K = ito.Minv @ PB_S.T
     Nh = sol.Nhat(t)
-    L = None if Nh is None else c.Rinv @ (c.Bhat.T @ Nh)
+    L = None if Nh is None else ito.Minv @ (c.Bhat.T @ Nh)
     return K, L
 
 

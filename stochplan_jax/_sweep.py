@@ -39,22 +39,54 @@ def _riccati_rate(t, y, source, n1: int, p: int) -> Float[Array, " size"]:
     """$d/dt$ of the packed $(\\hat P, \\hat N, W)$ at time `t`."""
     c = source(t)
     Ph, Nh, _, _ = unpack_riccati(y, n1, p)
+    # the Ito term tr(sigma^T P sigma): Pi-hat, Gamma-hat and M^{-1} = (R + Lambda(P))^{-1}
+    ito = c.ito_terms(Ph[:-1, :-1])
     PB_S = Ph @ c.Bhat + c.Shat
-    K = c.Rinv @ PB_S.T  # R^{-1}(Bhat^T Phat + Shat^T)
+    if ito.Gamma is not None:
+        PB_S = PB_S + ito.Gamma
+    K = ito.Minv @ PB_S.T  # M^{-1}(Bhat^T Phat + Shat^T + Gamma-hat^T)
     # dP = -(A^T P + P A + Q + Pi(P) - (PB + S) K), written as -(D + D^T): symmetric by
     # construction, and one product fewer
-    Pi = jnp.pad(c.Pi(Ph[:-1, :-1]), ((0, 1), (0, 1)))
-    D = Ph @ c.Ahat + 0.5 * (c.Qhat + Pi - PB_S @ K)
+    D = Ph @ c.Ahat + 0.5 * (c.Qhat + ito.Pi - PB_S @ K)
     dP = -(D + D.T)
     if Nh is None:
         return dP.ravel()
     BN = c.Bhat.T @ Nh
     dN = K.T @ BN - c.Ahat.T @ Nh  # -(Ahat - Bhat K)^T Nhat
-    L = c.Rinv @ BN
+    L = ito.Minv @ BN
     dW = -0.5 * (BN.T @ L + L.T @ BN)
     # the scale of W: what W_ii would grow by if N_i lay in the range of B
-    dV = -jnp.sum(Nh[:-1] ** 2, axis=0) * jnp.sum(c.Bhat * (c.Bhat @ c.Rinv))
+    dV = -jnp.sum(Nh[:-1] ** 2, axis=0) * jnp.sum(c.Bhat * (c.Bhat @ ito.Minv))
     return pack_riccati(dP, dN, dW, dV)
+
+
+# M(P) = R + Lambda(P) counts as positive definite while its smallest eigenvalue exceeds
+# this fraction of the size of its two terms, |R| + |Lambda(P)| (they may cancel): the
+# event that stops the sweep
+_WEIGHT_RCOND = 1e-10
+# a sweep that failed (max_steps: the gain M^{-1}(...) grows without bound as M(P(t))
+# approaches singularity, and the steps shrink to rounding) with M(P) this close to
+# singular where it stopped has lost the control weight's definiteness
+_WEIGHT_RCOND_AT_FAILURE = 1e-6
+
+
+def _weight_is_indefinite(
+    s: Scalar, y: Float[Array, " size"], args: tuple, rcond=_WEIGHT_RCOND, **kwargs
+):
+    """Whether $M(P) = R + \\Lambda(P)$ is not positive definite at normalised time `s`.
+
+    A `diffrax.Event` condition (it stops the sweep on the first accepted step where it
+    holds) and the check at the stage's ends.
+    """
+    source, n1, p, t_start, length = args
+    del kwargs
+    c = source(t_start + s * length)
+    Ph = unpack_riccati(jax.lax.stop_gradient(y), n1, p)[0]
+    M = c.control_weight(Ph[:-1, :-1])
+    scale = jnp.linalg.norm(c.R) + jnp.linalg.norm(M - c.R)
+    eig = jnp.linalg.eigvalsh(M)
+    ok = jnp.all(jnp.isfinite(eig)) & (eig[0] > rcond * scale)
+    return ~ok
 
 
 def _gramian_is_singular(W: Float[Array, "p p"], V: Float[Array, " p"]):
@@ -94,8 +126,11 @@ def sweep_stage(
     - `segment_start`: whether a multiplier is computed at $t_k$
       (`StageSolution.segment_start`).
     - `options`: the [`ODEOptions`][] of the solve.
-    - `check`: `(index, messages)`: with `options.throw`, a singular Gramian raises
-      `messages[index]` (the index may be traced, inside a scan).
+    - `check`: `(index, messages, weight_messages)`: with `options.throw`, a singular
+      Gramian raises `messages[index]`, and a control weight $M(P) = R + \\Lambda(P)$
+      that is not positive definite somewhere on the stage (checked only with
+      control-dependent noise `H`) raises `weight_messages[index]` (the index may be
+      traced, inside a scan).
 
     **Returns:**
 
@@ -107,29 +142,60 @@ def sweep_stage(
     # one flat state vector: fewer leaves, fewer small ops in every solver stage
     length = stage.t1 - t_start
     one = jnp.ones((), length.dtype)
+    args = (coefficient_source(stage), n1, p, t_start, length)
+    y0 = pack_riccati(*y1)
+    # with control-dependent noise, M(P(t)) > 0 is checked on every accepted step (an
+    # event: the sweep stops there) and at the stage's end; BacksolveAdjoint takes no
+    # events, so there it is checked at the stage's two ends only
+    weighted = stage.H is not None
+    event = None
+    if weighted and not isinstance(options.adjoint, dfx.BacksolveAdjoint):
+        event = dfx.Event(_weight_is_indefinite)
     sol = dfx.diffeqsolve(
         dfx.ODETerm(_riccati_rhs),
         options.solver,
         t0=one,  # normalised time s: from the stage's end (s = 1) back to its start
         t1=jnp.zeros_like(one),
         dt0=None if dt0 is None else -abs(dt0) / length,
-        y0=pack_riccati(*y1),
-        args=(coefficient_source(stage), n1, p, t_start, length),
+        y0=y0,
+        args=args,
         saveat=dfx.SaveAt(t1=True, dense=options.dense),
         stepsize_controller=options.stepsize_controller,
         adjoint=options.adjoint,
+        event=event,
         max_steps=options.max_steps,
-        throw=options.throw,
+        # with H, a lost control weight usually ends in max_steps: raise its real cause
+        throw=options.throw and not weighted,
     )
     Ph0, Nh0, W0, V0 = unpack_riccati(sol.ys[-1], n1, p)
     result = RESULTS.promote(sol.result)
+    indefinite = jnp.asarray(False)
+    if weighted:
+        indefinite = (
+            (result == RESULTS.event_occurred)
+            | _weight_is_indefinite(one, y0, args)
+            | _weight_is_indefinite(jnp.zeros_like(one), sol.ys[-1], args)
+            | (
+                (result != RESULTS.successful)
+                & (result != RESULTS.event_occurred)
+                & _weight_is_indefinite(
+                    jnp.zeros_like(one), sol.ys[-1], args, _WEIGHT_RCOND_AT_FAILURE
+                )
+            )
+        )
+        result = RESULTS.where(result == RESULTS.event_occurred, RESULTS.successful, result)
+        if options.throw:
+            Ph0 = eqx.branched_error_if(Ph0, indefinite, check[0], check[2])
+            Ph0 = result.error_if(Ph0, (result != RESULTS.successful) & ~indefinite)
+        result = RESULTS.where(indefinite, RESULTS.control_weight_indefinite, result)
     Jhat = Lam = None
     if segment_start:
         Jhat = Ph0
         if Nh0 is not None:
-            singular = _gramian_is_singular(W0, V0)
+            # a lost control weight makes W meaningless: report that cause alone
+            singular = _gramian_is_singular(W0, V0) & ~indefinite
             if options.throw:
-                W0 = eqx.branched_error_if(W0, singular, *check)
+                W0 = eqx.branched_error_if(W0, singular, check[0], check[1])
             result = RESULTS.where(
                 singular & (result == RESULTS.successful), RESULTS.singular_gramian, result
             )
@@ -298,6 +364,7 @@ def _sweep_stagewise(problem, options) -> list[StageSolution]:
     stages = problem.stages
     starts = [problem.t0, *(s.t1 for s in stages[:-1])]
     solutions: list[StageSolution] = []  # filled from the last stage backward
+    weight = tuple(_weight_message(k) for k in range(len(stages)))
     for run in _runs(stages):
         constrained = stages[run[0]].constraint is not None
         if solutions:
@@ -307,11 +374,11 @@ def _sweep_stagewise(problem, options) -> list[StageSolution]:
         if len(run) == 1:
             k = run[0]
             y1 = terminal_values(stages[k], carry, n, dtype)
-            check = (0, (_singular_message(stages, k),))
+            check = (0, (_singular_message(stages, k),), (weight[k],))
             segment_start = _starts_segment(stages, k)
             solutions.append(sweep_stage(stages[k], starts[k], y1, segment_start, options, check))
         else:
-            solutions.extend(_sweep_run(stages, starts, run, carry, options, n, dtype))
+            solutions.extend(_sweep_run(stages, starts, run, carry, options, n, dtype, weight))
     return solutions
 
 
@@ -335,7 +402,8 @@ def _sweep_precommitted(problem, options) -> list[StageSolution]:
     # stage by stage (no scan): the width of N grows at every constrained waypoint
     for k in reversed(range(len(stages))):
         y1 = _terminal_precommitted(stages[k], carry, n, dtype)
-        sol = sweep_stage(stages[k], starts[k], y1, k == 0, options, (0, (message,)))
+        check = (0, (message,), (_weight_message(k),))
+        sol = sweep_stage(stages[k], starts[k], y1, k == 0, options, check)
         solutions.append(sol)
         carry = (sol.Phat0, sol.Nhat0, sol.W0, sol.W_scale)
     return solutions
@@ -358,6 +426,18 @@ def _terminal_precommitted(stage: Stage, carry: tuple, n: int, dtype) -> tuple:
     q = Nh.shape[1]
     W = jnp.zeros((q + p, q + p), dtype).at[:q, :q].set(W)
     return P, jnp.concatenate([Nh, Chat_T], axis=1), W, jnp.concatenate([V, jnp.zeros(p, dtype)])
+
+
+def _weight_message(k: int) -> str:
+    """The error for a control weight $M(P) = R + \\Lambda(P)$ that is not positive definite."""
+    return (
+        f"stages[{k}]: the control weight plus the control-noise term, M(P(t)) = R + "
+        "Lambda(P(t)) with Lambda_jl = tr(H_j^T P(t) H_l), lost positive definiteness on "
+        "this stage, so the problem has no regular solution: the control-dependent noise "
+        "`H` does not make the (singular or indefinite) `R` positive. Likely causes: `R` "
+        "too negative, or `H` of lower rank than the number of controls with `R` "
+        "singular. Pass `throw=False` to get `plan.result` instead of this error."
+    )
 
 
 def _singular_message(stages, k: int) -> str:
@@ -402,16 +482,18 @@ def _carry(sol: StageSolution, constrained: bool) -> tuple:
     return sol.Phat0, sol.Nhat0, sol.W0, sol.W_scale
 
 
-def _sweep_run(stages, starts, run, carry, options, n, dtype) -> list[StageSolution]:
+def _sweep_run(stages, starts, run, carry, options, n, dtype, weight) -> list[StageSolution]:
     """Sweep a run of structurally identical stages (last first) with one scan."""
     messages = tuple(_singular_message(stages, k) for k in run)
+    weight_messages = tuple(weight[k] for k in run)
     constrained = stages[run[0]].constraint is not None
     segment_start = _starts_segment(stages, run[0])
 
     def body(carry, x):
         stage, t_start, i = x
         y1 = terminal_values(stage, carry, n, dtype)
-        sol = sweep_stage(stage, t_start, y1, segment_start, options, (i, messages))
+        check = (i, messages, weight_messages)
+        sol = sweep_stage(stage, t_start, y1, segment_start, options, check)
         return _carry(sol, constrained), sol
 
     xs = [(stages[k], starts[k], jnp.asarray(i)) for i, k in enumerate(run)]

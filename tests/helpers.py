@@ -19,6 +19,8 @@ def random_problem(
     penalty_rows: list[int] | None = None,
     per_stage_dynamics: bool = True,
     cross_terms: bool = True,
+    control_noise: bool = False,
+    additive_noise: bool = False,
 ) -> sp.Problem:
     """A random well-scaled problem; controllable with probability one.
 
@@ -27,11 +29,15 @@ def random_problem(
     `constraint_ranks[k]`, half the seeds give the weight-only penalty on the constrained
     outputs, which has the same shapes). Both fix the problem's structure (its shapes),
     hence what `solve` compiles; left None, they are drawn from `seed` as before.
+    `control_noise` and `additive_noise` add random `H` `(m, n, d)` and `G0` `(n, d)`
+    (with both off, a seed draws exactly the problem it drew before they existed).
     """
     rng = np.random.default_rng(seed)
-    ranks = constraint_ranks if constraint_ranks is not None else [
-        int(rng.integers(0, n + 1)) for _ in range(n_stages)
-    ]
+    ranks = (
+        constraint_ranks
+        if constraint_ranks is not None
+        else [int(rng.integers(0, n + 1)) for _ in range(n_stages)]
+    )
 
     def dynamics():
         A = 0.5 * rng.standard_normal((n, n))
@@ -45,7 +51,12 @@ def random_problem(
         q = 0.2 * rng.standard_normal(n) if cross_terms else np.zeros(n)
         r = 0.2 * rng.standard_normal(m) if cross_terms else np.zeros(m)
         rho = float(rng.uniform(0, 0.5)) if cross_terms else 0.0
-        return dict(A=A, B=B, G=G, Q=Q, S=S, R=R, q=q, r=r, rho=rho)
+        out = dict(A=A, B=B, G=G, Q=Q, S=S, R=R, q=q, r=r, rho=rho)
+        if control_noise:
+            out["H"] = 0.3 * rng.standard_normal((m, n, d))
+        if additive_noise:
+            out["G0"] = 0.3 * rng.standard_normal((n, d))
+        return out
 
     shared = dynamics()
     t, stages = 0.0, []
@@ -78,8 +89,12 @@ def structure(problem: sp.Problem) -> dict:
     ranks = [0 if s.constraint is None else s.constraint.C.shape[0] for s in problem.stages]
     rows = [0 if s.penalty.C is None else s.penalty.C.shape[0] for s in problem.stages]
     return dict(
-        n=problem.n, m=s0.B.shape[1], d=s0.G.shape[2], n_stages=len(problem.stages),
-        constraint_ranks=ranks, penalty_rows=rows,
+        n=problem.n,
+        m=s0.B.shape[1],
+        d=s0.G.shape[2],
+        n_stages=len(problem.stages),
+        constraint_ranks=ranks,
+        penalty_rows=rows,
     )
 
 
@@ -136,7 +151,9 @@ def euler_maruyama(plan: sp.Plan, n_paths: int, dt: float, seed: int) -> dict:
                 np.einsum("pi,ij,pj->p", x, Q, x)
                 + 2 * np.einsum("pi,ij,pj->p", x, S, u)
                 + np.einsum("pi,ij,pj->p", u, R, u)
-                + 2 * x @ q + 2 * u @ r + rho
+                + 2 * x @ q
+                + 2 * u @ r
+                + rho
             )
             dW = np.sqrt(h) * rng.standard_normal((n_paths, G.shape[2]))
             noise = np.einsum("pi,iac,pc->pa", x, G, dW)
@@ -168,5 +185,7 @@ STRUCTURES = {
     # random_problem(11, 3, 2, 2, 3, constraint_ranks=[1, 0, 2]): a free middle stage
     "seed11": dict(n=3, m=2, d=2, n_stages=3, constraint_ranks=[1, 0, 2], penalty_rows=[3, 3, 2]),
     # random_problem(5, 3, 2, 1, 4, constraint_ranks=[0, 2, 0, 1]): two free stages
-    "seed5": dict(n=3, m=2, d=1, n_stages=4, constraint_ranks=[0, 2, 0, 1], penalty_rows=[1, 2, 1, 1]),
+    "seed5": dict(
+        n=3, m=2, d=1, n_stages=4, constraint_ranks=[0, 2, 0, 1], penalty_rows=[1, 2, 1, 1]
+    ),
 }

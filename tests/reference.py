@@ -16,6 +16,12 @@ $A_{cl} = A - B K$:
   $m' = N^T B R^{-1}(B^T p + r)$, $m(t_{k+1}) = -\\alpha$;
   $W' = -N^T B R^{-1} B^T N$, $W(t_{k+1}) = 0$.
 
+With control-dependent noise $\\sum_j u_j H_j dZ$ and additive noise $G_0 dZ$ the Itô
+term $tr(\\sigma^T P \\sigma)$ adds, at each $P$, $\\Gamma_{ij} = tr(G_i^T P H_j)$ to $S$,
+$\\Lambda_{jl} = tr(H_j^T P H_l)$ to $R$, $tr(G_i^T P G_0)$ to $q_i$, $tr(H_j^T P G_0)$ to
+$r_j$ and $tr(G_0^T P G_0)$ to $\\rho$; the equations above then hold with these effective
+coefficients (and $R^{-1}$ the inverse of the effective $R$).
+
 The cost-to-go at $t_k$ is $J_k(x) = x^T P x + 2 p^T x + \\rho + (N^T x + m)^T W^{-1}
 (N^T x + m)$, which (plus stage $k-1$'s penalty) is stage $k-1$'s terminal value when
 stage $k-1$ ends in a constraint. After a boundary without a constraint the multiplier
@@ -31,6 +37,31 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 _NAMES = ("A", "B", "G", "Q", "S", "R", "q", "r", "rho")
+_NOISE = ("H", "G0")  # optional: control-dependent and additive noise
+
+
+def _effective(c: dict[str, np.ndarray], P: np.ndarray) -> dict[str, np.ndarray]:
+    """The coefficients with the P-dependent Itô terms of `H` and `G0` added."""
+    if "H" not in c and "G0" not in c:
+        return c
+    c = dict(c)
+    G = c["G"]
+    if "H" in c:
+        H = c["H"]  # (m, n, d)
+        PH = np.einsum("ab,jbd->jad", P, H)
+        c["S"] = c["S"] + np.einsum("iad,jad->ij", G, PH)
+        R = c["R"] + np.einsum("kad,jad->kj", H, PH)
+        c["R"] = 0.5 * (R + R.T)
+        if "G0" in c:
+            c["r"] = c["r"] + np.einsum("ad,jad->j", c["G0"], PH)
+    if "G0" in c:
+        G0 = c["G0"]  # (n, d)
+        PG0 = P @ G0
+        c["q"] = c["q"] + np.einsum("iad,ad->i", G, PG0)
+        c["rho"] = c["rho"] + np.sum(G0 * PG0)
+    Rinv = np.linalg.inv(c["R"])
+    c["Rinv"] = 0.5 * (Rinv + Rinv.T)
+    return c
 
 
 def _is_function(x: Any) -> bool:
@@ -45,13 +76,17 @@ def _coefficient_getter(stage: Any) -> Callable[[float], dict[str, np.ndarray]]:
     coefficient that is a function of time is called at every evaluation.
     """
     raw = {k: getattr(stage, k) for k in _NAMES}
+    raw |= {k: getattr(stage, k) for k in _NOISE if getattr(stage, k, None) is not None}
     const = {k: np.asarray(v, dtype=float) for k, v in raw.items() if not _is_function(v)}
     funcs = {k: v for k, v in raw.items() if _is_function(v)}
 
     def derived(c: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        out = dict(c)
+        if "H" in c:  # the control weight R + Lambda(P) depends on P: see `_effective`
+            out["AT"] = c["A"].T
+            return out
         Rinv = np.linalg.inv(c["R"])
         Rinv = 0.5 * (Rinv + Rinv.T)
-        out = dict(c)
         out["Rinv"] = Rinv
         out["BRinv"] = c["B"] @ Rinv  # (n, m)
         out["BRinvBT"] = out["BRinv"] @ c["B"].T  # (n, n)
@@ -84,8 +119,9 @@ def _make_rhs(
     d = np.asarray(stage.G(float(stage.t1)) if _is_function(stage.G) else stage.G).shape[2]
     # Pi(P)_{kl} = sum_{a,b,c} G[k,a,c] P[a,b] G[l,b,c]; fix the contraction order once.
     dummy_G = np.zeros((n, n, d))
-    pi_path = np.einsum_path("kac,ab,lbc->kl", dummy_G, np.zeros((n, n)), dummy_G,
-                             optimize="optimal")[0]
+    pi_path = np.einsum_path(
+        "kac,ab,lbc->kl", dummy_G, np.zeros((n, n)), dummy_G, optimize="optimal"
+    )[0]
     i_P, i_p, i_rho = n * n, n * n + n, n * n + n + 1
     i_N, i_m = i_rho + n * p, i_rho + n * p + p
 
@@ -98,8 +134,8 @@ def _make_rhs(
         return P, pv, rho, y[i_rho:i_N].reshape(n, p), y[i_N:i_m], y[i_m:].reshape(p, p)
 
     def rhs(t: float, y: np.ndarray) -> np.ndarray:
-        c = coef(t)
         P, pv, _, N, _, _ = unpack(y)
+        c = _effective(coef(t), P)
         PB_S = P @ c["B"] + c["S"]  # (n, m)
         KT = PB_S @ c["Rinv"]  # K^T, (n, m)
         Pi = np.einsum("kac,ab,lbc->kl", c["G"], P, c["G"], optimize=pi_path)
@@ -166,8 +202,7 @@ def reference_solve(
     stages = tuple(problem.stages)
     N_st = len(stages)
     times = [float(np.asarray(problem.t0))] + [float(np.asarray(s.t1)) for s in stages]
-    keys = ("P0", "p0", "rho0", "N0", "m0", "W0", "J", "terminal", "multiplier_map",
-            "nfev", "ode")
+    keys = ("P0", "p0", "rho0", "N0", "m0", "W0", "J", "terminal", "multiplier_map", "nfev", "ode")
     out: dict[str, Any] = {k: [None] * N_st for k in keys}
     out["times"] = np.asarray(times)
 
@@ -193,8 +228,15 @@ def reference_solve(
             pc = N1.shape[1]
             blocks += [N1.ravel(), m1, W1.ravel()]
         rhs, unpack = _make_rhs(stage, n, pc)
-        sol = solve_ivp(rhs, (times[k + 1], times[k]), np.concatenate(blocks),
-                        method=method, rtol=rtol, atol=atol, dense_output=dense_output)
+        sol = solve_ivp(
+            rhs,
+            (times[k + 1], times[k]),
+            np.concatenate(blocks),
+            method=method,
+            rtol=rtol,
+            atol=atol,
+            dense_output=dense_output,
+        )
         if sol.status != 0:
             raise RuntimeError(f"stages[{k}]: solve_ivp failed: {sol.message}")
         P, pv, rho, Nm, mv, W = unpack(sol.y[:, -1])

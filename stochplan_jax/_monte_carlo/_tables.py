@@ -67,8 +67,18 @@ class StagePolicy(eqx.Module):
         return closed_loop(self.solution, self.source(t), t)
 
     def G(self, t: Scalar) -> Float[Array, "n n d"]:
-        """The noise matrices at time `t`."""
+        """The state-dependent noise matrices at time `t`."""
         return self.source(t).G
+
+    def diffusion(self, t: Scalar, x: Float[Array, " n"], u: Float[Array, " m"]):
+        """$\\sigma(x, u) = \\sum_i x_i G_i + \\sum_j u_j H_j + G_0$ at time `t`, `(n, d)`."""
+        c = self.source(t)
+        b = jnp.einsum("i,iac->ac", x, c.G)
+        if c.H is not None:
+            b = b + jnp.einsum("j,jac->ac", u, c.H)
+        if c.G0 is not None:
+            b = b + c.G0
+        return b
 
 
 class StageTable(eqx.Module):
@@ -84,7 +94,11 @@ class StageTable(eqx.Module):
     - `cost_end`: the running-cost matrix at the stage end $t_{k+1}$ (for the
       trapezoidal rule), or None under the re-planning policy (its gain is unbounded at
       a constrained waypoint; it keeps the left-point rule on every stage).
-    - `G`: the noise matrices, `(n, n, d)` if constant, else `(steps, n, n, d)`.
+    - `G`: the state-dependent noise matrices, `(n, n, d)` if constant, else
+      `(steps, n, n, d)`; `H` and `G0`: the control-dependent noise `(m, n, d)` and the
+      additive noise `(n, d)` likewise (with a leading `steps` axis if not constant), or
+      None. The engine simulates $\\sigma(x, u) = \\sum_i x_i G_i + \\sum_j u_j H_j + G_0$
+      with the tabulated control $u = U_u z$.
     - `multiplier_map`: $\\Lambda_k$, `(p, n+1)` (branched: `(B, p, n+1)`), if a
       multiplier is computed at $t_k$ and a constraint lies ahead, else None;
       `segment_start`: whether the stage starts a segment (the multiplier is then
@@ -113,6 +127,28 @@ class StageTable(eqx.Module):
     segment_start: bool = eqx.field(static=True)
     constant_noise: bool = eqx.field(static=True)
     noise_pattern: tuple[tuple[int, int, int], ...] | None = eqx.field(static=True)
+    H: Float[Array, "..."] | None = None
+    G0: Float[Array, "..."] | None = None
+
+
+def noise_tables(source: CoefficientSource, ts: Float[Array, " steps"]) -> tuple:
+    """The noise coefficients `(G, H, G0)` of a stage on its grid (see [`StageTable`][]).
+
+    **Arguments:**
+
+    - `source`: the stage's coefficients as a function of time.
+    - `ts`: the grid's step start times.
+
+    **Returns:**
+
+    `(G, H, G0)`: each constant if the stage's coefficients are, else one per step; `H`
+    and `G0` None where the stage has no such noise.
+    """
+    if source.frozen is not None:
+        c = source.frozen
+        return c.G, c.H, c.G0
+    c = jax.vmap(source)(ts)
+    return c.G, c.H, c.G0
 
 
 def grid_steps(starts, ends, dt: float) -> list[int]:
@@ -213,7 +249,7 @@ def _plan_tables(
 
         loop = jax.vmap(at)(ts)
         constant = source.frozen is not None
-        G = source.frozen.G if constant else jax.vmap(lambda t, s=source: s(t).G)(ts)
+        G, H, G0 = noise_tables(source, ts)
         penalty = None
         if stage.penalty is not None:
             p = stage.penalty
@@ -236,6 +272,8 @@ def _plan_tables(
                 segment_start=replanning or sol.segment_start,
                 constant_noise=constant,
                 noise_pattern=pattern if constant else None,
+                H=H,
+                G0=G0,
             )
         )
     return tuple(tables)

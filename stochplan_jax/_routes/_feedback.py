@@ -37,6 +37,7 @@ from .._monte_carlo._tables import (
     WaypointPenalty,
     grid_steps,
     noise_pattern,
+    noise_tables,
 )
 from .._ode_options import ODEOptions
 from ._problem import RouteProblem
@@ -116,6 +117,7 @@ def _stage_table(route, k, start, steps, result, options) -> tuple[StageTable, n
     constant = source.frozen is not None
     pen = stage.template.penalty
     by_step = lambda a: jnp.swapaxes(a[:, :-1], 0, 1)  # noqa: E731 (B, S+1, ...) -> (S, B, ...)
+    G, H, G0 = noise_tables(source, jnp.asarray(ts[:-1]))
     table = StageTable(
         ts=jnp.asarray(ts[:-1]),
         h=jnp.asarray(length / steps),
@@ -123,7 +125,7 @@ def _stage_table(route, k, start, steps, result, options) -> tuple[StageTable, n
         Uu=by_step(loop.Uu),
         cost=by_step(loop.cost),
         cost_end=loop.cost[:, -1],
-        G=source.frozen.G if constant else jax.vmap(lambda t: source(t).G)(jnp.asarray(ts[:-1])),
+        G=G,
         multiplier_map=Lam,
         penalty=None if pen is None else WaypointPenalty(pen.weight, pen.C, jnp.asarray(alphas)),
         policy=None,
@@ -131,6 +133,8 @@ def _stage_table(route, k, start, steps, result, options) -> tuple[StageTable, n
         segment_start=True,
         constant_noise=constant,
         noise_pattern=noise_pattern(stage.template.G) if constant else None,
+        H=H,
+        G0=G0,
     )
     return table, first
 

@@ -49,7 +49,8 @@ class RouteStage(eqx.Module):
     **Arguments:**
 
     - `t1`: the stage's end time $t_{k+1}$ (the waypoint's time).
-    - `A`, `B`, `G`, `Q`, `S`, `R`, `q`, `r`, `rho`: as for [`stochplan_jax.Stage`][].
+    - `A`, `B`, `G`, `H`, `G0`, `Q`, `S`, `R`, `q`, `r`, `rho`: as for
+      [`stochplan_jax.Stage`][].
     - `C`: the constrained output at the waypoint, `(p, n)`, of full row rank.
     - `candidates`: the candidate targets $\\alpha_{k,j}$, a list of `J` vectors of
       length `p` (or a `(J, p)` array).
@@ -73,6 +74,8 @@ class RouteStage(eqx.Module):
         C: ArrayLike,
         candidates,
         G: Coefficient | None = None,
+        H: Coefficient | None = None,
+        G0: Coefficient | None = None,
         Q: Coefficient | None = None,
         S: Coefficient | None = None,
         R: Coefficient | None = None,
@@ -93,6 +96,8 @@ class RouteStage(eqx.Module):
             A,
             B,
             G=G,
+            H=H,
+            G0=G0,
             Q=Q,
             S=S,
             R=R,

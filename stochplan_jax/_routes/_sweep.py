@@ -79,7 +79,7 @@ def _batched(fn, stage, t_start, alphas, terminals, options, *extra):
 def _one_stage(stage: Stage, t_start, alpha, Pi, options: ODEOptions):
     st = with_target(stage, alpha)
     y1 = terminal_values(st, (Pi, None, None, None), stage.n, Pi.dtype)
-    return st, sweep_stage(st, t_start, y1, True, options, (0, ("",)))
+    return st, sweep_stage(st, t_start, y1, True, options, (0, ("",), ("",)))
 
 
 @eqx.filter_jit

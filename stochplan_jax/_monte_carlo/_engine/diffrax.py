@@ -3,9 +3,10 @@
 Slower than the Euler-Maruyama tables, but any diffrax SDE solver, step-size controller
 and Brownian path can be used, and the solve is differentiable path by path. The paper's
 SDE is Itô. A Stratonovich solver (Heun, Midpoint, SPaRK, ...) is given the Itô-to-
-Stratonovich drift correction: for the diffusion $b(x) = \\sum_i x_i G_i$ it is linear,
-$-\\frac12 \\sum_c D_c D_c x$ with $(D_c)_{ai} = (G_i)_{ac}$, so both kinds of solver
-converge to the same (Itô) process.
+Stratonovich drift correction $-\\frac12 \\sum_c J_c \\sigma_c$, where $\\sigma_c$ is column
+$c$ of the closed-loop diffusion $\\sigma(x, u(x)) = \\sum_i x_i G_i + \\sum_j u_j H_j + G_0$
+and $(J_c)_{ai} = (G_i)_{ac} + \\sum_j (H_j)_{ac} (U_u)_{ji}$ its Jacobian in $x$ (the
+control is affine in $x$), so both kinds of solver converge to the same (Itô) process.
 """
 
 import diffrax as dfx
@@ -64,22 +65,32 @@ class DiffraxEngine(AbstractEngine):
         return 8 * 8 * ((n + 1) * (steps + 8) + 16 * nz * nz + n * n_waypoints)
 
 
+def _z(x, lam):
+    return jnp.concatenate([x] + ([] if lam is None else [lam]) + [jnp.ones((1,), x.dtype)])
+
+
 def _drift(t, y, args):
     policy, lam, stratonovich = args
     x = y[:-1]
     loop = policy.closed_loop(t)
-    z = jnp.concatenate([x] + ([] if lam is None else [lam]) + [jnp.ones((1,), x.dtype)])
+    z = _z(x, lam)
     dx = loop.F @ z
     if stratonovich:
-        D = jnp.transpose(policy.G(t), (2, 1, 0))  # D[c] = (G_i)_{a c} in (a, i)
-        dx = dx - 0.5 * jnp.einsum("cab,cbi,i->a", D, D, x)
+        n = x.shape[0]
+        c = policy.source(t)
+        J = jnp.transpose(c.G, (2, 1, 0))  # J[c] = (G_i)_{a c} in (a, i)
+        if c.H is not None:
+            J = J + jnp.einsum("jac,ji->cai", c.H, loop.Uu[:, :n])
+        b = policy.diffusion(t, x, loop.Uu @ z)
+        dx = dx - 0.5 * jnp.einsum("cai,ic->a", J, b)
     return jnp.concatenate([dx, (z @ loop.cost @ z)[None]])
 
 
 def _diffusion(t, y, args):
-    policy, _, _ = args
+    policy, lam, _ = args
     x = y[:-1]
-    b = jnp.einsum("i,iac->ac", x, policy.G(t))
+    u = policy.closed_loop(t).Uu @ _z(x, lam) if policy.source(t).H is not None else None
+    b = policy.diffusion(t, x, u)
     return jnp.concatenate([b, jnp.zeros((1, b.shape[1]), b.dtype)])
 
 

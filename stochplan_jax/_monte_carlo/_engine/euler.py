@@ -44,22 +44,22 @@ def quadratic(C: Float[Array, "k k *P"], z: Float[Array, "k P"]) -> Float[Array,
     return out
 
 
-def noise(G: Float[Array, "n n d"], x: Float[Array, "n P"], dZ: Float[Array, "d P"], pattern=None):
-    """$\\sum_i x_i G_i dZ$ for every path.
+def noise(G: Float[Array, "k n d"], x: Float[Array, "k P"], dZ: Float[Array, "d P"], pattern=None):
+    """$\\sum_i x_i G_i dZ$ for every path (`x`: the state, or the control with `H`).
 
     `pattern`, if given, lists the `(i, a, c)` of the entries of `G` that may be nonzero
     (from a concrete `G`); the others are skipped.
     """
-    n, _, d = G.shape
+    k, n, d = G.shape
     if pattern is not None:
         rows = [jnp.zeros_like(x[0]) for _ in range(n)]
         for i, a, c in pattern:
             rows[a] = rows[a] + G[i, a, c] * (x[i] * dZ[c])
         return jnp.stack(rows)
-    if n * d > 4 * _UNROLL:
+    if k * d > 4 * _UNROLL:
         return jnp.einsum("iac,ip,cp->ap", G, x, dZ)
-    out = jnp.zeros_like(x)
-    for i in range(n):
+    out = jnp.zeros((n, x.shape[1]), x.dtype)
+    for i in range(k):
         for c in range(d):
             out = out + G[i, :, c, None] * (x[i] * dZ[c])
     return out
@@ -153,20 +153,26 @@ def _simulate(
 
         def body(carry, xs, table=table, held=held, d=d, here=here):
             x, cost, fstate, Z = carry
-            j, t, F, Uu, C, Gj = xs
+            j, t, F, Uu, C, Gj, Hj, G0j = xs
             F, Uu, C = (_per_path(M, here) for M in (F, Uu, C))
-            Gj = table.G if table.constant_noise else Gj
+            if table.constant_noise:
+                Gj, Hj, G0j = table.G, table.H, table.G0
             z = jnp.concatenate([x, *held, ones])
             h = table.h
             cost = cost + h * quadratic(C, z)
             x_new = x + h * matvec(F, z)
+            u = matvec(Uu, z) if (functionals or save or Hj is not None) else None
             if keys is not None:
-                x_new = x_new + noise(Gj, x, jnp.sqrt(h) * Z, table.noise_pattern)
+                dZ = jnp.sqrt(h) * Z
+                x_new = x_new + noise(Gj, x, dZ, table.noise_pattern)
+                if Hj is not None:  # control-dependent noise: sum_j u_j H_j dZ
+                    x_new = x_new + noise(Hj, u, dZ)
+                if G0j is not None:  # additive noise: G0 dZ
+                    x_new = x_new + matvec(G0j, dZ)
                 # the next step's normals, drawn here so that they enter the next step
                 # as a loop-carried buffer: XLA would otherwise fuse the generator into
                 # each of the loops that read the normals, computing them n times over
                 Z = normals(keys, j + 1, d, block, antithetic, dtype)
-            u = matvec(Uu, z) if (functionals or save) else None
             fstate = tuple(
                 jax.vmap(f.step, in_axes=(None, 1, 1, None, 0))(t + h, x_new, u, h, s)
                 for f, s in zip(functionals, fstate, strict=True)
@@ -176,7 +182,8 @@ def _simulate(
 
         n_steps = table.ts.shape[0]
         idx = step0 + jnp.arange(n_steps)
-        xs = (idx, table.ts, table.F, table.Uu, table.cost, None if table.constant_noise else G)
+        per_step = (None, None, None) if table.constant_noise else (G, table.H, table.G0)
+        xs = (idx, table.ts, table.F, table.Uu, table.cost, *per_step)
         Z = None if keys is None else normals(keys, step0, d, block, antithetic, dtype)
         x_start = x
         (x, cost, fstate, _), out = jax.lax.scan(body, (x, cost, fstate, Z), xs)
