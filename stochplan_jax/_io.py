@@ -4,7 +4,6 @@ import json
 import math
 import os
 import re
-import tempfile
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -62,16 +61,50 @@ def read_data_file(path: Path, kind: str) -> Any:
     """
     if not path.is_file():
         raise FileNotFoundError(f"{kind} file `{path}` does not exist (or is not a file).")
-    text = path.read_text()
-    if path.suffix.lower() == ".toml":
-        try:
-            return tomllib.loads(text)
-        except tomllib.TOMLDecodeError as e:
-            raise ValueError(f"`{path}` is not valid TOML: {e}") from None
     try:
-        return json.loads(text)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"`{path}` is not valid JSON: {e}") from None
+        raw = path.read_bytes()
+    except OSError as e:
+        raise ValueError(f"{kind} file `{path}` cannot be read: {e.strerror or e}.") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ValueError(
+            f"{kind} file `{path}` is not UTF-8 text (byte {e.start} is {raw[e.start]:#04x})."
+        ) from None
+    toml = path.suffix.lower() == ".toml"
+    try:
+        data = tomllib.loads(text) if toml else json.loads(text)
+    except RecursionError:
+        raise ValueError(_too_deep(path, kind)) from None
+    except ValueError as e:  # a syntax error, or an integer of more than 4300 digits
+        raise ValueError(f"`{path}` is not valid {'TOML' if toml else 'JSON'}: {e}") from None
+    if _depth(data) > MAX_DEPTH:
+        raise ValueError(_too_deep(path, kind))
+    return data
+
+
+# a problem file nests 6 levels at most (`stages[k].dynamics.G[i][j][a]`)
+MAX_DEPTH = 32
+
+
+def _too_deep(path: Path, kind: str) -> str:
+    return (
+        f"{kind} file `{path}` nests lists or tables too deeply (more than {MAX_DEPTH} "
+        "levels; a problem file needs 6)."
+    )
+
+
+def _depth(data: Any) -> int:
+    """How deeply lists and dicts nest in `data`, without recursion."""
+    deepest, todo = 0, [(data, 1)]
+    while todo:
+        item, depth = todo.pop()
+        if isinstance(item, (list, dict)):
+            deepest = max(deepest, depth)
+            if depth > MAX_DEPTH:
+                break
+            todo.extend((x, depth + 1) for x in (item.values() if isinstance(item, dict) else item))
+    return deepest
 
 
 class FileErrors:
@@ -142,6 +175,8 @@ def file_array(value: Any, path: str) -> np.ndarray:
         raise ValueError(f"`{path}` must be a number or a nested list of numbers; got {value!r}.")
     try:
         arr = np.asarray(value, dtype=float)
+    except OverflowError:  # an integer beyond the float range, e.g. 400 digits
+        raise ValueError(f"`{path}` must be finite; got a number too large for a float.") from None
     except ValueError:
         raise ValueError(f"`{path}` must be a rectangular nested list; got {value!r}.") from None
     if not np.all(np.isfinite(arr)):
@@ -231,7 +266,7 @@ def check_times(t0, stages: list, errors: FileErrors) -> None:
     known = []
     for key, t in times:
         number = isinstance(t, (int, float, np.ndarray)) and not isinstance(t, bool)
-        if number and np.shape(t) == () and np.isfinite(t):  # else: reported as malformed
+        if number and np.shape(t) == () and _finite(t):  # else: reported as malformed
             known.append((key, float(t)))
     for (before, a), (key, b) in zip(known[:-1], known[1:], strict=True):
         if not b > a:
@@ -239,6 +274,13 @@ def check_times(t0, stages: list, errors: FileErrors) -> None:
                 f"problem: Stage times must be strictly increasing: `{key}` = {b} must be "
                 f"> `{before}` = {a}."
             )
+
+
+def _finite(t) -> bool:
+    try:
+        return bool(np.isfinite(float(t)))
+    except (OverflowError, TypeError, ValueError):
+        return False
 
 
 def stage_arrays(data: dict, base: dict, path: str, errors: FileErrors) -> tuple[dict, dict]:
@@ -407,20 +449,66 @@ def monte_carlo_dict(mc, seed: int, dt: float, exact=None) -> dict:
         "cost_var": float(mc.cost_var),
         "stages": stages,
     }
+    units = mc.n_paths // (2 if mc.antithetic else 1)
+    if units < 2:  # no spread from one sample: null, with the reason beside it
+        for entry in [out, *stages]:
+            for k in _SPREAD_KEYS & set(entry):
+                entry[k] = None
+        out["null_values"] = (
+            "the standard errors, variances and covariances need at least 2 sampling units "
+            f"(paths, or antithetic pairs); this run has {units}"
+        )
     if exact is not None:
-        out["cost_z"] = (float(mc.cost_mean) - float(exact.expected_cost)) / float(mc.cost_stderr)
+        se = out["cost_stderr"]
+        ok = se is not None and math.isfinite(se) and se > 0
+        out["cost_z"] = (float(mc.cost_mean) - float(exact.expected_cost)) / se if ok else None
     return out
 
 
+# the entries of a Monte Carlo block that measure a spread (undefined for one sample)
+_SPREAD_KEYS = {"mean_stderr", "var", "var_stderr", "cov", "output_var", "cost_stderr", "cost_var"}
+
+
 def write_json_atomic(data: dict, path: str | os.PathLike) -> None:
-    """Write JSON to `path` through a temporary file and a rename, never half a file."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write `data` as strict JSON to `path`, replacing it safely (never half a file).
+
+    A value that is not finite (NaN, infinity: strict parsers reject them) is written
+    as `null`, and a top-level `"non_finite"` entry lists where and why. The file is
+    written by `_output.write_file`: through a symlink, in place to a
+    device, atomically (keeping the mode) to a regular file.
+
+    **Arguments:**
+
+    - `data`: a JSON-serialisable dict.
+    - `path`: the file.
+
+    **Returns:**
+
+    Nothing; an `OSError` names `path`.
+    """
+    from ._output import write_file
+
+    nulled: list[str] = []
+    clean = _finite_json(data, "", nulled)
+    if nulled:
+        clean["non_finite"] = {
+            "reason": "not finite (NaN or infinity), written as null",
+            "keys": sorted(set(nulled)),
+        }
+    text = json.dumps(clean, indent=2, allow_nan=False) + "\n"
+    write_file(path, text.encode())
+
+
+def _finite_json(value: Any, where: str, nulled: list[str]) -> Any:
+    """`value` with every non-finite float replaced by None; `nulled` gets their keys."""
+    if isinstance(value, dict):
+        return {
+            k: _finite_json(v, f"{where}.{k}" if where else str(k), nulled)
+            for k, v in value.items()
+        }
+    if isinstance(value, (list, tuple)):
+        return [_finite_json(v, where, nulled) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        nulled.append(where)  # the key, not each entry of its list
+        return None
+    return value
