@@ -80,9 +80,40 @@ def available_bytes(device) -> int | None:
         return None
 
 
-def check_memory(lay: Layout, engine: AbstractEngine, plan, steps, functionals, devices) -> None:
-    """Refuse a chunk that would not fit in 70% of a device's free memory, naming `chunk`."""
-    problem = plan.problem
+def table_bytes(problem, steps) -> int:
+    """About the bytes of a run's policy tables and their making, for `steps` per stage.
+
+    Per step: the drift, control and cost matrices in $z$ (`nz = n + p + 1`) and the
+    dense solution's $P$, $N$, $W$ and gain evaluated to build them.
+    """
+    n, p = problem.n, max(s.p for s in problem.stages)
+    m = max(s.m for s in problem.stages)
+    nz = n + 1 + p
+    return 8 * sum(steps) * (3 * nz * nz + 2 * m * nz + 2 * n * n + 2 * n * p + p * p + 4)
+
+
+def check_memory(
+    lay: Layout, engine: AbstractEngine, problem, steps, functionals, devices, dt=None
+) -> None:
+    """Refuse tables or a chunk that would not fit in a device's free memory.
+
+    The policy tables may take half of the free memory (else the error names `dt`), a
+    chunk 70% of what the tables leave (else it names `chunk`); both with the estimate.
+    """
+    local = [d for d in devices if d.process_index == jax.process_index()] or devices
+    available = available_bytes(local[0])
+    if available is None:
+        return
+    tables = table_bytes(problem, steps)
+    if tables > 0.5 * available:
+        hint = "" if dt is None else f"; pass `dt={dt * tables / (0.5 * available):.3g}` or more"
+        raise ValueError(
+            f"`dt`: the policy tables of {sum(steps)} steps need about {tables / 2**30:.3g} "
+            f"GiB, but only {available / 2**30:.2f} GiB is available on {local[0].platform}"
+            + hint
+            + "."
+        )
+    available -= tables
     nz = problem.n + 1 + max(s.p for s in problem.stages)
     per_path = engine.bytes_per_path(
         n=problem.n,
@@ -94,9 +125,7 @@ def check_memory(lay: Layout, engine: AbstractEngine, plan, steps, functionals, 
     per_path += 8 * 4 * len(functionals) * (problem.n + 4)
     paths_per_device = lay.chunk_blocks // len(devices) * BLOCK
     need = per_path * paths_per_device
-    local = [d for d in devices if d.process_index == jax.process_index()] or devices
-    available = available_bytes(local[0])
-    if available is not None and need > 0.7 * available:
+    if need > 0.7 * available:
         fits = max(1, int(0.7 * available / per_path) // BLOCK) * BLOCK * len(devices)
         raise ValueError(
             f"`chunk`: a chunk of {lay.chunk_blocks * BLOCK} paths needs about "

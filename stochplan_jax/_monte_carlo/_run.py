@@ -18,6 +18,7 @@ import numpy as np
 from jaxtyping import PRNGKeyArray
 
 from .._custom_types import is_concrete
+from .._output import check_writable
 from .._policies import AbstractPolicy, Optimal
 from .._solution import Plan, check_dense, check_plan
 from . import _checkpoint
@@ -34,10 +35,10 @@ from ._devices import chunk_runner, jitted
 from ._engine.base import AbstractEngine
 from ._engine.euler import EulerMaruyama
 from ._functionals import AbstractPathFunctional
-from ._layout import BLOCK, check_memory, layout
+from ._layout import BLOCK, Layout, check_memory, layout
 from ._results import MonteCarlo, RunRecord, SavedPaths, assemble
 from ._statistics import zero_sums
-from ._tables import stage_steps, stage_tables
+from ._tables import grid_steps, stage_steps, stage_tables
 
 
 def monte_carlo(
@@ -53,6 +54,7 @@ def monte_carlo(
     save_paths: int = 0,
     devices: list | None = None,
     checkpoint: str | os.PathLike | None = None,
+    restart: bool = False,
     progress: bool = False,
     policy: AbstractPolicy = Optimal(),
 ) -> MonteCarlo:
@@ -87,7 +89,11 @@ def monte_carlo(
       default is one device: sharded runs read their sums back to the host.
     - `checkpoint`: a file (`.npz`) where the accumulated sums are saved atomically
       after each chunk; if it exists (from the same run) the run resumes from it, so an
-      interrupted run loses at most one chunk.
+      interrupted run loses at most one chunk. The file carries a checksum and is
+      checked against the run; one that is corrupt, or of another run, raises
+      `ValueError` (never a silent resume). Its location is checked writable first.
+    - `restart`: ignore an existing `checkpoint` and start afresh (it is overwritten
+      after the first chunk).
     - `progress`: show a progress bar over chunks (tqdm).
 
     - `policy`: [`stochplan_jax.Optimal`][]`()` (the plan's policy) or
@@ -110,21 +116,22 @@ def monte_carlo(
     n_paths = positive_int(n_paths, "n_paths")
     dt = check_dt(dt)
     engine = check_engine(engine)
-    if antithetic and n_paths % 2:
-        raise ValueError(f"`n_paths` must be even with `antithetic=True`; got {n_paths}.")
+    _check_antithetic(antithetic, n_paths)
     save_paths = int(save_paths)
     if not 0 <= save_paths <= min(BLOCK, n_paths):
         raise ValueError(
             f"`save_paths` must be between 0 and {min(BLOCK, n_paths)}; got {save_paths}."
         )
     key = check_key(key)
+    if checkpoint is not None and jax.process_index() == 0:
+        check_writable(checkpoint, "checkpoint")
     functionals = check_functionals(functionals)
     check_run_policy(policy, plan, engine)
     traced = not all(is_concrete(x) for x in jax.tree.leaves(plan))
     devices = _devices(devices, traced, checkpoint)
     steps = stage_steps(plan, dt)
     lay = layout(n_paths, chunk, len(devices), antithetic, engine)
-    check_memory(lay, engine, plan, steps, functionals, devices)
+    check_memory(lay, engine, plan.problem, steps, functionals, devices, dt)
 
     # -- the grid, the tables and the noise-free path (the statistics' shift)
     problem = plan.problem
@@ -168,7 +175,13 @@ def monte_carlo(
                 "impl": impl,
             },
         )
-        loaded = _checkpoint.load(checkpoint, total, meta)
+
+        def units_after(c: int) -> int:  # the units that the first c chunks sum
+            return min(c * lay.chunk_blocks * BLOCK, n_paths) // q
+
+        loaded = None
+        if not restart:
+            loaded = _checkpoint.load(checkpoint, total, meta, lay.n_chunks, units_after)
         if loaded is not None:
             total, start = loaded
             total = jax.tree.map(jnp.asarray, total)
@@ -198,6 +211,48 @@ def monte_carlo(
         resumed_chunks=start,
     )
     return assemble(problem, tables, total, shifts, record, saved)
+
+
+def check_run(
+    problem,
+    *,
+    n_paths: int,
+    dt: float,
+    engine: AbstractEngine = EulerMaruyama(),
+    chunk: int | None = None,
+    antithetic: bool = False,
+    devices: list | None = None,
+) -> tuple[list[int], Layout]:
+    """The checks of [`stochplan_jax.monte_carlo`][] that need only the problem.
+
+    Made before the solve (by the command line), so that a bad `dt`, an odd `n_paths`
+    with `antithetic`, or tables or a chunk too large for memory are refused before any
+    work.
+
+    **Arguments:**
+
+    - `problem`: the problem to be solved and simulated (concrete stage times).
+    - `n_paths`, `dt`, `engine`, `chunk`, `antithetic`, `devices`: as for `monte_carlo`.
+
+    **Returns:**
+
+    `(steps, layout)`: the steps per stage and the run's [`Layout`][].
+    """
+    n_paths = positive_int(n_paths, "n_paths")
+    dt = check_dt(dt)
+    engine = check_engine(engine)
+    _check_antithetic(antithetic, n_paths)
+    devices = _devices(devices, False, None)
+    times = np.asarray(problem.times)
+    steps = grid_steps(times[:-1], times[1:], dt)
+    lay = layout(n_paths, chunk, len(devices), antithetic, engine)
+    check_memory(lay, engine, problem, steps, (), devices, dt)
+    return steps, lay
+
+
+def _check_antithetic(antithetic: bool, n_paths: int) -> None:
+    if antithetic and n_paths % 2:
+        raise ValueError(f"`n_paths` must be even with `antithetic=True`; got {n_paths}.")
 
 
 def _devices(devices, traced: bool, checkpoint) -> list:
