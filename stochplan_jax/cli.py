@@ -1,7 +1,9 @@
 """The `stochplan` command line: `demo` (the main job), `solve`, `compare` and `route`."""
 
 import argparse
+import math
 import os
+import re
 import sys
 import textwrap
 
@@ -30,7 +32,7 @@ def _fmt(x) -> str:
     if x is None:
         return "-"
     arr = np.atleast_1d(np.asarray(x, dtype=float))
-    return "[" + ", ".join(f"{v:.6g}" for v in arr) + "]"
+    return "[" + ", ".join("-" if np.isnan(v) else f"{v:.6g}" for v in arr) + "]"
 
 
 _READINGS = {
@@ -76,6 +78,10 @@ def summary(result: dict, problem) -> str:
     return "\n".join(lines)
 
 
+def _se(x) -> str:
+    return "n/a" if x is None else f"{x:.2g}"
+
+
 def monte_carlo_summary(mc: dict, result: dict) -> str:
     """The Monte Carlo lines of the summary, against the exact moments in `result`."""
     z = mc.get("cost_z")
@@ -89,14 +95,21 @@ def monte_carlo_summary(mc: dict, result: dict) -> str:
             if mc["resumed_chunks"]
             else ""
         ),
-        f"  cost         {mc['cost_mean']:.6g} +- {mc['cost_stderr']:.2g} "
+        f"  cost         {mc['cost_mean']:.6g} +- {_se(mc['cost_stderr'])} "
         f"(exact {result['expected_cost']:.6g}" + (f", z = {z:+.2f})" if z is not None else ")"),
-        "  (z: Monte Carlo minus exact, in standard errors; includes the O(dt) bias of the steps)",
+        "  (z: Monte Carlo minus exact, in standard errors; includes the O(dt) bias of the steps)"
+        if "null_values" not in mc
+        else f"  (no standard errors or z: {mc['null_values']})",
     ]
     for k, (st, ex) in enumerate(zip(mc["stages"], result["stages"], strict=True)):
-        zs = (np.asarray(st["mean"]) - np.asarray(ex["mean"])) / np.where(
-            np.asarray(st["mean_stderr"]) > 0, st["mean_stderr"], 1.0
-        )
+        se = st["mean_stderr"]
+        if se is None:
+            zs = None
+        else:
+            se = np.asarray(se, dtype=float)
+            ok = np.isfinite(se) & (se > 0)
+            diff = np.asarray(st["mean"]) - np.asarray(ex["mean"])
+            zs = np.where(ok, diff / np.where(ok, se, 1.0), np.nan)
         lines.append(
             f"  stage {k + 1}      E{{X}} {_named(st['mean'], names)}  z {_fmt(zs)}  "
             f"({st['steps']} steps of {st['step_size']:.3g})"
@@ -107,16 +120,22 @@ def monte_carlo_summary(mc: dict, result: dict) -> str:
 def _solve_command(args) -> int:
     import jax
 
-    from ._io import monte_carlo_dict, result_dict, write_json_atomic
+    from ._io import monte_carlo_dict, result_dict
     from ._moments import moments
     from ._monte_carlo._run import monte_carlo
     from ._sweep import solve
 
+    # -- everything that can be refused is refused before the solve
+    _check_outputs(args)
     name, problem, labels = _problem_arg(args.file)
-    plan = solve(problem, formulation=args.formulation)
-    mom = moments(plan)
+    if args.paths is not None:
+        _plan_monte_carlo(problem, args)
+    _check_plan_memory(problem, args.formulation, args.max_steps)
+    # -- the work
+    plan = solve(problem, formulation=args.formulation, max_steps=args.max_steps)
+    mom = moments(plan, max_steps=args.max_steps)
     result = result_dict(name, plan, mom, labels)
-    print(summary(result, problem))
+    _say(summary(result, problem))
     if args.paths is not None:
         mc = monte_carlo(
             plan,
@@ -126,14 +145,134 @@ def _solve_command(args) -> int:
             chunk=args.chunk,
             antithetic=args.antithetic,
             checkpoint=args.checkpoint,
+            restart=args.restart,
             progress=True,
         )
         result["monte_carlo"] = monte_carlo_dict(mc, args.seed, args.dt, exact=mom)
-        print(monte_carlo_summary(result["monte_carlo"], result))
-    if args.out is not None:
-        write_json_atomic(result, args.out)
-        print(f"\nwrote {args.out}")
+        _say(monte_carlo_summary(result["monte_carlo"], result))
+    _write(result, args)
     return 0
+
+
+def _check_outputs(args) -> None:
+    """`--out` and `--checkpoint` writable, before any work."""
+    from ._output import check_writable
+
+    if args.out is not None:
+        check_writable(args.out, "--out")
+    if getattr(args, "checkpoint", None) is not None:
+        check_writable(args.checkpoint, "--checkpoint")
+
+
+def _write(data: dict, args) -> None:
+    """Write `--out`; if that fails, say where the finished result still is."""
+    from ._io import write_json_atomic
+
+    if args.out is None:
+        return
+    try:
+        write_json_atomic(data, args.out)
+    except OSError as e:
+        keep = "the summary above is the result"
+        if getattr(args, "checkpoint", None) is not None:
+            keep = (
+                f"the checkpoint {args.checkpoint} holds the finished run: rerun the same "
+                "command with another `--out` to write it without simulating again"
+            )
+        raise OSError(e.errno, f"{e.strerror}; {keep}.") from None
+    _say(f"\nwrote {args.out}")
+
+
+# a run of more paths needs `--force` (at the measured rate, 1e8 robot paths of 6000
+# steps take hours on a CPU)
+MAX_PATHS = 10**8
+# path-steps per second per device of the EulerMaruyama engine, float64, as measured on
+# one core of the 2-core CPU sandbox (benchmarks/README.md); GPUs are faster
+_RATE = 2.5e7
+
+
+def _plan_monte_carlo(problem, args) -> None:
+    """Check the Monte Carlo options against the problem and print the planned work."""
+    from ._monte_carlo._layout import BLOCK
+    from ._monte_carlo._run import check_run
+
+    try:
+        steps, lay = check_run(
+            problem, n_paths=args.paths, dt=args.dt, chunk=args.chunk, antithetic=args.antithetic
+        )
+    except ValueError as e:  # in the command line's words
+        raise ValueError(_flag_names(str(e))) from None
+    import jax
+
+    work = args.paths * sum(steps)
+    seconds = work / (_RATE * len(jax.devices()))
+    chunk = lay.chunk_blocks * BLOCK
+    _say(
+        f"planned      {args.paths} paths in {lay.n_chunks} chunk"
+        f"{'s' if lay.n_chunks > 1 else ''} of {chunk} paths, {sum(steps)} steps per path "
+        f"({work:.3g} path-steps): about {_duration(seconds)} at {_RATE:.2g} path-steps/s "
+        f"per device on {len(jax.devices())} {jax.devices()[0].platform} device"
+        f"{'s' if len(jax.devices()) > 1 else ''}",
+        flush=True,
+    )
+    if args.paths > MAX_PATHS and not args.force:
+        raise ValueError(
+            f"`--paths` {args.paths} is more than {MAX_PATHS:.0e} (about "
+            f"{_duration(seconds)} of work); pass `--force` to run it anyway."
+        )
+
+
+_FLAGS = {"n_paths": "--paths", "dt": "--dt", "chunk": "--chunk", "antithetic": "--antithetic"}
+
+
+def _flag_names(message: str) -> str:
+    """A library message with its argument names as flags: `dt=0.1` becomes `--dt 0.1`."""
+    flags = "|".join(_FLAGS)
+
+    def flag(m):
+        value = m.group(2)
+        if value in (None, "True"):
+            return f"`{_FLAGS[m.group(1)]}`"
+        return f"`{_FLAGS[m.group(1)]} {value}`"
+
+    return re.sub(rf"`({flags})(?:=([^`]*))?`", flag, message)
+
+
+def _duration(seconds: float) -> str:
+    for unit, size in (("days", 86400), ("hours", 3600), ("min", 60)):
+        if seconds >= 2 * size:
+            return f"{seconds / size:.3g} {unit}"
+    return f"{seconds:.2g} s"
+
+
+def _check_plan_memory(problem, formulation: str, max_steps: int) -> None:
+    """Refuse a problem whose plan cannot fit in memory, with the plan's size.
+
+    The plan's arrays are sized from `jax.eval_shape` (no work), only where a rough
+    bound says that they might not fit.
+    """
+    import jax
+
+    from ._monte_carlo._layout import available_bytes
+    from ._sweep import solve
+
+    available = available_bytes(jax.devices()[0])
+    p = sum(s.p for s in problem.stages)
+    rough = 8 * 16 * max_steps * len(problem.stages) * (problem.n + p + 1) ** 2
+    if available is None or rough < 0.05 * available:
+        return
+    shapes = jax.eval_shape(
+        lambda q: solve(q, formulation=formulation, max_steps=max_steps), problem
+    )
+    need = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(shapes) if hasattr(x, "dtype"))
+    if need > 0.5 * available:
+        raise ValueError(
+            f"the problem is too large for memory: its plan (n = {problem.n}, "
+            f"{len(problem.stages)} stages, dense solutions sized by `--max-steps` "
+            f"{max_steps}) needs about {need / 2**30:.3g} GiB, but only "
+            f"{available / 2**30:.2f} GiB is available; pass a smaller `--max-steps`, or "
+            "solve a smaller problem."
+        )
 
 
 def compare_table(name: str, rows: list[dict], cutoff: float) -> str:
@@ -173,17 +312,13 @@ def compare_table(name: str, rows: list[dict], cutoff: float) -> str:
 
 def _compare_command(args) -> int:
     from ._compare import compare_policies
-    from ._io import write_json_atomic
     from ._policies import Replanning
 
+    _check_outputs(args)
     name, problem, _ = _problem_arg(args.file)
     rows = compare_policies(problem, replanning=Replanning(cutoff=args.cutoff))
-    print(compare_table(name, rows, args.cutoff))
-    if args.out is not None:
-        write_json_atomic(
-            {"name": name, "replanning_cutoff": args.cutoff, "policies": rows}, args.out
-        )
-        print(f"\nwrote {args.out}")
+    _say(compare_table(name, rows, args.cutoff))
+    _write({"name": name, "replanning_cutoff": args.cutoff, "policies": rows}, args)
     return 0
 
 
@@ -226,7 +361,6 @@ def route_summary(result: dict) -> str:
 def _route_command(args) -> int:
     import jax
 
-    from ._io import write_json_atomic
     from ._routes._feedback import reselect_route
     from ._routes._files import read_route_file, route_result_dict
     from ._routes._search import DP, Beam, Brute, Exact, search_route
@@ -241,6 +375,7 @@ def _route_command(args) -> int:
         method = Beam(width=args.beam_width)
     else:
         method = {"exact": Exact, "brute": Brute, "dp": DP}[args.method]()
+    _check_outputs(args)
     name, route = read_route_file(args.file)
     result = search_route(route, method=method)
     mc = None
@@ -251,33 +386,42 @@ def _route_command(args) -> int:
             result_for_mc = result
         mc = reselect_route(route, result_for_mc, jax.random.key(args.seed), args.paths, dt=args.dt)
     out = route_result_dict(name, result, mc, route)
-    print(route_summary(out))
-    if args.out is not None:
-        write_json_atomic(out, args.out)
-        print(f"\nwrote {args.out}")
+    _say(route_summary(out))
+    _write(out, args)
     return 0
 
 
 def _demo_command(args) -> int:
     from ._io import result_dict
+    from ._output import check_directory
     from .demo import run_demo
 
+    check_directory(args.outdir, "--outdir")
     result = run_demo(
         args.example, n_paths=args.paths, seed=args.seed, outdir=args.outdir, log=_flush_print
     )
-    print()
     names = {"state_names": result.example.state_labels}
     example = result.example
-    print(summary(result_dict(example.title, result.plan, result.moments, names), example.problem))
-    print()
-    print("exact moments against Monte Carlo")
-    print(result.table)
-    print(f"\nwrote {result.figure}")
+    _say("")
+    _say(summary(result_dict(example.title, result.plan, result.moments, names), example.problem))
+    _say("\nexact moments against Monte Carlo")
+    _say(result.table)
+    _say(f"\nwrote {result.figure}")
     return 0
 
 
 def _flush_print(line: str) -> None:
-    print(line, flush=True)
+    _say(line, flush=True)
+
+
+def _printable(text: str) -> str:
+    """`text` with terminal control characters (and other unprintable ones) escaped."""
+    return "".join(c if c.isprintable() or c in "\n\t" else repr(c)[1:-1] for c in text)
+
+
+def _say(text: str, file=None, flush: bool = False) -> None:
+    """Print `text`, escaped: a name from a file cannot drive the terminal."""
+    print(_printable(str(text)), file=file or sys.stdout, flush=flush)
 
 
 def _problem_arg(file):
@@ -297,8 +441,15 @@ def _clean_message(text: str) -> str:
     if marker in text:
         text = text.rsplit(marker, 1)[1]
     text = text.split("\n\n-------------------")[0].strip()
+    if "RESOURCE_EXHAUSTED" in text:  # XLA's allocation failed: its line has the size
+        line = next(x for x in text.splitlines() if "RESOURCE_EXHAUSTED" in x)
+        return f"out of memory: {line.split('RESOURCE_EXHAUSTED:', 1)[-1].strip()}"
+    if "maximum number of solver steps" in text:
+        first = text.split("\n")[0].replace(" Try increasing `max_steps`.", "")
+        text = f"{first} {_MAX_STEPS_ADVICE}"
     # the library's advice is for its callers; a command-line user edits the file
-    return text.replace(_LIBRARY_ADVICE, _FILE_ADVICE)
+    text = text.replace(_LIBRARY_ADVICE, _FILE_ADVICE)
+    return text.replace("`restart=True`", "`--restart`")
 
 
 _LIBRARY_ADVICE = "Pass `throw=False` to get `plan.result` instead of this error."
@@ -306,6 +457,14 @@ _FILE_ADVICE = (
     "In the problem file: check that `dynamics.B` moves the outputs that "
     "`stages[k].constraint.C` constrains, give the stage more time (`stages[k].t`), or "
     "replace the constraint by a penalty (`stages[k].penalty`)."
+)
+
+
+_MAX_STEPS_ADVICE = (
+    "A stage needed more than `--max-steps` steps (default 4096). Likely causes: a second "
+    "moment that diverges under the noise (the noise `dynamics.G`, `H` or `G0` too strong "
+    "for the feedback to hold the covariance), or a stiff stage (dynamics `A` much faster "
+    "than the stage is long). Check those, or pass a larger `--max-steps`."
 )
 
 
@@ -318,6 +477,23 @@ def _count(text: str) -> int:
     if not value.is_integer() or value <= 0:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
     return int(value)
+
+
+def _seed(text: str) -> int:
+    """An integer seed in [0, 2**63), also written as 1e6."""
+    try:
+        value = int(text)
+    except ValueError:
+        try:
+            number = float(text)
+        except ValueError:
+            number = math.nan
+        if not number.is_integer():
+            raise argparse.ArgumentTypeError(f"expected an integer seed, got {text!r}") from None
+        value = int(number)
+    if not 0 <= value < 2**63:
+        raise argparse.ArgumentTypeError(f"expected a seed between 0 and 2**63 - 1, got {text!r}")
+    return value
 
 
 def _one_cpu_device_per_core() -> None:
@@ -350,7 +526,9 @@ def main(argv: list[str] | None = None) -> int:
 
     **Returns:**
 
-    The exit status: 0 on success, 2 on bad input.
+    The exit status: 0 on success, 2 on bad input, 1 when a file cannot be written (or
+    on an internal error), 130 when interrupted (Ctrl-C). No error prints a traceback:
+    each is one message naming the user's input.
     """
     parser = argparse.ArgumentParser(
         prog="stochplan", description="Stochastic trajectory planning (stochplan_jax)."
@@ -375,11 +553,23 @@ def main(argv: list[str] | None = None) -> int:
     mc = p_solve.add_argument_group("Monte Carlo (optional)")
     mc.add_argument("--paths", type=_count, default=None, help="simulate this many paths")
     mc.add_argument("--dt", type=float, default=1e-3, help="nominal step size (default 1e-3)")
-    mc.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    mc.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
     mc.add_argument("--chunk", type=_count, default=None, help="paths per chunk (memory bound)")
     mc.add_argument("--antithetic", action="store_true", help="use antithetic pairs")
     mc.add_argument(
         "--checkpoint", default=None, help="save progress here after each chunk; resume from it"
+    )
+    mc.add_argument(
+        "--restart",
+        action="store_true",
+        help="ignore an existing --checkpoint (corrupt or of another run) and start afresh",
+    )
+    mc.add_argument("--force", action="store_true", help=f"allow more than {MAX_PATHS:.0e} paths")
+    p_solve.add_argument(
+        "--max-steps",
+        type=_count,
+        default=4096,
+        help="the most ODE steps per stage of the solve and the moments (default 4096)",
     )
     p_cmp = sub.add_parser(
         "compare", help="the stagewise, precommitted and re-planning policies side by side"
@@ -410,7 +600,10 @@ def main(argv: list[str] | None = None) -> int:
     p_demo.add_argument(
         "--paths", type=_count, default=10_000, help="Monte Carlo paths (default 10000)"
     )
-    p_demo.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p_demo.add_argument(
+        "--force", action="store_true", help=f"allow more than {MAX_PATHS:.0e} paths"
+    )
+    p_demo.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
     p_demo.add_argument("--outdir", default="stochplan-demo", help="where to write PNGs")
     p_route = sub.add_parser(
         "route", help="the optimal route through a layered graph of candidate waypoints"
@@ -428,11 +621,52 @@ def main(argv: list[str] | None = None) -> int:
     p_route.add_argument(
         "--paths", type=_count, default=None, help="also compare feedback re-selection by MC"
     )
+    p_route.add_argument(
+        "--force", action="store_true", help=f"allow more than {MAX_PATHS:.0e} paths"
+    )
     p_route.add_argument("--dt", type=float, default=1e-2, help="MC step size (default 1e-2)")
-    p_route.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p_route.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
     args = parser.parse_args(argv)
-    # the work starts here, and JAX with it. An entry point chooses the precision (the
-    # library never does): the examples need float64.
+    try:
+        return _run(args)
+    except BrokenPipeError:  # e.g. piped into `head`: not an error of ours
+        sys.stderr.close()
+        return 0
+    except KeyboardInterrupt:
+        kept = ""
+        if getattr(args, "checkpoint", None) is not None:
+            kept = f"; the checkpoint {args.checkpoint} keeps the finished chunks: rerun to resume"
+        _say(f"\nstochplan: interrupted{kept}.", file=sys.stderr)
+        return 130
+    except (ValueError, FileNotFoundError, RuntimeError) as e:
+        _say(f"stochplan: error: {_clean_message(str(e))}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a full disk, a permission: the message names the user's path
+        message = e.strerror or str(e)
+        if e.filename is not None:
+            message = f"{e.filename}: {message}"
+        _say(f"stochplan: error: {message}", file=sys.stderr)
+        return 1
+    except Exception as e:  # never a traceback; STOCHPLAN_TRACEBACK=1 shows it
+        if os.environ.get("STOCHPLAN_TRACEBACK"):
+            raise
+        _say(
+            f"stochplan: internal error: {type(e).__name__}: {_clean_message(str(e))} "
+            "(set STOCHPLAN_TRACEBACK=1 for the traceback, and please report it)",
+            file=sys.stderr,
+        )
+        return 1
+
+
+def _run(args) -> int:
+    """The command, once parsed. JAX starts here, with float64."""
+    if getattr(args, "paths", None) is not None and args.paths > MAX_PATHS and not args.force:
+        if args.command != "solve":  # `solve` prints its planned work first
+            raise ValueError(
+                f"`--paths` {args.paths} is more than {MAX_PATHS:.0e}; pass `--force`."
+            )
+    # an entry point chooses the precision (the library never does): the examples need
+    # float64
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -443,15 +677,7 @@ def main(argv: list[str] | None = None) -> int:
         "route": _route_command,
         "solve": _solve_command,
     }
-    try:
-        return commands[args.command](args)
-    except BrokenPipeError:  # e.g. piped into `head`: not an error of ours
-        sys.stderr.close()
-        return 0
-    except (ValueError, FileNotFoundError, RuntimeError) as e:
-        message = _clean_message(str(e))
-        print(f"stochplan: error: {message}", file=sys.stderr)
-        return 2
+    return commands[args.command](args)
 
 
 if __name__ == "__main__":
