@@ -1,0 +1,436 @@
+"""Hardening (issue 18): the CLI never shows a traceback, output files are replaced
+safely, and checkpoints prove their integrity."""
+
+import errno
+import json
+import os
+import re
+import stat
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import stochplan_jax as sp
+from stochplan_jax import _output, cli
+from stochplan_jax._io import write_json_atomic
+from stochplan_jax._monte_carlo import _checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+ROBOT = ROOT / "examples" / "robot.json"
+
+
+def _cli(capsys, *argv) -> tuple[int, str, str]:
+    """`cli.main(argv)` in this process: its exit status, stdout and stderr."""
+    try:
+        rc = cli.main([str(a) for a in argv])
+    except SystemExit as e:  # argparse
+        rc = e.code
+    out, err = capsys.readouterr()
+    assert "Traceback" not in err
+    return rc, out, err
+
+
+def _one_line_error(err: str) -> str:
+    lines = [x for x in err.splitlines() if x.strip()]
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+# -- output files: checked before the work, replaced safely
+
+
+def test_output_locations_are_checked_before_the_work(tmp_path, monkeypatch):
+    cases = [
+        ("", "`--out` is empty"),
+        (tmp_path, "is a directory"),
+        (tmp_path / "missing" / "r.json", "the directory .*missing does not exist"),
+        ("/proc/stochplan-r.json", "cannot be written: no file can be created in /proc"),
+    ]
+    for path, match in cases:
+        with pytest.raises(ValueError, match=match):
+            _output.check_writable(path, "--out")
+    _output.check_writable(tmp_path / "new.json", "--out")  # fine: nothing is left there
+    _output.check_writable("/dev/null", "--out")
+    assert list(tmp_path.iterdir()) == []
+
+    def read_only(*args, **kwargs):  # as root, a chmod does not stop a write: a stand-in
+        raise PermissionError(errno.EACCES, "Permission denied")
+
+    monkeypatch.setattr(_output.tempfile, "mkstemp", read_only)
+    with pytest.raises(ValueError, match=r"`--checkpoint` .*c.npz cannot be written: .*Permission"):
+        _output.check_writable(tmp_path / "c.npz", "--checkpoint")
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only directories")
+def test_a_read_only_directory_is_refused(tmp_path):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o555)
+    try:
+        with pytest.raises(ValueError, match="cannot be written"):
+            _output.check_writable(locked / "r.json", "--out")
+    finally:
+        locked.chmod(0o755)
+
+
+def test_output_directories_are_checked(tmp_path):
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(ValueError, match=r"`--outdir` .*f is a file"):
+        _output.check_directory(tmp_path / "f", "--outdir")
+    with pytest.raises(ValueError, match="lies under the file"):
+        _output.check_directory(tmp_path / "f" / "sub", "--outdir")
+    _output.check_directory(tmp_path / "new" / "deeper", "--outdir")
+
+
+def test_writes_follow_symlinks_keep_modes_and_spare_devices(tmp_path):
+    target = tmp_path / "target.json"
+    target.write_text("{}")
+    target.chmod(0o644)
+    link = tmp_path / "link.json"
+    link.symlink_to(target)
+    write_json_atomic({"a": 1}, link)
+    assert link.is_symlink() and json.loads(target.read_text()) == {"a": 1}
+    assert stat.S_IMODE(target.stat().st_mode) == 0o644  # not mkstemp's 600
+    target.chmod(0o640)
+    write_json_atomic({"a": 2}, target)
+    assert stat.S_IMODE(target.stat().st_mode) == 0o640
+    umask = os.umask(0o022)
+    try:
+        write_json_atomic({"a": 3}, tmp_path / "new.json")
+    finally:
+        os.umask(umask)
+    assert stat.S_IMODE((tmp_path / "new.json").stat().st_mode) == 0o644
+    write_json_atomic({"a": 4}, "/dev/null")  # written in place, never replaced
+    assert stat.S_ISCHR(os.stat("/dev/null").st_mode)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link.json", "new.json", "target.json"]
+
+
+def test_a_failed_write_names_the_file_and_keeps_the_old_one(tmp_path, monkeypatch):
+    path = tmp_path / "r.json"
+    path.write_text('{"old": true}')
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(_output.os, "fsync", full)
+    with pytest.raises(OSError, match=r"cannot write .*r.json: No space left on device") as info:
+        write_json_atomic({"new": True}, path)
+    assert info.value.errno == errno.ENOSPC
+    assert json.loads(path.read_text()) == {"old": True}
+    assert [p.name for p in tmp_path.iterdir()] == ["r.json"]  # no temporary file left
+
+
+def test_json_is_strict_non_finite_values_are_null_with_a_reason(tmp_path):
+    path = tmp_path / "r.json"
+    write_json_atomic({"a": float("nan"), "b": {"c": [1.0, float("inf")]}, "d": 2.0}, path)
+    text = path.read_text()
+    data = json.loads(text, parse_constant=lambda c: pytest.fail(f"bare {c}"))
+    assert data["a"] is None and data["b"]["c"] == [1.0, None] and data["d"] == 2.0
+    assert data["non_finite"]["keys"] == ["a", "b.c"]
+    assert "not finite" in data["non_finite"]["reason"]
+
+
+def test_one_path_gives_null_standard_errors_with_the_reason(robot_plan):
+    from stochplan_jax._io import monte_carlo_dict
+
+    plan, mom = robot_plan
+    mc = sp.monte_carlo(plan, jax.random.key(0), n_paths=1, dt=0.5)
+    block = monte_carlo_dict(mc, 0, 0.5, exact=mom)
+    assert block["cost_stderr"] is None and block["cost_z"] is None
+    assert block["stages"][0]["mean_stderr"] is None and block["stages"][0]["cov"] is None
+    assert "at least 2 sampling units" in block["null_values"]
+    assert np.isfinite(block["cost_mean"])
+    text = cli.monte_carlo_summary(block, {"expected_cost": 1.0, "stages": [{"mean": [0.0]}] * 2})
+    assert "+- n/a" in text and "nan" not in text.lower()
+
+
+# -- the command line: one line, naming the user's input, before the work
+
+
+def test_cli_refuses_bad_outputs_before_the_solve(capsys, tmp_path, monkeypatch):
+    import stochplan_jax._sweep as sweep
+
+    monkeypatch.setattr(sweep, "solve", lambda *a, **k: pytest.fail("solved before refusing"))
+    (tmp_path / "f").write_text("x")
+    cases = [
+        (["solve", ROBOT, "--out", tmp_path], "is a directory"),
+        (["solve", ROBOT, "--out", ""], "`--out` is empty"),
+        (["solve", ROBOT, "--out", tmp_path / "no" / "r.json"], "does not exist"),
+        (["compare", ROBOT, "--out", tmp_path], "is a directory"),
+        (["solve", ROBOT, "--paths", 10, "--checkpoint", tmp_path], "`--checkpoint`"),
+        (["demo", "--outdir", tmp_path / "f"], "`--outdir` .* is a file"),
+    ]
+    for argv, match in cases:
+        rc, _, err = _cli(capsys, *argv)
+        assert rc == 2
+        assert re.search(match, _one_line_error(err)), err
+
+
+def test_cli_refuses_bad_monte_carlo_options_before_the_solve(capsys, monkeypatch):
+    import stochplan_jax._sweep as sweep
+
+    monkeypatch.setattr(sweep, "solve", lambda *a, **k: pytest.fail("solved before refusing"))
+    cases = [
+        (["--paths", 11, "--antithetic"], "`--paths` must be even with `--antithetic`"),
+        (["--paths", 10, "--dt", 100], "`--dt` must not exceed any stage's length"),
+        (["--paths", 10, "--dt", 1e-9], r"`--dt`: the policy tables of 6000000000 steps need"),
+        (["--paths", "1e12"], r"`--paths` 1000000000000 is more than 1e\+08 .*`--force`"),
+    ]
+    for argv, match in cases:
+        rc, out, err = _cli(capsys, "solve", ROBOT, *argv)
+        assert rc == 2
+        assert re.search(match, _one_line_error(err)), err
+    assert "planned      1000000000000 paths in " in out and " days at " in out
+    rc, _, err = _cli(capsys, "solve", "--seed", "1e23")
+    assert rc == 2 and "expected a seed between 0 and 2**63 - 1, got '1e23'" in err
+
+
+def test_cli_names_the_file_it_cannot_read(capsys, tmp_path, monkeypatch):
+    robot = json.loads(ROBOT.read_text())
+    files = {
+        "latin1.json": b'{"name": "caf\xe9"}',
+        "deep.json": b"[" * 100_000 + b"]" * 100_000,
+        "deep.toml": b"x = " + b"[" * 2_000 + b"]" * 2_000,
+        "huge.json": json.dumps(robot | {"x0": [int("9" * 400), 0, 0, 0]}).encode(),
+        "huge_t.json": json.dumps(
+            robot | {"stages": [robot["stages"][0] | {"t": int("9" * 400)}]}
+        ).encode(),
+        "digits.json": b'{"x0": [' + b"9" * 5000 + b"]}",
+    }
+    expected = {
+        "latin1.json": r"latin1.json` is not UTF-8 text \(byte 13 is 0xe9\)",
+        "deep.json": r"deep.json` nests lists or tables too deeply",
+        "deep.toml": r"deep.toml` nests lists or tables too deeply",
+        "huge.json": r"`x0` must be finite; got a number too large for a float",
+        "huge_t.json": r"`stages\[0\].t` must be finite; got a number too large",
+        "digits.json": r"digits.json` is not valid JSON: Exceeds the limit",
+    }
+
+    for name, data in files.items():
+        (tmp_path / name).write_bytes(data)
+        rc, _, err = _cli(capsys, "solve", tmp_path / name)
+        assert rc == 2 and re.search(expected[name], err), (name, err)
+    unreadable = tmp_path / "locked.json"
+    unreadable.write_text("{}")
+
+    def denied(self):
+        raise PermissionError(errno.EACCES, "Permission denied", str(self))
+
+    monkeypatch.setattr(Path, "read_bytes", denied)
+    rc, _, err = _cli(capsys, "solve", unreadable)
+    assert rc == 2 and "locked.json` cannot be read: Permission denied." in err
+
+
+def test_cli_escapes_terminal_control_characters(capsys, tmp_path):
+    robot = json.loads(ROBOT.read_text())
+    path = tmp_path / "p.json"
+    path.write_text(json.dumps(robot | {"dynamics": robot["dynamics"] | {"\x1b[2J": 1}}))
+    rc, _, err = _cli(capsys, "solve", path)
+    assert rc == 2 and "\x1b" not in err and "Unknown key `dynamics.\\x1b[2J`" in err
+    assert cli._printable("a\x07b\u202ec\nd\te") == "a\\x07b\\u202ec\nd\te"
+
+
+def test_ctrl_c_is_one_line_and_exit_status_130(capsys, monkeypatch, tmp_path):
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "_solve_command", interrupted)
+    rc, _, err = _cli(capsys, "solve", "--paths", 10, "--checkpoint", tmp_path / "c.npz")
+    assert rc == 130
+    assert _one_line_error(err) == (
+        f"stochplan: interrupted; the checkpoint {tmp_path / 'c.npz'} keeps the finished "
+        "chunks: rerun to resume."
+    )
+
+
+def test_unexpected_errors_are_one_line(capsys, monkeypatch):
+    def broken(args):
+        raise TypeError("something unforeseen")
+
+    monkeypatch.setattr(cli, "_solve_command", broken)
+    rc, _, err = _cli(capsys, "solve")
+    assert rc == 1 and "internal error: TypeError: something unforeseen" in _one_line_error(err)
+
+
+def test_a_full_disk_at_the_end_is_one_line_naming_the_file(capsys):
+    if not os.path.exists("/dev/full"):
+        pytest.skip("no /dev/full")
+    rc, out, err = _cli(capsys, "solve", ROBOT, "--out", "/dev/full")
+    assert rc == 1 and "J_0(x0)" in out  # the result was printed before the write
+    assert _one_line_error(err) == (
+        "stochplan: error: cannot write /dev/full: No space left on device; the summary "
+        "above is the result."
+    )
+
+
+def test_max_steps_failure_says_what_likely_happened(capsys):
+    rc, _, err = _cli(capsys, "solve", ROBOT, "--max-steps", 5)
+    line = _one_line_error(err)
+    assert rc == 2 and "maximum number of solver steps" in line
+    assert "a second moment that diverges under the noise" in line and "stiff stage" in line
+    assert "`--max-steps`" in line and "Try increasing `max_steps`" not in line
+
+
+def test_a_problem_too_large_for_memory_is_refused_up_front():
+    n = 1000
+    problem = sp.Problem(
+        np.zeros(n),
+        0.0,
+        (
+            sp.Stage(
+                1.0,
+                A=np.zeros((n, n)),
+                B=np.eye(n)[:, :2],
+                constraint=sp.Constraint(np.eye(n)[:1], np.ones(1)),
+            ),
+        ),
+    )
+    with pytest.raises(ValueError, match=r"too large for memory: .*n = 1000.* needs about .* GiB"):
+        cli._check_plan_memory(problem, "stagewise", 4096)
+
+
+# -- checkpoints prove their integrity
+
+N_PATHS, CHUNK, DT = 4096, 2048, 0.5  # two chunks (of 2 blocks: one per CPU device)
+
+
+@pytest.fixture(scope="module")
+def finished_checkpoint(robot_plan, tmp_path_factory):
+    """A finished run's checkpoint (2 of 2 chunks) and the run's result."""
+    plan, _ = robot_plan
+    path = tmp_path_factory.mktemp("ckpt") / "run.npz"
+    mc = _run(plan, path)
+    assert mc.chunks == 2 and mc.resumed_chunks == 0
+    return path.read_bytes(), mc
+
+
+def _run(plan, path, **kwargs):
+    return sp.monte_carlo(
+        plan, jax.random.key(3), n_paths=N_PATHS, dt=DT, chunk=CHUNK, checkpoint=path, **kwargs
+    )
+
+
+def _forge(path: Path, **changes) -> None:
+    """Rewrite a checkpoint with `changes`, its checksum recomputed: valid-looking."""
+    with np.load(path) as data:
+        entries = {k: data[k] for k in data.files}
+    entries |= changes
+    count = len([k for k in entries if k.startswith("leaf")])
+    leaves = [np.asarray(entries[f"leaf{i}"]) for i in range(count)]
+    entries["sha256"] = np.array(
+        _checkpoint._checksum(str(entries["meta"]), int(entries["next_chunk"]), leaves)
+    )
+    np.savez(path, **entries)
+
+
+def _truncate(p):
+    p.write_bytes(p.read_bytes()[: len(p.read_bytes()) // 2])
+
+
+def _flip(p):
+    data = bytearray(p.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    p.write_bytes(bytes(data))
+
+
+def _edit_without_checksum(p):
+    with np.load(p) as data:
+        entries = {k: data[k] for k in data.files}
+    np.savez(p, **(entries | {"next_chunk": np.array(1)}))
+
+
+CORRUPTIONS = {
+    "truncated": (_truncate, "unreadable"),
+    "flipped bytes": (_flip, ""),
+    "empty": (lambda p: p.write_bytes(b""), "unreadable"),
+    "edited, old checksum": (_edit_without_checksum, "checksum does not match"),
+    "no checksum": (lambda p: _forge(p) or _drop(p, "sha256"), "missing \\['sha256'\\]"),
+    "leaf of the wrong shape": (lambda p: _forge(p, leaf1=np.zeros(3)), "sum 1 has shape \\(3,\\)"),
+    "next chunk 1 of 2 (sums of 2)": (
+        lambda p: _forge(p, next_chunk=np.array(1)),
+        "its sums count \\[4096.0\\] units, but 1 chunks of this run hold 2048",
+    ),
+    "next chunk 1000": (lambda p: _forge(p, next_chunk=np.array(1000)), "next chunk is 1000"),
+    "next chunk -3": (lambda p: _forge(p, next_chunk=np.array(-3)), "next chunk is -3"),
+    "NaN sums": (lambda p: _forge(p, leaf1=np.full_like(_leaf(p, 1), np.nan)), "not finite"),
+}
+
+
+def _drop(path, key):
+    with np.load(path) as data:
+        entries = {k: data[k] for k in data.files if k != key}
+    np.savez(path, **entries)
+
+
+def _leaf(path, i):
+    with np.load(path) as data:
+        return data[f"leaf{i}"]
+
+
+@pytest.mark.parametrize("name", list(CORRUPTIONS))
+def test_a_corrupt_checkpoint_is_refused_never_resumed(name, finished_checkpoint, robot_plan, tmp_path):
+    plan, _ = robot_plan
+    data, _ = finished_checkpoint
+    path = tmp_path / "run.npz"
+    path.write_bytes(data)
+    corrupt, reason = CORRUPTIONS[name]
+    corrupt(path)
+    with pytest.raises(ValueError, match=rf"`checkpoint` {path} is corrupt \(.*{reason}.*`restart=True`"):
+        _run(plan, path)
+
+
+def test_restart_starts_afresh_and_a_good_checkpoint_resumes(finished_checkpoint, robot_plan, tmp_path):
+    plan, _ = robot_plan
+    data, ref = finished_checkpoint
+    path = tmp_path / "run.npz"
+    path.write_bytes(data)
+    resumed = _run(plan, path)
+    assert resumed.resumed_chunks == 2 and float(resumed.cost_mean) == float(ref.cost_mean)
+    _flip(path)
+    fresh = _run(plan, path, restart=True)
+    assert fresh.resumed_chunks == 0
+    assert float(fresh.cost_mean) == pytest.approx(float(ref.cost_mean), rel=1e-12)
+    assert _run(plan, path).resumed_chunks == 2  # rewritten whole
+
+
+def test_the_cli_offers_restart_for_a_corrupt_checkpoint(capsys, finished_checkpoint, tmp_path):
+    data, _ = finished_checkpoint
+    path = tmp_path / "run.npz"
+    path.write_bytes(data[:100])
+    argv = ["solve", ROBOT, "--paths", N_PATHS, "--chunk", CHUNK, "--dt", DT, "--seed", 3]
+    rc, _, err = _cli(capsys, *argv, "--checkpoint", path)
+    assert rc == 2
+    assert f"`checkpoint` {path} is corrupt" in err and "pass `--restart` to start afresh" in err
+    rc, out, _ = _cli(capsys, *argv, "--checkpoint", path, "--restart")
+    assert rc == 0 and "resumed" not in out
+    with np.load(path) as saved:
+        assert int(saved["next_chunk"]) == 2
+
+
+@pytest.mark.processes
+def test_ctrl_c_keeps_the_checkpoint(tmp_path):
+    """SIGINT a CLI run mid-way: one line, status 130, a checkpoint the rerun resumes."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    ckpt = tmp_path / "run.npz"
+    cmd = [sys.executable, "-m", "stochplan_jax.cli", "solve", str(ROBOT), "--paths", "65536",
+           "--dt", "0.01", "--chunk", "2048", "--checkpoint", str(ckpt)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None and not ckpt.exists():
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be interrupted"
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    assert "Traceback" not in err
+    assert err.splitlines()[-1] == (
+        f"stochplan: interrupted; the checkpoint {ckpt} keeps the finished chunks: rerun to resume."
+    )
+    with np.load(ckpt) as data:
+        assert int(data["next_chunk"]) >= 1 and "sha256" in data.files
