@@ -12,19 +12,20 @@ import tempfile
 from pathlib import Path
 
 
-def check_writable(path: str | os.PathLike, name: str) -> None:
+def check_writable(path: str | os.PathLike, name: str, regular: bool = False) -> None:
     """Refuse, before any work, an output location that cannot be written.
 
     **Arguments:**
 
     - `path`: the file to be written (it need not exist).
     - `name`: how the caller calls it in messages (`"--out"`, `"checkpoint"`).
+    - `regular`: refuse a device or FIFO too (a checkpoint is read back).
 
     **Returns:**
 
     Nothing; raises `ValueError` naming `name` and `path` if `path` is empty, is (or
     resolves to) a directory, lies in a directory that does not exist or cannot be
-    written, or is a read-only file.
+    written, or is a read-only file (or, with `regular`, not a regular file).
     """
     text = os.fspath(path)
     if text == "":
@@ -33,6 +34,8 @@ def check_writable(path: str | os.PathLike, name: str) -> None:
     if target.is_dir():
         raise ValueError(f"`{name}` {text} is a directory; give a file name (in it).")
     if target.exists() and not target.is_file():  # a device or a FIFO: written in place
+        if regular:
+            raise ValueError(f"`{name}` {text} is not a regular file; give a file name.")
         if not os.access(target, os.W_OK):
             raise ValueError(f"`{name}` {text} cannot be written (permission denied).")
         return

@@ -161,7 +161,18 @@ def _check_outputs(args) -> None:
     if args.out is not None:
         check_writable(args.out, "--out")
     if getattr(args, "checkpoint", None) is not None:
-        check_writable(args.checkpoint, "--checkpoint")
+        check_writable(args.checkpoint, "--checkpoint", regular=True)
+    same = {
+        "the problem file": getattr(args, "file", None),
+        "`--checkpoint`": getattr(args, "checkpoint", None),
+    }
+    for what, other in same.items():  # one file for two roles: the result would destroy it
+        if args.out is not None and other is not None and _same_file(args.out, other):
+            raise ValueError(f"`--out` {args.out} is {what}; give another file.")
+
+
+def _same_file(a, b) -> bool:
+    return os.path.realpath(a) == os.path.realpath(b)
 
 
 def _write(data: dict, args) -> None:
@@ -261,14 +272,18 @@ def _check_plan_memory(problem, formulation: str, max_steps: int) -> None:
     rough = 8 * 16 * max_steps * len(problem.stages) * (problem.n + p + 1) ** 2
     if available is None or rough < 0.05 * available:
         return
-    shapes = jax.eval_shape(
-        lambda q: solve(q, formulation=formulation, max_steps=max_steps), problem
-    )
+    try:
+        shapes = jax.eval_shape(
+            lambda q: solve(q, formulation=formulation, max_steps=max_steps), problem
+        )
+    except Exception:  # a problem that cannot be traced abstractly: the solve says why
+        return
     need = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(shapes) if hasattr(x, "dtype"))
     if need > 0.5 * available:
         raise ValueError(
             f"the problem is too large for memory: its plan (n = {problem.n}, "
-            f"{len(problem.stages)} stages, dense solutions sized by `--max-steps` "
+            f"{len(problem.stages)} stage{'s' if len(problem.stages) > 1 else ''}, dense "
+            "solutions sized by `--max-steps` "
             f"{max_steps}) needs about {need / 2**30:.3g} GiB, but only "
             f"{available / 2**30:.2f} GiB is available; pass a smaller `--max-steps`, or "
             "solve a smaller problem."

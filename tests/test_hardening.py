@@ -154,12 +154,16 @@ def test_cli_refuses_bad_outputs_before_the_solve(capsys, tmp_path, monkeypatch)
 
     monkeypatch.setattr(sweep, "solve", lambda *a, **k: pytest.fail("solved before refusing"))
     (tmp_path / "f").write_text("x")
+    ckpt = tmp_path / "c.npz"
     cases = [
         (["solve", ROBOT, "--out", tmp_path], "is a directory"),
         (["solve", ROBOT, "--out", ""], "`--out` is empty"),
         (["solve", ROBOT, "--out", tmp_path / "no" / "r.json"], "does not exist"),
         (["compare", ROBOT, "--out", tmp_path], "is a directory"),
         (["solve", ROBOT, "--paths", 10, "--checkpoint", tmp_path], "`--checkpoint`"),
+        (["solve", ROBOT, "--paths", 10, "--checkpoint", "/dev/null"], "not a regular file"),
+        (["solve", ROBOT, "--out", ROBOT], "is the problem file"),
+        (["solve", "--paths", 2, "--checkpoint", ckpt, "--out", ckpt], "is `--checkpoint`"),
         (["demo", "--outdir", tmp_path / "f"], "`--outdir` .* is a file"),
     ]
     for argv, match in cases:

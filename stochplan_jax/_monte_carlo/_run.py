@@ -124,7 +124,7 @@ def monte_carlo(
         )
     key = check_key(key)
     if checkpoint is not None and jax.process_index() == 0:
-        check_writable(checkpoint, "checkpoint")
+        check_writable(checkpoint, "checkpoint", regular=True)
     functionals = check_functionals(functionals)
     check_run_policy(policy, plan, engine)
     traced = not all(is_concrete(x) for x in jax.tree.leaves(plan))
