@@ -1,6 +1,6 @@
 """The paper's examples as problems (Sec. 3 and 4, as read in the math notes), and ours.
 
-`robot`, `investment` and `chemostat` return the [`stochplan_jax.Problem`][] alone;
+`robot`, `investment`, `chemostat` and `portfolio` return the [`stochplan_jax.Problem`][] alone;
 [`stochplan_jax.examples.example`][] returns it with the metadata a figure or a table
 needs (names, units, the operating point, the robot's corridor).
 """
@@ -11,6 +11,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from ._monte_carlo._functionals import Event
 from ._problem import Constraint, Penalty, Problem, Stage
 
 
@@ -190,6 +191,241 @@ def chemostat(
     return Problem(jnp.array([0.0, 0.0, 1.0]), 0.0, (stage1, stage2))
 
 
+# The 3-stock market of `portfolio` (ours; plausible, not fitted to data): a riskless
+# rate of 3%/year, mean returns 7, 10 and 13%/year, volatilities 15, 21 and 31%/year
+# with correlations 0.29 (1-2), 0.16 (1-3) and 0.29 (2-3). Row i of `sigma` is stock i's
+# loading on the three Brownian motions (lower triangular: a Cholesky-like factor).
+PORTFOLIO_MARKET = {
+    "r": 0.03,
+    "b": (0.07, 0.10, 0.13),
+    "sigma": ((0.15, 0.0, 0.0), (0.06, 0.20, 0.0), (0.05, 0.08, 0.30)),
+    "T": 3.0,
+    "x0": 1.0,
+}
+
+
+def _market(r, b, sigma) -> tuple[np.ndarray, np.ndarray, float]:
+    """`(b, sigma, rho)`, checked: $\\rho = (b - r1)^T (\\sigma\\sigma^T)^{-1} (b - r1)$."""
+    b, sigma = np.asarray(b, dtype=float), np.asarray(sigma, dtype=float)
+    if b.ndim != 1 or b.shape[0] == 0:
+        raise ValueError(f"`b` must be a vector (m,) of mean returns; got shape {b.shape}.")
+    m = b.shape[0]
+    if sigma.ndim != 2 or sigma.shape[0] != m:
+        raise ValueError(
+            f"`sigma` must be (m, d) = ({m}, d) to match `b` {b.shape} (row i: stock i's "
+            f"volatility loadings); got {sigma.shape}."
+        )
+    cov = sigma @ sigma.T
+    if np.linalg.matrix_rank(cov) < m:
+        raise ValueError(
+            f"`sigma sigma^T` must be nonsingular (no redundant stock); got rank "
+            f"{np.linalg.matrix_rank(cov)} for m = {m}."
+        )
+    excess = b - r
+    return b, sigma, float(excess @ np.linalg.solve(cov, excess))
+
+
+def portfolio(
+    r: float = PORTFOLIO_MARKET["r"],
+    b=PORTFOLIO_MARKET["b"],
+    sigma=PORTFOLIO_MARKET["sigma"],
+    T: float = PORTFOLIO_MARKET["T"],
+    x0: float = PORTFOLIO_MARKET["x0"],
+    z: float = 1.3,
+    z_mid: float | None = None,
+) -> Problem:
+    """The continuous-time mean-variance portfolio of Zhou and Li (2000), in our 3-stock market.
+
+    Wealth $x$ is held in a riskless asset (rate $r$) and $m$ stocks with mean returns
+    $b$ and volatility matrix $\\sigma$ (`(m, d)`; stock $i$ moves by
+    $b_i\\,dt + \\sigma_i\\,dW$). The control $u$ is the amount held in each stock
+    (shorting and borrowing allowed), so
+
+    $dx = (r x + (b - r\\mathbf{1})^T u)\\,dt + u^T \\sigma\\,dW$:
+
+    one state, $A = r$, $B = (b - r\\mathbf{1})^T$, and the noise is control-dependent,
+    $H_j = \\sigma_j$ (row $j$ of $\\sigma$ as a $1 \\times d$ matrix), with no state
+    noise. The task: minimise $\\mathrm{Var}\\,x(T)$ subject to $E\\{x(T)\\} = z$; as a
+    stage, the constraint $E\\{x(T)\\} = z$ with the penalty $|x(T) - z|^2$ (weight 1) and
+    no running cost ($Q = 0$, $R = 0$: the control-noise term
+    $\\Lambda(P) = P \\sigma\\sigma^T$ makes the control weight positive definite).
+    [`stochplan_jax.examples.portfolio_frontier`][] gives the optimal variance in closed
+    form.
+
+    With `z_mid`, a second waypoint $E\\{x(T/2)\\} = z_{mid}$ (a constraint, no penalty)
+    comes first; stagewise (the default reading of `solve`), the final target then holds
+    given $x(T/2)$, which the single-target closed form does not cover.
+
+    **Arguments:**
+
+    - `r`: the riskless rate (1/year).
+    - `b`: the stocks' mean returns, `(m,)` (1/year).
+    - `sigma`: the volatility matrix, `(m, d)`, with $\\sigma\\sigma^T$ nonsingular.
+    - `T`: the horizon (years).
+    - `x0`: the initial wealth.
+    - `z`: the target of the expected terminal wealth.
+    - `z_mid`: the target of $E\\{x(T/2)\\}$, or None for the single-target problem.
+
+    **Returns:**
+
+    The [`stochplan_jax.Problem`][], state $x$ (wealth), controls $u$ (amounts in each
+    stock).
+    """
+    b, sigma, _ = _market(r, b, sigma)
+    if not T > 0:
+        raise ValueError(f"`T` must be > 0; got {T}.")
+    m = b.shape[0]
+    dynamics = {
+        "A": [[r]],
+        "B": (b - r)[None, :],
+        "H": sigma[:, None, :],  # H[j]: the 1 x d noise row that u_j scales
+        "R": np.zeros((m, m)),  # no running cost: Var x(T) alone
+    }
+    final = Stage(T, constraint=Constraint([[1.0]], [z]), penalty=Penalty(1.0), **dynamics)
+    stages = (final,)
+    if z_mid is not None:
+        stages = (Stage(T / 2, constraint=Constraint([[1.0]], [z_mid]), **dynamics), final)
+    return Problem(jnp.array([float(x0)]), 0.0, stages)
+
+
+def portfolio_frontier(
+    z,
+    r: float = PORTFOLIO_MARKET["r"],
+    b=PORTFOLIO_MARKET["b"],
+    sigma=PORTFOLIO_MARKET["sigma"],
+    T: float = PORTFOLIO_MARKET["T"],
+    x0: float = PORTFOLIO_MARKET["x0"],
+    z_mid=None,
+) -> tuple[np.ndarray, float]:
+    """The minimal terminal variance of [`stochplan_jax.examples.portfolio`][], in closed form.
+
+    Zhou and Li (2000):
+    $\\mathrm{Var}\\,x(T) = \\frac{e^{-\\rho T}}{1 - e^{-\\rho T}} (z - x_0 e^{rT})^2$ with
+    $\\rho = (b - r\\mathbf{1})^T (\\sigma\\sigma^T)^{-1} (b - r\\mathbf{1})$: the efficient
+    frontier, a straight line in (standard deviation, mean). With `z_mid` (the stagewise
+    two-waypoint problem), the same formula on each half $h = T/2$ composes: with
+    $c = e^{-\\rho h} / (1 - e^{-\\rho h})$,
+    $\\mathrm{Var}\\,x(T) = c\\,[c\\,e^{rT} (z_{mid} - x_0 e^{rh})^2 + (z_{mid} e^{rh} - z)^2]$.
+
+    **Arguments:**
+
+    - `z`: the targets of $E\\{x(T)\\}$ (a scalar or an array).
+    - `r`, `b`, `sigma`, `T`, `x0`: the market, as for
+      [`stochplan_jax.examples.portfolio`][].
+    - `z_mid`: the targets of $E\\{x(T/2)\\}$ (broadcast with `z`), or None.
+
+    **Returns:**
+
+    `(variance, rho)`: the minimal $\\mathrm{Var}\\,x(T)$ for each `z`, and $\\rho$.
+    """
+    _, _, rho = _market(r, b, sigma)
+    z = np.asarray(z, dtype=float)
+    if z_mid is None:
+        return np.exp(-rho * T) / (-np.expm1(-rho * T)) * (z - x0 * np.exp(r * T)) ** 2, rho
+    h = T / 2
+    c = np.exp(-rho * h) / (-np.expm1(-rho * h))
+    z_mid = np.asarray(z_mid, dtype=float)
+    first = c * np.exp(r * T) * (z_mid - x0 * np.exp(r * h)) ** 2
+    return c * (first + (z_mid * np.exp(r * h) - z) ** 2), rho
+
+
+def portfolio_best_mid(
+    z,
+    r: float = PORTFOLIO_MARKET["r"],
+    b=PORTFOLIO_MARKET["b"],
+    sigma=PORTFOLIO_MARKET["sigma"],
+    T: float = PORTFOLIO_MARKET["T"],
+    x0: float = PORTFOLIO_MARKET["x0"],
+) -> np.ndarray:
+    """The intermediate target $z_{mid}$ that minimises the stagewise two-waypoint variance.
+
+    Minimising the composed variance of [`stochplan_jax.examples.portfolio_frontier`][]
+    over $z_{mid}$ gives $z_{mid}^* = q\\,x_0 e^{rh} + (1 - q)\\,z e^{-rh}$ with
+    $q = e^{-\\rho h}$, $h = T/2$, and the variance
+    $\\frac{e^{-\\rho T}}{1 - e^{-\\rho h}} (z - x_0 e^{rT})^2$: the single-target
+    variance times $1 + e^{-\\rho h}$ (the stagewise reading fixes the final mean given
+    $x(T/2)$, a stronger requirement).
+
+    **Arguments:**
+
+    - `z`: the targets of $E\\{x(T)\\}$.
+    - `r`, `b`, `sigma`, `T`, `x0`: the market.
+
+    **Returns:**
+
+    $z_{mid}^*$ for each `z`.
+    """
+    _, _, rho = _market(r, b, sigma)
+    h = T / 2
+    q = np.exp(-rho * h)
+    return q * x0 * np.exp(r * h) + (1 - q) * np.asarray(z, dtype=float) * np.exp(-r * h)
+
+
+def portfolio_hit_probability(rho: float, T: float) -> float:
+    """The probability that the efficient strategy's discounted wealth reaches the
+    discounted target, $e^{-rt} x(t) \\ge e^{-rT} z$ for some $t \\le T$ (ours).
+
+    Under the efficient feedback the distance $D(t) = e^{-rt}(\\gamma e^{-r(T-t)} - x(t))$
+    to the strategy's bliss point $\\gamma$ is a geometric Brownian motion,
+    $dD = -\\rho D\\,dt - D\\,\\theta^T dW$ with $|\\theta|^2 = \\rho$, and the target is
+    reached when $D$ has fallen by the factor $e^{-\\rho T}$, whatever $z > x_0 e^{rT}$.
+    The first-passage law of a drifted Brownian motion then gives
+    $\\Phi(\\tfrac12\\sqrt{\\rho T}) + e^{3\\rho T}\\,\\Phi(-\\tfrac52\\sqrt{\\rho T})$,
+    continuously monitored. Its minimum over $\\rho T$ is 0.8105 (at $\\rho T = 0.587$),
+    above the universal bound 0.8072 of Li and Zhou (2006).
+
+    **Arguments:**
+
+    - `rho`: $\\rho$ of the market (from [`stochplan_jax.examples.portfolio_frontier`][]).
+    - `T`: the horizon.
+
+    **Returns:**
+
+    The probability.
+    """
+    from scipy.special import ndtr
+
+    s = float(np.sqrt(rho * T))
+    return float(ndtr(0.5 * s) + np.exp(3 * rho * T) * ndtr(-2.5 * s))
+
+
+class _DiscountedExcess(eqx.Module):
+    """`fn(t, x)` of `portfolio_target_hit`: $e^{-rt} x - e^{-rT} z_k$ for each target.
+
+    All fields are static: a functional is part of the compiled Monte Carlo program's
+    identity, so one built for the same targets reuses it.
+    """
+
+    r: float = eqx.field(static=True)
+    levels: tuple[float, ...] = eqx.field(static=True)
+
+    def __call__(self, t, x):
+        return jnp.exp(-self.r * t) * x[0] - jnp.asarray(self.levels, x.dtype)
+
+
+def portfolio_target_hit(z, r: float = PORTFOLIO_MARKET["r"], T: float = PORTFOLIO_MARKET["T"]):
+    """The path functional "the discounted wealth reached the discounted target by $T$".
+
+    An [`stochplan_jax.Event`][] whose value is, per path, one indicator per target
+    $z_k$: $e^{-rt} x(t) > e^{-rT} z_k$ at some grid time $t \\le T$. Its Monte Carlo
+    mean is the hitting probability of
+    [`stochplan_jax.examples.portfolio_hit_probability`][], discretely monitored (lower
+    by $O(\\sqrt{dt})$). One functional for several targets lets the runs of a frontier
+    share one compiled program: read entry $k$ in the run for $z_k$.
+
+    **Arguments:**
+
+    - `z`: the targets (a scalar or a sequence).
+    - `r`, `T`: the riskless rate and the horizon.
+
+    **Returns:**
+
+    The [`stochplan_jax.Event`][], of value shape `(len(z),)`.
+    """
+    levels = tuple(float(v) * float(np.exp(-r * T)) for v in np.atleast_1d(z))
+    return Event(_DiscountedExcess(float(r), levels))
+
+
 class Example(eqx.Module):
     """A worked example: its problem and the metadata to label and draw it.
 
@@ -247,9 +483,10 @@ def example(name: str, **params) -> Example:
 
     **Arguments:**
 
-    - `name`: `"robot"`, `"investment"` or `"chemostat"`.
+    - `name`: `"robot"`, `"investment"`, `"chemostat"` or `"portfolio"`.
     - `params`: keyword arguments of that builder ([`stochplan_jax.examples.robot`][],
-      [`stochplan_jax.examples.investment`][], [`stochplan_jax.examples.chemostat`][]).
+      [`stochplan_jax.examples.investment`][], [`stochplan_jax.examples.chemostat`][],
+      [`stochplan_jax.examples.portfolio`][]).
 
     **Returns:**
 
@@ -305,7 +542,28 @@ def example(name: str, **params) -> Example:
             (point["D_star"],),
             1e-3,  # the substrate relaxes at ~4/h: Euler's bias is 8 SE at dt = 1e-2
         )
-    raise ValueError(f"`name` must be one of 'robot', 'investment', 'chemostat'; got {name!r}.")
+    if name == "portfolio":
+        problem = portfolio(**params)
+        m = problem.stages[0].m
+        return Example(
+            problem,
+            "portfolio",
+            "mean-variance portfolio (Zhou & Li 2000; our 3-stock market)",
+            "years",
+            ("x, wealth",),
+            tuple(f"u{j + 1}, amount in stock {j + 1}" for j in range(m)),
+            (0.0,),
+            (0.0,) * m,
+            1e-3,
+            note=(
+                "The hitting probability is discretely monitored on the Euler grid, so it "
+                "lies below the continuous-time value by O(sqrt(dt)); the variances carry "
+                "the Euler scheme's O(dt) bias."
+            ),
+        )
+    raise ValueError(
+        f"`name` must be one of 'robot', 'investment', 'chemostat', 'portfolio'; got {name!r}."
+    )
 
 
 def robot_route_gates() -> list[tuple[float, list[float]]]:
