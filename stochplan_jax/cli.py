@@ -23,6 +23,9 @@ DEMOS = {
     "chemostat": "a chemostat (our model, named in the paper's Sec. 1): biomass and "
     "substrate steered by the dilution rate, the biomass lowered by 1 g/L at 12 h and "
     "returned at 24 h",
+    "portfolio": "the mean-variance portfolio of Zhou & Li (2000) in a 3-stock market: "
+    "control-dependent noise, the efficient frontier against its closed form, the "
+    "probability of reaching the target",
 }
 
 

@@ -1,7 +1,9 @@
 """The main job: solve a worked example, check it by Monte Carlo, write its figure.
 
-`stochplan demo [robot|investment|chemostat]` is this module's
-[`stochplan_jax.demo.run_demo`][]; notebooks may call it too.
+`stochplan demo [robot|investment|chemostat|portfolio]` is this module's
+[`stochplan_jax.demo.run_demo`][]; notebooks may call it too. The portfolio's demo adds
+an efficient frontier ([`stochplan_jax.demo.frontier`][]): one plan and one Monte Carlo
+run per target, against the closed form.
 """
 
 import textwrap
@@ -18,10 +20,55 @@ from ._monte_carlo._run import MonteCarlo, monte_carlo
 from ._solution import Plan
 from ._sweep import solve
 
-DEMOS = ("robot", "investment", "chemostat")
+DEMOS = ("robot", "investment", "chemostat", "portfolio")
 # full paths kept for the figure: the investment's and the chemostat's mean-path panels
-# average them (the chemostat's grid has 24,000 steps, so fewer)
-_SAVED = {"robot": 100, "investment": 1000, "chemostat": 200}
+# average them (the chemostat's grid has 24,000 steps, so fewer); the portfolio's
+# histogram of terminal wealth takes as many as a run may save (one block)
+_SAVED = {"robot": 100, "investment": 1000, "chemostat": 200, "portfolio": 1024}
+# the portfolio's frontier: the targets of E x(T) (the example's default z among them)
+PORTFOLIO_TARGETS = (1.2, 1.3, 1.4, 1.5, 1.6)
+
+
+class Frontier(eqx.Module):
+    """The portfolio's efficient frontier: closed form, solver and Monte Carlo per target.
+
+    Every field is a numpy array over the targets `z`, `(K,)`, unless said otherwise.
+
+    **Fields:**
+
+    - `z`: the targets of $E\{x(T)\}$.
+    - `exact`: the closed-form minimal $\mathrm{Var}\,x(T)$
+      ([`stochplan_jax.examples.portfolio_frontier`][]); `rho`: the market's $\rho$.
+    - `value`: the solver's `plan.value` (the same variance, from the backward sweep).
+    - `mc_mean`, `mc_mean_se`, `mc_var`, `mc_var_se`: the Monte Carlo mean and variance
+      of $x(T)$ with their standard errors.
+    - `hit`, `hit_se`: the Monte Carlo probability that the discounted wealth reached the
+      discounted target by $T$ ([`stochplan_jax.examples.portfolio_target_hit`][]);
+      `hit_exact`: its continuous-time value
+      ([`stochplan_jax.examples.portfolio_hit_probability`][], the same for every `z`).
+    - `z_mid`: the intermediate targets $E\{x(T/2)\}$ of the two-waypoint plans (the
+      geometric midpoint $\sqrt{x_0 z}$); `mid_value`: their `plan.value`; `mid_exact`:
+      the composed closed form; `best_mid_exact`: the variance with the best $z_{mid}$.
+    - `n_paths`, `dt`: the Monte Carlo runs' paths and step.
+    """
+
+    z: np.ndarray
+    exact: np.ndarray
+    value: np.ndarray
+    mc_mean: np.ndarray
+    mc_mean_se: np.ndarray
+    mc_var: np.ndarray
+    mc_var_se: np.ndarray
+    hit: np.ndarray
+    hit_se: np.ndarray
+    z_mid: np.ndarray
+    mid_value: np.ndarray
+    mid_exact: np.ndarray
+    best_mid_exact: np.ndarray
+    rho: float = eqx.field(static=True)
+    hit_exact: float = eqx.field(static=True)
+    n_paths: int = eqx.field(static=True)
+    dt: float = eqx.field(static=True)
 
 
 class Demo(eqx.Module):
@@ -34,6 +81,8 @@ class Demo(eqx.Module):
       Monte Carlo run (with saved paths).
     - `table`: the printed comparison of exact and Monte Carlo numbers.
     - `figure`: the path of the PNG written.
+    - `frontier`: the portfolio's [`stochplan_jax.demo.Frontier`][] (None for the
+      other examples).
     """
 
     example: examples.Example
@@ -42,6 +91,7 @@ class Demo(eqx.Module):
     monte_carlo: MonteCarlo
     table: str = eqx.field(static=True)
     figure: str = eqx.field(static=True)
+    frontier: Frontier | None = None
 
 
 def _row(label: str, exact: float, mc: float | None = None, se: float | None = None) -> str:
@@ -98,6 +148,148 @@ def comparison_table(example, plan: Plan, mom: Moments, mc: MonteCarlo) -> str:
     return "\n".join(lines)
 
 
+def _market(market: dict) -> dict:
+    """The market of [`stochplan_jax.examples.portfolio`][] with its defaults filled in."""
+    return {**examples.PORTFOLIO_MARKET, **market}
+
+
+def frontier(
+    targets=PORTFOLIO_TARGETS,
+    *,
+    n_paths: int = 10_000,
+    seed: int = 0,
+    dt: float = 1e-3,
+    progress: bool = False,
+    **market,
+) -> Frontier:
+    """The portfolio's efficient frontier: solve and simulate one plan per target.
+
+    For each target $z$ of $E\{x(T)\}$: the plan of
+    [`stochplan_jax.examples.portfolio`][] (its `plan.value` is the minimal
+    $\mathrm{Var}\,x(T)$), a Monte Carlo run with the hitting functional of
+    [`stochplan_jax.examples.portfolio_target_hit`][] (key `fold_in(key(seed), k)` for
+    target $k$: independent runs), and the two-waypoint plan with
+    $E\{x(T/2)\} = \sqrt{x_0 z}$. The plans share one shape, so each program compiles
+    once.
+
+    **Arguments:**
+
+    - `targets`: the targets $z$.
+    - `n_paths`, `seed`, `dt`: the Monte Carlo runs.
+    - `progress`: show the runs' progress bars.
+    - `market`: keyword arguments `r`, `b`, `sigma`, `T`, `x0` of the builder.
+
+    **Returns:**
+
+    The [`stochplan_jax.demo.Frontier`][].
+    """
+    full = _market(market)
+    z = np.asarray(targets, dtype=float)
+    exact, rho = examples.portfolio_frontier(z, **full)
+    hit = examples.portfolio_target_hit(z, full["r"], full["T"])
+    rows = []
+    for k, zk in enumerate(z):
+        plan = solve(examples.portfolio(z=float(zk), **full))
+        key = jax.random.fold_in(jax.random.key(seed), k)
+        mc = monte_carlo(
+            plan, key, n_paths=n_paths, dt=dt, functionals={"hit": hit}, progress=progress
+        )
+        mean, mean_se = mc.functionals["hit"]
+        rows.append(
+            (
+                float(plan.value),
+                float(mc.output_mean[0][0]),
+                float(mc.output_mean_stderr[0][0]),
+                float(mc.output_cov[0][0, 0]),
+                float(mc.output_var_stderr[0][0]),
+                float(mean[k]),
+                float(mean_se[k]),
+            )
+        )
+    cols = [np.array(c) for c in zip(*rows, strict=True)]
+    z_mid = np.sqrt(full["x0"] * z)
+    mid_value = [
+        float(solve(examples.portfolio(z=float(a), z_mid=float(b), **full), dense=False).value)
+        for a, b in zip(z, z_mid, strict=True)
+    ]
+    best = examples.portfolio_frontier(z, **full, z_mid=examples.portfolio_best_mid(z, **full))
+    return Frontier(
+        z,
+        exact,
+        *cols,
+        z_mid=z_mid,
+        mid_value=np.array(mid_value),
+        mid_exact=examples.portfolio_frontier(z, **full, z_mid=z_mid)[0],
+        best_mid_exact=best[0],
+        rho=rho,
+        hit_exact=examples.portfolio_hit_probability(rho, full["T"]),
+        n_paths=n_paths,
+        dt=dt,
+    )
+
+
+def _z_score(estimate: float, exact: float, se: float) -> float:
+    return (estimate - exact) / se if se > 0 else float("nan")
+
+
+def frontier_table(front: Frontier, market: dict | None = None) -> str:
+    """The portfolio demo's frontier table: closed form, solver and Monte Carlo per target.
+
+    **Arguments:**
+
+    - `front`: the [`stochplan_jax.demo.Frontier`][].
+    - `market`: the market it was computed for (default: the example's).
+
+    **Returns:**
+
+    The table as text. Per target: the closed-form variance, `plan.value` and their
+    relative difference; the Monte Carlo variance and mean of $x(T)$ with standard
+    errors and z-scores (against the closed form and the target); the Monte Carlo
+    hitting probability. Then the two-waypoint plans against the composed closed form.
+    """
+    full = _market(market or {})
+    lines = [
+        f"efficient frontier: min Var x(T) subject to E x(T) = z (T = {full['T']:g} years, "
+        f"x0 = {full['x0']:g}, rho = {front.rho:.6g})",
+        f"Monte Carlo: {front.n_paths} paths per target, Euler-Maruyama, dt = {front.dt:g}",
+        f"  {'z':>5} {'closed form':>13} {'plan.value':>13} {'rel. diff':>9}"
+        f" {'MC Var':>11} {'+- SE':>9} {'z':>6} {'MC mean':>9} {'+- SE':>8} {'z':>6}"
+        f" {'P(hit)':>7} {'+- SE':>6}",
+    ]
+    for k, z in enumerate(front.z):
+        exact, value = front.exact[k], front.value[k]
+        lines.append(
+            f"  {z:>5.3g} {exact:>13.10g} {value:>13.10g} {abs(value - exact) / exact:>9.1e}"
+            f" {front.mc_var[k]:>11.6g} {front.mc_var_se[k]:>9.2g}"
+            f" {_z_score(front.mc_var[k], exact, front.mc_var_se[k]):>+6.2f}"
+            f" {front.mc_mean[k]:>9.6g} {front.mc_mean_se[k]:>8.2g}"
+            f" {_z_score(front.mc_mean[k], z, front.mc_mean_se[k]):>+6.2f}"
+            f" {front.hit[k]:>7.4f} {front.hit_se[k]:>6.4f}"
+        )
+    lines += [
+        f"P(hit): the discounted wealth reaches the discounted target by T; exact in "
+        f"continuous time {front.hit_exact:.4f}",
+        "(the same for every z), Li & Zhou's universal lower bound 0.8072; the Monte Carlo "
+        "grid monitors discretely",
+        "",
+        "two waypoints (stagewise): E x(T/2) = z_mid = sqrt(x0 z), then E x(T) = z",
+        f"  {'z':>5} {'z_mid':>8} {'plan.value':>13} {'composed':>13} {'rel. diff':>9}"
+        f" {'one target':>11} {'best z_mid':>11}",
+    ]
+    for k, z in enumerate(front.z):
+        value, exact = front.mid_value[k], front.mid_exact[k]
+        lines.append(
+            f"  {z:>5.3g} {front.z_mid[k]:>8.5g} {value:>13.10g} {exact:>13.10g}"
+            f" {abs(value - exact) / exact:>9.1e} {front.exact[k]:>11.6g}"
+            f" {front.best_mid_exact[k]:>11.6g}"
+        )
+    lines.append(
+        "composed: the closed form on each half; best z_mid: the least variance over z_mid "
+        f"(1 + e^(-rho T/2) = {1 + np.exp(-front.rho * full['T'] / 2):.4f} times one target's)"
+    )
+    return "\n".join(lines)
+
+
 def run_demo(
     name: str = "robot",
     *,
@@ -111,7 +303,9 @@ def run_demo(
 
     **Arguments:**
 
-    - `name`: `"robot"` (paper Sec. 4), `"investment"` (Sec. 3) or `"chemostat"` (ours).
+    - `name`: `"robot"` (paper Sec. 4), `"investment"` (Sec. 3), `"chemostat"` (ours) or
+      `"portfolio"` (Zhou and Li 2000, our market; adds the efficient frontier of
+      [`stochplan_jax.demo.frontier`][], a plan and a Monte Carlo run per target).
     - `n_paths`: the number of Monte Carlo paths.
     - `seed`: the Monte Carlo seed.
     - `outdir`: where to write `{name}.png`.
@@ -137,6 +331,9 @@ def run_demo(
     log("  exact closed-loop moments ...")
     ts = np.linspace(float(problem.t0), float(problem.stages[-1].t1), 121)
     mom = moments(plan, ts)
+    functionals = None
+    if name == "portfolio":  # the functional of the frontier's runs: one compiled program
+        functionals = {"hit": examples.portfolio_target_hit(PORTFOLIO_TARGETS)}
     log(f"  Monte Carlo, {n_paths} paths, Euler-Maruyama, dt = {example.dt:g} ...")
     mc = monte_carlo(
         plan,
@@ -145,13 +342,20 @@ def run_demo(
         dt=example.dt,
         save_paths=min(_SAVED[name], n_paths),
         progress=progress,
+        functionals=functionals,
     )
     table = comparison_table(example, plan, mom, mc)
+    front = None
+    if name == "portfolio":
+        count = len(PORTFOLIO_TARGETS)
+        log(f"  the efficient frontier: {count} targets, a plan and a Monte Carlo run each ...")
+        front = frontier(n_paths=n_paths, seed=seed + 1, dt=example.dt, progress=progress)
+        table += "\n\n" + frontier_table(front)
     log("  drawing the figure ...")
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
-    fig = plot.figure(example, mom, mc)
+    fig = plot.figure(example, mom, mc, frontier=front)
     path = out / f"{name}.png"
     fig.savefig(path, dpi=110)
     plot.close(fig)
-    return Demo(example, plan, mom, mc, table, str(path))
+    return Demo(example, plan, mom, mc, table, str(path), front)
