@@ -2,7 +2,8 @@
 
 The layouts follow the paper's Figures 1 and 2. Every function takes the results of the
 library's own API (a plan, its exact moments, a Monte Carlo run with saved paths) and
-returns a `matplotlib.figure.Figure`; nothing is recomputed here.
+returns a `matplotlib.figure.Figure`; nothing is recomputed here, except the portfolio's
+closed-form reference curves (its frontier and the density of its terminal wealth).
 """
 
 import numpy as np
@@ -358,13 +359,211 @@ def chemostat_figure(example, mom, mc, path: int = 0):
     return fig
 
 
-def figure(example, mom, mc, path: int = 0):
+def _portfolio_market(problem) -> dict:
+    """The market of a portfolio problem, read back from its last stage (`A`, `B`, `H`)."""
+    stage = problem.stages[-1]
+    r = float(np.asarray(stage.A)[0, 0])
+    return {
+        "r": r,
+        "b": np.asarray(stage.B)[0] + r,
+        "sigma": np.asarray(stage.H)[:, 0, :],
+        "T": float(stage.t1),
+        "x0": float(np.asarray(problem.x0)[0]),
+    }
+
+
+def _terminal_density(x, z: float, rho: float, market: dict) -> np.ndarray:
+    """The exact density of the efficient strategy's terminal wealth $x(T)$.
+
+    $x(T) = \\gamma - e^{rT} D(T)$ with $D$ the geometric Brownian motion of
+    [`stochplan_jax.examples.portfolio_hit_probability`][]: $\\log D(T)$ is normal with
+    mean $\\log D_0 - \\frac32 \\rho T$ and variance $\\rho T$, where
+    $\\gamma = (z - x_0 e^{(r - \\rho)T}) / (1 - e^{-\\rho T})$ bounds the wealth above
+    and $D_0 = \\gamma e^{-rT} - x_0$.
+    """
+    r, T, x0 = market["r"], market["T"], market["x0"]
+    gamma = (z - x0 * np.exp((r - rho) * T)) / (-np.expm1(-rho * T))
+    gap = np.clip(gamma - np.asarray(x), 1e-300, None)  # e^{rT} D(T)
+    mu = np.log(np.exp(r * T) * (gamma * np.exp(-r * T) - x0)) - 1.5 * rho * T
+    s2 = rho * T
+    pdf = np.exp(-((np.log(gap) - mu) ** 2) / (2 * s2)) / (gap * np.sqrt(2 * np.pi * s2))
+    return np.where(np.asarray(x) < gamma, pdf, 0.0)
+
+
+def portfolio_figure(example, mom, mc, frontier, path: int = 0):
+    """The efficient frontier, the two-waypoint frontier and the terminal wealth.
+
+    **Arguments:**
+
+    - `example`: the portfolio's [`stochplan_jax.examples.Example`][]
+      (`examples.example("portfolio")`), whose target $z$ the histogram shows.
+    - `mom`: its exact [`stochplan_jax.Moments`][] (unused: the closed form is the
+      reference; the argument keeps the signature of the other figures).
+    - `mc`: its [`stochplan_jax.MonteCarlo`][] run with saved paths.
+    - `frontier`: the [`stochplan_jax.demo.Frontier`][] of
+      [`stochplan_jax.demo.frontier`][].
+    - `path`: unused (the histogram takes every saved path).
+
+    **Returns:**
+
+    A matplotlib `Figure` with three panels: (a) the efficient frontier, standard
+    deviation of $x(T)$ against $E\\{x(T)\\} = z$: the closed form as a line, the solver's
+    $\\sqrt{\\text{plan.value}}$ and the Monte Carlo estimates with 2-standard-error bars;
+    (b) the stagewise frontier with the intermediate waypoint
+    $E\\{x(T/2)\\} = \\sqrt{x_0 z}$ beside the single-target one (the solver against the
+    composed closed form, and the best intermediate target); (c) the histogram of the
+    saved paths' $x(T)$ against its exact density, and the Monte Carlo probability of
+    reaching the discounted target by $T$ against its continuous-time value and Li and
+    Zhou's lower bound 0.8072.
+    """
+    from . import examples
+
+    plt = _pyplot()
+    market = _portfolio_market(example.problem)
+    r, T, x0 = market["r"], market["T"], market["x0"]
+    z_target = float(np.asarray(example.problem.stages[-1].constraint.alpha)[0])
+    riskless = x0 * np.exp(r * T)
+    fig = plt.figure(figsize=(15, 5.6))
+    grid = fig.add_gridspec(2, 3)
+    ax, bx = fig.add_subplot(grid[:, 0]), fig.add_subplot(grid[:, 1])
+    cx, dx = fig.add_subplot(grid[0, 2]), fig.add_subplot(grid[1, 2])
+    f = frontier
+    line = np.linspace(riskless, 1.04 * f.z.max() - 0.04 * riskless, 200)
+    single = np.sqrt(examples.portfolio_frontier(line, **market)[0])
+    mc_sd = np.sqrt(f.mc_var)
+    sd_se = f.mc_var_se / (2 * mc_sd)  # the delta method: SE of the standard deviation
+
+    # (a) the efficient frontier: closed form, solver, Monte Carlo
+    ax.plot(single, line, color="k", lw=1.2, label="closed form (Zhou & Li 2000)")
+    ax.plot(
+        np.sqrt(f.value),
+        f.z,
+        "o",
+        color="tab:blue",
+        ms=7,
+        mfc="none",
+        mew=1.5,
+        label="solver: sqrt(plan.value)",
+    )
+    ax.errorbar(
+        mc_sd,
+        f.mc_mean,
+        xerr=2 * sd_se,
+        yerr=2 * f.mc_mean_se,
+        fmt="s",
+        ms=3,
+        color="tab:orange",
+        capsize=3,
+        label=f"Monte Carlo, {f.n_paths} paths each, +- 2 SE",
+    )
+    ax.plot(
+        0.0, riskless, "D", color="tab:green", ms=6, label=f"riskless: x0 e^(rT) = {riskless:.4g}"
+    )
+    ax.set_xlabel("standard deviation of terminal wealth x(T)")
+    ax.set_ylabel("expected terminal wealth E{x(T)} = z")
+    ax.set_title(f"(a) Efficient frontier (3 stocks, T = {T:g} {example.time_unit})")
+    ax.set_xlim(left=-0.02 * single.max())
+    ax.legend(fontsize=8, loc="lower right")
+
+    # (b) the frontier with an intermediate waypoint E x(T/2) = sqrt(x0 z)
+    composed = examples.portfolio_frontier(line, **market, z_mid=np.sqrt(x0 * line))[0]
+    best = examples.portfolio_frontier(
+        line, **market, z_mid=examples.portfolio_best_mid(line, **market)
+    )[0]
+    bx.plot(single, line, color="k", lw=1.2, label="one target E{x(T)} = z (closed form)")
+    bx.plot(
+        np.sqrt(composed),
+        line,
+        color="tab:purple",
+        lw=1.2,
+        label="with E{x(T/2)} = sqrt(x0 z): composed closed form",
+    )
+    bx.plot(
+        np.sqrt(f.mid_value),
+        f.z,
+        "o",
+        color="tab:purple",
+        ms=7,
+        mfc="none",
+        mew=1.5,
+        label="with E{x(T/2)} = sqrt(x0 z): solver",
+    )
+    bx.plot(
+        np.sqrt(best),
+        line,
+        "--",
+        color="tab:red",
+        lw=1,
+        label="with the best E{x(T/2)} (closed form)",
+    )
+    bx.set_xlabel("standard deviation of terminal wealth x(T)")
+    bx.set_ylabel("expected terminal wealth E{x(T)} = z")
+    bx.set_title(f"(b) Two waypoints, t = {T / 2:g} and {T:g} (stagewise)")
+    bx.set_xlim(left=-0.02 * np.sqrt(composed).max())
+    bx.legend(fontsize=8, loc="lower right")
+
+    # (c) the terminal wealth of the example's target, and the hitting probability
+    xT = np.asarray(mc.paths.x)[:, -1, 0]
+    cx.hist(
+        xT,
+        bins=40,
+        density=True,
+        color="tab:orange",
+        alpha=0.6,
+        label=f"x(T), {xT.shape[0]} saved paths (of {mc.n_paths})",
+    )
+    grid_x = np.linspace(xT.min(), xT.max(), 400)
+    cx.plot(
+        grid_x,
+        _terminal_density(grid_x, z_target, f.rho, market),
+        color="k",
+        lw=1,
+        label="exact density",
+    )
+    cx.axvline(z_target, color="tab:blue", lw=1, label=f"target mean z = {z_target:g}")
+    gamma = (z_target - x0 * np.exp((r - f.rho) * T)) / (-np.expm1(-f.rho * T))
+    cx.axvline(gamma, color="0.4", ls=":", lw=1, label=f"upper bound gamma = {gamma:.4g}")
+    cx.set_xlim(np.quantile(xT, 0.002), gamma + 0.05 * (gamma - z_target))
+    cx.set_title(f"(c) Terminal wealth and the target (z = {z_target:g})", fontsize=10)
+    cx.set_xlabel("terminal wealth x(T)")
+    cx.set_ylabel("density")
+    cx.legend(fontsize=7, loc="upper left")
+    dx.errorbar(
+        f.z,
+        f.hit,
+        yerr=2 * f.hit_se,
+        fmt="s",
+        ms=4,
+        color="tab:orange",
+        capsize=3,
+        label=f"Monte Carlo (dt = {f.dt:g}), +- 2 SE",
+    )
+    dx.axhline(f.hit_exact, color="k", lw=1, label=f"exact, continuous time: {f.hit_exact:.4f}")
+    dx.axhline(0.8072, color="tab:red", ls="--", lw=1, label="Li & Zhou (2006) lower bound 0.8072")
+    dx.set_ylim(0.78, max(0.86, float((f.hit + 3 * f.hit_se).max())))
+    dx.set_xlabel("target z")
+    dx.set_ylabel("P(hit)")
+    dx.text(
+        0.02,
+        0.04,
+        "P(e^(-rt) x(t) >= e^(-rT) z for some t <= T)",
+        transform=dx.transAxes,
+        fontsize=8,
+    )
+    dx.legend(fontsize=7, loc="upper right", ncol=1)
+    fig.tight_layout()
+    return fig
+
+
+def figure(example, mom, mc, path: int = 0, *, frontier=None):
     """The figure of a worked example, by its name.
 
     **Arguments:**
 
     - `example`: a [`stochplan_jax.examples.Example`][].
     - `mom`, `mc`, `path`: as for [`stochplan_jax.plot.robot_figure`][].
+    - `frontier`: the portfolio's [`stochplan_jax.demo.Frontier`][] (required for
+      `"portfolio"`, ignored otherwise).
 
     **Returns:**
 
@@ -374,9 +573,16 @@ def figure(example, mom, mc, path: int = 0):
         "robot": robot_figure,
         "investment": investment_figure,
         "chemostat": chemostat_figure,
+        "portfolio": portfolio_figure,
     }
     if example.name not in draw:
         raise ValueError(f"`example.name` must be one of {sorted(draw)}; got {example.name!r}.")
+    if example.name == "portfolio":
+        if frontier is None:
+            raise ValueError(
+                "`frontier` must be given for the portfolio (`stochplan_jax.demo.frontier()`)."
+            )
+        return portfolio_figure(example, mom, mc, frontier, path)
     return draw[example.name](example, mom, mc, path)
 
 
