@@ -80,3 +80,56 @@ def test_figures_state_the_numbers_of_the_run(name, tmp_path):
     else:
         assert f"(48 paths, {saved} saved)" in text and f"mean of the {saved} saved paths" in text
         assert "all 48 paths at t_k" in text
+
+
+def _frontier_rows(printed: str) -> list[list[float]]:
+    """The numeric rows of the portfolio's frontier table (between its header and P(hit))."""
+    lines = printed.split("efficient frontier:", 1)[1].splitlines()[3:]
+    rows = []
+    for line in lines:
+        if not line.startswith("  ") or not line.split()[0][0].isdigit():
+            break
+        rows.append([float(v) for v in line.split()])
+    return rows
+
+
+def test_demo_portfolio_prints_the_frontier_and_writes_the_figure(tmp_path, capsys):
+    import numpy as np
+
+    from stochplan_jax import plot
+    from stochplan_jax.demo import PORTFOLIO_TARGETS
+
+    assert cli.main(["demo", "portfolio", "--paths", "512", "--outdir", str(tmp_path)]) == 0
+    png = tmp_path / "portfolio.png"
+    assert png.exists() and png.stat().st_size > 20_000
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    printed = capsys.readouterr().out
+    # the value of the example's own target, and its exact moments, from the plain API
+    plan = sp.solve(sp.examples.portfolio())
+    assert f"J_0(x0) = {float(plan.value):.10g}" in printed
+    rows = _frontier_rows(printed)
+    assert [r[0] for r in rows] == list(PORTFOLIO_TARGETS)
+    for z, exact, value, rel, mc_var, var_se, _, mc_mean, mean_se, _, hit, hit_se in rows:
+        # the closed form, written here: Var x(T) = e^{-rho T}/(1 - e^{-rho T}) (z - x0 e^{rT})^2
+        excess = np.array([0.04, 0.07, 0.10])
+        s = np.array([[0.15, 0.0, 0.0], [0.06, 0.20, 0.0], [0.05, 0.08, 0.30]])
+        q = np.exp(-3.0 * excess @ np.linalg.solve(s @ s.T, excess))
+        assert exact == pytest.approx(q / (1 - q) * (z - np.exp(0.09)) ** 2, rel=1e-9)
+        assert value == pytest.approx(exact, rel=1e-9) and rel < 1e-9
+        assert abs(mc_mean - z) <= 4 * mean_se  # Monte Carlo: the target mean holds
+        assert abs(mc_var - exact) <= 4 * var_se
+        assert abs(hit - 0.8105) <= 4 * hit_se + 0.01  # + the grid's discrete monitoring
+    assert "Li & Zhou's universal lower bound 0.8072" in printed
+    assert "two waypoints (stagewise)" in printed
+
+    # the figure states this run's numbers (512 paths, the saved ones)
+    demo = run_demo("portfolio", n_paths=64, outdir=tmp_path, log=lambda line: None, progress=False)
+    fig = plot.figure(demo.example, demo.moments, demo.monte_carlo, frontier=demo.frontier)
+    text = _texts(fig)
+    plot.close(fig)
+    assert "Monte Carlo, 64 paths each, +- 2 SE" in text and "64 saved paths (of 64)" in text
+    assert "Li & Zhou (2006) lower bound 0.8072" in text and "10000" not in text
+    np.testing.assert_allclose(demo.frontier.value, demo.frontier.exact, rtol=1e-9)
+    np.testing.assert_allclose(demo.frontier.mid_value, demo.frontier.mid_exact, rtol=1e-9)
+    with pytest.raises(ValueError, match="`frontier` must be given for the portfolio"):
+        plot.figure(demo.example, demo.moments, demo.monte_carlo)

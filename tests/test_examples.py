@@ -1,4 +1,5 @@
-"""The worked examples' builders: the chemostat's linearisation and its metadata."""
+"""The worked examples' builders: the chemostat's linearisation, the portfolio's closed
+form, and their metadata."""
 
 import numpy as np
 import pytest
@@ -55,7 +56,7 @@ def test_chemostat_exact_moments_meet_the_targets():
 
 @pytest.mark.strict
 def test_example_metadata_and_errors():
-    for name in ("robot", "investment", "chemostat"):
+    for name in ("robot", "investment", "chemostat", "portfolio"):
         ex = sp.examples.example(name)
         assert ex.name == name
         assert len(ex.state_labels) == ex.problem.n == len(ex.state_offset)
@@ -65,3 +66,91 @@ def test_example_metadata_and_errors():
         sp.examples.example("pendulum")
     with pytest.raises(ValueError, match="`D_star` must be in"):
         sp.examples.chemostat(D_star=0.6)
+
+
+# The portfolio (Zhou & Li 2000): the closed forms are written here from the paper's
+# formulas, sharing no code with `examples.portfolio_frontier`.
+MARKET = dict(
+    r=0.03,
+    b=[0.07, 0.10, 0.13],
+    sigma=[[0.15, 0.0, 0.0], [0.06, 0.20, 0.0], [0.05, 0.08, 0.30]],
+    T=3.0,
+    x0=1.0,
+)
+
+
+def _zhou_li(z, r, b, sigma, T, x0):
+    """min Var x(T) s.t. E x(T) = z, and rho = (b - r)' (sigma sigma')^{-1} (b - r)."""
+    excess = np.asarray(b) - r
+    cov = np.asarray(sigma) @ np.asarray(sigma).T
+    rho = float(excess @ np.linalg.inv(cov) @ excess)
+    return np.exp(-rho * T) / (1 - np.exp(-rho * T)) * (z - x0 * np.exp(r * T)) ** 2, rho
+
+
+def test_zhou_li_reference_reproduces_the_published_two_stock_numbers():
+    # the math notes' 2-stock market (sec. 9), integrated there by scipy to 1e-15
+    two = dict(r=0.03, b=[0.08, 0.12], sigma=[[0.2, 0.0], [0.1, 0.3]], T=2.0, x0=1.0)
+    var, _ = _zhou_li(np.array([1.2, 1.5, 2.0]), **two)
+    np.testing.assert_allclose(var, [0.0780126208255, 0.78460452751, 3.59695934939], rtol=1e-11)
+    helper, _ = sp.examples.portfolio_frontier(np.array([1.2, 1.5, 2.0]), **two)
+    np.testing.assert_allclose(helper, var, rtol=1e-14)
+
+
+def test_portfolio_value_is_the_zhou_li_variance():
+    """plan.value (the backward sweep with control-dependent noise) = the closed form."""
+    problem = sp.examples.portfolio()
+    stage = problem.stages[0]
+    np.testing.assert_allclose(np.asarray(stage.H)[:, 0, :], MARKET["sigma"])  # H[j] = sigma[j]
+    assert np.asarray(stage.H).shape == (3, 1, 3) and not np.asarray(stage.R).any()
+    for z in (1.2, 1.5, 2.0, 0.9):  # 0.9: below the riskless x0 e^{rT}, the lower branch
+        plan = sp.solve(sp.examples.portfolio(z=z), dense=False)
+        var, _ = _zhou_li(z, **MARKET)
+        assert float(plan.value) == pytest.approx(var, rel=1e-10), z
+
+
+def test_portfolio_two_waypoints_compose_the_closed_form():
+    """Stagewise, E x(T/2) = z_mid then E x(T) = z given x(T/2): the closed form on each half."""
+    r, T = MARKET["r"], MARKET["T"]
+    half = dict(MARKET, T=T / 2)
+    z, z_mid = 1.5, 1.2
+    first, rho = _zhou_li(z_mid, **half)  # min Var x(T/2) given E x(T/2) = z_mid
+    c = np.exp(-rho * T / 2) / (1 - np.exp(-rho * T / 2))
+    # stage 2 from x(T/2) = x: c (z - x e^{rT/2})^2; its mean over stage 1's efficient x(T/2)
+    expected = c * (np.exp(r * T) * first + (z_mid * np.exp(r * T / 2) - z) ** 2)
+    plan = sp.solve(sp.examples.portfolio(z=z, z_mid=z_mid), dense=False)
+    assert float(plan.value) == pytest.approx(expected, rel=1e-10)
+    helper, _ = sp.examples.portfolio_frontier(z, z_mid=z_mid)
+    assert float(helper) == pytest.approx(expected, rel=1e-13)
+
+
+def test_portfolio_hit_probability_against_a_bridge_corrected_simulation():
+    """Phi(s/2) + e^{3 s^2} Phi(-5 s/2), s^2 = rho T, by simulating the distance's log-GBM.
+
+    The log of the distance to the bliss point falls at rate 3 rho / 2 with volatility
+    sqrt(rho); the target is reached when it has fallen by rho T. The Brownian-bridge
+    crossing probability on each step makes the discrete simulation exact in law.
+    """
+    _, rho = _zhou_li(1.3, **MARKET)
+    T, steps, paths = MARKET["T"], 200, 20_000
+    h = T / steps
+    rng = np.random.default_rng(0)
+    walk = np.cumsum(1.5 * rho * h + np.sqrt(rho * h) * rng.standard_normal((paths, steps)), 1)
+    gap = rho * T - np.concatenate([np.zeros((paths, 1)), walk], axis=1)  # distance to the level
+    cross = np.exp(-2 * np.clip(gap[:, :-1], 0, None) * np.clip(gap[:, 1:], 0, None) / (rho * h))
+    miss = np.prod(1 - cross, axis=1) * (gap[:, 1:].min(axis=1) > 0)
+    estimate, se = 1 - miss.mean(), miss.std() / np.sqrt(paths)
+    exact = sp.examples.portfolio_hit_probability(rho, T)
+    assert abs(estimate - exact) < 4 * se
+    assert exact > 0.8072  # Li & Zhou's universal bound
+
+
+def test_portfolio_builder_errors():
+    with pytest.raises(ValueError, match=r"`sigma` must be \(m, d\) = \(3, d\)"):
+        sp.examples.portfolio(sigma=np.eye(2))
+    with pytest.raises(ValueError, match="`sigma sigma\\^T` must be nonsingular"):
+        sp.examples.portfolio(sigma=[[0.1, 0.0], [0.2, 0.0], [0.0, 0.1]])
+    with pytest.raises(ValueError, match="`T` must be > 0"):
+        sp.examples.portfolio(T=0.0)
+    problem = sp.examples.portfolio(z_mid=1.1)
+    assert [float(s.t1) for s in problem.stages] == [1.5, 3.0]
+    assert problem.stages[0].penalty is None
