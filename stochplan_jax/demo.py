@@ -36,9 +36,9 @@ class Frontier(eqx.Module):
 
     **Fields:**
 
-    - `z`: the targets of $E\{x(T)\}$.
-    - `exact`: the closed-form minimal $\mathrm{Var}\,x(T)$
-      ([`stochplan_jax.examples.portfolio_frontier`][]); `rho`: the market's $\rho$.
+    - `z`: the targets of $E\\{x(T)\\}$.
+    - `exact`: the closed-form minimal $\\mathrm{Var}\\,x(T)$
+      ([`stochplan_jax.examples.portfolio_frontier`][]); `rho`: the market's $\\rho$.
     - `value`: the solver's `plan.value` (the same variance, from the backward sweep).
     - `mc_mean`, `mc_mean_se`, `mc_var`, `mc_var_se`: the Monte Carlo mean and variance
       of $x(T)$ with their standard errors.
@@ -46,8 +46,8 @@ class Frontier(eqx.Module):
       discounted target by $T$ ([`stochplan_jax.examples.portfolio_target_hit`][]);
       `hit_exact`: its continuous-time value
       ([`stochplan_jax.examples.portfolio_hit_probability`][], the same for every `z`).
-    - `z_mid`: the intermediate targets $E\{x(T/2)\}$ of the two-waypoint plans (the
-      geometric midpoint $\sqrt{x_0 z}$); `mid_value`: their `plan.value`; `mid_exact`:
+    - `z_mid`: the intermediate targets $E\\{x(T/2)\\}$ of the two-waypoint plans (the
+      geometric midpoint $\\sqrt{x_0 z}$); `mid_value`: their `plan.value`; `mid_exact`:
       the composed closed form; `best_mid_exact`: the variance with the best $z_{mid}$.
     - `n_paths`, `dt`: the Monte Carlo runs' paths and step.
     """
@@ -164,12 +164,12 @@ def frontier(
 ) -> Frontier:
     """The portfolio's efficient frontier: solve and simulate one plan per target.
 
-    For each target $z$ of $E\{x(T)\}$: the plan of
+    For each target $z$ of $E\\{x(T)\\}$: the plan of
     [`stochplan_jax.examples.portfolio`][] (its `plan.value` is the minimal
-    $\mathrm{Var}\,x(T)$), a Monte Carlo run with the hitting functional of
+    $\\mathrm{Var}\\,x(T)$), a Monte Carlo run with the hitting functional of
     [`stochplan_jax.examples.portfolio_target_hit`][] (key `fold_in(key(seed), k)` for
     target $k$: independent runs), and the two-waypoint plan with
-    $E\{x(T/2)\} = \sqrt{x_0 z}$. The plans share one shape, so each program compiles
+    $E\\{x(T/2)\\} = \\sqrt{x_0 z}$. The plans share one shape, so each program compiles
     once.
 
     **Arguments:**
@@ -233,7 +233,7 @@ def _z_score(estimate: float, exact: float, se: float) -> float:
 
 
 def frontier_table(front: Frontier, market: dict | None = None) -> str:
-    """The portfolio demo's frontier table: closed form, solver and Monte Carlo per target.
+    """The portfolio demo's frontier tables: closed form, solver and Monte Carlo per target.
 
     **Arguments:**
 
@@ -242,51 +242,57 @@ def frontier_table(front: Frontier, market: dict | None = None) -> str:
 
     **Returns:**
 
-    The table as text. Per target: the closed-form variance, `plan.value` and their
+    The tables as text. Per target: the closed-form variance, `plan.value` and their
     relative difference; the Monte Carlo variance and mean of $x(T)$ with standard
-    errors and z-scores (against the closed form and the target); the Monte Carlo
-    hitting probability. Then the two-waypoint plans against the composed closed form.
+    errors and scores (Monte Carlo minus the closed form or the target, in standard
+    errors), and the Monte Carlo hitting probability. Then the two-waypoint plans
+    against the composed closed form.
     """
     full = _market(market or {})
     lines = [
         f"efficient frontier: min Var x(T) subject to E x(T) = z (T = {full['T']:g} years, "
         f"x0 = {full['x0']:g}, rho = {front.rho:.6g})",
-        f"Monte Carlo: {front.n_paths} paths per target, Euler-Maruyama, dt = {front.dt:g}",
-        f"  {'z':>5} {'closed form':>13} {'plan.value':>13} {'rel. diff':>9}"
-        f" {'MC Var':>11} {'+- SE':>9} {'z':>6} {'MC mean':>9} {'+- SE':>8} {'z':>6}"
-        f" {'P(hit)':>7} {'+- SE':>6}",
+        f"  {'z':>5} {'closed form':>15} {'plan.value':>15} {'rel. diff':>10}",
+    ]
+    for z, exact, value in zip(front.z, front.exact, front.value, strict=True):
+        rel = abs(value - exact) / exact
+        lines.append(f"  {z:>5.3g} {exact:>15.10g} {value:>15.10g} {rel:>10.1e}")
+    lines += [
+        "",
+        f"Monte Carlo: {front.n_paths} paths per target, Euler-Maruyama, dt = {front.dt:g}; "
+        "score = (MC - exact) / SE",
+        f"  {'z':>5} {'Var x(T)':>10} {'+- SE':>8} {'score':>6} {'E x(T)':>9} {'+- SE':>8}"
+        f" {'score':>6} {'P(hit)':>7} {'+- SE':>7}",
     ]
     for k, z in enumerate(front.z):
-        exact, value = front.exact[k], front.value[k]
         lines.append(
-            f"  {z:>5.3g} {exact:>13.10g} {value:>13.10g} {abs(value - exact) / exact:>9.1e}"
-            f" {front.mc_var[k]:>11.6g} {front.mc_var_se[k]:>9.2g}"
-            f" {_z_score(front.mc_var[k], exact, front.mc_var_se[k]):>+6.2f}"
+            f"  {z:>5.3g} {front.mc_var[k]:>10.5g} {front.mc_var_se[k]:>8.2g}"
+            f" {_z_score(front.mc_var[k], front.exact[k], front.mc_var_se[k]):>+6.2f}"
             f" {front.mc_mean[k]:>9.6g} {front.mc_mean_se[k]:>8.2g}"
             f" {_z_score(front.mc_mean[k], z, front.mc_mean_se[k]):>+6.2f}"
-            f" {front.hit[k]:>7.4f} {front.hit_se[k]:>6.4f}"
+            f" {front.hit[k]:>7.4f} {front.hit_se[k]:>7.4f}"
         )
     lines += [
-        f"P(hit): the discounted wealth reaches the discounted target by T; exact in "
-        f"continuous time {front.hit_exact:.4f}",
-        "(the same for every z), Li & Zhou's universal lower bound 0.8072; the Monte Carlo "
-        "grid monitors discretely",
+        "P(hit): the discounted wealth reaches the discounted target by T (on the grid);",
+        f"exact in continuous time {front.hit_exact:.4f} for every z; Li & Zhou's universal "
+        "lower bound 0.8072",
         "",
         "two waypoints (stagewise): E x(T/2) = z_mid = sqrt(x0 z), then E x(T) = z",
-        f"  {'z':>5} {'z_mid':>8} {'plan.value':>13} {'composed':>13} {'rel. diff':>9}"
+        f"  {'z':>5} {'z_mid':>8} {'plan.value':>15} {'composed':>15} {'rel. diff':>10}"
         f" {'one target':>11} {'best z_mid':>11}",
     ]
     for k, z in enumerate(front.z):
         value, exact = front.mid_value[k], front.mid_exact[k]
         lines.append(
-            f"  {z:>5.3g} {front.z_mid[k]:>8.5g} {value:>13.10g} {exact:>13.10g}"
-            f" {abs(value - exact) / exact:>9.1e} {front.exact[k]:>11.6g}"
+            f"  {z:>5.3g} {front.z_mid[k]:>8.5g} {value:>15.10g} {exact:>15.10g}"
+            f" {abs(value - exact) / exact:>10.1e} {front.exact[k]:>11.6g}"
             f" {front.best_mid_exact[k]:>11.6g}"
         )
-    lines.append(
-        "composed: the closed form on each half; best z_mid: the least variance over z_mid "
-        f"(1 + e^(-rho T/2) = {1 + np.exp(-front.rho * full['T'] / 2):.4f} times one target's)"
-    )
+    ratio = 1 + np.exp(-front.rho * full["T"] / 2)
+    lines += [
+        "composed: the closed form on each half; best z_mid: the least variance over z_mid,",
+        f"(1 + e^(-rho T/2)) = {ratio:.4f} times one target's",
+    ]
     return "\n".join(lines)
 
 

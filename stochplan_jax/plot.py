@@ -504,26 +504,27 @@ def portfolio_figure(example, mom, mc, frontier, path: int = 0):
 
     # (c) the terminal wealth of the example's target, and the hitting probability
     xT = np.asarray(mc.paths.x)[:, -1, 0]
-    cx.hist(
-        xT,
-        bins=40,
-        density=True,
+    gamma = (z_target - x0 * np.exp((r - f.rho) * T)) / (-np.expm1(-f.rho * T))
+    # bins over the bulk: the left tail is long (an affine image of a log-normal); the
+    # density stays normalised over all saved paths
+    lo = float(np.quantile(xT, 0.005))
+    edges = np.linspace(lo, max(gamma, float(xT.max())), 41)
+    counts, _ = np.histogram(xT, edges)
+    label = f"x(T), {xT.shape[0]} saved paths (of {mc.n_paths})"
+    cx.stairs(
+        counts / (xT.shape[0] * np.diff(edges)),
+        edges,
+        fill=True,
         color="tab:orange",
         alpha=0.6,
-        label=f"x(T), {xT.shape[0]} saved paths (of {mc.n_paths})",
+        label=label,
     )
-    grid_x = np.linspace(xT.min(), xT.max(), 400)
-    cx.plot(
-        grid_x,
-        _terminal_density(grid_x, z_target, f.rho, market),
-        color="k",
-        lw=1,
-        label="exact density",
-    )
+    grid_x = np.linspace(lo, gamma, 400)
+    density = _terminal_density(grid_x, z_target, f.rho, market)
+    cx.plot(grid_x, density, color="k", lw=1, label="exact density")
     cx.axvline(z_target, color="tab:blue", lw=1, label=f"target mean z = {z_target:g}")
-    gamma = (z_target - x0 * np.exp((r - f.rho) * T)) / (-np.expm1(-f.rho * T))
     cx.axvline(gamma, color="0.4", ls=":", lw=1, label=f"upper bound gamma = {gamma:.4g}")
-    cx.set_xlim(np.quantile(xT, 0.002), gamma + 0.05 * (gamma - z_target))
+    cx.set_xlim(lo, gamma + 0.05 * (gamma - lo))
     cx.set_title(f"(c) Terminal wealth and the target (z = {z_target:g})", fontsize=10)
     cx.set_xlabel("terminal wealth x(T)")
     cx.set_ylabel("density")
@@ -540,17 +541,12 @@ def portfolio_figure(example, mom, mc, frontier, path: int = 0):
     )
     dx.axhline(f.hit_exact, color="k", lw=1, label=f"exact, continuous time: {f.hit_exact:.4f}")
     dx.axhline(0.8072, color="tab:red", ls="--", lw=1, label="Li & Zhou (2006) lower bound 0.8072")
-    dx.set_ylim(0.78, max(0.86, float((f.hit + 3 * f.hit_se).max())))
+    low, high = float((f.hit - 3 * f.hit_se).min()), float((f.hit + 3 * f.hit_se).max())
+    dx.set_ylim(min(0.77, low), max(0.87, high + 0.04))  # room above for the legend
     dx.set_xlabel("target z")
     dx.set_ylabel("P(hit)")
-    dx.text(
-        0.02,
-        0.04,
-        "P(e^(-rt) x(t) >= e^(-rT) z for some t <= T)",
-        transform=dx.transAxes,
-        fontsize=8,
-    )
-    dx.legend(fontsize=7, loc="upper right", ncol=1)
+    dx.set_title("P(e^(-rt) x(t) >= e^(-rT) z for some t <= T)", fontsize=9)
+    dx.legend(fontsize=7, loc="upper right", ncol=2)
     fig.tight_layout()
     return fig
 

@@ -82,14 +82,14 @@ def test_figures_state_the_numbers_of_the_run(name, tmp_path):
         assert "all 48 paths at t_k" in text
 
 
-def _frontier_rows(printed: str) -> list[list[float]]:
-    """The numeric rows of the portfolio's frontier table (between its header and P(hit))."""
-    lines = printed.split("efficient frontier:", 1)[1].splitlines()[3:]
+def _rows_after(printed: str, marker: str) -> list[list[float]]:
+    """The numeric rows of the table whose title contains `marker` (after its header)."""
     rows = []
-    for line in lines:
-        if not line.startswith("  ") or not line.split()[0][0].isdigit():
+    for line in printed.split(marker, 1)[1].splitlines()[2:]:
+        tokens = line.split()
+        if not tokens or not tokens[0][0].isdigit():
             break
-        rows.append([float(v) for v in line.split()])
+        rows.append([float(v) for v in tokens])
     return rows
 
 
@@ -107,22 +107,28 @@ def test_demo_portfolio_prints_the_frontier_and_writes_the_figure(tmp_path, caps
     # the value of the example's own target, and its exact moments, from the plain API
     plan = sp.solve(sp.examples.portfolio())
     assert f"J_0(x0) = {float(plan.value):.10g}" in printed
-    rows = _frontier_rows(printed)
-    assert [r[0] for r in rows] == list(PORTFOLIO_TARGETS)
-    for z, exact, value, rel, mc_var, var_se, _, mc_mean, mean_se, _, hit, hit_se in rows:
-        # the closed form, written here: Var x(T) = e^{-rho T}/(1 - e^{-rho T}) (z - x0 e^{rT})^2
-        excess = np.array([0.04, 0.07, 0.10])
-        s = np.array([[0.15, 0.0, 0.0], [0.06, 0.20, 0.0], [0.05, 0.08, 0.30]])
-        q = np.exp(-3.0 * excess @ np.linalg.solve(s @ s.T, excess))
+    # the closed form, written here: Var x(T) = e^{-rho T}/(1 - e^{-rho T}) (z - x0 e^{rT})^2
+    excess = np.array([0.04, 0.07, 0.10])
+    s = np.array([[0.15, 0.0, 0.0], [0.06, 0.20, 0.0], [0.05, 0.08, 0.30]])
+    q = np.exp(-3.0 * excess @ np.linalg.solve(s @ s.T, excess))
+    solved = _rows_after(printed, "efficient frontier: min Var")
+    assert [row[0] for row in solved] == list(PORTFOLIO_TARGETS)
+    for z, exact, value, rel in solved:
         assert exact == pytest.approx(q / (1 - q) * (z - np.exp(0.09)) ** 2, rel=1e-9)
         assert value == pytest.approx(exact, rel=1e-9) and rel < 1e-9
-        assert abs(mc_mean - z) <= 4 * mean_se  # Monte Carlo: the target mean holds
-        assert abs(mc_var - exact) <= 4 * var_se
+    simulated = _rows_after(printed, "paths per target")
+    assert [row[0] for row in simulated] == list(PORTFOLIO_TARGETS)
+    for (z, exact, *_), row in zip(solved, simulated, strict=True):
+        _, mc_var, _, _, mc_mean, mean_se, score, hit, hit_se = row
+        assert abs(mc_mean - z) <= 4 * mean_se and abs(score) <= 4  # the target mean holds
+        # x(T) is heavy-tailed (kurtosis ~30), so at 512 paths the variance's standard
+        # error is itself unreliable: a loose check only
+        assert abs(mc_var / exact - 1) < 0.5
         assert abs(hit - 0.8105) <= 4 * hit_se + 0.01  # + the grid's discrete monitoring
     assert "Li & Zhou's universal lower bound 0.8072" in printed
     assert "two waypoints (stagewise)" in printed
 
-    # the figure states this run's numbers (512 paths, the saved ones)
+    # the figure states the numbers of its run (a second run, 64 paths)
     demo = run_demo("portfolio", n_paths=64, outdir=tmp_path, log=lambda line: None, progress=False)
     fig = plot.figure(demo.example, demo.moments, demo.monte_carlo, frontier=demo.frontier)
     text = _texts(fig)
