@@ -542,11 +542,11 @@ def portfolio_figure(example, mom, mc, frontier, path: int = 0):
     dx.axhline(f.hit_exact, color="k", lw=1, label=f"exact, continuous time: {f.hit_exact:.4f}")
     dx.axhline(0.8072, color="tab:red", ls="--", lw=1, label="Li & Zhou (2006) lower bound 0.8072")
     low, high = float((f.hit - 3 * f.hit_se).min()), float((f.hit + 3 * f.hit_se).max())
-    dx.set_ylim(min(0.77, low), max(0.87, high + 0.04))  # room above for the legend
+    dx.set_ylim(min(0.77, low), max(0.9, high + 0.06))  # room above for the legend
     dx.set_xlabel("target z")
     dx.set_ylabel("P(hit)")
     dx.set_title("P(e^(-rt) x(t) >= e^(-rT) z for some t <= T)", fontsize=9)
-    dx.legend(fontsize=7, loc="upper right", ncol=2)
+    dx.legend(fontsize=6.5, loc="upper right")
     fig.tight_layout()
     return fig
 
