@@ -17,6 +17,7 @@ nav:
   - The problem class: problem.md
   - Corrections to the paper: corrections.md
   - Worked examples: examples.md
+  - "Mean-variance portfolio": portfolio.md
   - Monte Carlo: monte-carlo.md
   - Gradients, tuning and studies: tuning.md
   - Stagewise or precommitted: formulations.md

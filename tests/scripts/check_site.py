@@ -2,8 +2,8 @@
 
     python tests/scripts/check_site.py SITE_DIR
 
-For each page (index, the problem class, the worked examples, getting started), at a
-1280 x 900 window: the math was typeset (every `arithmatex` span holds a MathJax
+For each page (index, the problem class, the worked examples, the portfolio, getting
+started), at a 1280 x 900 window: the math was typeset (every `arithmatex` span holds a MathJax
 element and no raw `\\[`, `\\(` is left in the text), every image loaded
 (`naturalWidth > 0`), every script, stylesheet and font came from the site itself
 (the browser resolves no other host), and no code block or equation is cut off at
@@ -25,8 +25,19 @@ from selenium import webdriver
 from selenium.webdriver.chrome.service import Service
 from selenium.webdriver.support.ui import WebDriverWait
 
-PAGES = ("index.html", "problem/index.html", "examples/index.html", "getting-started/index.html")
-MATH_PAGES = ("problem/index.html", "examples/index.html", "getting-started/index.html")
+PAGES = (
+    "index.html",
+    "problem/index.html",
+    "examples/index.html",
+    "portfolio/index.html",
+    "getting-started/index.html",
+)
+MATH_PAGES = (
+    "problem/index.html",
+    "examples/index.html",
+    "portfolio/index.html",
+    "getting-started/index.html",
+)
 
 # What the page shows, read from the DOM once MathJax has finished.
 REPORT = """
