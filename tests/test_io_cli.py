@@ -134,7 +134,7 @@ def test_help_imports_no_jax_and_describes_each_demo():
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip().endswith("NO JAX")
     demo_help = proc.stdout.split("usage: stochplan demo", 1)[1].split("usage: stochplan solve")[0]
-    for name in ("robot", "investment", "chemostat"):
+    for name in ("robot", "investment", "chemostat", "portfolio"):
         assert f"  {name}: " in demo_help
     assert "Sec. 4" in demo_help and "dilution rate" in demo_help
 
