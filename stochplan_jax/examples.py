@@ -316,17 +316,19 @@ def portfolio_frontier(
 
     **Returns:**
 
-    `(variance, rho)`: the minimal $\\mathrm{Var}\\,x(T)$ for each `z`, and $\\rho$.
+    `(variance, rho)`: the minimal $\\mathrm{Var}\\,x(T)$ for each `z` (an array of the
+    shape of `z`), and $\\rho$.
     """
     _, _, rho = _market(r, b, sigma)
     z = np.asarray(z, dtype=float)
     if z_mid is None:
-        return np.exp(-rho * T) / (-np.expm1(-rho * T)) * (z - x0 * np.exp(r * T)) ** 2, rho
+        variance = np.exp(-rho * T) / (-np.expm1(-rho * T)) * (z - x0 * np.exp(r * T)) ** 2
+        return np.asarray(variance), rho
     h = T / 2
     c = np.exp(-rho * h) / (-np.expm1(-rho * h))
     z_mid = np.asarray(z_mid, dtype=float)
     first = c * np.exp(r * T) * (z_mid - x0 * np.exp(r * h)) ** 2
-    return c * (first + (z_mid * np.exp(r * h) - z) ** 2), rho
+    return np.asarray(c * (first + (z_mid * np.exp(r * h) - z) ** 2)), rho
 
 
 def portfolio_best_mid(
@@ -358,7 +360,8 @@ def portfolio_best_mid(
     _, _, rho = _market(r, b, sigma)
     h = T / 2
     q = np.exp(-rho * h)
-    return q * x0 * np.exp(r * h) + (1 - q) * np.asarray(z, dtype=float) * np.exp(-r * h)
+    z = np.asarray(z, dtype=float)
+    return np.asarray(q * x0 * np.exp(r * h) + (1 - q) * z * np.exp(-r * h))
 
 
 def portfolio_hit_probability(rho: float, T: float) -> float:

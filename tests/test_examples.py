@@ -87,6 +87,7 @@ def _zhou_li(z, r, b, sigma, T, x0):
     return np.exp(-rho * T) / (1 - np.exp(-rho * T)) * (z - x0 * np.exp(r * T)) ** 2, rho
 
 
+@pytest.mark.strict
 def test_zhou_li_reference_reproduces_the_published_two_stock_numbers():
     # the math notes' 2-stock market (sec. 9), integrated there by scipy to 1e-15
     two = dict(r=0.03, b=[0.08, 0.12], sigma=[[0.2, 0.0], [0.1, 0.3]], T=2.0, x0=1.0)
@@ -96,6 +97,7 @@ def test_zhou_li_reference_reproduces_the_published_two_stock_numbers():
     np.testing.assert_allclose(helper, var, rtol=1e-14)
 
 
+@pytest.mark.strict
 def test_portfolio_value_is_the_zhou_li_variance():
     """plan.value (the backward sweep with control-dependent noise) = the closed form."""
     problem = sp.examples.portfolio()
@@ -108,6 +110,7 @@ def test_portfolio_value_is_the_zhou_li_variance():
         assert float(plan.value) == pytest.approx(var, rel=1e-10), z
 
 
+@pytest.mark.strict
 def test_portfolio_two_waypoints_compose_the_closed_form():
     """Stagewise, E x(T/2) = z_mid then E x(T) = z given x(T/2): the closed form on each half."""
     r, T = MARKET["r"], MARKET["T"]
@@ -123,6 +126,7 @@ def test_portfolio_two_waypoints_compose_the_closed_form():
     assert float(helper) == pytest.approx(expected, rel=1e-13)
 
 
+@pytest.mark.strict
 def test_portfolio_hit_probability_against_a_bridge_corrected_simulation():
     """Phi(s/2) + e^{3 s^2} Phi(-5 s/2), s^2 = rho T, by simulating the distance's log-GBM.
 
@@ -144,6 +148,7 @@ def test_portfolio_hit_probability_against_a_bridge_corrected_simulation():
     assert exact > 0.8072  # Li & Zhou's universal bound
 
 
+@pytest.mark.strict
 def test_portfolio_builder_errors():
     with pytest.raises(ValueError, match=r"`sigma` must be \(m, d\) = \(3, d\)"):
         sp.examples.portfolio(sigma=np.eye(2))
