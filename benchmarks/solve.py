@@ -23,6 +23,13 @@ Prints markdown tables to stdout, all in float64:
    tolerances (rtol=atol=1e-12). The N-scaling problems have identically shaped stages
    (same array shapes, one constraint row count, a penalty on every stage), so `solve`
    sweeps them with one `lax.scan`; the table prints the number of scanned runs.
+3. The mean–variance portfolio (control-dependent noise `H`, `R = 0`; Zhou & Li 2000):
+   JAX defaults against the scipy sweep on the same equations, at rtol=atol=1e-12, and
+   the closed-form value.
+4. With `--before PATH` (a checkout of an earlier commit, e.g.
+   `git worktree add --detach ../before HEAD~1`): the robot and investment solves of
+   that library and of this one, timed in the same run, alternately, each in its own
+   process, so that a change of the right-hand side is measured against its baseline.
 """
 
 import jax
@@ -300,6 +307,106 @@ def scaling_table(title: str, cases, repeats: int, min_total: float) -> None:
     print("\n".join(rows) + "\n", flush=True)
 
 
+def portfolio_problem(z: float = 1.5) -> sj.Problem:
+    """The 2-stock Zhou–Li market of MATH_NOTES §9: E x(2) = z, Var x(2) penalised."""
+    r, b = 0.03, np.array([0.08, 0.12])
+    sigma = np.array([[0.2, 0.0], [0.1, 0.3]])
+    stage = sj.Stage(
+        2.0,
+        [[r]],
+        (b - r)[None, :],
+        H=sigma.reshape(2, 1, 2),
+        R=np.zeros((2, 2)),
+        constraint=sj.Constraint([[1.0]], [z]),
+        penalty=sj.Penalty(1.0),
+    )
+    return sj.Problem([1.0], 0.0, (stage,))
+
+
+def portfolio_table(repeats: int, min_total: float) -> None:
+    r, b = 0.03, np.array([0.08, 0.12])
+    sigma = np.array([[0.2, 0.0], [0.1, 0.3]])
+    rho = (b - r) @ np.linalg.solve(sigma @ sigma.T, b - r)
+    rows = []
+    for z in (1.2, 2.0):
+        problem = portfolio_problem(z)
+        exact = np.exp(-2 * rho) / (1 - np.exp(-2 * rho)) * (z - np.exp(2 * r)) ** 2
+        f_d, t_d, v_d, steps = time_jax(problem, True, repeats, min_total)
+        _, t_n, v_n, _ = time_jax(problem, False, repeats, min_total)
+        t_sp, v_sp, nfev = time_ref(problem, "DOP853", DEFAULT_TOL, repeats, min_total)
+        rows.append(
+            f"| {z} | {fmt_s(f_d)} | {fmt_s(t_d)} | {fmt_s(t_n)} | {steps} | {fmt_s(t_sp)} "
+            f"| {nfev} | {t_sp / t_n:.1f}x | {t_sp / t_d:.1f}x | {rel(v_n, exact)} "
+            f"| {rel(v_sp, exact)} |"
+        )
+        print(rows[-1], flush=True, file=sys.stderr)
+    print("## Mean–variance portfolio (control-dependent noise, R = 0)\n")
+    print(
+        "2 stocks, r = 0.03, b = (0.08, 0.12), sigma = [[0.2, 0], [0.1, 0.3]], T = 2, "
+        "x0 = 1. JAX defaults; scipy DOP853 on the same equations (`tests/reference.py`) "
+        "at rtol=atol=1e-12. rel. error against the closed form.\n"
+    )
+    print(
+        "| z | JAX first call | JAX per solve dense=True | JAX per solve dense=False | steps "
+        "| scipy DOP853 | nfev | DOP853 / JAX dense=False | DOP853 / JAX dense=True "
+        "| JAX rel. error | scipy rel. error |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("\n".join(rows) + "\n", flush=True)
+
+
+_TIMER = """
+import json, statistics, sys, time
+import jax
+jax.config.update("jax_enable_x64", True)
+import stochplan_jax as sj
+from stochplan_jax import examples
+out = {}
+for name in ("robot", "investment"):
+    problem = getattr(examples, name)()
+    for dense in (False, True):
+        run = lambda: jax.block_until_ready(sj.solve(problem, dense=dense))
+        run()
+        times = []
+        start = time.perf_counter()
+        while len(times) < REPEATS or time.perf_counter() - start < MIN_TOTAL:
+            t = time.perf_counter(); run(); times.append(time.perf_counter() - t)
+        out[f"{name} dense={dense}"] = statistics.median(times)
+print(json.dumps(out))
+"""
+
+
+def before_after_table(before: Path, repeats: int, min_total: float, rounds: int = 3) -> None:
+    """Per-solve times of the library at `before` and of this one, alternately."""
+    import json
+    import subprocess
+
+    code = _TIMER.replace("REPEATS", str(repeats)).replace("MIN_TOTAL", str(min_total))
+    libraries = {"before": before.resolve(), "this commit": REPO}
+    times: dict[str, list[dict]] = {k: [] for k in libraries}
+    for _ in range(rounds):
+        for label, root in libraries.items():
+            env = dict(os.environ, PYTHONPATH=str(root))
+            proc = subprocess.run(
+                [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+            )
+            times[label].append(json.loads(proc.stdout.strip().splitlines()[-1]))
+            print(label, times[label][-1], file=sys.stderr, flush=True)
+    print("## Before and after (the same run)\n")
+    print(
+        f"Median per-solve time, JAX defaults; each library in its own process, "
+        f"{rounds} rounds alternately; the table gives the median over rounds. "
+        f"'before' = `{before}`.\n"
+    )
+    print("| problem | before | this commit | this / before |")
+    print("|---|---|---|---|")
+    for key in times["before"][0]:
+        a = statistics.median(t[key] for t in times["before"])
+        b = statistics.median(t[key] for t in times["this commit"])
+        print(f"| {key} | {fmt_s(a)} | {fmt_s(b)} | {b / a:.2f} |")
+    print(flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument(
@@ -307,10 +414,27 @@ def main() -> None:
     )
     parser.add_argument("--no-scaling", action="store_true", help="only the paper examples")
     parser.add_argument("--only-scaling", action="store_true", help="only the scaling tables")
+    parser.add_argument(
+        "--before",
+        type=Path,
+        default=None,
+        help="a checkout of an earlier commit: time its robot and investment solves "
+        "against this commit's, in the same run",
+    )
+    parser.add_argument(
+        "--only-noise",
+        action="store_true",
+        help="only the portfolio table (and --before's comparison)",
+    )
     args = parser.parse_args()
     repeats, min_total = (3, 0.2) if args.quick else (15, 2.0)
     ns, Ns = ((2, 8), (1, 10)) if args.quick else ((2, 4, 8, 16, 32, 50), (1, 10, 100))
     header()
+    if args.before is not None:
+        before_after_table(args.before, repeats, min_total)
+    portfolio_table(repeats, min_total)
+    if args.only_noise:
+        return
     if not args.only_scaling:
         examples_tables(repeats, min_total)
     if not args.no_scaling:

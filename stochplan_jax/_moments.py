@@ -184,7 +184,8 @@ def moments(
       growing gain up to the cutoff to its tolerances. When noise acts on the pinned
       outputs at the waypoint, the expected energy of this policy diverges like
       $\\log(1/\\delta)$ as $\\delta \\to 0$ (a Brownian-bridge effect), so report it
-      with its $\\delta$.
+      with its $\\delta$. With control-dependent noise `H` it is far worse: the noise
+      grows with the gain, and the second moments grow like $e^{c/\\delta}$.
 
     **Returns:**
 

@@ -270,8 +270,10 @@ class Plan(eqx.Module):
 
         **Returns:**
 
-        `(K, L)` with $K = R^{-1}(\\hat B^T \\hat P + \\hat S^T)$ and
-        $L = R^{-1} \\hat B^T \\hat N$ (None without a constraint).
+        `(K, L)` with $K = M^{-1}(\\hat B^T \\hat P + \\hat S^T + \\hat\\Gamma^T)$ and
+        $L = M^{-1} \\hat B^T \\hat N$ (None without a constraint), where
+        $M = R + \\Lambda(P)$ and $\\hat\\Gamma$ come from the control-dependent noise
+        `H` ($M = R$ and $\\hat\\Gamma = 0$ without it; see `docs/problem.md`).
         """
         sol = self._stage(k)
         t = jnp.asarray(t)

@@ -343,3 +343,28 @@ def test_route_with_control_noise_is_the_library_monte_carlo():
     )
     np.testing.assert_allclose(mc.open_loop_paths, lib.paths.x, rtol=1e-9, atol=1e-9)
     assert abs(float(lib.cost_mean - plan.value)) < 4 * float(lib.cost_stderr)
+
+
+def test_tune_finds_the_target_of_a_given_variance():
+    """`tune` through a sweep with H: the z whose frontier variance is V, vs the closed form."""
+    import optax
+
+    market = MARKETS[2]
+    V = 0.5
+    problem = _portfolio(*market, 2.0, 1.2)
+
+    def objective(p):
+        # the variance penalty is centred on the target: move its centre with it
+        stage = p.stages[0]
+        p = eqx.tree_at(lambda q: q.stages[0].penalty.beta, p, stage.constraint.alpha)
+        return (sp.solve(p, dense=False).value / V - 1.0) ** 2
+
+    tuned = sp.tune(
+        problem, objective, where=lambda p: p.stages[0].constraint.alpha,
+        optimizer=optax.adam(0.02), steps=300, gtol=1e-10,
+    )
+    z = float(tuned.problem.stages[0].constraint.alpha[0])
+    excess, s = np.asarray(market[1]) - market[0], np.asarray(market[2])
+    rho = excess @ np.linalg.solve(s @ s.T, excess)
+    z_exact = np.exp(market[0] * 2.0) + np.sqrt(V * (1 - np.exp(-2 * rho)) / np.exp(-2 * rho))
+    assert z == pytest.approx(z_exact, rel=1e-5)
