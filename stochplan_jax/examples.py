@@ -128,9 +128,8 @@ def chemostat(
     white noise of intensity $\\sigma$. At the steady state of $D^*$,
     $S^* = K_s D^* / (\\mu_{max} - D^*)$ and $X^* = Y (S_{in} - S^*)$, the model is
     linearised in the deviations $(x, s) = (X - X^*, S - S^*)$ and $u = D - D^*$. The
-    noise $\\sigma(\\mu^* X^* + \\mu^* x + \\mu'(S^*) X^* s)$ has a constant part, so the
-    state carries a third component fixed at 1 (no drift, no control): the noise is then
-    state-multiplicative in $(x, s, 1)$, as the problem class requires.
+    noise $\\sigma(\\mu^* X^* + \\mu^* x + \\mu'(S^*) X^* s)$ has a state-multiplicative
+    part (`G`) and a constant part, the additive noise `G0`.
 
     The task: lower the biomass by 1 g/L in mean at $t = 12$ h, then return it to the
     steady state in mean at $t = 24$ h, penalising its variance at both with weight
@@ -148,32 +147,26 @@ def chemostat(
 
     **Returns:**
 
-    The [`stochplan_jax.Problem`][] in the state $(x, s, 1)$.
+    The [`stochplan_jax.Problem`][] in the state $(x, s)$.
     """
     if not 0 < D_star < mu_max:
         raise ValueError(f"`D_star` must be in (0, mu_max) = (0, {mu_max}); got {D_star}.")
     X, S = _chemostat_operating_point(mu_max, K_s, yield_, S_in, D_star)
     mu, dmu = D_star, mu_max * K_s / (K_s + S) ** 2
-    A = np.array(
-        [
-            [mu - D_star, dmu * X, 0.0],
-            [-mu / yield_, -D_star - dmu * X / yield_, 0.0],
-            [0.0, 0.0, 0.0],
-        ]
-    )
-    B = np.array([[-X], [S_in - S], [0.0]])
-    g = sigma * np.array([mu, dmu * X, mu * X])  # sigma mu(S) X in (x, s, 1)
-    G = np.zeros((3, 3, 1))  # G[i, a, 0]: x_i's share of equation a's noise
-    G[:, 0, 0] = g
-    G[:, 1, 0] = -g / yield_
+    A = np.array([[mu - D_star, dmu * X], [-mu / yield_, -D_star - dmu * X / yield_]])
+    B = np.array([[-X], [S_in - S]])
+    share = np.array([1.0, -1.0 / yield_])  # each equation's share of the noise
+    G = sigma * np.einsum("i,a->ia", np.array([mu, dmu * X]), share)[:, :, None]
+    G0 = (sigma * mu * X * share)[:, None]  # the noise's constant part, sigma mu(S*) X*
     R = [[r]]
     stage1 = Stage(
         12.0,
         A,
         B,
         G=G,
+        G0=G0,
         R=R,
-        constraint=Constraint([[1.0, 0.0, 0.0]], [-1.0]),
+        constraint=Constraint([[1.0, 0.0]], [-1.0]),
         penalty=Penalty(weight),
     )
     # only the biomass: at first order X + Y S relaxes at rate D* whatever u does (the
@@ -183,11 +176,12 @@ def chemostat(
         A,
         B,
         G=G,
+        G0=G0,
         R=R,
-        constraint=Constraint([[1.0, 0.0, 0.0]], [0.0]),
+        constraint=Constraint([[1.0, 0.0]], [0.0]),
         penalty=Penalty(weight),
     )
-    return Problem(jnp.array([0.0, 0.0, 1.0]), 0.0, (stage1, stage2))
+    return Problem(jnp.zeros(2), 0.0, (stage1, stage2))
 
 
 class Example(eqx.Module):
@@ -299,9 +293,9 @@ def example(name: str, **params) -> Example:
             "chemostat",
             "chemostat with a stochastic growth rate (our model; paper Sec. 1)",
             "h",
-            ("biomass X (g/L)", "substrate S (g/L)", "constant 1"),
+            ("biomass X (g/L)", "substrate S (g/L)"),
             ("dilution rate D (1/h)",),
-            (X, S, 0.0),
+            (X, S),
             (point["D_star"],),
             1e-3,  # the substrate relaxes at ~4/h: Euler's bias is 8 SE at dt = 1e-2
         )

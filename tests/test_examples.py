@@ -22,24 +22,23 @@ def test_chemostat_is_the_linearised_monod_model():
     """Central differences of the nonlinear model (no code shared with the builder)."""
     p = PARAMS
     ex = sp.examples.example("chemostat", **p)
-    X, S, _ = ex.state_offset
+    X, S = ex.state_offset
     D = ex.control_offset[0]
     drift0, noise0 = _monod((X, S), D, p)
     np.testing.assert_allclose(drift0, 0.0, atol=1e-12)  # a steady state
     stage = ex.problem.stages[0]
-    A, B, G = (np.asarray(getattr(stage, k)) for k in ("A", "B", "G"))
+    A, B, G, G0 = (np.asarray(getattr(stage, k)) for k in ("A", "B", "G", "G0"))
     eps = 1e-6
     for j, dz in enumerate(np.eye(2) * eps):
         (fp, gp), (fm, gm) = _monod((X, S) + dz, D, p), _monod((X, S) - dz, D, p)
-        np.testing.assert_allclose(A[:2, j], (fp - fm) / (2 * eps), rtol=1e-7, atol=1e-9)
-        np.testing.assert_allclose(G[j, :2, 0], (gp - gm) / (2 * eps), rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(A[:, j], (fp - fm) / (2 * eps), rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(G[j, :, 0], (gp - gm) / (2 * eps), rtol=1e-7, atol=1e-9)
     fp, _ = _monod((X, S), D + eps, p)
     fm, _ = _monod((X, S), D - eps, p)
-    np.testing.assert_allclose(B[:2, 0], (fp - fm) / (2 * eps), rtol=1e-7)
-    # the constant part of the noise rides on the third state, which stays at 1
-    np.testing.assert_allclose(G[2, :2, 0], noise0, rtol=1e-12)
-    assert np.all(A[2] == 0) and np.all(B[2] == 0) and np.all(G[:, 2, :] == 0)
-    assert float(ex.problem.x0[2]) == 1.0
+    np.testing.assert_allclose(B[:, 0], (fp - fm) / (2 * eps), rtol=1e-7)
+    # the constant part of the noise is the additive noise G0
+    np.testing.assert_allclose(G0[:, 0], noise0, rtol=1e-12)
+    np.testing.assert_allclose(ex.problem.x0, 0.0)
 
 
 @pytest.mark.strict
@@ -49,8 +48,6 @@ def test_chemostat_exact_moments_meet_the_targets():
     assert float(mom.expected_cost) == pytest.approx(float(plan.value), rel=1e-8)
     np.testing.assert_allclose(mom.mean[1][0], -1.0, atol=1e-8)  # biomass down 1 g/L
     np.testing.assert_allclose(mom.mean[2][0], 0.0, atol=1e-8)  # back at the steady state
-    np.testing.assert_allclose(mom.mean[1:, 2], 1.0, atol=1e-12)  # the constant state
-    np.testing.assert_allclose(mom.cov[1:, 2, :], 0.0, atol=1e-12)
 
 
 @pytest.mark.strict
