@@ -23,6 +23,13 @@ class RESULTS(dfx.RESULTS):
         "(A, B) is not controllable on the stage, the constraint C has dependent rows, "
         "or the stage is too short to resolve at the chosen tolerances."
     )
+    invalid_problem = (
+        "The problem's values break a condition its constructors check (finite leaves, "
+        "strictly increasing times, penalty weights >= 0, R positive definite and "
+        "condition (2.3) without H, R and Q symmetric): values set under jax.jit, "
+        "jax.grad or jax.vmap, or with eqx.tree_at, are checked when the problem is "
+        "solved. Solve with throw=True for the field and the stage."
+    )
     control_weight_indefinite = (
         "The control weight plus the control-noise term, M(P(t)) = R + Lambda(P(t)) with "
         "Lambda_jl = tr(H_j^T P(t) H_l), lost positive definiteness on a stage: the "
@@ -328,6 +335,11 @@ def check_plan(plan: Plan, what: str) -> Plan:
 
     `plan`, unchanged; use the returned plan, so that a traced check is not dropped.
     """
+    if not isinstance(plan, Plan):
+        raise ValueError(
+            f"`plan` must be a Plan from `sp.solve(problem)`; got {type(plan).__name__}."
+            + (" Solve the problem first." if isinstance(plan, Problem) else "")
+        )
     failed = plan.result != RESULTS.successful
     if is_concrete(failed):
         if bool(failed):

@@ -4,17 +4,19 @@ import diffrax as dfx
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from ._augmented import coefficient_source, hat, hat_output
 from ._checks import concrete_numpy
-from ._custom_types import Scalar
+from ._custom_types import Scalar, is_concrete
 from ._ode_options import ODEOptions
 from ._problem import Problem, Stage
 from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
 from ._runs import starts_segment as _starts_segment
 from ._solution import RESULTS, Plan, StageSolution, pack_riccati, unpack_riccati
+from ._value_checks import violations
 
 # The scaled Gramian D W D has eigenvalues in (0, p]; below this it is treated as
 # singular. An exactly singular W comes out at the integration tolerance (~1e-12) or
@@ -304,6 +306,11 @@ def solve(
 
     A [`stochplan_jax.Plan`][].
     """
+    if not isinstance(problem, Problem):
+        raise ValueError(
+            "`problem` must be a stochplan_jax.Problem (e.g. `sp.Problem(x0, t0, stages)` "
+            f"or `sp.load_problem(path)`); got {type(problem).__name__}."
+        )
     if formulation not in FORMULATIONS:
         raise ValueError(
             f"`formulation` must be one of {', '.join(map(repr, FORMULATIONS))}; "
@@ -326,7 +333,20 @@ def solve(
         dense=dense,
         throw=throw,
     )
-    return _solve(problem, options, formulation)
+    failed, messages = _value_checks(problem)
+    return _solve(problem, options, formulation, failed, messages)
+
+
+def _value_checks(problem: Problem):
+    """The constructors' value checks: raised now if the leaves are concrete, else
+    returned as `(failed, messages)` for the compiled sweep (None, () if all pass)."""
+    leaves = [x for x in jax.tree_util.tree_leaves(problem) if isinstance(x, jax.Array)]
+    if all(is_concrete(x) for x in leaves):
+        failed, messages = violations(problem, np)
+        if np.any(failed):
+            raise ValueError(messages[int(np.argmax(failed))])
+        return None, ()
+    return violations(problem, jnp)
 
 
 def _check_precision(problem: Problem, stepsize_controller) -> None:
@@ -343,7 +363,12 @@ def _check_precision(problem: Problem, stepsize_controller) -> None:
 
 
 @eqx.filter_jit
-def _solve(problem: Problem, options: ODEOptions, formulation: str) -> Plan:
+def _solve(problem: Problem, options: ODEOptions, formulation: str, failed, messages) -> Plan:
+    invalid = None
+    if failed is not None:  # traced values: the constructors' checks, at run time
+        invalid = jnp.any(failed)
+        if options.throw:
+            problem = eqx.branched_error_if(problem, invalid, jnp.argmax(failed), messages)
     sweep = _sweep_precommitted if formulation == "precommitted" else _sweep_stagewise
     solutions = tuple(reversed(sweep(problem, options)))
     result = RESULTS.successful
@@ -351,6 +376,8 @@ def _solve(problem: Problem, options: ODEOptions, formulation: str) -> Plan:
     # stages before it inherit non-finite terminal values and fail as a consequence.
     for sol in solutions:
         result = RESULTS.where(sol.result != RESULTS.successful, sol.result, result)
+    if invalid is not None:  # the first cause: what the sweep of bad values then did
+        result = RESULTS.where(invalid, RESULTS.invalid_problem, result)
     xh0 = hat(problem.x0)
     value = xh0 @ solutions[0].Jhat @ xh0
     return Plan(

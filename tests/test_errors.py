@@ -413,3 +413,65 @@ def test_the_toml_example_is_the_json_one():
     assert name == "robot"
     for a, b in zip(jax.tree.leaves(from_toml), jax.tree.leaves(from_json), strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def _bad_values(robot):
+    """Values the constructors refuse, set with `eqx.tree_at` (no constructor runs)."""
+    import jax.numpy as jnp
+
+    at = eqx.tree_at
+    return {
+        r"Stage times must be strictly increasing: `stages\[0\].t1`": at(
+            lambda q: q.stages[0].t1, robot, jnp.asarray(-1.0)
+        ),
+        r"`stages\[1\].penalty.weight` must be >= 0": at(
+            lambda q: q.stages[1].penalty.weight, robot, jnp.asarray(-0.5)
+        ),
+        r"`stages\[0\].R` must be positive definite": at(
+            lambda q: q.stages[0].R, robot, -jnp.eye(2)
+        ),
+        r"condition \(2.3\)": at(lambda q: q.stages[1].Q, robot, -jnp.eye(4)),
+        r"`stages\[1\].A` must be finite": at(
+            lambda q: q.stages[1].A, robot, robot.stages[1].A.at[0, 1].set(jnp.nan)
+        ),
+    }
+
+
+def test_value_checks_hold_eagerly_and_under_jit_vmap_and_grad(robot):
+    """Never a plausible number from values eager construction would refuse (issue 18)."""
+    import jax
+    import jax.numpy as jnp
+
+    value = jax.jit(lambda q: sp.solve(q, dense=False).value)  # one program for all
+    for match, bad in _bad_values(robot).items():
+        with pytest.raises(ValueError, match=match):  # eagerly: the same words
+            sp.solve(bad, dense=False)
+        with pytest.raises(Exception, match=match):  # traced: a runtime check
+            jax.block_until_ready(value(bad))
+    assert float(value(robot)) == pytest.approx(float(sp.solve(robot, dense=False).value))
+    times = jnp.array([3.0, -1.0])
+    with pytest.raises(Exception, match="strictly increasing"):
+        jax.block_until_ready(
+            jax.vmap(lambda t: value(eqx.tree_at(lambda q: q.stages[0].t1, robot, t)))(times)
+        )
+    with pytest.raises(Exception, match="must be >= 0"):
+        negative = eqx.tree_at(lambda q: q.stages[1].penalty.weight, robot, jnp.asarray(-0.5))
+        jax.block_until_ready(jax.grad(value)(negative))
+    # throw=False: a result code, never a success
+    plan = jax.jit(lambda q: sp.solve(q, dense=False, throw=False))(
+        eqx.tree_at(lambda q: q.stages[0].R, robot, -jnp.eye(2))
+    )
+    assert plan.result == sp.RESULTS.invalid_problem
+
+
+def test_wrong_kinds_of_argument_say_what_was_expected(robot):
+    import jax
+
+    with pytest.raises(ValueError, match="`problem` must be a stochplan_jax.Problem.*got list"):
+        sp.solve([robot, robot])
+    with pytest.raises(ValueError, match="got dict"):
+        sp.solve({})
+    with pytest.raises(ValueError, match="`plan` must be a Plan.*Solve the problem first"):
+        sp.monte_carlo(robot, jax.random.key(0), n_paths=10, dt=0.1)
+    with pytest.raises(ValueError, match="`plan` must be a Plan"):
+        sp.moments(robot)

@@ -34,6 +34,8 @@ def check_dt(dt) -> float:
 
 def check_key(key) -> PRNGKeyArray:
     """A single typed PRNG key (a raw `jax.random.PRNGKey` is wrapped)."""
+    if key is None or isinstance(key, (bool, int, float, str)):
+        raise ValueError(f"`key` must be a PRNG key from `jax.random.key(seed)`; got {key!r}.")
     key = jnp.asarray(key) if not isinstance(key, jax.Array) else key
     if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
         if key.shape != ():

@@ -1,0 +1,104 @@
+"""The construction-time value checks of a problem, as one check that also runs traced.
+
+`Stage` and `Problem` check their values when they are built, but only values that can be
+read then: under `jax.jit`, `jax.grad` or `jax.vmap` the leaves are tracers, and a
+problem changed with `eqx.tree_at` is never rebuilt. [`violations`][] computes the same
+conditions with `jax.numpy`, so that [`stochplan_jax.solve`][] can raise them eagerly
+(concrete leaves) or thread them into the compiled program (traced leaves) with
+`eqx.branched_error_if`, and report them with `throw=False` as
+`RESULTS.invalid_problem`.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool
+
+from ._custom_types import is_function
+from ._problem import Problem
+
+
+def violations(problem: Problem, xp=jnp) -> tuple[Bool[Array, " V"], tuple[str, ...]]:
+    """Every value condition a problem must meet, and a message for each.
+
+    The same conditions as the constructors: finite leaves, strictly increasing times,
+    penalty weights $\\ge 0$, and for a stage without control-dependent noise `R`
+    symmetric positive definite and $[[Q, S], [S^T, R]] \\succeq 0$ (condition (2.3));
+    with `H`, `R` symmetric. Coefficients that are functions of time are checked
+    for finiteness by the sweep itself (a non-finite value fails the ODE solve).
+
+    **Arguments:**
+
+    - `problem`: the [`stochplan_jax.Problem`][].
+    - `xp`: `jax.numpy` (traced leaves), or `numpy` for concrete ones (no dispatch
+      cost on every eager `solve`).
+
+    **Returns:**
+
+    `(failed, messages)`: a boolean per condition (true where it fails) and its message,
+    which names the field and the stage.
+    """
+    failed, messages = [], []
+    if xp is jnp:  # a yes/no test: keep eigvalsh's derivative out of grad
+        problem = jax.tree_util.tree_map(
+            lambda x: jax.lax.stop_gradient(x) if isinstance(x, jax.Array) else x, problem
+        )
+
+    def add(bad, message):
+        failed.append(xp.asarray(bad))
+        messages.append(message)
+
+    def _finite(x):
+        return xp.all(xp.isfinite(xp.asarray(x)))
+
+    add(~_finite(problem.x0), "`x0` must be finite.")
+    add(~_finite(problem.t0), "`t0` must be finite.")
+    previous, before = xp.asarray(problem.t0), "t0"
+    for k, stage in enumerate(problem.stages):
+        where = f"stages[{k}]"
+        t1 = xp.asarray(stage.t1)
+        add(~_finite(t1), f"`{where}.t1` must be finite.")
+        add(
+            ~(t1 > previous),
+            f"Stage times must be strictly increasing: `{where}.t1` must be > `{before}`.",
+        )
+        previous, before = t1, f"{where}.t1"
+        for name in ("A", "B", "G", "H", "G0", "Q", "S", "R", "q", "r", "rho"):
+            value = getattr(stage, name)
+            if value is not None and not is_function(value):
+                add(~_finite(value), f"`{where}.{name}` must be finite.")
+        for part in ("constraint", "penalty"):
+            obj = getattr(stage, part)
+            if obj is None:
+                continue
+            for leaf in jax.tree_util.tree_leaves(obj):
+                add(~_finite(leaf), f"`{where}.{part}` must be finite.")
+        if stage.penalty is not None:
+            add(xp.asarray(stage.penalty.weight) < 0, f"`{where}.penalty.weight` must be >= 0.")
+        if any(is_function(getattr(stage, k)) for k in ("Q", "S", "R")):
+            continue
+        Q, S, R = (xp.asarray(x) for x in (stage.Q, stage.S, stage.R))
+        if xp is np and not all(np.all(np.isfinite(x)) for x in (Q, S, R)):
+            continue  # flagged above; numpy's eigvalsh refuses non-finite input
+        add(
+            xp.max(xp.abs(R - R.T)) > 1e-10 * xp.maximum(1.0, xp.max(xp.abs(R))),
+            f"`{where}.R` must be symmetric.",
+        )
+        add(
+            xp.max(xp.abs(Q - Q.T)) > 1e-10 * xp.maximum(1.0, xp.max(xp.abs(Q))),
+            f"`{where}.Q` must be symmetric.",
+        )
+        if stage.H is not None:
+            continue  # with H, M(P) = R + Lambda(P) > 0 is checked by the sweep
+        eig = xp.linalg.eigvalsh(0.5 * (R + R.T))
+        add(
+            eig[0] <= 1e-12 * xp.maximum(1.0, xp.abs(eig[-1])),
+            f"`{where}.R` must be positive definite (every control must cost).",
+        )
+        big = xp.block([[Q, S], [S.T, R]])
+        eig = xp.linalg.eigvalsh(0.5 * (big + big.T))
+        add(
+            eig[0] < -1e-10 * xp.maximum(1.0, xp.abs(eig[-1])),
+            f"`{where}`: `[[Q, S], [S^T, R]]` must be positive semidefinite (condition (2.3)).",
+        )
+    return xp.stack(failed), tuple(messages)
