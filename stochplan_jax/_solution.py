@@ -26,9 +26,9 @@ class RESULTS(dfx.RESULTS):
     invalid_problem = (
         "The problem's values break a condition its constructors check (finite leaves, "
         "strictly increasing times, penalty weights >= 0, R positive definite and "
-        "condition (2.3) without H, R and Q symmetric): values set under jax.jit, "
-        "jax.grad or jax.vmap, or with eqx.tree_at, are checked when the problem is "
-        "solved. Solve with throw=True for the field and the stage."
+        "condition (2.3) without H): values set under jax.jit, jax.grad or jax.vmap, or "
+        "with eqx.tree_at, are checked when the problem is solved. Solve with "
+        "throw=True for the field and the stage."
     )
     control_weight_indefinite = (
         "The control weight plus the control-noise term, M(P(t)) = R + Lambda(P(t)) with "

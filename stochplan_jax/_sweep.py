@@ -296,8 +296,11 @@ def solve(
       the step-size controller choose; a `ConstantStepSize` needs it.
     - `dense`: keep the dense solution, needed for $P(t)$, the policy and the moments.
       `dense=False` keeps only the values at the waypoints (less memory).
-    - `throw`: raise on a singular Gramian or a failed ODE solve; with False, report it
-      in `plan.result` and `plan.stages[k].result`.
+    - `throw`: raise on a singular Gramian, a failed ODE solve, or values the
+      constructors would refuse (set under `jax.jit`, `jax.grad`, `jax.vmap` or with
+      `eqx.tree_at`); with False, report it in `plan.result` (and
+      `plan.stages[k].result`) and compute the value anyway, e.g. for finite
+      differences that step just outside the valid set (`RESULTS.invalid_problem`).
     - `formulation`: `"stagewise"` (the paper's dynamic programme: each constraint holds
       given the state at the previous constrained waypoint) or `"precommitted"` (each
       holds for the mean from $(t_0, x_0)$). `plan.formulation` records it.
@@ -333,20 +336,26 @@ def solve(
         dense=dense,
         throw=throw,
     )
-    failed, messages = _value_checks(problem)
+    failed, messages = _value_checks(problem, throw)
     return _solve(problem, options, formulation, failed, messages)
 
 
-def _value_checks(problem: Problem):
-    """The constructors' value checks: raised now if the leaves are concrete, else
-    returned as `(failed, messages)` for the compiled sweep (None, () if all pass)."""
+def _value_checks(problem: Problem, throw: bool):
+    """The constructors' value checks, for values they never saw.
+
+    Concrete leaves are checked now (with `throw`, a failure raises now); traced ones
+    are returned as `(failed, messages)` for the compiled sweep. `(None, ())` if there is
+    nothing left to check.
+    """
     leaves = [x for x in jax.tree_util.tree_leaves(problem) if isinstance(x, jax.Array)]
-    if all(is_concrete(x) for x in leaves):
-        failed, messages = violations(problem, np)
-        if np.any(failed):
-            raise ValueError(messages[int(np.argmax(failed))])
+    if not all(is_concrete(x) for x in leaves):
+        return violations(problem, jnp)
+    failed, messages = violations(problem, np)
+    if not np.any(failed):
         return None, ()
-    return violations(problem, jnp)
+    if throw:
+        raise ValueError(messages[int(np.argmax(failed))])
+    return jnp.asarray(failed), messages  # reported in `plan.result`
 
 
 def _check_precision(problem: Problem, stepsize_controller) -> None:

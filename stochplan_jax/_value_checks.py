@@ -23,9 +23,11 @@ def violations(problem: Problem, xp=jnp) -> tuple[Bool[Array, " V"], tuple[str, 
 
     The same conditions as the constructors: finite leaves, strictly increasing times,
     penalty weights $\\ge 0$, and for a stage without control-dependent noise `R`
-    symmetric positive definite and $[[Q, S], [S^T, R]] \\succeq 0$ (condition (2.3));
-    with `H`, `R` symmetric. Coefficients that are functions of time are checked
-    for finiteness by the sweep itself (a non-finite value fails the ODE solve).
+    positive definite and $[[Q, S], [S^T, R]] \\succeq 0$ (condition (2.3)), both of
+    their symmetric parts. Symmetry itself is checked at construction only: a finite
+    difference in one entry of `Q` or `R` is not a user's error. Coefficients that are
+    functions of time are checked for finiteness by the sweep itself (a non-finite
+    value fails the ODE solve).
 
     **Arguments:**
 
@@ -80,14 +82,6 @@ def violations(problem: Problem, xp=jnp) -> tuple[Bool[Array, " V"], tuple[str, 
         Q, S, R = (xp.asarray(x) for x in (stage.Q, stage.S, stage.R))
         if xp is np and not all(np.all(np.isfinite(x)) for x in (Q, S, R)):
             continue  # flagged above; numpy's eigvalsh refuses non-finite input
-        add(
-            xp.max(xp.abs(R - R.T)) > 1e-10 * xp.maximum(1.0, xp.max(xp.abs(R))),
-            f"`{where}.R` must be symmetric.",
-        )
-        add(
-            xp.max(xp.abs(Q - Q.T)) > 1e-10 * xp.maximum(1.0, xp.max(xp.abs(Q))),
-            f"`{where}.Q` must be symmetric.",
-        )
         if stage.H is not None:
             continue  # with H, M(P) = R + Lambda(P) > 0 is checked by the sweep
         eig = xp.linalg.eigvalsh(0.5 * (R + R.T))

@@ -12,7 +12,9 @@ import stochplan_jax as sp
 
 
 def _value(problem, adjoint=dfx.RecursiveCheckpointAdjoint()):
-    return sp.solve(problem, adjoint=adjoint, dense=False).value
+    # throw=False: finite differences step just outside the valid set (Q = 0 perturbed
+    # below condition (2.3), a weight of 0 minus h), which solve reports in `result`
+    return sp.solve(problem, adjoint=adjoint, dense=False, throw=False).value
 
 
 def _leaf_directions(problem, seed, skip=()):

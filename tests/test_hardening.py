@@ -149,10 +149,22 @@ def test_one_path_gives_null_standard_errors_with_the_reason(robot_plan):
 # -- the command line: one line, naming the user's input, before the work
 
 
-def test_cli_refuses_bad_outputs_before_the_solve(capsys, tmp_path, monkeypatch):
+def _refuse_solving(monkeypatch):
+    """Make any solve fail the test: the CLI must refuse before it solves."""
+    import stochplan_jax as sp
+    import stochplan_jax._compare  # noqa: F401
+    import stochplan_jax._routes._search  # noqa: F401
     import stochplan_jax._sweep as sweep
+    import stochplan_jax.demo  # noqa: F401
 
+    # every module that binds `solve` at import is imported first, and the package's lazy
+    # attribute cached, so that none keeps the patched function after this test
+    assert callable(sp.solve)
     monkeypatch.setattr(sweep, "solve", lambda *a, **k: pytest.fail("solved before refusing"))
+
+
+def test_cli_refuses_bad_outputs_before_the_solve(capsys, tmp_path, monkeypatch):
+    _refuse_solving(monkeypatch)
     (tmp_path / "f").write_text("x")
     ckpt = tmp_path / "c.npz"
     cases = [
@@ -173,9 +185,7 @@ def test_cli_refuses_bad_outputs_before_the_solve(capsys, tmp_path, monkeypatch)
 
 
 def test_cli_refuses_bad_monte_carlo_options_before_the_solve(capsys, monkeypatch):
-    import stochplan_jax._sweep as sweep
-
-    monkeypatch.setattr(sweep, "solve", lambda *a, **k: pytest.fail("solved before refusing"))
+    _refuse_solving(monkeypatch)
     cases = [
         (["--paths", 11, "--antithetic"], "`--paths` must be even with `--antithetic`"),
         (["--paths", 10, "--dt", 100], "`--dt` must not exceed any stage's length"),
