@@ -18,7 +18,9 @@ from ._custom_types import is_function
 from ._problem import Problem
 
 
-def violations(problem: Problem, xp=jnp) -> tuple[Bool[Array, " V"], tuple[str, ...]]:
+def violations(
+    problem: Problem, xp=jnp
+) -> tuple[Bool[Array, " V"] | Bool[np.ndarray, " V"], tuple[str, ...]]:
     """Every value condition a problem must meet, and a message for each.
 
     The same conditions as the constructors: finite leaves, strictly increasing times,
