@@ -72,23 +72,28 @@ _WEIGHT_RCOND = 1e-10
 _WEIGHT_RCOND_AT_FAILURE = 1e-6
 
 
-def _weight_is_indefinite(
-    s: Scalar, y: Float[Array, " size"], args: tuple, rcond=_WEIGHT_RCOND, **kwargs
-):
-    """Whether $M(P) = R + \\Lambda(P)$ is not positive definite at normalised time `s`.
+def _weight_margin(s: Scalar, y: Float[Array, " size"], args: tuple) -> Scalar:
+    """The smallest eigenvalue of $M(P) = R + \\Lambda(P)$ over $|R| + |\\Lambda(P)|$ at `s`.
 
-    A `diffrax.Event` condition (it stops the sweep on the first accepted step where it
-    holds) and the check at the stage's ends.
+    NaN-free: a non-finite $M$ gives $-\\infty$.
     """
     source, n1, p, t_start, length = args
-    del kwargs
     c = source(t_start + s * length)
-    Ph = unpack_riccati(jax.lax.stop_gradient(y), n1, p)[0]
-    M = c.control_weight(Ph[:-1, :-1])
-    scale = jnp.linalg.norm(c.R) + jnp.linalg.norm(M - c.R)
-    eig = jnp.linalg.eigvalsh(M)
-    ok = jnp.all(jnp.isfinite(eig)) & (eig[0] > rcond * scale)
-    return ~ok
+    # a yes/no test: keep eigvalsh's derivative (undefined at repeated eigenvalues) out
+    Ph = unpack_riccati(y, n1, p)[0]
+    R, M = jax.lax.stop_gradient((c.R, c.control_weight(Ph[:-1, :-1])))
+    scale = jnp.linalg.norm(R) + jnp.linalg.norm(M - R)
+    finite = jnp.all(jnp.isfinite(M))
+    eig = jnp.linalg.eigvalsh(jnp.where(finite, M, jnp.eye(M.shape[0], dtype=M.dtype)))
+    margin = eig[0] / jnp.where(scale > 0, scale, 1.0)
+    return jnp.where(finite & (scale > 0), margin, -jnp.inf)
+
+
+def _weight_is_indefinite(s: Scalar, y: Float[Array, " size"], args: tuple, **kwargs):
+    """Whether $M(P)$ is not positive definite at normalised time `s`: the condition of
+    the `diffrax.Event` that stops the sweep on the first accepted step where it holds."""
+    del kwargs
+    return ~(_weight_margin(s, y, args) > _WEIGHT_RCOND)
 
 
 def _gramian_is_singular(W: Float[Array, "p p"], V: Float[Array, " p"]):
@@ -173,17 +178,15 @@ def sweep_stage(
     result = RESULTS.promote(sol.result)
     indefinite = jnp.asarray(False)
     if weighted:
+        # at the stage's end, where the sweep stopped, and after a failed solve whose
+        # M was nearly singular where it stopped
+        last = _weight_margin(jnp.zeros_like(one), sol.ys[-1], args)
+        failed = (result != RESULTS.successful) & (result != RESULTS.event_occurred)
         indefinite = (
             (result == RESULTS.event_occurred)
-            | _weight_is_indefinite(one, y0, args)
-            | _weight_is_indefinite(jnp.zeros_like(one), sol.ys[-1], args)
-            | (
-                (result != RESULTS.successful)
-                & (result != RESULTS.event_occurred)
-                & _weight_is_indefinite(
-                    jnp.zeros_like(one), sol.ys[-1], args, _WEIGHT_RCOND_AT_FAILURE
-                )
-            )
+            | ~(_weight_margin(one, y0, args) > _WEIGHT_RCOND)
+            | ~(last > _WEIGHT_RCOND)
+            | (failed & ~(last > _WEIGHT_RCOND_AT_FAILURE))
         )
         result = RESULTS.where(result == RESULTS.event_occurred, RESULTS.successful, result)
         if options.throw:
