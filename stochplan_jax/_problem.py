@@ -12,6 +12,7 @@ $w |C X(t_{k+1}) - \\beta|^2$.
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from ._checks import (
@@ -178,14 +179,19 @@ class Stage(eqx.Module):
         self.H = None if H is None else as_coefficient(H, "H")
         self.G0 = None if G0 is None else as_coefficient(G0, "G0")
         d = _noise_dimension(self.t1, n, m, G, self.H, self.G0)
+        # built in numpy and put on the device (jnp.zeros would compile a small program
+        # for every new shape)
         defaults = {
-            "G": jnp.zeros((n, n, d), dtype),
-            "Q": jnp.zeros((n, n), dtype),
-            "S": jnp.zeros((n, m), dtype),
-            "R": jnp.eye(m, dtype=dtype),
-            "q": jnp.zeros((n,), dtype),
-            "r": jnp.zeros((m,), dtype),
-            "rho": jnp.zeros((), dtype),
+            name: jnp.asarray(value)
+            for name, value in {
+                "G": np.zeros((n, n, d), dtype),
+                "Q": np.zeros((n, n), dtype),
+                "S": np.zeros((n, m), dtype),
+                "R": np.eye(m, dtype=dtype),
+                "q": np.zeros((n,), dtype),
+                "r": np.zeros((m,), dtype),
+                "rho": np.zeros((), dtype),
+            }.items()
         }
         given = {"G": G, "Q": Q, "S": S, "R": R, "q": q, "r": r, "rho": rho}
         for name, value in given.items():

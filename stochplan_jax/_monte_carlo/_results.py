@@ -5,9 +5,10 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
-from .._custom_types import Scalar
+from .._custom_types import Scalar, is_concrete
 from ._chunks import ChunkSums, Shifts
 from ._layout import Layout
 from ._statistics import Estimate, estimate
@@ -89,7 +90,9 @@ class RunRecord(eqx.Module):
 def _output(e: Estimate, n: int, stage):
     if stage.constraint is None:
         return None
-    return (e.mean[n:], e.mean_stderr[n:], e.cov[n:, n:], e.var_stderr[n:])
+    return tuple(
+        jnp.asarray(x) for x in (e.mean[n:], e.mean_stderr[n:], e.cov[n:, n:], e.var_stderr[n:])
+    )
 
 
 def _functional_values(problem, functionals, sc: Estimate) -> dict:
@@ -99,7 +102,10 @@ def _functional_values(problem, functionals, sc: Estimate) -> dict:
         shape = jax.eval_shape(lambda f=f: f.value(f.init(problem.t0, problem.x0))).shape
         size = math.prod(shape)
         sl = slice(offset, offset + size)
-        values[name] = (sc.mean[sl].reshape(shape), sc.mean_stderr[sl].reshape(shape))
+        values[name] = (
+            jnp.asarray(sc.mean[sl].reshape(shape)),
+            jnp.asarray(sc.mean_stderr[sl].reshape(shape)),
+        )
         offset += size
     return values
 
@@ -126,30 +132,39 @@ def assemble(
 
     The [`MonteCarlo`][].
     """
+    # the estimates are made on the host (numpy: no small program compiled per shape)
+    # and handed back as device arrays; a run being differentiated stays in jnp
+    xp = np if all(is_concrete(x) for x in jax.tree.leaves(total)) else jnp
     n = problem.n
     q = record.layout.units_per_path
-    wp = [estimate(s, q, c) for s, c in zip(total.waypoints, shifts.waypoints, strict=True)]
-    sc = estimate(total.scalars, q, shifts.scalars)
+    wp = [estimate(s, q, c, xp) for s, c in zip(total.waypoints, shifts.waypoints, strict=True)]
+    sc = estimate(total.scalars, q, shifts.scalars, xp)
     outputs = [_output(e, n, stage) for e, stage in zip(wp[1:], problem.stages, strict=True)]
+
+    def stacked(get):
+        return jnp.asarray(xp.stack([get(e) for e in wp]))
+
     return MonteCarlo(
         times=problem.times,
-        mean=jnp.stack([e.mean[:n] for e in wp]),
-        mean_stderr=jnp.stack([e.mean_stderr[:n] for e in wp]),
-        cov=jnp.stack([e.cov[:n, :n] for e in wp]),
-        var_stderr=jnp.stack([e.var_stderr[:n] for e in wp]),
+        mean=stacked(lambda e: e.mean[:n]),
+        mean_stderr=stacked(lambda e: e.mean_stderr[:n]),
+        cov=stacked(lambda e: e.cov[:n, :n]),
+        var_stderr=stacked(lambda e: e.var_stderr[:n]),
         output_mean=tuple(o and o[0] for o in outputs),
         output_mean_stderr=tuple(o and o[1] for o in outputs),
         output_cov=tuple(o and o[2] for o in outputs),
         output_var_stderr=tuple(o and o[3] for o in outputs),
         residuals=tuple(
-            None if s.constraint is None else o[0] - s.constraint.alpha
+            None
+            if s.constraint is None
+            else jnp.asarray(xp.asarray(o[0]) - xp.asarray(s.constraint.alpha))
             for o, s in zip(outputs, problem.stages, strict=True)
         ),
-        cost_mean=sc.mean[0],
-        cost_stderr=sc.mean_stderr[0],
-        cost_var=sc.cov[0, 0],
+        cost_mean=jnp.asarray(sc.mean[0]),
+        cost_stderr=jnp.asarray(sc.mean_stderr[0]),
+        cost_var=jnp.asarray(sc.cov[0, 0]),
         functionals=_functional_values(problem, record.functionals, sc),
-        step_sizes=jnp.stack([t.h for t in tables]),
+        step_sizes=jnp.asarray(xp.stack([xp.asarray(t.h) for t in tables])),
         paths=saved,
         steps=record.steps,
         n_paths=record.layout.n_paths,

@@ -31,7 +31,7 @@ from ._checks import (
     positive_int,
 )
 from ._chunks import ChunkSpec, ChunkSums, RunInputs, noise_free, saved_run
-from ._devices import chunk_runner, jitted
+from ._devices import chunk_runner, host, jitted
 from ._engine.base import AbstractEngine
 from ._engine.euler import EulerMaruyama
 from ._functionals import AbstractPathFunctional
@@ -152,10 +152,13 @@ def monte_carlo(
     inputs = dataclasses.replace(inputs, shifts=shifts)
 
     # -- the chunk loop, resumable from a checkpoint
+    # the host sums the chunks in numpy (no small program compiled per leaf's shape); a
+    # run being differentiated sums in jnp
     dtype = problem.x0.dtype
+    xp = jnp if traced else np
     total = ChunkSums(
-        waypoints=tuple(zero_sums(c.shape[0], dtype) for c in shifts.waypoints),
-        scalars=zero_sums(shifts.scalars.shape[0], dtype),
+        waypoints=tuple(zero_sums(c.shape[0], dtype, xp) for c in shifts.waypoints),
+        scalars=zero_sums(shifts.scalars.shape[0], dtype, xp),
     )
     start, meta = 0, None
     if checkpoint is not None:
@@ -184,13 +187,13 @@ def monte_carlo(
             loaded = _checkpoint.load(checkpoint, total, meta, lay.n_chunks, units_after)
         if loaded is not None:
             total, start = loaded
-            total = jax.tree.map(jnp.asarray, total)
     run_chunk = chunk_runner(inputs, spec, devices)
     bar = _progress(progress, lay, start)
     try:
         for i in range(start, lay.n_chunks):
             ids = np.arange(i * lay.chunk_blocks, (i + 1) * lay.chunk_blocks)
-            total = jax.tree.map(jnp.add, total, run_chunk(ids))
+            sums = run_chunk(ids)
+            total = jax.tree.map(xp.add, total, sums if traced else host(sums))
             if checkpoint is not None and jax.process_index() == 0:
                 _checkpoint.save(checkpoint, total, i + 1, meta)
             if bar is not None:

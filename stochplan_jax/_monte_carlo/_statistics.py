@@ -10,9 +10,11 @@ devices (up to the rounding of a sum's order).
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
-from .._custom_types import Scalar
+# host arrays (numpy) or device arrays: the host accumulates and estimates in numpy
+_Host = Array | np.ndarray
 
 
 class Sums(eqx.Module):
@@ -25,12 +27,12 @@ class Sums(eqx.Module):
     leaf by leaf (`jax.tree.map(jnp.add, a, b)`, or `psum` across devices).
     """
 
-    units: Scalar
-    s1: Float[Array, " k"]
-    s2: Float[Array, "k k"]
-    s11: Float[Array, "k k"]
-    s22: Float[Array, " k"]
-    s12: Float[Array, " k"]
+    units: Float[_Host, ""]
+    s1: Float[_Host, " k"]
+    s2: Float[_Host, "k k"]
+    s11: Float[_Host, "k k"]
+    s22: Float[_Host, " k"]
+    s12: Float[_Host, " k"]
 
 
 def unit_sums(d: Float[Array, "k q U"], mask: Float[Array, " U"]) -> Sums:
@@ -58,10 +60,14 @@ def unit_sums(d: Float[Array, "k q U"], mask: Float[Array, " U"]) -> Sums:
     )
 
 
-def zero_sums(k: int, dtype) -> Sums:
-    """Empty [`Sums`][] for a quantity of size `k`."""
-    z1, z2 = jnp.zeros((k,), dtype), jnp.zeros((k, k), dtype)
-    return Sums(jnp.zeros((), dtype), z1, z2, z2, z1, z1)
+def zero_sums(k: int, dtype, xp=np) -> Sums:
+    """Empty [`Sums`][] for a quantity of size `k`, as `xp` arrays.
+
+    The host adds each chunk's sums to them in numpy (the default: no small program is
+    compiled per leaf's shape); a run being differentiated passes `xp=jax.numpy`.
+    """
+    z1, z2 = xp.zeros((k,), dtype), xp.zeros((k, k), dtype)
+    return Sums(xp.zeros((), dtype), z1, z2, z2, z1, z1)
 
 
 class Estimate(eqx.Module):
@@ -74,13 +80,13 @@ class Estimate(eqx.Module):
     - `var_stderr`: the standard error of the diagonal of `cov`, by the delta method.
     """
 
-    mean: Float[Array, " k"]
-    mean_stderr: Float[Array, " k"]
-    cov: Float[Array, "k k"]
-    var_stderr: Float[Array, " k"]
+    mean: Float[_Host, " k"]
+    mean_stderr: Float[_Host, " k"]
+    cov: Float[_Host, "k k"]
+    var_stderr: Float[_Host, " k"]
 
 
-def estimate(s: Sums, q: int, shift: Float[Array, " k"]) -> Estimate:
+def estimate(s: Sums, q: int, shift: Float[_Host, " k"], xp=np) -> Estimate:
     """The [`Estimate`][] of sums `s` of a quantity shifted by `shift`.
 
     **Arguments:**
@@ -88,24 +94,29 @@ def estimate(s: Sums, q: int, shift: Float[Array, " k"]) -> Estimate:
     - `s`: the accumulated sums.
     - `q`: paths per unit (1, or 2 with antithetic pairs).
     - `shift`: the value subtracted from each sample.
+    - `xp`: numpy (the default: on the host, where jnp would compile one small program
+      per operation and shape), or `jax.numpy` for a run being differentiated.
 
     **Returns:**
 
     The [`Estimate`][].
     """
-    U = s.units
+    U, s1, s2, s11, s22, s12 = (xp.asarray(x) for x in (s.units, s.s1, s.s2, s.s11, s.s22, s.s12))
     N = q * U
-    m = s.s1 / U
-    var_a = (jnp.diag(s.s11) - U * m * m) / (U - 1)
-    cov = (q * s.s2 - N * jnp.outer(m, m)) / (N - 1)
-    B = jnp.diag(s.s2)  # sum over units of the unit average of d^2
-    Bm = B / U
-    var_b = (s.s22 - U * Bm * Bm) / (U - 1)
-    cov_ab = (s.s12 - U * m * Bm) / (U - 1)
-    var_var = (var_b - 4 * m * cov_ab + 4 * m * m * var_a) / U
-    return Estimate(
-        mean=shift + m,
-        mean_stderr=jnp.sqrt(jnp.clip(var_a, 0) / U),
-        cov=0.5 * (cov + cov.T),
-        var_stderr=jnp.sqrt(jnp.clip(var_var, 0)) * N / (N - 1),
-    )
+    # one unit has no spread: its standard errors are NaN (reported as such, or as null
+    # with the reason in JSON), as jnp gives them, without numpy's warnings
+    with np.errstate(divide="ignore", invalid="ignore"):
+        m = s1 / U
+        var_a = (xp.diag(s11) - U * m * m) / (U - 1)
+        cov = (q * s2 - N * xp.outer(m, m)) / (N - 1)
+        B = xp.diag(s2)  # sum over units of the unit average of d^2
+        Bm = B / U
+        var_b = (s22 - U * Bm * Bm) / (U - 1)
+        cov_ab = (s12 - U * m * Bm) / (U - 1)
+        var_var = (var_b - 4 * m * cov_ab + 4 * m * m * var_a) / U
+        return Estimate(
+            mean=xp.asarray(shift) + m,
+            mean_stderr=xp.sqrt(xp.clip(var_a, 0, None) / U),
+            cov=0.5 * (cov + cov.T),
+            var_stderr=xp.sqrt(xp.clip(var_var, 0, None)) * N / (N - 1),
+        )

@@ -27,7 +27,7 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 from .._augmented import coefficient_source
 from .._monte_carlo._checks import check_dt, check_key
 from .._monte_carlo._chunks import block_keys, group
-from .._monte_carlo._devices import jitted
+from .._monte_carlo._devices import host, jitted
 from .._monte_carlo._engine.euler import EulerMaruyama
 from .._monte_carlo._layout import BLOCK
 from .._monte_carlo._statistics import estimate, unit_sums, zero_sums
@@ -286,19 +286,19 @@ def reselect_route(
     run = jitted(_chunk, device, static_argnums=())
     for i in range(0, n_blocks, chunk_blocks):
         ids = jnp.arange(i, min(i + chunk_blocks, n_blocks))
-        total = jax.tree.map(jnp.add, total, run(pair, key, ids, shift, int(n_paths)))
+        total = jax.tree.map(np.add, total, host(run(pair, key, ids, shift, int(n_paths))))
     est = estimate(total, 1, shift)
     fb_x, ol_x, nodes = jitted(_saved, device, static_argnums=())(pair, key)
     times = np.concatenate([np.asarray(t.ts) for t in tables] + [[float(route.stages[-1].t1)]])
     return RouteMonteCarlo(
         open_loop_value=jnp.asarray(result.value),
-        open_loop_mean=est.mean[1],
-        open_loop_stderr=est.mean_stderr[1],
-        feedback_mean=est.mean[0],
-        feedback_stderr=est.mean_stderr[0],
-        difference_mean=est.mean[2],
-        difference_stderr=est.mean_stderr[2],
-        switched=est.mean[3],
+        open_loop_mean=jnp.asarray(est.mean[1]),
+        open_loop_stderr=jnp.asarray(est.mean_stderr[1]),
+        feedback_mean=jnp.asarray(est.mean[0]),
+        feedback_stderr=jnp.asarray(est.mean_stderr[0]),
+        difference_mean=jnp.asarray(est.mean[2]),
+        difference_stderr=jnp.asarray(est.mean_stderr[2]),
+        switched=jnp.asarray(est.mean[3]),
         times=jnp.asarray(times),
         paths=jnp.moveaxis(fb_x[..., :save], -1, 0),
         open_loop_paths=jnp.moveaxis(ol_x[..., :save], -1, 0),
