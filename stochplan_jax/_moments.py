@@ -22,6 +22,7 @@ from ._augmented import coefficient_source, hat, hat_output
 from ._checks import concrete_numpy
 from ._closed_loop import closed_loop, noise_map
 from ._custom_types import ArrayLike, Scalar, as_float_array
+from ._jit import filter_jit
 from ._ode_options import ODEOptions
 from ._policies import AbstractPolicy, Optimal, Replanning, check_policy
 from ._runs import runs as _runs
@@ -206,7 +207,7 @@ def moments(
     return _moments(plan, ts, options, policy)
 
 
-@eqx.filter_jit
+@filter_jit
 def _moments(plan: Plan, ts, options: ODEOptions, policy: AbstractPolicy) -> Moments:
     problem = plan.problem
     n, dtype = problem.n, problem.x0.dtype

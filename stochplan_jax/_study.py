@@ -7,6 +7,7 @@ import jax
 import numpy as np
 from jaxtyping import PyTree
 
+from ._jit import filter_jit
 from ._problem import Problem
 
 
@@ -66,7 +67,7 @@ def study(
     return _study(fn, problem, where, values, batch_size)
 
 
-@eqx.filter_jit
+@filter_jit
 def _study(fn, problem, where, values, batch_size):
     def one(v):
         return fn(eqx.tree_at(where, problem, v))

@@ -10,6 +10,7 @@ from jaxtyping import Array, Float
 from ._augmented import coefficient_source, hat, hat_output
 from ._checks import concrete_numpy
 from ._custom_types import Scalar, is_concrete
+from ._jit import filter_jit
 from ._ode_options import ODEOptions
 from ._problem import Problem, Stage
 from ._runs import runs as _runs
@@ -235,7 +236,7 @@ _SINGULAR_MESSAGE = (
 )
 
 
-def _penalty_matrix(stage: Stage, n: int, dtype) -> Float[Array, "n+1 n+1"]:
+def _penalty_matrix(stage: Stage, n: int, dtype) -> Float[Array, "n1 n1"]:
     """$w \\hat C(\\beta)^T \\hat C(\\beta)$, or zero without a penalty."""
     if stage.penalty is None:
         return jnp.zeros((n + 1, n + 1), dtype)
@@ -374,7 +375,7 @@ def _check_precision(problem: Problem, stepsize_controller) -> None:
         )
 
 
-@eqx.filter_jit
+@filter_jit
 def _solve(problem: Problem, options: ODEOptions, formulation: str, failed, messages) -> Plan:
     invalid = None
     if failed is not None:  # traced values: the constructors' checks, at run time

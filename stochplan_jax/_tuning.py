@@ -10,6 +10,7 @@ import optax
 from jaxtyping import Array, Float, PyTree
 
 from ._custom_types import Scalar
+from ._jit import filter_jit
 from ._parametrisations import (
     AbstractParametrisation,
     Unconstrained,
@@ -141,7 +142,7 @@ class _Spec(eqx.Module):
         return eqx.tree_at(self.where, problem, self.values(u))
 
 
-@eqx.filter_jit
+@filter_jit
 def _step(problem, objective, spec, optimizer, u, state):
     """Objective and gradient at `u`, and the optimiser's next `u` (compiled once)."""
     value, grad = jax.value_and_grad(lambda v: objective(spec.substitute(problem, v)))(u)

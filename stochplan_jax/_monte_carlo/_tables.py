@@ -21,6 +21,7 @@ from .._augmented import CoefficientSource, coefficient_source
 from .._checks import concrete_numpy
 from .._closed_loop import ClosedLoop, closed_loop
 from .._custom_types import Scalar, is_function
+from .._jit import filter_jit
 from .._policies import AbstractPolicy, Optimal, Replanning
 from .._solution import Plan, StageSolution
 
@@ -231,7 +232,7 @@ def stage_tables(
     return _plan_tables(plan, tuple(steps), patterns, policy)
 
 
-@eqx.filter_jit
+@filter_jit
 def _plan_tables(
     plan: Plan, steps: tuple[int, ...], patterns: tuple, policy: AbstractPolicy
 ) -> tuple[StageTable, ...]:

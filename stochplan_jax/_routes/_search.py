@@ -28,6 +28,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from .._augmented import hat
+from .._jit import filter_jit
 from .._ode_options import ODEOptions
 from .._problem import Problem
 from .._sweep import solve
@@ -247,7 +248,7 @@ def _where(problem):
     return tuple(leaves)
 
 
-@eqx.filter_jit
+@filter_jit
 def _brute_chunk(problem, values, options: ODEOptions):
     def one(v):
         plan = solve(

@@ -11,7 +11,6 @@ sweep of [`stochplan_jax.solve`][] does at that waypoint (`_sweep.terminal_value
 import dataclasses
 
 import diffrax as dfx
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,6 +18,7 @@ from jaxtyping import Array, Float
 
 from .._augmented import coefficients
 from .._closed_loop import closed_loop
+from .._jit import filter_jit
 from .._ode_options import ODEOptions
 from .._problem import Stage
 from .._solution import RESULTS
@@ -82,7 +82,7 @@ def _one_stage(stage: Stage, t_start, alpha, Pi, options: ODEOptions):
     return st, sweep_stage(st, t_start, y1, True, options, (0, ("",), ("",)))
 
 
-@eqx.filter_jit
+@filter_jit
 def _forms(stage, t_start, alphas, terminals, options):
     def one(alpha, Pi):
         sol = _one_stage(stage, t_start, alpha, Pi, options)[1]
@@ -119,7 +119,7 @@ def stage_forms(
     return np.asarray(forms), np.asarray(failed)
 
 
-@eqx.filter_jit
+@filter_jit
 def _loop_tables(stage, t_start, alphas, terminals, options, grid):
     options = dataclasses.replace(options, dense=True)
 

@@ -1,0 +1,50 @@
+"""The library's `filter_jit`: equinox's, with XLA options for its small-matrix programs."""
+
+import functools
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+# XLA:CPU's newer (MLIR) fusion emitters take about twice as long as its older loop
+# emitters to compile the sweep's and the moments' programs (while loops of many small
+# fusions over matrices of a few rows), and the programs run no faster for them: see
+# benchmarks/README.md ("Compilation").
+CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+
+def _inside_a_transform(args, kwargs) -> bool:
+    """Whether a call is being traced: a tracer among its arguments, or inside `jax.jit`.
+
+    JAX takes compiler options on a top-level `jit` only; a nested one (under `jit`,
+    `grad` or `vmap` of traced values) must be plain.
+    """
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kwargs))):
+        return True
+    # inside a jit trace, even an operation on constants gives a tracer
+    return isinstance(jnp.zeros(()) + 0, jax.core.Tracer)
+
+
+def filter_jit(fn: Callable) -> Callable:
+    """`equinox.filter_jit(fn)`, compiled with [`CPU_COMPILER_OPTIONS`][] when called at
+    the top level on a CPU backend (and plainly inside a transform or elsewhere).
+
+    **Arguments:**
+
+    - `fn`: the function, as for `equinox.filter_jit`.
+
+    **Returns:**
+
+    The wrapped function.
+    """
+    tuned = eqx.filter_jit(fn, compiler_options=CPU_COMPILER_OPTIONS)
+    plain = eqx.filter_jit(fn)
+
+    @functools.wraps(fn)
+    def call(*args, **kwargs):
+        if jax.default_backend() == "cpu" and not _inside_a_transform(args, kwargs):
+            return tuned(*args, **kwargs)
+        return plain(*args, **kwargs)
+
+    return call
