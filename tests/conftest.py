@@ -16,13 +16,12 @@ jax.config.update("jax_num_cpu_devices", 2)
 # and dataclass of the library at run time (with beartype). The import hook must be in
 # place before anything imports `stochplan_jax`: conftest is imported first.
 STRICT = os.environ.get("STOCHPLAN_STRICT", "") == "1"
-# Not instrumented yet, being rewritten (issue 14), and their annotations need changes
-# first: symbolic dimensions such as "n+1" or "T+1" whose names no earlier argument or
-# field binds (jaxtyping cannot evaluate them), `Coefficient` on constructor arguments
-# that take numpy arrays and lists. For the same reason no test of the Monte Carlo
-# engine, of routes, of the demo or of the docs' examples is marked `strict` (the Monte
-# Carlo engine also relies on implicit rank promotion).
-UNCHECKED = ("stochplan_jax._sweep", "stochplan_jax._monte_carlo", "stochplan_jax._routes")
+# Not instrumented yet: the Monte Carlo and route families, whose annotations need
+# changes first (symbolic dimensions such as "T+1" or "n+1" whose names no earlier
+# argument or field binds, which jaxtyping cannot evaluate). For the same reason no test of the Monte Carlo engine, of routes, of the
+# demo or of the docs' examples is marked `strict` (the Monte Carlo engine also relies
+# on implicit rank promotion). The sweep (`_sweep`) is checked.
+UNCHECKED = ("stochplan_jax._monte_carlo", "stochplan_jax._routes")
 
 
 def _checked_modules() -> list[str]:
