@@ -247,14 +247,19 @@ class _PathByPath(sp.AbstractEngine):
                 lam = None if tb.multiplier_map is None else jnp.concatenate([x, ones], 1) @ tb.multiplier_map.T
             elif lam is not None:
                 lam = lam[:, : tb.F.shape[-1] - x0.shape[0] - 1]
-            for j in range(tb.ts.shape[0]):
+            def one_step(carry, table_step, tb=tb, lam=lam):
+                x, cost, step = carry
+                F, cost_matrix = table_step
                 z = jnp.concatenate([x] + ([] if lam is None or lam.shape[1] == 0 else [lam]) + [ones], 1)
-                cost = cost + tb.h * jnp.einsum("pa,ab,pb->p", z, tb.cost[j], z)
-                dx = tb.h * z @ tb.F[j].T
+                cost = cost + tb.h * jnp.einsum("pa,ab,pb->p", z, cost_matrix, z)
+                dx = tb.h * z @ F.T
                 if keys is not None:
-                    dZ = jax.vmap(lambda k, s=step, d=tb.G.shape[-1]: jax.random.normal(jax.random.fold_in(k, s), (block, d)))(keys)
+                    dZ = jax.vmap(lambda k, d=tb.G.shape[-1]: jax.random.normal(jax.random.fold_in(k, step), (block, d)))(keys)
                     dx = dx + jnp.sqrt(tb.h) * jnp.einsum("pi,iac,pc->pa", x, tb.G, dZ.reshape(n_paths, -1))
-                x, step = x + dx, step + 1
+                return (x + dx, cost, step + 1), None
+
+            # one traced step per stage (a Python loop over the steps would be unrolled)
+            (x, cost, step), _ = jax.lax.scan(one_step, (x, cost, jnp.asarray(step)), (tb.F, tb.cost))
             if tb.penalty is not None:
                 res = x @ tb.penalty.C.T - tb.penalty.beta
                 cost = cost + tb.penalty.weight * jnp.sum(res * res, axis=1)
