@@ -183,3 +183,24 @@ def test_moments_jit_and_vmap(robot):
     )(ws)
     looped = [float(sp.solve(eqx.tree_at(lambda p: p.stages[0].penalty.weight, robot, w)).value) for w in ws]
     np.testing.assert_allclose(batched, looped, rtol=1e-10)
+
+
+@pytest.mark.strict
+def test_the_librarys_jit_takes_its_compiler_options_at_the_top_level_only():
+    # JAX refuses compiler options on a nested jit: inside any transform, or inside a
+    # jit whose arguments are all concrete (a closed-over constant), the plain one runs
+    from stochplan_jax._jit import filter_jit
+
+    f = filter_jit(lambda x: jnp.sin(x) * x)
+    x = jnp.array([0.3, 1.1])
+    expected = np.sin(np.asarray(x)) * np.asarray(x)
+    np.testing.assert_allclose(f(x), expected, rtol=1e-15)
+    np.testing.assert_allclose(jax.jit(lambda: f(x))(), expected, rtol=1e-15)
+    np.testing.assert_allclose(jax.jit(f)(x), expected, rtol=1e-15)
+    np.testing.assert_allclose(jax.vmap(f)(x[:, None])[:, 0], expected, rtol=1e-15)
+    derivative = np.cos(np.asarray(x)) * np.asarray(x) + np.sin(np.asarray(x))
+    np.testing.assert_allclose(jax.grad(lambda y: f(y).sum())(x), derivative, rtol=1e-14)
+    np.testing.assert_allclose(jax.jacfwd(f)(x).diagonal(), derivative, rtol=1e-14)
+    # concrete arguments under grad of something else: the top-level one, and right
+    g = jax.grad(lambda s: s * f(x).sum())(2.0)
+    np.testing.assert_allclose(g, expected.sum(), rtol=1e-15)
