@@ -14,11 +14,19 @@ import jax.numpy as jnp
 CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 
-def _inside_a_transform(args, kwargs) -> bool:
+def inside_a_transform(args, kwargs) -> bool:
     """Whether a call is being traced: a tracer among its arguments, or inside `jax.jit`.
 
     JAX takes compiler options on a top-level `jit` only; a nested one (under `jit`,
     `grad` or `vmap` of traced values) must be plain.
+
+    **Arguments:**
+
+    - `args`, `kwargs`: the call's arguments (any pytrees).
+
+    **Returns:**
+
+    True if the call must use a plain `jit`.
     """
     if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kwargs))):
         return True
@@ -43,7 +51,7 @@ def filter_jit(fn: Callable) -> Callable:
 
     @functools.wraps(fn)
     def call(*args, **kwargs):
-        if jax.default_backend() == "cpu" and not _inside_a_transform(args, kwargs):
+        if jax.default_backend() == "cpu" and not inside_a_transform(args, kwargs):
             return tuned(*args, **kwargs)
         return plain(*args, **kwargs)
 

@@ -7,6 +7,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from .._jit import inside_a_transform
 from ._chunks import ChunkSpec, RunInputs, chunk_sums
 
 
@@ -21,11 +22,6 @@ def compiler_options(devices):
 
 
 _JITS: dict = {}
-
-
-def is_traced(tree) -> bool:
-    """Whether any leaf of `tree` is a tracer (we are inside a transform)."""
-    return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tree))
 
 
 def split_static(tree):
@@ -44,7 +40,8 @@ def join(arrays, static):
 
 def jitted(fn, devices, static_argnums):
     """`jax.jit(fn)` with [`compiler_options`][], cached; plain `jit` inside a transform
-    (where JAX refuses compiler options on a nested jit).
+    (where JAX refuses compiler options on a nested jit; the same test as the core's
+    `filter_jit`).
 
     The first argument may hold non-array leaves (e.g. coefficients given as Python
     functions): they are split off and passed as static, as `eqx.filter_jit` does.
@@ -61,7 +58,8 @@ def jitted(fn, devices, static_argnums):
 
         def call(first, *rest):
             dynamic, static = split_static(first)
-            return (plain if is_traced(first) else tuned)(dynamic, static, *rest)
+            traced = inside_a_transform((first, *rest), {})
+            return (plain if traced else tuned)(dynamic, static, *rest)
 
         _JITS[key] = call
     return _JITS[key]
