@@ -6,6 +6,7 @@ an efficient frontier ([`stochplan_jax.demo.frontier`][]): one plan and one Mont
 run per target, against the closed form.
 """
 
+import math
 import textwrap
 from collections.abc import Callable
 from pathlib import Path
@@ -97,8 +98,10 @@ class Demo(eqx.Module):
 def _row(label: str, exact: float, mc: float | None = None, se: float | None = None) -> str:
     if mc is None:
         return f"  {label:<34} {exact:>14.6g}"
-    z = (mc - exact) / se if se > 0 else float("nan")
-    return f"  {label:<34} {exact:>14.6g} {mc:>14.6g} +- {se:<10.2g} {z:>+6.2f}"
+    # no z against a standard error of zero or NaN (too few paths to estimate it)
+    usable = se is not None and math.isfinite(se) and se > 0
+    z = f"{(mc - exact) / se:>+6.2f}" if usable else f"{'n/a':>6}"
+    return f"  {label:<34} {exact:>14.6g} {mc:>14.6g} +- {se:<10.2g} {z}"
 
 
 def comparison_table(example, plan: Plan, mom: Moments, mc: MonteCarlo) -> str:
@@ -113,7 +116,8 @@ def comparison_table(example, plan: Plan, mom: Moments, mc: MonteCarlo) -> str:
 
     The table as text: the value, the expected cost, and per waypoint each constrained
     output's residual $E\\{C X\\} - \\alpha$ and variance. The z column is (Monte Carlo
-    minus exact) in standard errors; it includes the Euler scheme's O(dt) bias.
+    minus exact) in standard errors; it includes the Euler scheme's O(dt) bias. It reads
+    n/a where the standard error is zero or not a number (too few paths to estimate it).
     """
     head = f"  {'':<34} {'exact':>14} {'Monte Carlo':>14}    {'std. error':<10} {'z':>6}"
     lines = [

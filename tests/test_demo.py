@@ -139,3 +139,15 @@ def test_demo_portfolio_prints_the_frontier_and_writes_the_figure(tmp_path, caps
     np.testing.assert_allclose(demo.frontier.mid_value, demo.frontier.mid_exact, rtol=1e-9)
     with pytest.raises(ValueError, match="`frontier` must be given for the portfolio"):
         plot.figure(demo.example, demo.moments, demo.monte_carlo)
+
+
+def test_z_column_is_na_without_a_usable_standard_error():
+    # `--paths 2`: a variance's standard error can come out 0 or NaN; a z against it
+    # would print as nan or as an absurd number
+    from stochplan_jax.demo import _row
+
+    assert _row("cost", 1.0, 1.5, 0.25).split()[-1] == "+2.00"
+    for se in (0.0, float("nan"), float("inf")):
+        row = _row("cost", 1.0, 1.5, se)
+        assert row.split()[-1] == "n/a"
+    assert _row("value", 1.0).split() == ["value", "1"]
