@@ -16,11 +16,12 @@ jax.config.update("jax_num_cpu_devices", 2)
 # and dataclass of the library at run time (with beartype). The import hook must be in
 # place before anything imports `stochplan_jax`: conftest is imported first.
 STRICT = os.environ.get("STOCHPLAN_STRICT", "") == "1"
-# Not instrumented yet: the Monte Carlo and route families, whose annotations need
-# changes first (symbolic dimensions such as "T+1" or "n+1" whose names no earlier
-# argument or field binds, which jaxtyping cannot evaluate). For the same reason no test of the Monte Carlo engine, of routes, of the
-# demo or of the docs' examples is marked `strict` (the Monte Carlo engine also relies
-# on implicit rank promotion). The sweep (`_sweep`) is checked.
+# Not instrumented yet: the Monte Carlo and route families. With them instrumented, the
+# robot's Monte Carlo run passes, but parts of both still need changes: a symbolic
+# dimension ("N-k") whose names no earlier argument binds, implicit int/float and rank
+# promotion in the route search, and `Beam(width=None)`. For the same reason no test of
+# the Monte Carlo engine, of routes, of the demo or of the docs' examples is marked
+# `strict`. The sweep (`_sweep`) is checked.
 UNCHECKED = ("stochplan_jax._monte_carlo", "stochplan_jax._routes")
 
 

@@ -8,7 +8,7 @@ recorded relative to the noise-free path's value (the shift, see `_statistics`).
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int, PRNGKeyArray
+from jaxtyping import Array, Float, Int, Key, PRNGKeyArray
 
 from ._engine.base import AbstractEngine, SimulatedPaths
 from ._layout import BLOCK
@@ -31,7 +31,7 @@ class RunInputs(eqx.Module):
     x0: Float[Array, " n"]
     t0: Float[Array, ""]
     tables: tuple[StageTable, ...]
-    outputs: tuple[Float[Array, "p n"] | None, ...]  # C_k of each stage's constraint
+    outputs: tuple[Float[Array, "_ n"] | None, ...]  # C_k of each stage's constraint (p_k rows)
     shifts: "Shifts"
     key_data: Array
     n_units: Int[Array, ""]
@@ -40,7 +40,7 @@ class RunInputs(eqx.Module):
 class Shifts(eqx.Module):
     """The noise-free path's quantities: per waypoint `(x, C x)`, and the scalars."""
 
-    waypoints: tuple[Float[Array, " k"], ...]
+    waypoints: tuple[Float[Array, " _"], ...]  # one size per waypoint: n + p_k
     scalars: Float[Array, " s"]
 
 
@@ -51,7 +51,7 @@ class ChunkSums(eqx.Module):
     scalars: Sums
 
 
-def block_keys(key: PRNGKeyArray, block_ids: Int[Array, " b"]) -> PRNGKeyArray:
+def block_keys(key: PRNGKeyArray, block_ids: Int[Array, " b"]) -> Key[Array, " b"]:
     """The key of each block: `fold_in(key, b)` (the library's one keying of paths)."""
     return jax.vmap(lambda b: jax.random.fold_in(key, b))(block_ids)
 
@@ -106,7 +106,7 @@ def chunk_sums(
     out = _simulate(inputs, spec, block_keys(key, block_ids), save=False)
     wps, scalars = quantities(inputs.outputs, out)
     q = spec.units_per_path
-    units = block_ids[:, None] * (BLOCK // q) + jnp.arange(BLOCK // q)
+    units = block_ids[:, None] * (BLOCK // q) + jnp.arange(BLOCK // q)[None, :]
     mask = (units < inputs.n_units).reshape(-1)
     shifts = inputs.shifts
     sums = ChunkSums(

@@ -22,8 +22,8 @@ class SavedPaths(eqx.Module):
     each step), for the first `K` paths of the run.
     """
 
-    t: Float[Array, " T+1"]
-    x: Float[Array, "K T+1 n"]
+    t: Float[Array, " T1"]
+    x: Float[Array, "K T1 n"]
     u: Float[Array, "K T m"]
 
 
@@ -53,11 +53,11 @@ class MonteCarlo(eqx.Module):
     computed over pairs.
     """
 
-    times: Float[Array, " N+1"]
-    mean: Float[Array, "N+1 n"]
-    mean_stderr: Float[Array, "N+1 n"]
-    cov: Float[Array, "N+1 n n"]
-    var_stderr: Float[Array, "N+1 n"]
+    times: Float[Array, " N1"]
+    mean: Float[Array, "N1 n"]
+    mean_stderr: Float[Array, "N1 n"]
+    cov: Float[Array, "N1 n n"]
+    var_stderr: Float[Array, "N1 n"]
     output_mean: tuple
     output_mean_stderr: tuple
     output_cov: tuple

@@ -11,7 +11,7 @@ devices (up to the rounding of a sum's order).
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, Bool, Float
 
 # host arrays (numpy) or device arrays: the host accumulates and estimates in numpy
 _Host = Array | np.ndarray
@@ -35,13 +35,13 @@ class Sums(eqx.Module):
     s12: Float[_Host, " k"]
 
 
-def unit_sums(d: Float[Array, "k q U"], mask: Float[Array, " U"]) -> Sums:
+def unit_sums(d: Float[Array, "k q U"], mask: Bool[Array, " U"] | Float[Array, " U"]) -> Sums:
     """The [`Sums`][] of `d`, grouped as `q` paths per unit, over the units with mask 1.
 
     **Arguments:**
 
     - `d`: the shifted quantity per path, with the `q` paths of each unit on axis 1.
-    - `mask`: 1 for the units that count, 0 for padding.
+    - `mask`: True (or 1) for the units that count, False (0) for padding.
 
     **Returns:**
 

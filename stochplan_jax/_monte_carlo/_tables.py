@@ -30,7 +30,7 @@ class AbstractBranching(eqx.Module):
     """How each path picks a branch of a branched [`stochplan_jax.StageTable`][] at its start."""
 
     @abc.abstractmethod
-    def select(self, xhat: Float[Array, "n+1 P"], previous: Int[Array, " P"]) -> Int[Array, " P"]:
+    def select(self, xhat: Float[Array, "n1 P"], previous: Int[Array, " P"]) -> Int[Array, " P"]:
         """The branch index of every path.
 
         **Arguments:**
@@ -71,7 +71,7 @@ class StagePolicy(eqx.Module):
         """The state-dependent noise matrices at time `t`."""
         return self.source(t).G
 
-    def diffusion(self, t: Scalar, x: Float[Array, " n"], u: Float[Array, " m"]):
+    def diffusion(self, t: Scalar, x: Float[Array, " n"], u: Float[Array, " m"] | None):
         """$\\sigma(x, u) = \\sum_i x_i G_i + \\sum_j u_j H_j + G_0$ at time `t`, `(n, d)`."""
         c = self.source(t)
         b = jnp.einsum("i,iac->ac", x, c.G)
@@ -121,7 +121,7 @@ class StageTable(eqx.Module):
     cost: Float[Array, "steps *B nz nz"]
     cost_end: Float[Array, "*B nz nz"] | None
     G: Float[Array, "..."]
-    multiplier_map: Float[Array, "*B p n+1"] | None
+    multiplier_map: Float[Array, "*B p n1"] | None
     penalty: WaypointPenalty | None
     policy: StagePolicy | None
     branching: AbstractBranching | None

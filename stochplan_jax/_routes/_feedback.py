@@ -71,9 +71,9 @@ class RouteMonteCarlo(eqx.Module):
     difference_mean: Float[Array, ""]
     difference_stderr: Float[Array, ""]
     switched: Float[Array, ""]
-    times: Float[Array, " T+1"]
-    paths: Float[Array, "K T+1 n"]
-    open_loop_paths: Float[Array, "K T+1 n"]
+    times: Float[Array, " T1"]
+    paths: Float[Array, "K T1 n"]
+    open_loop_paths: Float[Array, "K T1 n"]
     nodes: Int[Array, "K N"]
     n_paths: int = eqx.field(static=True)
     dt: float = eqx.field(static=True)
@@ -83,7 +83,7 @@ class _Reselection(AbstractBranching):
     """At a stage's start: the kept tail of least cost-to-go among those valid after
     the node just reached (`feedback`), or the previous tail's own child (open loop)."""
 
-    forms: Float[Array, "T n+1 n+1"]
+    forms: Float[Array, "T n1 n1"]
     allowed: Float[Array, "J T"]  # 0 where tail t may follow node j of the previous stage
     previous_node: Int[Array, " S"]  # the node of each tail of the previous stage
     previous_child: Int[Array, " S"]  # its own continuation among this stage's tails

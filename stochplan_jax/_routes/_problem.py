@@ -11,9 +11,9 @@ $J_0(x_0; j_0, \\ldots, j_{N-1})$ the route search minimises.
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, Float
 
-from .._custom_types import Coefficient, Scalar, as_float_array
+from .._custom_types import ArrayLike, CoefficientLike, Scalar, as_float_array
 from .._problem import Constraint, Penalty, Problem, Stage, checked_stages
 
 
@@ -68,20 +68,20 @@ class RouteStage(eqx.Module):
     def __init__(
         self,
         t1: ArrayLike,
-        A: Coefficient,
-        B: Coefficient,
+        A: CoefficientLike,
+        B: CoefficientLike,
         *,
         C: ArrayLike,
         candidates,
-        G: Coefficient | None = None,
-        H: Coefficient | None = None,
-        G0: Coefficient | None = None,
-        Q: Coefficient | None = None,
-        S: Coefficient | None = None,
-        R: Coefficient | None = None,
-        q: Coefficient | None = None,
-        r: Coefficient | None = None,
-        rho: Coefficient | None = None,
+        G: CoefficientLike | None = None,
+        H: CoefficientLike | None = None,
+        G0: CoefficientLike | None = None,
+        Q: CoefficientLike | None = None,
+        S: CoefficientLike | None = None,
+        R: CoefficientLike | None = None,
+        q: CoefficientLike | None = None,
+        r: CoefficientLike | None = None,
+        rho: CoefficientLike | None = None,
         successors=None,
         weight: ArrayLike | None = None,
     ):

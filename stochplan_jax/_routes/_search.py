@@ -137,7 +137,7 @@ class RouteTails(eqx.Module):
     """
 
     nodes: Int[Array, "T N-k"]
-    forms: Float[Array, "T n+1 n+1"]
+    forms: Float[Array, "T n1 n1"]
     child: Int[Array, " T"]
     after: tuple[tuple[int, ...], ...] = eqx.field(static=True)
 

@@ -94,8 +94,8 @@ def _forms(stage, t_start, alphas, terminals, options):
 def stage_forms(
     stage: Stage,
     t_start,
-    alphas: Float[Array, "B p"],
-    terminals: Float[Array, "B n+1 n+1"],
+    alphas: Float[Array | np.ndarray, "B p"],
+    terminals: Float[Array | np.ndarray, "B n1 n1"],
     options: ODEOptions = ROUTE_OPTIONS,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The cost-to-go forms $\\hat J_k(t_k)$ of one stage for a batch of targets.
@@ -134,8 +134,8 @@ def _loop_tables(stage, t_start, alphas, terminals, options, grid):
 def stage_loop_tables(
     stage: Stage,
     t_start,
-    alphas: Float[Array, "B p"],
-    terminals: Float[Array, "B n+1 n+1"],
+    alphas: Float[Array | np.ndarray, "B p"],
+    terminals: Float[Array | np.ndarray, "B n1 n1"],
     grid: Float[Array, " T"],
     options: ODEOptions = ROUTE_OPTIONS,
 ):

@@ -8,7 +8,7 @@ An engine simulates one group of paths of the closed loop described by a tuple o
 import abc
 
 import equinox as eqx
-from jaxtyping import Array, Float, Int, PRNGKeyArray, PyTree
+from jaxtyping import Array, Float, Int, Key, PyTree
 
 from .._functionals import AbstractPathFunctional
 from .._tables import StageTable
@@ -33,7 +33,7 @@ class SimulatedPaths(eqx.Module):
     cost: Float[Array, " P"]
     values: tuple[PyTree, ...]
     branches: tuple[Int[Array, " P"], ...] | None = None
-    x: Float[Array, "T+1 n P"] | None = None
+    x: Float[Array, "T1 n P"] | None = None
     u: Float[Array, "T m P"] | None = None
 
 
@@ -70,7 +70,7 @@ class AbstractEngine(eqx.Module):
         x0: Float[Array, " n"],
         t0: Float[Array, ""],
         tables: tuple[StageTable, ...],
-        keys: PRNGKeyArray | None,
+        keys: Key[Array, " b"] | None,
         block: int,
         antithetic: bool,
         functionals: tuple[AbstractPathFunctional, ...],

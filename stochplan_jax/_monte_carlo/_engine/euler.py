@@ -11,7 +11,7 @@ then apply entry by entry.
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int, PRNGKeyArray
+from jaxtyping import Array, Float, Int, Key
 
 from .._tables import StageTable
 from .base import AbstractEngine, SimulatedPaths
@@ -25,9 +25,10 @@ def matvec(A: Float[Array, "r k *P"], z: Float[Array, "k P"]) -> Float[Array, "r
     if A.shape[1] > _UNROLL:
         return jnp.einsum("rkp,kp->rp", A, z) if per_path else A @ z
     col = (lambda l: A[:, l]) if per_path else (lambda l: A[:, l, None])
-    out = col(0) * z[0]
+    # row l of z as (1, P): the same rank as the column, no implicit rank promotion
+    out = col(0) * z[0:1]
     for l in range(1, A.shape[1]):
-        out = out + col(l) * z[l]
+        out = out + col(l) * z[l : l + 1]
     return out
 
 
@@ -65,7 +66,7 @@ def noise(G: Float[Array, "k n d"], x: Float[Array, "k P"], dZ: Float[Array, "d 
     return out
 
 
-def normals(keys: PRNGKeyArray, step, d: int, block: int, antithetic: bool, dtype):
+def normals(keys: Key[Array, " b"], step, d: int, block: int, antithetic: bool, dtype):
     """Standard normals `(d, blocks * block)` for one step, drawn per block of paths.
 
     The library's one noise scheme. Block `b`'s normals depend on its key and the
@@ -117,7 +118,7 @@ def _simulate(
     x0: Float[Array, " n"],
     t0,
     tables: tuple[StageTable, ...],
-    keys: PRNGKeyArray | None,
+    keys: Key[Array, " b"] | None,
     block: int,
     antithetic: bool,
     functionals: tuple,
