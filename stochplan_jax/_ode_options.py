@@ -19,6 +19,10 @@ class ODEOptions(eqx.Module):
     - `dt0`: the initial step's magnitude in $t$, or None to let the controller choose.
     - `max_steps`: the most steps per solve (default 4096).
     - `dense`: keep the dense solution of the sweep (the moments ignore it).
+    - `dense_steps`: the length of the sweep's dense buffer (diffrax sizes it by the
+      solve's `max_steps`), or None for `max_steps`. [`stochplan_jax.solve`][] sets it:
+      a stage that fills a shorter buffer is reported, not raised, and the solve is
+      run again with a longer one (see `_dense_buffer.py`).
     - `throw`: raise on a failed solve (and, in the sweep, a singular Gramian); with
       False the failure is reported in a `RESULTS` code.
     """
@@ -32,4 +36,5 @@ class ODEOptions(eqx.Module):
     # Python structure: these choose what is traced, so they are static
     max_steps: int | None = eqx.field(static=True, default=4096)
     dense: bool = eqx.field(static=True, default=True)
+    dense_steps: int | None = eqx.field(static=True, default=None)
     throw: bool = eqx.field(static=True, default=True)

@@ -10,6 +10,7 @@ from jaxtyping import Array, Float
 from ._augmented import coefficient_source, hat, hat_output
 from ._checks import concrete_numpy
 from ._custom_types import Scalar, is_concrete
+from ._dense_buffer import buffer_report, buffer_steps, may_fill, sized_solve
 from ._jit import filter_jit
 from ._ode_options import ODEOptions
 from ._problem import Problem, Stage
@@ -118,6 +119,7 @@ def sweep_stage(
     segment_start: bool,
     options: ODEOptions,
     check: tuple,
+    quiet=False,
 ) -> StageSolution:
     r"""Integrate one stage backward from its end `stage.t1` to `t_start`.
 
@@ -139,6 +141,9 @@ def sweep_stage(
       that is not positive definite somewhere on the stage (checked only with
       control-dependent noise `H`) raises `weight_messages[index]` (the index may be
       traced, inside a scan).
+    - `quiet`: a (traced) bool, true when a later stage filled a dense buffer shorter
+      than `max_steps` (see `_dense_buffer.py`): this stage's values are then
+      meaningless, nothing is raised, and the solve runs again.
 
     **Returns:**
 
@@ -171,12 +176,17 @@ def sweep_stage(
         stepsize_controller=options.stepsize_controller,
         adjoint=options.adjoint,
         event=event,
-        max_steps=options.max_steps,
-        # with H, a lost control weight usually ends in max_steps: raise its real cause
-        throw=options.throw and not weighted,
+        max_steps=buffer_steps(options),
+        # with H, a lost control weight usually ends in max_steps: raise its real cause;
+        # a short dense buffer that fills is reported and the solve retried
+        throw=options.throw and not weighted and not may_fill(options),
     )
     Ph0, Nh0, W0, V0 = unpack_riccati(sol.ys[-1], n1, p)
     result = RESULTS.promote(sol.result)
+    full = may_fill(options) & (result == RESULTS.max_steps_reached)
+    hush = full | quiet  # raise nothing: this sweep is run again with a longer buffer
+    if options.throw and may_fill(options) and not weighted:
+        Ph0 = result.error_if(Ph0, (result != RESULTS.successful) & ~hush)
     indefinite = jnp.asarray(False)
     if weighted:
         # at the stage's end, where the sweep stopped, and after a failed solve whose
@@ -191,8 +201,8 @@ def sweep_stage(
         )
         result = RESULTS.where(result == RESULTS.event_occurred, RESULTS.successful, result)
         if options.throw:
-            Ph0 = eqx.branched_error_if(Ph0, indefinite, check[0], check[2])
-            Ph0 = result.error_if(Ph0, (result != RESULTS.successful) & ~indefinite)
+            Ph0 = eqx.branched_error_if(Ph0, indefinite & ~hush, check[0], check[2])
+            Ph0 = result.error_if(Ph0, (result != RESULTS.successful) & ~indefinite & ~hush)
         result = RESULTS.where(indefinite, RESULTS.control_weight_indefinite, result)
     Jhat = Lam = None
     if segment_start:
@@ -201,13 +211,15 @@ def sweep_stage(
             # a lost control weight makes W meaningless: report that cause alone
             singular = _gramian_is_singular(W0, V0) & ~indefinite
             if options.throw:
-                W0 = eqx.branched_error_if(W0, singular, check[0], check[1])
+                W0 = eqx.branched_error_if(W0, singular & ~hush, check[0], check[1])
             result = RESULTS.where(
                 singular & (result == RESULTS.successful), RESULTS.singular_gramian, result
             )
             Lam = jnp.linalg.solve(W0, Nh0.T)
             Jhat = Ph0 + Nh0 @ Lam
         Jhat = 0.5 * (Jhat + Jhat.T)
+    # a filled buffer is what the retry looks for, whatever the sweep then made of it
+    result = RESULTS.where(full, RESULTS.max_steps_reached, result)
     return StageSolution(
         t0=t_start,
         t1=stage.t1,
@@ -299,7 +311,11 @@ def solve(
     - `dt0`: the initial step size (its magnitude; the sweep runs backward). None lets
       the step-size controller choose; a `ConstantStepSize` needs it.
     - `dense`: keep the dense solution, needed for $P(t)$, the policy and the moments.
-      `dense=False` keeps only the values at the waypoints (less memory).
+      `dense=False` keeps only the values at the waypoints (less memory). Called
+      eagerly, the dense solution is held in a buffer sized by the steps the sweep
+      takes (64 steps per stage, or 4, 16... times more where a stage needs them;
+      the sweep is then run again); under `jax.jit`, `jax.grad` or `jax.vmap` it holds
+      `max_steps` steps per stage, so pass a smaller `max_steps` there to bound it.
     - `throw`: raise on a singular Gramian, a failed ODE solve, or values the
       constructors would refuse (set under `jax.jit`, `jax.grad`, `jax.vmap` or with
       `eqx.tree_at`); with False, report it in `plan.result` (and
@@ -341,7 +357,12 @@ def solve(
         throw=throw,
     )
     failed, messages = _value_checks(problem, throw)
-    return _solve(problem, options, formulation, failed, messages)
+    return sized_solve(
+        lambda opts: _solve(problem, opts, formulation, failed, messages),
+        problem,
+        options,
+        formulation,
+    )
 
 
 def _value_checks(problem: Problem, throw: bool):
@@ -376,7 +397,8 @@ def _check_precision(problem: Problem, stepsize_controller) -> None:
 
 
 @filter_jit
-def _solve(problem: Problem, options: ODEOptions, formulation: str, failed, messages) -> Plan:
+def _solve(problem: Problem, options: ODEOptions, formulation: str, failed, messages):
+    """The compiled sweep: `(plan, report)`, the report for `_dense_buffer.sized_solve`."""
     invalid = None
     if failed is not None:  # traced values: the constructors' checks, at run time
         invalid = jnp.any(failed)
@@ -393,9 +415,10 @@ def _solve(problem: Problem, options: ODEOptions, formulation: str, failed, mess
         result = RESULTS.where(invalid, RESULTS.invalid_problem, result)
     xh0 = hat(problem.x0)
     value = xh0 @ solutions[0].Jhat @ xh0
-    return Plan(
+    plan = Plan(
         problem=problem, stages=solutions, value=value, result=result, formulation=formulation
     )
+    return plan, buffer_report(options, solutions)
 
 
 def _sweep_stagewise(problem, options) -> list[StageSolution]:
@@ -405,6 +428,7 @@ def _sweep_stagewise(problem, options) -> list[StageSolution]:
     starts = [problem.t0, *(s.t1 for s in stages[:-1])]
     solutions: list[StageSolution] = []  # filled from the last stage backward
     weight = tuple(_weight_message(k) for k in range(len(stages)))
+    quiet = jnp.asarray(False)
     for run in _runs(stages):
         constrained = stages[run[0]].constraint is not None
         if solutions:
@@ -416,10 +440,23 @@ def _sweep_stagewise(problem, options) -> list[StageSolution]:
             y1 = terminal_values(stages[k], carry, n, dtype)
             check = (0, (_singular_message(stages, k),), (weight[k],))
             segment_start = _starts_segment(stages, k)
-            solutions.append(sweep_stage(stages[k], starts[k], y1, segment_start, options, check))
+            sol = sweep_stage(stages[k], starts[k], y1, segment_start, options, check, quiet)
+            solutions.append(sol)
+            quiet = _still_quiet(quiet, sol, options)
         else:
-            solutions.extend(_sweep_run(stages, starts, run, carry, options, n, dtype, weight))
+            run_solutions, quiet = _sweep_run(
+                stages, starts, run, (carry, quiet), options, n, dtype, weight
+            )
+            solutions.extend(run_solutions)
     return solutions
+
+
+def _still_quiet(quiet, sol: StageSolution, options: ODEOptions):
+    """Whether the stages before `sol` raise nothing: it or a later stage filled a
+    short dense buffer (see [`sweep_stage`][])."""
+    if not may_fill(options):
+        return quiet
+    return quiet | (sol.result == RESULTS.max_steps_reached)
 
 
 def _sweep_precommitted(problem, options) -> list[StageSolution]:
@@ -439,12 +476,14 @@ def _sweep_precommitted(problem, options) -> list[StageSolution]:
         "`plan.result` instead of this error."
     )
     solutions: list[StageSolution] = []
+    quiet = jnp.asarray(False)
     # stage by stage (no scan): the width of N grows at every constrained waypoint
     for k in reversed(range(len(stages))):
         y1 = _terminal_precommitted(stages[k], carry, n, dtype)
         check = (0, (message,), (_weight_message(k),))
-        sol = sweep_stage(stages[k], starts[k], y1, k == 0, options, check)
+        sol = sweep_stage(stages[k], starts[k], y1, k == 0, options, check, quiet)
         solutions.append(sol)
+        quiet = _still_quiet(quiet, sol, options)
         carry = (sol.Phat0, sol.Nhat0, sol.W0, sol.W_scale)
     return solutions
 
@@ -522,19 +561,23 @@ def _carry(sol: StageSolution, constrained: bool) -> tuple:
     return sol.Phat0, sol.Nhat0, sol.W0, sol.W_scale
 
 
-def _sweep_run(stages, starts, run, carry, options, n, dtype, weight) -> list[StageSolution]:
-    """Sweep a run of structurally identical stages (last first) with one scan."""
+def _sweep_run(stages, starts, run, carry, options, n, dtype, weight):
+    """Sweep a run of structurally identical stages (last first) with one scan.
+
+    `carry` is `(values, quiet)`; returns the stage solutions and the final `quiet`.
+    """
     messages = tuple(_singular_message(stages, k) for k in run)
     weight_messages = tuple(weight[k] for k in run)
     constrained = stages[run[0]].constraint is not None
     segment_start = _starts_segment(stages, run[0])
 
     def body(carry, x):
-        stage, t_start, i = x
-        y1 = terminal_values(stage, carry, n, dtype)
+        (values, quiet), (stage, t_start, i) = carry, x
+        y1 = terminal_values(stage, values, n, dtype)
         check = (i, messages, weight_messages)
-        sol = sweep_stage(stage, t_start, y1, segment_start, options, check)
-        return _carry(sol, constrained), sol
+        sol = sweep_stage(stage, t_start, y1, segment_start, options, check, quiet)
+        return (_carry(sol, constrained), _still_quiet(quiet, sol, options)), sol
 
     xs = [(stages[k], starts[k], jnp.asarray(i)) for i, k in enumerate(run)]
-    return _scan_trees(body, carry, xs)[1]
+    carry, solutions = _scan_trees(body, carry, xs)
+    return solutions, carry[1]

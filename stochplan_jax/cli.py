@@ -263,21 +263,25 @@ def _check_plan_memory(problem, formulation: str, max_steps: int) -> None:
     """Refuse a problem whose plan cannot fit in memory, with the plan's size.
 
     The plan's arrays are sized from `jax.eval_shape` (no work), only where a rough
-    bound says that they might not fit.
+    bound says that they might not fit. Its dense solutions are sized by the steps the
+    sweep takes (see `_dense_buffer.py`), so this is the least the plan can need: its
+    size with the first, shortest buffer.
     """
     import jax
 
+    from ._dense_buffer import FIRST_LENGTH
     from ._monte_carlo._layout import available_bytes
     from ._sweep import solve
 
     available = available_bytes(jax.devices()[0])
     p = sum(s.p for s in problem.stages)
-    rough = 8 * 16 * max_steps * len(problem.stages) * (problem.n + p + 1) ** 2
+    steps = min(FIRST_LENGTH, max_steps)
+    rough = 8 * 16 * steps * len(problem.stages) * (problem.n + p + 1) ** 2
     if available is None or rough < 0.05 * available:
         return
-    try:
+    try:  # under eval_shape (a transform) the buffer holds `max_steps` = `steps` steps
         shapes = jax.eval_shape(
-            lambda q: solve(q, formulation=formulation, max_steps=max_steps), problem
+            lambda q: solve(q, formulation=formulation, max_steps=steps), problem
         )
     except Exception:  # a problem that cannot be traced abstractly: the solve says why
         return
@@ -286,9 +290,8 @@ def _check_plan_memory(problem, formulation: str, max_steps: int) -> None:
         raise ValueError(
             f"the problem is too large for memory: its plan (n = {problem.n}, "
             f"{len(problem.stages)} stage{'s' if len(problem.stages) > 1 else ''}, dense "
-            "solutions sized by `--max-steps` "
-            f"{max_steps}) needs about {need / 2**30:.3g} GiB, but only "
-            f"{available / 2**30:.2f} GiB is available; pass a smaller `--max-steps`, or "
+            f"solutions of at least {steps} steps per stage) needs at least "
+            f"{need / 2**30:.3g} GiB, but only {available / 2**30:.2f} GiB is available; "
             "solve a smaller problem."
         )
 

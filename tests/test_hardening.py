@@ -288,7 +288,7 @@ def test_max_steps_failure_says_what_likely_happened(capsys):
 
 
 def test_a_problem_too_large_for_memory_is_refused_up_front():
-    n = 1000
+    n = 2500
     problem = sp.Problem(
         np.zeros(n),
         0.0,
@@ -301,7 +301,7 @@ def test_a_problem_too_large_for_memory_is_refused_up_front():
             ),
         ),
     )
-    with pytest.raises(ValueError, match=r"too large for memory: .*n = 1000.* needs about .* GiB"):
+    with pytest.raises(ValueError, match=r"too large for memory: .*n = 2500.* needs at least .* GiB"):
         cli._check_plan_memory(problem, "stagewise", 4096)
 
 

@@ -204,3 +204,60 @@ def test_the_librarys_jit_takes_its_compiler_options_at_the_top_level_only():
     # concrete arguments under grad of something else: the top-level one, and right
     g = jax.grad(lambda s: s * f(x).sum())(2.0)
     np.testing.assert_allclose(g, expected.sum(), rtol=1e-15)
+
+
+def _fresh_buffer_sizes(monkeypatch, first: int, growth: int):
+    """Start every dense sweep at a buffer of `first` steps, forgetting what was learnt."""
+    import collections
+
+    from stochplan_jax import _dense_buffer
+
+    monkeypatch.setattr(_dense_buffer, "FIRST_LENGTH", first)
+    monkeypatch.setattr(_dense_buffer, "GROWTH", growth)
+    monkeypatch.setattr(_dense_buffer, "_hints", collections.OrderedDict())
+    return _dense_buffer._hints
+
+
+def _buffer_length(plan) -> set:
+    return {s.riccati.interpolation.ts.shape[-1] - 1 for s in plan.stages}
+
+
+@pytest.mark.strict
+def test_a_dense_plan_holds_the_steps_taken_and_a_full_buffer_is_retried(
+    robot, robot_plan, monkeypatch
+):
+    robot_plan = robot_plan[0]
+    # the robot's stages take 36 and 24 steps: the default first buffer (64) holds both,
+    # whatever `max_steps` (4096) would allow
+    assert [int(s.num_steps) for s in robot_plan.stages] == [36, 24]
+    assert _buffer_length(robot_plan) == {64}
+    # a buffer of 1 step is filled at once; with throw=True nothing is raised, and the
+    # retry with 64 gives the same plan, value for value
+    hints = _fresh_buffer_sizes(monkeypatch, first=1, growth=64)
+    plan = sp.solve(robot)
+    assert _buffer_length(plan) == {64} and list(hints.values()) == [64]
+    assert float(plan.value) == float(robot_plan.value)
+    for k, (a, b) in enumerate(zip(plan.stages, robot_plan.stages, strict=True)):
+        ts = np.linspace(float(a.t0), float(a.t1), 7)
+        for t in ts:
+            np.testing.assert_array_equal(a.Phat(t), b.Phat(t), err_msg=f"stage {k}, t = {t}")
+            np.testing.assert_array_equal(a.Nhat(t), b.Nhat(t), err_msg=f"stage {k}, t = {t}")
+
+
+def test_a_failure_behind_a_full_buffer_raises_its_own_cause(monkeypatch):
+    # stage 2 of a scanned run has an unreachable waypoint; its first sweep fills a
+    # 1-step buffer (every stage does), which must not be mistaken for the failure
+    B_on, B_off = np.array([[1.0], [1.0]]), np.array([[1.0], [0.0]])
+    stages = tuple(
+        sp.Stage(k + 1.0, np.zeros((2, 2)), B_off if k == 2 else B_on,
+                 constraint=sp.Constraint([[0.0, 1.0]] if k == 2 else [[1.0, 0.5]], [0.3]))
+        for k in range(4)
+    )
+    problem = sp.Problem([0.0, 0.0], 0.0, stages)
+    _fresh_buffer_sizes(monkeypatch, first=1, growth=64)
+    with pytest.raises(eqx.EquinoxRuntimeError, match=r"stages\[2\]: the Gramian"):
+        sp.solve(problem)
+    # with throw=False the plan reports the cause, not a full buffer
+    plan = sp.solve(problem, throw=False)
+    assert plan.result == sp.RESULTS.singular_gramian
+    assert _buffer_length(plan) == {64}

@@ -1,0 +1,114 @@
+"""The sweep's dense buffer: sized by the steps a solve takes, not by `max_steps`.
+
+diffrax keeps a dense solution in a buffer of `max_steps` steps per solve (it must
+know the length before the solve runs). At the default `max_steps=4096` that buffer
+dominates a plan: 200 stages of n = 4 held about 10 GB, and filling and carrying it
+made a dense solve 3x slower than `dense=False`. A stage of the robot takes 24 to 36
+steps. So an eager [`stochplan_jax.solve`][] first sweeps with a short buffer; a stage
+that fills it is reported (nothing is raised), and the solve runs again with a buffer
+[`GROWTH`][] times longer, up to `max_steps`. The steps, and so every value, are the
+same whatever the buffer's length. The length that sufficed is remembered for the
+problem's structure, so that the next solve of the same structure starts there.
+
+Under `jax.jit`, `jax.grad` or `jax.vmap` the steps are not known while tracing, and
+the buffer keeps `max_steps` steps: pass a smaller `max_steps` to bound it.
+"""
+
+import collections
+import dataclasses
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+
+from ._jit import inside_a_transform
+from ._ode_options import ODEOptions
+from ._solution import RESULTS, Plan
+
+# the first buffer's length, in steps per stage
+FIRST_LENGTH = 64
+# how much longer each retry's buffer is
+GROWTH = 4
+# the most structures whose buffer length is remembered
+_MAX_HINTS = 256
+_hints: collections.OrderedDict = collections.OrderedDict()
+
+
+def may_fill(options: ODEOptions) -> bool:
+    """Whether the sweep's dense buffer is shorter than `max_steps`, so that a stage may
+    fill it: reported in its result code as `max_steps_reached`, and never raised."""
+    return options.dense_steps is not None and options.dense_steps != options.max_steps
+
+
+def buffer_steps(options: ODEOptions) -> int | None:
+    """The length of the diffrax buffer of one stage's sweep: its `max_steps`."""
+    return options.max_steps if options.dense_steps is None else options.dense_steps
+
+
+def buffer_report(options: ODEOptions, stages) -> tuple:
+    """What [`sized_solve`][] reads back from a compiled sweep: whether the sweep's first
+    failure (its latest failing stage: the stages before it inherit its values) is a
+    filled dense buffer, and the most steps a stage took."""
+    first_failure = RESULTS.successful
+    for s in stages:  # from the first stage to the last: the latest failure is kept
+        first_failure = RESULTS.where(s.result != RESULTS.successful, s.result, first_failure)
+    filled = may_fill(options) & (first_failure == RESULTS.max_steps_reached)
+    return jnp.asarray(filled), jnp.max(jnp.stack([s.num_steps for s in stages]))
+
+
+def _key(problem, options: ODEOptions, formulation: str):
+    leaves, treedef = jax.tree_util.tree_flatten((problem, options))
+    shapes = tuple((getattr(x, "shape", ()), str(getattr(x, "dtype", type(x)))) for x in leaves)
+    key = (treedef, shapes, formulation)
+    try:
+        hash(key)
+    except TypeError:  # a static field that cannot be hashed: nothing is remembered
+        return None
+    return key
+
+
+def _length_for(steps: int, max_steps: int) -> int:
+    """The shortest buffer of the growth sequence that holds `steps` steps."""
+    length = FIRST_LENGTH
+    while length < steps and length < max_steps:
+        length *= GROWTH
+    return min(length, max_steps)
+
+
+def sized_solve(
+    solve_once: Callable[[ODEOptions], tuple[Plan, tuple]],
+    problem,
+    options: ODEOptions,
+    formulation: str,
+) -> Plan:
+    """Run `solve_once` with a dense buffer sized by the steps taken.
+
+    **Arguments:**
+
+    - `solve_once`: `options -> (plan, report)`, the compiled sweep, with the
+      [`buffer_report`][] of its stages.
+    - `problem`: the problem (its structure keys the remembered length).
+    - `options`: the solve's [`ODEOptions`][]; `dense_steps` is set here.
+    - `formulation`: the sweep's formulation (part of the key).
+
+    **Returns:**
+
+    The plan, as `solve_once(options)` gives it with a buffer of `max_steps`.
+    """
+    if not options.dense or options.max_steps is None or inside_a_transform((problem,), {}):
+        return solve_once(options)[0]
+    key = _key(problem, options, formulation)
+    length = min(_hints.get(key, FIRST_LENGTH) if key else FIRST_LENGTH, options.max_steps)
+    while True:
+        plan, report = solve_once(dataclasses.replace(options, dense_steps=length))
+        filled, taken = jax.device_get(report)
+        if length >= options.max_steps or not filled:
+            break
+        length = min(length * GROWTH, options.max_steps)
+    if key is None:
+        return plan
+    _hints[key] = _length_for(int(taken), options.max_steps)
+    _hints.move_to_end(key)
+    while len(_hints) > _MAX_HINTS:
+        _hints.popitem(last=False)
+    return plan
