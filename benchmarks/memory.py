@@ -18,6 +18,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -56,6 +57,7 @@ for _ in range(5):
 held = sum(x.nbytes for x in jax.tree.leaves(plan) if hasattr(x, "nbytes"))
 steps = max(int(s.num_steps) for s in plan.stages)
 peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+assert sj.__file__.startswith("ROOT"), sj.__file__
 print(json.dumps(dict(peak=peak, held=held, first=first, steady=statistics.median(steady),
                       steps=steps, value=float(plan.value))))
 """
@@ -63,10 +65,15 @@ print(json.dumps(dict(peak=peak, held=held, first=first, steady=statistics.media
 
 def measure(root: Path, n: int, N: int, dense: bool) -> dict:
     code = _CODE.replace("NSTATE", str(n)).replace("NSTAGES", str(N))
-    code = code.replace("DENSE", str(dense))
+    code = code.replace("DENSE", str(dense)).replace("ROOT", str(root))
     env = dict(os.environ, PYTHONPATH=str(root))
     proc = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+        [sys.executable, "-c", code],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=tempfile.gettempdir(),  # not the repository: PYTHONPATH decides the library
     )
     return json.loads(proc.stdout.strip().splitlines()[-1])
 

@@ -41,6 +41,7 @@ import os  # noqa: E402
 import platform  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from importlib.metadata import version  # noqa: E402
@@ -388,7 +389,12 @@ def before_after_table(before: Path, repeats: int, min_total: float, rounds: int
         for label, root in libraries.items():
             env = dict(os.environ, PYTHONPATH=str(root))
             proc = subprocess.run(
-                [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+                [sys.executable, "-c", code],
+                env=env,
+                capture_output=True,
+                text=True,
+                check=True,
+                cwd=tempfile.gettempdir(),  # not the repository: PYTHONPATH decides
             )
             times[label].append(json.loads(proc.stdout.strip().splitlines()[-1]))
             print(label, times[label][-1], file=sys.stderr, flush=True)

@@ -45,15 +45,25 @@ def buffer_steps(options: ODEOptions) -> int | None:
     return options.max_steps if options.dense_steps is None else options.dense_steps
 
 
-def buffer_report(options: ODEOptions, stages) -> tuple:
-    """What [`sized_solve`][] reads back from a compiled sweep: whether the sweep's first
-    failure (its latest failing stage: the stages before it inherit its values) is a
-    filled dense buffer, and the most steps a stage took."""
+def buffer_report(options: ODEOptions, results: list, steps: list) -> tuple:
+    """What [`sized_solve`][] reads back from a compiled sweep.
+
+    **Arguments:**
+
+    - `options`: the sweep's [`ODEOptions`][].
+    - `results`, `steps`: each stage's result code and number of steps, first to last.
+
+    **Returns:**
+
+    `(filled, most)`: whether the sweep's first failure (its latest failing stage: the
+    stages before it inherit its values) is a filled dense buffer, and the most steps
+    a stage took.
+    """
     first_failure = RESULTS.successful
-    for s in stages:  # from the first stage to the last: the latest failure is kept
-        first_failure = RESULTS.where(s.result != RESULTS.successful, s.result, first_failure)
+    for code in results:  # from the first stage to the last: the latest failure is kept
+        first_failure = RESULTS.where(code != RESULTS.successful, code, first_failure)
     filled = may_fill(options) & (first_failure == RESULTS.max_steps_reached)
-    return jnp.asarray(filled), jnp.max(jnp.stack([s.num_steps for s in stages]))
+    return jnp.asarray(filled), jnp.max(jnp.stack(steps))
 
 
 def _key(problem, options: ODEOptions, formulation: str):

@@ -1,7 +1,10 @@
 """Runs of structurally identical stages, and where the multiplier is re-planned."""
 
+from typing import Any
+
 import equinox as eqx
 import jax
+import numpy as np
 
 from ._problem import Stage
 
@@ -40,26 +43,77 @@ def runs(stages) -> list[list[int]]:
     return runs
 
 
-def scan_trees(f, carry, xs: list):
+class Stacked(eqx.Module):
+    """The outputs of a scan, kept stacked: element `i` of every array leaf is output `i`.
+
+    A compiled program that unstacks its outputs compiles a slice and an output buffer
+    per leaf and element: for 200 stages, minutes and gigabytes of XLA compilation
+    (see benchmarks/README.md, "Memory"). The sweep returns its runs stacked, and
+    [`unstack`][] takes them apart after the program has run.
+
+    **Fields:** `arrays`, the outputs' array leaves (a leading axis of the scan's
+    length); `static`, their non-array parts, shared by every element.
+    """
+
+    arrays: Any
+    static: Any = eqx.field(static=True)
+
+    def __len__(self) -> int:
+        return jax.tree_util.tree_leaves(self.arrays)[0].shape[0]
+
+    def element(self, i: int):
+        """Output `i`, taken inside the program (one slice per leaf)."""
+        return eqx.combine(jax.tree_util.tree_map(lambda a: a[i], self.arrays), self.static)
+
+
+def unstack(stacked: Stacked) -> list:
+    """The outputs of a [`Stacked`][] scan, one by one.
+
+    Concrete arrays are cut on the host and put back on the device in one transfer (no
+    program is compiled); traced ones are indexed in the trace.
+
+    **Arguments:**
+
+    - `stacked`: the stacked outputs.
+
+    **Returns:**
+
+    A list of `len(stacked)` pytrees.
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(stacked.arrays)
+    if not all(isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer) for x in leaves):
+        return [stacked.element(i) for i in range(len(stacked))]
+    host = jax.device_get(leaves)
+    cut = [[np.asarray(h[i]) for h in host] for i in range(len(stacked))]
+    on_device = jax.device_put(cut, leaves[0].sharding if leaves else None)
+    return [
+        eqx.combine(jax.tree_util.tree_unflatten(treedef, one), stacked.static) for one in on_device
+    ]
+
+
+def scan_trees(f, carry, xs: list, stacked: bool = False):
     """`lax.scan` of `f(carry, x)` over a list of pytrees of one structure.
 
     Unlike `lax.scan` itself, the elements of `xs` and the outputs of `f` may hold
     non-array parts (equinox Modules with static fields, None): those are taken from
-    the first element, and the arrays are stacked and unstacked around the scan.
+    the first element, and the arrays are stacked (and, unless `stacked`, unstacked)
+    around the scan.
 
     **Arguments:**
 
     - `f`: `(carry, x) -> (carry, out)`.
     - `carry`: the initial carry (arrays only).
     - `xs`: a list of pytrees whose array leaves have equal shapes.
+    - `stacked`: return the outputs as one [`Stacked`][] instead of a list.
 
     **Returns:**
 
-    `(carry, outs)` with `outs` a list, one output per element of `xs`.
+    `(carry, outs)` with `outs` a list, one output per element of `xs`, or a
+    [`Stacked`][].
     """
     static = eqx.partition(xs[0], eqx.is_array)[1]
     arrays = [eqx.partition(x, eqx.is_array)[0] for x in xs]
-    stacked = jax.tree_util.tree_map(lambda *a: jax.numpy.stack(a), *arrays)
+    stacked_xs = jax.tree_util.tree_map(lambda *a: jax.numpy.stack(a), *arrays)
     out_static = []
 
     def body(carry, x):
@@ -68,6 +122,6 @@ def scan_trees(f, carry, xs: list):
         out_static.append(out_rest)
         return carry, out_arrays
 
-    carry, outs = jax.lax.scan(body, carry, stacked)
-    unstack = [jax.tree_util.tree_map(lambda a, i=i: a[i], outs) for i in range(len(xs))]
-    return carry, [eqx.combine(o, out_static[0]) for o in unstack]
+    carry, outs = jax.lax.scan(body, carry, stacked_xs)
+    outs = Stacked(outs, out_static[0])
+    return carry, outs if stacked else [outs.element(i) for i in range(len(xs))]

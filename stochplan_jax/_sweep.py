@@ -14,6 +14,7 @@ from ._dense_buffer import buffer_report, buffer_steps, may_fill, sized_solve
 from ._jit import filter_jit
 from ._ode_options import ODEOptions
 from ._problem import Problem, Stage
+from ._runs import Stacked, unstack
 from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
 from ._runs import starts_segment as _starts_segment
@@ -357,12 +358,22 @@ def solve(
         throw=throw,
     )
     failed, messages = _value_checks(problem, throw)
-    return sized_solve(
-        lambda opts: _solve(problem, opts, formulation, failed, messages),
-        problem,
-        options,
-        formulation,
-    )
+
+    def solve_once(opts: ODEOptions) -> tuple[Plan, tuple]:
+        pieces, value, result, report = _solve(problem, opts, formulation, failed, messages)
+        stages = []
+        for piece in pieces:  # a stacked run holds its stages from the last back
+            stages.extend(reversed(unstack(piece)) if isinstance(piece, Stacked) else [piece])
+        plan = Plan(
+            problem=problem,
+            stages=tuple(stages),
+            value=value,
+            result=result,
+            formulation=formulation,
+        )
+        return plan, report
+
+    return sized_solve(solve_once, problem, options, formulation)
 
 
 def _value_checks(problem: Problem, throw: bool):
@@ -398,31 +409,54 @@ def _check_precision(problem: Problem, stepsize_controller) -> None:
 
 @filter_jit
 def _solve(problem: Problem, options: ODEOptions, formulation: str, failed, messages):
-    """The compiled sweep: `(plan, report)`, the report for `_dense_buffer.sized_solve`."""
+    """The compiled sweep: `(pieces, value, result, report)`.
+
+    `pieces` are the stage solutions from the first stage to the last, a run of
+    identical stages as one [`Stacked`][] (its stages from the last back), so that the
+    program does not unstack them (see `_runs.Stacked`); the report is for
+    `_dense_buffer.sized_solve`. The plan is assembled by `solve`.
+    """
     invalid = None
     if failed is not None:  # traced values: the constructors' checks, at run time
         invalid = jnp.any(failed)
         if options.throw:
             problem = eqx.branched_error_if(problem, invalid, jnp.argmax(failed), messages)
     sweep = _sweep_precommitted if formulation == "precommitted" else _sweep_stagewise
-    solutions = tuple(reversed(sweep(problem, options)))
+    pieces = tuple(reversed(sweep(problem, options)))
+    results = _in_stage_order(pieces, lambda s: s.result)
     result = RESULTS.successful
     # Report the first failure of the backward sweep (the latest failing stage): the
     # stages before it inherit non-finite terminal values and fail as a consequence.
-    for sol in solutions:
-        result = RESULTS.where(sol.result != RESULTS.successful, sol.result, result)
+    for code in results:
+        result = RESULTS.where(code != RESULTS.successful, code, result)
     if invalid is not None:  # the first cause: what the sweep of bad values then did
         result = RESULTS.where(invalid, RESULTS.invalid_problem, result)
     xh0 = hat(problem.x0)
-    value = xh0 @ solutions[0].Jhat @ xh0
-    plan = Plan(
-        problem=problem, stages=solutions, value=value, result=result, formulation=formulation
-    )
-    return plan, buffer_report(options, solutions)
+    value = xh0 @ _in_stage_order(pieces[:1], lambda s: s.Jhat)[0] @ xh0
+    steps = _in_stage_order(pieces, lambda s: s.num_steps)
+    return pieces, value, result, buffer_report(options, results, steps)
 
 
-def _sweep_stagewise(problem, options) -> list[StageSolution]:
-    """The stagewise sweep (Prop. 2.3); the stage solutions from the last stage back."""
+def _in_stage_order(pieces, get) -> list:
+    """`get(solution)` for every stage, from the first to the last.
+
+    A [`Stacked`][] run's `get` is taken on its stacked arrays and cut per stage, so
+    that only what is asked for is sliced.
+    """
+    out = []
+    for piece in pieces:
+        if isinstance(piece, Stacked):
+            values = get(piece.arrays)
+            for i in reversed(range(len(piece))):
+                out.append(jax.tree_util.tree_map(lambda a, i=i: a[i], values))
+        else:
+            out.append(get(piece))
+    return out
+
+
+def _sweep_stagewise(problem, options) -> list[StageSolution | Stacked]:
+    """The stagewise sweep (Prop. 2.3); the stage solutions from the last stage back,
+    each run of identical stages as one [`Stacked`][] (its stages from the last back)."""
     n, dtype = problem.n, problem.x0.dtype
     stages = problem.stages
     starts = [problem.t0, *(s.t1 for s in stages[:-1])]
@@ -432,7 +466,9 @@ def _sweep_stagewise(problem, options) -> list[StageSolution]:
     for run in _runs(stages):
         constrained = stages[run[0]].constraint is not None
         if solutions:
-            carry = _carry(solutions[-1], constrained)
+            last = solutions[-1]  # the earliest stage swept so far
+            last = last.element(len(last) - 1) if isinstance(last, Stacked) else last
+            carry = _carry(last, constrained)
         else:
             carry = (jnp.zeros((n + 1, n + 1), dtype), None, None, None)
         if len(run) == 1:
@@ -447,7 +483,7 @@ def _sweep_stagewise(problem, options) -> list[StageSolution]:
             run_solutions, quiet = _sweep_run(
                 stages, starts, run, (carry, quiet), options, n, dtype, weight
             )
-            solutions.extend(run_solutions)
+            solutions.append(run_solutions)
     return solutions
 
 
@@ -564,7 +600,8 @@ def _carry(sol: StageSolution, constrained: bool) -> tuple:
 def _sweep_run(stages, starts, run, carry, options, n, dtype, weight):
     """Sweep a run of structurally identical stages (last first) with one scan.
 
-    `carry` is `(values, quiet)`; returns the stage solutions and the final `quiet`.
+    `carry` is `(values, quiet)`; returns the run's stage solutions as one
+    [`Stacked`][] (the last stage first) and the final `quiet`.
     """
     messages = tuple(_singular_message(stages, k) for k in run)
     weight_messages = tuple(weight[k] for k in run)
@@ -579,5 +616,5 @@ def _sweep_run(stages, starts, run, carry, options, n, dtype, weight):
         return (_carry(sol, constrained), _still_quiet(quiet, sol, options)), sol
 
     xs = [(stages[k], starts[k], jnp.asarray(i)) for i, k in enumerate(run)]
-    carry, solutions = _scan_trees(body, carry, xs)
+    carry, solutions = _scan_trees(body, carry, xs, stacked=True)
     return solutions, carry[1]
