@@ -121,6 +121,9 @@ def coefficients(stage: Stage, t: Scalar) -> Coefficients:
         None if getattr(stage, k) is None else jnp.asarray(evaluate(getattr(stage, k), t))
         for k in _OPTIONAL
     )
+    # the costs x^T Q x and u^T R u see only the symmetric parts: a Q or R changed with
+    # eqx.tree_at (never rebuilt, so never checked for symmetry) is read as they are
+    Q, R = 0.5 * (Q + Q.T), 0.5 * (R + R.T)
     Qhat = jnp.block([[Q, q[:, None]], [q[None, :], rho[None, None]]])
     return Coefficients(
         A,

@@ -130,6 +130,8 @@ def _solve_command(args) -> int:
 
     # -- everything that can be refused is refused before the solve
     _check_outputs(args)
+    if args.antithetic and args.paths is None:
+        raise ValueError("`--antithetic` pairs Monte Carlo paths: give `--paths` too.")
     name, problem, labels = _problem_arg(args.file)
     if args.paths is not None:
         _plan_monte_carlo(problem, args)
@@ -172,6 +174,9 @@ def _check_outputs(args) -> None:
     for what, other in same.items():  # one file for two roles: the result would destroy it
         if args.out is not None and other is not None and _same_file(args.out, other):
             raise ValueError(f"`--out` {args.out} is {what}; give another file.")
+    checkpoint, problem_file = getattr(args, "checkpoint", None), getattr(args, "file", None)
+    if checkpoint is not None and problem_file is not None and _same_file(checkpoint, problem_file):
+        raise ValueError(f"`--checkpoint` {checkpoint} is the problem file; give another file.")
 
 
 def _same_file(a, b) -> bool:
@@ -453,7 +458,17 @@ def _problem_arg(file):
         robot = examples.example("robot")
         names = {"state_names": robot.state_labels, "control_names": robot.control_labels}
         return "robot (built-in example, paper Sec. 4)", robot.problem, names
-    return read_problem(file)
+    name, problem, labels = read_problem(file)
+    # a name from the file is printed on one line: a newline in it cannot forge another
+    labels = {k: [_one_line(x) for x in v] if isinstance(v, list) else v for k, v in labels.items()}
+    return _one_line(name), problem, labels
+
+
+def _one_line(text):
+    """`text` with its line breaks escaped (a non-string is returned as it is)."""
+    if not isinstance(text, str):
+        return text
+    return text.replace("\r", "\\r").replace("\n", "\\n")
 
 
 def _clean_message(text: str) -> str:
@@ -470,7 +485,8 @@ def _clean_message(text: str) -> str:
         text = f"{first} {_MAX_STEPS_ADVICE}"
     # the library's advice is for its callers; a command-line user edits the file
     text = text.replace(_LIBRARY_ADVICE, _FILE_ADVICE)
-    return text.replace("`restart=True`", "`--restart`")
+    text = text.replace("`restart=True`", "`--restart`").replace("`checkpoint` ", "`--checkpoint` ")
+    return _flag_names(text)
 
 
 _LIBRARY_ADVICE = "Pass `throw=False` to get `plan.result` instead of this error."
@@ -482,7 +498,7 @@ _FILE_ADVICE = (
 
 
 _MAX_STEPS_ADVICE = (
-    "A stage needed more than `--max-steps` steps (default 4096). Likely causes: a second "
+    "A stage needed more than `--max-steps` steps (4096 unless given). Likely causes: a second "
     "moment that diverges under the noise (the noise `dynamics.G`, `H` or `G0` too strong "
     "for the feedback to hold the covariance), or a stiff stage (dynamics `A` much faster "
     "than the stage is long). Check those, or pass a larger `--max-steps`."
@@ -658,6 +674,10 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, "checkpoint", None) is not None:
             kept = f"; the checkpoint {args.checkpoint} keeps the finished chunks: rerun to resume"
         _say(f"\nstochplan: interrupted{kept}.", file=sys.stderr)
+        if sys.argv and argv is None:  # the command itself: XLA may be compiling still,
+            sys.stdout.flush()  # and the interpreter's shutdown beside its threads can
+            sys.stderr.flush()  # crash (SIGSEGV); every file written is complete
+            os._exit(130)
         return 130
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         _say(f"stochplan: error: {_clean_message(str(e))}", file=sys.stderr)

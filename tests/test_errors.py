@@ -475,3 +475,17 @@ def test_wrong_kinds_of_argument_say_what_was_expected(robot):
         sp.monte_carlo(robot, jax.random.key(0), n_paths=10, dt=0.1)
     with pytest.raises(ValueError, match="`plan` must be a Plan"):
         sp.moments(robot)
+
+
+def test_an_asymmetric_weight_set_with_tree_at_counts_as_its_symmetric_part(robot):
+    # u^T R u sees only the symmetric part of R (and x^T Q x that of Q); a matrix
+    # changed with eqx.tree_at is never rebuilt, so never checked for symmetry
+    def value(R, Q):
+        problem = eqx.tree_at(lambda p: (p.stages[0].R, p.stages[0].Q), robot, (R, Q))
+        return float(sp.solve(problem, dense=False).value)
+
+    Q = np.asarray(robot.stages[0].Q) + np.eye(4)
+    lower = np.tril(np.ones_like(Q), -1)
+    asymmetric = value(np.array([[1.0, 0.5], [0.0, 1.0]]), Q + 0.2 * lower)
+    symmetric = value(np.array([[1.0, 0.25], [0.25, 1.0]]), Q + 0.1 * (lower + lower.T))
+    assert asymmetric == pytest.approx(symmetric, rel=1e-13)

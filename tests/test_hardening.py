@@ -246,6 +246,37 @@ def test_cli_escapes_terminal_control_characters(capsys, tmp_path):
     assert cli._printable("a\x07b\u202ec\nd\te") == "a\\x07b\\u202ec\nd\te"
 
 
+def test_a_name_from_the_file_cannot_forge_an_output_line(capsys, tmp_path):
+    robot = json.loads(ROBOT.read_text())
+    path = tmp_path / "p.json"
+    path.write_text(json.dumps(robot | {"name": "robot\nvalue        J_0(x0) = 0.0 FAKE"}))
+    rc, out, _ = _cli(capsys, "solve", path)
+    assert rc == 0 and "robot\\nvalue        J_0(x0) = 0.0 FAKE" in out
+    assert not any(line.startswith("value        J_0(x0) = 0.0") for line in out.splitlines())
+
+
+def test_the_checkpoint_cannot_be_the_problem_file(capsys, tmp_path):
+    path = tmp_path / "p.json"
+    path.write_bytes(ROBOT.read_bytes())
+    for extra in ((), ("--restart",)):
+        rc, _, err = _cli(capsys, "solve", path, "--paths", 10, "--checkpoint", path, *extra)
+        assert rc == 2 and f"`--checkpoint` {path} is the problem file" in err
+        assert path.read_bytes() == ROBOT.read_bytes()
+
+
+def test_cli_errors_name_the_flags(capsys, tmp_path):
+    rc, _, err = _cli(capsys, "demo", "--paths", 1, "--outdir", tmp_path)
+    assert rc == 2 and "`--paths` must be an integer >= 2; got 1" in err
+    rc, _, err = _cli(capsys, "solve", ROBOT, "--antithetic")
+    assert rc == 2 and "`--antithetic` pairs Monte Carlo paths: give `--paths` too." in err
+
+
+def test_a_step_too_small_to_count_is_refused(robot_plan):
+    plan, _ = robot_plan
+    with pytest.raises(ValueError, match=r"`dt` must be a step size that divides stage 0"):
+        sp.monte_carlo(plan, jax.random.key(0), n_paths=10, dt=5e-324)
+
+
 def test_ctrl_c_is_one_line_and_exit_status_130(capsys, monkeypatch, tmp_path):
     def interrupted(args):
         raise KeyboardInterrupt
@@ -355,8 +386,25 @@ def _edit_without_checksum(p):
     np.savez(p, **(entries | {"next_chunk": np.array(1)}))
 
 
+def _flip_zip_header(offset: int, bits: int):
+    """Flip `bits` at `offset` in every central-directory header of the archive."""
+
+    def corrupt(p):
+        data = bytearray(p.read_bytes())
+        start = data.find(b"PK\x01\x02")
+        while start >= 0:
+            data[start + offset] ^= bits
+            start = data.find(b"PK\x01\x02", start + 4)
+        p.write_bytes(bytes(data))
+
+    return corrupt
+
+
 CORRUPTIONS = {
     "truncated": (_truncate, "unreadable"),
+    # zipfile's RuntimeError and NotImplementedError: "encrypted", an unknown version
+    "encrypted flag": (_flip_zip_header(8, 0x01), "unreadable: RuntimeError"),
+    "version needed": (_flip_zip_header(6, 0xFF), "unreadable: NotImplementedError"),
     "flipped bytes": (_flip, ""),
     "empty": (lambda p: p.write_bytes(b""), "unreadable"),
     "edited, old checksum": (_edit_without_checksum, "checksum does not match"),
@@ -416,7 +464,7 @@ def test_the_cli_offers_restart_for_a_corrupt_checkpoint(capsys, finished_checkp
     argv = ["solve", ROBOT, "--paths", N_PATHS, "--chunk", CHUNK, "--dt", DT, "--seed", 3]
     rc, _, err = _cli(capsys, *argv, "--checkpoint", path)
     assert rc == 2
-    assert f"`checkpoint` {path} is corrupt" in err and "pass `--restart` to start afresh" in err
+    assert f"`--checkpoint` {path} is corrupt" in err and "pass `--restart` to start afresh" in err
     rc, out, _ = _cli(capsys, *argv, "--checkpoint", path, "--restart")
     assert rc == 0 and "resumed" not in out
     with np.load(path) as saved:

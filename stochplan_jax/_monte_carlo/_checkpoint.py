@@ -133,7 +133,17 @@ def load(path, sums_like, meta: dict, n_chunks: int, units_after):
                     f"its sum {i} has shape {x.shape} and dtype {x.dtype}, but the run's is "
                     f"{tuple(y.shape)} {y.dtype}"
                 )
-    except (_Corrupt, OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile, zlib.error) as e:
+    except (  # zipfile raises RuntimeError for a flipped "encrypted" flag, and
+        _Corrupt,  # NotImplementedError for a flipped version or compression method
+        OSError,
+        EOFError,
+        ValueError,
+        KeyError,
+        RuntimeError,
+        NotImplementedError,
+        zipfile.BadZipFile,
+        zlib.error,
+    ) as e:
         what = str(e) if isinstance(e, _Corrupt) else f"unreadable: {type(e).__name__}: {e}"
         raise ValueError(f"`checkpoint` {path!s} is corrupt ({what}); {_FRESH}.") from None
     if saved != meta:

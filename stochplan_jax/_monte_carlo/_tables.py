@@ -174,7 +174,13 @@ def grid_steps(starts, ends, dt: float) -> list[int]:
                 f"`dt` must not exceed any stage's length; got dt={dt} but stage {k} "
                 f"([{float(a)}, {float(b)}]) has length {length:.6g}."
             )
-        steps.append(max(1, math.floor(length / dt + 0.5)))
+        count = length / dt + 0.5
+        if not math.isfinite(count):
+            raise ValueError(
+                f"`dt` must be a step size that divides stage {k} (length {length:.6g}) "
+                f"into a countable number of steps; got dt={dt}."
+            )
+        steps.append(max(1, math.floor(count)))
     return steps
 
 
