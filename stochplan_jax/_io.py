@@ -73,13 +73,23 @@ def read_data_file(path: Path, kind: str) -> Any:
         ) from None
     toml = path.suffix.lower() == ".toml"
     try:
-        data = tomllib.loads(text) if toml else json.loads(text)
+        data = tomllib.loads(text) if toml else json.loads(text, object_pairs_hook=_unique_keys)
     except RecursionError:
         raise ValueError(_too_deep(path, kind)) from None
     except ValueError as e:  # a syntax error, or an integer of more than 4300 digits
         raise ValueError(f"`{path}` is not valid {'TOML' if toml else 'JSON'}: {e}") from None
     if _depth(data) > MAX_DEPTH:
         raise ValueError(_too_deep(path, kind))
+    return data
+
+
+def _unique_keys(pairs: list) -> dict:
+    """A JSON object, refusing a key given twice (json keeps the last one silently)."""
+    data = dict(pairs)
+    if len(data) < len(pairs):
+        seen = set()
+        twice = next(k for k, _ in pairs if k in seen or seen.add(k))
+        raise ValueError(f"the key {twice!r} appears twice in one object")
     return data
 
 

@@ -4,6 +4,7 @@ import argparse
 import math
 import os
 import re
+import signal
 import sys
 import textwrap
 
@@ -564,7 +565,8 @@ def main(argv: list[str] | None = None) -> int:
     **Returns:**
 
     The exit status: 0 on success, 2 on bad input, 1 when a file cannot be written (or
-    on an internal error), 130 when interrupted (Ctrl-C). No error prints a traceback:
+    on an internal error), 130 when interrupted (Ctrl-C) and 143 when terminated
+    (SIGTERM). No error prints a traceback:
     each is one message naming the user's input.
     """
     parser = argparse.ArgumentParser(
@@ -664,21 +666,25 @@ def main(argv: list[str] | None = None) -> int:
     p_route.add_argument("--dt", type=float, default=1e-2, help="MC step size (default 1e-2)")
     p_route.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
     args = parser.parse_args(argv)
+    if argv is None:  # the command itself: a `kill` ends it like Ctrl-C
+        signal.signal(signal.SIGTERM, _terminate)
     try:
         return _run(args)
     except BrokenPipeError:  # e.g. piped into `head`: not an error of ours
         sys.stderr.close()
         return 0
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
         kept = ""
         if getattr(args, "checkpoint", None) is not None:
             kept = f"; the checkpoint {args.checkpoint} keeps the finished chunks: rerun to resume"
-        _say(f"\nstochplan: interrupted{kept}.", file=sys.stderr)
-        if sys.argv and argv is None:  # the command itself: XLA may be compiling still,
-            sys.stdout.flush()  # and the interpreter's shutdown beside its threads can
-            sys.stderr.flush()  # crash (SIGSEGV); every file written is complete
-            os._exit(130)
-        return 130
+        how = "terminated" if isinstance(e, _Terminated) else "interrupted"
+        _say(f"\nstochplan: {how}{kept}.", file=sys.stderr)
+        status = 143 if isinstance(e, _Terminated) else 130
+        if argv is None:  # the command itself: XLA may be compiling still, and the
+            sys.stdout.flush()  # interpreter's shutdown beside its threads can crash
+            sys.stderr.flush()  # (SIGSEGV); every file written is complete
+            os._exit(status)
+        return status
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         _say(f"stochplan: error: {_clean_message(str(e))}", file=sys.stderr)
         return 2
@@ -697,6 +703,14 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 1
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the command is, to end it like Ctrl-C."""
+
+
+def _terminate(signum, frame):
+    raise _Terminated
 
 
 def _run(args) -> int:

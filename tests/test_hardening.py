@@ -237,6 +237,14 @@ def test_cli_names_the_file_it_cannot_read(capsys, tmp_path, monkeypatch):
     assert rc == 2 and "locked.json` cannot be read: Permission denied." in err
 
 
+def test_a_key_given_twice_is_refused(tmp_path):
+    path = tmp_path / "p.json"
+    text = ROBOT.read_text()
+    path.write_text(text.replace('"name": "robot",', '"name": "robot", "name": "other",', 1))
+    with pytest.raises(ValueError, match=r"p.json` is not valid JSON: the key 'name' appears twice"):
+        sp.load_problem(path)
+
+
 def test_cli_escapes_terminal_control_characters(capsys, tmp_path):
     robot = json.loads(ROBOT.read_text())
     path = tmp_path / "p.json"
@@ -472,8 +480,10 @@ def test_the_cli_offers_restart_for_a_corrupt_checkpoint(capsys, finished_checkp
 
 
 @pytest.mark.processes
-def test_ctrl_c_keeps_the_checkpoint(tmp_path):
-    """SIGINT a CLI run mid-way: one line, status 130, a checkpoint the rerun resumes."""
+@pytest.mark.parametrize("how", ["SIGINT", "SIGTERM"])
+def test_ctrl_c_keeps_the_checkpoint(tmp_path, how):
+    """SIGINT (Ctrl-C) or SIGTERM a CLI run mid-way: one line, status 130 or 143, a
+    checkpoint the rerun resumes."""
     import signal
     import subprocess
     import sys
@@ -487,12 +497,13 @@ def test_ctrl_c_keeps_the_checkpoint(tmp_path):
     while time.time() < deadline and proc.poll() is None and not ckpt.exists():
         time.sleep(0.05)
     assert proc.poll() is None, "the run ended before it could be interrupted"
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(getattr(signal, how))
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130, err[-2000:]
+    status, word = (130, "interrupted") if how == "SIGINT" else (143, "terminated")
+    assert proc.returncode == status, err[-2000:]
     assert "Traceback" not in err
     assert err.splitlines()[-1] == (
-        f"stochplan: interrupted; the checkpoint {ckpt} keeps the finished chunks: rerun to resume."
+        f"stochplan: {word}; the checkpoint {ckpt} keeps the finished chunks: rerun to resume."
     )
     with np.load(ckpt) as data:
         assert int(data["next_chunk"]) >= 1 and "sha256" in data.files
