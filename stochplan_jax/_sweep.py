@@ -460,7 +460,7 @@ def _sweep_stagewise(problem, options) -> list[StageSolution | Stacked]:
     n, dtype = problem.n, problem.x0.dtype
     stages = problem.stages
     starts = [problem.t0, *(s.t1 for s in stages[:-1])]
-    solutions: list[StageSolution] = []  # filled from the last stage backward
+    solutions: list[StageSolution | Stacked] = []  # filled from the last stage backward
     weight = tuple(_weight_message(k) for k in range(len(stages)))
     quiet = jnp.asarray(False)
     for run in _runs(stages):
