@@ -45,23 +45,21 @@ def buffer_steps(options: ODEOptions) -> int | None:
     return options.max_steps if options.dense_steps is None else options.dense_steps
 
 
-def buffer_report(options: ODEOptions, results: list, steps: list) -> tuple:
+def buffer_report(options: ODEOptions, first_failure: RESULTS, steps: list) -> tuple:
     """What [`sized_solve`][] reads back from a compiled sweep.
 
     **Arguments:**
 
     - `options`: the sweep's [`ODEOptions`][].
-    - `results`, `steps`: each stage's result code and number of steps, first to last.
+    - `first_failure`: the sweep's first failure, i.e. its latest failing stage's code
+      (the stages before it inherit its values), or `RESULTS.successful`.
+    - `steps`: each stage's number of steps.
 
     **Returns:**
 
-    `(filled, most)`: whether the sweep's first failure (its latest failing stage: the
-    stages before it inherit its values) is a filled dense buffer, and the most steps
+    `(filled, most)`: whether that failure is a filled dense buffer, and the most steps
     a stage took.
     """
-    first_failure = RESULTS.successful
-    for code in results:  # from the first stage to the last: the latest failure is kept
-        first_failure = RESULTS.where(code != RESULTS.successful, code, first_failure)
     filled = may_fill(options) & (first_failure == RESULTS.max_steps_reached)
     return jnp.asarray(filled), jnp.max(jnp.stack(steps))
 

@@ -429,12 +429,12 @@ def _solve(problem: Problem, options: ODEOptions, formulation: str, failed, mess
     # stages before it inherit non-finite terminal values and fail as a consequence.
     for code in results:
         result = RESULTS.where(code != RESULTS.successful, code, result)
+    report = buffer_report(options, result, _in_stage_order(pieces, lambda s: s.num_steps))
     if invalid is not None:  # the first cause: what the sweep of bad values then did
         result = RESULTS.where(invalid, RESULTS.invalid_problem, result)
     xh0 = hat(problem.x0)
     value = xh0 @ _in_stage_order(pieces[:1], lambda s: s.Jhat)[0] @ xh0
-    steps = _in_stage_order(pieces, lambda s: s.num_steps)
-    return pieces, value, result, buffer_report(options, results, steps)
+    return pieces, value, result, report
 
 
 def _in_stage_order(pieces, get) -> list:
