@@ -70,7 +70,9 @@ def unstack(stacked: Stacked) -> list:
     """The outputs of a [`Stacked`][] scan, one by one.
 
     Concrete arrays are cut on the host and put back on the device in one transfer (no
-    program is compiled); traced ones are indexed in the trace.
+    program is compiled per element); traced ones are indexed in the trace. A weakly
+    typed leaf (a Python scalar that went through the scan, such as a time or a step
+    count) is cut on the device instead, so that it stays weakly typed.
 
     **Arguments:**
 
@@ -83,12 +85,26 @@ def unstack(stacked: Stacked) -> list:
     leaves, treedef = jax.tree_util.tree_flatten(stacked.arrays)
     if not all(isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer) for x in leaves):
         return [stacked.element(i) for i in range(len(stacked))]
-    host = jax.device_get(leaves)
-    cut = [[np.asarray(h[i]) for h in host] for i in range(len(stacked))]
+    count = len(stacked)
+    strong = [i for i, x in enumerate(leaves) if not x.weak_type]
+    host = jax.device_get([leaves[i] for i in strong])
+    cut = [[np.asarray(h[k]) for h in host] for k in range(count)]
     on_device = jax.device_put(cut, leaves[0].sharding if leaves else None)
-    return [
-        eqx.combine(jax.tree_util.tree_unflatten(treedef, one), stacked.static) for one in on_device
-    ]
+    out = []
+    for k in range(count):
+        one = [None] * len(leaves)
+        for i, x in zip(strong, on_device[k], strict=True):
+            one[i] = x
+        for i, x in enumerate(leaves):
+            if x.weak_type:
+                one[i] = _take(x, k)
+        out.append(eqx.combine(jax.tree_util.tree_unflatten(treedef, one), stacked.static))
+    return out
+
+
+@jax.jit  # one tiny program per leaf shape: no compiler options worth passing
+def _take(x, k):
+    return x[k]
 
 
 def scan_trees(f, carry, xs: list, stacked: bool = False):
