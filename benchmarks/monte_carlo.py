@@ -10,11 +10,14 @@ Same problem (the robot), same step (dt = 1e-3, 6000 steps), same machine, one r
 1. numpy baseline: Euler-Maruyama vectorised over paths (paths on the first axis,
    matrix products with the same precomputed closed-loop tables `F`, `cost`, `G` as the
    JAX engine, `numpy.random.Generator.standard_normal` per step, float64).
-2. `monte_carlo` with the default engine (`EulerMaruyama`), float64 and float32, one
-   device; after a warm-up call (compilation excluded; the first call's time is shown).
+2. `monte_carlo` with the default engine (`EulerMaruyama`), one device: a float64 state
+   with float64 normals (the generator before `normals="float32"`, the baseline of that
+   change) and with float32 normals (the default), and a float32 state; after a warm-up
+   call (compilation excluded; the first call's time is shown).
 3. `DiffraxEngine()` (Euler through `diffeqsolve`, a VirtualBrownianTree per path).
 4. 1, 2 and 4 CPU devices (`--xla_force_host_platform_device_count=4`, in a
-   subprocess), float64: the chunk's blocks split over the devices by `shard_map`.
+   subprocess), float64, both normals: the chunk's blocks split over the devices by
+   `shard_map`.
 
 Throughput is path-steps per second (paths x total steps / wall time); ratios are
 against the numpy baseline of the same run.
@@ -95,8 +98,10 @@ def engine_rows(plan, n_paths, repeats):
     total_steps = sum(stage_steps(plan, DT))
     rows = []
     one = jax.devices()[:1]
+    old = {"engine": sp.EulerMaruyama(normals="float64")}
     for label, p, kw, paths in [
-        ("EulerMaruyama, float64", plan, {}, n_paths),
+        ("EulerMaruyama, float64, float64 normals (before)", plan, old, n_paths),
+        ("EulerMaruyama, float64, float32 normals (default)", plan, {}, n_paths),
         ("EulerMaruyama, float32", to32(plan), {}, n_paths),
         ("EulerMaruyama, float64, antithetic", plan, {"antithetic": True}, n_paths),
         ("DiffraxEngine (Euler), float64", plan, {"engine": sp.DiffraxEngine()}, 2048),
@@ -124,14 +129,17 @@ def devices_child(n_paths):
     total_steps = sum(stage_steps(plan, DT))
     rows = []
     for k in (1, 2, 4):
-        devs = jax.devices()[:k]
+        for normals in ("float64", "float32"):
+            devs, engine = jax.devices()[:k], sp.EulerMaruyama(normals=normals)
 
-        def run(devs=devs):
-            return sp.monte_carlo(plan, jax.random.key(0), n_paths=n_paths, dt=DT, devices=devs)
+            def run(devs=devs, engine=engine):
+                return sp.monte_carlo(
+                    plan, jax.random.key(0), n_paths=n_paths, dt=DT, devices=devs, engine=engine
+                )
 
-        timed(run)
-        wall, mc = timed(run)
-        rows.append([k, wall, n_paths * total_steps / wall, float(mc.cost_mean)])
+            timed(run)
+            wall, mc = timed(run)
+            rows.append([k, normals, wall, n_paths * total_steps / wall, float(mc.cost_mean)])
     print(json.dumps(rows))
 
 
@@ -165,10 +173,13 @@ def main():
             f"| {label} | {paths} | {first:.2f} | {wall:.2f} | {rate:.3g} | "
             f"{rate / np_rate:.2f}x | {cost:.4f} |"
         )
-    print("\n| CPU devices | paths | wall (s) | path-steps/s | vs numpy | cost mean |")
-    print("|---|---|---|---|---|---|")
-    for k, wall, rate, cost in device_rows(n_paths):
-        print(f"| {k} | {n_paths} | {wall:.2f} | {rate:.3g} | {rate / np_rate:.2f}x | {cost:.4f} |")
+    print("\n| CPU devices | normals | paths | wall (s) | path-steps/s | vs numpy | cost mean |")
+    print("|---|---|---|---|---|---|---|")
+    for k, normals, wall, rate, cost in device_rows(n_paths):
+        print(
+            f"| {k} | {normals} | {n_paths} | {wall:.2f} | {rate:.3g} | {rate / np_rate:.2f}x "
+            f"| {cost:.4f} |"
+        )
 
 
 if __name__ == "__main__":

@@ -17,6 +17,8 @@ import numpy as np
 METHODS = ("exact", "brute", "dp", "beam")
 # the library's `FORMULATIONS` (`_sweep.py`), named here so that parsing needs no JAX
 FORMULATIONS = ("stagewise", "precommitted")
+# `EulerMaruyama`'s `NORMALS` (`_monte_carlo/_engine/euler.py`), named here for the same reason
+NORMALS = ("float32", "float64")
 # `stochplan demo --help`: what each example is (`demo.DEMOS` holds the same names)
 DEMOS = {
     "robot": "the mobile robot of the paper's Sec. 4: a planar double integrator with "
@@ -126,6 +128,7 @@ def _solve_command(args) -> int:
 
     from ._io import monte_carlo_dict, result_dict
     from ._moments import moments
+    from ._monte_carlo._engine.euler import EulerMaruyama
     from ._monte_carlo._run import monte_carlo
     from ._sweep import solve
 
@@ -150,6 +153,7 @@ def _solve_command(args) -> int:
             dt=args.dt,
             chunk=args.chunk,
             antithetic=args.antithetic,
+            engine=EulerMaruyama(normals=args.normals),
             checkpoint=args.checkpoint,
             restart=args.restart,
             progress=True,
@@ -595,6 +599,13 @@ def main(argv: list[str] | None = None) -> int:
     mc.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
     mc.add_argument("--chunk", type=_count, default=None, help="paths per chunk (memory bound)")
     mc.add_argument("--antithetic", action="store_true", help="use antithetic pairs")
+    mc.add_argument(
+        "--normals",
+        choices=NORMALS,
+        default="float32",
+        help="precision the noise's standard normals are drawn in (default float32, about "
+        "twice as fast; float64: the generator of earlier versions)",
+    )
     mc.add_argument(
         "--checkpoint", default=None, help="save progress here after each chunk; resume from it"
     )

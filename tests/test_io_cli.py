@@ -142,10 +142,12 @@ def test_help_imports_no_jax_and_describes_each_demo():
 def test_cli_names_match_the_library():
     """The names the parser knows without JAX are the library's."""
     from stochplan_jax import demo
+    from stochplan_jax._monte_carlo._engine.euler import NORMALS
     from stochplan_jax._sweep import FORMULATIONS
 
     assert tuple(cli.DEMOS) == demo.DEMOS
     assert cli.FORMULATIONS == tuple(FORMULATIONS)
+    assert cli.NORMALS == NORMALS
     assert set(cli.METHODS) == {"exact", "brute", "dp", "beam"}
 
 

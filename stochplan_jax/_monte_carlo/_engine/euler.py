@@ -9,6 +9,9 @@ A branched table's matrices are gathered per path (`(r, k, paths)`); the same su
 then apply entry by entry.
 """
 
+from typing import Literal
+
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int, Key
@@ -66,18 +69,23 @@ def noise(G: Float[Array, "k n d"], x: Float[Array, "k P"], dZ: Float[Array, "d 
     return out
 
 
-def normals(keys: Key[Array, " b"], step, d: int, block: int, antithetic: bool, dtype):
+NORMALS = ("float32", "float64")
+
+
+def normals(keys: Key[Array, " b"], step, d: int, block: int, antithetic: bool, dtype, drawn=None):
     """Standard normals `(d, blocks * block)` for one step, drawn per block of paths.
 
     The library's one noise scheme. Block `b`'s normals depend on its key and the
     global step index only, so a path's noise does not depend on how the blocks are
     grouped into chunks or over devices. With `antithetic`, the second half of each
-    block gets the negated first half.
+    block gets the negated first half. They are drawn in `drawn` (default: `dtype`) and
+    returned in `dtype`.
     """
     width = block // 2 if antithetic else block
+    drawn = dtype if drawn is None else drawn
 
     def one(key):
-        z = jax.random.normal(jax.random.fold_in(key, step), (d, width), dtype)
+        z = jax.random.normal(jax.random.fold_in(key, step), (d, width), drawn).astype(dtype)
         return jnp.concatenate([z, -z], axis=1) if antithetic else z
 
     return jax.vmap(one, out_axes=1)(keys).reshape(d, -1)  # (d, blocks * block)
@@ -99,16 +107,42 @@ class EulerMaruyama(AbstractEngine):
     cost is summed by the trapezoidal rule on the grid (the re-planning policy, whose
     gain is unbounded at a waypoint, by the left-point rule). Use it for throughput: it
     is the fastest way to simulate many paths.
+
+    **Arguments:**
+
+    - `normals`: the precision the Brownian increments' standard normals are drawn in
+      (threefry bits through the inverse error function), before they are converted to
+      the state's dtype. `"float32"` (the default) draws them about twice as fast as
+      float64. They have float32 resolution, and their tails end near 5.3 standard
+      deviations (beyond which lies a probability of $10^{-7}$), which no Monte Carlo
+      estimate resolves: the tests check the increments' moments and distribution at
+      $10^6$ draws, and the estimates against the exact moments at $10^6$ paths.
+      `"float64"` draws them in the state's dtype: the library's generator before this
+      option, whose runs it reproduces. A float32 state always draws float32 normals.
     """
+
+    normals: Literal["float32", "float64"] = eqx.field(default="float32", static=True)
+
+    def __check_init__(self):
+        if self.normals not in NORMALS:
+            raise ValueError(
+                f"`EulerMaruyama(normals=...)` must be one of {NORMALS}; got {self.normals!r}."
+            )
 
     supports_replanning = True
     supports_branches = True
     blocks_per_device = 32
 
+    @property
+    def name(self) -> str:
+        """The class name and the normals' precision (recorded in results)."""
+        return f"EulerMaruyama(normals={self.normals!r})"
+
     def simulate(
         self, *, x0, t0, tables, keys, block, antithetic, functionals, save
     ) -> SimulatedPaths:
-        return _simulate(x0, t0, tables, keys, block, antithetic, functionals, save)
+        drawn = jnp.float32 if self.normals == "float32" else x0.dtype
+        return _simulate(x0, t0, tables, keys, block, antithetic, functionals, save, drawn)
 
     def bytes_per_path(self, *, n, nz, d, n_waypoints, steps):
         return 8 * 4 * (4 * nz + n * n_waypoints + 3 * d + 8)
@@ -123,8 +157,10 @@ def _simulate(
     antithetic: bool,
     functionals: tuple,
     save: bool,
+    drawn=None,
 ) -> SimulatedPaths:
-    """The Euler-Maruyama kernel of [`EulerMaruyama.simulate`][] (arguments as there)."""
+    """The Euler-Maruyama kernel of [`EulerMaruyama.simulate`][] (arguments as there;
+    `drawn`: the dtype the normals are drawn in, default the state's)."""
     dtype = x0.dtype
     n = x0.shape[0]
     paths = 1 if keys is None else keys.shape[0] * block
@@ -173,7 +209,7 @@ def _simulate(
                 # the next step's normals, drawn here so that they enter the next step
                 # as a loop-carried buffer: XLA would otherwise fuse the generator into
                 # each of the loops that read the normals, computing them n times over
-                Z = normals(keys, j + 1, d, block, antithetic, dtype)
+                Z = normals(keys, j + 1, d, block, antithetic, dtype, drawn)
             fstate = tuple(
                 jax.vmap(f.step, in_axes=(None, 1, 1, None, 0))(t + h, x_new, u, h, s)
                 for f, s in zip(functionals, fstate, strict=True)
@@ -185,7 +221,7 @@ def _simulate(
         idx = step0 + jnp.arange(n_steps)
         per_step = (None, None, None) if table.constant_noise else (G, table.H, table.G0)
         xs = (idx, table.ts, table.F, table.Uu, table.cost, *per_step)
-        Z = None if keys is None else normals(keys, step0, d, block, antithetic, dtype)
+        Z = None if keys is None else normals(keys, step0, d, block, antithetic, dtype, drawn)
         x_start = x
         (x, cost, fstate, _), out = jax.lax.scan(body, (x, cost, fstate, Z), xs)
         step0 += n_steps
