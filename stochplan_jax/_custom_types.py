@@ -45,13 +45,26 @@ def as_float_array(x: ArrayLike, name: str) -> Float[Array, "..."]:
     """
     if isinstance(x, jax.core.Tracer):
         arr = x
+    elif isinstance(x, (jax.Array, bool, int, float, complex)):
+        # a Python number keeps its weak type (one small program per dtype, compiled once)
+        arr = jnp.asarray(x)
     else:
+        # lists and numpy arrays are checked and converted in numpy and put on the device
+        # as they are: `jnp.asarray` would compile a small program for every new shape
         try:
-            arr = jnp.asarray(x)
+            host = np.asarray(x)
         except (TypeError, ValueError) as e:
             raise ValueError(
                 f"`{name}` must be an array of real numbers; got {type(x).__name__} ({e})."
             ) from None
+        if host.dtype.kind not in "biufc":
+            raise ValueError(
+                f"`{name}` must be an array of real numbers; got {type(x).__name__} "
+                f"of dtype {host.dtype}."
+            )
+        if host.dtype.kind in "biu":
+            host = host.astype(jnp.result_type(float))
+        arr = jax.device_put(host.astype(jax.dtypes.canonicalize_dtype(host.dtype)))
     if jnp.issubdtype(arr.dtype, jnp.complexfloating):
         raise ValueError(f"`{name}` must be real; got dtype {arr.dtype}.")
     if not jnp.issubdtype(arr.dtype, jnp.floating):

@@ -11,6 +11,7 @@ $w |C X(t_{k+1}) - \\beta|^2$.
 """
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -92,7 +93,7 @@ class Penalty(eqx.Module):
         if beta is not None and C is None:
             raise ValueError("`beta` was given without `C`: give both, or neither.")
         if self.C is not None and beta is None:
-            beta = jnp.zeros(self.C.shape[0], self.C.dtype)
+            beta = np.zeros(self.C.shape[0], self.C.dtype)
         self.beta = None if beta is None else as_float_array(beta, "beta")
         if self.C is not None:
             check_shape(self.beta.shape, (self.C.shape[0],), "beta", f"to match `C` {self.C.shape}")
@@ -179,10 +180,10 @@ class Stage(eqx.Module):
         self.H = None if H is None else as_coefficient(H, "H")
         self.G0 = None if G0 is None else as_coefficient(G0, "G0")
         d = _noise_dimension(self.t1, n, m, G, self.H, self.G0)
-        # built in numpy and put on the device (jnp.zeros would compile a small program
-        # for every new shape)
+        # built in numpy and put on the device (jnp.zeros, or jnp.asarray of a numpy
+        # array, would compile a small program for every new shape)
         defaults = {
-            name: jnp.asarray(value)
+            name: jax.device_put(value)
             for name, value in {
                 "G": np.zeros((n, n, d), dtype),
                 "Q": np.zeros((n, n), dtype),
