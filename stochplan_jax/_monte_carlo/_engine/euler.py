@@ -116,7 +116,8 @@ class EulerMaruyama(AbstractEngine):
       float64. They have float32 resolution, and their tails end near 5.3 standard
       deviations (beyond which lies a probability of $10^{-7}$), which no Monte Carlo
       estimate resolves: the tests check the increments' moments and distribution at
-      $10^6$ draws, and the estimates against the exact moments at $10^6$ paths.
+      $10^6$ draws, and the estimates at $10^6$ paths against the exact moments of the
+      scheme.
       `"float64"` draws them in the state's dtype: the library's generator before this
       option, whose runs it reproduces. A float32 state always draws float32 normals.
     """
