@@ -415,7 +415,14 @@ def _route_command(args) -> int:
             result_for_mc = search_route(route)  # re-selection needs every stage's tails
         else:
             result_for_mc = result
-        mc = reselect_route(route, result_for_mc, jax.random.key(args.seed), args.paths, dt=args.dt)
+        mc = reselect_route(
+            route,
+            result_for_mc,
+            jax.random.key(args.seed),
+            args.paths,
+            dt=args.dt,
+            normals=args.normals,
+        )
     out = route_result_dict(name, result, mc, route)
     _say(route_summary(out))
     _write(out, args)
@@ -676,6 +683,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     p_route.add_argument("--dt", type=float, default=1e-2, help="MC step size (default 1e-2)")
     p_route.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
+    p_route.add_argument(
+        "--normals",
+        choices=NORMALS,
+        default="float32",
+        help="precision of the MC normals (default float32; float64: earlier versions)",
+    )
     args = parser.parse_args(argv)
     if argv is None:  # the command itself: a `kill` ends it like Ctrl-C
         signal.signal(signal.SIGTERM, _terminate)

@@ -169,6 +169,8 @@ def test_feedback_reselection_is_no_worse_than_the_open_loop_route():
     result = sp.search_route(route)
     brute = sp.search_route(route, method=sp.Brute())
     assert result.value == pytest.approx(brute.value, rel=1e-10)
+    with pytest.raises(ValueError, match=r"`EulerMaruyama\(normals=...\)` must be one of"):
+        sp.reselect_route(route, result, jax.random.key(0), 2000, normals="float16")
     mc = sp.reselect_route(route, result, jax.random.key(0), 2000, dt=0.02, save_paths=5)
     assert mc.open_loop_value == pytest.approx(result.value)
     # re-selection is no worse: paired with the open-loop route (same normals, same

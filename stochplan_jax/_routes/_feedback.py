@@ -183,10 +183,11 @@ class _Pair(eqx.Module):
     open_loop: tuple[StageTable, ...]
     first_nodes: tuple[Int[Array, " T"], ...]
     route: Int[Array, " N"]
+    engine: EulerMaruyama = eqx.field(static=True)
 
 
 def _both(pair: _Pair, keys, save: bool):
-    engine = EulerMaruyama()
+    engine = pair.engine
     run = lambda tables: engine.simulate(  # noqa: E731
         x0=pair.x0,
         t0=pair.t0,
@@ -234,6 +235,7 @@ def reselect_route(
     solver: dfx.AbstractSolver = ODEOptions.solver,
     stepsize_controller: dfx.AbstractStepSizeController = ODEOptions.stepsize_controller,
     max_steps: int | None = ODEOptions.max_steps,
+    normals: str = "float32",
 ) -> RouteMonteCarlo:
     """Feedback re-selection against the open-loop route, by Monte Carlo.
 
@@ -251,6 +253,8 @@ def reselect_route(
     - `save_paths`: how many paths to keep for plotting (at most 1024).
     - `solver`, `stepsize_controller`, `max_steps`: passed to diffrax for the dense
       sweeps of the kept tails (`solve`'s defaults).
+    - `normals`: the precision of the normals, as in
+      [`stochplan_jax.EulerMaruyama`][]: `"float32"` (default) or `"float64"`.
 
     **Returns:**
 
@@ -265,6 +269,7 @@ def reselect_route(
         raise ValueError(f"`n_paths` must be an integer >= 2; got {n_paths!r}.")
     dt = check_dt(dt)
     key = check_key(key)
+    engine = EulerMaruyama(normals=normals)
     save = int(min(max(save_paths, 1), n_paths, BLOCK))
     options = route_options(solver, stepsize_controller, max_steps)
     tables, rules, _ = _route_tables(route, result, dt, options)
@@ -275,6 +280,7 @@ def reselect_route(
         open_loop=_with_rules(tables, rules, False),
         first_nodes=tuple(jnp.asarray(np.asarray(t.nodes[:, 0])) for t in result.tails),
         route=jnp.asarray(np.asarray(result.route)),
+        engine=engine,
     )
     device = jax.local_devices()[:1]
 
