@@ -632,6 +632,10 @@ def test_checkpoint_of_another_run_is_refused(tmp_path, robot_plan):
     assert again.resumed_chunks == again.chunks == 1
     with pytest.raises(ValueError, match="belongs to another run .*n_paths"):
         sp.monte_carlo(plan, jax.random.key(0), n_paths=128, dt=0.5, checkpoint=ckpt)
+    # the other generator is another run (its repr and its name differ)
+    old = sp.EulerMaruyama(normals="float64")
+    with pytest.raises(ValueError, match="belongs to another run .*engine, engine_name"):
+        sp.monte_carlo(plan, jax.random.key(0), n_paths=64, dt=0.5, checkpoint=ckpt, engine=old)
 
 
 def test_streaming_sums_match_numpy():

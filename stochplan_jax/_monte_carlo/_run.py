@@ -173,6 +173,7 @@ def monte_carlo(
                 "antithetic": bool(antithetic),
                 "policy": policy.name,
                 "engine": repr(engine),
+                "engine_name": engine.name,  # repr leaves defaults out, e.g. the normals
                 "functionals": [name for name, _ in functionals],
                 "key": np.asarray(inputs.key_data).tolist(),
                 "impl": impl,
