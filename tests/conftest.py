@@ -11,6 +11,22 @@ jax.config.update("jax_enable_x64", True)
 # not depend on the device count (up to the rounding of the sums' order).
 jax.config.update("jax_num_cpu_devices", 2)
 
+# The suite is bound by XLA compiling programs that then run for milliseconds, so this
+# process compiles them with LLVM at -O0 (measured on the whole default run: XLA's
+# compile time 548 -> 416 s, the sweep's 150 -> 105 s; the programs run up to a third
+# slower, which the tests barely notice). The Monte Carlo chunk kernels are the exception:
+# they run long enough that -O0 would make them several times slower, so they keep
+# XLA's default -O3 (`_full_optimisation_for_the_chunk_kernels` below). The flag is read
+# when JAX starts its backends, here; the environment is then restored, so that the
+# processes the tests start (the CLI, the demos) compile as a user's would.
+_XLA_FLAGS = os.environ.get("XLA_FLAGS")
+os.environ["XLA_FLAGS"] = f"{_XLA_FLAGS or ''} --xla_backend_optimization_level=0".strip()
+jax.devices()
+if _XLA_FLAGS is None:
+    del os.environ["XLA_FLAGS"]
+else:
+    os.environ["XLA_FLAGS"] = _XLA_FLAGS
+
 # STOCHPLAN_STRICT=1 (a step of .ci/run, on the tests marked `strict`): no implicit dtype
 # promotion, no implicit rank promotion, and jaxtyping checks every annotated function
 # and dataclass of the library at run time (with beartype). The import hook must be in
@@ -49,6 +65,22 @@ if STRICT:
     from jaxtyping import install_import_hook
 
     install_import_hook(_checked_modules(), "beartype.beartype")
+
+
+def _full_optimisation_for_the_chunk_kernels() -> None:
+    """The Monte Carlo chunk kernels at XLA's default optimisation level (3), as users
+    compile them; everything else in this process compiles at -O0 (see above)."""
+    from stochplan_jax._monte_carlo import _devices
+
+    options = _devices.compiler_options
+
+    def at_full_optimisation(devices):
+        return {**(options(devices) or {}), "xla_backend_optimization_level": 3}
+
+    _devices.compiler_options = at_full_optimisation
+
+
+_full_optimisation_for_the_chunk_kernels()
 
 from hypothesis import HealthCheck, settings  # noqa: E402
 

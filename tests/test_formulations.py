@@ -84,6 +84,7 @@ def test_multipliers_maximise_the_lagrangian_dual(robot):
         lambda x: -float(dual(jnp.asarray(x))[0]),
         np.zeros_like(lam_star),
         method="BFGS",
+        jac="3-point",  # central differences: the dual is flat along some multipliers
         options={"gtol": 1e-9},
     )
     assert -res.fun == pytest.approx(float(plan.value), rel=1e-8)
@@ -110,7 +111,7 @@ def test_value_gradients_match_finite_differences(robot):
         return sp.solve(p, formulation=PRE, dense=False).value
 
     w, beta = jnp.array(7.0), robot.stages[1].constraint.alpha
-    gw, gb = jax.grad(value, argnums=(0, 1))(w, beta)
+    gw, gb = jax.jit(jax.grad(value, argnums=(0, 1)))(w, beta)
     h = 1e-5
     fd_w = (value(w + h, beta) - value(w - h, beta)) / (2 * h)
     assert float(gw) == pytest.approx(float(fd_w), rel=1e-6)

@@ -143,7 +143,7 @@ def test_gradients_at_the_boundaries(robot):
 
     for problem in (zero, free):
         w = problem.stages[0].penalty.weight
-        g = jax.grad(of_weight, argnums=1)(problem, w)
+        g = jax.jit(jax.grad(of_weight, argnums=1))(problem, w)
         fd = (of_weight(problem, w + 1e-4) - of_weight(problem, w - 1e-4)) / 2e-4
         assert np.isfinite(float(g))
         assert float(g) == pytest.approx(float(fd), rel=1e-6)

@@ -228,7 +228,7 @@ def test_value_gradient_matches_finite_differences():
         return sp.solve(problem, dense=False).value
 
     params = (jnp.asarray(0.03), jnp.asarray(MARKETS[2][2]), jnp.asarray(1.5), jnp.asarray(0.8))
-    grad = jax.grad(value)(params)
+    grad = jax.jit(jax.grad(value))(params)
     f = jax.jit(value)
     flat, unravel = jax.flatten_util.ravel_pytree(params)
     g = jax.flatten_util.ravel_pytree(grad)[0]
@@ -240,7 +240,7 @@ def test_value_gradient_matches_finite_differences():
     # the gradient reaches H as a leaf of the problem too (the path `tune` takes): sigma
     # is both stages' H, so its derivative is the sum of theirs
     problem = _portfolio(0.03, b, MARKETS[2][2], 2.0, 1.5, mid=(0.8, 1.1))
-    dp = jax.grad(lambda p: sp.solve(p, dense=False).value)(problem)
+    dp = jax.jit(jax.grad(lambda p: sp.solve(p, dense=False).value))(problem)
     dH = sum(np.asarray(s.H).reshape(2, 2) for s in dp.stages)
     np.testing.assert_allclose(dH, grad[1], rtol=1e-10, atol=1e-12)
 

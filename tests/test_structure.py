@@ -102,7 +102,7 @@ def test_grad_reaches_a_time_function_module():
         p = eqx.tree_at(lambda p: [s.A.amp for s in p.stages], problem, [amp, amp])
         return sp.solve(p).value
 
-    g = eqx.filter_grad(value)(jnp.array(0.7))
+    g = eqx.filter_jit(eqx.filter_grad(value))(jnp.array(0.7))
     h = 1e-4
     fd = (value(jnp.array(0.7 + h)) - value(jnp.array(0.7 - h))) / (2 * h)
     assert float(g) == pytest.approx(float(fd), rel=1e-5)
@@ -146,7 +146,7 @@ def test_grad_through_a_scanned_run_matches_finite_differences():
         return sp.solve(p).value
 
     w = jnp.array(0.5)
-    g = jax.grad(value)(w)
+    g = jax.grad(value)(w)  # eager, as a user's first try (the other tests jit theirs)
     h = 1e-5
     fd = (value(w + h) - value(w - h)) / (2 * h)
     assert float(g) == pytest.approx(float(fd), rel=1e-6)
