@@ -69,14 +69,48 @@ class Coefficients(eqx.Module):
         last = jnp.zeros((1, Gamma.shape[1]), P.dtype)
         if self.G0 is not None:
             last = jnp.einsum("ac,jac->j", self.G0, PH)[None, :]
-        M = self.R + _symmetric(jnp.einsum("kac,jac->kj", self.H, PH))
+        M = self.control_weight(P, PH)
         return ItoTerms(Pi, jnp.concatenate([Gamma, last], axis=0), jnp.linalg.inv(M))
 
-    def control_weight(self, P: Float[Array, "n n"]) -> Float[Array, "m m"]:
-        """The control weight $M(P) = R + \\Lambda(P)$ (just $R$ without `H`)."""
+    def control_weight(
+        self, P: Float[Array, "n n"], PH: Float[Array, "m n d"] | None = None
+    ) -> Float[Array, "m m"]:
+        """The control weight $M(P) = R + \\Lambda(P)$, $\\Lambda(P)_{jl} =
+        \\mathrm{tr}(H_j^T P H_l)$ (just $R$ without `H`).
+
+        **Arguments:**
+
+        - `P`: the $x$ block of $\\hat P$.
+        - `PH`: the products $P H_j$, `(m, n, d)`, where they are already formed.
+
+        **Returns:**
+
+        $M(P)$, symmetric.
+        """
         if self.H is None:
             return self.R
-        return self.R + _symmetric(jnp.einsum("kac,ab,jbc->kj", self.H, P, self.H))
+        PH = jnp.einsum("ab,jbc->jac", P, self.H) if PH is None else PH
+        return self.R + _symmetric(jnp.einsum("kac,jac->kj", self.H, PH))
+
+    def feedback_gain(
+        self, Ph: Float[Array, "n1 n1"], ito: "ItoTerms"
+    ) -> tuple[Float[Array, "n1 m"], Float[Array, "m n1"]]:
+        """The feedback gain $K = M^{-1}(\\hat B^T \\hat P + \\hat S^T + \\hat\\Gamma^T)$ of
+        the optimal control $u = -K \\hat x - L \\lambda$.
+
+        **Arguments:**
+
+        - `Ph`: $\\hat P$.
+        - `ito`: the [`ItoTerms`][] at its $x$ block (from `Coefficients.ito_terms`).
+
+        **Returns:**
+
+        `(PB_S, K)`: $\\hat P \\hat B + \\hat S + \\hat\\Gamma$, `(n+1, m)`, and $K$.
+        """
+        PB_S = Ph @ self.Bhat + self.Shat
+        if ito.Gamma is not None:
+            PB_S = PB_S + ito.Gamma
+        return PB_S, ito.Minv @ PB_S.T
 
 
 def _symmetric(X):

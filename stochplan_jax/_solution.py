@@ -147,10 +147,7 @@ def stage_gains(sol: StageSolution, c, t: ArrayLike):
     """The gains $(K, L)$ of [`Plan.gains`][] from a stage solution and its coefficients."""
     Ph = sol.Phat(t)
     ito = c.ito_terms(Ph[:-1, :-1])
-    PB_S = Ph @ c.Bhat + c.Shat
-    if ito.Gamma is not None:
-        PB_S = PB_S + ito.Gamma
-    K = ito.Minv @ PB_S.T
+    _, K = c.feedback_gain(Ph, ito)
     Nh = sol.Nhat(t)
     L = None if Nh is None else ito.Minv @ (c.Bhat.T @ Nh)
     return K, L

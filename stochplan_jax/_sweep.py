@@ -46,10 +46,7 @@ def _riccati_rate(t, y, source, n1: int, p: int) -> Float[Array, " size"]:
     Ph, Nh, _, _ = unpack_riccati(y, n1, p)
     # the Ito term tr(sigma^T P sigma): Pi-hat, Gamma-hat and M^{-1} = (R + Lambda(P))^{-1}
     ito = c.ito_terms(Ph[:-1, :-1])
-    PB_S = Ph @ c.Bhat + c.Shat
-    if ito.Gamma is not None:
-        PB_S = PB_S + ito.Gamma
-    K = ito.Minv @ PB_S.T  # M^{-1}(Bhat^T Phat + Shat^T + Gamma-hat^T)
+    PB_S, K = c.feedback_gain(Ph, ito)
     # dP = -(A^T P + P A + Q + Pi(P) - (PB + S) K), written as -(D + D^T): symmetric by
     # construction, and one product fewer
     D = Ph @ c.Ahat + 0.5 * (c.Qhat + ito.Pi - PB_S @ K)

@@ -552,6 +552,22 @@ def test_sharded_and_distributed_runs_equal_the_single_device_run(tmp_path):
         _same(results["one"], results[name])
 
 
+# `monte_carlo` as a user's script runs it, on the CLI's devices (one per core)
+_LIBRARY_RUN = """
+import json, os, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_num_cpu_devices", os.cpu_count() or 1)
+import numpy as np
+import stochplan_jax as sp
+path, n, dt, chunk, seed = sys.argv[1:]
+plan = sp.solve(sp.load_problem(path))
+mc = sp.monte_carlo(plan, jax.random.key(int(seed)), n_paths=int(n), dt=float(dt), chunk=int(chunk))
+print(json.dumps({"cost_mean": float(mc.cost_mean), "cost_stderr": float(mc.cost_stderr),
+                  "mean": np.asarray(mc.mean).tolist(), "cov": np.asarray(mc.cov).tolist()}))
+"""
+
+
 @pytest.mark.processes
 def test_interrupted_run_resumes_from_its_checkpoint(tmp_path):
     """Kill a CLI run mid-way; the rerun resumes and equals an uninterrupted run."""
@@ -614,13 +630,19 @@ def test_interrupted_run_resumes_from_its_checkpoint(tmp_path):
     assert {"paths", "dt", "seed", "cost_mean", "cost_stderr", "stages"} <= set(result)
     assert (result["paths"], result["dt"], result["seed"]) == (n, dt, seed)
 
-    plan = sp.solve(sp.load_problem(problem_file))
-    ref = sp.monte_carlo(plan, jax.random.key(seed), n_paths=n, dt=dt, chunk=chunk)
-    assert result["cost_mean"] == pytest.approx(float(ref.cost_mean), rel=1e-12)
-    assert result["cost_stderr"] == pytest.approx(float(ref.cost_stderr), rel=1e-10)
+    # the library's run of the same problem, in a process of its own: compiled as the
+    # CLI's is (this test process compiles at -O0, see conftest), so equal to rounding
+    args = [str(problem_file), str(n), str(dt), str(chunk), str(seed)]
+    reference = subprocess.run(
+        [sys.executable, "-c", _LIBRARY_RUN, *args], capture_output=True, text=True, timeout=300
+    )
+    assert reference.returncode == 0, reference.stderr[-2000:]
+    ref = json.loads(reference.stdout)
+    assert result["cost_mean"] == pytest.approx(ref["cost_mean"], rel=1e-12)
+    assert result["cost_stderr"] == pytest.approx(ref["cost_stderr"], rel=1e-10)
     for k, stage in enumerate(result["stages"]):
-        np.testing.assert_allclose(stage["mean"], ref.mean[k + 1], rtol=1e-12, atol=1e-14)
-        np.testing.assert_allclose(stage["var"], np.diag(ref.cov[k + 1]), rtol=1e-10)
+        np.testing.assert_allclose(stage["mean"], ref["mean"][k + 1], rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(stage["var"], np.diag(ref["cov"][k + 1]), rtol=1e-10)
         assert stage["steps"] == 300 and stage["step_size"] == pytest.approx(0.01)
 
 

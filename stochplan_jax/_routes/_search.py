@@ -136,7 +136,7 @@ class RouteTails(eqx.Module):
       pruning after candidate $j$ of stage $k-1$; for $k = 0$, one list (after $x_0$).
     """
 
-    nodes: Int[Array, "T N-k"]
+    nodes: Int[Array, "T stages_left"]
     forms: Float[Array, "T n1 n1"]
     child: Int[Array, " T"]
     after: tuple[tuple[int, ...], ...] = eqx.field(static=True)
