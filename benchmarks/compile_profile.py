@@ -39,8 +39,13 @@ def _listen(event, duration, **kwargs):
 
 
 def pytest_configure(config):
-    """Register the listener (once per process)."""
+    """Register the listener (once per process); the controlling process first removes
+    the files of an earlier run (whose workers may have been more)."""
     import jax
+
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        for old in DIR.glob("*.json"):
+            old.unlink()
 
     jax.monitoring.register_event_duration_secs_listener(_listen)
 
