@@ -32,13 +32,15 @@ else:
 # and dataclass of the library at run time (with beartype). The import hook must be in
 # place before anything imports `stochplan_jax`: conftest is imported first.
 STRICT = os.environ.get("STOCHPLAN_STRICT", "") == "1"
-# Not instrumented yet: the Monte Carlo and route families. With them instrumented, the
-# robot's Monte Carlo run passes, but parts of both still need changes: a symbolic
-# dimension ("N-k") whose names no earlier argument binds, implicit int/float and rank
-# promotion in the route search, and `Beam(width=None)`. For the same reason no test of
-# the Monte Carlo engine, of routes, of the demo or of the docs' examples is marked
-# `strict`. The sweep (`_sweep`) is checked.
-UNCHECKED = ("stochplan_jax._monte_carlo", "stochplan_jax._routes")
+# Every module of the library is instrumented. Some tests are not marked `strict`
+# because strict mode changes what they check, not because the library fails it:
+# tests of bad input (jaxtyping's TypeCheckError, naming the argument, comes before the
+# library's own ValueError), the diffrax engine (diffrax's dense interpolation
+# multiplies a float time by the solution's integer direction, strongly typed once the
+# tables have been to the host and back), `tune` (optax adds a Python float to an int32
+# step count) and the test-file engine of `test_a_third_engine_from_the_base_class_alone`
+# (which broadcasts by rank, as a user's engine may).
+UNCHECKED: tuple[str, ...] = ()
 
 
 def _checked_modules() -> list[str]:
@@ -143,4 +145,3 @@ def _release_compiled_executables_near_the_map_limit():
     yield
     if _memory_maps_in_use() > 0.6:
         jax.clear_caches()
-

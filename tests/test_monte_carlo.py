@@ -240,6 +240,7 @@ def test_weak_error_is_first_order():
         assert 0.8 < order < 1.2, (err, order)
 
 
+@pytest.mark.strict
 def test_chunking_does_not_change_the_result(robot_plan):
     plan, _ = robot_plan
     kw = dict(n_paths=5000, dt=0.05)  # 5 blocks, the last one partial
@@ -259,6 +260,7 @@ def test_step_sizes_nearest_whole_number(robot_plan):
     assert mc.steps == (1, 1)
 
 
+@pytest.mark.strict
 def test_functionals_and_saved_paths_agree(robot_plan):
     """With every path saved, each functional equals its value computed from the paths."""
     plan, mom = robot_plan
@@ -475,6 +477,7 @@ def test_bad_key_and_plan(robot):
 # -- devices: in this process, on the two CPU devices conftest asks JAX for
 
 
+@pytest.mark.strict
 def test_sharded_runs_equal_the_single_device_run(robot_plan):
     """One device, one device in five chunks, and both devices: the same statistics up to
     rounding (the multi-process `jax.distributed` run is checked below, in processes)."""

@@ -140,6 +140,7 @@ def test_monte_carlo_engines_agree_with_the_exact_moments(noisy):
         assert abs(float(mc.cost_mean - plan.value)) < 4 * float(mc.cost_stderr), engine
 
 
+@pytest.mark.strict
 def test_replanning_policy_with_control_noise(noisy):
     # With noise proportional to the control, the re-planning gain ~ 1/(t_{k+1} - t)
     # feeds noise ~ x / (t_{k+1} - t) back into the state: the second moments grow like

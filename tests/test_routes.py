@@ -63,6 +63,7 @@ def _assert_same_optimum(result, brute, table):
     assert table[result.route] == pytest.approx(brute.value, rel=1e-9, abs=1e-12)
 
 
+@pytest.mark.strict
 @given(_graphs(1))
 def test_exact_search_equals_brute_force_and_pruning_keeps_every_prefix_optimum(graph):
     cands, masks, x0, w = graph

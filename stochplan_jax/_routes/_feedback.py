@@ -181,7 +181,7 @@ class _Pair(eqx.Module):
     t0: Float[Array, ""]
     feedback: tuple[StageTable, ...]
     open_loop: tuple[StageTable, ...]
-    first_nodes: tuple[Int[Array, " T"], ...]
+    first_nodes: tuple[Int[Array, " _T"], ...]  # T differs per stage
     route: Int[Array, " N"]
     engine: EulerMaruyama = eqx.field(static=True)
 
@@ -211,7 +211,7 @@ def _scalars(pair: _Pair, fb, ol):
 def _chunk(pair: _Pair, key, block_ids, shift, n_paths):
     fb, ol = _both(pair, block_keys(key, block_ids), save=False)
     scalars, _ = _scalars(pair, fb, ol)
-    paths = block_ids[:, None] * BLOCK + jnp.arange(BLOCK)
+    paths = block_ids[:, None] * BLOCK + jnp.arange(BLOCK)[None, :]
     return unit_sums(group(scalars - shift[:, None], 1), (paths < n_paths).reshape(-1))
 
 

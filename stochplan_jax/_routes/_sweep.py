@@ -136,7 +136,7 @@ def stage_loop_tables(
     t_start,
     alphas: Float[Array | np.ndarray, "B p"],
     terminals: Float[Array | np.ndarray, "B n1 n1"],
-    grid: Float[Array, " T"],
+    grid: Float[Array | np.ndarray, " T"],
     options: ODEOptions = ROUTE_OPTIONS,
 ):
     """The stagewise closed loop of one stage for a batch of targets, on a time grid.

@@ -65,7 +65,7 @@ def noise(G: Float[Array, "k n d"], x: Float[Array, "k P"], dZ: Float[Array, "d 
     out = jnp.zeros((n, x.shape[1]), x.dtype)
     for i in range(k):
         for c in range(d):
-            out = out + G[i, :, c, None] * (x[i] * dZ[c])
+            out = out + G[i, :, c, None] * (x[i] * dZ[c])[None, :]
     return out
 
 
