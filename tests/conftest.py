@@ -13,7 +13,7 @@ jax.config.update("jax_num_cpu_devices", 2)
 
 # The suite is bound by XLA compiling programs that then run for milliseconds, so this
 # process compiles them with LLVM at -O0 (measured on the whole default run: XLA's
-# compile time 548 -> 416 s, the sweep's 150 -> 105 s; the programs run up to a third
+# compile time 548 -> 416 s, the sweep's 150 -> 105 s; the robot's sweep then runs a third
 # slower, which the tests barely notice). The Monte Carlo chunk kernels are the exception:
 # they run long enough that -O0 would make them several times slower, so they keep
 # XLA's default -O3 (`_full_optimisation_for_the_chunk_kernels` below). The flag is read
