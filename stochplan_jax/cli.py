@@ -436,7 +436,12 @@ def _demo_command(args) -> int:
 
     check_directory(args.outdir, "--outdir")
     result = run_demo(
-        args.example, n_paths=args.paths, seed=args.seed, outdir=args.outdir, log=_flush_print
+        args.example,
+        n_paths=args.paths,
+        seed=args.seed,
+        outdir=args.outdir,
+        log=_flush_print,
+        normals=args.normals,
     )
     names = {"state_names": result.example.state_labels}
     example = result.example
@@ -446,6 +451,17 @@ def _demo_command(args) -> int:
     _say(result.table)
     _say(f"\nwrote {result.figure}")
     return 0
+
+
+def _add_normals(parser) -> None:
+    """The `--normals` option of every command that runs a Monte Carlo."""
+    parser.add_argument(
+        "--normals",
+        choices=NORMALS,
+        default="float32",
+        help="precision the Monte Carlo's standard normals are drawn in (default float32, "
+        "about twice as fast; float64: the generator of earlier versions)",
+    )
 
 
 def _flush_print(line: str) -> None:
@@ -606,13 +622,7 @@ def main(argv: list[str] | None = None) -> int:
     mc.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
     mc.add_argument("--chunk", type=_count, default=None, help="paths per chunk (memory bound)")
     mc.add_argument("--antithetic", action="store_true", help="use antithetic pairs")
-    mc.add_argument(
-        "--normals",
-        choices=NORMALS,
-        default="float32",
-        help="precision the noise's standard normals are drawn in (default float32, about "
-        "twice as fast; float64: the generator of earlier versions)",
-    )
+    _add_normals(mc)
     mc.add_argument(
         "--checkpoint", default=None, help="save progress here after each chunk; resume from it"
     )
@@ -662,6 +672,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     p_demo.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
     p_demo.add_argument("--outdir", default="stochplan-demo", help="where to write PNGs")
+    _add_normals(p_demo)
     p_route = sub.add_parser(
         "route", help="the optimal route through a layered graph of candidate waypoints"
     )
@@ -683,12 +694,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     p_route.add_argument("--dt", type=float, default=1e-2, help="MC step size (default 1e-2)")
     p_route.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
-    p_route.add_argument(
-        "--normals",
-        choices=NORMALS,
-        default="float32",
-        help="precision of the MC normals (default float32; float64: earlier versions)",
-    )
+    _add_normals(p_route)
     args = parser.parse_args(argv)
     if argv is None:  # the command itself: a `kill` ends it like Ctrl-C
         signal.signal(signal.SIGTERM, _terminate)

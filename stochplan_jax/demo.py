@@ -17,6 +17,7 @@ import numpy as np
 
 from . import examples
 from ._moments import Moments, moments
+from ._monte_carlo._engine.euler import EulerMaruyama
 from ._monte_carlo._run import MonteCarlo, monte_carlo
 from ._solution import Plan
 from ._sweep import solve
@@ -164,6 +165,7 @@ def frontier(
     seed: int = 0,
     dt: float = 1e-3,
     progress: bool = False,
+    normals: str = "float32",
     **market,
 ) -> Frontier:
     """The portfolio's efficient frontier: solve and simulate one plan per target.
@@ -181,12 +183,15 @@ def frontier(
     - `targets`: the targets $z$.
     - `n_paths`, `seed`, `dt`: the Monte Carlo runs.
     - `progress`: show the runs' progress bars.
+    - `normals`: the precision of the runs' normals, as for
+      [`stochplan_jax.EulerMaruyama`][].
     - `market`: keyword arguments `r`, `b`, `sigma`, `T`, `x0` of the builder.
 
     **Returns:**
 
     The [`stochplan_jax.demo.Frontier`][].
     """
+    engine = EulerMaruyama(normals=normals)
     full = _market(market)
     z = np.asarray(targets, dtype=float)
     exact, rho = examples.portfolio_frontier(z, **full)
@@ -196,7 +201,13 @@ def frontier(
         plan = solve(examples.portfolio(z=float(zk), **full))
         key = jax.random.fold_in(jax.random.key(seed), k)
         mc = monte_carlo(
-            plan, key, n_paths=n_paths, dt=dt, functionals={"hit": hit}, progress=progress
+            plan,
+            key,
+            n_paths=n_paths,
+            dt=dt,
+            functionals={"hit": hit},
+            engine=engine,
+            progress=progress,
         )
         mean, mean_se = mc.functionals["hit"]
         rows.append(
@@ -308,6 +319,7 @@ def run_demo(
     outdir: str | Path = "stochplan-demo",
     log: Callable[[str], None] = print,
     progress: bool = True,
+    normals: str = "float32",
 ) -> Demo:
     """Solve a worked example, compute its exact moments, check them by Monte Carlo, draw it.
 
@@ -321,6 +333,9 @@ def run_demo(
     - `outdir`: where to write `{name}.png`.
     - `log`: called with each progress line and, at the end, the table.
     - `progress`: show the Monte Carlo progress bar.
+    - `normals`: the precision of the Monte Carlo's normals, `"float32"` (the default)
+      or `"float64"` (the generator of earlier versions), as for
+      [`stochplan_jax.EulerMaruyama`][].
 
     **Returns:**
 
@@ -331,6 +346,7 @@ def run_demo(
     if isinstance(n_paths, bool) or not isinstance(n_paths, int) or n_paths < 2:
         # the figures' standard-error bands need two saved paths at least
         raise ValueError(f"`n_paths` must be an integer >= 2; got {n_paths!r}.")
+    engine = EulerMaruyama(normals=normals)  # checked before any work
     from . import plot  # matplotlib only when a figure is drawn
 
     example = examples.example(name)
@@ -344,7 +360,7 @@ def run_demo(
     functionals = None
     if name == "portfolio":  # the functional of the frontier's runs: one compiled program
         functionals = {"hit": examples.portfolio_target_hit(PORTFOLIO_TARGETS)}
-    log(f"  Monte Carlo, {n_paths} paths, Euler-Maruyama, dt = {example.dt:g} ...")
+    log(f"  Monte Carlo, {n_paths} paths, {engine.name}, dt = {example.dt:g} ...")
     mc = monte_carlo(
         plan,
         jax.random.key(seed),
@@ -353,13 +369,16 @@ def run_demo(
         save_paths=min(_SAVED[name], n_paths),
         progress=progress,
         functionals=functionals,
+        engine=engine,
     )
     table = comparison_table(example, plan, mom, mc)
     front = None
     if name == "portfolio":
         count = len(PORTFOLIO_TARGETS)
         log(f"  the efficient frontier: {count} targets, a plan and a Monte Carlo run each ...")
-        front = frontier(n_paths=n_paths, seed=seed + 1, dt=example.dt, progress=progress)
+        front = frontier(
+            n_paths=n_paths, seed=seed + 1, dt=example.dt, progress=progress, normals=normals
+        )
         table += "\n\n" + frontier_table(front)
     log("  drawing the figure ...")
     out = Path(outdir)

@@ -15,11 +15,14 @@ def _printed_value(printed: str, label: str) -> list[float]:
 @pytest.mark.parametrize("name", ["robot", "investment", "chemostat"])
 def test_demo_runs_and_prints_the_librarys_numbers(name, tmp_path, capsys):
     paths = 2000 if name == "chemostat" else 256
-    assert cli.main(["demo", name, "--paths", str(paths), "--outdir", str(tmp_path)]) == 0
+    normals = "float64" if name == "robot" else "float32"  # the option reaches the engine
+    args = ["demo", name, "--paths", str(paths), "--outdir", str(tmp_path)]
+    assert cli.main(args + (["--normals", normals] if name == "robot" else [])) == 0
     png = tmp_path / f"{name}.png"
     assert png.exists() and png.stat().st_size > 20_000
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     printed = capsys.readouterr().out
+    assert f"{paths} paths, EulerMaruyama(normals='{normals}')" in printed
     # the value and the exact moments, from the plain API
     example = sp.examples.example(name)
     plan = sp.solve(example.problem)
@@ -42,6 +45,8 @@ def test_run_demo_refuses_bad_arguments(tmp_path):
         run_demo("pendulum", outdir=tmp_path)
     with pytest.raises(ValueError, match="`n_paths` must be an integer >= 2; got 1"):
         run_demo("robot", n_paths=1, outdir=tmp_path)
+    with pytest.raises(ValueError, match=r"`EulerMaruyama\(normals=...\)` must be one of"):
+        run_demo("robot", normals="float16", outdir=tmp_path)
 
 
 def _texts(fig) -> str:
