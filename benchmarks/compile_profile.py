@@ -57,8 +57,10 @@ def pytest_runtest_protocol(item, nextitem):
 
 
 def pytest_runtest_logfinish(nodeid, location):
-    """The test's wall time, its setup and teardown included."""
-    _wall[nodeid] += time.perf_counter()
+    """The test's wall time, its setup and teardown included (xdist's controlling
+    process, which runs no test, only relays this hook)."""
+    if nodeid in _wall:
+        _wall[nodeid] += time.perf_counter()
     _current[0] = "<between tests>"
 
 

@@ -1,4 +1,5 @@
 import os
+from pathlib import Path
 
 import jax
 import pytest
@@ -27,6 +28,22 @@ if _XLA_FLAGS is None:
 else:
     os.environ["XLA_FLAGS"] = _XLA_FLAGS
 
+# One on-disk compilation cache for the test processes: the two xdist workers, and the
+# later pytest runs of .ci/run, load what another has compiled instead of compiling it
+# again. JAX keys an entry by the program, the compile options and the XLA_FLAGS in the
+# environment, and the -O0 above is no longer there, so the directory is named for it
+# and only these processes use it (set here, not in the environment that the CLI and
+# demo subprocesses inherit). JAX writes no program that holds a host callback, which
+# the sweep and the moments do (equinox's run-time error checks), so what is shared is
+# mostly the Monte Carlo kernels. A fresh checkout starts cold; delete the directory to
+# start cold again. Measured on the 2-core machine (2026-12-17): the default run cold
+# 574 s, then warm 427 s; the strict step 132 s cold, 105 s after the default run.
+jax.config.update(
+    "jax_compilation_cache_dir",
+    str(Path(__file__).resolve().parents[1] / ".jax-cache" / "tests-llvm-O0"),
+)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
 # STOCHPLAN_STRICT=1 (a step of .ci/run, on the tests marked `strict`): no implicit dtype
 # promotion, no implicit rank promotion, and jaxtyping checks every annotated function
 # and dataclass of the library at run time (with beartype). The import hook must be in
@@ -44,8 +61,6 @@ UNCHECKED: tuple[str, ...] = ()
 
 
 def _checked_modules() -> list[str]:
-    from pathlib import Path
-
     package = Path(__file__).resolve().parents[1] / "stochplan_jax"
     names = []
     for path in sorted(package.rglob("*.py")):
