@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import scipy.optimize
+import scipy.linalg
 from helpers import random_problem
 
 import stochplan_jax as sp
@@ -65,10 +65,14 @@ def _with_multiplier(plan, lam):
 
 
 def test_multipliers_maximise_the_lagrangian_dual(robot):
-    """Brute force: g(lam) = E{cost} + 2 lam . r, from exact moments, maximised by scipy.
+    """Brute force: g(lam) = E{cost} + 2 lam . r, from exact moments, maximised directly.
 
     For a fixed multiplier the plan's policy minimises the Lagrangian, so g is the dual
     function: concave, maximal where every residual r vanishes, its maximum the value.
+    The multiplier enters the closed loop as a constant input, so the moments, and g,
+    are exactly quadratic in it: 1 + p + p(p+1)/2 values of g give its gradient and
+    Hessian by differences, and scipy solves for the maximiser. The quadratic model is
+    checked against g at points it was not built from.
     """
     plan = sp.solve(robot, formulation=PRE)
     constrained = [k for k, s in enumerate(robot.stages) if s.constraint is not None]
@@ -79,18 +83,33 @@ def test_multipliers_maximise_the_lagrangian_dual(robot):
         r = jnp.concatenate([mom.residuals[k] for k in reversed(constrained)])  # latest first
         return mom.expected_cost + 2 * lam @ r, r
 
+    def g(x):
+        return float(dual(jnp.asarray(x, dtype=jnp.float64))[0])
+
     lam_star = np.asarray(plan.multiplier(0, robot.x0))
-    res = scipy.optimize.minimize(
-        lambda x: -float(dual(jnp.asarray(x))[0]),
-        np.zeros_like(lam_star),
-        method="BFGS",
-        jac="3-point",  # central differences: the dual is flat along some multipliers
-        options={"gtol": 1e-9},
-    )
-    assert -res.fun == pytest.approx(float(plan.value), rel=1e-8)
-    np.testing.assert_allclose(res.x, lam_star, rtol=1e-4, atol=1e-5)
+    p = lam_star.size
+    eye = np.eye(p)
+    g0 = g(np.zeros(p))
+    plus = np.array([g(e) for e in eye])
+    minus = np.array([g(-e) for e in eye])
+    grad = (plus - minus) / 2
+    hess = np.diag(plus + minus - 2 * g0)
+    for i in range(p):
+        for j in range(i + 1, p):
+            hess[i, j] = hess[j, i] = g(eye[i] + eye[j]) - plus[i] - plus[j] + g0
+    assert np.all(scipy.linalg.eigvalsh(hess) < 0)  # concave: a unique maximum
+    x = scipy.linalg.solve(hess, -grad, assume_a="sym")
+
+    def model(y):
+        return g0 + grad @ y + 0.5 * y @ hess @ y
+
+    rng = np.random.default_rng(0)
+    for y in [x, *rng.normal(size=(3, p))]:  # the quadratic model is g itself
+        assert model(y) == pytest.approx(g(y), rel=1e-9, abs=1e-9)
+    assert model(x) == pytest.approx(float(plan.value), rel=1e-8)
+    np.testing.assert_allclose(x, lam_star, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(dual(jnp.asarray(lam_star))[1], 0.0, atol=1e-8)
-    assert float(dual(jnp.asarray(lam_star) + 0.1)[0]) < float(plan.value)  # a maximum
+    assert g(lam_star + 0.1) < float(plan.value)  # a maximum
 
 
 def test_monte_carlo_agrees(robot):
