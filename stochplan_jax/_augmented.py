@@ -112,6 +112,25 @@ class Coefficients(eqx.Module):
             PB_S = PB_S + ito.Gamma
         return PB_S, ito.Minv @ PB_S.T
 
+    def multiplier_gain(
+        self, Nh: Float[Array, "n1 p"], ito: "ItoTerms"
+    ) -> tuple[Float[Array, "m p"], Float[Array, "m p"]]:
+        """The multiplier gain $L = M^{-1} \\hat B^T \\hat N$ of the optimal control
+        $u = -K \\hat x - L \\lambda$.
+
+        **Arguments:**
+
+        - `Nh`: $\\hat N$.
+        - `ito`: the [`ItoTerms`][] at the same time (from `Coefficients.ito_terms`).
+
+        **Returns:**
+
+        `(BN, L)`: $\\hat B^T \\hat N$, `(m, p)` (the sweep's $\\hat N$ and $W$ rates
+        need it too), and $L$.
+        """
+        BN = self.Bhat.T @ Nh
+        return BN, ito.Minv @ BN
+
 
 def _symmetric(X):
     return 0.5 * (X + X.T)

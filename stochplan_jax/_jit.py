@@ -34,6 +34,27 @@ def inside_a_transform(args, kwargs) -> bool:
     return isinstance(jnp.zeros(()) + 0, jax.core.Tracer)
 
 
+def tuned_at_the_top_level(tuned: Callable, plain: Callable) -> Callable:
+    """One function that calls `tuned` (a jit with compiler options) at the top level
+    and `plain` (the same jit without them) inside a transform, where JAX refuses
+    compiler options on a nested jit. The library's two jit wrappers, `filter_jit` here
+    and the Monte Carlo's `_devices.jitted`, both dispatch through it.
+
+    **Arguments:**
+
+    - `tuned`, `plain`: the two compiled forms of one function, called alike.
+
+    **Returns:**
+
+    The dispatching function.
+    """
+
+    def call(*args, **kwargs):
+        return (plain if inside_a_transform(args, kwargs) else tuned)(*args, **kwargs)
+
+    return call
+
+
 def filter_jit(fn: Callable) -> Callable:
     """`equinox.filter_jit(fn)`, compiled with [`CPU_COMPILER_OPTIONS`][] when called at
     the top level on a CPU backend (and plainly inside a transform or elsewhere).
@@ -46,13 +67,12 @@ def filter_jit(fn: Callable) -> Callable:
 
     The wrapped function.
     """
-    tuned = eqx.filter_jit(fn, compiler_options=CPU_COMPILER_OPTIONS)
     plain = eqx.filter_jit(fn)
+    tuned = eqx.filter_jit(fn, compiler_options=CPU_COMPILER_OPTIONS)
+    dispatch = tuned_at_the_top_level(tuned, plain)
 
     @functools.wraps(fn)
     def call(*args, **kwargs):
-        if jax.default_backend() == "cpu" and not inside_a_transform(args, kwargs):
-            return tuned(*args, **kwargs)
-        return plain(*args, **kwargs)
+        return (dispatch if jax.default_backend() == "cpu" else plain)(*args, **kwargs)
 
     return call

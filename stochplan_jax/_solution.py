@@ -149,7 +149,7 @@ def stage_gains(sol: StageSolution, c, t: ArrayLike):
     ito = c.ito_terms(Ph[:-1, :-1])
     _, K = c.feedback_gain(Ph, ito)
     Nh = sol.Nhat(t)
-    L = None if Nh is None else ito.Minv @ (c.Bhat.T @ Nh)
+    L = None if Nh is None else c.multiplier_gain(Nh, ito)[1]
     return K, L
 
 

@@ -53,9 +53,8 @@ def _riccati_rate(t, y, source, n1: int, p: int) -> Float[Array, " size"]:
     dP = -(D + D.T)
     if Nh is None:
         return dP.ravel()
-    BN = c.Bhat.T @ Nh
+    BN, L = c.multiplier_gain(Nh, ito)
     dN = K.T @ BN - c.Ahat.T @ Nh  # -(Ahat - Bhat K)^T Nhat
-    L = ito.Minv @ BN
     dW = -0.5 * (BN.T @ L + L.T @ BN)
     # the scale of W: what W_ii would grow by if N_i lay in the range of B
     dV = -jnp.sum(Nh[:-1] ** 2, axis=0) * jnp.sum(c.Bhat * (c.Bhat @ ito.Minv))

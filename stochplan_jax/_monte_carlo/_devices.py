@@ -7,7 +7,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from .._jit import inside_a_transform
+from .._jit import tuned_at_the_top_level
 from ._chunks import ChunkSpec, RunInputs, chunk_sums
 
 
@@ -40,8 +40,8 @@ def join(arrays, static):
 
 def jitted(fn, devices, static_argnums):
     """`jax.jit(fn)` with [`compiler_options`][], cached; plain `jit` inside a transform
-    (where JAX refuses compiler options on a nested jit; the same test as the core's
-    `filter_jit`).
+    (where JAX refuses compiler options on a nested jit), dispatched as the core's
+    `filter_jit` is, by `_jit.tuned_at_the_top_level`.
 
     The first argument may hold non-array leaves (e.g. coefficients given as Python
     functions): they are split off and passed as static, as `eqx.filter_jit` does.
@@ -56,10 +56,11 @@ def jitted(fn, devices, static_argnums):
         tuned = jax.jit(split, static_argnums=statics, compiler_options=compiler_options(devices))
         plain = jax.jit(split, static_argnums=statics)
 
+        dispatch = tuned_at_the_top_level(tuned, plain)
+
         def call(first, *rest):
             dynamic, static = split_static(first)
-            traced = inside_a_transform((first, *rest), {})
-            return (plain if traced else tuned)(dynamic, static, *rest)
+            return dispatch(dynamic, static, *rest)
 
         _JITS[key] = call
     return _JITS[key]
