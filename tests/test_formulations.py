@@ -106,7 +106,7 @@ def test_multipliers_maximise_the_lagrangian_dual(robot):
     rng = np.random.default_rng(0)
     for y in [x, *rng.normal(size=(3, p))]:  # the quadratic model is g itself
         assert model(y) == pytest.approx(g(y), rel=1e-9, abs=1e-9)
-    assert model(x) == pytest.approx(float(plan.value), rel=1e-8)
+    assert g(x) == pytest.approx(float(plan.value), rel=1e-8)  # the dual's maximum
     np.testing.assert_allclose(x, lam_star, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(dual(jnp.asarray(lam_star))[1], 0.0, atol=1e-8)
     assert g(lam_star + 0.1) < float(plan.value)  # a maximum
