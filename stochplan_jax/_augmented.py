@@ -6,6 +6,8 @@ from jaxtyping import Array, Float
 
 from ._custom_types import Scalar, evaluate, is_function
 from ._problem import Stage
+from ._small_products import congruence_sum
+from ._small_products import matmul as mm
 
 
 class Coefficients(eqx.Module):
@@ -38,11 +40,11 @@ class Coefficients(eqx.Module):
 
     def Pi(self, P: Float[Array, "n n"]) -> Float[Array, "n n"]:
         """The Itô term $\\Pi(P)_{kl} = \\mathrm{tr}(G_k^T P G_l)$ (no factor 1/2)."""
-        return jnp.einsum("kac,ab,lbc->kl", self.G, P, self.G)
+        return congruence_sum(self.G, P)
 
     def noise_covariance(self, X: Float[Array, "n n"]) -> Float[Array, "n n"]:
         """$\\sum_{ij} X_{ij} G_i G_j^T$: the diffusion's contribution to $d E\\{x x^T\\}$."""
-        return jnp.einsum("ij,iac,jbc->ab", X, self.G, self.G)
+        return congruence_sum(self.G.swapaxes(0, 1), X)
 
     def ito_terms(self, P: Float[Array, "n n"]) -> "ItoTerms":
         """The Itô term $\\mathrm{tr}(\\sigma^T P \\sigma)$ of the HJB, expanded (notes §9).
@@ -107,10 +109,10 @@ class Coefficients(eqx.Module):
 
         `(PB_S, K)`: $\\hat P \\hat B + \\hat S + \\hat\\Gamma$, `(n+1, m)`, and $K$.
         """
-        PB_S = Ph @ self.Bhat + self.Shat
+        PB_S = mm(Ph, self.Bhat) + self.Shat
         if ito.Gamma is not None:
             PB_S = PB_S + ito.Gamma
-        return PB_S, ito.Minv @ PB_S.T
+        return PB_S, mm(ito.Minv, PB_S.T)
 
     def multiplier_gain(
         self, Nh: Float[Array, "n1 p"], ito: "ItoTerms"
@@ -128,8 +130,8 @@ class Coefficients(eqx.Module):
         `(BN, L)`: $\\hat B^T \\hat N$, `(m, p)` (the sweep's $\\hat N$ and $W$ rates
         need it too), and $L$.
         """
-        BN = self.Bhat.T @ Nh
-        return BN, ito.Minv @ BN
+        BN = mm(self.Bhat.T, Nh)
+        return BN, mm(ito.Minv, BN)
 
 
 def _symmetric(X):

@@ -5,6 +5,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._augmented import Coefficients
+from ._small_products import matmul as mm
 from ._solution import StageSolution, stage_gains
 
 
@@ -98,7 +99,7 @@ def _loop(c: Coefficients, Uu) -> ClosedLoop:
     n = c.A.shape[0]
     nz = Uu.shape[1]
     Ex = jnp.eye(n, nz, dtype=Uu.dtype)
-    F = c.A @ Ex + c.B @ Uu
+    F = jnp.pad(c.A, ((0, 0), (0, nz - n))) + mm(c.B, Uu)
     # sigma = y^T Sigma y with y = (x, u, 1) = U z
     U = jnp.concatenate([Ex, Uu, jnp.eye(1, nz, nz - 1, dtype=Uu.dtype)], axis=0)
     Sigma = jnp.block(
@@ -108,7 +109,7 @@ def _loop(c: Coefficients, Uu) -> ClosedLoop:
             [c.q[None, :], c.r[None, :], c.rho[None, None]],
         ]
     )
-    cost = U.T @ Sigma @ U
+    cost = mm(U.T, mm(Sigma, U))
     return ClosedLoop(F, Uu, 0.5 * (cost + cost.T))
 
 

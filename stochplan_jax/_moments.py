@@ -27,6 +27,8 @@ from ._ode_options import ODEOptions
 from ._policies import AbstractPolicy, Optimal, Replanning, check_policy
 from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
+from ._small_products import congruence_sum
+from ._small_products import matmul as mm
 from ._solution import RESULTS, Plan, check_dense, check_plan
 
 
@@ -86,14 +88,15 @@ def _moment_rate(t, M, sol, source, loop_fn=closed_loop):
     loop = loop_fn(sol, c, t)
     nz = loop.F.shape[1]
     F = jnp.zeros((nz, nz), M.dtype).at[:n].set(loop.F)
-    dM = F @ M + M @ F.T
+    FM = mm(F, M)
+    dM = FM + FM.T
     if c.H is None and c.G0 is None:  # noise on x only: sum_ij M_ij G_i G_j^T
         dM = dM.at[:n, :n].add(c.noise_covariance(M[:n, :n]))
     else:  # noise linear in z through u = U_u z and the constant: sum_kl M_kl D_k D_l^T
         D = noise_map(c, loop.Uu)
-        dM = dM.at[:n, :n].add(jnp.einsum("kl,kac,lbc->ab", M, D, D))
+        dM = dM.at[:n, :n].add(congruence_sum(D.swapaxes(0, 1), M))
     cost = jnp.sum(loop.cost * M)
-    energy = jnp.sum(loop.Uu * (loop.Uu @ M))
+    energy = jnp.sum(loop.Uu * mm(loop.Uu, M))
     return 0.5 * (dM + dM.T), cost, energy
 
 

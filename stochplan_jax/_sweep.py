@@ -18,6 +18,7 @@ from ._runs import Stacked, unstack
 from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
 from ._runs import starts_segment as _starts_segment
+from ._small_products import matmul as mm
 from ._solution import RESULTS, Plan, StageSolution, pack_riccati, unpack_riccati
 from ._value_checks import violations
 
@@ -49,15 +50,15 @@ def _riccati_rate(t, y, source, n1: int, p: int) -> Float[Array, " size"]:
     PB_S, K = c.feedback_gain(Ph, ito)
     # dP = -(A^T P + P A + Q + Pi(P) - (PB + S) K), written as -(D + D^T): symmetric by
     # construction, and one product fewer
-    D = Ph @ c.Ahat + 0.5 * (c.Qhat + ito.Pi - PB_S @ K)
+    D = mm(Ph, c.Ahat) + 0.5 * (c.Qhat + ito.Pi - mm(PB_S, K))
     dP = -(D + D.T)
     if Nh is None:
         return dP.ravel()
     BN, L = c.multiplier_gain(Nh, ito)
-    dN = K.T @ BN - c.Ahat.T @ Nh  # -(Ahat - Bhat K)^T Nhat
-    dW = -0.5 * (BN.T @ L + L.T @ BN)
+    dN = mm(K.T, BN) - mm(c.Ahat.T, Nh)  # -(Ahat - Bhat K)^T Nhat
+    dW = -0.5 * (mm(BN.T, L) + mm(L.T, BN))
     # the scale of W: what W_ii would grow by if N_i lay in the range of B
-    dV = -jnp.sum(Nh[:-1] ** 2, axis=0) * jnp.sum(c.Bhat * (c.Bhat @ ito.Minv))
+    dV = -jnp.sum(Nh[:-1] ** 2, axis=0) * jnp.sum(c.Bhat * mm(c.Bhat, ito.Minv))
     return pack_riccati(dP, dN, dW, dV)
 
 

@@ -261,3 +261,32 @@ def test_a_failure_behind_a_full_buffer_raises_its_own_cause(monkeypatch):
     plan = sp.solve(problem, throw=False)
     assert plan.result == sp.RESULTS.singular_gramian
     assert _buffer_length(plan) == {64}
+
+
+def test_small_products_equal_numpy():
+    # the sweep's and the moments' products, written out below the size limit and dots
+    # above it, against numpy; under vmap too (the batched studies)
+    from stochplan_jax._small_products import UNROLL, congruence_sum, matmul
+
+    rng = np.random.default_rng(5)
+    shapes = [((5, 5), (5, 5)), ((5, 2), (2, 5)), ((2, 5), (5,)), ((1, 1), (1, 3))]
+    shapes += [((9, 9), (9, 9))]
+    assert 9**3 > UNROLL >= 5**3  # both branches are taken
+    for sa, sb in shapes:
+        a, b = rng.normal(size=sa), rng.normal(size=sb)
+        np.testing.assert_allclose(matmul(jnp.asarray(a), jnp.asarray(b)), a @ b, rtol=1e-13)
+    a, b = rng.normal(size=(3, 4, 6)), rng.normal(size=(3, 6, 2))
+    batched = jax.vmap(matmul)(jnp.asarray(a), jnp.asarray(b))
+    np.testing.assert_allclose(batched, np.einsum("bik,bkj->bij", a, b), rtol=1e-13)
+    # the derivative rule (dots), in reverse and forward mode, one side held fixed
+    a, b, w = rng.normal(size=(5, 4)), rng.normal(size=(4, 3)), rng.normal(size=(5, 3))
+    ga, gb = jax.grad(lambda x, y: jnp.sum(matmul(x, y) * w), argnums=(0, 1))(a, b)
+    np.testing.assert_allclose(ga, w @ b.T, rtol=1e-13)
+    np.testing.assert_allclose(gb, a.T @ w, rtol=1e-13)
+    da = rng.normal(size=a.shape)
+    _, tangent = jax.jvp(lambda x: matmul(x, jnp.asarray(b)), (jnp.asarray(a),), (da,))
+    np.testing.assert_allclose(tangent, da @ b, rtol=1e-13)
+    for k, n, d in [(4, 4, 2), (4, 7, 1), (3, 3, 5), (12, 12, 2)]:
+        G, P = rng.normal(size=(k, n, d)), rng.normal(size=(n, n))
+        want = np.einsum("kac,ab,lbc->kl", G, P, G)
+        np.testing.assert_allclose(congruence_sum(jnp.asarray(G), jnp.asarray(P)), want, rtol=1e-12)
