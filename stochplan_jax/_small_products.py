@@ -53,16 +53,31 @@ def _written_out(a, b):
 
 @functools.partial(_written_out.defjvp, symbolic_zeros=True)
 def _written_out_jvp(primals, tangents):
-    # the derivative as dots: differentiated term by term, the k multiply-adds make a
-    # gradient program that takes about 1.6 times as long to trace and compile, for a
-    # fifth less run time (benchmarks/README.md, "Small products")
+    # The derivative as products of one multiply and one sum each (`_multiply_sum`),
+    # whose transposes, in a gradient's backward pass, are the same form: one fusion
+    # per product. Dots there cost a call each (the robot's gradient: 19-23 ms against
+    # 10-11 ms), and the k multiply-adds differentiated term by term transpose into k
+    # sums each and take about 1.3 times as long to compile. See benchmarks/README.md,
+    # "Small products".
     a, b = primals
     da, db = tangents
     out = _written_out(a, b)
-    terms = [x @ y for x, y in ((da, b), (a, db)) if not _is_zero(x) and not _is_zero(y)]
+    terms = [
+        _multiply_sum(x, y) for x, y in ((da, b), (a, db)) if not _is_zero(x) and not _is_zero(y)
+    ]
     if not terms:
         return out, jnp.zeros_like(out)
     return out, terms[0] if len(terms) == 1 else terms[0] + terms[1]
+
+
+def _multiply_sum(a: Float[Array, "r k"], b: Float[Array, "k ..."]) -> Float[Array, "r ..."]:
+    """`a @ b` as one broadcast multiply and one sum over `k`: XLA makes it one reduction
+    fusion, and its transpose (a gradient's backward pass) is the same form. Under
+    `vmap` a batched sum runs far slower than the written-out multiply-adds, so this
+    form is kept to derivatives."""
+    if b.ndim == 1:
+        return jnp.sum(a * b[None, :], axis=1)
+    return jnp.sum(a[:, :, None] * b[None, :, :], axis=1)
 
 
 def _is_zero(x) -> bool:

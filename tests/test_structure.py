@@ -278,7 +278,8 @@ def test_small_products_equal_numpy():
     a, b = rng.normal(size=(3, 4, 6)), rng.normal(size=(3, 6, 2))
     batched = jax.vmap(matmul)(jnp.asarray(a), jnp.asarray(b))
     np.testing.assert_allclose(batched, np.einsum("bik,bkj->bij", a, b), rtol=1e-13)
-    # the derivative rule (dots), in reverse and forward mode, one side held fixed
+    # the derivative rule (multiply-sums), in reverse and forward mode, one side held
+    # fixed, for a matrix and a vector right operand, and under vmap
     a, b, w = rng.normal(size=(5, 4)), rng.normal(size=(4, 3)), rng.normal(size=(5, 3))
     ga, gb = jax.grad(lambda x, y: jnp.sum(matmul(x, y) * w), argnums=(0, 1))(a, b)
     np.testing.assert_allclose(ga, w @ b.T, rtol=1e-13)
@@ -286,6 +287,17 @@ def test_small_products_equal_numpy():
     da = rng.normal(size=a.shape)
     _, tangent = jax.jvp(lambda x: matmul(x, jnp.asarray(b)), (jnp.asarray(a),), (da,))
     np.testing.assert_allclose(tangent, da @ b, rtol=1e-13)
+    v, u = rng.normal(size=4), rng.normal(size=5)
+    ga, gv = jax.grad(lambda x, y: matmul(x, y) @ u, argnums=(0, 1))(a, v)
+    np.testing.assert_allclose(ga, np.outer(u, v), rtol=1e-13)
+    np.testing.assert_allclose(gv, a.T @ u, rtol=1e-13)
+    dv = rng.normal(size=4)
+    primal, tangent = jax.jvp(matmul, (jnp.asarray(a), jnp.asarray(v)), (da, dv))
+    np.testing.assert_allclose(primal, a @ v, rtol=1e-13)
+    np.testing.assert_allclose(tangent, da @ v + a @ dv, rtol=1e-13)
+    ws = rng.normal(size=(3, 5, 3))
+    grads = jax.vmap(jax.grad(lambda x, y: jnp.sum(matmul(x, b) * y)), in_axes=(None, 0))(a, ws)
+    np.testing.assert_allclose(grads, ws @ b.T, rtol=1e-13)
     for k, n, d in [(4, 4, 2), (4, 7, 1), (3, 3, 5), (12, 12, 2)]:
         G, P = rng.normal(size=(k, n, d)), rng.normal(size=(n, n))
         want = np.einsum("kac,ab,lbc->kl", G, P, G)
