@@ -359,8 +359,13 @@ def solve(
     def solve_once(opts: ODEOptions) -> tuple[Plan, tuple]:
         pieces, value, result, report = _solve(problem, opts, formulation, failed, messages)
         stages = []
-        for piece in pieces:  # a stacked run holds its stages from the last back
-            stages.extend(reversed(unstack(piece)) if isinstance(piece, Stacked) else [piece])
+        for piece in pieces:  # a run holds its stages from the last back
+            if isinstance(piece, Stacked):
+                stages.extend(reversed(unstack(piece)))
+            elif isinstance(piece, tuple):
+                stages.extend(reversed(piece))
+            else:
+                stages.append(piece)
         plan = Plan(
             problem=problem,
             stages=tuple(stages),
@@ -410,7 +415,8 @@ def _solve(problem: Problem, options: ODEOptions, formulation: str, failed, mess
 
     `pieces` are the stage solutions from the first stage to the last, a run of
     identical stages as one [`Stacked`][] (its stages from the last back), so that the
-    program does not unstack them (see `_runs.Stacked`); the report is for
+    program does not unstack them (see `_runs.Stacked`), or, for a short run, as a
+    tuple of its stage solutions in the same order; the report is for
     `_dense_buffer.sized_solve`. The plan is assembled by `solve`.
     """
     invalid = None
@@ -431,7 +437,21 @@ def _solve(problem: Problem, options: ODEOptions, formulation: str, failed, mess
         result = RESULTS.where(invalid, RESULTS.invalid_problem, result)
     xh0 = hat(problem.x0)
     value = xh0 @ _in_stage_order(pieces[:1], lambda s: s.Jhat)[0] @ xh0
-    return pieces, value, result, report
+    return tuple(_cut_if_short(piece) for piece in pieces), value, result, report
+
+
+# A run of at most this many stages is cut into its stages inside the program: a few
+# slices to compile, where cutting it after the program (`_runs.unstack`) costs a
+# host round trip of every leaf on every call (investment, 3 stages: about 5 ms of a
+# 10 ms dense solve, benchmarks/README.md, "Small products")
+_CUT_IN_THE_PROGRAM = 8
+
+
+def _cut_if_short(piece):
+    """A short [`Stacked`][] run as a tuple of its stage solutions (the last first)."""
+    if isinstance(piece, Stacked) and len(piece) <= _CUT_IN_THE_PROGRAM:
+        return tuple(piece.element(i) for i in range(len(piece)))
+    return piece
 
 
 def _in_stage_order(pieces, get) -> list:
