@@ -16,10 +16,11 @@ jax.config.update("jax_num_cpu_devices", 2)
 # process compiles them with LLVM at -O0 (measured on the whole default run: XLA's
 # compile time 548 -> 416 s, the sweep's 150 -> 105 s; the robot's sweep then runs a third
 # slower, which the tests barely notice). The Monte Carlo chunk kernels are the exception:
-# they run long enough that -O0 would make them several times slower, so they keep
-# XLA's default -O3 (`_full_optimisation_for_the_chunk_kernels` below). The flag is read
-# when JAX starts its backends, here; the environment is then restored, so that the
-# processes the tests start (the CLI, the demos) compile as a user's would.
+# they run long enough that -O0 would make them several times slower, and the library
+# compiles them at its own level (-O1, `_monte_carlo/_devices.compiler_options`), which
+# a per-program option sets over this flag, so they compile here as a user's do. The
+# flag is read when JAX starts its backends, here; the environment is then restored, so
+# that the processes the tests start (the CLI, the demos) compile as a user's would.
 _XLA_FLAGS = os.environ.get("XLA_FLAGS")
 os.environ["XLA_FLAGS"] = f"{_XLA_FLAGS or ''} --xla_backend_optimization_level=0".strip()
 jax.devices()
@@ -83,21 +84,6 @@ if STRICT:
 
     install_import_hook(_checked_modules(), "beartype.beartype")
 
-
-def _full_optimisation_for_the_chunk_kernels() -> None:
-    """The Monte Carlo chunk kernels at XLA's default optimisation level (3), as users
-    compile them; everything else in this process compiles at -O0 (see above)."""
-    from stochplan_jax._monte_carlo import _devices
-
-    options = _devices.compiler_options
-
-    def at_full_optimisation(devices):
-        return {**(options(devices) or {}), "xla_backend_optimization_level": 3}
-
-    _devices.compiler_options = at_full_optimisation
-
-
-_full_optimisation_for_the_chunk_kernels()
 
 from hypothesis import HealthCheck, settings  # noqa: E402
 
