@@ -48,8 +48,10 @@ class Stacked(eqx.Module):
 
     A compiled program that unstacks its outputs compiles a slice and an output buffer
     per leaf and element: for 200 stages, minutes and gigabytes of XLA compilation
-    (see benchmarks/README.md, "Memory"). The sweep returns its runs stacked, and
-    [`unstack`][] takes them apart after the program has run.
+    (see benchmarks/README.md, "Memory"). The sweep returns its runs of more than 8
+    stages stacked, and [`unstack`][] takes them apart after the program has run; a
+    shorter run is cut inside the program (`_sweep._cut_if_short`), where a few slices
+    cost less than a host round trip of every leaf on every call.
 
     **Fields:** `arrays`, the outputs' array leaves (a leading axis of the scan's
     length); `static`, their non-array parts, shared by every element.

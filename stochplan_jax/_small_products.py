@@ -55,10 +55,11 @@ def _written_out(a, b):
 def _written_out_jvp(primals, tangents):
     # The derivative as products of one multiply and one sum each (`_multiply_sum`),
     # whose transposes, in a gradient's backward pass, are the same form: one fusion
-    # per product. Dots there cost a call each (the robot's gradient: 19-23 ms against
-    # 10-11 ms), and the k multiply-adds differentiated term by term transpose into k
-    # sums each and take about 1.3 times as long to compile. See benchmarks/README.md,
-    # "Small products".
+    # per product. Dots there cost a call each (the robot's gradient: 18.6-26.6 ms
+    # against 12.2-12.7 ms), and the k multiply-adds differentiated term by term
+    # transpose into k sums each and take 1.3-1.7 times as long to compile. See
+    # benchmarks/README.md, "Small products" and "Gradients, short runs and the Monte
+    # Carlo kernels".
     a, b = primals
     da, db = tangents
     out = _written_out(a, b)

@@ -416,7 +416,7 @@ def _solve(problem: Problem, options: ODEOptions, formulation: str, failed, mess
     `pieces` are the stage solutions from the first stage to the last, a run of
     identical stages as one [`Stacked`][] (its stages from the last back), so that the
     program does not unstack them (see `_runs.Stacked`), or, for a short run, as a
-    tuple of its stage solutions in the same order; the report is for
+    tuple of its stage solutions (the last first); the report is for
     `_dense_buffer.sized_solve`. The plan is assembled by `solve`.
     """
     invalid = None
@@ -442,8 +442,9 @@ def _solve(problem: Problem, options: ODEOptions, formulation: str, failed, mess
 
 # A run of at most this many stages is cut into its stages inside the program: a few
 # slices to compile, where cutting it after the program (`_runs.unstack`) costs a
-# host round trip of every leaf on every call (investment, 3 stages: about 5 ms of a
-# 10 ms dense solve, benchmarks/README.md, "Small products")
+# host round trip of every leaf on every call (investment, 3 stages: a dense solve
+# took 23.9 ms that way and takes 16.1 ms now; benchmarks/README.md, "Gradients, short
+# runs and the Monte Carlo kernels")
 _CUT_IN_THE_PROGRAM = 8
 
 

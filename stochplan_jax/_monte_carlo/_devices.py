@@ -16,7 +16,7 @@ def compiler_options(devices):
     # XLA:CPU's YNNPACK fusions make this small-matrix, many-column kernel several times
     # slower (and slower to compile) than its own loop fusions; and LLVM at -O1 makes it
     # run about 1.3 times faster than at XLA's default -O3 (robot, 65536 paths, dt =
-    # 1e-3, one device: 14.5-15.3 s against 18.4-21.3 s), compiling no slower. Both
+    # 1e-3, one device: 14.8-15.3 s against 18.4-21.3 s), compiling no slower. Both
     # measured, see benchmarks/README.md.
     if devices[0].platform == "cpu":
         return {"xla_cpu_experimental_ynn_fusion_type": "", "xla_backend_optimization_level": 1}
