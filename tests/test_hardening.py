@@ -425,7 +425,19 @@ CORRUPTIONS = {
     "next chunk 1000": (lambda p: _forge(p, next_chunk=np.array(1000)), "next chunk is 1000"),
     "next chunk -3": (lambda p: _forge(p, next_chunk=np.array(-3)), "next chunk is -3"),
     "NaN sums": (lambda p: _forge(p, leaf1=np.full_like(_leaf(p, 1), np.nan)), "not finite"),
+    # format 2 held the sums without their shift: fewer entries, named by its format
+    "the previous format": (
+        lambda p: _previous_format(p),
+        "its format is 'stochplan-checkpoint-2', not 'stochplan-checkpoint-3'",
+    ),
 }
+
+
+def _previous_format(path):
+    with np.load(path) as data:
+        leaves = sorted(int(k[4:]) for k in data.files if k.startswith("leaf"))
+    _drop(path, f"leaf{leaves[-1]}")
+    _forge(path, format=np.array("stochplan-checkpoint-2"))
 
 
 def _drop(path, key):

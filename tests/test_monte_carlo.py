@@ -377,7 +377,7 @@ class _PathByPath(sp.AbstractEngine):
 
     def simulate(self, *, x0, t0, tables, keys, block, antithetic, functionals, save):
         assert not antithetic and not functionals and not save
-        n_paths = 1 if keys is None else keys.shape[0] * block
+        n_paths = keys.shape[0] * block
         x = jnp.broadcast_to(x0, (n_paths, x0.shape[0]))
         cost = jnp.zeros(n_paths, x0.dtype)
         waypoints, lam, step = [x.T], None, 0
@@ -393,9 +393,8 @@ class _PathByPath(sp.AbstractEngine):
                 z = jnp.concatenate([x] + ([] if lam is None or lam.shape[1] == 0 else [lam]) + [ones], 1)
                 cost = cost + tb.h * jnp.einsum("pa,ab,pb->p", z, cost_matrix, z)
                 dx = tb.h * z @ F.T
-                if keys is not None:
-                    dZ = jax.vmap(lambda k, d=tb.G.shape[-1]: jax.random.normal(jax.random.fold_in(k, step), (block, d)))(keys)
-                    dx = dx + jnp.sqrt(tb.h) * jnp.einsum("pi,iac,pc->pa", x, tb.G, dZ.reshape(n_paths, -1))
+                dZ = jax.vmap(lambda k, d=tb.G.shape[-1]: jax.random.normal(jax.random.fold_in(k, step), (block, d)))(keys)
+                dx = dx + jnp.sqrt(tb.h) * jnp.einsum("pi,iac,pc->pa", x, tb.G, dZ.reshape(n_paths, -1))
                 return (x + dx, cost, step + 1), None
 
             # one traced step per stage (a Python loop over the steps would be unrolled)

@@ -1,4 +1,4 @@
-"""Checkpoints of a Monte Carlo run: the accumulated sums, saved atomically per chunk.
+"""Checkpoints of a Monte Carlo run: the accumulated sums and their shift, saved per chunk.
 
 A checkpoint proves its integrity: it carries a SHA-256 checksum of its contents (the
 run's fingerprint, the next chunk's index and every leaf's dtype, shape and bytes), and
@@ -21,7 +21,7 @@ import numpy as np
 from .._output import write_file
 from ._statistics import Sums
 
-FORMAT = "stochplan-checkpoint-2"
+FORMAT = "stochplan-checkpoint-3"  # 3: the sums and their shift (the first path)
 _FRESH = "delete it, or pass `restart=True` to start afresh"
 
 
@@ -81,12 +81,12 @@ def _read(path, count: int) -> tuple[str, int, list[np.ndarray]]:
     """`(meta, next_chunk, leaves)` of a checkpoint whose checksum matches, else a reason."""
     with np.load(path, allow_pickle=False) as data:
         names = set(data.files)
+        if "format" in names and str(data["format"]) != FORMAT:  # before its entries
+            raise _Corrupt(f"its format is {str(data['format'])!r}, not {FORMAT!r}")
         expected = {"format", "meta", "next_chunk", "sha256"} | {f"leaf{i}" for i in range(count)}
         if names != expected:
             missing, extra = sorted(expected - names), sorted(names - expected)
             raise _Corrupt(f"it holds other entries (missing {missing}, unexpected {extra})")
-        if str(data["format"]) != FORMAT:
-            raise _Corrupt(f"its format is {str(data['format'])!r}, not {FORMAT!r}")
         meta, next_chunk = str(data["meta"]), data["next_chunk"]
         leaves = [data[f"leaf{i}"] for i in range(count)]
         checksum = str(data["sha256"])

@@ -2,13 +2,18 @@
 
 The per-path quantities are, per waypoint, the state and the constrained output
 $(x, C x)$, and the scalars (the cost, then every functional's entries). Each is
-recorded relative to the noise-free path's value (the shift, see `_statistics`).
+recorded relative to a shift (see `_statistics`): the values of the run's first path
+(block 0, path 0), which the first chunk takes from its own paths and hands back, and
+every later chunk is given. So no separate program simulates a reference path.
 """
+
+import math
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int, Key, PRNGKeyArray
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int, Key, PRNGKeyArray
 
 from ._engine.base import AbstractEngine, SimulatedPaths
 from ._layout import BLOCK
@@ -32,13 +37,12 @@ class RunInputs(eqx.Module):
     t0: Float[Array, ""]
     tables: tuple[StageTable, ...]
     outputs: tuple[Float[Array, "_ n"] | None, ...]  # C_k of each stage's constraint (p_k rows)
-    shifts: "Shifts"
     key_data: Array
     n_units: Int[Array, ""]
 
 
 class Shifts(eqx.Module):
-    """The noise-free path's quantities: per waypoint `(x, C x)`, and the scalars."""
+    """The run's first path's quantities: per waypoint `(x, C x)`, and the scalars."""
 
     waypoints: tuple[Float[Array, " _"], ...]  # one size per waypoint: n + p_k
     scalars: Float[Array, " s"]
@@ -87,28 +91,41 @@ def group(v, q: int):
 
 
 def chunk_sums(
-    inputs: RunInputs, block_ids: Int[Array, " b"], spec: ChunkSpec, axis: str | None = None
-) -> ChunkSums:
+    inputs: RunInputs,
+    block_ids: Int[Array, " b"],
+    shifts: Shifts,
+    first: Bool[Array, ""],
+    spec: ChunkSpec,
+    axis: str | None = None,
+) -> tuple[ChunkSums, Shifts]:
     """Simulate the blocks `block_ids` and reduce them to sums (psum'd over `axis`).
 
     **Arguments:**
 
     - `inputs`: the run's arrays.
     - `block_ids`: the blocks of this chunk (or of this device's share of it).
+    - `shifts`: the run's shift, as the first chunk returned it (ignored when `first`).
+    - `first`: whether this is the run's first chunk, whose first block is block 0: its
+      path 0 gives the shift (on a mesh, from the first device's share).
     - `spec`: the engine, functionals and pairing.
     - `axis`: the mesh axis to sum over, inside `shard_map`; None on one device.
 
     **Returns:**
 
-    The [`ChunkSums`][]; blocks past the run's last unit count zero.
+    `(sums, shifts)`: the [`ChunkSums`][], blocks past the run's last unit counting
+    zero, and the shift they are relative to.
     """
     key = jax.random.wrap_key_data(inputs.key_data, impl=spec.key_impl)
     out = _simulate(inputs, spec, block_keys(key, block_ids), save=False)
     wps, scalars = quantities(inputs.outputs, out)
+    own = Shifts(tuple(w[:, 0] for w in wps), scalars[:, 0])
+    if axis is not None:  # the first device's path 0, on every device
+        lead = jax.lax.axis_index(axis) == 0
+        own = jax.lax.psum(jax.tree.map(lambda v: jnp.where(lead, v, 0), own), axis)
+    shifts = jax.tree.map(lambda a, b: jnp.where(first, a, b), own, shifts)
     q = spec.units_per_path
     units = block_ids[:, None] * (BLOCK // q) + jnp.arange(BLOCK // q)[None, :]
     mask = (units < inputs.n_units).reshape(-1)
-    shifts = inputs.shifts
     sums = ChunkSums(
         waypoints=tuple(
             unit_sums(group(w - c[:, None], q), mask)
@@ -118,13 +135,30 @@ def chunk_sums(
     )
     if axis is not None:
         sums = jax.lax.psum(sums, axis)
-    return sums
+    return sums, shifts
 
 
-def noise_free(inputs: RunInputs, spec: ChunkSpec) -> Shifts:
-    """The noise-free path's quantities: the shift of every statistic."""
-    wps, scalars = quantities(inputs.outputs, _simulate(inputs, spec, None, save=False))
-    return Shifts(tuple(w[:, 0] for w in wps), scalars[:, 0])
+def zero_shifts(problem, functionals: tuple) -> Shifts:
+    """Zeros shaped as a run's [`Shifts`][] (numpy): what the first chunk is passed.
+
+    **Arguments:**
+
+    - `problem`: the problem simulated.
+    - `functionals`: the run's `((name, functional), ...)`.
+
+    **Returns:**
+
+    The [`Shifts`][] of zeros: per waypoint `n` entries (plus `p_k` at a constrained
+    waypoint), and one scalar for the cost plus one per functional entry.
+    """
+    n, dtype = problem.n, problem.x0.dtype
+    sizes = [n] + [n + s.p for s in problem.stages]
+    values = [
+        jax.eval_shape(lambda f=f: f.value(f.init(problem.t0, problem.x0))) for _, f in functionals
+    ]
+    dtype = np.result_type(dtype, *(v.dtype for v in values))
+    k = 1 + sum(math.prod(v.shape) for v in values)
+    return Shifts(tuple(np.zeros((m,), dtype) for m in sizes), np.zeros((k,), dtype))
 
 
 def saved_run(inputs: RunInputs, spec: ChunkSpec, key: PRNGKeyArray):

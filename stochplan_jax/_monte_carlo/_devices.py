@@ -87,37 +87,40 @@ def _sharded(devices):
     if key not in _JITS:
         mesh = Mesh(np.array(devices), ("paths",))
 
-        def run(dynamic, ids, static, spec):
+        def run(dynamic, ids, shifts, first, static, spec):
             body = jax.shard_map(
-                lambda d, b: chunk_sums(join(d, static), b, spec, axis="paths"),
+                lambda d, b, c, f: chunk_sums(join(d, static), b, c, f, spec, axis="paths"),
                 mesh=mesh,
-                in_specs=(P(), P("paths")),
-                out_specs=P(),
+                in_specs=(P(), P("paths"), P(), P()),
+                out_specs=(P(), P()),
                 check_vma=False,
             )
-            return body(dynamic, ids)
+            return body(dynamic, ids, shifts, first)
 
-        compiled = jax.jit(run, static_argnums=(2, 3), compiler_options=compiler_options(devices))
+        compiled = jax.jit(run, static_argnums=(4, 5), compiler_options=compiler_options(devices))
         _JITS[key] = (compiled, mesh)
     return _JITS[key]
 
 
 def chunk_runner(inputs: RunInputs, spec: ChunkSpec, devices):
-    """A function of a chunk's block ids (numpy) returning its sums, on `devices`."""
+    """A function `(block_ids, shifts, first) -> (sums, shifts)` of a chunk on `devices`
+    (the block ids in numpy; see [`chunk_sums`][])."""
     if len(devices) == 1:
-        fn = jitted(chunk_sums, devices, static_argnums=(2,))
+        fn = jitted(chunk_sums, devices, static_argnums=(4,))
         device = devices[0]
 
-        def run(ids):
-            return fn(inputs, jax.device_put(jnp.asarray(ids), device), spec)
+        def run(ids, shifts, first):
+            ids = jax.device_put(jnp.asarray(ids), device)
+            return fn(inputs, ids, shifts, jnp.asarray(first), spec)
 
         return run
     fn, mesh = _sharded(devices)
     dynamic, static = split_static(host(inputs))
     sharding = NamedSharding(mesh, P("paths"))
 
-    def run(ids):
+    def run(ids, shifts, first):
         ids_global = jax.make_array_from_callback(ids.shape, sharding, lambda idx: ids[idx])
-        return jax.tree.map(jnp.asarray, host(fn(dynamic, ids_global, static, spec)))
+        out = fn(dynamic, ids_global, host(shifts), np.asarray(first), static, spec)
+        return jax.tree.map(jnp.asarray, host(out))
 
     return run

@@ -124,7 +124,7 @@ def assemble(
 
     - `problem`: the problem simulated.
     - `tables`: its stage tables (for the step sizes).
-    - `total`: the sums over all units; `shifts`: the noise-free path's quantities.
+    - `total`: the sums over all units; `shifts`: their shift (the run's first path's quantities).
     - `record`: how the run was made.
     - `saved`: the saved paths, or None.
 

@@ -1,15 +1,14 @@
 """Monte Carlo simulation of a plan's policy: `monte_carlo`, the entry point.
 
 A run reads top to bottom: its arguments are checked, the paths are laid out in blocks
-and chunks (`_layout`), the policy is tabulated on the grid (`_tables`), the noise-free
-path gives every statistic's shift, then chunk after chunk is simulated by the engine
-(`_engine`), reduced to sums (`_chunks`, `_statistics`) on one device or a mesh
-(`_devices`) and, optionally, checkpointed (`_checkpoint`); the sums give the estimates
-(`_results`). The result does not depend on the chunk size or the number of devices, up
-to the rounding of the sums' order.
+and chunks (`_layout`), the policy is tabulated on the grid (`_tables`), then chunk after
+chunk is simulated by the engine (`_engine`), reduced to sums (`_chunks`,
+`_statistics`) relative to the run's first path (which the first chunk hands back) on
+one device or a mesh (`_devices`) and, optionally, checkpointed (`_checkpoint`, with
+that shift); the sums give the estimates (`_results`). The result does not depend on
+the chunk size or the number of devices, up to the rounding of the sums' order.
 """
 
-import dataclasses
 import os
 
 import jax
@@ -30,7 +29,7 @@ from ._checks import (
     check_run_policy,
     positive_int,
 )
-from ._chunks import ChunkSpec, ChunkSums, RunInputs, noise_free, saved_run
+from ._chunks import ChunkSpec, ChunkSums, RunInputs, saved_run, zero_shifts
 from ._devices import chunk_runner, host, jitted
 from ._engine.base import AbstractEngine
 from ._engine.euler import EulerMaruyama
@@ -133,7 +132,7 @@ def monte_carlo(
     lay = layout(n_paths, chunk, len(devices), antithetic, engine)
     check_memory(lay, engine, plan.problem, steps, functionals, devices, dt)
 
-    # -- the grid, the tables and the noise-free path (the statistics' shift)
+    # -- the grid and the tables
     problem = plan.problem
     tables = stage_tables(plan, steps, policy)
     q = lay.units_per_path
@@ -144,21 +143,19 @@ def monte_carlo(
         t0=jnp.asarray(problem.t0),
         tables=tables,
         outputs=tuple(None if s.constraint is None else s.constraint.C for s in problem.stages),
-        shifts=None,
         key_data=jax.random.key_data(key),
         n_units=jnp.asarray(n_paths // q),
     )
-    shifts = jitted(noise_free, jax.local_devices()[:1], static_argnums=(1,))(inputs, spec)
-    inputs = dataclasses.replace(inputs, shifts=shifts)
 
     # -- the chunk loop, resumable from a checkpoint
     # the host sums the chunks in numpy (no small program compiled per leaf's shape); a
-    # run being differentiated sums in jnp
-    dtype = problem.x0.dtype
+    # run being differentiated sums in jnp. The statistics' shift is the run's first
+    # path: the first chunk takes it from its own paths, and the later ones are given it
     xp = jnp if traced else np
+    shifts = zero_shifts(problem, functionals)
     total = ChunkSums(
-        waypoints=tuple(zero_sums(c.shape[0], dtype, xp) for c in shifts.waypoints),
-        scalars=zero_sums(shifts.scalars.shape[0], dtype, xp),
+        waypoints=tuple(zero_sums(c.shape[0], c.dtype, xp) for c in shifts.waypoints),
+        scalars=zero_sums(shifts.scalars.shape[0], shifts.scalars.dtype, xp),
     )
     start, meta = 0, None
     if checkpoint is not None:
@@ -185,18 +182,21 @@ def monte_carlo(
 
         loaded = None
         if not restart:
-            loaded = _checkpoint.load(checkpoint, total, meta, lay.n_chunks, units_after)
+            like = (total, shifts)
+            loaded = _checkpoint.load(checkpoint, like, meta, lay.n_chunks, units_after)
         if loaded is not None:
-            total, start = loaded
+            (total, shifts), start = loaded
     run_chunk = chunk_runner(inputs, spec, devices)
     bar = _progress(progress, lay, start)
     try:
         for i in range(start, lay.n_chunks):
             ids = np.arange(i * lay.chunk_blocks, (i + 1) * lay.chunk_blocks)
-            sums = run_chunk(ids)
-            total = jax.tree.map(xp.add, total, sums if traced else host(sums))
+            sums, shifts = run_chunk(ids, shifts, i == 0)
+            if not traced:
+                sums, shifts = host((sums, shifts))
+            total = jax.tree.map(xp.add, total, sums)
             if checkpoint is not None and jax.process_index() == 0:
-                _checkpoint.save(checkpoint, total, i + 1, meta)
+                _checkpoint.save(checkpoint, (total, shifts), i + 1, meta)
             if bar is not None:
                 bar.update(1)
     finally:

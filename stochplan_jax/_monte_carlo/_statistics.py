@@ -2,10 +2,11 @@
 
 A *unit* is one path, or one antithetic pair (whose two paths are not independent, so
 the standard errors must treat the pair as one sample). Each quantity is recorded
-relative to a shift, the noise-free path's value: the shifted values are of the order
-of the noise, so the raw sums lose no digits to cancellation, and because sums merge by
-addition, the result does not depend on how the paths are split into chunks or over
-devices (up to the rounding of a sum's order).
+relative to a shift, the run's first path's value: the shifted values are of the order
+of the noise (one path's distance from another), so the raw sums lose no digits to
+cancellation, and because every chunk uses the same shift and sums merge by addition,
+the result does not depend on how the paths are split into chunks or over devices (up
+to the rounding of a sum's order).
 """
 
 import equinox as eqx

@@ -208,15 +208,15 @@ def _scalars(pair: _Pair, fb, ol):
     return jnp.stack([fb.cost, ol.cost, fb.cost - ol.cost, switched]), nodes
 
 
-def _chunk(pair: _Pair, key, block_ids, shift, n_paths):
+def _chunk(pair: _Pair, key, block_ids, shift, first, n_paths):
+    """The sums of the blocks `block_ids`, relative to the shift (the first chunk takes
+    its own path 0 as the shift, as `monte_carlo`'s chunks do), and the shift."""
     fb, ol = _both(pair, block_keys(key, block_ids), save=False)
     scalars, _ = _scalars(pair, fb, ol)
+    shift = jnp.where(first, scalars[:, 0], shift)
     paths = block_ids[:, None] * BLOCK + jnp.arange(BLOCK)[None, :]
-    return unit_sums(group(scalars - shift[:, None], 1), (paths < n_paths).reshape(-1))
-
-
-def _noise_free(pair: _Pair):
-    return _scalars(pair, *_both(pair, None, save=False))[0][:, 0]
+    sums = unit_sums(group(scalars - shift[:, None], 1), (paths < n_paths).reshape(-1))
+    return sums, shift
 
 
 def _saved(pair: _Pair, key):
@@ -285,14 +285,15 @@ def reselect_route(
     device = jax.local_devices()[:1]
 
     # -- the paths, in chunks of blocks, reduced to sums (the same statistics as monte_carlo)
-    shift = jitted(_noise_free, device, static_argnums=())(pair)
     n_blocks = -(-int(n_paths) // BLOCK)
     chunk_blocks = min(n_blocks, EulerMaruyama.blocks_per_device)
-    total = zero_sums(4, shift.dtype)
+    dtype = route.x0.dtype
+    shift, total = np.zeros((4,), dtype), zero_sums(4, dtype)
     run = jitted(_chunk, device, static_argnums=())
     for i in range(0, n_blocks, chunk_blocks):
         ids = jnp.arange(i, min(i + chunk_blocks, n_blocks))
-        total = jax.tree.map(np.add, total, host(run(pair, key, ids, shift, int(n_paths))))
+        sums, shift = host(run(pair, key, ids, shift, jnp.asarray(i == 0), int(n_paths)))
+        total = jax.tree.map(np.add, total, sums)
     est = estimate(total, 1, shift)
     fb_x, ol_x, nodes = jitted(_saved, device, static_argnums=())(pair, key)
     times = np.concatenate([np.asarray(t.ts) for t in tables] + [[float(route.stages[-1].t1)]])

@@ -70,7 +70,7 @@ class AbstractEngine(eqx.Module):
         x0: Float[Array, " n"],
         t0: Float[Array, ""],
         tables: tuple[StageTable, ...],
-        keys: Key[Array, " b"] | None,
+        keys: Key[Array, " b"],
         block: int,
         antithetic: bool,
         functionals: tuple[AbstractPathFunctional, ...],
@@ -82,8 +82,7 @@ class AbstractEngine(eqx.Module):
 
         - `x0`, `t0`: the initial state and time.
         - `tables`: the policy on each stage (see [`stochplan_jax.StageTable`][]).
-        - `keys`: one PRNG key per block of `block` paths; None for the single
-          noise-free path (the statistics' shift).
+        - `keys`: one PRNG key per block of `block` paths.
         - `block`: paths per key.
         - `antithetic`: the second half of each block mirrors the first half's noise.
         - `functionals`: path functionals, updated after every step of the grid.

@@ -102,25 +102,19 @@ def _simulate(engine, x0, t0, tables, keys, block, antithetic, functionals, save
     block uses the first half's keys and negated increments. Functionals and saved
     states are evaluated on the fixed grid of the tables.
     """
-    if keys is None:  # the noise-free path
-        path_keys, signs = None, jnp.ones((1,), x0.dtype)
-    else:
-        width = block // 2 if antithetic else block
-        ks = jax.vmap(lambda k: jax.random.split(k, width))(keys)
-        if antithetic:
-            ks = jnp.concatenate([ks, ks], axis=1)
-        path_keys = ks.reshape(-1)
-        paths = keys.shape[0] * block
-        sign = jnp.concatenate([jnp.ones(width), -jnp.ones(width)]) if antithetic else None
-        signs = (jnp.tile(sign, keys.shape[0]) if antithetic else jnp.ones(paths)).astype(x0.dtype)
+    width = block // 2 if antithetic else block
+    ks = jax.vmap(lambda k: jax.random.split(k, width))(keys)
+    if antithetic:
+        ks = jnp.concatenate([ks, ks], axis=1)
+    path_keys = ks.reshape(-1)
+    paths = keys.shape[0] * block
+    sign = jnp.concatenate([jnp.ones(width), -jnp.ones(width)]) if antithetic else None
+    signs = (jnp.tile(sign, keys.shape[0]) if antithetic else jnp.ones(paths)).astype(x0.dtype)
 
     def one(key, sign):
         return _one_path(engine, x0, t0, tables, key, sign, functionals, save)
 
-    if path_keys is None:
-        out = jax.vmap(lambda s: one(None, s))(signs)
-    else:
-        out = jax.vmap(one)(path_keys, signs)
+    out = jax.vmap(one)(path_keys, signs)
     # paths first -> paths last, the layout of the Euler engine
     return SimulatedPaths(
         waypoints=tuple(w.T for w in out["waypoints"]),
@@ -157,12 +151,8 @@ def _one_path(engine, x0, t0, tables: tuple[StageTable, ...], key, sign, functio
     tN = tables[-1].policy.solution.t1
     stratonovich = isinstance(engine.solver, dfx.AbstractStratonovichSolver)
     tol = engine.tol_fraction * jnp.min(jnp.stack([t.h for t in tables]))
-    bm = None
-    if key is not None:
-        bm = dfx.VirtualBrownianTree(
-            t0, tN, tol=tol, shape=(d,), key=key, levy_area=engine.levy_area
-        )
-        bm = _Signed(bm, sign)
+    bm = dfx.VirtualBrownianTree(t0, tN, tol=tol, shape=(d,), key=key, levy_area=engine.levy_area)
+    bm = _Signed(bm, sign)
     cost = jnp.zeros((), dtype)
     fstate = tuple(f.init(t0, x) for f in functionals)
     waypoints, xs_saved, us_saved = [x], [x[None]], []
@@ -177,22 +167,20 @@ def _one_path(engine, x0, t0, tables: tuple[StageTable, ...], key, sign, functio
             lam = lam[:p_k] if p_k else None
         args = (table.policy, lam, stratonovich)
         ode = dfx.ODETerm(_drift)
-        terms = ode if bm is None else dfx.MultiTerm(ode, dfx.ControlTerm(_diffusion, bm))
+        terms = dfx.MultiTerm(ode, dfx.ControlTerm(_diffusion, bm))
         # the right ends of the grid's steps; t0 + k h can round past t1 on the last one
         grid = jnp.minimum(table.ts + table.h, sol.t1)
         on_grid = bool(functionals) or save  # else save the end only: memory per path
         sol_sde = dfx.diffeqsolve(
             terms,
-            engine.solver if bm is not None else dfx.Euler(),
+            engine.solver,
             t0=sol.t0,
             t1=sol.t1,
             dt0=table.h,
             y0=jnp.concatenate([x, cost[None]]),
             args=args,
             saveat=dfx.SaveAt(ts=grid) if on_grid else dfx.SaveAt(t1=True),
-            stepsize_controller=engine.stepsize_controller
-            if bm is not None
-            else dfx.ConstantStepSize(),
+            stepsize_controller=engine.stepsize_controller,
             max_steps=engine.max_steps_factor * table.ts.shape[0] + 16,
         )
         ys = sol_sde.ys  # (steps, n + 1), or (1, n + 1)

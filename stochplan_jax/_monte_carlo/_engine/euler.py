@@ -153,7 +153,7 @@ def _simulate(
     x0: Float[Array, " n"],
     t0,
     tables: tuple[StageTable, ...],
-    keys: Key[Array, " b"] | None,
+    keys: Key[Array, " b"],
     block: int,
     antithetic: bool,
     functionals: tuple,
@@ -164,7 +164,7 @@ def _simulate(
     `drawn`: the dtype the normals are drawn in, default the state's)."""
     dtype = x0.dtype
     n = x0.shape[0]
-    paths = 1 if keys is None else keys.shape[0] * block
+    paths = keys.shape[0] * block
     x = jnp.broadcast_to(x0[:, None], (n, paths))
     ones = jnp.ones((1, paths), dtype)
     cost = jnp.zeros((paths,), dtype)
@@ -200,17 +200,16 @@ def _simulate(
             cost = cost + h * quadratic(C, z)
             x_new = x + h * matvec(F, z)
             u = matvec(Uu, z) if (functionals or save or Hj is not None) else None
-            if keys is not None:
-                dZ = jnp.sqrt(h) * Z
-                x_new = x_new + noise(Gj, x, dZ, table.noise_pattern)
-                if Hj is not None:  # control-dependent noise: sum_j u_j H_j dZ
-                    x_new = x_new + noise(Hj, u, dZ)
-                if G0j is not None:  # additive noise: G0 dZ
-                    x_new = x_new + matvec(G0j, dZ)
-                # the next step's normals, drawn here so that they enter the next step
-                # as a loop-carried buffer: XLA would otherwise fuse the generator into
-                # each of the loops that read the normals, computing them n times over
-                Z = normals(keys, j + 1, d, block, antithetic, dtype, drawn)
+            dZ = jnp.sqrt(h) * Z
+            x_new = x_new + noise(Gj, x, dZ, table.noise_pattern)
+            if Hj is not None:  # control-dependent noise: sum_j u_j H_j dZ
+                x_new = x_new + noise(Hj, u, dZ)
+            if G0j is not None:  # additive noise: G0 dZ
+                x_new = x_new + matvec(G0j, dZ)
+            # the next step's normals, drawn here so that they enter the next step as a
+            # loop-carried buffer: XLA would otherwise fuse the generator into each of
+            # the loops that read the normals, computing them n times over
+            Z = normals(keys, j + 1, d, block, antithetic, dtype, drawn)
             fstate = tuple(
                 jax.vmap(f.step, in_axes=(None, 1, 1, None, 0))(t + h, x_new, u, h, s)
                 for f, s in zip(functionals, fstate, strict=True)
@@ -222,7 +221,7 @@ def _simulate(
         idx = step0 + jnp.arange(n_steps)
         per_step = (None, None, None) if table.constant_noise else (G, table.H, table.G0)
         xs = (idx, table.ts, table.F, table.Uu, table.cost, *per_step)
-        Z = None if keys is None else normals(keys, step0, d, block, antithetic, dtype, drawn)
+        Z = normals(keys, step0, d, block, antithetic, dtype, drawn)
         x_start = x
         (x, cost, fstate, _), out = jax.lax.scan(body, (x, cost, fstate, Z), xs)
         step0 += n_steps
