@@ -156,7 +156,7 @@ def zero_shifts(problem, functionals: tuple) -> Shifts:
     values = [
         jax.eval_shape(lambda f=f: f.value(f.init(problem.t0, problem.x0))) for _, f in functionals
     ]
-    dtype = np.result_type(dtype, *(v.dtype for v in values))
+    dtype = jnp.result_type(dtype, *(v.dtype for v in values))  # as `quantities` concatenates
     k = 1 + sum(math.prod(v.shape) for v in values)
     return Shifts(tuple(np.zeros((m,), dtype) for m in sizes), np.zeros((k,), dtype))
 
