@@ -20,7 +20,7 @@ from ._runs import scan_trees as _scan_trees
 from ._runs import starts_segment as _starts_segment
 from ._small_products import matmul as mm
 from ._solution import RESULTS, Plan, StageSolution, pack_riccati, unpack_riccati
-from ._value_checks import violations
+from ._value_checks import concrete_violations, violations
 
 # The scaled Gramian D W D has eigenvalues in (0, p]; below this it is treated as
 # singular. An exactly singular W comes out at the integration tolerance (~1e-12) or
@@ -388,7 +388,7 @@ def _value_checks(problem: Problem, throw: bool):
     leaves = [x for x in jax.tree_util.tree_leaves(problem) if isinstance(x, jax.Array)]
     if not all(is_concrete(x) for x in leaves):
         return violations(problem, jnp)
-    failed, messages = violations(problem, np)
+    failed, messages = concrete_violations(problem)
     if not np.any(failed):
         return None, ()
     if throw:

@@ -6,8 +6,13 @@ problem changed with `eqx.tree_at` is never rebuilt. [`violations`][] computes t
 conditions with `jax.numpy`, so that [`stochplan_jax.solve`][] can raise them eagerly
 (concrete leaves) or thread them into the compiled program (traced leaves) with
 `eqx.branched_error_if`, and report them with `throw=False` as
-`RESULTS.invalid_problem`.
+`RESULTS.invalid_problem`. [`concrete_violations`][] is the eager form, remembered for
+a problem whose leaves are all (immutable) JAX arrays, so that solving one problem
+again and again checks it once.
 """
+
+import collections
+import weakref
 
 import jax
 import jax.numpy as jnp
@@ -98,3 +103,47 @@ def violations(
             f"`{where}`: `[[Q, S], [S^T, R]]` must be positive semidefinite (condition (2.3)).",
         )
     return xp.stack(failed), tuple(messages)
+
+
+# the most problems whose concrete checks are remembered
+_MAX_REMEMBERED = 64
+_remembered: collections.OrderedDict = collections.OrderedDict()
+
+
+def concrete_violations(problem: Problem) -> tuple[np.ndarray, tuple[str, ...]]:
+    """[`violations`][] of a problem with concrete leaves, in numpy, remembered.
+
+    The checks of an eager `solve` cost about a millisecond (one host read per leaf,
+    two `eigvalsh` per stage), a sixth of a small problem's solve. JAX arrays cannot
+    change, so a problem whose every leaf is one gives the same answer each time: the
+    answer is kept, keyed by the leaves' identities and held with weak references, so
+    that a leaf that is freed (and whose `id` may be reused) ends the entry. A problem
+    with any other leaf (a numpy array, which may be changed in place, a Python number,
+    a function) is checked every time.
+
+    **Arguments:**
+
+    - `problem`: the [`stochplan_jax.Problem`][], every array leaf concrete.
+
+    **Returns:**
+
+    `(failed, messages)`, as [`violations`][] with `xp=numpy`.
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(problem)
+    if not all(isinstance(x, jax.Array) for x in leaves):
+        return violations(problem, np)
+    key = (treedef, tuple(id(x) for x in leaves))
+    try:
+        entry = _remembered.get(key)
+    except TypeError:  # a static field that cannot be hashed: nothing is remembered
+        return violations(problem, np)
+    if entry is not None:
+        refs, answer = entry
+        if all(r() is x for r, x in zip(refs, leaves, strict=True)):
+            _remembered.move_to_end(key)
+            return answer
+    answer = violations(problem, np)
+    _remembered[key] = (tuple(weakref.ref(x) for x in leaves), answer)
+    if len(_remembered) > _MAX_REMEMBERED:
+        _remembered.popitem(last=False)
+    return answer

@@ -464,6 +464,30 @@ def test_value_checks_hold_eagerly_and_under_jit_vmap_and_grad(robot):
     assert plan.result == sp.RESULTS.invalid_problem
 
 
+def test_remembered_value_checks_follow_the_leaves(robot):
+    """An eager solve remembers that a problem of JAX arrays passed its checks, never
+    for another leaf: a replaced leaf, or a numpy leaf changed in place, is checked."""
+    import jax.numpy as jnp
+
+    from stochplan_jax._value_checks import concrete_violations, violations
+
+    def same(a, b):
+        return np.array_equal(a[0], b[0]) and a[1] == b[1]
+
+    assert float(sp.solve(robot, dense=False).value) > 0  # passes, and is remembered
+    assert same(concrete_violations(robot), violations(robot, np))
+    bad = eqx.tree_at(lambda q: q.stages[0].R, robot, -jnp.eye(2))
+    assert same(concrete_violations(bad), violations(bad, np))
+    with pytest.raises(ValueError, match=r"`stages\[0\].R` must be positive definite"):
+        sp.solve(bad, dense=False)
+    R = np.eye(2)  # a numpy leaf (put there by `tree_at`, not by a constructor)
+    editable = eqx.tree_at(lambda q: q.stages[0].R, robot, R)
+    sp.solve(editable, dense=False)
+    R[1, 1] = -1.0
+    with pytest.raises(ValueError, match=r"`stages\[0\].R` must be positive definite"):
+        sp.solve(editable, dense=False)
+
+
 def test_wrong_kinds_of_argument_say_what_was_expected(robot):
     import jax
 
