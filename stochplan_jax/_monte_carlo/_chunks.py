@@ -156,9 +156,9 @@ def zero_shifts(problem, functionals: tuple) -> Shifts:
     values = [
         jax.eval_shape(lambda f=f: f.value(f.init(problem.t0, problem.x0))) for _, f in functionals
     ]
-    dtype = jnp.result_type(dtype, *(v.dtype for v in values))  # as `quantities` concatenates
+    scalar = jnp.result_type(dtype, *(v.dtype for v in values))  # as `quantities` concatenates
     k = 1 + sum(math.prod(v.shape) for v in values)
-    return Shifts(tuple(np.zeros((m,), dtype) for m in sizes), np.zeros((k,), dtype))
+    return Shifts(tuple(np.zeros((m,), dtype) for m in sizes), np.zeros((k,), scalar))
 
 
 def saved_run(inputs: RunInputs, spec: ChunkSpec, key: PRNGKeyArray):
