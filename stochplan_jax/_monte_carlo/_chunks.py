@@ -17,7 +17,7 @@ from jaxtyping import Array, Bool, Float, Int, Key, PRNGKeyArray
 
 from ._engine.base import AbstractEngine, SimulatedPaths
 from ._layout import BLOCK
-from ._statistics import Sums, unit_sums
+from ._statistics import HostArray, Sums, unit_sums
 from ._tables import StageTable
 
 
@@ -44,8 +44,9 @@ class RunInputs(eqx.Module):
 class Shifts(eqx.Module):
     """The run's first path's quantities: per waypoint `(x, C x)`, and the scalars."""
 
-    waypoints: tuple[Float[Array, " _"], ...]  # one size per waypoint: n + p_k
-    scalars: Float[Array, " s"]
+    # device arrays, or numpy on the host (where the run keeps them between chunks)
+    waypoints: tuple[Float[HostArray, " _"], ...]  # one size per waypoint: n + p_k
+    scalars: Float[HostArray, " s"]
 
 
 class ChunkSums(eqx.Module):

@@ -15,7 +15,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 # host arrays (numpy) or device arrays: the host accumulates and estimates in numpy
-_Host = Array | np.ndarray
+HostArray = Array | np.ndarray
 
 
 class Sums(eqx.Module):
@@ -28,12 +28,12 @@ class Sums(eqx.Module):
     leaf by leaf (`jax.tree.map(jnp.add, a, b)`, or `psum` across devices).
     """
 
-    units: Float[_Host, ""]
-    s1: Float[_Host, " k"]
-    s2: Float[_Host, "k k"]
-    s11: Float[_Host, "k k"]
-    s22: Float[_Host, " k"]
-    s12: Float[_Host, " k"]
+    units: Float[HostArray, ""]
+    s1: Float[HostArray, " k"]
+    s2: Float[HostArray, "k k"]
+    s11: Float[HostArray, "k k"]
+    s22: Float[HostArray, " k"]
+    s12: Float[HostArray, " k"]
 
 
 def unit_sums(d: Float[Array, "k q U"], mask: Bool[Array, " U"] | Float[Array, " U"]) -> Sums:
@@ -81,13 +81,13 @@ class Estimate(eqx.Module):
     - `var_stderr`: the standard error of the diagonal of `cov`, by the delta method.
     """
 
-    mean: Float[_Host, " k"]
-    mean_stderr: Float[_Host, " k"]
-    cov: Float[_Host, "k k"]
-    var_stderr: Float[_Host, " k"]
+    mean: Float[HostArray, " k"]
+    mean_stderr: Float[HostArray, " k"]
+    cov: Float[HostArray, "k k"]
+    var_stderr: Float[HostArray, " k"]
 
 
-def estimate(s: Sums, q: int, shift: Float[_Host, " k"], xp=np) -> Estimate:
+def estimate(s: Sums, q: int, shift: Float[HostArray, " k"], xp=np) -> Estimate:
     """The [`Estimate`][] of sums `s` of a quantity shifted by `shift`.
 
     **Arguments:**
