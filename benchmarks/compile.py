@@ -52,13 +52,16 @@ print("RESULT " + json.dumps(out))
 """
 
 
-def run(tree: str | None) -> dict:
+def run(tree: str | None, child: str = _CHILD) -> dict:
+    """Run `child` (a script that prints `RESULT <json>`) in a fresh process that imports
+    the library of `tree` (None: the installed one); its result. Shared with
+    `eager_solve.py`."""
     env = dict(os.environ)
     if tree is not None:
         env["PYTHONPATH"] = os.path.abspath(tree)
     # from a neutral directory, so that PYTHONPATH (or the installed library) decides
     proc = subprocess.run(
-        [sys.executable, "-c", _CHILD],
+        [sys.executable, "-c", child],
         env=env,
         cwd="/",
         capture_output=True,

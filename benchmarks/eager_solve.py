@@ -12,10 +12,9 @@ Prints a markdown table for benchmarks/README.md.
 """
 
 import argparse
-import json
 import os
-import subprocess
-import sys
+
+from compile import run  # benchmarks/compile.py: one fresh process per measurement
 
 _CHILD = r"""
 import json, time
@@ -39,16 +38,6 @@ print("RESULT " + json.dumps(out))
 """
 
 
-def run(tree: str) -> dict:
-    env = dict(os.environ, PYTHONPATH=os.path.abspath(tree))
-    # from a neutral directory, so that PYTHONPATH decides which library is imported
-    proc = subprocess.run(
-        [sys.executable, "-c", _CHILD], env=env, cwd="/", capture_output=True, text=True, check=True
-    )
-    line = next(x for x in proc.stdout.splitlines() if x.startswith("RESULT "))
-    return json.loads(line[len("RESULT ") :])
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--before", required=True, help="a checkout of the baseline commit")
@@ -57,8 +46,8 @@ def main() -> None:
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     rows = {"before": [], "now": []}
     for _ in range(args.rounds):
-        rows["before"].append(run(args.before))
-        rows["now"].append(run(here))
+        rows["before"].append(run(args.before, _CHILD))
+        rows["now"].append(run(here, _CHILD))
     for name, rs in rows.items():
         libraries = {r.pop("library") for r in rs}
         print(f"{name}: {', '.join(sorted(libraries))}")
