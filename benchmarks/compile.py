@@ -72,16 +72,23 @@ def run(tree: str | None, child: str = _CHILD) -> dict:
     return json.loads(line[len("RESULT ") :])
 
 
+def alternate(before: str, rounds: int, child: str = _CHILD) -> dict:
+    """`{"before": [...], "now": [...]}`: `rounds` results of `child` for each tree, the
+    checkout `before` and this one alternating. Shared with `eager_solve.py`."""
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    rows = {"before": [], "now": []}
+    for _ in range(rounds):
+        rows["before"].append(run(before, child))
+        rows["now"].append(run(here, child))
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--before", required=True, help="a checkout of the baseline commit")
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
-    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    rows = {"before": [], "now": []}
-    for _ in range(args.repeats):
-        rows["before"].append(run(args.before))
-        rows["now"].append(run(here))
+    rows = alternate(args.before, args.repeats)
     for name, rs in rows.items():
         print(f"{name}: {rs[0]['library']}, value {rs[0]['value']!r}, cost {rs[0]['cost']!r}")
     keys = [

@@ -12,9 +12,8 @@ Prints a markdown table for benchmarks/README.md.
 """
 
 import argparse
-import os
 
-from compile import run  # benchmarks/compile.py: one fresh process per measurement
+from compile import alternate  # benchmarks/compile.py: fresh processes, trees alternating
 
 _CHILD = r"""
 import json, time
@@ -43,11 +42,7 @@ def main() -> None:
     parser.add_argument("--before", required=True, help="a checkout of the baseline commit")
     parser.add_argument("--rounds", type=int, default=3)
     args = parser.parse_args()
-    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    rows = {"before": [], "now": []}
-    for _ in range(args.rounds):
-        rows["before"].append(run(args.before, _CHILD))
-        rows["now"].append(run(here, _CHILD))
+    rows = alternate(args.before, args.rounds, _CHILD)
     for name, rs in rows.items():
         libraries = {r.pop("library") for r in rs}
         print(f"{name}: {', '.join(sorted(libraries))}")
