@@ -23,8 +23,9 @@ from ._checks import concrete_numpy
 from ._closed_loop import closed_loop, noise_map
 from ._custom_types import ArrayLike, Scalar, as_float_array
 from ._jit import filter_jit
-from ._ode_options import ODEOptions
+from ._ode_options import ODEOptions, with_step_checkpoints
 from ._policies import AbstractPolicy, Optimal, Replanning, check_policy
+from ._problem import constraint_rows
 from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
 from ._small_products import congruence_sum
@@ -171,7 +172,8 @@ def moments(
       integrated in its normalised time $s = (t - t_k)/(t_{k+1} - t_k) \\in [0, 1]$, so
       a controller's `dtmin`, `dtmax`, `step_ts` and `jump_ts` are read in $s$. The
       default adjoint differentiates with respect to every leaf, the waypoint times
-      included. `BacksolveAdjoint` works too but is impractical here: its adjoint state
+      included, with one checkpoint per step where that fits (as in `solve`).
+      `BacksolveAdjoint` works too but is impractical here: its adjoint state
       carries the cotangent of the plan's dense solution (the solver's whole
       interpolation buffer), which makes it orders of magnitude slower and heavier.
 
@@ -206,6 +208,11 @@ def moments(
         adjoint=adjoint,
         max_steps=max_steps,
         throw=throw,
+    )
+    problem = plan.problem
+    nz = problem.n + 1 + constraint_rows(problem)  # z = (x, 1, the held multipliers)
+    options = with_step_checkpoints(
+        options, nz * nz + 2, len(problem.stages), problem.x0.dtype.itemsize
     )
     return _moments(plan, ts, options, policy)
 

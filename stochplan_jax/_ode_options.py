@@ -15,7 +15,9 @@ class ODEOptions(eqx.Module):
 
     - `solver`: the diffrax solver; default `diffrax.Dopri8()`.
     - `stepsize_controller`: default `diffrax.PIDController(rtol=1e-12, atol=1e-12)`.
-    - `adjoint`: default `diffrax.RecursiveCheckpointAdjoint()`.
+    - `adjoint`: default `diffrax.RecursiveCheckpointAdjoint()`, which `solve` and
+      `moments` give one checkpoint per step where that fits (see
+      [`with_step_checkpoints`][]).
     - `dt0`: the initial step's magnitude in $t$, or None to let the controller choose.
     - `max_steps`: the most steps per solve (default 4096).
     - `dense`: keep the dense solution of the sweep (the moments ignore it).
@@ -38,3 +40,53 @@ class ODEOptions(eqx.Module):
     dense: bool = eqx.field(static=True, default=True)
     dense_steps: int | None = eqx.field(static=True, default=None)
     throw: bool = eqx.field(static=True, default=True)
+
+
+# Reverse-mode differentiation with diffrax's `RecursiveCheckpointAdjoint` stores
+# checkpoints of the solver's loop state on the way forward and runs steps again from
+# them on the way back. Given one checkpoint per step (`checkpoints == max_steps`),
+# equinox's checkpointed loop skips its online schedule (Stumm and Walther's), which
+# `checkpoints=None` (about sqrt(2 max_steps) checkpoints) runs on every step: the
+# robot's gradient took 3.4 times a value instead of 3.85 times, bit for bit the same
+# (benchmarks/README.md, "One checkpoint per step"). Under `grad` the checkpoints are
+# allocated in full, `max_steps` loop states per solve, so the library asks for them
+# only while they stay below this many bytes for the whole sweep:
+STEP_CHECKPOINT_BYTES = 64 * 2**20
+
+
+def with_step_checkpoints(
+    options: ODEOptions, state_size: int, solves: int, itemsize: int
+) -> ODEOptions:
+    """`options` with one checkpoint per step, if its adjoint is the default and the
+    checkpoints fit in [`STEP_CHECKPOINT_BYTES`][].
+
+    An adjoint other than `diffrax.RecursiveCheckpointAdjoint(checkpoints=None)`, e.g.
+    one with its own `checkpoints`, is kept as given. The forward solve does not change:
+    the checkpoints exist only under reverse-mode differentiation.
+
+    **Arguments:**
+
+    - `options`: the [`ODEOptions`][] of a sweep or of the moments.
+    - `state_size`: an upper bound on the number of entries of one solve's state.
+    - `solves`: how many solves the checkpoints are held for at once (the stages).
+    - `itemsize`: the bytes of one entry (8 for float64).
+
+    **Returns:**
+
+    The options, their adjoint replaced by
+    `RecursiveCheckpointAdjoint(checkpoints=max_steps)` where that fits.
+    """
+    adjoint = options.adjoint
+    if (
+        type(adjoint) is not dfx.RecursiveCheckpointAdjoint
+        or adjoint.checkpoints is not None
+        or options.max_steps is None
+    ):
+        return options
+    # a checkpoint holds the state and the solver's last derivative (FSAL), the times,
+    # the step counts and the controller's scalars (measured: 2 states and 14 scalars)
+    per_step = 4 * state_size * itemsize + 128
+    if options.max_steps * per_step * solves > STEP_CHECKPOINT_BYTES:
+        return options
+    checkpointed = dfx.RecursiveCheckpointAdjoint(checkpoints=options.max_steps)
+    return eqx.tree_at(lambda o: o.adjoint, options, checkpointed)

@@ -355,6 +355,12 @@ class Problem(eqx.Module):
         return jnp.stack([self.t0, *(s.t1 for s in self.stages)])
 
 
+def constraint_rows(problem: Problem) -> int:
+    """The rows of all of `problem`'s waypoint constraints: the most multipliers that
+    any sweep or moment solve carries (the precommitted sweep carries them all)."""
+    return sum(s.constraint.C.shape[0] for s in problem.stages if s.constraint is not None)
+
+
 def checked_stages(stages, kind: type) -> tuple:
     """`stages` as a non-empty tuple of `kind` (one bare stage is accepted too).
 

@@ -12,8 +12,8 @@ from ._checks import concrete_numpy
 from ._custom_types import Scalar, is_concrete
 from ._dense_buffer import buffer_report, buffer_steps, may_fill, sized_solve
 from ._jit import filter_jit
-from ._ode_options import ODEOptions
-from ._problem import Problem, Stage
+from ._ode_options import ODEOptions, with_step_checkpoints
+from ._problem import Problem, Stage, constraint_rows
 from ._runs import Stacked, unstack
 from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
@@ -302,7 +302,10 @@ def solve(
       gradients with respect to every leaf of the problem, the times included: the
       default `RecursiveCheckpointAdjoint` (discretise-then-optimise), `DirectAdjoint`,
       `BacksolveAdjoint` (optimise-then-discretise, O(1) memory; needs `dense=False`),
-      and `ForwardMode` under `jax.jacfwd`. The default 8th-order Dopri8 at
+      and `ForwardMode` under `jax.jacfwd`. The default `RecursiveCheckpointAdjoint()`
+      keeps one checkpoint per step under reverse-mode differentiation while those
+      take at most 64 MiB for the whole sweep (a faster backward pass, the same
+      gradient), else diffrax's own number; give `checkpoints=` to choose. The default 8th-order Dopri8 at
       `rtol = atol = 1e-12` gives about 1e-14 relative error on the robot's value and
       about 1e-9 on the (badly scaled, ~3e10) investment problem; Tsit5 needs several times
       more steps for the same accuracy.
@@ -354,6 +357,9 @@ def solve(
         dense=dense,
         throw=throw,
     )
+    n1, p = problem.n + 1, constraint_rows(problem)
+    size = n1 * n1 + n1 * p + p * p + p  # the packed (P, N, W, V), at most
+    options = with_step_checkpoints(options, size, len(problem.stages), problem.x0.dtype.itemsize)
     failed, messages = _value_checks(problem, throw)
 
     def solve_once(opts: ODEOptions) -> tuple[Plan, tuple]:

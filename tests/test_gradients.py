@@ -222,3 +222,33 @@ def test_monte_carlo_gradient_through_the_solve(robot):
     g = jax.grad(mc_var)(w)
     fd = (mc_var(w + h) - mc_var(w - h)) / (2 * h)
     assert float(g) == pytest.approx(float(fd), rel=1e-5)
+
+
+def test_default_adjoint_checkpoints_every_step_where_it_fits():
+    """One checkpoint per step (no online schedule in the backward pass) for the default
+    adjoint while max_steps checkpoints fit in the budget; everything else as given."""
+    from stochplan_jax._ode_options import (
+        STEP_CHECKPOINT_BYTES,
+        ODEOptions,
+        with_step_checkpoints,
+    )
+
+    default = ODEOptions()
+    small = with_step_checkpoints(default, 97, 2, 8)  # the robot's sweep, at most
+    assert type(small.adjoint) is dfx.RecursiveCheckpointAdjoint
+    assert small.adjoint.checkpoints == default.max_steps == 4096
+    assert small.solver == default.solver and small.max_steps == default.max_steps
+    # n = 50 with two stages: 4096 steps of a 51 x 51 state would take about 700 MB
+    assert with_step_checkpoints(default, 51 * 51 + 2 * 51 + 6, 2, 8) is default
+    # at the budget's edge: (4 * size * 8 + 128) bytes per step and solve
+    edge = (STEP_CHECKPOINT_BYTES // 4096 - 128) // 32
+    assert with_step_checkpoints(default, edge, 1, 8).adjoint.checkpoints == 4096
+    assert with_step_checkpoints(default, edge + 1, 1, 8) is default
+    assert with_step_checkpoints(ODEOptions(max_steps=256), 97, 2, 8).adjoint.checkpoints == 256
+    for given in (
+        ODEOptions(adjoint=dfx.RecursiveCheckpointAdjoint(checkpoints=7)),
+        ODEOptions(adjoint=dfx.BacksolveAdjoint()),
+        ODEOptions(adjoint=dfx.DirectAdjoint()),
+        ODEOptions(max_steps=None),
+    ):
+        assert with_step_checkpoints(given, 97, 2, 8) is given
