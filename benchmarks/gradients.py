@@ -4,7 +4,8 @@ For the robot and the (rescaled) investment problems:
 
 1. the gradient of J_0 with respect to every waypoint weight and waypoint (alpha, beta)
    by reverse mode (RecursiveCheckpointAdjoint and BacksolveAdjoint), as a multiple of
-   one value evaluation (target <= 5x);
+   one value evaluation (target <= 5x), and with diffrax's own checkpoint schedule
+   (`checkpoints=90`, which the library's default replaces with one per step);
 2. central finite differences over the same p scalars (2p solves, a loop of jitted
    solves, and the same 2p solves vmapped), as the baseline: the speedup of reverse mode;
 3. 1000 variants of the problem (w_1 on a grid) solved by one `sp.study` call vs a Python
@@ -68,6 +69,9 @@ def gradient_rows(name, problem, repeats):
     f = jax.jit(value)
     g_rc = jax.jit(jax.grad(value))
     g_bs = jax.jit(jax.grad(lambda x: value(x, dfx.BacksolveAdjoint())))
+    # diffrax's own number of checkpoints for max_steps = 4096 (about sqrt(2 max_steps)),
+    # given explicitly: the library's default gives one per step where that fits
+    g_sw = jax.jit(jax.grad(lambda x: value(x, dfx.RecursiveCheckpointAdjoint(checkpoints=90))))
     eye = jnp.eye(p)
     h = 1e-6 * max(1.0, float(jnp.max(jnp.abs(flat0))))
     fd_batch = jax.jit(jax.vmap(value))
@@ -83,12 +87,14 @@ def gradient_rows(name, problem, repeats):
             ("value", lambda: f(flat0)),
             ("grad_rc", lambda: g_rc(flat0)),
             ("grad_bs", lambda: g_bs(flat0)),
+            ("grad_rc_90", lambda: g_sw(flat0)),
             ("fd_vmap", lambda: fd_batch(shifts)),
         ]
     }
     t_value = _median_time(lambda: f(flat0), repeats)
     t_rc = _median_time(lambda: g_rc(flat0), repeats)
     t_bs = _median_time(lambda: g_bs(flat0), repeats)
+    t_sw = _median_time(lambda: g_sw(flat0), repeats)
     t_fd = _median_time(fd_loop, repeats)
     t_fdv = _median_time(lambda: fd_batch(shifts), repeats)
     vals = fd_batch(shifts)
@@ -103,12 +109,20 @@ def gradient_rows(name, problem, repeats):
     print(f"| value J_0 | {t_value * 1e3:.2f} ms | 1 |")
     print(f"| grad, RecursiveCheckpointAdjoint | {t_rc * 1e3:.2f} ms | {t_rc / t_value:.2f}x |")
     print(f"| grad, BacksolveAdjoint | {t_bs * 1e3:.2f} ms | {t_bs / t_value:.2f}x |")
+    print(
+        f"| grad, RecursiveCheckpointAdjoint(checkpoints=90), diffrax's schedule | "
+        f"{t_sw * 1e3:.2f} ms | {t_sw / t_value:.2f}x |"
+    )
     print(f"| central FD, loop of {2 * p} solves | {t_fd * 1e3:.2f} ms | {t_fd / t_value:.1f}x |")
     print(f"| central FD, {2 * p} solves vmapped | {t_fdv * 1e3:.2f} ms | {t_fdv / t_value:.1f}x |")
     print(
         f"speedup of reverse mode over FD: {t_fd / t_rc:.1f}x (loop), {t_fdv / t_rc:.1f}x (vmapped)"
     )
-    print(f"max |FD - grad| / max |grad| = {err:.1e}; backsolve vs recursive: {agree:.1e}")
+    schedule = float(jnp.max(jnp.abs(g_sw(flat0) - g)))
+    print(
+        f"max |FD - grad| / max |grad| = {err:.1e}; backsolve vs recursive: {agree:.1e}; "
+        f"max |diffrax's schedule - default| = {schedule:.1e}"
+    )
 
 
 def batch_rows(problem, variants, repeats):
