@@ -305,10 +305,10 @@ def solve(
       and `ForwardMode` under `jax.jacfwd`. The default `RecursiveCheckpointAdjoint()`
       keeps one checkpoint per step under reverse-mode differentiation while those
       take at most 64 MiB for the whole sweep (a faster backward pass, the same
-      gradient), else diffrax's own number; give `checkpoints=` to choose. The default 8th-order Dopri8 at
-      `rtol = atol = 1e-12` gives about 1e-14 relative error on the robot's value and
-      about 1e-9 on the (badly scaled, ~3e10) investment problem; Tsit5 needs several times
-      more steps for the same accuracy.
+      gradient), else diffrax's own number; give `checkpoints=` to choose. The
+      default 8th-order Dopri8 at `rtol = atol = 1e-12` gives about 1e-14 relative
+      error on the robot's value and about 1e-9 on the (badly scaled, ~3e10)
+      investment problem; Tsit5 needs several times more steps for the same accuracy.
     - `dt0`: the initial step size (its magnitude; the sweep runs backward). None lets
       the step-size controller choose; a `ConstantStepSize` needs it.
     - `dense`: keep the dense solution, needed for $P(t)$, the policy and the moments.
