@@ -54,7 +54,7 @@ def buffer_report(options: ODEOptions, first_failure: RESULTS, steps: list) -> t
     - `options`: the sweep's [`ODEOptions`][].
     - `first_failure`: the sweep's first failure, i.e. its latest failing stage's code
       (the stages before it inherit its values), or `RESULTS.successful`.
-    - `steps`: each stage's number of steps.
+    - `steps`: numbers of steps: a stage's, or the most of a run of stages.
 
     **Returns:**
 

@@ -4,6 +4,7 @@ from typing import Any
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ._problem import Stage
@@ -15,9 +16,11 @@ def starts_segment(stages, k: int) -> bool:
 
 
 def _signature(stages: tuple[Stage, ...], k: int):
-    arrays, static = eqx.partition(stages[k], eqx.is_array)
-    shapes = [(a.shape, a.dtype) for a in jax.tree_util.tree_leaves(arrays)]
-    return jax.tree_util.tree_structure(arrays), shapes, static, starts_segment(stages, k)
+    # flattened once (an eager solve asks for every stage's on every call)
+    leaves, treedef = jax.tree_util.tree_flatten(stages[k])
+    shapes = [(a.shape, a.dtype) if eqx.is_array(a) else None for a in leaves]
+    static = [None if eqx.is_array(a) else a for a in leaves]
+    return treedef, shapes, static, starts_segment(stages, k)
 
 
 def _same(a, b) -> bool:
@@ -109,7 +112,45 @@ def _take(x, k):
     return x[k]
 
 
-def scan_trees(f, carry, xs: list, stacked: bool = False):
+def stack_before_the_program(xs: list):
+    """The array leaves of `xs` stacked now, outside a compiled program: what
+    [`scan_trees`][] takes as `prestacked`.
+
+    Stacked inside the program, a run of $N$ stages costs one parameter and one
+    broadcast per stage and leaf, and a concatenation of $N$ operands per leaf: XLA's
+    compile time then grows with $N$ (benchmarks/README.md, "Compilation"). Stacked
+    here, the program takes one array per leaf. Strongly typed leaves are stacked by
+    numpy on the host; weakly typed ones (Python scalars such as the stage times) by a
+    small jitted `jnp.stack`, which keeps them weak as the stacking inside the program
+    would.
+
+    **Arguments:**
+
+    - `xs`: a list of pytrees of one structure whose array leaves are concrete and of
+      equal shapes.
+
+    **Returns:**
+
+    The stacked array leaves, with `None` where `xs` holds non-array parts.
+    """
+    treedef = jax.tree_util.tree_structure(eqx.partition(xs[0], eqx.is_array)[0])
+    leaves = [[a for a in jax.tree_util.tree_leaves(x) if eqx.is_array(a)] for x in xs]
+    columns = zip(*leaves, strict=True)
+
+    def stack(*leaves):
+        if getattr(leaves[0], "weak_type", False):
+            return _stack_weak(*leaves)
+        return jnp.asarray(np.stack([np.asarray(a) for a in leaves]))
+
+    return jax.tree_util.tree_unflatten(treedef, [stack(*column) for column in columns])
+
+
+@jax.jit  # one small program per count and dtype: one dispatch, not one per leaf
+def _stack_weak(*leaves):
+    return jnp.stack(leaves)
+
+
+def scan_trees(f, carry, xs: list, stacked: bool = False, prestacked=None):
     """`lax.scan` of `f(carry, x)` over a list of pytrees of one structure.
 
     Unlike `lax.scan` itself, the elements of `xs` and the outputs of `f` may hold
@@ -123,6 +164,9 @@ def scan_trees(f, carry, xs: list, stacked: bool = False):
     - `carry`: the initial carry (arrays only).
     - `xs`: a list of pytrees whose array leaves have equal shapes.
     - `stacked`: return the outputs as one [`Stacked`][] instead of a list.
+    - `prestacked`: the array leaves of `xs` already stacked (see
+      [`stack_before_the_program`][]), or None to stack them here. With them, the
+      program reads no leaf of `xs` itself, so JAX leaves those out of it.
 
     **Returns:**
 
@@ -130,8 +174,11 @@ def scan_trees(f, carry, xs: list, stacked: bool = False):
     [`Stacked`][].
     """
     static = eqx.partition(xs[0], eqx.is_array)[1]
-    arrays = [eqx.partition(x, eqx.is_array)[0] for x in xs]
-    stacked_xs = jax.tree_util.tree_map(lambda *a: jax.numpy.stack(a), *arrays)
+    if prestacked is None:
+        arrays = [eqx.partition(x, eqx.is_array)[0] for x in xs]
+        stacked_xs = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *arrays)
+    else:
+        stacked_xs = prestacked
     out_static = []
 
     def body(carry, x):

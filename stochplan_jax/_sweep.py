@@ -14,7 +14,7 @@ from ._dense_buffer import buffer_report, buffer_steps, may_fill, sized_solve
 from ._jit import filter_jit
 from ._ode_options import ODEOptions, with_step_checkpoints
 from ._problem import Problem, Stage, constraint_rows
-from ._runs import Stacked, unstack
+from ._runs import Stacked, stack_before_the_program, unstack
 from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
 from ._runs import starts_segment as _starts_segment
@@ -361,9 +361,12 @@ def solve(
     size = n1 * n1 + n1 * p + p * p + p  # the packed (P, N, W, V), at most
     options = with_step_checkpoints(options, size, len(problem.stages), problem.x0.dtype.itemsize)
     failed, messages = _value_checks(problem, throw)
+    prestacked = _stacked_runs(problem) if formulation == "stagewise" else None
 
     def solve_once(opts: ODEOptions) -> tuple[Plan, tuple]:
-        pieces, value, result, report = _solve(problem, opts, formulation, failed, messages)
+        pieces, value, result, report = _solve(
+            problem, opts, formulation, failed, messages, prestacked
+        )
         stages = []
         for piece in pieces:  # a run holds its stages from the last back
             if isinstance(piece, Stacked):
@@ -402,6 +405,44 @@ def _value_checks(problem: Problem, throw: bool):
     return jnp.asarray(failed), messages  # reported in `plan.result`
 
 
+def _stacked_runs(problem: Problem):
+    """Each run of identical stages' scan inputs, stacked before the compiled sweep.
+
+    So the sweep's program takes one array per leaf of a run, not one per stage and
+    leaf, and its compile time does not grow with the run's length (see
+    `_runs.stack_before_the_program`). A single stage has nothing to stack (None).
+    Traced values (under `jit`, `grad` or `vmap`) are stacked inside the trace: None.
+
+    **Arguments:**
+
+    - `problem`: the problem.
+
+    **Returns:**
+
+    A tuple with one entry per run of `_runs.runs(problem.stages)`, or None.
+    """
+    if not all(is_concrete(x) for x in jax.tree_util.tree_leaves(problem)):
+        return None
+    stages, starts = problem.stages, _stage_starts(problem)
+    return tuple(
+        None
+        if len(run) == 1
+        else stack_before_the_program(_run_inputs(stages, starts, run, np.asarray))
+        for run in _runs(stages)
+    )
+
+
+def _stage_starts(problem: Problem) -> list:
+    """Each stage's start time: $t_0$, then the previous stage's end."""
+    return [problem.t0, *(s.t1 for s in problem.stages[:-1])]
+
+
+def _run_inputs(stages, starts, run, index=jnp.asarray) -> list:
+    """What the scan over a run reads per stage: the stage, its start, and its place in
+    the run as `index(i)` (numpy's, on the host, costs no device array per stage)."""
+    return [(stages[k], starts[k], index(i)) for i, k in enumerate(run)]
+
+
 def _check_precision(problem: Problem, stepsize_controller) -> None:
     """Tolerances below what the dtype can resolve end in `max_steps`: say so first."""
     eps = float(jnp.finfo(problem.x0.dtype).eps)
@@ -416,33 +457,37 @@ def _check_precision(problem: Problem, stepsize_controller) -> None:
 
 
 @filter_jit
-def _solve(problem: Problem, options: ODEOptions, formulation: str, failed, messages):
+def _solve(problem: Problem, options: ODEOptions, formulation: str, failed, messages, prestacked):
     """The compiled sweep: `(pieces, value, result, report)`.
 
     `pieces` are the stage solutions from the first stage to the last, a run of
     identical stages as one [`Stacked`][] (its stages from the last back), so that the
     program does not unstack them (see `_runs.Stacked`), or, for a short run, as a
     tuple of its stage solutions (the last first); the report is for
-    `_dense_buffer.sized_solve`. The plan is assembled by `solve`.
+    `_dense_buffer.sized_solve`. The plan is assembled by `solve`. `prestacked` holds
+    the runs' inputs stacked before the program (see `_stacked_runs`), or None.
     """
     invalid = None
     if failed is not None:  # traced values: the constructors' checks, at run time
         invalid = jnp.any(failed)
         if options.throw:
             problem = eqx.branched_error_if(problem, invalid, jnp.argmax(failed), messages)
-    sweep = _sweep_precommitted if formulation == "precommitted" else _sweep_stagewise
-    pieces = tuple(reversed(sweep(problem, options)))
-    results = _in_stage_order(pieces, lambda s: s.result)
+    if formulation == "precommitted":
+        pieces = tuple(reversed(_sweep_precommitted(problem, options)))
+    else:
+        pieces = tuple(reversed(_sweep_stagewise(problem, options, prestacked)))
     result = RESULTS.successful
     # Report the first failure of the backward sweep (the latest failing stage): the
     # stages before it inherit non-finite terminal values and fail as a consequence.
-    for code in results:
+    for code in _per_piece(pieces, lambda s: s.result, _latest_failure):
         result = RESULTS.where(code != RESULTS.successful, code, result)
-    report = buffer_report(options, result, _in_stage_order(pieces, lambda s: s.num_steps))
+    report = buffer_report(options, result, _per_piece(pieces, lambda s: s.num_steps, jnp.max))
     if invalid is not None:  # the first cause: what the sweep of bad values then did
         result = RESULTS.where(invalid, RESULTS.invalid_problem, result)
     xh0 = hat(problem.x0)
-    value = xh0 @ _in_stage_order(pieces[:1], lambda s: s.Jhat)[0] @ xh0
+    first = pieces[0]  # the first stage: a run's last element
+    first = first.element(len(first) - 1) if isinstance(first, Stacked) else first
+    value = xh0 @ first.Jhat @ xh0
     return tuple(_cut_if_short(piece) for piece in pieces), value, result, report
 
 
@@ -461,33 +506,34 @@ def _cut_if_short(piece):
     return piece
 
 
-def _in_stage_order(pieces, get) -> list:
-    """`get(solution)` for every stage, from the first to the last.
+def _per_piece(pieces, get, reduce) -> list:
+    """`get(solution)` for each piece, from the first stage to the last; a [`Stacked`][]
+    run's `get` is taken on its stacked arrays and reduced over the run by `reduce`.
 
-    A [`Stacked`][] run's `get` is taken on its stacked arrays and cut per stage, so
-    that only what is asked for is sliced.
+    So the program holds a few operations per run, not a slice per stage (whose number
+    would grow the compile time with the run's length).
     """
-    out = []
-    for piece in pieces:
-        if isinstance(piece, Stacked):
-            values = get(piece.arrays)
-            for i in reversed(range(len(piece))):
-                out.append(jax.tree_util.tree_map(lambda a, i=i: a[i], values))
-        else:
-            out.append(get(piece))
-    return out
+    return [reduce(get(p.arrays)) if isinstance(p, Stacked) else get(p) for p in pieces]
 
 
-def _sweep_stagewise(problem, options) -> list[StageSolution | Stacked]:
+def _latest_failure(codes: RESULTS) -> RESULTS:
+    """Of a run's stacked result codes (its last stage first), the latest failing
+    stage's code, or `RESULTS.successful`."""
+    latest = jnp.argmax(codes != RESULTS.successful)  # 0, a success, if none failed
+    return jax.tree_util.tree_map(lambda c: c[latest], codes)
+
+
+def _sweep_stagewise(problem, options, prestacked=None) -> list[StageSolution | Stacked]:
     """The stagewise sweep (Prop. 2.3); the stage solutions from the last stage back,
-    each run of identical stages as one [`Stacked`][] (its stages from the last back)."""
+    each run of identical stages as one [`Stacked`][] (its stages from the last back).
+    `prestacked`: as for `_solve`."""
     n, dtype = problem.n, problem.x0.dtype
     stages = problem.stages
-    starts = [problem.t0, *(s.t1 for s in stages[:-1])]
+    starts = _stage_starts(problem)
     solutions: list[StageSolution | Stacked] = []  # filled from the last stage backward
     weight = tuple(_weight_message(k) for k in range(len(stages)))
     quiet = jnp.asarray(False)
-    for run in _runs(stages):
+    for r, run in enumerate(_runs(stages)):
         constrained = stages[run[0]].constraint is not None
         if solutions:
             last = solutions[-1]  # the earliest stage swept so far
@@ -504,8 +550,9 @@ def _sweep_stagewise(problem, options) -> list[StageSolution | Stacked]:
             solutions.append(sol)
             quiet = _still_quiet(quiet, sol, options)
         else:
+            inputs = None if prestacked is None else prestacked[r]
             run_solutions, quiet = _sweep_run(
-                stages, starts, run, (carry, quiet), options, n, dtype, weight
+                stages, starts, run, (carry, quiet), options, n, dtype, weight, inputs
             )
             solutions.append(run_solutions)
     return solutions
@@ -526,7 +573,7 @@ def _sweep_precommitted(problem, options) -> list[StageSolution]:
     """
     n, dtype = problem.n, problem.x0.dtype
     stages = problem.stages
-    starts = [problem.t0, *(s.t1 for s in stages[:-1])]
+    starts = _stage_starts(problem)
     carry = (jnp.zeros((n + 1, n + 1), dtype), None, None, None)
     message = (
         "the joint Gramian W(t_0) of the waypoint constraints is singular, so the "
@@ -621,10 +668,11 @@ def _carry(sol: StageSolution, constrained: bool) -> tuple:
     return sol.Phat0, sol.Nhat0, sol.W0, sol.W_scale
 
 
-def _sweep_run(stages, starts, run, carry, options, n, dtype, weight):
+def _sweep_run(stages, starts, run, carry, options, n, dtype, weight, prestacked=None):
     """Sweep a run of structurally identical stages (last first) with one scan.
 
-    `carry` is `(values, quiet)`; returns the run's stage solutions as one
+    `carry` is `(values, quiet)`; `prestacked` the run's inputs stacked before the
+    program, or None (see `_stacked_runs`). Returns the run's stage solutions as one
     [`Stacked`][] (the last stage first) and the final `quiet`.
     """
     messages = tuple(_singular_message(stages, k) for k in run)
@@ -639,6 +687,6 @@ def _sweep_run(stages, starts, run, carry, options, n, dtype, weight):
         sol = sweep_stage(stage, t_start, y1, segment_start, options, check, quiet)
         return (_carry(sol, constrained), _still_quiet(quiet, sol, options)), sol
 
-    xs = [(stages[k], starts[k], jnp.asarray(i)) for i, k in enumerate(run)]
-    carry, solutions = _scan_trees(body, carry, xs, stacked=True)
+    xs = _run_inputs(stages, starts, run)
+    carry, solutions = _scan_trees(body, carry, xs, stacked=True, prestacked=prestacked)
     return solutions, carry[1]

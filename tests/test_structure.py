@@ -113,6 +113,7 @@ def test_identical_stages_share_one_scan_and_match_the_reference():
     from reference import reference_solve
 
     from stochplan_jax._runs import runs
+    from stochplan_jax._sweep import _stacked_runs
 
     rng = np.random.default_rng(4)
     A, B = rng.standard_normal((3, 3)) * 0.5, rng.standard_normal((3, 2))
@@ -125,6 +126,14 @@ def test_identical_stages_share_one_scan_and_match_the_reference():
     )
     problem = sp.Problem(rng.standard_normal(3), 0.0, stages)
     assert runs(problem.stages) == [[5, 4, 3, 2, 1, 0]]
+    # an eager solve stacks the run's inputs before its program (one array per leaf):
+    # the last stage first, the times still weakly typed as in a traced sweep
+    (stacked,) = _stacked_runs(problem)
+    stage, starts, index = stacked
+    assert stage.A.shape == (6, 3, 3) and stage.t1.weak_type and starts.weak_type
+    np.testing.assert_array_equal(stage.t1, [3.0, 2.5, 2.0, 1.5, 1.0, 0.5])
+    np.testing.assert_array_equal(starts, [2.5, 2.0, 1.5, 1.0, 0.5, 0.0])
+    np.testing.assert_array_equal(index, np.arange(6))
     plan = sp.solve(problem)
     ref = reference_solve(problem, rtol=1e-13, atol=1e-13)
     assert float(plan.value) == pytest.approx(ref["value"], rel=1e-9)
