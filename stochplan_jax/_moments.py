@@ -21,11 +21,12 @@ from jaxtyping import Array, Float
 from ._augmented import coefficient_source, hat, hat_output
 from ._checks import concrete_numpy
 from ._closed_loop import closed_loop, noise_map
-from ._custom_types import ArrayLike, Scalar, as_float_array
+from ._custom_types import ArrayLike, Scalar, as_float_array, is_concrete
 from ._jit import filter_jit
 from ._ode_options import ODEOptions, with_step_checkpoints
 from ._policies import AbstractPolicy, Optimal, Replanning, check_policy
 from ._problem import constraint_rows
+from ._runs import Stacked, stack_before_the_program, unstack
 from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
 from ._small_products import congruence_sum
@@ -214,11 +215,60 @@ def moments(
     options = with_step_checkpoints(
         options, nz * nz + 2, len(problem.stages), problem.x0.dtype.itemsize
     )
-    return _moments(plan, ts, options, policy)
+    fields, constraint_pieces = _moments(plan, ts, options, policy, _stacked_runs(plan, policy))
+    residuals, output_variance = [], []
+    for piece in constraint_pieces:  # per stage; a run's cut after the program
+        for r, v in unstack(piece) if isinstance(piece, Stacked) else [piece]:
+            residuals.append(r)
+            output_variance.append(v)
+    return Moments(**fields, residuals=tuple(residuals), output_variance=tuple(output_variance))
+
+
+def _moment_runs(plan: Plan, policy: AbstractPolicy) -> list[list[int]]:
+    """The stages one scan propagates, forward in time, the first run first; stage by
+    stage for a precommitted plan or the re-planning policy."""
+    stages = plan.problem.stages
+    if plan.formulation == "precommitted" or isinstance(policy, Replanning):
+        return [[k] for k in range(len(stages))]
+    return [run[::-1] for run in reversed(_runs(stages))]
+
+
+def _stacked_runs(plan: Plan, policy: AbstractPolicy):
+    """Each run's scan inputs stacked before the compiled moments, as the sweep's are
+    (`_sweep._stacked_runs`): so the program takes one array per leaf of a run, and its
+    compile time does not grow with the run's length. None for traced values.
+
+    **Arguments:**
+
+    - `plan`, `policy`: as for [`stochplan_jax.moments`][].
+
+    **Returns:**
+
+    A tuple with one entry per run of `_moment_runs` (None for a single stage), or None.
+    """
+    if not all(is_concrete(x) for x in jax.tree_util.tree_leaves(plan)):
+        return None
+    problem, times, out = plan.problem, plan.problem.times, []
+    for run in _moment_runs(plan, policy):
+        if len(run) == 1:
+            out.append(None)
+            continue
+        stages, solutions = stack_before_the_program(
+            [(problem.stages[k], plan.stages[k]) for k in run]
+        )
+        a, b = run[0], run[-1] + 1  # the run's stages are consecutive
+        first = jnp.asarray([k == 0 for k in run])
+        out.append((stages, solutions, times[a:b], times[a + 1 : b + 1], first))
+    return tuple(out)
 
 
 @filter_jit
-def _moments(plan: Plan, ts, options: ODEOptions, policy: AbstractPolicy) -> Moments:
+def _moments(plan: Plan, ts, options: ODEOptions, policy: AbstractPolicy, prestacked):
+    """The compiled moments: `(fields, constraint_pieces)`, the [`Moments`][] fields but
+    the per-stage `residuals` and `output_variance`, which `constraint_pieces` holds per
+    stage, or for a constrained run as one [`Stacked`][] (cut by `moments` after the
+    program, so that the program does not cut it per stage). `prestacked`: from
+    `_stacked_runs`, or None."""
     problem = plan.problem
     n, dtype = problem.n, problem.x0.dtype
     times = problem.times
@@ -232,38 +282,48 @@ def _moments(plan: Plan, ts, options: ODEOptions, policy: AbstractPolicy) -> Mom
         jnp.zeros((n_grid, n, n), dtype),
         RESULTS.successful,
     )
-    outs = []
-    runs = _runs(problem.stages)
-    if plan.formulation == "precommitted" or isinstance(policy, Replanning):  # stage by stage
-        runs = [[k] for k in reversed(range(len(problem.stages)))]
-    for run in reversed(runs):
-        run = run[::-1]  # forward in time
+    pieces = []  # per single stage its outputs, per run one Stacked of them
+    for r, run in enumerate(_moment_runs(plan, policy)):
         if len(run) == 1:
             k = run[0]
             args = (problem.stages[k], plan.stages[k], times[k], times[k + 1], k == 0)
             carry, out = _stage_moments(carry, args, ts, options, policy)
-            outs.append(out)
+            pieces.append(out)
         else:
-            carry, run_outs = _run_moments(plan, run, carry, ts, options, policy)
-            outs.extend(run_outs)
+            inputs = None if prestacked is None else prestacked[r]
+            carry, run_outs = _run_moments(plan, run, carry, ts, options, policy, inputs)
+            pieces.append(run_outs)
     _, _, ts_mean, ts_cov, result = carry
-    running = jnp.stack([o["running"] for o in outs])
-    penalties = jnp.stack([o["penalty"] for o in outs])
-    return Moments(
+
+    def per_stage(name):  # one array, the first stage first
+        return jnp.concatenate(
+            [p.arrays[name] if isinstance(p, Stacked) else p[name][None] for p in pieces]
+        )
+
+    running, penalties = per_stage("running"), per_stage("penalty")
+    constraint_pieces = []  # (residual, output_variance) per stage, or a run's Stacked
+    for p in pieces:
+        if not isinstance(p, Stacked):
+            constraint_pieces.append((p["residual"], p["output_variance"]))
+        elif p.arrays["residual"] is None:  # the run's stages have no constraint
+            constraint_pieces.extend([(None, None)] * len(p))
+        else:
+            arrays = (p.arrays["residual"], p.arrays["output_variance"])
+            constraint_pieces.append(Stacked(arrays, (None, None)))
+    fields = dict(
         times=times,
-        mean=jnp.stack([xh0[:n]] + [o["mean"] for o in outs]),
-        cov=jnp.stack([jnp.zeros((n, n), dtype)] + [o["cov"] for o in outs]),
-        residuals=tuple(o["residual"] for o in outs),
-        output_variance=tuple(o["output_variance"] for o in outs),
+        mean=jnp.concatenate([xh0[:n][None], per_stage("mean")]),
+        cov=jnp.concatenate([jnp.zeros((1, n, n), dtype), per_stage("cov")]),
         running_cost=running,
         penalty_cost=penalties,
-        energy=jnp.stack([o["energy"] for o in outs]),
+        energy=per_stage("energy"),
         expected_cost=jnp.sum(running) + jnp.sum(penalties),
         ts=ts,
         ts_mean=None if ts is None else ts_mean,
         ts_cov=None if ts is None else ts_cov,
         result=result,
     )
+    return fields, constraint_pieces
 
 
 def _stage_moments(carry, args, ts, options: ODEOptions, policy: AbstractPolicy):
@@ -351,8 +411,10 @@ def _stage_moments(carry, args, ts, options: ODEOptions, policy: AbstractPolicy)
     return (S, M, ts_mean, ts_cov, result), out
 
 
-def _run_moments(plan, run, carry, ts, options, policy):
-    """`_stage_moments` over a run of structurally identical stages, with one scan."""
+def _run_moments(plan, run, carry, ts, options, policy, prestacked=None):
+    """`_stage_moments` over a run of structurally identical stages (forward in time),
+    with one scan; its outputs as one [`Stacked`][]. `prestacked`: the run's inputs
+    stacked before the program (see `_stacked_runs`), or None."""
     problem = plan.problem
     times = problem.times
     if carry[1] is None or plan.stages[run[0]].segment_start:
@@ -364,4 +426,8 @@ def _run_moments(plan, run, carry, ts, options, policy):
         (problem.stages[k], plan.stages[k], times[k], times[k + 1], jnp.asarray(k == 0))
         for k in run
     ]
-    return _scan_trees(lambda c, x: _stage_moments(c, x, ts, options, policy), carry, xs)
+
+    def body(carry, x):
+        return _stage_moments(carry, x, ts, options, policy)
+
+    return _scan_trees(body, carry, xs, stacked=True, prestacked=prestacked)
