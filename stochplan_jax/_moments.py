@@ -26,7 +26,7 @@ from ._jit import filter_jit
 from ._ode_options import ODEOptions, with_step_checkpoints
 from ._policies import AbstractPolicy, Optimal, Replanning, check_policy
 from ._problem import constraint_rows
-from ._runs import Stacked, stack_before_the_program, unstack
+from ._runs import SHORT_RUN, Stacked, stack_before_the_program, unstack
 from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
 from ._small_products import congruence_sum
@@ -236,7 +236,8 @@ def _moment_runs(plan: Plan, policy: AbstractPolicy) -> list[list[int]]:
 def _stacked_runs(plan: Plan, policy: AbstractPolicy):
     """Each run's scan inputs stacked before the compiled moments, as the sweep's are
     (`_sweep._stacked_runs`): so the program takes one array per leaf of a run, and its
-    compile time does not grow with the run's length. None for traced values.
+    compile time does not grow with the run's length. None for a run of at most
+    `_runs.SHORT_RUN` stages, and for traced values.
 
     **Arguments:**
 
@@ -244,13 +245,16 @@ def _stacked_runs(plan: Plan, policy: AbstractPolicy):
 
     **Returns:**
 
-    A tuple with one entry per run of `_moment_runs` (None for a single stage), or None.
+    A tuple with one entry per run of `_moment_runs`, or None.
     """
-    if not all(is_concrete(x) for x in jax.tree_util.tree_leaves(plan)):
+    problem = plan.problem
+    if len(problem.stages) <= SHORT_RUN or not all(
+        is_concrete(x) for x in jax.tree_util.tree_leaves(plan)
+    ):
         return None
-    problem, times, out = plan.problem, plan.problem.times, []
+    times, out = problem.times, []
     for run in _moment_runs(plan, policy):
-        if len(run) == 1:
+        if len(run) <= SHORT_RUN:
             out.append(None)
             continue
         stages, solutions = stack_before_the_program(

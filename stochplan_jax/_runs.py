@@ -112,6 +112,13 @@ def _take(x, k):
     return x[k]
 
 
+# A run of at most this many stages is stacked inside the program, as a traced one is:
+# its few parameters cost less there than stacking on the host on every eager call
+# (investment, 3 stages: 5.1 ms a solve stacked inside, 7.6 ms stacked before;
+# benchmarks/README.md, "A run's inputs stacked before the sweep's program")
+SHORT_RUN = 8
+
+
 def stack_before_the_program(xs: list):
     """The array leaves of `xs` stacked now, outside a compiled program: what
     [`scan_trees`][] takes as `prestacked`.

@@ -14,7 +14,7 @@ from ._dense_buffer import buffer_report, buffer_steps, may_fill, sized_solve
 from ._jit import filter_jit
 from ._ode_options import ODEOptions, with_step_checkpoints
 from ._problem import Problem, Stage, constraint_rows
-from ._runs import Stacked, stack_before_the_program, unstack
+from ._runs import SHORT_RUN, Stacked, stack_before_the_program, unstack
 from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
 from ._runs import starts_segment as _starts_segment
@@ -410,8 +410,9 @@ def _stacked_runs(problem: Problem):
 
     So the sweep's program takes one array per leaf of a run, not one per stage and
     leaf, and its compile time does not grow with the run's length (see
-    `_runs.stack_before_the_program`). A single stage has nothing to stack (None).
-    Traced values (under `jit`, `grad` or `vmap`) are stacked inside the trace: None.
+    `_runs.stack_before_the_program`). A run of at most `_runs.SHORT_RUN` stages is
+    stacked inside the program (None), and so are traced values (under `jit`, `grad`
+    or `vmap`): None for all.
 
     **Arguments:**
 
@@ -421,12 +422,15 @@ def _stacked_runs(problem: Problem):
 
     A tuple with one entry per run of `_runs.runs(problem.stages)`, or None.
     """
-    if not all(is_concrete(x) for x in jax.tree_util.tree_leaves(problem)):
+    stages = problem.stages
+    if len(stages) <= SHORT_RUN or not all(
+        is_concrete(x) for x in jax.tree_util.tree_leaves(problem)
+    ):
         return None
-    stages, starts = problem.stages, _stage_starts(problem)
+    starts = _stage_starts(problem)
     return tuple(
         None
-        if len(run) == 1
+        if len(run) <= SHORT_RUN
         else stack_before_the_program(_run_inputs(stages, starts, run, np.asarray))
         for run in _runs(stages)
     )

@@ -122,26 +122,26 @@ def test_identical_stages_share_one_scan_and_match_the_reference():
         sp.Stage(0.5 * (k + 1), A, B, G=G,
                  constraint=sp.Constraint(rng.standard_normal((1, 3)), rng.standard_normal(1)),
                  penalty=sp.Penalty(0.3))
-        for k in range(6)
+        for k in range(9)
     )
     problem = sp.Problem(rng.standard_normal(3), 0.0, stages)
-    assert runs(problem.stages) == [[5, 4, 3, 2, 1, 0]]
-    # an eager solve stacks the run's inputs before its program (one array per leaf):
-    # the last stage first, the times still weakly typed as in a traced sweep
+    assert runs(problem.stages) == [list(range(8, -1, -1))]
+    # an eager solve stacks a run longer than 8 stages before its program (one array
+    # per leaf): the last stage first, the times still weakly typed as in a traced sweep
     (stacked,) = _stacked_runs(problem)
     stage, starts, index = stacked
-    assert stage.A.shape == (6, 3, 3) and stage.t1.weak_type and starts.weak_type
-    np.testing.assert_array_equal(stage.t1, [3.0, 2.5, 2.0, 1.5, 1.0, 0.5])
-    np.testing.assert_array_equal(starts, [2.5, 2.0, 1.5, 1.0, 0.5, 0.0])
-    np.testing.assert_array_equal(index, np.arange(6))
+    assert stage.A.shape == (9, 3, 3) and stage.t1.weak_type and starts.weak_type
+    np.testing.assert_array_equal(stage.t1, 0.5 * np.arange(9, 0, -1))
+    np.testing.assert_array_equal(starts, 0.5 * np.arange(8, -1, -1))
+    np.testing.assert_array_equal(index, np.arange(9))
     plan = sp.solve(problem)
     ref = reference_solve(problem, rtol=1e-13, atol=1e-13)
     assert float(plan.value) == pytest.approx(ref["value"], rel=1e-9)
-    for k in range(6):
+    for k in range(9):
         np.testing.assert_allclose(plan.stages[k].W0, ref["W0"][k], rtol=1e-8)
-    mom = sp.moments(plan, np.linspace(0.0, 3.0, 13))
+    mom = sp.moments(plan, np.linspace(0.0, 4.5, 19))
     assert float(mom.expected_cost) == pytest.approx(float(plan.value), rel=1e-7)
-    for k in range(6):
+    for k in range(9):
         np.testing.assert_allclose(mom.residuals[k], 0.0, atol=1e-8)
         assert mom.ts_mean[2 * (k + 1)] == pytest.approx(np.asarray(mom.mean[k + 1]), rel=1e-9, abs=1e-12)
 
