@@ -51,10 +51,9 @@ class Stacked(eqx.Module):
 
     A compiled program that unstacks its outputs compiles a slice and an output buffer
     per leaf and element: for 200 stages, minutes and gigabytes of XLA compilation
-    (see benchmarks/README.md, "Memory"). The sweep returns its runs of more than 8
-    stages stacked, and [`unstack`][] takes them apart after the program has run; a
-    shorter run is cut inside the program (`_sweep._cut_if_short`), where a few slices
-    cost less than a host round trip of every leaf on every call.
+    (see benchmarks/README.md, "Memory"). The sweep returns its runs of more than
+    [`SHORT_RUN`][] stages stacked, and [`unstack`][] takes them apart after the
+    program has run; a shorter run is cut inside the program (`_sweep._cut_if_short`).
 
     **Fields:** `arrays`, the outputs' array leaves (a leading axis of the scan's
     length); `static`, their non-array parts, shared by every element.
@@ -112,10 +111,15 @@ def _take(x, k):
     return x[k]
 
 
-# A run of at most this many stages is stacked inside the program, as a traced one is:
-# its few parameters cost less there than stacking on the host on every eager call
-# (investment, 3 stages: 5.1 ms a solve stacked inside, 7.6 ms stacked before;
-# benchmarks/README.md, "A run's inputs stacked before the sweep's program")
+# A run of at most this many stages is handled inside the program, as a traced one is:
+# its inputs stacked there, its outputs cut there. A few parameters and slices to
+# compile cost less than a host round trip of every leaf on every eager call
+# (investment, 3 stages: a dense solve took 23.9 ms cut after the program and 16.1 ms
+# cut inside it, and a `dense=False` one 7.6 ms stacked before it against 5.1 ms
+# stacked inside; benchmarks/README.md, "Gradients, short runs and the Monte Carlo
+# kernels" and "A run's inputs stacked before the sweep's program"). A longer run is
+# stacked before the program and cut after it, so that compilation does not grow with
+# its length.
 SHORT_RUN = 8
 
 

@@ -495,17 +495,10 @@ def _solve(problem: Problem, options: ODEOptions, formulation: str, failed, mess
     return tuple(_cut_if_short(piece) for piece in pieces), value, result, report
 
 
-# A run of at most this many stages is cut into its stages inside the program: a few
-# slices to compile, where cutting it after the program (`_runs.unstack`) costs a
-# host round trip of every leaf on every call (investment, 3 stages: a dense solve
-# took 23.9 ms that way and takes 16.1 ms now; benchmarks/README.md, "Gradients, short
-# runs and the Monte Carlo kernels")
-_CUT_IN_THE_PROGRAM = 8
-
-
 def _cut_if_short(piece):
-    """A short [`Stacked`][] run as a tuple of its stage solutions (the last first)."""
-    if isinstance(piece, Stacked) and len(piece) <= _CUT_IN_THE_PROGRAM:
+    """A short [`Stacked`][] run (see `_runs.SHORT_RUN`) as a tuple of its stage
+    solutions (the last first), cut inside the program."""
+    if isinstance(piece, Stacked) and len(piece) <= SHORT_RUN:
         return tuple(piece.element(i) for i in range(len(piece)))
     return piece
 
