@@ -25,6 +25,7 @@ from ._custom_types import ArrayLike, Scalar, as_float_array, is_concrete
 from ._jit import filter_jit
 from ._ode_options import ODEOptions, with_step_checkpoints
 from ._policies import AbstractPolicy, Optimal, Replanning, check_policy
+from ._precision import check_tolerances
 from ._problem import constraint_rows
 from ._runs import SHORT_RUN, Stacked, stack_before_the_program, unstack
 from ._runs import runs as _runs
@@ -203,6 +204,7 @@ def moments(
     if ts is not None:  # checked here, outside jit, while the values are visible
         ts = _check_grid(ts, plan.problem.t0, plan.problem.stages[-1].t1)
     check_dense(plan)  # a clear error now if the plan has no dense solution
+    check_tolerances(plan.problem.x0.dtype, stepsize_controller)
     options = ODEOptions(
         solver=solver,
         stepsize_controller=stepsize_controller,

@@ -35,6 +35,7 @@ from ._custom_types import (
     is_function,
     shape_of,
 )
+from ._precision import check_functions_return, common_dtype, promoted
 
 
 class Constraint(eqx.Module):
@@ -122,7 +123,8 @@ class Stage(eqx.Module):
       positive definite along the solution, and reports the stage where it does not.
     - `G0`: additive noise, `(n, d)`. None: none.
     - `Q`, `S`, `R`, `q`, `r`, `rho`: running cost, shapes `(n, n)`, `(n, m)`,
-      `(m, m)`, `(n,)`, `(m,)`, `()`. Defaults: `R = I`, the rest zero.
+      `(m, m)`, `(n,)`, `(m,)`, `()`. Defaults: `R = I`, the rest zero, in the dtype
+      of the arrays given.
     - `constraint`: a [`stochplan_jax.Constraint`][] at `t1`, or None.
     - `penalty`: a [`stochplan_jax.Penalty`][] at `t1`, or None.
     """
@@ -176,10 +178,15 @@ class Stage(eqx.Module):
                 f"got {b_shape}."
             )
         m = b_shape[1]
-        dtype = jnp.result_type(float)
         self.H = None if H is None else as_coefficient(H, "H")
         self.G0 = None if G0 is None else as_coefficient(G0, "G0")
-        d = _noise_dimension(self.t1, n, m, G, self.H, self.G0)
+        given = {"G": G, "Q": Q, "S": S, "R": R, "q": q, "r": r, "rho": rho}
+        given = {k: None if v is None else as_coefficient(v, k) for k, v in given.items()}
+        # the defaults take the dtype of the arrays given (float32 stays float32)
+        dtype = common_dtype(
+            [v for v in (self.A, self.B, self.H, self.G0, *given.values()) if not is_function(v)]
+        )
+        d = _noise_dimension(self.t1, n, m, given["G"], self.H, self.G0)
         # built in numpy and put on the device (jnp.zeros, or jnp.asarray of a numpy
         # array, would compile a small program for every new shape)
         defaults = {
@@ -194,9 +201,8 @@ class Stage(eqx.Module):
                 "rho": np.zeros((), dtype),
             }.items()
         }
-        given = {"G": G, "Q": Q, "S": S, "R": R, "q": q, "r": r, "rho": rho}
         for name, value in given.items():
-            setattr(self, name, defaults[name] if value is None else as_coefficient(value, name))
+            setattr(self, name, defaults[name] if value is None else value)
         g_shape = shape_of(self.G, self.t1, "G")
         if len(g_shape) != 3 or g_shape[:2] != (n, n) or g_shape[2] == 0:
             raise ValueError(
@@ -321,6 +327,10 @@ class Problem(eqx.Module):
     - `t0`: the initial time.
     - `stages`: a tuple of [`stochplan_jax.Stage`][], with strictly increasing end times
       after `t0`, all of state dimension `n`.
+
+    All the arrays are promoted to one floating dtype, by JAX's rules (a problem built
+    from float32 arrays and Python numbers is float32; one float64 array makes it
+    float64), and each function of time must return that dtype.
     """
 
     x0: Float[Array, " n"]
@@ -343,6 +353,10 @@ class Problem(eqx.Module):
                     f"n = {n} (the dimension of `x0`)."
                 )
         _check_times(self.t0, [s.t1 for s in self.stages])
+        # one floating dtype for all the arrays (JAX's promotion, as for `x0 + t0`)
+        dtype = common_dtype((self.x0, self.t0, self.stages))
+        self.x0, self.t0, self.stages = promoted((self.x0, self.t0, self.stages), dtype)
+        check_functions_return(self.stages, dtype)
 
     @property
     def n(self) -> int:

@@ -8,11 +8,11 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._augmented import coefficient_source, hat, hat_output
-from ._checks import concrete_numpy
 from ._custom_types import Scalar, is_concrete
 from ._dense_buffer import buffer_report, buffer_steps, may_fill, sized_solve
 from ._jit import filter_jit
 from ._ode_options import ODEOptions, with_step_checkpoints
+from ._precision import check_one_dtype, check_tolerances
 from ._problem import Problem, Stage, constraint_rows
 from ._runs import SHORT_RUN, Stacked, stack_before_the_program, unstack
 from ._runs import runs as _runs
@@ -340,7 +340,8 @@ def solve(
             f"`formulation` must be one of {', '.join(map(repr, FORMULATIONS))}; "
             f"got {formulation!r}."
         )
-    _check_precision(problem, stepsize_controller)
+    check_one_dtype(problem, problem.x0.dtype, "problem")
+    check_tolerances(problem.x0.dtype, stepsize_controller)
     if dense and isinstance(adjoint, dfx.BacksolveAdjoint):
         raise ValueError(
             "`adjoint=BacksolveAdjoint()` cannot differentiate a dense solution (diffrax "
@@ -445,19 +446,6 @@ def _run_inputs(stages, starts, run, index=jnp.asarray) -> list:
     """What the scan over a run reads per stage: the stage, its start, and its place in
     the run as `index(i)` (numpy's, on the host, costs no device array per stage)."""
     return [(stages[k], starts[k], index(i)) for i, k in enumerate(run)]
-
-
-def _check_precision(problem: Problem, stepsize_controller) -> None:
-    """Tolerances below what the dtype can resolve end in `max_steps`: say so first."""
-    eps = float(jnp.finfo(problem.x0.dtype).eps)
-    rtol = concrete_numpy(getattr(stepsize_controller, "rtol", None))
-    if rtol is not None and rtol < 10 * eps:
-        raise ValueError(
-            f"`stepsize_controller` asks for rtol = {float(rtol):g}, below what "
-            f"{problem.x0.dtype} resolves (eps = {eps:.1e}). Enable float64 with "
-            "`jax.config.update('jax_enable_x64', True)` before building the problem, or "
-            "pass a looser `stepsize_controller`."
-        )
 
 
 @filter_jit

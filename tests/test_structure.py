@@ -146,6 +146,51 @@ def test_identical_stages_share_one_scan_and_match_the_reference():
         assert mom.ts_mean[2 * (k + 1)] == pytest.approx(np.asarray(mom.mean[k + 1]), rel=1e-9, abs=1e-12)
 
 
+def test_float32_problems_stay_float32_and_mixed_ones_promote():
+    """One dtype per problem: a float32 problem (defaults included) is swept in float32
+    through the stacked run of 9 identical stages; a float64 array widens it."""
+    import diffrax as dfx
+    from reference import reference_solve
+
+    rng = np.random.default_rng(4)
+    A, B = rng.standard_normal((3, 3)) * 0.5, rng.standard_normal((3, 2))
+    G = 0.2 * rng.standard_normal((3, 3, 2))
+    C, alpha = rng.standard_normal((1, 3)), rng.standard_normal(1)
+    f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
+
+    def problem(cast, Q=None):
+        stages = tuple(
+            sp.Stage(0.5 * (k + 1), cast(A), cast(B), G=cast(G), Q=Q if k == 4 else None,
+                     constraint=sp.Constraint(cast(C), cast(alpha)), penalty=sp.Penalty(0.3))
+            for k in range(9)
+        )
+        return sp.Problem(cast(np.ones(3)), 0.0, stages)
+
+    p32 = problem(f32)
+    dtypes = {x.dtype for x in jax.tree_util.tree_leaves(p32)}
+    assert dtypes == {np.dtype(np.float32)}  # Q, R, ..., the times and the weight too
+    mixed = problem(f32, Q=np.eye(3))  # one float64 array
+    assert {x.dtype for x in jax.tree_util.tree_leaves(mixed)} == {np.dtype(np.float64)}
+
+    loose = dfx.PIDController(rtol=1e-5, atol=1e-5)
+    plan = sp.solve(p32, stepsize_controller=loose)
+    ref = reference_solve(problem(np.asarray), rtol=1e-10, atol=1e-10)
+    assert plan.value.dtype == np.float32
+    assert float(plan.value) == pytest.approx(ref["value"], rel=5e-5)
+    mom = sp.moments(plan, stepsize_controller=loose)
+    assert mom.expected_cost.dtype == np.float32
+    assert float(mom.expected_cost) == pytest.approx(ref["value"], rel=5e-5)
+    with pytest.raises(ValueError, match=r"`stepsize_controller` asks for rtol = 1e-12, below what float32"):
+        sp.moments(plan)
+
+    edited = eqx.tree_at(lambda p: p.stages[3].constraint.alpha, p32, np.ones(1))
+    with pytest.raises(ValueError, match=r"`problem.stages\[3\].constraint.alpha` has dtype float64, but the problem's arrays are float32"):
+        sp.solve(edited, stepsize_controller=loose)
+    timed = sp.Stage(0.5, lambda t: jnp.eye(3) * t, f32(B))  # float64 eye in a float32 problem
+    with pytest.raises(ValueError, match=r"`stages\[0\].A` is a function of time that returns float64, but the problem's arrays are float32"):
+        sp.Problem(f32(np.ones(3)), 0.0, (timed,))
+
+
 def test_grad_through_a_scanned_run_matches_finite_differences():
     """The investment's three identical stages are swept by one scan."""
     base = sp.examples.investment(P0=1.0, weight=0.5)

@@ -14,6 +14,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._custom_types import ArrayLike, CoefficientLike, Scalar, as_float_array
+from .._precision import promoted
 from .._problem import Constraint, Penalty, Problem, Stage, checked_stages
 
 
@@ -177,11 +178,13 @@ class RouteProblem(eqx.Module):
     stages: tuple[RouteStage, ...]
 
     def __init__(self, x0: ArrayLike, t0: ArrayLike, stages):
-        self.stages = checked_stages(stages, RouteStage)
-        # the ordinary problem checks x0, t0, the times and the dimensions
-        Problem(x0, t0, tuple(s.template for s in self.stages))
-        self.x0 = as_float_array(x0, "x0")
-        self.t0 = as_float_array(t0, "t0")
+        stages = checked_stages(stages, RouteStage)
+        # the ordinary problem checks x0, t0, the times and the dimensions, and gives
+        # the one floating dtype that the candidates take too
+        dtype = Problem(x0, t0, tuple(s.template for s in stages)).x0.dtype
+        self.x0, self.t0, self.stages = promoted(
+            (as_float_array(x0, "x0"), as_float_array(t0, "t0"), stages), dtype
+        )
         _check_graph(self.stages)
 
     @property
