@@ -46,6 +46,42 @@ def runs(stages) -> list[list[int]]:
     return runs
 
 
+def structure_runs(items) -> list[list[int]]:
+    """Indices of `items`, first to last, in runs of consecutive pytrees of one
+    structure: one tree structure, equal array shapes, dtypes and weak types, and equal
+    non-array parts. A run can be stacked and scanned over (see [`scan_trees`][]).
+
+    **Arguments:**
+
+    - `items`: a sequence of pytrees.
+
+    **Returns:**
+
+    The runs, each a list of consecutive indices.
+    """
+    runs: list[list[int]] = []
+    previous = None
+    for k, item in enumerate(items):
+        leaves, treedef = jax.tree_util.tree_flatten(item)
+        arrays = [
+            (a.shape, a.dtype, getattr(a, "weak_type", False)) if eqx.is_array(a) else None
+            for a in leaves
+        ]
+        static = [None if eqx.is_array(a) else a for a in leaves]
+        sig = (treedef, arrays, static)
+        if (
+            previous is not None
+            and sig[0] == previous[0]
+            and sig[1] == previous[1]
+            and eqx.tree_equal(sig[2], previous[2]) is True
+        ):
+            runs[-1].append(k)
+        else:
+            runs.append([k])
+        previous = sig
+    return runs
+
+
 class Stacked(eqx.Module):
     """The outputs of a scan, kept stacked: element `i` of every array leaf is output `i`.
 

@@ -707,3 +707,52 @@ def test_diffrax_engine_grid_that_rounds_past_the_stage_end():
     )
     assert mc.paths.x.shape == (2, 1201, 1)
     assert bool(jnp.all(jnp.isfinite(mc.paths.x)))
+
+
+def test_a_run_of_identical_stages_is_simulated_by_one_scan(monkeypatch):
+    """Nine identical stages: tabulated by one scan and simulated by one scan, with
+    the results of the stage-by-stage programs to the bit, and within 4 standard errors
+    of the Euler scheme's exact moments."""
+    import equinox as eqx
+
+    from stochplan_jax._monte_carlo import _tables
+    from stochplan_jax._monte_carlo._engine import euler
+    from stochplan_jax._policies import Optimal
+
+    rng = np.random.default_rng(4)
+    A, B = rng.standard_normal((3, 3)) * 0.5, rng.standard_normal((3, 2))
+    G = 0.2 * rng.standard_normal((3, 3, 2))
+    stages = tuple(
+        sp.Stage(0.5 * (k + 1), A, B, G=G,
+                 constraint=sp.Constraint(rng.standard_normal((1, 3)), rng.standard_normal(1)),
+                 penalty=sp.Penalty(0.3))
+        for k in range(9)
+    )
+    plan = sp.solve(sp.Problem(rng.standard_normal(3), 0.0, stages))
+    steps = _tables.stage_steps(plan, 0.1)
+    tables = _tables.stage_tables(plan, steps)
+    assert _tables.table_runs(tables) == [list(range(9))]
+    keys = jax.vmap(lambda b: jax.random.fold_in(jax.random.key(5), b))(jnp.arange(2))
+
+    def simulate(tb):  # a new program on every call: traced with the module as it is now
+        return eqx.filter_jit(lambda tb: euler._simulate(plan.problem.x0, 0.0, tb, keys, 64, False, (), True))(tb)
+
+    scanned = simulate(tables)
+    alone = lambda items: [[k] for k in range(len(items))]  # noqa: E731
+    monkeypatch.setattr(_tables, "structure_runs", alone)
+    monkeypatch.setattr(euler, "table_runs", alone)
+    patterns = tuple(_tables.noise_pattern(s.G) for s in plan.problem.stages)
+    by_stage = eqx.filter_jit(_tables._plan_tables.__wrapped__)(plan, tuple(steps), patterns, Optimal())
+    for a, b in zip(jax.tree.leaves(tables), jax.tree.leaves(by_stage), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-14, atol=1e-15)  # XLA's rounding may differ
+    for a, b in zip(jax.tree.leaves(scanned), jax.tree.leaves(simulate(tables)), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert scanned.x.shape == (1 + sum(steps), 3, 128) and len(scanned.waypoints) == 10
+    monkeypatch.undo()
+
+    run = sp.monte_carlo(plan, jax.random.key(5), n_paths=4096, dt=0.1)
+    means, covs, cost = _euler_scheme_moments(plan, steps)
+    _within(run.cost_mean, cost, run.cost_stderr)
+    _within(run.mean[1:], means, run.mean_stderr[1:])
+    var = np.diagonal(np.asarray(run.cov[1:]), axis1=1, axis2=2)
+    _within(var, np.diagonal(covs, axis1=1, axis2=2), run.var_stderr[1:])

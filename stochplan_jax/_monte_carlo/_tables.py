@@ -9,6 +9,7 @@ table's [`stochplan_jax.AbstractBranching`][] rule: the routes' feedback re-sele
 """
 
 import abc
+import dataclasses
 import math
 
 import equinox as eqx
@@ -23,6 +24,7 @@ from .._closed_loop import ClosedLoop, closed_loop
 from .._custom_types import Scalar, is_function
 from .._jit import filter_jit
 from .._policies import AbstractPolicy, Optimal, Replanning
+from .._runs import scan_trees, structure_runs
 from .._solution import Plan, StageSolution
 
 
@@ -216,6 +218,49 @@ def noise_pattern(G) -> tuple[tuple[int, int, int], ...] | None:
     return None if G is None else tuple(map(tuple, np.argwhere(G != 0).tolist()))
 
 
+def table_runs(tables) -> list[list[int]]:
+    """The runs of consecutive tables that an engine may simulate by one scan.
+
+    A run's tables share one structure (shapes, grid length, noise pattern; see
+    `_runs.structure_runs`; their `policy` is not compared), are unbranched, and each
+    starts a segment, so that a stage reads nothing of the previous one but the paths.
+
+    **Arguments:**
+
+    - `tables`: the [`StageTable`][]s of a run, first to last.
+
+    **Returns:**
+
+    Lists of consecutive indices, first to last; every other table alone.
+    """
+    keys = [dataclasses.replace(t, policy=None) for t in tables]
+    out = []
+    for run in structure_runs(keys):
+        if all(tables[k].segment_start and tables[k].branching is None for k in run):
+            out.append(run)
+        else:
+            out.extend([k] for k in run)
+    return out
+
+
+def scan_run(f, carry, xs: list):
+    """`lax.scan` of `f(carry, x)` over a run of [`table_runs`][] (each `x` a table, or
+    a tuple holding one), its outputs stacked on a leading axis.
+
+    **Arguments:**
+
+    - `f`: `(carry, x) -> (carry, out)`, `out` a pytree of arrays and None.
+    - `carry`: the initial carry.
+    - `xs`: one element per table of the run.
+
+    **Returns:**
+
+    `(carry, outs)`: the outputs' arrays, stacked.
+    """
+    carry, outs = scan_trees(f, carry, xs, stacked=True)
+    return carry, eqx.combine(outs.arrays, outs.static)
+
+
 def stage_tables(
     plan: Plan, steps: list[int], policy: AbstractPolicy = Optimal()
 ) -> tuple[StageTable, ...]:
@@ -243,32 +288,41 @@ def _plan_tables(
     plan: Plan, steps: tuple[int, ...], patterns: tuple, policy: AbstractPolicy
 ) -> tuple[StageTable, ...]:
     replanning = isinstance(policy, Replanning)
+    stages, solutions = plan.problem.stages, plan.stages
+    arrays = [None] * len(stages)
+    # a run of stages of one structure and grid is tabulated by one scan, so that the
+    # program's compile time does not grow with the number of stages
+    items = [(stages[k], solutions[k], steps[k], patterns[k]) for k in range(len(stages))]
+    for run in structure_runs(items):
+        xs = [(stages[k], solutions[k]) for k in run]
+        n_steps = steps[run[0]]
+
+        def one(carry, x, n_steps=n_steps):
+            return carry, _table_arrays(*x, n_steps, policy, replanning)
+
+        if len(run) == 1:
+            outs = [one(None, xs[0])[1]]
+        else:
+            outs = scan_trees(one, None, xs)[1]
+        for k, out in zip(run, outs, strict=True):
+            arrays[k] = out
     tables = []
-    for stage, sol, n_steps, pattern in zip(
-        plan.problem.stages, plan.stages, steps, patterns, strict=True
-    ):
-        h = (sol.t1 - sol.t0) / n_steps
-        ts = sol.t0 + h * jnp.arange(n_steps, dtype=h.dtype)
+    for stage, sol, pattern, a in zip(stages, solutions, patterns, arrays, strict=True):
         source = coefficient_source(stage)
-
-        def at(t, sol=sol, source=source):
-            return policy.loop(sol, source(t), t)
-
-        loop = jax.vmap(at)(ts)
         constant = source.frozen is not None
-        G, H, G0 = noise_tables(source, ts)
+        G, H, G0 = noise_tables(source, a["ts"]) if constant else (a["G"], a["H"], a["G0"])
         penalty = None
         if stage.penalty is not None:
             p = stage.penalty
             penalty = WaypointPenalty(p.weight, p.C, p.beta)
         tables.append(
             StageTable(
-                ts=ts,
-                h=h,
-                F=loop.F,
-                Uu=loop.Uu,
-                cost=loop.cost,
-                cost_end=None if replanning else at(sol.t1).cost,
+                ts=a["ts"],
+                h=a["h"],
+                F=a["F"],
+                Uu=a["Uu"],
+                cost=a["cost"],
+                cost_end=a["cost_end"],
                 G=G,
                 multiplier_map=None
                 if replanning
@@ -284,3 +338,27 @@ def _plan_tables(
             )
         )
     return tuple(tables)
+
+
+def _table_arrays(stage, sol: StageSolution, n_steps: int, policy, replanning: bool) -> dict:
+    """The arrays of one stage's table that depend on its grid: the grid, the closed
+    loop on it, and the noise where it varies in time."""
+    h = (sol.t1 - sol.t0) / n_steps
+    ts = sol.t0 + h * jnp.arange(n_steps, dtype=h.dtype)
+    source = coefficient_source(stage)
+
+    def at(t):
+        return policy.loop(sol, source(t), t)
+
+    loop = jax.vmap(at)(ts)
+    out = dict(
+        ts=ts,
+        h=h,
+        F=loop.F,
+        Uu=loop.Uu,
+        cost=loop.cost,
+        cost_end=None if replanning else at(sol.t1).cost,
+    )
+    if source.frozen is None:
+        out["G"], out["H"], out["G0"] = noise_tables(source, ts)
+    return out

@@ -9,14 +9,16 @@ A branched table's matrices are gathered per path (`(r, k, paths)`); the same su
 then apply entry by entry.
 """
 
+import functools
 from typing import Literal
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float, Int, Key
 
-from .._tables import StageTable
+from .._tables import StageTable, scan_run, table_runs
 from .base import AbstractEngine, SimulatedPaths
 
 _UNROLL = 16  # widest contraction written out term by term
@@ -166,78 +168,51 @@ def _simulate(
     n = x0.shape[0]
     paths = keys.shape[0] * block
     x = jnp.broadcast_to(x0[:, None], (n, paths))
-    ones = jnp.ones((1, paths), dtype)
     cost = jnp.zeros((paths,), dtype)
     fstate = tuple(jax.vmap(f.init, in_axes=(None, 1))(t0, x) for f in functionals)
     waypoints, xs_saved, us_saved, branches = [x], [x[None]], [], []
     lam = None
     sel = jnp.zeros((paths,), jnp.int32)
     step0 = 0
-    for table in tables:
-        branched = table.branching is not None
-        if branched:
+    one = functools.partial(
+        _stage,
+        keys=keys,
+        block=block,
+        antithetic=antithetic,
+        functionals=functionals,
+        save=save,
+        drawn=drawn,
+    )
+    for run in table_runs(tables):
+        if len(run) > 1:
+            # a run of one structure: one scan over its stages, so that compile time
+            # does not grow with their number (the noise still follows the global step)
+            def f(carry, item):
+                table, first_step = item
+                x, cost, fstate = carry
+                x, cost, fstate, lam, out = one(x, cost, fstate, None, table, first_step, None)
+                return (x, cost, fstate), (x, lam, out)
+
+            counts = [tables[k].ts.shape[0] for k in run]
+            firsts = step0 + np.cumsum([0, *counts[:-1]])
+            items = [(tables[k], jnp.asarray(s)) for k, s in zip(run, firsts, strict=True)]
+            (x, cost, fstate), (xs, lams, outs) = scan_run(f, (x, cost, fstate), items)
+            waypoints.extend(xs[i] for i in range(len(run)))
+            lam = None if lams is None else lams[-1]
+            step0 += sum(counts)
+            if save:
+                xs_saved.append(outs[0].reshape(-1, *outs[0].shape[2:]))
+                us_saved.append(outs[1].reshape(-1, *outs[1].shape[2:]))
+            continue
+        table = tables[run[0]]
+        here = None
+        if table.branching is not None:
+            ones = jnp.ones((1, paths), dtype)
             sel = table.branching.select(jnp.concatenate([x, ones]), sel).astype(jnp.int32)
             branches.append(sel)
-        here = sel if branched else None
-        if table.segment_start:
-            Lam = table.multiplier_map
-            lam = None if Lam is None else matvec(_per_path(Lam, here), jnp.concatenate([x, ones]))
-        elif lam is not None:  # held: the first p_k entries (precommitted: fewer ahead)
-            p_k = table.F.shape[-1] - n - 1
-            lam = lam[:p_k] if p_k else None
-        held = [] if lam is None else [lam]
-        G = table.G
-        d = G.shape[-1]
-
-        def body(carry, xs, table=table, held=held, d=d, here=here):
-            x, cost, fstate, Z = carry
-            j, t, F, Uu, C, Gj, Hj, G0j = xs
-            F, Uu, C = (_per_path(M, here) for M in (F, Uu, C))
-            if table.constant_noise:
-                Gj, Hj, G0j = table.G, table.H, table.G0
-            z = jnp.concatenate([x, *held, ones])
-            h = table.h
-            cost = cost + h * quadratic(C, z)
-            x_new = x + h * matvec(F, z)
-            u = matvec(Uu, z) if (functionals or save or Hj is not None) else None
-            dZ = jnp.sqrt(h) * Z
-            x_new = x_new + noise(Gj, x, dZ, table.noise_pattern)
-            if Hj is not None:  # control-dependent noise: sum_j u_j H_j dZ
-                x_new = x_new + noise(Hj, u, dZ)
-            if G0j is not None:  # additive noise: G0 dZ
-                x_new = x_new + matvec(G0j, dZ)
-            # the next step's normals, drawn here so that they enter the next step as a
-            # loop-carried buffer: XLA would otherwise fuse the generator into each of
-            # the loops that read the normals, computing them n times over
-            Z = normals(keys, j + 1, d, block, antithetic, dtype, drawn)
-            fstate = tuple(
-                jax.vmap(f.step, in_axes=(None, 1, 1, None, 0))(t + h, x_new, u, h, s)
-                for f, s in zip(functionals, fstate, strict=True)
-            )
-            out = (x_new, u) if save else None
-            return (x_new, cost, fstate, Z), out
-
-        n_steps = table.ts.shape[0]
-        idx = step0 + jnp.arange(n_steps)
-        per_step = (None, None, None) if table.constant_noise else (G, table.H, table.G0)
-        xs = (idx, table.ts, table.F, table.Uu, table.cost, *per_step)
-        Z = normals(keys, step0, d, block, antithetic, dtype, drawn)
-        x_start = x
-        (x, cost, fstate, _), out = jax.lax.scan(body, (x, cost, fstate, Z), xs)
-        step0 += n_steps
-        if table.cost_end is not None:
-            # the left-point sums above plus this end correction are the trapezoidal
-            # rule: the left rule alone is off by (h/2)(f(t_k) - f(t_{k+1})), which
-            # dominates the error where the control grows towards a waypoint
-            z0, z1 = (jnp.concatenate([y, *held, ones]) for y in (x_start, x))
-            C0 = _per_path(table.cost[0], here)
-            end = quadratic(_per_path(table.cost_end, here), z1) - quadratic(C0, z0)
-            cost = cost + 0.5 * table.h * end
-        if table.penalty is not None:
-            pen = table.penalty
-            beta = pen.beta[here].T if branched else pen.beta[:, None]
-            res = matvec(pen.C, x) - beta
-            cost = cost + pen.weight * jnp.sum(res * res, axis=0)
+            here = sel
+        x, cost, fstate, lam, out = one(x, cost, fstate, lam, table, step0, here)
+        step0 += table.ts.shape[0]
         waypoints.append(x)
         if save:
             xs_saved.append(out[0])
@@ -251,3 +226,76 @@ def _simulate(
         x=jnp.concatenate(xs_saved) if save else None,
         u=jnp.concatenate(us_saved) if save else None,
     )
+
+
+def _stage(
+    x, cost, fstate, lam, table, step0, here, *, keys, block, antithetic, functionals, save, drawn
+):
+    """One stage of the kernel: `(x, cost, fstate, lam, saved)` at its end.
+
+    `lam` is the multiplier held from the previous stage (None if none); `step0` the
+    global index of the stage's first step (traced inside a run's scan); `here` each
+    path's branch, or None.
+    """
+    dtype = x.dtype
+    n, paths = x.shape
+    ones = jnp.ones((1, paths), dtype)
+    if table.segment_start:
+        Lam = table.multiplier_map
+        lam = None if Lam is None else matvec(_per_path(Lam, here), jnp.concatenate([x, ones]))
+    elif lam is not None:  # held: the first p_k entries (precommitted: fewer ahead)
+        p_k = table.F.shape[-1] - n - 1
+        lam = lam[:p_k] if p_k else None
+    held = [] if lam is None else [lam]
+    G = table.G
+    d = G.shape[-1]
+
+    def body(carry, xs):
+        x, cost, fstate, Z = carry
+        j, t, F, Uu, C, Gj, Hj, G0j = xs
+        F, Uu, C = (_per_path(M, here) for M in (F, Uu, C))
+        if table.constant_noise:
+            Gj, Hj, G0j = table.G, table.H, table.G0
+        z = jnp.concatenate([x, *held, ones])
+        h = table.h
+        cost = cost + h * quadratic(C, z)
+        x_new = x + h * matvec(F, z)
+        u = matvec(Uu, z) if (functionals or save or Hj is not None) else None
+        dZ = jnp.sqrt(h) * Z
+        x_new = x_new + noise(Gj, x, dZ, table.noise_pattern)
+        if Hj is not None:  # control-dependent noise: sum_j u_j H_j dZ
+            x_new = x_new + noise(Hj, u, dZ)
+        if G0j is not None:  # additive noise: G0 dZ
+            x_new = x_new + matvec(G0j, dZ)
+        # the next step's normals, drawn here so that they enter the next step as a
+        # loop-carried buffer: XLA would otherwise fuse the generator into each of
+        # the loops that read the normals, computing them n times over
+        Z = normals(keys, j + 1, d, block, antithetic, dtype, drawn)
+        fstate = tuple(
+            jax.vmap(f.step, in_axes=(None, 1, 1, None, 0))(t + h, x_new, u, h, s)
+            for f, s in zip(functionals, fstate, strict=True)
+        )
+        out = (x_new, u) if save else None
+        return (x_new, cost, fstate, Z), out
+
+    n_steps = table.ts.shape[0]
+    idx = step0 + jnp.arange(n_steps)
+    per_step = (None, None, None) if table.constant_noise else (G, table.H, table.G0)
+    xs = (idx, table.ts, table.F, table.Uu, table.cost, *per_step)
+    Z = normals(keys, step0, d, block, antithetic, dtype, drawn)
+    x_start = x
+    (x, cost, fstate, _), out = jax.lax.scan(body, (x, cost, fstate, Z), xs)
+    if table.cost_end is not None:
+        # the left-point sums above plus this end correction are the trapezoidal
+        # rule: the left rule alone is off by (h/2)(f(t_k) - f(t_{k+1})), which
+        # dominates the error where the control grows towards a waypoint
+        z0, z1 = (jnp.concatenate([y, *held, ones]) for y in (x_start, x))
+        C0 = _per_path(table.cost[0], here)
+        end = quadratic(_per_path(table.cost_end, here), z1) - quadratic(C0, z0)
+        cost = cost + 0.5 * table.h * end
+    if table.penalty is not None:
+        pen = table.penalty
+        beta = pen.beta[here].T if here is not None else pen.beta[:, None]
+        res = matvec(pen.C, x) - beta
+        cost = cost + pen.weight * jnp.sum(res * res, axis=0)
+    return x, cost, fstate, lam, out
