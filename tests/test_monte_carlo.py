@@ -738,12 +738,12 @@ def test_a_run_of_identical_stages_is_simulated_by_one_scan(monkeypatch):
         return eqx.filter_jit(lambda tb: euler._simulate(plan.problem.x0, 0.0, tb, keys, 64, False, (), True))(tb)
 
     scanned = simulate(tables)
+    scanned_arrays = _tables._plan_tables(plan, tuple(steps), Optimal())
     alone = lambda items: [[k] for k in range(len(items))]  # noqa: E731
     monkeypatch.setattr(_tables, "structure_runs", alone)
     monkeypatch.setattr(euler, "table_runs", alone)
-    patterns = tuple(_tables.noise_pattern(s.G) for s in plan.problem.stages)
-    by_stage = eqx.filter_jit(_tables._plan_tables.__wrapped__)(plan, tuple(steps), patterns, Optimal())
-    for a, b in zip(jax.tree.leaves(tables), jax.tree.leaves(by_stage), strict=True):
+    by_stage = eqx.filter_jit(_tables._plan_tables.__wrapped__)(plan, tuple(steps), Optimal())
+    for a, b in zip(jax.tree.leaves(scanned_arrays), jax.tree.leaves(by_stage), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-14, atol=1e-15)  # XLA's rounding may differ
     for a, b in zip(jax.tree.leaves(scanned), jax.tree.leaves(simulate(tables)), strict=True):
         np.testing.assert_array_equal(a, b)

@@ -280,37 +280,23 @@ def stage_tables(
     One [`stochplan_jax.StageTable`][] per stage.
     """
     patterns = tuple(noise_pattern(stage.G) for stage in plan.problem.stages)
-    return _plan_tables(plan, tuple(steps), patterns, policy)
-
-
-@filter_jit
-def _plan_tables(
-    plan: Plan, steps: tuple[int, ...], patterns: tuple, policy: AbstractPolicy
-) -> tuple[StageTable, ...]:
     replanning = isinstance(policy, Replanning)
-    stages, solutions = plan.problem.stages, plan.stages
-    arrays = [None] * len(stages)
-    # a run of stages of one structure and grid is tabulated by one scan, so that the
-    # program's compile time does not grow with the number of stages
-    items = [(stages[k], solutions[k], steps[k], patterns[k]) for k in range(len(stages))]
-    for run in structure_runs(items):
-        xs = [(stages[k], solutions[k]) for k in run]
-        n_steps = steps[run[0]]
-
-        def one(carry, x, n_steps=n_steps):
-            return carry, _table_arrays(*x, n_steps, policy, replanning)
-
-        if len(run) == 1:
-            outs = [one(None, xs[0])[1]]
-        else:
-            outs = scan_trees(one, None, xs)[1]
-        for k, out in zip(run, outs, strict=True):
-            arrays[k] = out
+    # the program computes the arrays that depend on the grid; what a table takes from
+    # the stage and its solution as they are (the dense solution for `policy`, the
+    # penalty, the multiplier map) is added here, not passed through the program, whose
+    # compile time would then grow with every leaf of every stage
+    arrays = _plan_tables(plan, tuple(steps), policy)
     tables = []
-    for stage, sol, pattern, a in zip(stages, solutions, patterns, arrays, strict=True):
-        source = coefficient_source(stage)
+    for stage, sol, pattern, a in zip(
+        plan.problem.stages, plan.stages, patterns, arrays, strict=True
+    ):
+        source = CoefficientSource(stage, a["frozen"])
         constant = source.frozen is not None
-        G, H, G0 = noise_tables(source, a["ts"]) if constant else (a["G"], a["H"], a["G0"])
+        G, H, G0 = (
+            (source.frozen.G, source.frozen.H, source.frozen.G0)
+            if constant
+            else (a["G"], a["H"], a["G0"])
+        )
         penalty = None
         if stage.penalty is not None:
             p = stage.penalty
@@ -340,9 +326,35 @@ def _plan_tables(
     return tuple(tables)
 
 
+@filter_jit
+def _plan_tables(plan: Plan, steps: tuple[int, ...], policy: AbstractPolicy) -> list[dict]:
+    """Per stage, the arrays of its table that the program computes (`_table_arrays`)."""
+    replanning = isinstance(policy, Replanning)
+    stages, solutions = plan.problem.stages, plan.stages
+    arrays = [None] * len(stages)
+    # a run of stages of one structure and grid is tabulated by one scan, so that the
+    # program's compile time does not grow with the number of stages
+    items = [(stages[k], solutions[k], steps[k]) for k in range(len(stages))]
+    for run in structure_runs(items):
+        xs = [(stages[k], solutions[k]) for k in run]
+        n_steps = steps[run[0]]
+
+        def one(carry, x, n_steps=n_steps):
+            return carry, _table_arrays(*x, n_steps, policy, replanning)
+
+        if len(run) == 1:
+            outs = [one(None, xs[0])[1]]
+        else:
+            outs = scan_trees(one, None, xs)[1]
+        for k, out in zip(run, outs, strict=True):
+            arrays[k] = out
+    return arrays
+
+
 def _table_arrays(stage, sol: StageSolution, n_steps: int, policy, replanning: bool) -> dict:
-    """The arrays of one stage's table that depend on its grid: the grid, the closed
-    loop on it, and the noise where it varies in time."""
+    """The arrays of one stage's table that depend on its grid (the grid, the closed
+    loop on it, the noise where it varies in time), and the stage's coefficients
+    evaluated once if they are constant (`frozen`, else None)."""
     h = (sol.t1 - sol.t0) / n_steps
     ts = sol.t0 + h * jnp.arange(n_steps, dtype=h.dtype)
     source = coefficient_source(stage)
@@ -358,6 +370,7 @@ def _table_arrays(stage, sol: StageSolution, n_steps: int, policy, replanning: b
         Uu=loop.Uu,
         cost=loop.cost,
         cost_end=None if replanning else at(sol.t1).cost,
+        frozen=source.frozen,
     )
     if source.frozen is None:
         out["G"], out["H"], out["G0"] = noise_tables(source, ts)
