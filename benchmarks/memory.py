@@ -14,23 +14,17 @@ plan's arrays, the first call (trace, compile and run) and the steady time per s
 """
 
 import argparse
-import json
 import os
-import subprocess
-import sys
-import tempfile
 from pathlib import Path
+
+from _fresh import run_json
 
 REPO = Path(__file__).resolve().parents[1]
 
-_CODE = r"""
-import jax
-jax.config.update("jax_enable_x64", True)
-import json, resource, statistics, time
-import numpy as np
-import stochplan_jax as sj
-
-n, N, dense = NSTATE, NSTAGES, DENSE
+# the random problem of n = NSTATE and N = NSTAGES identically shaped stages, as
+# `problem` (benchmarks/monte_carlo_stages.py builds the same one)
+PROBLEM = r"""
+n, N = NSTATE, NSTAGES
 rng = np.random.default_rng(0)
 m, p = 2, 2
 A = rng.normal(size=(n, n)) / np.sqrt(n) - 0.5 * np.eye(n)
@@ -43,6 +37,19 @@ stages = tuple(
     for k in range(N)
 )
 problem = sj.Problem(rng.normal(size=n), 0.0, stages)
+"""
+
+_CODE = (
+    r"""
+import jax
+jax.config.update("jax_enable_x64", True)
+import json, resource, statistics, time
+import numpy as np
+import stochplan_jax as sj
+dense = DENSE
+"""
+    + PROBLEM
+    + r"""
 t = time.perf_counter()
 plan = sj.solve(problem, dense=dense)
 jax.block_until_ready(plan)
@@ -61,21 +68,13 @@ assert sj.__file__.startswith("ROOT"), sj.__file__
 print(json.dumps(dict(peak=peak, held=held, first=first, steady=statistics.median(steady),
                       steps=steps, value=float(plan.value))))
 """
+)
 
 
 def measure(root: Path, n: int, N: int, dense: bool) -> dict:
     code = _CODE.replace("NSTATE", str(n)).replace("NSTAGES", str(N))
     code = code.replace("DENSE", str(dense)).replace("ROOT", str(root))
-    env = dict(os.environ, PYTHONPATH=str(root))
-    proc = subprocess.run(
-        [sys.executable, "-c", code],
-        env=env,
-        capture_output=True,
-        text=True,
-        check=True,
-        cwd=tempfile.gettempdir(),  # not the repository: PYTHONPATH decides the library
-    )
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    return run_json(root, code)
 
 
 def main() -> None:

@@ -14,16 +14,16 @@ With `--before`, the two libraries alternate, row by row.
 """
 
 import argparse
-import json
 import os
-import subprocess
-import sys
-import tempfile
 from pathlib import Path
+
+from _fresh import run_json
+from memory import PROBLEM
 
 REPO = Path(__file__).resolve().parents[1]
 
-_CODE = r"""
+_CODE = (
+    r"""
 import jax
 jax.config.update("jax_enable_x64", True)
 import json, logging, re, time
@@ -38,19 +38,10 @@ class Compiles(logging.Handler):
         if m:
             compiles.append((m.group(1), float(m.group(2))))
 
-n, N = NSTATE, NSTAGES
-rng = np.random.default_rng(0)
-m, p = 2, 2
-A = rng.normal(size=(n, n)) / np.sqrt(n) - 0.5 * np.eye(n)
-B = rng.normal(size=(n, m))
-G = 0.1 * rng.normal(size=(n, n, 2)) / np.sqrt(n)
-stages = tuple(
-    sj.Stage(k + 1.0, A, B, G=G, Q=np.eye(n),
-             constraint=sj.Constraint(np.eye(n)[:p], rng.normal(size=p)),
-             penalty=sj.Penalty(0.1))
-    for k in range(N)
-)
-plan = sj.solve(sj.Problem(rng.normal(size=n), 0.0, stages))
+"""
+    + PROBLEM
+    + r"""
+plan = sj.solve(problem)
 jax.block_until_ready(plan)
 mc = sj.monte_carlo
 assert sj.__file__.startswith("ROOT"), sj.__file__
@@ -71,20 +62,12 @@ chunk = max((s for f, s in compiles if f != "_plan_tables"), default=0.0)
 print(json.dumps(dict(first=first, second=second, tables=tables, chunk=chunk,
                       cost=float(out.cost_mean))))
 """
+)
 
 
 def measure(root: Path, n: int, N: int) -> dict:
     code = _CODE.replace("NSTATE", str(n)).replace("NSTAGES", str(N)).replace("ROOT", str(root))
-    env = dict(os.environ, PYTHONPATH=str(root))
-    proc = subprocess.run(
-        [sys.executable, "-c", code],
-        env=env,
-        capture_output=True,
-        text=True,
-        check=True,
-        cwd=tempfile.gettempdir(),  # not the repository: PYTHONPATH decides the library
-    )
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    return run_json(root, code)
 
 
 def main() -> None:

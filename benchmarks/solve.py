@@ -41,7 +41,6 @@ import os  # noqa: E402
 import platform  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
-import tempfile  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from importlib.metadata import version  # noqa: E402
@@ -379,24 +378,14 @@ print(json.dumps(out))
 
 def before_after_table(before: Path, repeats: int, min_total: float, rounds: int = 3) -> None:
     """Per-solve times of the library at `before` and of this one, alternately."""
-    import json
-    import subprocess
+    from _fresh import run_json
 
     code = _TIMER.replace("REPEATS", str(repeats)).replace("MIN_TOTAL", str(min_total))
     libraries = {"before": before.resolve(), "this commit": REPO}
     times: dict[str, list[dict]] = {k: [] for k in libraries}
     for _ in range(rounds):
         for label, root in libraries.items():
-            env = dict(os.environ, PYTHONPATH=str(root))
-            proc = subprocess.run(
-                [sys.executable, "-c", code],
-                env=env,
-                capture_output=True,
-                text=True,
-                check=True,
-                cwd=tempfile.gettempdir(),  # not the repository: PYTHONPATH decides
-            )
-            times[label].append(json.loads(proc.stdout.strip().splitlines()[-1]))
+            times[label].append(run_json(root, code))
             print(label, times[label][-1], file=sys.stderr, flush=True)
     print("## Before and after (the same run)\n")
     print(

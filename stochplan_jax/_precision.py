@@ -44,7 +44,10 @@ def common_dtype(tree) -> np.dtype:
         return jnp.result_type(float)
     if len(kinds) == 1:
         return next(iter(kinds))[0]
-    return jnp.result_type(*kinds.values())
+    # the standard rules even where the user set "strict" promotion: a mixed problem
+    # is promoted here, once, as documented (its arithmetic later sees one dtype)
+    with jax.numpy_dtype_promotion("standard"):
+        return jnp.result_type(*kinds.values())
 
 
 def promoted(tree, dtype):

@@ -82,6 +82,22 @@ def random_problem(
     return sp.Problem(rng.standard_normal(n), 0.0, tuple(stages))
 
 
+def identical_stages(count: int = 9) -> sp.Problem:
+    """`count` stages of one structure (n = 3, m = 2, d = 2, a constraint with its
+    own target and a penalty each), of length 0.5 from t = 0: a run of the sweep's, the
+    moments' and the Monte Carlo's scans."""
+    rng = np.random.default_rng(4)
+    A, B = rng.standard_normal((3, 3)) * 0.5, rng.standard_normal((3, 2))
+    G = 0.2 * rng.standard_normal((3, 3, 2))
+    stages = tuple(
+        sp.Stage(0.5 * (k + 1), A, B, G=G,
+                 constraint=sp.Constraint(rng.standard_normal((1, 3)), rng.standard_normal(1)),
+                 penalty=sp.Penalty(0.3))
+        for k in range(count)
+    )
+    return sp.Problem(rng.standard_normal(3), 0.0, stages)
+
+
 def structure(problem: sp.Problem) -> dict:
     """The arguments of `random_problem` that fix `problem`'s shapes: with them, another
     seed draws new values on the same structure (and `solve` compiles nothing new)."""

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import random_problem
+from helpers import identical_stages, random_problem
 
 import stochplan_jax as sp
 
@@ -719,16 +719,7 @@ def test_a_run_of_identical_stages_is_simulated_by_one_scan(monkeypatch):
     from stochplan_jax._monte_carlo._engine import euler
     from stochplan_jax._policies import Optimal
 
-    rng = np.random.default_rng(4)
-    A, B = rng.standard_normal((3, 3)) * 0.5, rng.standard_normal((3, 2))
-    G = 0.2 * rng.standard_normal((3, 3, 2))
-    stages = tuple(
-        sp.Stage(0.5 * (k + 1), A, B, G=G,
-                 constraint=sp.Constraint(rng.standard_normal((1, 3)), rng.standard_normal(1)),
-                 penalty=sp.Penalty(0.3))
-        for k in range(9)
-    )
-    plan = sp.solve(sp.Problem(rng.standard_normal(3), 0.0, stages))
+    plan = sp.solve(identical_stages(9))
     steps = _tables.stage_steps(plan, 0.1)
     tables = _tables.stage_tables(plan, steps)
     assert _tables.table_runs(tables) == [list(range(9))]

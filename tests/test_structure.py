@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import random_problem
+from helpers import identical_stages, random_problem
 
 import stochplan_jax as sp
 
@@ -115,16 +115,7 @@ def test_identical_stages_share_one_scan_and_match_the_reference():
     from stochplan_jax._runs import runs
     from stochplan_jax._sweep import _stacked_runs
 
-    rng = np.random.default_rng(4)
-    A, B = rng.standard_normal((3, 3)) * 0.5, rng.standard_normal((3, 2))
-    G = 0.2 * rng.standard_normal((3, 3, 2))
-    stages = tuple(
-        sp.Stage(0.5 * (k + 1), A, B, G=G,
-                 constraint=sp.Constraint(rng.standard_normal((1, 3)), rng.standard_normal(1)),
-                 penalty=sp.Penalty(0.3))
-        for k in range(9)
-    )
-    problem = sp.Problem(rng.standard_normal(3), 0.0, stages)
+    problem = identical_stages(9)
     assert runs(problem.stages) == [list(range(8, -1, -1))]
     # an eager solve stacks a run longer than 8 stages before its program (one array
     # per leaf): the last stage first, the times still weakly typed as in a traced sweep
