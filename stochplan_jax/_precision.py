@@ -7,6 +7,8 @@ checks the same of a problem edited since (`eqx.tree_at`), and `solve` and `mome
 refuse tolerances below what the dtype resolves, which would end in `max_steps`.
 """
 
+import collections
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,7 +21,19 @@ _COEFFICIENTS = ("A", "B", "G", "H", "G0", "Q", "S", "R", "q", "r", "rho")
 
 
 def _floating(x) -> bool:
-    return isinstance(x, (jax.Array, np.ndarray)) and jnp.issubdtype(x.dtype, jnp.floating)
+    arrays = (jax.Array, np.ndarray, jax.ShapeDtypeStruct)
+    return isinstance(x, arrays) and jnp.issubdtype(x.dtype, jnp.floating)
+
+
+def output_of(coefficient, t):
+    """A coefficient as it enters the dtype: an array as it is, a function of time as
+    the shape and dtype it returns at a time of `t`'s dtype."""
+    if not is_function(coefficient):
+        return coefficient
+    try:
+        return jax.eval_shape(coefficient, jax.ShapeDtypeStruct((), jnp.result_type(t)))
+    except Exception:  # noqa: BLE001 - the shape checks that follow name the field
+        return None
 
 
 def common_dtype(tree) -> np.dtype:
@@ -69,7 +83,7 @@ def promoted(tree, dtype):
         if not is_concrete(x):
             return x.astype(dtype)
         # on the host: `astype` on the device would compile a program per shape
-        return jax.device_put(np.asarray(x).astype(dtype))
+        return jax.device_put(np.asarray(x).astype(dtype), getattr(x, "sharding", None))
 
     return jax.tree_util.tree_map(cast, tree)
 
@@ -103,30 +117,31 @@ def check_functions_return(stages, dtype, name: str = "stages") -> None:
                 )
 
 
-def check_one_dtype(tree, dtype, name: str) -> None:
-    """Every floating array of `tree` must have `dtype` (no eager cost beyond the walk).
+def check_one_dtype(tree, name: str) -> None:
+    """Every floating array of `tree` must have one dtype (no cost beyond the walk).
 
     **Arguments:**
 
     - `tree`: e.g. a problem.
-    - `dtype`: the dtype expected, e.g. that of `problem.x0`.
     - `name`: the argument's name, the start of each path in the error.
 
     **Raises:**
 
-    A `ValueError` naming the first array of another dtype, by its path in `tree`.
+    A `ValueError` naming the first array whose dtype is not that of most of them, by
+    its path in `tree`.
     """
-    leaves = jax.tree_util.tree_leaves(tree)
-    if all(x.dtype == dtype for x in leaves if _floating(x)):
+    dtypes = collections.Counter(x.dtype for x in jax.tree_util.tree_leaves(tree) if _floating(x))
+    if len(dtypes) <= 1:
         return
+    usual = dtypes.most_common(1)[0][0]
     for path, x in jax.tree_util.tree_leaves_with_path(tree):
-        if _floating(x) and x.dtype != dtype:
+        if _floating(x) and x.dtype != usual:
             where = name + jax.tree_util.keystr(path)
             raise ValueError(
-                f"`{where}` has dtype {x.dtype}, but the problem's arrays are "
-                f"{np.dtype(dtype).name} (the dtype of `{name}.x0`): every array of a "
-                f"problem has one dtype. Build the problem again (`Problem` promotes its "
-                f"arrays to one dtype), or give the new value as {np.dtype(dtype).name}."
+                f"`{where}` has dtype {x.dtype}, but the problem's other arrays are "
+                f"{np.dtype(usual).name}: every array of a problem has one dtype. Build "
+                f"the problem again (`Problem` promotes its arrays to one dtype), or give "
+                f"the new value as {np.dtype(usual).name}."
             )
 
 
@@ -148,7 +163,7 @@ def check_tolerances(dtype, stepsize_controller) -> None:
     if rtol is not None and rtol < 10 * eps:
         raise ValueError(
             f"`stepsize_controller` asks for rtol = {float(rtol):g}, below what "
-            f"{np.dtype(dtype).name} resolves (eps = {eps:.1e}). Enable float64 with "
-            "`jax.config.update('jax_enable_x64', True)` before building the problem, or "
-            "pass a looser `stepsize_controller`."
+            f"{np.dtype(dtype).name} resolves (eps = {eps:.1e}). Build the problem in "
+            "float64 (with `jax.config.update('jax_enable_x64', True)` first, if it is "
+            "off), or pass a looser `stepsize_controller`."
         )

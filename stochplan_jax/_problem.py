@@ -35,7 +35,7 @@ from ._custom_types import (
     is_function,
     shape_of,
 )
-from ._precision import check_functions_return, common_dtype, promoted
+from ._precision import check_functions_return, common_dtype, output_of, promoted
 
 
 class Constraint(eqx.Module):
@@ -184,7 +184,7 @@ class Stage(eqx.Module):
         given = {k: None if v is None else as_coefficient(v, k) for k, v in given.items()}
         # the defaults take the dtype of the arrays given (float32 stays float32)
         dtype = common_dtype(
-            [v for v in (self.A, self.B, self.H, self.G0, *given.values()) if not is_function(v)]
+            [output_of(v, self.t1) for v in (self.A, self.B, self.H, self.G0, *given.values())]
         )
         d = _noise_dimension(self.t1, n, m, given["G"], self.H, self.G0)
         # built in numpy and put on the device (jnp.zeros, or jnp.asarray of a numpy
@@ -330,7 +330,8 @@ class Problem(eqx.Module):
 
     All the arrays are promoted to one floating dtype, by JAX's rules (a problem built
     from float32 arrays and Python numbers is float32; one float64 array makes it
-    float64), and each function of time must return that dtype.
+    float64). A function of time counts with what it returns at its stage's end time,
+    and must return the problem's dtype.
     """
 
     x0: Float[Array, " n"]

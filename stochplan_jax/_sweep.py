@@ -340,7 +340,7 @@ def solve(
             f"`formulation` must be one of {', '.join(map(repr, FORMULATIONS))}; "
             f"got {formulation!r}."
         )
-    check_one_dtype(problem, problem.x0.dtype, "problem")
+    check_one_dtype(problem, "problem")
     check_tolerances(problem.x0.dtype, stepsize_controller)
     if dense and isinstance(adjoint, dfx.BacksolveAdjoint):
         raise ValueError(

@@ -747,3 +747,24 @@ def test_a_run_of_identical_stages_is_simulated_by_one_scan(monkeypatch):
     _within(run.mean[1:], means, run.mean_stderr[1:])
     var = np.diagonal(np.asarray(run.cov[1:]), axis1=1, axis2=2)
     _within(var, np.diagonal(covs, axis1=1, axis2=2), run.var_stderr[1:])
+
+
+def test_a_run_of_tables_whose_stages_differ_in_their_functions_of_time():
+    """Two stages whose tables share a structure (noise tabulated per step) but whose
+    coefficients are different functions of time: one scan simulates both."""
+    from stochplan_jax._monte_carlo import _tables
+
+    A, B, G = np.array([[0.0, 1.0], [-1.0, -0.2]]), np.array([[0.0], [1.0]]), 0.2 * np.ones((2, 2, 1))
+    C = sp.Constraint([[1.0, 0.0]], [0.5])
+    stages = (
+        sp.Stage(1.0, lambda t: A * (1.0 + 0.5 * t), B, G=G, constraint=C),
+        sp.Stage(2.0, A, B, G=G, Q=lambda t: np.eye(2) * t, constraint=C),
+    )
+    plan = sp.solve(sp.Problem([1.0, 0.0], 0.0, stages))
+    steps = _tables.stage_steps(plan, 0.05)
+    assert _tables.table_runs(_tables.stage_tables(plan, steps)) == [[0, 1]]
+    run = sp.monte_carlo(plan, jax.random.key(2), n_paths=4096, dt=0.05)
+    means, covs, cost = _euler_scheme_moments(plan, steps)
+    _within(run.cost_mean, cost, run.cost_stderr)
+    _within(run.mean[1:], means, run.mean_stderr[1:])
+

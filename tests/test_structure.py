@@ -175,10 +175,17 @@ def test_float32_problems_stay_float32_and_mixed_ones_promote():
         sp.moments(plan)
 
     edited = eqx.tree_at(lambda p: p.stages[3].constraint.alpha, p32, np.ones(1))
-    with pytest.raises(ValueError, match=r"`problem.stages\[3\].constraint.alpha` has dtype float64, but the problem's arrays are float32"):
+    with pytest.raises(ValueError, match=r"`problem.stages\[3\].constraint.alpha` has dtype float64, but the problem's other arrays are float32"):
         sp.solve(edited, stepsize_controller=loose)
-    timed = sp.Stage(0.5, lambda t: jnp.eye(3) * t, f32(B))  # float64 eye in a float32 problem
-    with pytest.raises(ValueError, match=r"`stages\[0\].A` is a function of time that returns float64, but the problem's arrays are float32"):
+    # functions of time alone give the dtype too: the defaults (R = I, ...) follow them
+    functions = sp.Stage(0.5, lambda t: f32(A) * jnp.cos(t).astype(jnp.float32), lambda t: f32(B))
+    only = sp.Problem(f32(np.ones(3)), 0.0, (functions,))
+    assert {x.dtype for x in jax.tree_util.tree_leaves(only) if hasattr(x, "dtype")} == {np.dtype(np.float32)}
+    # a function's float64 output widens the problem; a narrower one cannot be promoted
+    timed = sp.Stage(0.5, lambda t: f32(A) * jnp.cos(t), f32(B))
+    assert sp.Problem(f32(np.ones(3)), 0.0, (timed,)).x0.dtype == np.float64
+    timed = sp.Stage(0.5, lambda t: jnp.eye(3, dtype=jnp.float16), f32(B))
+    with pytest.raises(ValueError, match=r"`stages\[0\].A` is a function of time that returns float16, but the problem's arrays are float32"):
         sp.Problem(f32(np.ones(3)), 0.0, (timed,))
 
 

@@ -14,7 +14,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._custom_types import ArrayLike, CoefficientLike, Scalar, as_float_array
-from .._precision import promoted
+from .._precision import common_dtype, promoted
 from .._problem import Constraint, Penalty, Problem, Stage, checked_stages
 
 
@@ -179,9 +179,10 @@ class RouteProblem(eqx.Module):
 
     def __init__(self, x0: ArrayLike, t0: ArrayLike, stages):
         stages = checked_stages(stages, RouteStage)
-        # the ordinary problem checks x0, t0, the times and the dimensions, and gives
-        # the one floating dtype that the candidates take too
-        dtype = Problem(x0, t0, tuple(s.template for s in stages)).x0.dtype
+        # the ordinary problem checks x0, t0, the times and the dimensions; its dtype
+        # and the candidates' give the route's one floating dtype
+        checked = Problem(x0, t0, tuple(s.template for s in stages))
+        dtype = common_dtype((checked.x0, [s.candidates for s in stages]))
         self.x0, self.t0, self.stages = promoted(
             (as_float_array(x0, "x0"), as_float_array(t0, "t0"), stages), dtype
         )

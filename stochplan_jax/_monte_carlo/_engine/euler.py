@@ -9,6 +9,7 @@ A branched table's matrices are gathered per path (`(r, k, paths)`); the same su
 then apply entry by entry.
 """
 
+import dataclasses
 import functools
 from typing import Literal
 
@@ -195,7 +196,13 @@ def _simulate(
 
             counts = [tables[k].ts.shape[0] for k in run]
             firsts = step0 + np.cumsum([0, *counts[:-1]])
-            items = [(tables[k], jnp.asarray(s)) for k, s in zip(run, firsts, strict=True)]
+            # without `policy` (for engines that step in continuous time: this one reads
+            # only the grid), which may differ between the run's stages in its functions
+            # of time and holds the dense solutions, which the scan would copy
+            items = [
+                (dataclasses.replace(tables[k], policy=None), jnp.asarray(s))
+                for k, s in zip(run, firsts, strict=True)
+            ]
             (x, cost, fstate), (xs, lams, outs) = scan_run(f, (x, cost, fstate), items)
             waypoints.extend(xs[i] for i in range(len(run)))
             lam = None if lams is None else lams[-1]
