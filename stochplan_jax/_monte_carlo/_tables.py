@@ -292,11 +292,8 @@ def stage_tables(
     ):
         source = CoefficientSource(stage, a["frozen"])
         constant = source.frozen is not None
-        G, H, G0 = (
-            (source.frozen.G, source.frozen.H, source.frozen.G0)
-            if constant
-            else (a["G"], a["H"], a["G0"])
-        )
+        # constant: the frozen coefficients' (no work); else as the program tabulated them
+        G, H, G0 = noise_tables(source, a["ts"]) if constant else (a["G"], a["H"], a["G0"])
         penalty = None
         if stage.penalty is not None:
             p = stage.penalty
