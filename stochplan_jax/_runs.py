@@ -7,27 +7,45 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._problem import Stage
-
 
 def starts_segment(stages, k: int) -> bool:
     """A multiplier is computed at $t_k$: the first stage, or after a constraint."""
     return k == 0 or stages[k - 1].constraint is not None
 
 
-def _signature(stages: tuple[Stage, ...], k: int):
-    # flattened once (an eager solve asks for every stage's on every call)
-    leaves, treedef = jax.tree_util.tree_flatten(stages[k])
-    shapes = [(a.shape, a.dtype) if eqx.is_array(a) else None for a in leaves]
+def signature(tree, weak_types: bool = True) -> tuple:
+    """What two pytrees must share to be stacked and scanned over as one run.
+
+    The tree structure, every array leaf's shape and dtype (and weak type, if
+    `weak_types`), and the non-array leaves. Compare two with [`same_signature`][].
+
+    **Arguments:**
+
+    - `tree`: a pytree.
+    - `weak_types`: whether an array's weak type counts.
+
+    **Returns:**
+
+    `(treedef, arrays, static)`: the structure, `(shape, dtype[, weak type])` or None
+    per leaf, and the non-array leaves (None for arrays).
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    arrays = [
+        ((a.shape, a.dtype, getattr(a, "weak_type", False)) if weak_types else (a.shape, a.dtype))
+        if eqx.is_array(a)
+        else None
+        for a in leaves
+    ]
     static = [None if eqx.is_array(a) else a for a in leaves]
-    return treedef, shapes, static, starts_segment(stages, k)
+    return treedef, arrays, static
 
 
-def _same(a, b) -> bool:
-    return a[0] == b[0] and a[1] == b[1] and a[3] == b[3] and eqx.tree_equal(a[2], b[2]) is True
+def same_signature(a: tuple, b: tuple) -> bool:
+    """Whether two [`signature`][]s are equal (the non-array leaves by `eqx.tree_equal`)."""
+    return a[0] == b[0] and a[1] == b[1] and eqx.tree_equal(a[2], b[2]) is True
 
 
-def runs(stages) -> list[list[int]]:
+def runs(stages: tuple) -> list[list[int]]:
     """Stage indices from last to first, in runs of consecutive stages of one structure.
 
     Each run is swept by one `lax.scan`, so compilation does not grow with the number
@@ -35,21 +53,22 @@ def runs(stages) -> list[list[int]]:
     kind of waypoint).
     """
     runs: list[list[int]] = []
-    signatures = []
+    previous = None
     for k in reversed(range(len(stages))):
-        sig = _signature(stages, k)
-        if runs and _same(sig, signatures[-1]):
+        # each stage flattened once (an eager solve asks for them on every call)
+        sig = (signature(stages[k], weak_types=False), starts_segment(stages, k))
+        if previous is not None and same_signature(sig[0], previous[0]) and sig[1] == previous[1]:
             runs[-1].append(k)
         else:
             runs.append([k])
-            signatures.append(sig)
+        previous = sig
     return runs
 
 
 def structure_runs(items) -> list[list[int]]:
     """Indices of `items`, first to last, in runs of consecutive pytrees of one
-    structure: one tree structure, equal array shapes, dtypes and weak types, and equal
-    non-array parts. A run can be stacked and scanned over (see [`scan_trees`][]).
+    [`signature`][] (weak types included). A run can be stacked and scanned over (see
+    [`scan_trees`][]).
 
     **Arguments:**
 
@@ -62,19 +81,8 @@ def structure_runs(items) -> list[list[int]]:
     runs: list[list[int]] = []
     previous = None
     for k, item in enumerate(items):
-        leaves, treedef = jax.tree_util.tree_flatten(item)
-        arrays = [
-            (a.shape, a.dtype, getattr(a, "weak_type", False)) if eqx.is_array(a) else None
-            for a in leaves
-        ]
-        static = [None if eqx.is_array(a) else a for a in leaves]
-        sig = (treedef, arrays, static)
-        if (
-            previous is not None
-            and sig[0] == previous[0]
-            and sig[1] == previous[1]
-            and eqx.tree_equal(sig[2], previous[2]) is True
-        ):
+        sig = signature(item)
+        if previous is not None and same_signature(sig, previous):
             runs[-1].append(k)
         else:
             runs.append([k])
