@@ -188,17 +188,30 @@ def test_feedback_reselection_is_no_worse_than_the_open_loop_route():
     assert len(fig.axes) == 2 and fig.axes[0].get_xlabel().startswith("state component 0")
 
 
-def test_open_loop_route_simulation_is_the_library_monte_carlo():
+def test_open_loop_route_simulation_is_the_library_monte_carlo(monkeypatch):
     """The route's open-loop paths are `monte_carlo`'s paths of the sequence problem.
 
     One simulator: the same engine, grid, cost rule and normals (the same key), so the
-    two agree path by path, to the rounding of two separately solved sweeps.
+    two agree path by path, to the rounding of two separately solved sweeps. With
+    chunks of 2 blocks, the 3 blocks of 2500 paths take two chunks of one width: one
+    chunk program, whose last chunk's fourth block counts zero.
     """
+    from stochplan_jax._routes import _feedback
+
+    monkeypatch.setattr(sp.EulerMaruyama, "blocks_per_device", 2)
+    widths, original = [], _feedback._chunk
+
+    def chunk(pair, key, block_ids, *rest):  # a new function: traced afresh here
+        widths.append(block_ids.shape[0])
+        return original(pair, key, block_ids, *rest)
+
+    monkeypatch.setattr(_feedback, "_chunk", chunk)
     route = examples.robot_route()
     result = sp.search_route(route)
-    mc = sp.reselect_route(route, result, jax.random.key(0), 2000, dt=0.02, save_paths=5)
+    mc = sp.reselect_route(route, result, jax.random.key(0), 2500, dt=0.02, save_paths=5)
+    assert widths == [2]  # traced once: both chunks have the same shape
     plan = sp.solve(sp.sequence_problem(route, result.route))
-    lib = sp.monte_carlo(plan, jax.random.key(0), n_paths=2000, dt=0.02, save_paths=5)
+    lib = sp.monte_carlo(plan, jax.random.key(0), n_paths=2500, dt=0.02, save_paths=5)
     np.testing.assert_allclose(mc.open_loop_paths, lib.paths.x, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(mc.times, lib.paths.t, rtol=1e-14)
     assert float(mc.open_loop_mean) == pytest.approx(float(lib.cost_mean), rel=1e-10)

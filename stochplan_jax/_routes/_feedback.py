@@ -291,7 +291,9 @@ def reselect_route(
     shift, total = np.zeros((4,), dtype), zero_sums(4, dtype)
     run = jitted(_chunk, device, static_argnums=())
     for i in range(0, n_blocks, chunk_blocks):
-        ids = jnp.arange(i, min(i + chunk_blocks, n_blocks))
+        # every chunk of the same width, as in `monte_carlo`: the last one's blocks past
+        # the run count zero (masked by `n_paths`), so one program serves every chunk
+        ids = jnp.arange(i, i + chunk_blocks)
         sums, shift = host(run(pair, key, ids, shift, jnp.asarray(i == 0), int(n_paths)))
         total = jax.tree.map(np.add, total, sums)
     est = estimate(total, 1, shift)
