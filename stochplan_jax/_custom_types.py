@@ -74,6 +74,26 @@ def as_float_array(x: ArrayLike, name: str) -> Float[Array, "..."]:
     return arr
 
 
+def on_device(x: Any) -> Array:
+    """`x` as a JAX array: a numpy array or scalar put on the device as it is.
+
+    `jnp.asarray` of a numpy array compiles a small program for every new shape and
+    dtype (about 10-40 ms each on the 2-core CPU); `jax.device_put` compiles none. A JAX
+    array or a tracer is returned as it is, anything else goes through `jnp.asarray`.
+
+    **Arguments:**
+
+    - `x`: a numpy or JAX array or scalar, a tracer, or a Python number.
+
+    **Returns:**
+
+    The JAX array.
+    """
+    if isinstance(x, (np.ndarray, np.generic)):
+        return jax.device_put(x)
+    return jnp.asarray(x)
+
+
 def as_coefficient(x: CoefficientLike, name: str) -> Coefficient:
     """Keep a function of time as it is; convert anything else to a float array."""
     return x if is_function(x) else as_float_array(x, name)

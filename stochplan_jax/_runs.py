@@ -7,6 +7,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._custom_types import on_device
+
 
 def starts_segment(stages, k: int) -> bool:
     """A multiplier is computed at $t_k$: the first stage, or after a constraint."""
@@ -195,7 +197,7 @@ def stack_before_the_program(xs: list):
     def stack(*leaves):
         if getattr(leaves[0], "weak_type", False):
             return _stack_weak(*leaves)
-        return jnp.asarray(np.stack([np.asarray(a) for a in leaves]))
+        return on_device(np.stack([np.asarray(a) for a in leaves]))
 
     return jax.tree_util.tree_unflatten(treedef, [stack(*column) for column in columns])
 

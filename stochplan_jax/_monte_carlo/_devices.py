@@ -110,7 +110,7 @@ def chunk_runner(inputs: RunInputs, spec: ChunkSpec, devices):
         device = devices[0]
 
         def run(ids, shifts, first):
-            ids = jax.device_put(jnp.asarray(ids), device)
+            ids = jax.device_put(ids, device)  # numpy: no program per shape
             return fn(inputs, ids, shifts, jnp.asarray(first), spec)
 
         return run

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .._custom_types import Scalar, is_concrete
+from .._custom_types import Scalar, is_concrete, on_device
 from ._chunks import ChunkSums, Shifts
 from ._layout import Layout
 from ._statistics import Estimate, estimate
@@ -91,7 +91,7 @@ def _output(e: Estimate, n: int, stage):
     if stage.constraint is None:
         return None
     return tuple(
-        jnp.asarray(x) for x in (e.mean[n:], e.mean_stderr[n:], e.cov[n:, n:], e.var_stderr[n:])
+        on_device(x) for x in (e.mean[n:], e.mean_stderr[n:], e.cov[n:, n:], e.var_stderr[n:])
     )
 
 
@@ -103,8 +103,8 @@ def _functional_values(problem, functionals, sc: Estimate) -> dict:
         size = math.prod(shape)
         sl = slice(offset, offset + size)
         values[name] = (
-            jnp.asarray(sc.mean[sl].reshape(shape)),
-            jnp.asarray(sc.mean_stderr[sl].reshape(shape)),
+            on_device(sc.mean[sl].reshape(shape)),
+            on_device(sc.mean_stderr[sl].reshape(shape)),
         )
         offset += size
     return values
@@ -142,7 +142,7 @@ def assemble(
     outputs = [_output(e, n, stage) for e, stage in zip(wp[1:], problem.stages, strict=True)]
 
     def stacked(get):
-        return jnp.asarray(xp.stack([get(e) for e in wp]))
+        return on_device(xp.stack([get(e) for e in wp]))
 
     return MonteCarlo(
         times=problem.times,
@@ -157,14 +157,14 @@ def assemble(
         residuals=tuple(
             None
             if s.constraint is None
-            else jnp.asarray(xp.asarray(o[0]) - xp.asarray(s.constraint.alpha))
+            else on_device(xp.asarray(o[0]) - xp.asarray(s.constraint.alpha))
             for o, s in zip(outputs, problem.stages, strict=True)
         ),
-        cost_mean=jnp.asarray(sc.mean[0]),
-        cost_stderr=jnp.asarray(sc.mean_stderr[0]),
-        cost_var=jnp.asarray(sc.cov[0, 0]),
+        cost_mean=on_device(sc.mean[0]),
+        cost_stderr=on_device(sc.mean_stderr[0]),
+        cost_var=on_device(sc.cov[0, 0]),
         functionals=_functional_values(problem, record.functionals, sc),
-        step_sizes=jnp.asarray(xp.stack([xp.asarray(t.h) for t in tables])),
+        step_sizes=on_device(xp.stack([xp.asarray(t.h) for t in tables])),
         paths=saved,
         steps=record.steps,
         n_paths=record.layout.n_paths,

@@ -25,6 +25,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from .._augmented import coefficient_source
+from .._custom_types import on_device
 from .._monte_carlo._checks import check_dt, check_key
 from .._monte_carlo._chunks import block_keys, group
 from .._monte_carlo._devices import host, jitted
@@ -278,8 +279,8 @@ def reselect_route(
         t0=jnp.asarray(route.t0),
         feedback=_with_rules(tables, rules, True),
         open_loop=_with_rules(tables, rules, False),
-        first_nodes=tuple(jnp.asarray(np.asarray(t.nodes[:, 0])) for t in result.tails),
-        route=jnp.asarray(np.asarray(result.route)),
+        first_nodes=tuple(on_device(np.asarray(t.nodes[:, 0])) for t in result.tails),
+        route=on_device(np.asarray(result.route)),
         engine=engine,
     )
     device = jax.local_devices()[:1]
