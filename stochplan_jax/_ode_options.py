@@ -1,5 +1,7 @@
 """The diffrax options of every ODE solve: the sweep, the moments and the route sweeps."""
 
+import functools
+
 import diffrax as dfx
 import equinox as eqx
 
@@ -30,9 +32,7 @@ class ODEOptions(eqx.Module):
     """
 
     solver: dfx.AbstractSolver = dfx.Dopri8()
-    stepsize_controller: dfx.AbstractStepSizeController = dfx.PIDController(
-        rtol=1e-12, atol=1e-12
-    )
+    stepsize_controller: dfx.AbstractStepSizeController = dfx.PIDController(rtol=1e-12, atol=1e-12)
     adjoint: dfx.AbstractAdjoint = dfx.RecursiveCheckpointAdjoint()
     dt0: float | None = None
     # Python structure: these choose what is traced, so they are static
@@ -76,6 +76,25 @@ def with_step_checkpoints(
     The options, their adjoint replaced by
     `RecursiveCheckpointAdjoint(checkpoints=max_steps)` where that fits.
     """
+    # remembered: an eager solve asks on every call, and building the adjoint and the
+    # options again costs about 0.2 ms (hashing the options, about 0.08 ms); options
+    # that cannot be hashed (an array among the tolerances, a tracer) are not remembered
+    try:
+        changed = _remembered_step_checkpoints(options, state_size, solves, itemsize)
+    except TypeError:
+        return _step_checkpoints(options, state_size, solves, itemsize)
+    return options if changed is None else changed  # options kept: the very object given
+
+
+@functools.lru_cache(maxsize=64)
+def _remembered_step_checkpoints(options, state_size, solves, itemsize):
+    """The checkpointed options (equal to what the given ones would give), or None
+    where the options are kept."""
+    out = _step_checkpoints(options, state_size, solves, itemsize)
+    return None if out is options else out
+
+
+def _step_checkpoints(options, state_size, solves, itemsize):
     adjoint = options.adjoint
     if (
         type(adjoint) is not dfx.RecursiveCheckpointAdjoint

@@ -252,3 +252,12 @@ def test_default_adjoint_checkpoints_every_step_where_it_fits():
         ODEOptions(max_steps=None),
     ):
         assert with_step_checkpoints(given, 97, 2, 8) is given
+    # the answer is remembered for equal options, and options it keeps are the very
+    # object given, even where an equal one was remembered; unhashable ones are answered
+    again = ODEOptions()
+    assert again is not default and with_step_checkpoints(again, 97, 2, 8) == small
+    assert with_step_checkpoints(again, 51 * 51 + 2 * 51 + 6, 2, 8) is again
+    unhashable = ODEOptions(
+        stepsize_controller=dfx.PIDController(rtol=np.asarray([1e-12]), atol=1e-12)
+    )
+    assert with_step_checkpoints(unhashable, 97, 2, 8).adjoint.checkpoints == 4096
