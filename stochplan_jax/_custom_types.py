@@ -80,6 +80,8 @@ def on_device(x: Any) -> Array:
     `jnp.asarray` of a numpy array compiles a small program for every new shape and
     dtype (about 10-40 ms each on the 2-core CPU); `jax.device_put` compiles none. A JAX
     array or a tracer is returned as it is, anything else goes through `jnp.asarray`.
+    On the CPU the result may share the numpy array's memory: pass an array that is
+    not changed afterwards (the library passes results it has just computed).
 
     **Arguments:**
 

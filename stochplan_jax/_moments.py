@@ -23,7 +23,7 @@ from ._checks import concrete_numpy
 from ._closed_loop import closed_loop, noise_map
 from ._custom_types import ArrayLike, Scalar, as_float_array, is_concrete
 from ._jit import filter_jit
-from ._ode_options import ODEOptions, with_step_checkpoints
+from ._ode_options import ODEOptions, step_checkpointed
 from ._policies import AbstractPolicy, Optimal, Replanning, check_policy
 from ._precision import check_tolerances
 from ._problem import constraint_rows
@@ -205,17 +205,16 @@ def moments(
         ts = _check_grid(ts, plan.problem.t0, plan.problem.stages[-1].t1)
     check_dense(plan)  # a clear error now if the plan has no dense solution
     check_tolerances(plan.problem.x0.dtype, stepsize_controller)
+    problem = plan.problem
+    nz = problem.n + 1 + constraint_rows(problem)  # z = (x, 1, the held multipliers)
     options = ODEOptions(
         solver=solver,
         stepsize_controller=stepsize_controller,
-        adjoint=adjoint,
+        adjoint=step_checkpointed(
+            adjoint, max_steps, nz * nz + 2, len(problem.stages), problem.x0.dtype.itemsize
+        ),
         max_steps=max_steps,
         throw=throw,
-    )
-    problem = plan.problem
-    nz = problem.n + 1 + constraint_rows(problem)  # z = (x, 1, the held multipliers)
-    options = with_step_checkpoints(
-        options, nz * nz + 2, len(problem.stages), problem.x0.dtype.itemsize
     )
     fields, constraint_pieces = _moments(plan, ts, options, policy, _stacked_runs(plan, policy))
     residuals, output_variance = [], []

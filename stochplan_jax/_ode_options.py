@@ -1,7 +1,5 @@
 """The diffrax options of every ODE solve: the sweep, the moments and the route sweeps."""
 
-import functools
-
 import diffrax as dfx
 import equinox as eqx
 
@@ -19,7 +17,7 @@ class ODEOptions(eqx.Module):
     - `stepsize_controller`: default `diffrax.PIDController(rtol=1e-12, atol=1e-12)`.
     - `adjoint`: default `diffrax.RecursiveCheckpointAdjoint()`, which `solve` and
       `moments` give one checkpoint per step where that fits (see
-      [`with_step_checkpoints`][]).
+      [`step_checkpointed`][]).
     - `dt0`: the initial step's magnitude in $t$, or None to let the controller choose.
     - `max_steps`: the most steps per solve (default 4096).
     - `dense`: keep the dense solution of the sweep (the moments ignore it).
@@ -54,58 +52,40 @@ class ODEOptions(eqx.Module):
 STEP_CHECKPOINT_BYTES = 64 * 2**20
 
 
-def with_step_checkpoints(
-    options: ODEOptions, state_size: int, solves: int, itemsize: int
-) -> ODEOptions:
-    """`options` with one checkpoint per step, if its adjoint is the default and the
-    checkpoints fit in [`STEP_CHECKPOINT_BYTES`][].
+def step_checkpointed(
+    adjoint: dfx.AbstractAdjoint, max_steps: int | None, state_size: int, solves: int, itemsize: int
+) -> dfx.AbstractAdjoint:
+    """`adjoint` with one checkpoint per step, if it is the default and the checkpoints
+    fit in [`STEP_CHECKPOINT_BYTES`][].
 
     An adjoint other than `diffrax.RecursiveCheckpointAdjoint(checkpoints=None)`, e.g.
     one with its own `checkpoints`, is kept as given. The forward solve does not change:
-    the checkpoints exist only under reverse-mode differentiation.
+    the checkpoints exist only under reverse-mode differentiation. Decided before the
+    options are built, so that an eager call pays for no second [`ODEOptions`][]
+    (replacing the adjoint of built options with `eqx.tree_at` cost about 0.2 ms of a
+    2.5 ms robot solve).
 
     **Arguments:**
 
-    - `options`: the [`ODEOptions`][] of a sweep or of the moments.
+    - `adjoint`: the adjoint given to a sweep or to the moments.
+    - `max_steps`: their `max_steps`.
     - `state_size`: an upper bound on the number of entries of one solve's state.
     - `solves`: how many solves the checkpoints are held for at once (the stages).
     - `itemsize`: the bytes of one entry (8 for float64).
 
     **Returns:**
 
-    The options, their adjoint replaced by
-    `RecursiveCheckpointAdjoint(checkpoints=max_steps)` where that fits.
+    The adjoint, or `RecursiveCheckpointAdjoint(checkpoints=max_steps)` where that fits.
     """
-    # remembered: an eager solve asks on every call, and building the adjoint and the
-    # options again costs about 0.2 ms (hashing the options, about 0.08 ms); options
-    # that cannot be hashed (an array among the tolerances, a tracer) are not remembered
-    try:
-        changed = _remembered_step_checkpoints(options, state_size, solves, itemsize)
-    except TypeError:
-        return _step_checkpoints(options, state_size, solves, itemsize)
-    return options if changed is None else changed  # options kept: the very object given
-
-
-@functools.lru_cache(maxsize=64)
-def _remembered_step_checkpoints(options, state_size, solves, itemsize):
-    """The checkpointed options (equal to what the given ones would give), or None
-    where the options are kept."""
-    out = _step_checkpoints(options, state_size, solves, itemsize)
-    return None if out is options else out
-
-
-def _step_checkpoints(options, state_size, solves, itemsize):
-    adjoint = options.adjoint
     if (
         type(adjoint) is not dfx.RecursiveCheckpointAdjoint
         or adjoint.checkpoints is not None
-        or options.max_steps is None
+        or max_steps is None
     ):
-        return options
+        return adjoint
     # a checkpoint holds the state and the solver's last derivative (FSAL), the times,
     # the step counts and the controller's scalars (measured: 2 states and 14 scalars)
     per_step = 4 * state_size * itemsize + 128
-    if options.max_steps * per_step * solves > STEP_CHECKPOINT_BYTES:
-        return options
-    checkpointed = dfx.RecursiveCheckpointAdjoint(checkpoints=options.max_steps)
-    return eqx.tree_at(lambda o: o.adjoint, options, checkpointed)
+    if max_steps * per_step * solves > STEP_CHECKPOINT_BYTES:
+        return adjoint
+    return dfx.RecursiveCheckpointAdjoint(checkpoints=max_steps)

@@ -11,7 +11,7 @@ from ._augmented import coefficient_source, hat, hat_output
 from ._custom_types import Scalar, is_concrete
 from ._dense_buffer import buffer_report, buffer_steps, may_fill, sized_solve
 from ._jit import filter_jit
-from ._ode_options import ODEOptions, with_step_checkpoints
+from ._ode_options import ODEOptions, step_checkpointed
 from ._precision import check_one_dtype, check_tolerances
 from ._problem import Problem, Stage, constraint_rows
 from ._runs import SHORT_RUN, Stacked, stack_before_the_program, unstack
@@ -349,18 +349,19 @@ def solve(
             "(the value, cost-to-go and multipliers need no dense output), or use the "
             "default `RecursiveCheckpointAdjoint()`."
         )
+    n1, p = problem.n + 1, constraint_rows(problem)
+    size = n1 * n1 + n1 * p + p * p + p  # the packed (P, N, W, V), at most
     options = ODEOptions(
         solver=solver,
         stepsize_controller=stepsize_controller,
-        adjoint=adjoint,
+        adjoint=step_checkpointed(
+            adjoint, max_steps, size, len(problem.stages), problem.x0.dtype.itemsize
+        ),
         dt0=dt0,
         max_steps=max_steps,
         dense=dense,
         throw=throw,
     )
-    n1, p = problem.n + 1, constraint_rows(problem)
-    size = n1 * n1 + n1 * p + p * p + p  # the packed (P, N, W, V), at most
-    options = with_step_checkpoints(options, size, len(problem.stages), problem.x0.dtype.itemsize)
     failed, messages = _value_checks(problem, throw)
     prestacked = _stacked_runs(problem) if formulation == "stagewise" else None
 

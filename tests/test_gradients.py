@@ -227,37 +227,26 @@ def test_monte_carlo_gradient_through_the_solve(robot):
 def test_default_adjoint_checkpoints_every_step_where_it_fits():
     """One checkpoint per step (no online schedule in the backward pass) for the default
     adjoint while max_steps checkpoints fit in the budget; everything else as given."""
-    from stochplan_jax._ode_options import (
-        STEP_CHECKPOINT_BYTES,
-        ODEOptions,
-        with_step_checkpoints,
-    )
+    from stochplan_jax._ode_options import STEP_CHECKPOINT_BYTES, ODEOptions, step_checkpointed
+
+    def decided(options, state_size, solves):
+        return step_checkpointed(options.adjoint, options.max_steps, state_size, solves, 8)
 
     default = ODEOptions()
-    small = with_step_checkpoints(default, 97, 2, 8)  # the robot's sweep, at most
-    assert type(small.adjoint) is dfx.RecursiveCheckpointAdjoint
-    assert small.adjoint.checkpoints == default.max_steps == 4096
-    assert small.solver == default.solver and small.max_steps == default.max_steps
+    small = decided(default, 97, 2)  # the robot's sweep, at most
+    assert type(small) is dfx.RecursiveCheckpointAdjoint
+    assert small.checkpoints == default.max_steps == 4096
     # n = 50 with two stages: 4096 steps of a 51 x 51 state would take about 700 MB
-    assert with_step_checkpoints(default, 51 * 51 + 2 * 51 + 6, 2, 8) is default
+    assert decided(default, 51 * 51 + 2 * 51 + 6, 2) is default.adjoint
     # at the budget's edge: (4 * size * 8 + 128) bytes per step and solve
     edge = (STEP_CHECKPOINT_BYTES // 4096 - 128) // 32
-    assert with_step_checkpoints(default, edge, 1, 8).adjoint.checkpoints == 4096
-    assert with_step_checkpoints(default, edge + 1, 1, 8) is default
-    assert with_step_checkpoints(ODEOptions(max_steps=256), 97, 2, 8).adjoint.checkpoints == 256
+    assert decided(default, edge, 1).checkpoints == 4096
+    assert decided(default, edge + 1, 1) is default.adjoint
+    assert decided(ODEOptions(max_steps=256), 97, 2).checkpoints == 256
     for given in (
         ODEOptions(adjoint=dfx.RecursiveCheckpointAdjoint(checkpoints=7)),
         ODEOptions(adjoint=dfx.BacksolveAdjoint()),
         ODEOptions(adjoint=dfx.DirectAdjoint()),
         ODEOptions(max_steps=None),
     ):
-        assert with_step_checkpoints(given, 97, 2, 8) is given
-    # the answer is remembered for equal options, and options it keeps are the very
-    # object given, even where an equal one was remembered; unhashable ones are answered
-    again = ODEOptions()
-    assert again is not default and with_step_checkpoints(again, 97, 2, 8) == small
-    assert with_step_checkpoints(again, 51 * 51 + 2 * 51 + 6, 2, 8) is again
-    unhashable = ODEOptions(
-        stepsize_controller=dfx.PIDController(rtol=np.asarray([1e-12]), atol=1e-12)
-    )
-    assert with_step_checkpoints(unhashable, 97, 2, 8).adjoint.checkpoints == 4096
+        assert decided(given, 97, 2) is given.adjoint

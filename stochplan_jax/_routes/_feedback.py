@@ -287,14 +287,16 @@ def reselect_route(
 
     # -- the paths, in chunks of blocks, reduced to sums (the same statistics as monte_carlo)
     n_blocks = -(-int(n_paths) // BLOCK)
-    chunk_blocks = min(n_blocks, EulerMaruyama.blocks_per_device)
+    # as few chunks as the engine's width allows, all of one width (one program), and
+    # as even as can be, so that fewer blocks are padded than there are chunks
+    n_chunks = -(-n_blocks // EulerMaruyama.blocks_per_device)
+    chunk_blocks = -(-n_blocks // n_chunks)
     dtype = route.x0.dtype
     shift, total = np.zeros((4,), dtype), zero_sums(4, dtype)
     run = jitted(_chunk, device, static_argnums=())
     for i in range(0, n_blocks, chunk_blocks):
-        # every chunk of the same width, as in `monte_carlo`: the last one's blocks past
-        # the run count zero (masked by `n_paths`), so one program serves every chunk
-        ids = jnp.arange(i, i + chunk_blocks)
+        # the last chunk's blocks past the run count zero (masked by `n_paths`)
+        ids = on_device(np.arange(i, i + chunk_blocks))
         sums, shift = host(run(pair, key, ids, shift, jnp.asarray(i == 0), int(n_paths)))
         total = jax.tree.map(np.add, total, sums)
     est = estimate(total, 1, shift)
