@@ -20,9 +20,11 @@ from ._custom_types import is_concrete, is_function
 _COEFFICIENTS = ("A", "B", "G", "H", "G0", "Q", "S", "R", "q", "r", "rho")
 
 
+_ARRAYS = (jax.Array, np.ndarray, jax.ShapeDtypeStruct)
+
+
 def _floating(x) -> bool:
-    arrays = (jax.Array, np.ndarray, jax.ShapeDtypeStruct)
-    return isinstance(x, arrays) and jnp.issubdtype(x.dtype, jnp.floating)
+    return isinstance(x, _ARRAYS) and jnp.issubdtype(x.dtype, jnp.floating)
 
 
 def output_of(coefficient, t):
@@ -130,10 +132,13 @@ def check_one_dtype(tree, name: str) -> None:
     A `ValueError` naming the first array whose dtype is not that of most of them, by
     its path in `tree`.
     """
-    dtypes = collections.Counter(x.dtype for x in jax.tree_util.tree_leaves(tree) if _floating(x))
-    if len(dtypes) <= 1:
+    leaves = jax.tree_util.tree_leaves(tree)
+    # the distinct dtypes first (an eager solve asks on every call: one `issubdtype` per
+    # dtype, not per leaf), and counted only when there are several floating ones
+    kinds = {x.dtype for x in leaves if isinstance(x, _ARRAYS)}
+    if sum(1 for d in kinds if jnp.issubdtype(d, jnp.floating)) <= 1:
         return
-    usual = dtypes.most_common(1)[0][0]
+    usual = collections.Counter(x.dtype for x in leaves if _floating(x)).most_common(1)[0][0]
     for path, x in jax.tree_util.tree_leaves_with_path(tree):
         if _floating(x) and x.dtype != usual:
             where = name + jax.tree_util.keystr(path)
