@@ -16,7 +16,6 @@ the buffer keeps `max_steps` steps: pass a smaller `max_steps` to bound it.
 """
 
 import collections
-import dataclasses
 from collections.abc import Callable
 
 import jax
@@ -65,9 +64,15 @@ def buffer_report(options: ODEOptions, first_failure: RESULTS, steps: list) -> t
     return jnp.asarray(filled), jnp.max(jnp.stack(steps))
 
 
-def _key(problem, options: ODEOptions, formulation: str):
+def _key(problem, options: dict, formulation: str):
+    """What the remembered buffer length is keyed on: the problem's and the options'
+    structure, shapes and dtypes, and the formulation; None if it cannot be hashed.
+
+    The dtypes themselves are in the key, not their names: `str` of a numpy dtype cost
+    about 8 us a leaf, and the robot's key 270 us of a 3.3 ms dense solve.
+    """
     leaves, treedef = jax.tree_util.tree_flatten((problem, options))
-    shapes = tuple((getattr(x, "shape", ()), str(getattr(x, "dtype", type(x)))) for x in leaves)
+    shapes = tuple((getattr(x, "shape", ()), getattr(x, "dtype", type(x))) for x in leaves)
     key = (treedef, shapes, formulation)
     try:
         hash(key)
@@ -87,7 +92,7 @@ def _length_for(steps: int, max_steps: int) -> int:
 def sized_solve(
     solve_once: Callable[[ODEOptions], tuple[Plan, tuple]],
     problem,
-    options: ODEOptions,
+    options: dict,
     formulation: str,
 ) -> Plan:
     """Run `solve_once` with a dense buffer sized by the steps taken.
@@ -97,26 +102,30 @@ def sized_solve(
     - `solve_once`: `options -> (plan, report)`, the compiled sweep, with the
       [`buffer_report`][] of its stages.
     - `problem`: the problem (its structure keys the remembered length).
-    - `options`: the solve's [`ODEOptions`][]; `dense_steps` is set here.
+    - `options`: the keyword arguments of the solve's [`ODEOptions`][], without
+      `dense_steps`, which is chosen here. The options are built once per sweep run
+      (`dataclasses.replace` of built ones cost about 0.1 ms of an eager solve).
     - `formulation`: the sweep's formulation (part of the key).
 
     **Returns:**
 
-    The plan, as `solve_once(options)` gives it with a buffer of `max_steps`.
+    The plan, as `solve_once(ODEOptions(**options))` gives it with a buffer of
+    `max_steps`.
     """
-    if not options.dense or options.max_steps is None or inside_a_transform((problem,), {}):
-        return solve_once(options)[0]
+    max_steps = options["max_steps"]
+    if not options["dense"] or max_steps is None or inside_a_transform((problem,), {}):
+        return solve_once(ODEOptions(**options))[0]
     key = _key(problem, options, formulation)
-    length = min(_hints.get(key, FIRST_LENGTH) if key else FIRST_LENGTH, options.max_steps)
+    length = min(_hints.get(key, FIRST_LENGTH) if key else FIRST_LENGTH, max_steps)
     while True:
-        plan, report = solve_once(dataclasses.replace(options, dense_steps=length))
+        plan, report = solve_once(ODEOptions(**options, dense_steps=length))
         filled, taken = jax.device_get(report)
-        if length >= options.max_steps or not filled:
+        if length >= max_steps or not filled:
             break
-        length = min(length * GROWTH, options.max_steps)
+        length = min(length * GROWTH, max_steps)
     if key is None:
         return plan
-    _hints[key] = _length_for(int(taken), options.max_steps)
+    _hints[key] = _length_for(int(taken), max_steps)
     _hints.move_to_end(key)
     while len(_hints) > _MAX_HINTS:
         _hints.popitem(last=False)

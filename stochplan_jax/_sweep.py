@@ -351,7 +351,7 @@ def solve(
         )
     n1, p = problem.n + 1, constraint_rows(problem)
     size = n1 * n1 + n1 * p + p * p + p  # the packed (P, N, W, V), at most
-    options = ODEOptions(
+    options = dict(  # the ODEOptions, built by `sized_solve` with their dense buffer
         solver=solver,
         stepsize_controller=stepsize_controller,
         adjoint=step_checkpointed(
