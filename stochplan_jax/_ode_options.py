@@ -1,7 +1,22 @@
 """The diffrax options of every ODE solve: the sweep, the moments and the route sweeps."""
 
+import numbers
+
 import diffrax as dfx
 import equinox as eqx
+import numpy as np
+
+from ._custom_types import is_concrete
+
+
+def _plain(value):
+    """A numpy integer or bool as the Python one; anything else as it is (for the
+    checks to refuse)."""
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
 
 
 class ODEOptions(eqx.Module):
@@ -27,6 +42,11 @@ class ODEOptions(eqx.Module):
       run again with a longer one (see `_dense_buffer.py`).
     - `throw`: raise on a failed solve (and, in the sweep, a singular Gramian); with
       False the failure is reported in a `RESULTS` code.
+
+    Every field is checked when the options are built (a `ValueError` naming the
+    argument, what it must be and what it got), so `solve`, `moments` and the route
+    searches refuse a bad argument before anything is traced; a numpy integer or bool
+    is taken as the Python one.
     """
 
     solver: dfx.AbstractSolver = dfx.Dopri8()
@@ -34,10 +54,74 @@ class ODEOptions(eqx.Module):
     adjoint: dfx.AbstractAdjoint = dfx.RecursiveCheckpointAdjoint()
     dt0: float | None = None
     # Python structure: these choose what is traced, so they are static
-    max_steps: int | None = eqx.field(static=True, default=4096)
-    dense: bool = eqx.field(static=True, default=True)
-    dense_steps: int | None = eqx.field(static=True, default=None)
-    throw: bool = eqx.field(static=True, default=True)
+    # (a numpy integer or bool is made a Python one: a static numpy scalar is traced
+    # as an array inside diffrax)
+    max_steps: int | None = eqx.field(static=True, default=4096, converter=_plain)
+    dense: bool = eqx.field(static=True, default=True, converter=_plain)
+    dense_steps: int | None = eqx.field(static=True, default=None, converter=_plain)
+    throw: bool = eqx.field(static=True, default=True, converter=_plain)
+
+    def __check_init__(self):
+        # every entry point that takes these as keyword arguments builds its options
+        # here, so each argument is named as the caller passed it
+        for name, kind, example in (
+            ("solver", dfx.AbstractSolver, "`diffrax.Dopri8()`"),
+            (
+                "stepsize_controller",
+                dfx.AbstractStepSizeController,
+                "`diffrax.PIDController(rtol=1e-12, atol=1e-12)`",
+            ),
+            ("adjoint", dfx.AbstractAdjoint, "`diffrax.RecursiveCheckpointAdjoint()`"),
+        ):
+            value = getattr(self, name)
+            if not isinstance(value, kind):
+                raise ValueError(
+                    f"`{name}` must be a diffrax {kind.__name__.removeprefix('Abstract')}, "
+                    f"e.g. {example}; got {_shown(value)}."
+                )
+        for name in ("max_steps", "dense_steps"):
+            value = getattr(self, name)
+            if value is not None and not _is_positive_int(value):
+                raise ValueError(
+                    f"`{name}` must be a positive integer or None; got {_shown(value)}."
+                )
+        for name in ("dense", "throw"):
+            value = getattr(self, name)
+            if not isinstance(value, bool):
+                raise ValueError(f"`{name}` must be True or False; got {_shown(value)}.")
+        if self.dt0 is not None and not _is_step(self.dt0):
+            raise ValueError(
+                "`dt0` must be None or a nonzero finite real number (the first step's "
+                f"magnitude, in t); got {_shown(self.dt0)}."
+            )
+
+
+def _shown(value) -> str:
+    """A received value as an error message shows it: short, with its type."""
+    text = repr(value)
+    text = text if len(text) <= 60 else text[:57] + "..."
+    return f"{text} ({type(value).__name__})"
+
+
+def _is_positive_int(value) -> bool:
+    return (
+        isinstance(value, numbers.Integral)
+        and not isinstance(value, bool | np.bool_)
+        and value >= 1
+    )
+
+
+def _is_step(value) -> bool:
+    """Whether `dt0` is a usable step: a traced value passes (it is not known yet)."""
+    if isinstance(value, bool | np.bool_ | str | bytes):
+        return False
+    if not is_concrete(value):
+        return True
+    try:
+        x = np.asarray(value)
+    except (TypeError, ValueError):
+        return False
+    return x.ndim == 0 and x.dtype.kind in "iuf" and bool(np.isfinite(x)) and x != 0
 
 
 # Reverse-mode differentiation with diffrax's `RecursiveCheckpointAdjoint` stores
@@ -80,7 +164,7 @@ def step_checkpointed(
     if (
         type(adjoint) is not dfx.RecursiveCheckpointAdjoint
         or adjoint.checkpoints is not None
-        or max_steps is None
+        or not _is_positive_int(max_steps)  # None, or refused by `ODEOptions`
     ):
         return adjoint
     # a checkpoint holds the state and the solver's last derivative (FSAL), the times,
@@ -88,4 +172,4 @@ def step_checkpointed(
     per_step = 4 * state_size * itemsize + 128
     if max_steps * per_step * solves > STEP_CHECKPOINT_BYTES:
         return adjoint
-    return dfx.RecursiveCheckpointAdjoint(checkpoints=max_steps)
+    return dfx.RecursiveCheckpointAdjoint(checkpoints=int(max_steps))
