@@ -450,7 +450,16 @@ def test_a_third_engine_from_the_base_class_alone():
         (dict(chunk=0), "`chunk` must be a positive integer"),
         (dict(n_paths=10**12, chunk=10**12), "`chunk`: a chunk of .* GiB"),
         (dict(antithetic=True, n_paths=101), "`n_paths` must be even"),
-        (dict(save_paths=2000), "`save_paths` must be between 0 and"),
+        (dict(save_paths=2000), "`save_paths` must be an integer from 0 to 100; got 2000"),
+        (dict(save_paths=2.7), "`save_paths` must be an integer from 0 to 100; got 2.7"),
+        (dict(save_paths=True), "`save_paths` must be an integer .*got True"),
+        (dict(n_paths=1e20), r"`n_paths` must be at most 2\*\*62; got 1e\+20"),
+        (dict(antithetic="no"), "`antithetic` must be True or False; got 'no'"),
+        (dict(restart=3), "`restart` must be True or False; got 3"),
+        (dict(progress="no"), "`progress` must be True or False; got 'no'"),
+        (dict(devices="cpu"), r"`devices` must be a list of JAX devices .*got 'cpu'"),
+        (dict(devices=[None]), r"`devices` must be a list of JAX devices .*got None \(NoneType\) in it"),
+        (dict(checkpoint=5), r"`checkpoint` must be a file path \(a str or pathlib.Path\); got 5"),
         (
             dict(functionals={"f": lambda t, x: x}),
             "`functionals\\['f'\\]` must be a path functional",
@@ -463,6 +472,38 @@ def test_bad_input_is_refused_before_work(robot_plan, kwargs, match):
     args = dict(n_paths=100, dt=0.01) | kwargs
     with pytest.raises(ValueError, match=match):
         sp.monte_carlo(plan, jax.random.key(0), **args)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        # a negative tolerance made the Brownian tree bisect for ever; NaN or 5.0 ran
+        # and gave other statistics
+        (dict(tol_fraction=-1.0), r"`DiffraxEngine\(tol_fraction=...\)` must be a number in \(0, 0.5\]"),
+        (dict(tol_fraction=float("nan")), r"tol_fraction=.*got nan"),
+        (dict(tol_fraction=5.0), r"tol_fraction=.*got 5.0"),
+        (dict(max_steps_factor=2.5), r"`DiffraxEngine\(max_steps_factor=...\)` must be a positive integer; got 2.5"),
+        (dict(solver="euler"), r"`DiffraxEngine\(solver=...\)` must be a diffrax solver.*got 'euler'"),
+        (dict(stepsize_controller="c"), r"`DiffraxEngine\(stepsize_controller=...\)` must be"),
+        (dict(levy_area="x"), r"`DiffraxEngine\(levy_area=...\)` must be a diffrax Brownian"),
+    ],
+)
+def test_diffrax_engine_fields_are_checked(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        sp.DiffraxEngine(**kwargs)
+
+
+def test_a_vmapped_key_runs_each_key_as_alone(robot_plan):
+    # the key alone traced (vmap or jit over keys) used to reach the host's numpy sums
+    plan, _ = robot_plan
+    keys = jax.random.split(jax.random.key(3), 2)
+    kw = dict(n_paths=64, dt=0.5, devices=jax.devices()[:1])
+    batched = jax.vmap(lambda k: sp.monte_carlo(plan, k, **kw).cost_mean)(keys)
+    alone = [sp.monte_carlo(plan, k, **kw).cost_mean for k in keys]
+    # the same normals, up to XLA's rounding of the float32 ones in the batched program
+    # (measured: 2e-8 relative; two keys' runs differ by far more)
+    np.testing.assert_allclose(np.asarray(batched), np.asarray(alone), rtol=1e-6)
+    assert abs(float(alone[0] - alone[1])) > 1e-3 * abs(float(alone[0]))
 
 
 def test_bad_key_and_plan(robot):

@@ -1,6 +1,7 @@
 """The checks of `monte_carlo`'s arguments, made before any work starts."""
 
 import math
+import os
 
 import jax
 import jax.numpy as jnp
@@ -19,6 +20,64 @@ def positive_int(value, name: str) -> int:
     if not math.isfinite(value) or value <= 0 or int(value) != value:
         raise ValueError(f"`{name}` must be a positive integer; got {value!r}.")
     return int(value)
+
+
+def check_n_paths(value) -> int:
+    """`n_paths` as a positive `int`, at most 2**62 (the path counter is an int64). One
+    path is accepted: its standard errors are NaN, which the CLI and the JSON results
+    report as null with the reason."""
+    n = positive_int(value, "n_paths")
+    if n > 2**62:
+        raise ValueError(f"`n_paths` must be at most 2**62; got {value!r}.")
+    return n
+
+
+def check_flag(value, name: str) -> bool:
+    """`value` as a `bool`, if it is one (numpy's included), else an error naming `name`."""
+    if not isinstance(value, bool | np.bool_):
+        raise ValueError(f"`{name}` must be True or False; got {value!r}.")
+    return bool(value)
+
+
+def check_save_paths(value, most: int) -> int:
+    """`save_paths` as an `int` in `0..most`."""
+    if (
+        isinstance(value, bool | np.bool_)
+        or not isinstance(value, int | np.integer)
+        or not 0 <= value <= most
+    ):
+        raise ValueError(f"`save_paths` must be an integer from 0 to {most}; got {value!r}.")
+    return int(value)
+
+
+def check_devices(devices) -> list | None:
+    """`devices` as a list of JAX devices, or None for the default."""
+    if devices is None:
+        return None
+    if isinstance(devices, jax.Device):
+        devices = [devices]
+    try:
+        if isinstance(devices, str | bytes):
+            raise TypeError
+        devices = list(devices)
+    except TypeError:
+        raise ValueError(
+            f"`devices` must be a list of JAX devices (e.g. `jax.devices()`); got {devices!r}."
+        ) from None
+    bad = [d for d in devices if not isinstance(d, jax.Device)]
+    if bad:
+        raise ValueError(
+            "`devices` must be a list of JAX devices (e.g. `jax.devices()`); got "
+            f"{bad[0]!r} ({type(bad[0]).__name__}) in it."
+        )
+    return devices
+
+
+def check_path(value, name: str):
+    """A file path: a `str` or `os.PathLike`, not empty."""
+    if not isinstance(value, str | os.PathLike) or not os.fspath(value):
+        raise ValueError(f"`{name}` must be a file path (a str or pathlib.Path); got {value!r}.")
+    return value
 
 
 def check_dt(dt) -> float:

@@ -22,12 +22,16 @@ from .._policies import AbstractPolicy, Optimal
 from .._solution import Plan, check_dense, check_plan
 from . import _checkpoint
 from ._checks import (
+    check_devices,
     check_dt,
     check_engine,
+    check_flag,
     check_functionals,
     check_key,
+    check_n_paths,
+    check_path,
     check_run_policy,
-    positive_int,
+    check_save_paths,
 )
 from ._chunks import ChunkSpec, ChunkSums, RunInputs, saved_run, zero_shifts
 from ._devices import chunk_runner, host, jitted
@@ -112,21 +116,23 @@ def monte_carlo(
     # -- arguments, checked before any work
     plan = check_plan(plan, "it has no policy")
     check_dense(plan)
-    n_paths = positive_int(n_paths, "n_paths")
+    antithetic = check_flag(antithetic, "antithetic")
+    restart = check_flag(restart, "restart")
+    progress = check_flag(progress, "progress")
+    n_paths = check_n_paths(n_paths)
     dt = check_dt(dt)
     engine = check_engine(engine)
     _check_antithetic(antithetic, n_paths)
-    save_paths = int(save_paths)
-    if not 0 <= save_paths <= min(BLOCK, n_paths):
-        raise ValueError(
-            f"`save_paths` must be between 0 and {min(BLOCK, n_paths)}; got {save_paths}."
-        )
+    save_paths = check_save_paths(save_paths, min(BLOCK, n_paths))
     key = check_key(key)
-    if checkpoint is not None and jax.process_index() == 0:
-        check_writable(checkpoint, "checkpoint", regular=True)
+    devices = check_devices(devices)
+    if checkpoint is not None:
+        check_path(checkpoint, "checkpoint")
+        if jax.process_index() == 0:
+            check_writable(checkpoint, "checkpoint", regular=True)
     functionals = check_functionals(functionals)
     check_run_policy(policy, plan, engine)
-    traced = not all(is_concrete(x) for x in jax.tree.leaves(plan))
+    traced = not all(is_concrete(x) for x in jax.tree.leaves((plan, key)))
     devices = _devices(devices, traced, checkpoint)
     steps = stage_steps(plan, dt)
     lay = layout(n_paths, chunk, len(devices), antithetic, engine)
@@ -242,11 +248,12 @@ def check_run(
 
     `(steps, layout)`: the steps per stage and the run's [`Layout`][].
     """
-    n_paths = positive_int(n_paths, "n_paths")
+    antithetic = check_flag(antithetic, "antithetic")
+    n_paths = check_n_paths(n_paths)
     dt = check_dt(dt)
     engine = check_engine(engine)
     _check_antithetic(antithetic, n_paths)
-    devices = _devices(devices, False, None)
+    devices = _devices(check_devices(devices), False, None)
     times = np.asarray(problem.times)
     steps = grid_steps(times[:-1], times[1:], dt)
     lay = layout(n_paths, chunk, len(devices), antithetic, engine)

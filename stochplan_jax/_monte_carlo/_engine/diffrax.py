@@ -9,6 +9,9 @@ and $(J_c)_{ai} = (G_i)_{ac} + \\sum_j (H_j)_{ac} (U_u)_{ji}$ its Jacobian in $x
 control is affine in $x$), so both kinds of solver converge to the same (Itô) process.
 """
 
+import math
+import numbers
+
 import diffrax as dfx
 import equinox as eqx
 import jax
@@ -45,6 +48,46 @@ class DiffraxEngine(AbstractEngine):
     levy_area: type = eqx.field(static=True, default=dfx.BrownianIncrement)
     tol_fraction: float = eqx.field(static=True, default=0.5)
     max_steps_factor: int = eqx.field(static=True, default=16)
+
+    def __check_init__(self):
+        # a negative tolerance made the Brownian tree bisect for ever, and a NaN one, or
+        # one coarser than the step, gave other statistics without a word
+        if not isinstance(self.solver, dfx.AbstractSolver):
+            raise ValueError(
+                "`DiffraxEngine(solver=...)` must be a diffrax solver, e.g. "
+                f"`diffrax.Euler()`; got {self.solver!r} ({type(self.solver).__name__})."
+            )
+        if not isinstance(self.stepsize_controller, dfx.AbstractStepSizeController):
+            raise ValueError(
+                "`DiffraxEngine(stepsize_controller=...)` must be a diffrax step-size "
+                f"controller, e.g. `diffrax.ConstantStepSize()`; got {self.stepsize_controller!r}."
+            )
+        if not (
+            isinstance(self.levy_area, type)
+            and issubclass(self.levy_area, dfx.AbstractBrownianIncrement)
+        ):
+            raise ValueError(
+                "`DiffraxEngine(levy_area=...)` must be a diffrax Brownian increment class, "
+                f"e.g. `diffrax.BrownianIncrement` or `diffrax.SpaceTimeLevyArea`; got "
+                f"{self.levy_area!r}."
+            )
+        tol = self.tol_fraction
+        if (
+            isinstance(tol, bool)
+            or not isinstance(tol, numbers.Real)
+            or not math.isfinite(tol)
+            or not 0 < tol <= 0.5
+        ):
+            raise ValueError(
+                "`DiffraxEngine(tol_fraction=...)` must be a number in (0, 0.5]: the "
+                "Brownian tree resolves each step to this fraction of it (0.5, the "
+                f"default, is the coarsest the library checks); got {tol!r}."
+            )
+        steps = self.max_steps_factor
+        if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 1:
+            raise ValueError(
+                f"`DiffraxEngine(max_steps_factor=...)` must be a positive integer; got {steps!r}."
+            )
 
     supports_replanning = False
     supports_branches = False
@@ -181,7 +224,7 @@ def _one_path(engine, x0, t0, tables: tuple[StageTable, ...], key, sign, functio
             args=args,
             saveat=dfx.SaveAt(ts=grid) if on_grid else dfx.SaveAt(t1=True),
             stepsize_controller=engine.stepsize_controller,
-            max_steps=engine.max_steps_factor * table.ts.shape[0] + 16,
+            max_steps=int(engine.max_steps_factor) * table.ts.shape[0] + 16,
         )
         ys = sol_sde.ys  # (steps, n + 1), or (1, n + 1)
         if on_grid:
