@@ -65,7 +65,8 @@ def replanning_loop(sol: StageSolution, c: Coefficients, t) -> ClosedLoop:
     """
     K, L = stage_gains(sol, c, t)
     if L is not None:
-        K = K + L @ jnp.linalg.solve(sol.W(t), sol.Nhat(t).T)
+        _, Nh, W, _ = sol._dense(t)  # unchecked: no run-time check in the program
+        K = K + L @ jnp.linalg.solve(W, Nh.T)
     return _loop(c, -K)
 
 

@@ -381,7 +381,8 @@ def _stage_moments(carry, args, ts, options: ODEOptions, policy: AbstractPolicy)
         # the last delta L: hold the multiplier re-solved at the cutoff (the optimal
         # policy from there on), so E{C X(t_{k+1}) | X(cutoff)} = alpha exactly
         tc = ta + end * length
-        T = _reset_map(jnp.linalg.solve(sol.W(tc), sol.Nhat(tc).T), n, dtype)
+        _, Nh_c, W_c, _ = sol._dense(tc)  # unchecked: no run-time check in the program
+        T = _reset_map(jnp.linalg.solve(W_c, Nh_c.T), n, dtype)
         tail = integrate(
             T @ M @ T.T, end, one, jnp.clip(save, end, one).at[-1].set(one), closed_loop
         )

@@ -5,12 +5,70 @@ problem's leaves, so `jax.grad` of `lambda p: f(sp.moments(sp.solve(p)), ...)` t
 Waypoint indices `k` count the times $t_0, \\ldots, t_N$ (`k = 0` is the start).
 """
 
+import operator
+
+import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jax.scipy.special import ndtr
 from jaxtyping import Array, Float
 
-from ._custom_types import ArrayLike, Scalar
+from ._custom_types import ArrayLike, Scalar, as_float_array, is_concrete
 from ._moments import Moments
+
+
+def _moments(mom) -> Moments:
+    if not isinstance(mom, Moments):
+        raise ValueError(
+            f"`mom` must be the Moments from `sp.moments(plan)`; got {type(mom).__name__}."
+        )
+    return mom
+
+
+def _waypoint(mom: Moments, k):
+    """`k` as a waypoint index in `0..N`: a Python or numpy integer now, a traced integer
+    at run time (`eqx.error_if`: an index out of range would be clamped, silently)."""
+    count = mom.mean.shape[0]
+    if is_concrete(k) and not isinstance(k, bool | np.bool_):
+        try:
+            index = operator.index(k)
+        except TypeError:
+            index = None
+        if index is not None and 0 <= index < count:
+            return index
+    if not is_concrete(k) and jnp.issubdtype(k.dtype, jnp.integer) and k.shape == ():
+        return eqx.error_if(
+            k, (k < 0) | (k >= count), f"`k` must be a waypoint index in 0..{count - 1}."
+        )
+    raise ValueError(f"`k` must be a waypoint index in 0..{count - 1}; got {k!r}.")
+
+
+def _vector(x, size: int, name: str) -> Float[Array, " size"]:
+    x = as_float_array(x, name)
+    if x.shape != (size,):
+        raise ValueError(f"`{name}` must have shape ({size},); got {x.shape}.")
+    return x
+
+
+def _output_matrix(C, n: int, name: str = "C") -> Float[Array, "p n"]:
+    C = as_float_array(C, name)
+    if C.ndim != 2 or C.shape[1] != n:
+        raise ValueError(f"`{name}` must have shape (p, {n}); got {C.shape}.")
+    return C
+
+
+def _scalar(x, name: str, positive: bool = False) -> Scalar:
+    x = as_float_array(x, name)
+    if x.shape != ():
+        raise ValueError(f"`{name}` must be a scalar; got shape {x.shape}.")
+    if is_concrete(x):
+        v = float(x)
+        if not np.isfinite(v) or (positive and v <= 0):
+            kind = "a positive, finite number" if positive else "finite"
+            raise ValueError(f"`{name}` must be {kind}; got {v}.")
+        return x
+    bad = ~jnp.isfinite(x) | (x <= 0) if positive else ~jnp.isfinite(x)
+    return eqx.error_if(x, bad, f"`{name}` must be {'positive and ' if positive else ''}finite.")
 
 
 def output_mean_and_variance(mom: Moments, k: int, c: ArrayLike) -> tuple[Scalar, Scalar]:
@@ -26,7 +84,9 @@ def output_mean_and_variance(mom: Moments, k: int, c: ArrayLike) -> tuple[Scalar
 
     `(mean, variance)`, two scalars.
     """
-    c = jnp.asarray(c)
+    mom = _moments(mom)
+    k = _waypoint(mom, k)
+    c = _vector(c, mom.mean.shape[1], "c")
     return c @ mom.mean[k], c @ mom.cov[k] @ c
 
 
@@ -44,7 +104,9 @@ def position_spread(mom: Moments, k: int, C: ArrayLike) -> Scalar:
 
     A scalar $\\ge 0$.
     """
-    C = jnp.asarray(C)
+    mom = _moments(mom)
+    k = _waypoint(mom, k)
+    C = _output_matrix(C, mom.mean.shape[1])
     return jnp.sqrt(jnp.trace(C @ mom.cov[k] @ C.T))
 
 
@@ -59,7 +121,7 @@ def expected_energy(mom: Moments) -> Scalar:
 
     A scalar.
     """
-    return jnp.sum(mom.energy)
+    return jnp.sum(_moments(mom).energy)
 
 
 def gaussian_tail(mom: Moments, k: int, c: ArrayLike, level: ArrayLike) -> Scalar:
@@ -77,7 +139,12 @@ def gaussian_tail(mom: Moments, k: int, c: ArrayLike, level: ArrayLike) -> Scala
     $\\Phi((\\mu - \\text{level}) / \\sigma)$, a scalar in $[0, 1]$.
     """
     mu, var = output_mean_and_variance(mom, k, c)
-    return ndtr((mu - level) / jnp.sqrt(var))
+    level = _scalar(level, "level")
+    # a deterministic output (zero variance, e.g. at t0): the probability itself, 0 or
+    # 1, not 0/0; the variance is replaced inside the square root so that its gradient
+    # stays finite too
+    spread = jnp.sqrt(jnp.where(var > 0, var, 1.0))
+    return jnp.where(var > 0, ndtr((mu - level) / spread), (mu > level).astype(mu.dtype))
 
 
 def cantelli_tail(mom: Moments, k: int, c: ArrayLike, level: ArrayLike) -> Scalar:
@@ -95,8 +162,9 @@ def cantelli_tail(mom: Moments, k: int, c: ArrayLike, level: ArrayLike) -> Scala
     A scalar in $(0, 1]$.
     """
     mu, var = output_mean_and_variance(mom, k, c)
-    a = jnp.maximum(level - mu, 0.0)
-    return var / (var + a**2)
+    a = jnp.maximum(_scalar(level, "level") - mu, 0.0)
+    total = var + a**2  # 0 only for a deterministic output at or above the level: bound 1
+    return jnp.where(total > 0, var / jnp.where(total > 0, total, 1.0), 1.0)
 
 
 def ball_exit_bound(
@@ -113,6 +181,10 @@ def ball_exit_bound(
 
     A scalar $\\ge 0$ (a bound, so possibly above 1).
     """
-    C, centre = jnp.asarray(C), jnp.asarray(centre)
+    mom = _moments(mom)
+    k = _waypoint(mom, k)
+    C = _output_matrix(C, mom.mean.shape[1])
+    centre = _vector(centre, C.shape[0], "centre")
+    radius = _scalar(radius, "radius", positive=True)
     offset: Float[Array, " p"] = C @ mom.mean[k] - centre
     return (jnp.trace(C @ mom.cov[k] @ C.T) + offset @ offset) / radius**2

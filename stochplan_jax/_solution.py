@@ -6,11 +6,12 @@ from typing import SupportsIndex
 import diffrax as dfx
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._augmented import coefficients, hat
 from ._checks import concrete_numpy
-from ._custom_types import ArrayLike, Scalar, is_concrete
+from ._custom_types import ArrayLike, Scalar, as_float_array, is_concrete
 from ._problem import Problem
 
 
@@ -103,22 +104,29 @@ class StageSolution(eqx.Module):
     segment_start: bool = eqx.field(static=True)
 
     def _dense(self, t: ArrayLike):
+        """`(Phat, Nhat, W, V)` at `t`, unchecked: for the library's own traced callers,
+        whose programs carry no run-time check (the public methods check `t`)."""
         check_dense(self)
         p = 0 if self.Nhat0 is None else self.Nhat0.shape[1]
         s = (jnp.asarray(t) - self.t0) / (self.t1 - self.t0)  # the sweep's normalised time
         return unpack_riccati(self.riccati.evaluate(s), self.Phat0.shape[0], p)
 
+    def _at(self, t: ArrayLike):
+        """[`_dense`][] at a time checked to lie in the stage."""
+        check_dense(self)
+        return self._dense(checked_time(t, self.t0, self.t1, "the stage"))
+
     def Phat(self, t: ArrayLike) -> Float[Array, "n1 n1"]:
         """$\\hat P_k(t) = [[P, p], [p^T, \\rho]]$ at time `t` in the stage."""
-        return self._dense(t)[0]
+        return self._at(t)[0]
 
     def Nhat(self, t: ArrayLike) -> Float[Array, "n1 p"] | None:
         """$\\hat N_k(t) = [N; m^T]$ at time `t`, or None without a constraint."""
-        return None if self.Nhat0 is None else self._dense(t)[1]
+        return None if self.Nhat0 is None else self._at(t)[1]
 
     def W(self, t: ArrayLike) -> Float[Array, "p p"] | None:
         """The Gramian $W_k(t)$, or None without a constraint."""
-        return None if self.W0 is None else self._dense(t)[2]
+        return None if self.W0 is None else self._at(t)[2]
 
     def P(self, t: ArrayLike) -> Float[Array, "n n"]:
         """The Riccati solution $P_k(t)$ of (2.6)."""
@@ -145,12 +153,57 @@ class StageSolution(eqx.Module):
 
 def stage_gains(sol: StageSolution, c, t: ArrayLike):
     """The gains $(K, L)$ of [`Plan.gains`][] from a stage solution and its coefficients."""
-    Ph = sol.Phat(t)
+    Ph, Nh, _, _ = sol._dense(t)  # unchecked: the callers check `t`, or trace it
     ito = c.ito_terms(Ph[:-1, :-1])
     _, K = c.feedback_gain(Ph, ito)
-    Nh = sol.Nhat(t)
     L = None if Nh is None else c.multiplier_gain(Nh, ito)[1]
     return K, L
+
+
+def checked_time(t: ArrayLike, t0, t1, where: str) -> Scalar:
+    """`t` as a scalar time in `[t0, t1]`, or an error naming `t`.
+
+    A concrete `t` is checked now (a `ValueError`); a traced one (under `jax.jit`,
+    `jax.vmap` or `jax.grad`) at run time, with `eqx.error_if`, so a time outside the
+    interval, or NaN, raises instead of extrapolating the dense solution.
+
+    **Arguments:**
+
+    - `t`: the time given.
+    - `t0`, `t1`: the interval's ends.
+    - `where`: the interval's name in the message, e.g. `"stage 1"`.
+
+    **Returns:**
+
+    `t` as a floating scalar array.
+    """
+    t = as_float_array(t, "t")
+    if t.shape != ():
+        raise ValueError(
+            f"`t` must be a scalar time; got shape {t.shape} (evaluate a grid with `jax.vmap`)."
+        )
+    a, b, tv = concrete_numpy(t0), concrete_numpy(t1), concrete_numpy(t)
+    if a is not None and b is not None and tv is not None:
+        if not a <= tv <= b:
+            raise ValueError(
+                f"`t` must lie in {where}'s interval [{float(a)}, {float(b)}]; got {float(tv)}."
+            )
+        return t
+    inside = (t0 <= t) & (t <= t1)
+    return eqx.error_if(t, ~inside, f"`t` must lie in {where}'s interval [t_k, t_(k+1)].")
+
+
+def checked_vector(x: ArrayLike, size: int, name: str, what: str) -> Float[Array, " size"]:
+    """`x` as a finite real vector of shape `(size,)`, or an error naming `name`; a
+    traced `x` is checked for finiteness at run time (`eqx.error_if`)."""
+    x = as_float_array(x, name)
+    if x.shape != (size,):
+        raise ValueError(f"`{name}` must be {what} of shape ({size},); got {x.shape}.")
+    if is_concrete(x):
+        if not np.all(np.isfinite(np.asarray(x))):
+            raise ValueError(f"`{name}` must be finite; got {np.asarray(x)}.")
+        return x
+    return eqx.error_if(x, ~jnp.all(jnp.isfinite(x)), f"`{name}` must be finite.")
 
 
 class Plan(eqx.Module):
@@ -179,7 +232,7 @@ class Plan(eqx.Module):
 
     def _stage(self, k: SupportsIndex) -> StageSolution:
         try:
-            index = operator.index(k)
+            index = None if isinstance(k, bool | np.bool_) else operator.index(k)
         except TypeError:
             index = None
         if index is None or not 0 <= index < len(self.stages):
@@ -187,11 +240,7 @@ class Plan(eqx.Module):
         return self.stages[index]
 
     def _state(self, x: ArrayLike, name: str = "x") -> Float[Array, " n"]:
-        x = jnp.asarray(x)
-        n = self.problem.n
-        if x.shape != (n,):
-            raise ValueError(f"`{name}` must be a state of shape ({n},); got {x.shape}.")
-        return x
+        return checked_vector(x, self.problem.n, name, "a state")
 
     def _multiplier_arg(self, sol: StageSolution, k: SupportsIndex, lam) -> Float[Array, " p"]:
         if lam is None:
@@ -199,11 +248,7 @@ class Plan(eqx.Module):
                 f"stage {k} works towards a constraint: pass the held multiplier `lam` "
                 "(from `plan.multiplier` at the segment's start)."
             )
-        lam = jnp.asarray(lam)
-        p = sol.W0.shape[0]
-        if lam.shape != (p,):
-            raise ValueError(f"`lam` must have shape ({p},) on stage {k}; got {lam.shape}.")
-        return lam
+        return checked_vector(lam, sol.W0.shape[0], "lam", f"the multiplier on stage {k}")
 
     def cost_to_go(self, k: SupportsIndex, x: ArrayLike, lam: ArrayLike | None = None) -> Scalar:
         """$J_k$: the optimal expected cost from state `x` at $t_k$ onward.
@@ -280,12 +325,7 @@ class Plan(eqx.Module):
         `H` ($M = R$ and $\\hat\\Gamma = 0$ without it; see `docs/problem.md`).
         """
         sol = self._stage(k)
-        t = jnp.asarray(t)
-        a, b, tv = concrete_numpy(sol.t0), concrete_numpy(sol.t1), concrete_numpy(t)
-        if a is not None and b is not None and tv is not None and not a <= tv <= b:
-            raise ValueError(
-                f"`t` must lie in stage {k}'s interval [{float(a)}, {float(b)}]; got {float(tv)}."
-            )
+        t = checked_time(t, sol.t0, sol.t1, f"stage {k}")
         c = coefficients(self.problem.stages[operator.index(k)], t)
         return stage_gains(sol, c, t)
 

@@ -288,9 +288,47 @@ def test_plan_method_argument_errors(robot):
         plan.multiplier(0, np.ones(5))
     with pytest.raises(ValueError, match=r"`t` must lie in stage 0's interval \[0.0, 3.0\]; got 10.0"):
         plan.control(0, 10.0, robot.x0, np.zeros(1))
-    with pytest.raises(ValueError, match=r"`lam` must have shape \(1,\) on stage 0; got \(2,\)"):
+    with pytest.raises(ValueError, match=r"`lam` must be the multiplier on stage 0 of shape \(1,\); got \(2,\)"):
         plan.control(0, 1.0, robot.x0, np.zeros(2))
     assert float(plan.cost_to_go(np.int64(0), robot.x0)) == pytest.approx(float(plan.value))
+    # each of these returned NaN, a complex number, another stage's value, or a bare
+    # error from inside JAX or numpy
+    x = np.zeros(4)
+    for call, match in [
+        (lambda: plan.cost_to_go(0, np.full(4, np.nan)), r"`x` must be finite; got \[nan"),
+        (lambda: plan.cost_to_go(0, x + 1j), r"`x` must be real; got dtype complex128"),
+        (lambda: plan.cost_to_go(True, x), r"`k` must be a stage index in 0..1; got True"),
+        (lambda: plan.cost_to_go(0, "abc"), r"`x` must be an array of real numbers; got str"),
+        (lambda: plan.multiplier(0, None), r"`x` must be an array of real numbers; got NoneType"),
+        (lambda: plan.control(0, 0.1, x, lam=[np.nan]), r"`lam` must be finite"),
+        (lambda: plan.gains(0, np.array([0.1, 0.2])), r"`t` must be a scalar time; got shape \(2,\)"),
+        (lambda: plan.gains(0, 0.1 + 0j), r"`t` must be real"),
+        (lambda: plan.stages[0].P(100.0), r"`t` must lie in the stage's interval \[0.0, 3.0\]; got 100.0"),
+        (lambda: plan.stages[0].P(np.nan), r"`t` must lie in the stage's interval .*got nan"),
+        (lambda: plan.stages[0].W(-100.0), r"`t` must lie in the stage's interval"),
+        (lambda: plan.stages[1].N(np.array([4.0, 5.0])), r"`t` must be a scalar time"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            call()
+
+
+def test_plan_method_arguments_are_checked_at_run_time_under_jit(robot_plan):
+    import jax
+    import jax.numpy as jnp
+
+    plan, _ = robot_plan
+    # traced, a time outside the stage extrapolated the dense solution (NaN or worse)
+    with pytest.raises(Exception, match=r"`t` must lie in stage 0's interval"):
+        jax.block_until_ready(jax.jit(lambda t: plan.gains(0, t)[0])(100.0))
+    with pytest.raises(Exception, match=r"`t` must lie in the stage's interval"):
+        jax.block_until_ready(jax.jit(lambda t: plan.stages[0].P(t))(jnp.nan))
+    with pytest.raises(Exception, match=r"`x` must be finite"):
+        jax.block_until_ready(jax.jit(lambda x: plan.cost_to_go(0, x))(jnp.full(4, jnp.nan)))
+    # and inside the interval the checked methods are the unchecked evaluation
+    ts = jnp.linspace(0.0, 3.0, 4)
+    np.testing.assert_array_equal(
+        jax.vmap(plan.stages[0].P)(ts), jnp.stack([plan.stages[0]._dense(t)[0][:-1, :-1] for t in ts])
+    )
 
 
 def test_float32_with_float64_tolerances_is_a_clear_error(robot):
@@ -562,3 +600,33 @@ def test_numpy_integers_and_bools_are_accepted_as_ode_arguments(robot):
     plan = sp.solve(robot, max_steps=np.int64(4096), dense=np.bool_(False), throw=np.bool_(True))
     assert plan.stages[0].riccati is None
     np.testing.assert_allclose(float(plan.value), 27.7512873123695, rtol=1e-12)
+
+
+def test_objective_arguments_are_checked(robot_plan):
+    import jax
+
+    plan, mom = robot_plan
+    c, C = np.eye(4)[0], np.eye(4)[:2]
+    for call, match in [
+        # an index past the last waypoint was clamped by JAX: the last waypoint's value
+        (lambda: sp.output_mean_and_variance(mom, 99, c), r"`k` must be a waypoint index in 0..2; got 99"),
+        (lambda: sp.output_mean_and_variance(mom, -1, c), r"`k` must be a waypoint index in 0..2; got -1"),
+        (lambda: sp.output_mean_and_variance(mom, 1.0, c), r"`k` must be a waypoint index .*got 1.0"),
+        (lambda: sp.output_mean_and_variance(mom, 1, np.ones(3)), r"`c` must have shape \(4,\); got \(3,\)"),
+        (lambda: sp.position_spread(mom, 1, np.ones(4)), r"`C` must have shape \(p, 4\); got \(4,\)"),
+        (lambda: sp.ball_exit_bound(mom, 1, C, np.ones(3), 1.0), r"`centre` must have shape \(2,\)"),
+        (lambda: sp.ball_exit_bound(mom, 1, C, np.zeros(2), 0.0), r"`radius` must be a positive, finite number; got 0.0"),
+        (lambda: sp.gaussian_tail(mom, 1, c, np.nan), r"`level` must be finite; got nan"),
+        (lambda: sp.cantelli_tail(mom, 1, c, np.ones(3)), r"`level` must be a scalar; got shape \(3,\)"),
+        (lambda: sp.expected_energy(plan), r"`mom` must be the Moments from `sp.moments\(plan\)`; got Plan"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            call()
+    with pytest.raises(Exception, match=r"`k` must be a waypoint index in 0..2"):
+        jax.block_until_ready(jax.jit(lambda k: sp.output_mean_and_variance(mom, k, c)[0])(5))
+    # X(t0) = x0 is deterministic: the tails are the probabilities themselves, not 0/0
+    mu0 = float(c @ np.asarray(mom.mean[0]))
+    assert float(sp.gaussian_tail(mom, 0, c, mu0 - 1.0)) == 1.0
+    assert float(sp.gaussian_tail(mom, 0, c, mu0)) == 0.0
+    assert float(sp.cantelli_tail(mom, 0, c, mu0)) == 1.0
+    assert float(sp.cantelli_tail(mom, 0, c, mu0 + 1.0)) == 0.0
