@@ -16,6 +16,7 @@ import diffrax as dfx
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from ._augmented import coefficient_source, hat, hat_output
@@ -136,14 +137,27 @@ def _check_grid(ts, t0, tN):
     if tv is not None and a is not None and b is not None:
         slack = 1e-12 * max(1.0, abs(float(a)), abs(float(b)))  # 0.7 * 3 != 2.1 exactly
         if tv.size and (
-            tv.min() < a - slack or tv.max() > b + slack or not (tv[1:] >= tv[:-1]).all()
+            not np.all(np.isfinite(tv))
+            or tv.min() < a - slack
+            or tv.max() > b + slack
+            or not (tv[1:] >= tv[:-1]).all()
         ):
             raise ValueError(
                 f"`ts` must be non-decreasing times within [t0, t_N] = [{float(a)}, "
                 f"{float(b)}]; got {tv.tolist()}."
             )
-        ts = jnp.clip(ts, a, b)
-    return ts
+        return jnp.clip(ts, a, b)
+    if ts.size == 0:
+        return ts
+    # traced (under jax.jit, jax.vmap or jax.grad): the same check at run time
+    slack = 1e-12 * jnp.maximum(1.0, jnp.maximum(jnp.abs(t0), jnp.abs(tN)))
+    bad = (
+        ~jnp.all(jnp.isfinite(ts))
+        | (jnp.min(ts) < t0 - slack)
+        | (jnp.max(ts) > tN + slack)
+        | ~jnp.all(ts[1:] >= ts[:-1])
+    )
+    return eqx.error_if(ts, bad, "`ts` must be non-decreasing times within [t0, t_N].")
 
 
 def moments(
@@ -342,7 +356,7 @@ def _stage_moments(carry, args, ts, options: ODEOptions, policy: AbstractPolicy)
     if replanning:  # z = xhat: no held multiplier
         M = S
         if stage.constraint is not None:  # W -> 0 at the waypoint: stop short of it
-            end = one - policy.cutoff
+            end = one - policy.checked_cutoff()
     elif sol.segment_start:  # the multiplier is reset from X(t_k)
         T = _reset_map(sol.multiplier_map, n, dtype)
         M = T @ S @ T.T

@@ -9,6 +9,7 @@ import abc
 from typing import ClassVar
 
 import equinox as eqx
+import jax
 
 from ._augmented import Coefficients
 from ._checks import concrete_numpy
@@ -97,9 +98,21 @@ class Replanning(AbstractPolicy):
     name: ClassVar[str] = "replanning"
 
     def __check_init__(self):
-        value = concrete_numpy(self.cutoff)
-        if value is not None and not (value.shape == () and 0.0 < value < 0.5):
-            raise ValueError(f"`cutoff` must be in (0, 0.5); got {self.cutoff!r}.")
+        if isinstance(self.cutoff, jax.core.Tracer):
+            return  # checked at run time, where the moments use it (`checked_cutoff`)
+        try:
+            value = None if isinstance(self.cutoff, str | bool) else concrete_numpy(self.cutoff)
+        except (TypeError, ValueError):
+            value = None
+        if value is None or not (value.shape == () and 0.0 < value < 0.5):
+            raise ValueError(f"`cutoff` must be a number in (0, 0.5); got {self.cutoff!r}.")
+
+    def checked_cutoff(self) -> Scalar:
+        """The cutoff, checked at run time if it is traced (`eqx.error_if`)."""
+        c = self.cutoff
+        if not isinstance(c, jax.core.Tracer):
+            return c
+        return eqx.error_if(c, ~((0.0 < c) & (c < 0.5)), "`cutoff` must be in (0, 0.5).")
 
     def loop(self, sol: StageSolution, c: Coefficients, t: Scalar) -> ClosedLoop:
         return replanning_loop(sol, c, t)

@@ -630,3 +630,25 @@ def test_objective_arguments_are_checked(robot_plan):
     assert float(sp.gaussian_tail(mom, 0, c, mu0)) == 0.0
     assert float(sp.cantelli_tail(mom, 0, c, mu0)) == 1.0
     assert float(sp.cantelli_tail(mom, 0, c, mu0 + 1.0)) == 0.0
+
+
+def test_moments_grid_and_cutoff_are_checked_now_and_at_run_time(robot_plan):
+    import jax
+    import jax.numpy as jnp
+
+    plan, _ = robot_plan
+    # a lone NaN passed the sortedness check and ended in max_steps
+    with pytest.raises(ValueError, match=r"`ts` must be non-decreasing times within \[t0, t_N\] = \[0.0, 6.0\]; got \[nan\]"):
+        sp.moments(plan, [np.nan])
+    for bad in (None, "abc", True):
+        with pytest.raises(ValueError, match=r"`cutoff` must be a number in \(0, 0.5\)"):
+            sp.Replanning(bad)
+    # traced, an unsorted grid reached diffrax ("saveat.ts must be increasing"), and a
+    # cutoff outside (0, 0.5) ran into max_steps
+    with pytest.raises(Exception, match=r"`ts` must be non-decreasing times within \[t0, t_N\]"):
+        jax.block_until_ready(jax.jit(lambda ts: sp.moments(plan, ts).ts_mean)(jnp.array([2.0, 1.0, 5.0])))
+    # (the moments read the cutoff through `checked_cutoff`: checked here alone, which
+    # compiles a tiny program instead of the re-planning moments)
+    with pytest.raises(Exception, match=r"`cutoff` must be in \(0, 0.5\)"):
+        jax.block_until_ready(jax.jit(lambda c: sp.Replanning(c).checked_cutoff())(5.0))
+    assert float(jax.jit(lambda c: sp.Replanning(c).checked_cutoff())(0.25)) == 0.25
