@@ -301,3 +301,26 @@ def test_cli_route_matches_the_builder_and_reports_bad_files(capsys, tmp_path):
     assert "stages[1]: `candidates[0]` must have shape (p,) = (2,)" in capsys.readouterr().err
     assert cli.main(["route", str(bad), "--method", "beam"]) == 2
     assert "`--method beam` needs `--beam-width K`" in capsys.readouterr().err
+
+
+def test_route_arguments_are_checked():
+    route = sp.examples.robot_route()
+    for call, match in [
+        # an index past the last candidate, or a negative one, picked another candidate
+        (lambda: route.stages[0].stage(99), r"`j` must be a candidate index in 0..2; got 99"),
+        (lambda: route.stages[0].stage(-1), r"`j` must be a candidate index in 0..2; got -1"),
+        (lambda: route.successors(0, 99), r"`j` must be a candidate index of stage 0 in 0..2; got 99"),
+        (lambda: route.successors(-1, 0), r"`k` must be a stage index with a next stage in 0..2; got -1"),
+        (lambda: sp.search_route(None), r"`route` must be a stochplan_jax.RouteProblem .*got NoneType"),
+        (lambda: sp.search_route(sp.examples.robot()), r"`route` must be a .*got Problem"),
+        (lambda: sp.sequence_problem(route, [0.5, 0, 0, 0]), r"`sequence\[0\]` must be an integer candidate index; got 0.5"),
+        (lambda: sp.sequence_problem(route, "0000"), r"`sequence` must be a list of candidate indices"),
+        (lambda: sp.sequence_problem(route, None), r"`sequence` must be a list of candidate indices"),
+        (lambda: sp.Exact(rtol=-1.0), r"`rtol` must be a finite number >= 0; got -1.0"),
+        (lambda: sp.Beam(2, rtol=float("nan")), r"`rtol` must be a finite number >= 0; got nan"),
+        (lambda: sp.reselect_route(route, None, jax.random.key(0), n_paths=100, dt=0.1), r"`result` must be the RouteResult"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            call()
+    # numpy integers stay indices
+    assert route.successors(np.int64(0), np.int64(0)) == route.successors(0, 0)

@@ -26,7 +26,7 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from .._augmented import coefficient_source
 from .._custom_types import on_device
-from .._monte_carlo._checks import check_dt, check_key
+from .._monte_carlo._checks import check_dt, check_key, check_save_paths
 from .._monte_carlo._chunks import block_keys, group
 from .._monte_carlo._devices import host, jitted
 from .._monte_carlo._engine.euler import EulerMaruyama
@@ -41,7 +41,7 @@ from .._monte_carlo._tables import (
     noise_tables,
 )
 from .._ode_options import ODEOptions
-from ._problem import RouteProblem
+from ._problem import RouteProblem, check_route
 from ._search import RouteResult
 from ._sweep import route_options, stage_loop_tables
 
@@ -261,6 +261,12 @@ def reselect_route(
 
     A [`stochplan_jax.RouteMonteCarlo`][].
     """
+    check_route(route)
+    if not isinstance(result, RouteResult):
+        raise ValueError(
+            "`result` must be the RouteResult of `sp.search_route(route)`; got "
+            f"{type(result).__name__}."
+        )
     if len(result.tails) != len(route.stages):
         raise ValueError(
             "`result` must come from a backward search (method `Exact()`, `DP()` or "
@@ -271,7 +277,8 @@ def reselect_route(
     dt = check_dt(dt)
     key = check_key(key)
     engine = EulerMaruyama(normals=normals)
-    save = int(min(max(save_paths, 1), n_paths, BLOCK))
+    # (0 keeps one path, as before: the plots need one)
+    save = max(check_save_paths(save_paths, min(BLOCK, n_paths)), 1)
     options = route_options(solver, stepsize_controller, max_steps)
     tables, rules, _ = _route_tables(route, result, dt, options)
     pair = _Pair(

@@ -8,12 +8,14 @@ $(j_0, \\ldots, j_{N-1})$ turns the route problem into an ordinary stagewise
 $J_0(x_0; j_0, \\ldots, j_{N-1})$ the route search minimises.
 """
 
+import operator
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .._custom_types import ArrayLike, CoefficientLike, Scalar, as_float_array
+from .._custom_types import ArrayLike, CoefficientLike, Scalar, as_float_array, is_concrete
 from .._precision import common_dtype, promoted
 from .._problem import Constraint, Penalty, Problem, Stage, checked_stages
 
@@ -131,7 +133,31 @@ class RouteStage(eqx.Module):
 
         `j` may be traced: the target is gathered, so this vmaps over node choices.
         """
+        if is_concrete(j):
+            j = _index(j, self.n_candidates, "j", "a candidate index")
         return with_target(self.template, self.candidates[j])
+
+
+def check_route(route) -> "RouteProblem":
+    """`route`, if it is a [`RouteProblem`][], else a `ValueError` naming it."""
+    if not isinstance(route, RouteProblem):
+        raise ValueError(
+            "`route` must be a stochplan_jax.RouteProblem (e.g. "
+            f"`sp.examples.robot_route()`); got {type(route).__name__}."
+        )
+    return route
+
+
+def _index(i, count: int, name: str, what: str) -> int:
+    """`i` as an `int` in `0..count - 1` (a negative or too large index would pick another
+    candidate without a word), else a `ValueError` naming `name`."""
+    try:
+        index = None if isinstance(i, bool | np.bool_) else operator.index(i)
+    except TypeError:
+        index = None
+    if index is None or not 0 <= index < count:
+        raise ValueError(f"`{name}` must be {what} in 0..{count - 1}; got {i!r}.")
+    return index
 
 
 def with_target(stage: Stage, alpha: Float[Array, " p"]) -> Stage:
@@ -200,6 +226,8 @@ class RouteProblem(eqx.Module):
 
     def successors(self, k: int, j: int) -> tuple[int, ...]:
         """The candidates of stage `k + 1` that may follow candidate `j` of stage `k`."""
+        k = _index(k, len(self.stages) - 1, "k", "a stage index with a next stage")
+        j = _index(j, self.stages[k].n_candidates, "j", f"a candidate index of stage {k}")
         succ = self.stages[k].successors
         if succ is None:
             return tuple(range(self.stages[k + 1].n_candidates))
@@ -281,7 +309,24 @@ def sequence_problem(route: RouteProblem, sequence) -> Problem:
 
 def check_sequence(route: RouteProblem, sequence) -> tuple[int, ...]:
     """Check that `sequence` is an admissible node sequence of `route`; return it as ints."""
-    seq = tuple(int(j) for j in sequence)
+    check_route(route)
+    try:
+        if isinstance(sequence, str | bytes) or np.ndim(sequence) != 1:
+            raise TypeError
+        items = list(sequence)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"`sequence` must be a list of candidate indices, one per stage; got {sequence!r}."
+        ) from None
+    seq = []
+    for k, j in enumerate(items):
+        try:
+            seq.append(None if isinstance(j, bool | np.bool_) else operator.index(j))
+        except TypeError:
+            seq.append(None)
+        if seq[-1] is None:
+            raise ValueError(f"`sequence[{k}]` must be an integer candidate index; got {j!r}.")
+    seq = tuple(seq)
     if len(seq) != len(route.stages):
         raise ValueError(
             f"`sequence` must have one candidate index per stage ({len(route.stages)}); "

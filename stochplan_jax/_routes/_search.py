@@ -32,7 +32,7 @@ from .._jit import filter_jit
 from .._ode_options import ODEOptions
 from .._problem import Problem
 from .._sweep import solve
-from ._problem import RouteProblem, sequence_batches, with_target
+from ._problem import RouteProblem, check_route, sequence_batches, with_target
 from ._prune import PRUNINGS, node_frame, prune
 from ._sweep import padded_size, route_options, stage_forms
 
@@ -48,11 +48,19 @@ class AbstractRouteMethod(eqx.Module):
     name: eqx.AbstractClassVar[str]
 
 
-def _check_pruning(pruning) -> None:
+def _check_pruning(pruning, rtol) -> None:
     if pruning not in PRUNINGS:
         raise ValueError(
             f"`pruning` must be one of {', '.join(map(repr, PRUNINGS))}; got {pruning!r}."
         )
+    # a negative or NaN tolerance reached scipy's linprog, or pruned without a word
+    if (
+        isinstance(rtol, bool)
+        or not isinstance(rtol, int | float | np.integer | np.floating)
+        or not np.isfinite(rtol)
+        or rtol < 0
+    ):
+        raise ValueError(f"`rtol` must be a finite number >= 0; got {rtol!r}.")
 
 
 class Exact(AbstractRouteMethod):
@@ -74,7 +82,7 @@ class Exact(AbstractRouteMethod):
     name: ClassVar[str] = "exact"
 
     def __check_init__(self):
-        _check_pruning(self.pruning)
+        _check_pruning(self.pruning, self.rtol)
 
 
 class Beam(AbstractRouteMethod):
@@ -100,7 +108,7 @@ class Beam(AbstractRouteMethod):
         w = self.width
         if isinstance(w, bool) or not isinstance(w, (int, np.integer)) or w < 1:
             raise ValueError(f"`width` must be a positive integer for method 'beam'; got {w!r}.")
-        _check_pruning(self.pruning)
+        _check_pruning(self.pruning, self.rtol)
 
 
 class DP(AbstractRouteMethod):
@@ -202,6 +210,7 @@ def search_route(
     A [`stochplan_jax.RouteResult`][]. Among sequences of equal value (to rounding) the
     one found first is returned: ties may be broken differently by different methods.
     """
+    check_route(route)
     if not isinstance(method, AbstractRouteMethod):
         raise ValueError(
             "`method` must be one of `stochplan_jax.Exact()`, `Brute()`, `DP()` or "
