@@ -14,7 +14,14 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, PyTree
 
-from ._custom_types import ArrayLike, as_float_array
+from ._custom_types import ArrayLike, as_float_array, is_concrete
+
+
+def _finite(x, name: str):
+    """`x`, if its concrete values are finite, else a `ValueError` naming `name`."""
+    if is_concrete(x) and not np.all(np.isfinite(np.asarray(x))):
+        raise ValueError(f"`{name}` must be finite; got {np.asarray(x).tolist()}.")
+    return x
 
 
 class AbstractParametrisation(eqx.Module):
@@ -54,7 +61,7 @@ class Positive(AbstractParametrisation):
     floor: Float[Array, ""]
 
     def __init__(self, floor: ArrayLike = 0.0):
-        self.floor = as_float_array(floor, "floor")
+        self.floor = _finite(as_float_array(floor, "floor"), "floor")
 
     def forward(self, u):
         return self.floor + jax.nn.softplus(u)
@@ -79,8 +86,9 @@ class Interval(AbstractParametrisation):
     upper: Float[Array, "..."]
 
     def __init__(self, lower: ArrayLike, upper: ArrayLike):
-        self.lower = as_float_array(lower, "lower")
-        self.upper = as_float_array(upper, "upper")
+        # an infinite bound made the map's scale infinite, and the objective NaN
+        self.lower = _finite(as_float_array(lower, "lower"), "lower")
+        self.upper = _finite(as_float_array(upper, "upper"), "upper")
         if not np.all(np.asarray(self.lower) < np.asarray(self.upper)):
             raise ValueError(
                 f"`Interval` needs lower < upper; got lower = {np.asarray(self.lower)}, "
@@ -111,7 +119,12 @@ class PositiveDefinite(AbstractParametrisation):
     eps: Float[Array, ""]
 
     def __init__(self, eps: ArrayLike = 1e-8):
-        self.eps = as_float_array(eps, "eps")
+        self.eps = _finite(as_float_array(eps, "eps"), "eps")
+        if is_concrete(self.eps) and not np.all(np.asarray(self.eps) > 0):
+            # a negative floor let the map reach matrices that are not positive definite
+            raise ValueError(
+                f"`PositiveDefinite(eps=...)` must be > 0; got {np.asarray(self.eps).tolist()}."
+            )
 
     def forward(self, u):
         L = jnp.tril(u)

@@ -7,6 +7,7 @@ import jax
 import numpy as np
 from jaxtyping import PyTree
 
+from ._custom_types import as_float_array
 from ._jit import filter_jit
 from ._problem import Problem
 
@@ -41,6 +42,12 @@ def study(
 
     `fn`'s output with a leading axis of length `B`.
     """
+    for name, f in (("fn", fn), ("where", where)):
+        if not callable(f):
+            raise ValueError(
+                f"`{name}` must be a function (`where`: problem -> the leaves to vary, "
+                f"`fn`: problem -> a result); got {f!r}."
+            )
     old = where(problem)
     if jax.tree_util.tree_structure(old) != jax.tree_util.tree_structure(values):
         raise ValueError(
@@ -62,7 +69,14 @@ def study(
         raise ValueError(
             f"the leaves of `values` must share one batch length; got {sorted(sizes)}."
         )
-    if batch_size is not None and not (isinstance(batch_size, int) and batch_size >= 1):
+    if sizes == {0}:
+        raise ValueError("`values` must hold at least one variant; got a batch length of 0.")
+    # real numbers only, integers as floats (an integer leaf failed inside numpy, a
+    # string one inside equinox, and a complex one gave a complex value)
+    values = jax.tree_util.tree_map(lambda v: as_float_array(v, "values"), values)
+    if batch_size is not None and (
+        isinstance(batch_size, bool) or not (isinstance(batch_size, int) and batch_size >= 1)
+    ):
         raise ValueError(f"`batch_size` must be a positive integer or None; got {batch_size!r}.")
     return _study(fn, problem, where, values, batch_size)
 

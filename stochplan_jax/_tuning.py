@@ -107,8 +107,15 @@ def tune(
             "`optimizer` must be an optax GradientTransformation (e.g. `optax.adam(1e-2)`); "
             f"got {type(optimizer).__name__}."
         )
-    if not (isinstance(steps, (int, np.integer)) and steps >= 0):
+    if isinstance(steps, bool) or not (isinstance(steps, (int, np.integer)) and steps >= 0):
         raise ValueError(f"`steps` must be an integer >= 0; got {steps!r}.")
+    if gtol is not None and (
+        isinstance(gtol, bool)
+        or not isinstance(gtol, int | float | np.integer | np.floating)
+        or not np.isfinite(gtol)
+        or gtol < 0
+    ):
+        raise ValueError(f"`gtol` must be None or a finite number >= 0; got {gtol!r}.")
     start = where(problem)
     maps = broadcast_parametrisations(parametrisation, start, "parametrisation")
     spec = _Spec(where, jax.tree_util.tree_structure(start), tuple(maps))

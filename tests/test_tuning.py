@@ -208,3 +208,26 @@ def test_study_equals_a_loop_and_refuses_bad_values(robot):
         sp.study(_value, robot, where=where, values=ws)
     with pytest.raises(ValueError, match="one batch length"):
         sp.study(_value, robot, where=where, values=(ws, alphas[:3]))
+
+
+def test_tuning_and_study_arguments_are_checked(robot):
+    where = lambda q: q.stages[0].penalty.weight  # noqa: E731
+    value = lambda q: sp.solve(q, dense=False).value  # noqa: E731
+    for call, match in [
+        (lambda: sp.tune(robot, value, where=where, steps=True), r"`steps` must be an integer >= 0; got True"),
+        # a NaN or negative gtol never stopped, an array one failed inside numpy
+        (lambda: sp.tune(robot, value, where=where, gtol=np.nan), r"`gtol` must be None or a finite number >= 0; got nan"),
+        (lambda: sp.tune(robot, value, where=where, gtol="abc"), r"`gtol` must be None or a finite number"),
+        # a negative floor let the map leave the positive definite matrices
+        (lambda: sp.PositiveDefinite(-1.0), r"`PositiveDefinite\(eps=...\)` must be > 0; got -1.0"),
+        (lambda: sp.Positive(np.nan), r"`floor` must be finite; got nan"),
+        (lambda: sp.Interval(0.0, np.inf), r"`upper` must be finite; got inf"),
+        (lambda: sp.study(value, robot, where=where, values=np.array(["a", "b"])), r"`values` must be an array of real numbers"),
+        (lambda: sp.study(value, robot, where=where, values=np.ones(2) + 1j), r"`values` must be real"),
+        (lambda: sp.study(value, robot, where=where, values=np.zeros(0)), r"`values` must hold at least one variant"),
+        (lambda: sp.study(value, robot, where="x0", values=np.ones(2)), r"`where` must be a function"),
+        (lambda: sp.study("solve", robot, where=where, values=np.ones(2)), r"`fn` must be a function"),
+        (lambda: sp.study(value, robot, where=where, values=np.ones(2), batch_size=True), r"`batch_size` must be a positive integer"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            call()
