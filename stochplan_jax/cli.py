@@ -136,6 +136,14 @@ def _solve_command(args) -> int:
     _check_outputs(args)
     if args.antithetic and args.paths is None:
         raise ValueError("`--antithetic` pairs Monte Carlo paths: give `--paths` too.")
+    if args.paths is None:
+        # without --paths these were ignored without a word, even --dt -3
+        for dest, flag in _MONTE_CARLO_OPTIONS.items():
+            if getattr(args, dest) != _SOLVE_DEFAULTS[dest]:
+                raise ValueError(
+                    f"`{flag}` sets the Monte Carlo run, which `--paths` starts: give "
+                    f"`--paths` too, or leave `{flag}` out."
+                )
     name, problem, labels = _problem_arg(args.file)
     if args.paths is not None:
         _plan_monte_carlo(problem, args)
@@ -245,6 +253,27 @@ def _plan_monte_carlo(problem, args) -> None:
             f"{_duration(seconds)} of work); pass `--force` to run it anyway."
         )
 
+
+# the options of `stochplan solve` that only a Monte Carlo run (`--paths`) reads, and
+# their defaults
+_MONTE_CARLO_OPTIONS = {
+    "dt": "--dt",
+    "seed": "--seed",
+    "chunk": "--chunk",
+    "normals": "--normals",
+    "checkpoint": "--checkpoint",
+    "restart": "--restart",
+    "force": "--force",
+}
+_SOLVE_DEFAULTS = {
+    "dt": 1e-3,
+    "seed": 0,
+    "chunk": None,
+    "normals": "float32",
+    "checkpoint": None,
+    "restart": False,
+    "force": False,
+}
 
 _FLAGS = {"n_paths": "--paths", "dt": "--dt", "chunk": "--chunk", "antithetic": "--antithetic"}
 
@@ -618,8 +647,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     mc = p_solve.add_argument_group("Monte Carlo (optional)")
     mc.add_argument("--paths", type=_count, default=None, help="simulate this many paths")
-    mc.add_argument("--dt", type=float, default=1e-3, help="nominal step size (default 1e-3)")
-    mc.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
+    mc.add_argument(
+        "--dt", type=float, default=_SOLVE_DEFAULTS["dt"], help="nominal step size (default 1e-3)"
+    )
+    mc.add_argument(
+        "--seed", type=_seed, default=_SOLVE_DEFAULTS["seed"], help="random seed (default 0)"
+    )
     mc.add_argument("--chunk", type=_count, default=None, help="paths per chunk (memory bound)")
     mc.add_argument("--antithetic", action="store_true", help="use antithetic pairs")
     _add_normals(mc)

@@ -277,6 +277,11 @@ def test_cli_errors_name_the_flags(capsys, tmp_path):
     assert rc == 2 and "`--paths` must be an integer >= 2; got 1" in err
     rc, _, err = _cli(capsys, "solve", ROBOT, "--antithetic")
     assert rc == 2 and "`--antithetic` pairs Monte Carlo paths: give `--paths` too." in err
+    # the other Monte Carlo options were ignored without `--paths`, even `--dt -3`
+    for argv in (["--dt", -3], ["--chunk", 10], ["--checkpoint", tmp_path / "c.npz"], ["--restart"]):
+        rc, _, err = _cli(capsys, "solve", ROBOT, *argv)
+        flag = argv[0]
+        assert rc == 2 and f"`{flag}` sets the Monte Carlo run, which `--paths` starts" in err
 
 
 def test_a_step_too_small_to_count_is_refused(robot_plan):
