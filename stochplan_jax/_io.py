@@ -43,8 +43,8 @@ def read_problem_file(path: str | os.PathLike) -> tuple[str, Problem]:
 def read_problem(path: str | os.PathLike) -> tuple[str, Problem, dict]:
     """`(name, problem, labels)`: `labels` holds the file's optional `state_names` and
     `control_names` (lists of strings, or None), which tables, JSON and figures use."""
-    path = Path(path)
-    return labelled_problem_from_dict(read_data_file(path, "Problem"), default_name=path.stem)
+    data = read_data_file(path, "Problem")
+    return labelled_problem_from_dict(data, default_name=Path(path).stem)
 
 
 def read_data_file(path: Path, kind: str) -> Any:
@@ -59,6 +59,11 @@ def read_data_file(path: Path, kind: str) -> Any:
 
     The parsed data.
     """
+    if not isinstance(path, str | os.PathLike):
+        raise ValueError(
+            f"`path` must be the {kind} file's path (a str or pathlib.Path); got {path!r}."
+        )
+    path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{kind} file `{path}` does not exist (or is not a file).")
     try:

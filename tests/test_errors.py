@@ -652,3 +652,24 @@ def test_moments_grid_and_cutoff_are_checked_now_and_at_run_time(robot_plan):
     with pytest.raises(Exception, match=r"`cutoff` must be in \(0, 0.5\)"):
         jax.block_until_ready(jax.jit(lambda c: sp.Replanning(c).checked_cutoff())(5.0))
     assert float(jax.jit(lambda c: sp.Replanning(c).checked_cutoff())(0.25)) == 0.25
+
+
+def test_file_paths_and_path_functionals_are_checked(robot_plan):
+    import jax
+
+    plan, _ = robot_plan
+    for call, match in [
+        # pathlib's own TypeError ("expected str, bytes or os.PathLike object") before
+        (lambda: sp.load_problem(None), r"`path` must be the Problem file's path .*got None"),
+        (lambda: sp.read_route_file(5), r"`path` must be the Route file's path .*got 5"),
+        # accepted, then "'int' object is not callable" inside the run
+        (lambda: sp.Terminal(5), r"`Terminal\(fn\)` needs a function .*got 5 \(int\)"),
+        (
+            lambda: sp.monte_carlo(
+                plan, jax.random.key(0), n_paths=8, dt=0.5, functionals={1: sp.Terminal(lambda t, x: x[0])}
+            ),
+            r"`functionals` must be keyed by non-empty names \(str\); got the key 1",
+        ),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            call()

@@ -118,6 +118,10 @@ def check_functionals(functionals) -> tuple[tuple[str, AbstractPathFunctional], 
             f"got {type(functionals).__name__}."
         )
     for name, f in functionals.items():
+        if not isinstance(name, str) or not name:
+            raise ValueError(
+                f"`functionals` must be keyed by non-empty names (str); got the key {name!r}."
+            )
         if not isinstance(f, AbstractPathFunctional):
             raise ValueError(
                 f"`functionals[{name!r}]` must be a path functional (e.g. "

@@ -22,6 +22,14 @@ class AbstractPathFunctional(eqx.Module):
     Subclasses define `init`, `step` and `value`; each acts on a single path.
     """
 
+    def __check_init__(self):
+        fn = getattr(self, "fn", callable)  # the library's functionals wrap a user's `fn`
+        if not callable(fn):
+            raise ValueError(
+                f"`{type(self).__name__}(fn)` needs a function of one path's values "
+                f"(see its docstring); got {fn!r} ({type(fn).__name__})."
+            )
+
     @abc.abstractmethod
     def init(self, t: Scalar, x: Float[Array, " n"]) -> PyTree:
         """The state at the initial time `t` and state `x`."""

@@ -37,8 +37,8 @@ def read_route_file(path: str | os.PathLike):
 
     `(name, route)` with `route` a [`stochplan_jax.RouteProblem`][].
     """
-    path = Path(path)
-    return route_from_dict(read_data_file(path, "Route"), default_name=path.stem)
+    data = read_data_file(path, "Route")
+    return route_from_dict(data, default_name=Path(path).stem)
 
 
 def route_from_dict(data: dict, default_name: str = "route"):
