@@ -63,37 +63,41 @@ class ODEOptions(eqx.Module):
 
     def __check_init__(self):
         # every entry point that takes these as keyword arguments builds its options
-        # here, so each argument is named as the caller passed it
-        for name, kind, example in (
-            ("solver", dfx.AbstractSolver, "`diffrax.Dopri8()`"),
-            (
-                "stepsize_controller",
-                dfx.AbstractStepSizeController,
-                "`diffrax.PIDController(rtol=1e-12, atol=1e-12)`",
-            ),
-            ("adjoint", dfx.AbstractAdjoint, "`diffrax.RecursiveCheckpointAdjoint()`"),
-        ):
-            value = getattr(self, name)
+        # here, so each argument is named as the caller passed it (read from the
+        # instance's dict: an equinox attribute access costs about a microsecond)
+        fields = vars(self)
+        for name, kind, example in _KINDS:
+            value = fields[name]
             if not isinstance(value, kind):
                 raise ValueError(
                     f"`{name}` must be a diffrax {kind.__name__.removeprefix('Abstract')}, "
                     f"e.g. {example}; got {_shown(value)}."
                 )
         for name in ("max_steps", "dense_steps"):
-            value = getattr(self, name)
+            value = fields[name]
             if value is not None and not _is_positive_int(value):
                 raise ValueError(
                     f"`{name}` must be a positive integer or None; got {_shown(value)}."
                 )
         for name in ("dense", "throw"):
-            value = getattr(self, name)
-            if not isinstance(value, bool):
-                raise ValueError(f"`{name}` must be True or False; got {_shown(value)}.")
-        if self.dt0 is not None and not _is_step(self.dt0):
+            if type(fields[name]) is not bool:
+                raise ValueError(f"`{name}` must be True or False; got {_shown(fields[name])}.")
+        if fields["dt0"] is not None and not _is_step(fields["dt0"]):
             raise ValueError(
                 "`dt0` must be None or a nonzero finite real number (the first step's "
-                f"magnitude, in t); got {_shown(self.dt0)}."
+                f"magnitude, in t); got {_shown(fields['dt0'])}."
             )
+
+
+_KINDS = (
+    ("solver", dfx.AbstractSolver, "`diffrax.Dopri8()`"),
+    (
+        "stepsize_controller",
+        dfx.AbstractStepSizeController,
+        "`diffrax.PIDController(rtol=1e-12, atol=1e-12)`",
+    ),
+    ("adjoint", dfx.AbstractAdjoint, "`diffrax.RecursiveCheckpointAdjoint()`"),
+)
 
 
 def _shown(value) -> str:
