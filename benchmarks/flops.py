@@ -16,6 +16,17 @@ Three workloads, each timed as the median of repeated calls after compilation:
   lock-step until its slowest variant is done;
 - one solve of `random_problem(50, 2)` from `benchmarks/solve.py` (n = 50).
 
+Beside them, in the same run, the rate each of issue 16's two arithmetic targets needs
+and the rate XLA:CPU reaches on that target's kernel alone (`ceilings`):
+
+- n = 50 at 6x scipy DOP853 (timed here on the same problem, `tests/reference.py`):
+  the solve's flops in a sixth of scipy's time, against a chain of 51 x 51 float64
+  products in one jitted loop (the augmented `P` is 51 x 51; nothing else in the loop);
+- the study at 0.1 ms per variant: its useful flops in 0.1 ms per variant, against
+  chained 5 x 5 products of `--variants` matrices each, as the library writes them
+  (`_small_products.matmul` under `vmap`), as a batched `einsum`, and written out with
+  the batch as the minor axis.
+
     python benchmarks/flops.py [--variants 1000] [--repeats 7]
 
 It reads the library's internals (`_sweep._riccati_rhs`, the packed state), so it may
@@ -26,7 +37,9 @@ import argparse
 import functools
 import platform
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import jax
 
@@ -40,7 +53,11 @@ from solve import random_problem  # noqa: E402
 import stochplan_jax as sp  # noqa: E402
 from stochplan_jax import _sweep  # noqa: E402
 from stochplan_jax._augmented import coefficient_source  # noqa: E402
+from stochplan_jax._small_products import matmul  # noqa: E402
 from stochplan_jax._solution import pack_riccati  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from reference import reference_solve  # noqa: E402
 
 
 def median_time(fn, repeats: int) -> float:
@@ -148,6 +165,61 @@ def study_row(problem: sp.Problem, variants: int, repeats: int) -> dict:
     )
 
 
+def chained_products(n: int, batch: int | None, form: str, links: int, repeats: int) -> float:
+    """GFlop/s of `links` dependent products `x <- 0.5 (x @ b) + a` in one jitted loop,
+    of `n x n` float64 matrices, or of `batch` of them at once; best of `repeats`."""
+    rng = np.random.default_rng(1)
+    shape = (n, n) if batch is None else (batch, n, n)
+    a, b = 0.1 * rng.random(shape), 0.1 * rng.random(shape)
+    if form == "batch minor":  # (n, n, batch): the products' inner loops run over the batch
+        a, b = (np.ascontiguousarray(np.moveaxis(x, 0, -1)) for x in (a, b))
+
+    def product(x, y):
+        if form == "dot":
+            return x @ y
+        if form == "written out (the library's)":
+            return jax.vmap(matmul)(x, y)
+        if form == "einsum":
+            return jnp.einsum("bij,bjk->bik", x, y)
+        out = x[:, :1] * y[:1]  # batch minor, written out
+        for k in range(1, n):
+            out = out + x[:, k : k + 1] * y[k : k + 1]
+        return out
+
+    @jax.jit
+    def chain(a, b):
+        return jax.lax.fori_loop(0, links, lambda i, x: 0.5 * product(x, b) + a, a)
+
+    jax.block_until_ready(chain(a, b))
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(chain(a, b))
+        best = min(best, time.perf_counter() - t)
+    return 2 * n**3 * (batch or 1) * links / best / 1e9
+
+
+def ceilings(n50: dict, study: dict, variants: int, repeats: int) -> None:
+    """Print what issue 16's n = 50 and study targets need beside their kernels' rates."""
+    problem = random_problem(50, 2)
+    scipy_time = median_time(
+        lambda: reference_solve(problem, method="DOP853", rtol=1e-12, atol=1e-12), repeats
+    )
+    need_n50 = n50["flops"] / (scipy_time / 6) / 1e9
+    need_study = study["useful"] * study["per_variant"] / 1e-4
+    print(
+        f"\n| target | needs (GFlop/s) | kernel alone | kernel GFlop/s |\n|---|---|---|---|\n"
+        f"| n = 50 at 6x scipy DOP853 ({scipy_time * 1e3:.1f} ms here) | {need_n50:.1f} | "
+        f"51 x 51 products, chained | {chained_products(51, None, 'dot', 2000, repeats):.1f} |"
+    )
+    for form in ("written out (the library's)", "einsum", "batch minor"):
+        rate = chained_products(5, variants, form, 2000, repeats)
+        print(
+            f"| study at 0.1 ms per variant | {need_study:.1f} | {variants} x (5 x 5) "
+            f"products, chained, {form} | {rate:.1f} |"
+        )
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--variants", type=int, default=1000)
@@ -182,6 +254,7 @@ def main():
         f"{s['steps_mean']:.1f}; {s['steps_max']} | {s['useful']:.2f} | {s['executed']:.2f} | "
         f"{s['executed'] / best:.1%} |"
     )
+    ceilings(rows[1], s, args.variants, args.repeats)
 
 
 if __name__ == "__main__":

@@ -5,7 +5,8 @@ For the robot and the (rescaled) investment problems:
 1. the gradient of J_0 with respect to every waypoint weight and waypoint (alpha, beta)
    by reverse mode (RecursiveCheckpointAdjoint and BacksolveAdjoint), as a multiple of
    one value evaluation (target <= 5x), and with diffrax's own checkpoint schedule
-   (`checkpoints=90`, which the library's default replaces with one per step);
+   (`checkpoints=90`, which the library's default replaces with one per step), and by
+   DirectAdjoint and forward mode (`jax.jacfwd` with `ForwardMode`);
 2. central finite differences over the same p scalars (2p solves, a loop of jitted
    solves, and the same 2p solves vmapped), as the baseline: the speedup of reverse mode;
 3. 1000 variants of the problem (w_1 on a grid) solved by one `sp.study` call vs a Python
@@ -72,6 +73,22 @@ def gradient_rows(name, problem, repeats):
     # diffrax's own number of checkpoints for max_steps = 4096 (about sqrt(2 max_steps)),
     # given explicitly: the library's default gives one per step where that fits
     g_sw = jax.jit(jax.grad(lambda x: value(x, dfx.RecursiveCheckpointAdjoint(checkpoints=90))))
+    # the other ways diffrax differentiates a solve: a bounded loop that stores every
+    # step (DirectAdjoint; its buffers are sized by max_steps, here 512), and forward
+    # mode, one tangent per tuned scalar
+    g_direct = jax.jit(
+        jax.grad(
+            lambda x: (
+                sp.solve(
+                    eqx.tree_at(tuned_leaves, problem, unravel(x)),
+                    adjoint=dfx.DirectAdjoint(),
+                    dense=False,
+                    max_steps=512,
+                ).value
+            )
+        )
+    )
+    g_fwd = jax.jit(jax.jacfwd(lambda x: value(x, dfx.ForwardMode())))
     eye = jnp.eye(p)
     h = 1e-6 * max(1.0, float(jnp.max(jnp.abs(flat0))))
     fd_batch = jax.jit(jax.vmap(value))
@@ -88,6 +105,8 @@ def gradient_rows(name, problem, repeats):
             ("grad_rc", lambda: g_rc(flat0)),
             ("grad_bs", lambda: g_bs(flat0)),
             ("grad_rc_90", lambda: g_sw(flat0)),
+            ("grad_direct", lambda: g_direct(flat0)),
+            ("jacfwd", lambda: g_fwd(flat0)),
             ("fd_vmap", lambda: fd_batch(shifts)),
         ]
     }
@@ -95,6 +114,8 @@ def gradient_rows(name, problem, repeats):
     t_rc = _median_time(lambda: g_rc(flat0), repeats)
     t_bs = _median_time(lambda: g_bs(flat0), repeats)
     t_sw = _median_time(lambda: g_sw(flat0), repeats)
+    t_direct = _median_time(lambda: g_direct(flat0), repeats)
+    t_fwd = _median_time(lambda: g_fwd(flat0), repeats)
     t_fd = _median_time(fd_loop, repeats)
     t_fdv = _median_time(lambda: fd_batch(shifts), repeats)
     vals = fd_batch(shifts)
@@ -113,15 +134,27 @@ def gradient_rows(name, problem, repeats):
         f"| grad, RecursiveCheckpointAdjoint(checkpoints=90), diffrax's schedule | "
         f"{t_sw * 1e3:.2f} ms | {t_sw / t_value:.2f}x |"
     )
+    print(
+        f"| grad, DirectAdjoint (max_steps=512) | {t_direct * 1e3:.2f} ms | "
+        f"{t_direct / t_value:.2f}x |"
+    )
+    print(
+        f"| jax.jacfwd, ForwardMode ({p} tangents) | {t_fwd * 1e3:.2f} ms | "
+        f"{t_fwd / t_value:.2f}x |"
+    )
     print(f"| central FD, loop of {2 * p} solves | {t_fd * 1e3:.2f} ms | {t_fd / t_value:.1f}x |")
     print(f"| central FD, {2 * p} solves vmapped | {t_fdv * 1e3:.2f} ms | {t_fdv / t_value:.1f}x |")
     print(
         f"speedup of reverse mode over FD: {t_fd / t_rc:.1f}x (loop), {t_fdv / t_rc:.1f}x (vmapped)"
     )
     schedule = float(jnp.max(jnp.abs(g_sw(flat0) - g)))
+    others = max(
+        float(jnp.max(jnp.abs(g_direct(flat0) - g))), float(jnp.max(jnp.abs(g_fwd(flat0) - g)))
+    ) / float(jnp.max(jnp.abs(g)))
     print(
         f"max |FD - grad| / max |grad| = {err:.1e}; backsolve vs recursive: {agree:.1e}; "
-        f"max |diffrax's schedule - default| = {schedule:.1e}"
+        f"max |diffrax's schedule - default| = {schedule:.1e}; DirectAdjoint and forward "
+        f"mode vs default: {others:.1e}"
     )
 
 
