@@ -31,6 +31,29 @@ def is_concrete(x: Any) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
+def real_array(x: ArrayLike, name: str) -> Array:
+    """`x` as a JAX array of real numbers, or a `ValueError` naming `name`.
+
+    Checked as [`as_float_array`][] checks, but an integer or bool `x` is returned as
+    `jnp.asarray` gives it (a Python int stays weakly typed), so that it promotes with
+    the problem's float32 or float64 values as it did before it was checked.
+
+    **Arguments:**
+
+    - `x`: a number, nested list, numpy or JAX array.
+    - `name`: the argument's name, used in the error message.
+
+    **Returns:**
+
+    A JAX array of a real dtype.
+    """
+    arr = as_float_array(x, name)
+    if isinstance(x, jax.core.Tracer) or isinstance(x, float):
+        return arr
+    kind = np.asarray(x).dtype.kind if not isinstance(x, jax.Array) else x.dtype.kind
+    return jnp.asarray(x) if kind in "biu" else arr
+
+
 def as_float_array(x: ArrayLike, name: str) -> Float[Array, "..."]:
     """Convert `x` to a floating JAX array, or raise a `ValueError` naming `name`.
 

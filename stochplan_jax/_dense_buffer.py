@@ -73,7 +73,10 @@ def _key(problem, options: dict, formulation: str):
     """
     leaves, treedef = jax.tree_util.tree_flatten((problem, options))
     shapes = tuple((getattr(x, "shape", ()), getattr(x, "dtype", type(x))) for x in leaves)
-    key = (treedef, shapes, formulation)
+    # the options' Python values, which the dict's leaves give only as types (static
+    # fields of the built options, they choose the program)
+    static = tuple(options[name] for name in ("max_steps", "dense", "throw"))
+    key = (treedef, shapes, static, formulation)
     try:
         hash(key)
     except TypeError:  # a static field that cannot be hashed: nothing is remembered

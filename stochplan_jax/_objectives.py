@@ -13,7 +13,7 @@ import numpy as np
 from jax.scipy.special import ndtr
 from jaxtyping import Array, Float
 
-from ._custom_types import ArrayLike, Scalar, as_float_array, is_concrete
+from ._custom_types import ArrayLike, Scalar, is_concrete, real_array
 from ._moments import Moments
 
 
@@ -44,21 +44,21 @@ def _waypoint(mom: Moments, k):
 
 
 def _vector(x, size: int, name: str) -> Float[Array, " size"]:
-    x = as_float_array(x, name)
+    x = real_array(x, name)
     if x.shape != (size,):
         raise ValueError(f"`{name}` must have shape ({size},); got {x.shape}.")
     return x
 
 
 def _output_matrix(C, n: int, name: str = "C") -> Float[Array, "p n"]:
-    C = as_float_array(C, name)
+    C = real_array(C, name)
     if C.ndim != 2 or C.shape[1] != n:
         raise ValueError(f"`{name}` must have shape (p, {n}); got {C.shape}.")
     return C
 
 
 def _scalar(x, name: str, positive: bool = False) -> Scalar:
-    x = as_float_array(x, name)
+    x = real_array(x, name)
     if x.shape != ():
         raise ValueError(f"`{name}` must be a scalar; got shape {x.shape}.")
     if is_concrete(x):

@@ -105,9 +105,9 @@ class Replanning(AbstractPolicy):
         except (TypeError, ValueError):
             value = None
         if value is None or not (value.shape == () and 0.0 < value < 0.5):
-            raise ValueError(f"`cutoff` must be a number in (0, 0.5); got {self.cutoff!r}.")
+            raise ValueError(f"`cutoff` must be in (0, 0.5); got {self.cutoff!r}.")
 
-    def checked_cutoff(self) -> Scalar:
+    def checked_cutoff(self) -> float | Scalar:
         """The cutoff, checked at run time if it is traced (`eqx.error_if`)."""
         c = self.cutoff
         if not isinstance(c, jax.core.Tracer):

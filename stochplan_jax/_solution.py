@@ -11,7 +11,7 @@ from jaxtyping import Array, Float, Int
 
 from ._augmented import coefficients, hat
 from ._checks import concrete_numpy
-from ._custom_types import ArrayLike, Scalar, as_float_array, is_concrete
+from ._custom_types import ArrayLike, Scalar, is_concrete, real_array
 from ._problem import Problem
 
 
@@ -113,7 +113,7 @@ class StageSolution(eqx.Module):
 
     def _at(self, t: ArrayLike):
         """[`_dense`][] at a time checked to lie in the stage."""
-        check_dense(self)
+        check_dense(self)  # first: a plan without a dense solution says so, whatever `t`
         return self._dense(checked_time(t, self.t0, self.t1, "the stage"))
 
     def Phat(self, t: ArrayLike) -> Float[Array, "n1 n1"]:
@@ -177,7 +177,7 @@ def checked_time(t: ArrayLike, t0, t1, where: str) -> Scalar:
 
     `t` as a floating scalar array.
     """
-    t = as_float_array(t, "t")
+    t = real_array(t, "t")
     if t.shape != ():
         raise ValueError(
             f"`t` must be a scalar time; got shape {t.shape} (evaluate a grid with `jax.vmap`)."
@@ -196,7 +196,7 @@ def checked_time(t: ArrayLike, t0, t1, where: str) -> Scalar:
 def checked_vector(x: ArrayLike, size: int, name: str, what: str) -> Float[Array, " size"]:
     """`x` as a finite real vector of shape `(size,)`, or an error naming `name`; a
     traced `x` is checked for finiteness at run time (`eqx.error_if`)."""
-    x = as_float_array(x, name)
+    x = real_array(x, name)
     if x.shape != (size,):
         raise ValueError(f"`{name}` must be {what} of shape ({size},); got {x.shape}.")
     if is_concrete(x):

@@ -291,6 +291,11 @@ def test_plan_method_argument_errors(robot):
     with pytest.raises(ValueError, match=r"`lam` must be the multiplier on stage 0 of shape \(1,\); got \(2,\)"):
         plan.control(0, 1.0, robot.x0, np.zeros(2))
     assert float(plan.cost_to_go(np.int64(0), robot.x0)) == pytest.approx(float(plan.value))
+
+
+# (not in the strict step: there its type checker refuses some of these kinds first)
+def test_plan_method_arguments_of_the_wrong_kind_or_value(robot_plan):
+    plan, _ = robot_plan
     # each of these returned NaN, a complex number, another stage's value, or a bare
     # error from inside JAX or numpy
     x = np.zeros(4)
@@ -553,7 +558,7 @@ def test_an_asymmetric_weight_set_with_tree_at_counts_as_its_symmetric_part(robo
     assert asymmetric == pytest.approx(symmetric, rel=1e-13)
 
 
-@pytest.mark.strict
+# (not in the strict step: there its type checker refuses these kinds first)
 @pytest.mark.parametrize(
     "kw,match",
     [
@@ -579,7 +584,6 @@ def test_ode_arguments_of_solve_are_checked(robot, kw, match):
         sp.solve(robot, **kw)
 
 
-@pytest.mark.strict
 def test_ode_arguments_are_checked_by_moments_and_route_search_and_under_jit(robot, robot_plan):
     import jax
 
@@ -641,7 +645,7 @@ def test_moments_grid_and_cutoff_are_checked_now_and_at_run_time(robot_plan):
     with pytest.raises(ValueError, match=r"`ts` must be non-decreasing times within \[t0, t_N\] = \[0.0, 6.0\]; got \[nan\]"):
         sp.moments(plan, [np.nan])
     for bad in (None, "abc", True):
-        with pytest.raises(ValueError, match=r"`cutoff` must be a number in \(0, 0.5\)"):
+        with pytest.raises(ValueError, match=r"`cutoff` must be in \(0, 0.5\); got "):
             sp.Replanning(bad)
     # traced, an unsorted grid reached diffrax ("saveat.ts must be increasing"), and a
     # cutoff outside (0, 0.5) ran into max_steps

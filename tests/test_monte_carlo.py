@@ -474,6 +474,14 @@ def test_bad_input_is_refused_before_work(robot_plan, kwargs, match):
         sp.monte_carlo(plan, jax.random.key(0), **args)
 
 
+def test_save_paths_takes_any_integer_index():
+    from stochplan_jax._monte_carlo._checks import check_save_paths
+
+    # a 0-d numpy or JAX integer was accepted (by int()) before the check, and still is
+    assert check_save_paths(np.array(3), 10) == check_save_paths(jnp.array(3), 10) == 3
+    assert check_save_paths(np.int64(0), 10) == 0
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [

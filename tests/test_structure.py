@@ -173,6 +173,11 @@ def test_float32_problems_stay_float32_and_mixed_ones_promote():
     assert float(mom.expected_cost) == pytest.approx(ref["value"], rel=5e-5)
     with pytest.raises(ValueError, match=r"`stepsize_controller` asks for rtol = 1e-12, below what float32"):
         sp.moments(plan)
+    # integer arguments promote with the float32 plan, as before they were checked
+    x = [0] * p32.n
+    assert plan.cost_to_go(0, x).dtype == np.float32
+    assert plan.gains(0, 0)[0].dtype == plan.stages[0].P(0).dtype == np.float32
+    assert sp.gaussian_tail(mom, 1, [1] + [0] * (p32.n - 1), 0).dtype == np.float32
 
     edited = eqx.tree_at(lambda p: p.stages[3].constraint.alpha, p32, np.ones(1))
     with pytest.raises(ValueError, match=r"`problem.stages\[3\].constraint.alpha` has dtype float64, but the problem's other arrays are float32"):
@@ -354,3 +359,25 @@ def test_small_products_equal_numpy():
         G, P = rng.normal(size=(k, n, d)), rng.normal(size=(n, n))
         want = np.einsum("kac,ab,lbc->kl", G, P, G)
         np.testing.assert_allclose(congruence_sum(jnp.asarray(G), jnp.asarray(P)), want, rtol=1e-12)
+
+
+def test_the_remembered_buffer_length_is_keyed_on_the_options_values(robot):
+    from stochplan_jax import _dense_buffer
+    from stochplan_jax._ode_options import ODEOptions
+
+    base = ODEOptions()
+    options = dict(
+        solver=base.solver,
+        stepsize_controller=base.stepsize_controller,
+        adjoint=base.adjoint,
+        dt0=None,
+        max_steps=4096,
+        dense=True,
+        throw=True,
+    )
+    key = _dense_buffer._key(robot, options, "stagewise")
+    assert key == _dense_buffer._key(robot, dict(options), "stagewise")
+    # as plain dict entries, max_steps and throw reached the key as their types only
+    for change in (dict(max_steps=100), dict(throw=False)):
+        assert _dense_buffer._key(robot, options | change, "stagewise") != key
+    assert _dense_buffer._key(robot, options, "precommitted") != key

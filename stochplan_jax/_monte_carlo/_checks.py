@@ -1,6 +1,7 @@
 """The checks of `monte_carlo`'s arguments, made before any work starts."""
 
 import math
+import operator
 import os
 
 import jax
@@ -40,14 +41,15 @@ def check_flag(value, name: str) -> bool:
 
 
 def check_save_paths(value, most: int) -> int:
-    """`save_paths` as an `int` in `0..most`."""
-    if (
-        isinstance(value, bool | np.bool_)
-        or not isinstance(value, int | np.integer)
-        or not 0 <= value <= most
-    ):
+    """`save_paths` as an `int` in `0..most` (anything `operator.index` takes but a
+    bool: a numpy or 0-d JAX integer too)."""
+    try:
+        count = None if isinstance(value, bool | np.bool_) else operator.index(value)
+    except TypeError:
+        count = None
+    if count is None or not 0 <= count <= most:
         raise ValueError(f"`save_paths` must be an integer from 0 to {most}; got {value!r}.")
-    return int(value)
+    return count
 
 
 def check_devices(devices) -> list | None:

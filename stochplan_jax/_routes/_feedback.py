@@ -277,8 +277,9 @@ def reselect_route(
     dt = check_dt(dt)
     key = check_key(key)
     engine = EulerMaruyama(normals=normals)
-    # (0 keeps one path, as before: the plots need one)
-    save = max(check_save_paths(save_paths, min(BLOCK, n_paths)), 1)
+    # at most a block; more than the run's paths, or 0, is clamped as before (the
+    # default of 20 with a shorter run keeps them all; the plots need one)
+    save = max(min(check_save_paths(save_paths, BLOCK), n_paths), 1)
     options = route_options(solver, stepsize_controller, max_steps)
     tables, rules, _ = _route_tables(route, result, dt, options)
     pair = _Pair(

@@ -302,7 +302,7 @@ def sequence_problem(route: RouteProblem, sequence) -> Problem:
     The [`stochplan_jax.Problem`][] whose stage $k$ constrains
     $E\\{C_k X(t_{k+1}) \\mid X(t_k)\\} = \\alpha_{k, j_k}$.
     """
-    check_sequence(route, sequence)
+    sequence = check_sequence(route, sequence)
     stages = tuple(s.stage(j) for s, j in zip(route.stages, sequence, strict=True))
     return Problem(route.x0, route.t0, stages)
 
@@ -311,9 +311,9 @@ def check_sequence(route: RouteProblem, sequence) -> tuple[int, ...]:
     """Check that `sequence` is an admissible node sequence of `route`; return it as ints."""
     check_route(route)
     try:
-        if isinstance(sequence, str | bytes) or np.ndim(sequence) != 1:
+        if isinstance(sequence, str | bytes) or getattr(sequence, "ndim", 1) != 1:
             raise TypeError
-        items = list(sequence)
+        items = list(sequence)  # any iterable of indices, a generator too
     except (TypeError, ValueError):
         raise ValueError(
             f"`sequence` must be a list of candidate indices, one per stage; got {sequence!r}."

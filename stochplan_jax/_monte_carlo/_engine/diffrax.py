@@ -39,7 +39,8 @@ class DiffraxEngine(AbstractEngine):
     - `stepsize_controller`: default `diffrax.ConstantStepSize()` (steps of `dt`).
     - `levy_area`: the Brownian path's Lévy area (some solvers need
       `diffrax.SpaceTimeLevyArea`).
-    - `tol_fraction`: the Brownian tree's tolerance, as a fraction of the step.
+    - `tol_fraction`: the Brownian tree's tolerance, as a fraction of the step, in
+      (0, 0.5] (0.5, the default, is the coarsest the library checks).
     - `max_steps_factor`: at most this many steps per grid step.
     """
 
