@@ -108,7 +108,13 @@ class Replanning(AbstractPolicy):
             raise ValueError(f"`cutoff` must be in (0, 0.5); got {self.cutoff!r}.")
 
     def checked_cutoff(self) -> float | Scalar:
-        """The cutoff, checked at run time if it is traced (`eqx.error_if`)."""
+        """The cutoff, for the moments to use.
+
+        **Returns:**
+
+        `cutoff`, checked at run time with `eqx.error_if` if it is traced (a concrete
+        one was checked when the policy was built).
+        """
         c = self.cutoff
         if not isinstance(c, jax.core.Tracer):
             return c

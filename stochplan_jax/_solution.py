@@ -194,8 +194,19 @@ def checked_time(t: ArrayLike, t0, t1, where: str) -> Scalar:
 
 
 def checked_vector(x: ArrayLike, size: int, name: str, what: str) -> Float[Array, " size"]:
-    """`x` as a finite real vector of shape `(size,)`, or an error naming `name`; a
-    traced `x` is checked for finiteness at run time (`eqx.error_if`)."""
+    """`x` as a finite real vector of shape `(size,)`, or an error naming `name`.
+
+    **Arguments:**
+
+    - `x`: the vector given.
+    - `size`: its length.
+    - `name`, `what`: its name and what it is, for the message (`"x"`, `"a state"`).
+
+    **Returns:**
+
+    `x` as a JAX array; a traced `x` is checked for finiteness at run time
+    (`eqx.error_if`).
+    """
     x = real_array(x, name)
     if x.shape != (size,):
         raise ValueError(f"`{name}` must be {what} of shape ({size},); got {x.shape}.")
