@@ -5,6 +5,8 @@ are tracers and the checks that need values are skipped (the invariants are then
 by parametrisation, and value-dependent failures are caught in the solve itself).
 """
 
+import operator
+
 import numpy as np
 
 from ._custom_types import is_concrete, is_function
@@ -25,6 +27,26 @@ def check_shape(value_shape: tuple, expected: tuple, name: str, why: str = "") -
         raise ValueError(
             f"`{name}` must have shape {tuple(expected)}{reason}; got {tuple(value_shape)}."
         )
+
+
+def as_index(value) -> int | None:
+    """`value` as an `int` if it is an integer index, else None.
+
+    **Arguments:**
+
+    - `value`: anything `operator.index` takes (a Python, numpy or 0-d JAX integer) is
+      an index; a bool is not.
+
+    **Returns:**
+
+    The `int`, or None.
+    """
+    if isinstance(value, bool | np.bool_):
+        return None
+    try:
+        return operator.index(value)
+    except TypeError:
+        return None
 
 
 def concrete_numpy(x) -> np.ndarray | None:

@@ -5,14 +5,13 @@ problem's leaves, so `jax.grad` of `lambda p: f(sp.moments(sp.solve(p)), ...)` t
 Waypoint indices `k` count the times $t_0, \\ldots, t_N$ (`k = 0` is the start).
 """
 
-import operator
-
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import ndtr
 from jaxtyping import Array, Float
 
+from ._checks import as_index
 from ._custom_types import ArrayLike, Scalar, is_concrete, real_array
 from ._moments import Moments
 
@@ -29,11 +28,8 @@ def _waypoint(mom: Moments, k):
     """`k` as a waypoint index in `0..N`: a Python or numpy integer now, a traced integer
     at run time (`eqx.error_if`: an index out of range would be clamped, silently)."""
     count = mom.mean.shape[0]
-    if is_concrete(k) and not isinstance(k, bool | np.bool_):
-        try:
-            index = operator.index(k)
-        except TypeError:
-            index = None
+    if is_concrete(k):
+        index = as_index(k)
         if index is not None and 0 <= index < count:
             return index
     if not is_concrete(k) and jnp.issubdtype(k.dtype, jnp.integer) and k.shape == ():

@@ -10,7 +10,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._augmented import coefficients, hat
-from ._checks import concrete_numpy
+from ._checks import as_index, concrete_numpy
 from ._custom_types import ArrayLike, Scalar, is_concrete, real_array
 from ._problem import Problem
 
@@ -242,10 +242,7 @@ class Plan(eqx.Module):
     formulation: str = eqx.field(static=True, default="stagewise")
 
     def _stage(self, k: SupportsIndex) -> StageSolution:
-        try:
-            index = None if isinstance(k, bool | np.bool_) else operator.index(k)
-        except TypeError:
-            index = None
+        index = as_index(k)
         if index is None or not 0 <= index < len(self.stages):
             raise ValueError(f"`k` must be a stage index in 0..{len(self.stages) - 1}; got {k!r}.")
         return self.stages[index]

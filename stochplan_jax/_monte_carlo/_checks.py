@@ -1,7 +1,6 @@
 """The checks of `monte_carlo`'s arguments, made before any work starts."""
 
 import math
-import operator
 import os
 
 import jax
@@ -9,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import PRNGKeyArray
 
+from .._checks import as_index
 from .._policies import AbstractPolicy, Replanning, check_policy
 from ._engine.base import AbstractEngine
 from ._functionals import AbstractPathFunctional
@@ -43,10 +43,7 @@ def check_flag(value, name: str) -> bool:
 def check_save_paths(value, most: int) -> int:
     """`save_paths` as an `int` in `0..most` (anything `operator.index` takes but a
     bool: a numpy or 0-d JAX integer too)."""
-    try:
-        count = None if isinstance(value, bool | np.bool_) else operator.index(value)
-    except TypeError:
-        count = None
+    count = as_index(value)
     if count is None or not 0 <= count <= most:
         raise ValueError(f"`save_paths` must be an integer from 0 to {most}; got {value!r}.")
     return count

@@ -8,13 +8,12 @@ $(j_0, \\ldots, j_{N-1})$ turns the route problem into an ordinary stagewise
 $J_0(x_0; j_0, \\ldots, j_{N-1})$ the route search minimises.
 """
 
-import operator
-
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from .._checks import as_index
 from .._custom_types import ArrayLike, CoefficientLike, Scalar, as_float_array, is_concrete
 from .._precision import common_dtype, promoted
 from .._problem import Constraint, Penalty, Problem, Stage, checked_stages
@@ -151,10 +150,7 @@ def check_route(route) -> "RouteProblem":
 def _index(i, count: int, name: str, what: str) -> int:
     """`i` as an `int` in `0..count - 1` (a negative or too large index would pick another
     candidate without a word), else a `ValueError` naming `name`."""
-    try:
-        index = None if isinstance(i, bool | np.bool_) else operator.index(i)
-    except TypeError:
-        index = None
+    index = as_index(i)
     if index is None or not 0 <= index < count:
         raise ValueError(f"`{name}` must be {what} in 0..{count - 1}; got {i!r}.")
     return index
@@ -318,15 +314,10 @@ def check_sequence(route: RouteProblem, sequence) -> tuple[int, ...]:
         raise ValueError(
             f"`sequence` must be a list of candidate indices, one per stage; got {sequence!r}."
         ) from None
-    seq = []
-    for k, j in enumerate(items):
-        try:
-            seq.append(None if isinstance(j, bool | np.bool_) else operator.index(j))
-        except TypeError:
-            seq.append(None)
-        if seq[-1] is None:
+    seq = tuple(as_index(j) for j in items)
+    for k, (j, index) in enumerate(zip(items, seq, strict=True)):
+        if index is None:
             raise ValueError(f"`sequence[{k}]` must be an integer candidate index; got {j!r}.")
-    seq = tuple(seq)
     if len(seq) != len(route.stages):
         raise ValueError(
             f"`sequence` must have one candidate index per stage ({len(route.stages)}); "
