@@ -49,6 +49,17 @@ def as_index(value) -> int | None:
         return None
 
 
+def is_nonnegative_real(value) -> bool:
+    """Whether `value` is a finite real number >= 0 (a tolerance): a Python or numpy
+    int or float, not a bool."""
+    return (
+        not isinstance(value, bool | np.bool_)
+        and isinstance(value, int | float | np.integer | np.floating)
+        and bool(np.isfinite(value))
+        and value >= 0
+    )
+
+
 def concrete_numpy(x) -> np.ndarray | None:
     """The values of a constant concrete array, or None for a function or a tracer."""
     if x is None or is_function(x) or not is_concrete(x):

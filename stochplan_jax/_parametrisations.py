@@ -14,13 +14,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, PyTree
 
+from ._checks import check_finite
 from ._custom_types import ArrayLike, as_float_array, is_concrete
 
 
-def _finite(x, name: str):
-    """`x`, if its concrete values are finite, else a `ValueError` naming `name`."""
-    if is_concrete(x) and not np.all(np.isfinite(np.asarray(x))):
-        raise ValueError(f"`{name}` must be finite; got {np.asarray(x).tolist()}.")
+def _checked_finite(x, name: str):
+    check_finite(x, name)  # an infinite bound or a NaN floor made the objective NaN
     return x
 
 
@@ -61,7 +60,7 @@ class Positive(AbstractParametrisation):
     floor: Float[Array, ""]
 
     def __init__(self, floor: ArrayLike = 0.0):
-        self.floor = _finite(as_float_array(floor, "floor"), "floor")
+        self.floor = _checked_finite(as_float_array(floor, "floor"), "floor")
 
     def forward(self, u):
         return self.floor + jax.nn.softplus(u)
@@ -87,8 +86,8 @@ class Interval(AbstractParametrisation):
 
     def __init__(self, lower: ArrayLike, upper: ArrayLike):
         # an infinite bound made the map's scale infinite, and the objective NaN
-        self.lower = _finite(as_float_array(lower, "lower"), "lower")
-        self.upper = _finite(as_float_array(upper, "upper"), "upper")
+        self.lower = _checked_finite(as_float_array(lower, "lower"), "lower")
+        self.upper = _checked_finite(as_float_array(upper, "upper"), "upper")
         if not np.all(np.asarray(self.lower) < np.asarray(self.upper)):
             raise ValueError(
                 f"`Interval` needs lower < upper; got lower = {np.asarray(self.lower)}, "
@@ -119,7 +118,7 @@ class PositiveDefinite(AbstractParametrisation):
     eps: Float[Array, ""]
 
     def __init__(self, eps: ArrayLike = 1e-8):
-        self.eps = _finite(as_float_array(eps, "eps"), "eps")
+        self.eps = _checked_finite(as_float_array(eps, "eps"), "eps")
         if is_concrete(self.eps) and not np.all(np.asarray(self.eps) > 0):
             # a negative floor let the map reach matrices that are not positive definite
             raise ValueError(

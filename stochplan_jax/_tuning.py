@@ -9,6 +9,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float, PyTree
 
+from ._checks import is_nonnegative_real
 from ._custom_types import Scalar
 from ._jit import filter_jit
 from ._parametrisations import (
@@ -109,12 +110,7 @@ def tune(
         )
     if isinstance(steps, bool) or not (isinstance(steps, (int, np.integer)) and steps >= 0):
         raise ValueError(f"`steps` must be an integer >= 0; got {steps!r}.")
-    if gtol is not None and (
-        isinstance(gtol, bool)
-        or not isinstance(gtol, int | float | np.integer | np.floating)
-        or not np.isfinite(gtol)
-        or gtol < 0
-    ):
+    if gtol is not None and not is_nonnegative_real(gtol):
         raise ValueError(f"`gtol` must be None or a finite number >= 0; got {gtol!r}.")
     start = where(problem)
     maps = broadcast_parametrisations(parametrisation, start, "parametrisation")

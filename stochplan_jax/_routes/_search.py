@@ -28,6 +28,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from .._augmented import hat
+from .._checks import is_nonnegative_real
 from .._jit import filter_jit
 from .._ode_options import ODEOptions
 from .._problem import Problem
@@ -54,12 +55,7 @@ def _check_pruning(pruning, rtol) -> None:
             f"`pruning` must be one of {', '.join(map(repr, PRUNINGS))}; got {pruning!r}."
         )
     # a negative or NaN tolerance reached scipy's linprog, or pruned without a word
-    if (
-        isinstance(rtol, bool)
-        or not isinstance(rtol, int | float | np.integer | np.floating)
-        or not np.isfinite(rtol)
-        or rtol < 0
-    ):
+    if not is_nonnegative_real(rtol):
         raise ValueError(f"`rtol` must be a finite number >= 0; got {rtol!r}.")
 
 
