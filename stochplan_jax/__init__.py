@@ -1,17 +1,19 @@
 """stochplan_jax: stochastic trajectory planning for linear SDEs with multiplicative noise."""
 
-import ast
-import importlib
-import importlib.metadata
-import importlib.util
-from typing import TYPE_CHECKING
+# underscored, so that `dir(stochplan_jax)` lists the library's names only
+import ast as _ast
+import importlib as _importlib
+import importlib.metadata as _metadata
+import importlib.util as _util
+from typing import TYPE_CHECKING as _TYPE_CHECKING
 
 # The public names, imported lazily: `import stochplan_jax` (and so `stochplan --help`)
 # does not import JAX until a name is used. The block below is the one list of them: type
 # checkers and the API docs read it as written, and `__getattr__` reads it from this file.
-if TYPE_CHECKING:
+if _TYPE_CHECKING:
     from . import examples as examples
     from ._compare import compare_policies as compare_policies
+    from ._errors import SolveError as SolveError
     from ._io import load_problem as load_problem
     from ._io import read_problem_file as read_problem_file
     from ._moments import Moments as Moments
@@ -77,13 +79,13 @@ if TYPE_CHECKING:
 def _exports() -> dict[str, str]:
     """Each public name and the module it comes from, read from the block above."""
     with open(__file__, encoding="utf-8") as f:
-        tree = ast.parse(f.read())
-    block = next(node for node in tree.body if isinstance(node, ast.If))
+        tree = _ast.parse(f.read())
+    block = next(node for node in tree.body if isinstance(node, _ast.If))
     return {
         alias.asname: node.module or alias.name
         for node in block.body
         for alias in node.names
-        if isinstance(node, ast.ImportFrom)
+        if isinstance(node, _ast.ImportFrom)
     }
 
 
@@ -93,23 +95,27 @@ __all__ = sorted(_EXPORTS)
 
 def __getattr__(name: str):
     if name not in _EXPORTS:
-        if importlib.util.find_spec(f"{__name__}.{name}") is not None:  # a submodule
-            return importlib.import_module(f".{name}", __name__)
+        if _util.find_spec(f"{__name__}.{name}") is not None:  # a submodule
+            return _importlib.import_module(f".{name}", __name__)
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
     module = _EXPORTS[name]
     if module == name:  # `from . import examples`
-        value = importlib.import_module(f".{name}", __name__)
+        value = _importlib.import_module(f".{name}", __name__)
     else:
-        value = getattr(importlib.import_module(f".{module}", __name__), name)
+        value = getattr(_importlib.import_module(f".{module}", __name__), name)
     globals()[name] = value
     return value
 
 
+# the public modules beside the names: the edge (CLI, demos, figures, examples)
+_PUBLIC_MODULES = ("cli", "demo", "examples", "plot")
+
+
 def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+    return sorted({*_EXPORTS, *_PUBLIC_MODULES, "__version__"})
 
 
 try:
-    __version__ = importlib.metadata.version("stochplan_jax")
-except importlib.metadata.PackageNotFoundError:  # run from a source tree, not installed
+    __version__ = _metadata.version("stochplan_jax")
+except _metadata.PackageNotFoundError:  # run from a source tree, not installed
     __version__ = "0.0.0+unknown"

@@ -138,8 +138,12 @@ def shape_of(coefficient: Coefficient, t: Scalar, name: str) -> tuple[int, ...]:
         out = jax.eval_shape(coefficient, t_struct)
     except Exception as e:  # noqa: BLE001 - re-raised with the field named
         raise ValueError(
-            f"`{name}` is a function of time but calling it on a scalar time failed: "
-            f"{type(e).__name__}: {e}"
+            f"`{name}` must be an array or a function of time alone, `{name}(t)`; calling "
+            f"it on a scalar time failed ({type(e).__name__}: {e}). Coefficients depend on "
+            "time only: one that depends on the state, such as `A(t, x)`, makes the SDE "
+            "nonlinear, which this linear planner does not take. Linearise the model about "
+            "an operating point or a nominal path first (as `examples.chemostat` does for "
+            "the Monod model) and give the Jacobians as functions of time."
         ) from None
     if not hasattr(out, "shape"):
         raise ValueError(f"`{name}` is a function of time and must return one array; got {out!r}.")

@@ -23,6 +23,7 @@ from ._augmented import coefficient_source, hat, hat_output
 from ._checks import concrete_numpy
 from ._closed_loop import closed_loop, noise_map
 from ._custom_types import ArrayLike, Scalar, as_float_array, is_concrete
+from ._errors import raises_solve_error
 from ._jit import filter_jit
 from ._ode_options import ODEOptions, step_checkpointed
 from ._policies import AbstractPolicy, Optimal, Replanning, check_policy
@@ -160,6 +161,7 @@ def _check_grid(ts, t0, tN):
     return eqx.error_if(ts, bad, "`ts` must be non-decreasing times within [t0, t_N].")
 
 
+@raises_solve_error
 def moments(
     plan: Plan,
     ts: ArrayLike | None = None,
@@ -415,7 +417,7 @@ def _stage_moments(carry, args, ts, options: ODEOptions, policy: AbstractPolicy)
     out = dict(mean=mean, cov=cov, running=running, energy=energy)
     out["penalty"] = jnp.zeros((), dtype)
     if stage.penalty is not None:
-        Ch = hat_output(stage.penalty.C, stage.penalty.beta)
+        Ch = hat_output(*stage.penalised_output())
         out["penalty"] = stage.penalty.weight * jnp.sum((Ch.T @ Ch) * S)
     out["residual"] = out["output_variance"] = None
     if stage.constraint is not None:

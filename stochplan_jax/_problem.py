@@ -64,9 +64,13 @@ class Constraint(eqx.Module):
 class Penalty(eqx.Module):
     """A waypoint penalty $w |C X(t_{k+1}) - \\beta|^2$ at the end of a stage.
 
-    With `C` and `beta` left out they are taken from the stage's constraint, and the
-    penalty is then the variance of the constrained output. With `C` given and `beta`
-    left out, `beta` is zero.
+    With `C` and `beta` left out the penalty follows the stage's constraint: it is
+    $w |C X(t_{k+1}) - \\alpha|^2$ with the constraint's `C` and `alpha` as they are when
+    the problem is solved, the variance of the constrained output. Changing the
+    constraint (by `eqx.tree_at`, [`stochplan_jax.study`][] or [`stochplan_jax.tune`][])
+    changes the penalty with it; `penalty.C` and `penalty.beta` then stay None, and
+    [`stochplan_jax.Stage.penalised_output`][] gives the pair in use. With `C` given and
+    `beta` left out, `beta` is zero.
 
     **Arguments:**
 
@@ -100,6 +104,11 @@ class Penalty(eqx.Module):
             check_shape(self.beta.shape, (self.C.shape[0],), "beta", f"to match `C` {self.C.shape}")
             check_finite(self.C, "C")
             check_finite(self.beta, "beta")
+
+    @property
+    def follows_constraint(self) -> bool:
+        """Whether the penalty takes its `C` and `beta` from the stage's constraint."""
+        return self.C is None
 
 
 class Stage(eqx.Module):
@@ -245,7 +254,7 @@ class Stage(eqx.Module):
                 where = f"at t1 = {float(self.t1)}; {', '.join(timed)} {verb} on time"
                 raise ValueError(f"{e} ({where})") from None
         self.constraint = _checked_constraint(constraint, n)
-        self.penalty = _resolved_penalty(penalty, self.constraint, n)
+        self.penalty = _checked_penalty(penalty, self.constraint, n)
 
     @property
     def n(self) -> int:
@@ -266,6 +275,20 @@ class Stage(eqx.Module):
     def p(self) -> int:
         """Number of constrained outputs (0 without a constraint)."""
         return 0 if self.constraint is None else self.constraint.C.shape[0]
+
+    def penalised_output(self) -> tuple[Float[Array, "p n"], Float[Array, " p"]] | None:
+        """The output $C$ and centre $\\beta$ that the stage's penalty uses.
+
+        **Returns:**
+
+        `(C, beta)`: the penalty's own, or, for a penalty that follows the constraint,
+        the constraint's `(C, alpha)` as they are now. None without a penalty.
+        """
+        if self.penalty is None:
+            return None
+        if self.penalty.follows_constraint:
+            return self.constraint.C, self.constraint.alpha
+        return self.penalty.C, self.penalty.beta
 
 
 def _noise_dimension(t1, n: int, m: int, G, H, G0) -> int:
@@ -297,8 +320,8 @@ def _checked_constraint(constraint, n: int) -> Constraint | None:
     return constraint
 
 
-def _resolved_penalty(penalty, constraint: Constraint | None, n: int) -> Penalty | None:
-    """Fill in a penalty's `C` and `beta` from the constraint, and check its shape."""
+def _checked_penalty(penalty, constraint: Constraint | None, n: int) -> Penalty | None:
+    """Check a penalty's shape, or that a penalty that follows the constraint has one."""
     if penalty is None:
         return None
     if not isinstance(penalty, Penalty):
@@ -309,7 +332,7 @@ def _resolved_penalty(penalty, constraint: Constraint | None, n: int) -> Penalty
                 "`penalty` has no `C` and the stage has no constraint to take it from: "
                 "give `Penalty(weight, C, beta)` or add a constraint."
             )
-        penalty = Penalty(penalty.weight, constraint.C, constraint.alpha)
+        return penalty
     p, cols = penalty.C.shape
     if cols != n:
         raise ValueError(

@@ -8,10 +8,12 @@ import numpy as np
 from jaxtyping import PyTree
 
 from ._custom_types import as_float_array
+from ._errors import raises_solve_error
 from ._jit import filter_jit
 from ._problem import Problem
 
 
+@raises_solve_error
 def study(
     fn: Callable[[Problem], PyTree],
     problem: Problem,

@@ -10,6 +10,7 @@ from jaxtyping import Array, Float
 from ._augmented import coefficient_source, hat, hat_output
 from ._custom_types import Scalar, is_concrete
 from ._dense_buffer import buffer_report, buffer_steps, may_fill, sized_solve
+from ._errors import raises_solve_error
 from ._jit import filter_jit
 from ._ode_options import ODEOptions, step_checkpointed
 from ._precision import check_one_dtype, check_tolerances
@@ -250,10 +251,11 @@ def _penalty_matrix(stage: Stage, n: int, dtype) -> Float[Array, "n1 n1"]:
     """$w \\hat C(\\beta)^T \\hat C(\\beta)$, or zero without a penalty."""
     if stage.penalty is None:
         return jnp.zeros((n + 1, n + 1), dtype)
-    Ch = hat_output(stage.penalty.C, stage.penalty.beta)
+    Ch = hat_output(*stage.penalised_output())
     return stage.penalty.weight * Ch.T @ Ch
 
 
+@raises_solve_error
 def solve(
     problem: Problem,
     *,

@@ -17,6 +17,7 @@ def random_problem(
     *,
     constraint_ranks: list[int] | None = None,
     penalty_rows: list[int] | None = None,
+    penalty_follows: list[bool] | None = None,
     per_stage_dynamics: bool = True,
     cross_terms: bool = True,
     control_noise: bool = False,
@@ -26,9 +27,11 @@ def random_problem(
 
     `constraint_ranks[k]` is the number of constrained outputs of stage k (0: none).
     `penalty_rows[k]` is the number of rows of stage k's penalty `C` (where it equals
-    `constraint_ranks[k]`, half the seeds give the weight-only penalty on the constrained
-    outputs, which has the same shapes). Both fix the problem's structure (its shapes),
-    hence what `solve` compiles; left None, they are drawn from `seed` as before.
+    `constraint_ranks[k]`, half the seeds give the weight-only penalty that follows the
+    constraint, `Penalty(w)`). `penalty_follows[k]` makes that choice instead of the seed
+    (a following penalty has no arrays of its own, so it is another structure). They fix
+    the problem's structure, hence what `solve` compiles; left None, they are drawn from
+    `seed` as before.
     `control_noise` and `additive_noise` add random `H` `(m, n, d)` and `G0` `(n, d)`
     (with both off, a seed draws exactly the problem it drew before they existed).
     """
@@ -71,6 +74,8 @@ def random_problem(
             weight_only = bool(p) and rng.uniform() < 0.5
         else:
             weight_only = p == penalty_rows[k] and rng.uniform() < 0.5
+            if penalty_follows is not None:
+                weight_only = penalty_follows[k]
         if weight_only:
             penalty = sp.Penalty(float(rng.uniform(0.1, 2.0)))
         else:
@@ -103,7 +108,7 @@ def structure(problem: sp.Problem) -> dict:
     seed draws new values on the same structure (and `solve` compiles nothing new)."""
     s0 = problem.stages[0]
     ranks = [0 if s.constraint is None else s.constraint.C.shape[0] for s in problem.stages]
-    rows = [0 if s.penalty.C is None else s.penalty.C.shape[0] for s in problem.stages]
+    rows = [s.penalised_output()[0].shape[0] for s in problem.stages]
     return dict(
         n=problem.n,
         m=s0.B.shape[1],
@@ -111,6 +116,7 @@ def structure(problem: sp.Problem) -> dict:
         n_stages=len(problem.stages),
         constraint_ranks=ranks,
         penalty_rows=rows,
+        penalty_follows=[s.penalty.follows_constraint for s in problem.stages],
     )
 
 
@@ -175,7 +181,11 @@ def euler_maruyama(plan: sp.Plan, n_paths: int, dt: float, seed: int) -> dict:
             noise = np.einsum("pi,iac,pc->pa", x, G, dW)
             x = x + h * (x @ A.T + u @ B.T) + noise
         if stage.penalty is not None:
-            res = x @ np.asarray(stage.penalty.C).T - np.asarray(stage.penalty.beta)
+            # a penalty without its own C and beta follows the constraint
+            own = stage.penalty.C is not None
+            C = stage.penalty.C if own else stage.constraint.C
+            beta = stage.penalty.beta if own else stage.constraint.alpha
+            res = x @ np.asarray(C).T - np.asarray(beta)
             cost += float(stage.penalty.weight) * np.sum(res**2, axis=1)
         samples.append(x.copy())
         t_start = t_end
@@ -191,17 +201,32 @@ def euler_maruyama(plan: sp.Plan, n_paths: int, dt: float, seed: int) -> dict:
 # structurally identical stages (one scan).
 STRUCTURES = {
     # a scalar problem, one stage
-    "scalar": dict(n=1, m=1, d=1, n_stages=1, constraint_ranks=[1], penalty_rows=[1]),
+    "scalar": dict(
+        n=1, m=1, d=1, n_stages=1, constraint_ranks=[1], penalty_rows=[1], penalty_follows=[True]
+    ),
     # three identical constrained stages: one scan
-    "scan": dict(n=2, m=1, d=1, n_stages=3, constraint_ranks=[1, 1, 1], penalty_rows=[1, 1, 1]),
+    "scan": dict(
+        n=2, m=1, d=1, n_stages=3, constraint_ranks=[1, 1, 1], penalty_rows=[1, 1, 1],
+        penalty_follows=[True, True, True],
+    ),
     # random_problem(7, 2, 1, 2, 2, constraint_ranks=[0, 2]): a free first stage
-    "seed7": dict(n=2, m=1, d=2, n_stages=2, constraint_ranks=[0, 2], penalty_rows=[1, 2]),
+    "seed7": dict(
+        n=2, m=1, d=2, n_stages=2, constraint_ranks=[0, 2], penalty_rows=[1, 2],
+        penalty_follows=[False, False],
+    ),
     # random_problem(1, 3, 2, 2, 3): up to a full-rank constraint
-    "seed1": dict(n=3, m=2, d=2, n_stages=3, constraint_ranks=[1, 2, 3], penalty_rows=[3, 2, 1]),
+    "seed1": dict(
+        n=3, m=2, d=2, n_stages=3, constraint_ranks=[1, 2, 3], penalty_rows=[3, 2, 1],
+        penalty_follows=[False, True, False],
+    ),
     # random_problem(11, 3, 2, 2, 3, constraint_ranks=[1, 0, 2]): a free middle stage
-    "seed11": dict(n=3, m=2, d=2, n_stages=3, constraint_ranks=[1, 0, 2], penalty_rows=[3, 3, 2]),
+    "seed11": dict(
+        n=3, m=2, d=2, n_stages=3, constraint_ranks=[1, 0, 2], penalty_rows=[3, 3, 2],
+        penalty_follows=[False, False, False],
+    ),
     # random_problem(5, 3, 2, 1, 4, constraint_ranks=[0, 2, 0, 1]): two free stages
     "seed5": dict(
-        n=3, m=2, d=1, n_stages=4, constraint_ranks=[0, 2, 0, 1], penalty_rows=[1, 2, 1, 1]
+        n=3, m=2, d=1, n_stages=4, constraint_ranks=[0, 2, 0, 1], penalty_rows=[1, 2, 1, 1],
+        penalty_follows=[False, True, False, True],
     ),
 }

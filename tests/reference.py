@@ -162,8 +162,10 @@ def _penalty_terms(stage: Any, n: int) -> tuple[np.ndarray, np.ndarray, float]:
     if stage.penalty is None:
         return np.zeros((n, n)), np.zeros(n), 0.0
     w = float(np.asarray(stage.penalty.weight))
-    Cp = np.asarray(stage.penalty.C, dtype=float)
-    beta = np.asarray(stage.penalty.beta, dtype=float)
+    # a penalty without its own C and beta is on the constrained output, centred on alpha
+    own = stage.penalty.C is not None
+    Cp = np.asarray(stage.penalty.C if own else stage.constraint.C, dtype=float)
+    beta = np.asarray(stage.penalty.beta if own else stage.constraint.alpha, dtype=float)
     return w * Cp.T @ Cp, -w * Cp.T @ beta, w * float(beta @ beta)
 
 

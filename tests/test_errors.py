@@ -131,6 +131,30 @@ def test_singular_gramian_raises_inside_jit_naming_the_stage():
         sp.solve(_uncontrollable_problem())
 
 
+def test_an_eager_failure_raises_the_library_error_with_its_sentence_first():
+    """Eagerly, the library's own `SolveError` with the library's sentence alone (no
+    Equinox debugging tips); under `jax.jit` the run-time check is kept."""
+    import jax
+
+    with pytest.raises(sp.SolveError) as info:
+        sp.solve(_uncontrollable_problem())
+    message = str(info.value)
+    assert message.startswith("stages[1]: the Gramian W(t_k) of this stage's constraint")
+    assert "EQX_ON_ERROR" not in message and "JAX_DISABLE_JIT" not in message
+    assert info.value.__cause__ is None and info.value.__suppress_context__
+    runtime = (eqx.EquinoxRuntimeError, jax.errors.JaxRuntimeError)
+    with pytest.raises(runtime, match=r"stages\[1\]: the Gramian") as info:
+        jax.jit(lambda p: sp.solve(p, dense=False).value)(_uncontrollable_problem())
+    assert not isinstance(info.value, sp.SolveError)
+
+
+def test_a_coefficient_of_the_state_is_refused_as_time_only():
+    B = np.array([[1.0], [0.0]])
+    with pytest.raises(ValueError, match=r"`A` must be an array or a function of time alone") as info:
+        sp.Stage(1.0, lambda t, x: A2 * x[0], B)
+    assert "nonlinear" in str(info.value) and "missing 1 required positional argument" in str(info.value)
+
+
 @pytest.mark.strict
 def test_singular_gramian_result_code_with_throw_false():
     plan = sp.solve(_uncontrollable_problem(), throw=False)

@@ -1,6 +1,8 @@
 """The worked examples' builders: the chemostat's linearisation, the portfolio's closed
 form, and their metadata."""
 
+import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -105,6 +107,23 @@ def test_portfolio_value_is_the_zhou_li_variance():
         plan = sp.solve(sp.examples.portfolio(z=z), dense=False)
         var, _ = _zhou_li(z, **MARKET)
         assert float(plan.value) == pytest.approx(var, rel=1e-10), z
+
+
+def test_a_variance_penalty_follows_its_constraint_through_tree_at_and_study():
+    """`Penalty(1.0)` is the variance of the constrained output at the target as it is
+    when solved: moving the target by `eqx.tree_at` or `study` moves the penalty's centre
+    (a frontier drawn over `constraint.alpha` is the frontier), against the closed form."""
+    base = sp.examples.portfolio()
+    where = lambda p: p.stages[0].constraint.alpha  # noqa: E731
+    zs = np.array([1.2, 1.5, 2.0])
+    exact, _ = _zhou_li(zs, **MARKET)
+    for z, var in zip(zs, exact, strict=True):
+        moved = eqx.tree_at(where, base, jnp.array([z]))
+        assert float(sp.solve(moved, dense=False).value) == pytest.approx(var, rel=1e-10)
+    values = sp.study(
+        lambda p: sp.solve(p, dense=False).value, base, where=where, values=jnp.asarray(zs)[:, None]
+    )
+    np.testing.assert_allclose(values, exact, rtol=1e-10)
 
 
 @pytest.mark.strict

@@ -23,7 +23,8 @@ def test_example_files_match_the_builders(name):
     for a, b in zip(from_file.stages, built.stages, strict=True):
         np.testing.assert_allclose(a.G, b.G)
         np.testing.assert_allclose(a.constraint.alpha, b.constraint.alpha, rtol=1e-14)
-        np.testing.assert_allclose(a.penalty.C, b.penalty.C)
+        for x, y in zip(a.penalised_output(), b.penalised_output(), strict=True):
+            np.testing.assert_allclose(x, y)
 
 
 @pytest.mark.strict

@@ -355,9 +355,7 @@ def test_tune_finds_the_target_of_a_given_variance():
     problem = _portfolio(*market, 2.0, 1.2)
 
     def objective(p):
-        # the variance penalty is centred on the target: move its centre with it
-        stage = p.stages[0]
-        p = eqx.tree_at(lambda q: q.stages[0].penalty.beta, p, stage.constraint.alpha)
+        # the variance penalty follows the constraint: moving the target moves its centre
         return (sp.solve(p, dense=False).value / V - 1.0) ** 2
 
     tuned = sp.tune(

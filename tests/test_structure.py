@@ -381,3 +381,14 @@ def test_the_remembered_buffer_length_is_keyed_on_the_options_values(robot):
     for change in (dict(max_steps=100), dict(throw=False)):
         assert _dense_buffer._key(robot, options | change, "stagewise") != key
     assert _dense_buffer._key(robot, options, "precommitted") != key
+
+
+def test_dir_lists_the_librarys_names_only():
+    """`dir(sp)` is what a user may use: the exported names and the public modules, not
+    the package's own imports (`ast`, `importlib`, `TYPE_CHECKING`)."""
+    names = set(dir(sp))
+    assert not names & {"ast", "importlib", "TYPE_CHECKING", "annotations"}
+    assert names >= set(sp.__all__) | {"plot", "examples", "solve", "__version__"}
+    assert all(not n.startswith("_") or n == "__version__" for n in names)
+    for name in names:
+        getattr(sp, name)

@@ -296,8 +296,7 @@ def stage_tables(
         G, H, G0 = noise_tables(source, a["ts"]) if constant else (a["G"], a["H"], a["G0"])
         penalty = None
         if stage.penalty is not None:
-            p = stage.penalty
-            penalty = WaypointPenalty(p.weight, p.C, p.beta)
+            penalty = WaypointPenalty(stage.penalty.weight, *stage.penalised_output())
         tables.append(
             StageTable(
                 ts=a["ts"],

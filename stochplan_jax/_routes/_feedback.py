@@ -26,6 +26,7 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from .._augmented import coefficient_source
 from .._custom_types import on_device
+from .._errors import raises_solve_error
 from .._monte_carlo._checks import check_dt, check_key, check_save_paths
 from .._monte_carlo._chunks import block_keys, group
 from .._monte_carlo._devices import host, jitted
@@ -128,7 +129,10 @@ def _stage_table(route, k, start, steps, result, options) -> tuple[StageTable, n
         cost_end=loop.cost[:, -1],
         G=G,
         multiplier_map=Lam,
-        penalty=None if pen is None else WaypointPenalty(pen.weight, pen.C, jnp.asarray(alphas)),
+        # the route's penalty follows the constraint: centred on each branch's target
+        penalty=None
+        if pen is None
+        else WaypointPenalty(pen.weight, stage.template.constraint.C, jnp.asarray(alphas)),
         policy=None,
         branching=None,
         segment_start=True,
@@ -225,6 +229,7 @@ def _saved(pair: _Pair, key):
     return fb.x, ol.x, _scalars(pair, fb, ol)[1]
 
 
+@raises_solve_error
 def reselect_route(
     route: RouteProblem,
     result: RouteResult,

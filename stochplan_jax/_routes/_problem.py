@@ -157,11 +157,9 @@ def _index(i, count: int, name: str, what: str) -> int:
 
 
 def with_target(stage: Stage, alpha: Float[Array, " p"]) -> Stage:
-    """`stage` with its constraint's target (and a variance penalty's centre) set to `alpha`."""
-    stage = eqx.tree_at(lambda s: s.constraint.alpha, stage, alpha)
-    if stage.penalty is not None:
-        stage = eqx.tree_at(lambda s: s.penalty.beta, stage, alpha)
-    return stage
+    """`stage` with its constraint's target set to `alpha` (its variance penalty, which
+    follows the constraint, moves with it)."""
+    return eqx.tree_at(lambda s: s.constraint.alpha, stage, alpha)
 
 
 def _successor_lists(successors, J: int) -> tuple[tuple[int, ...], ...]:

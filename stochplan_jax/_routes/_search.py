@@ -29,6 +29,7 @@ from jaxtyping import Array, Float, Int
 
 from .._augmented import hat
 from .._checks import is_nonnegative_real
+from .._errors import raises_solve_error
 from .._jit import filter_jit
 from .._ode_options import ODEOptions
 from .._problem import Problem
@@ -180,6 +181,7 @@ class RouteResult(eqx.Module):
     tails: tuple[RouteTails, ...]
 
 
+@raises_solve_error
 def search_route(
     route: RouteProblem,
     *,
@@ -248,9 +250,8 @@ def tails_total(route: RouteProblem) -> tuple[int, ...]:
 
 
 def _where(problem):
-    leaves = [s.constraint.alpha for s in problem.stages]
-    leaves += [s.penalty.beta for s in problem.stages if s.penalty is not None]
-    return tuple(leaves)
+    # a route's penalties follow their constraints, so the targets are all there is to set
+    return tuple(s.constraint.alpha for s in problem.stages)
 
 
 @filter_jit
@@ -280,10 +281,7 @@ def _brute_force(route, options) -> RouteResult:
         block = seqs[start : start + chunk]
         padded = np.concatenate([block, np.repeat(block[-1:], chunk - len(block), axis=0)])
         alphas = [np.asarray(s.candidates)[padded[:, k]] for k, s in enumerate(route.stages)]
-        betas = [
-            a for a, s in zip(alphas, route.stages, strict=True) if s.template.penalty is not None
-        ]
-        v, f = _brute_chunk(problem0, tuple(jnp.asarray(a) for a in alphas + betas), options)
+        v, f = _brute_chunk(problem0, tuple(jnp.asarray(a) for a in alphas), options)
         values.append(np.asarray(v[: len(block)]))
         forms.append(np.asarray(f[: len(block)]))
     values, forms = np.concatenate(values), np.concatenate(forms)
