@@ -4,6 +4,7 @@ import json
 import math
 import os
 import re
+import reprlib
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -67,9 +68,21 @@ def read_data_file(path: Path, kind: str) -> Any:
     if not path.is_file():
         raise FileNotFoundError(f"{kind} file `{path}` does not exist (or is not a file).")
     try:
-        raw = path.read_bytes()
+        # checked before reading (a sparse file of 200 GB would fill the memory), and read
+        # no further than the limit (a file may grow, or misstate its size)
+        size = path.stat().st_size
+        if size <= MAX_FILE_BYTES:
+            with path.open("rb") as f:
+                raw = f.read(MAX_FILE_BYTES + 1)
+            size = max(size, len(raw))
     except OSError as e:
         raise ValueError(f"{kind} file `{path}` cannot be read: {e.strerror or e}.") from None
+    if size > MAX_FILE_BYTES:
+        raise ValueError(
+            f"{kind} file `{path}` is {size:,} bytes; a {kind.lower()} file may be at most "
+            f"{MAX_FILE_BYTES:,} bytes ({MAX_FILE_BYTES // 2**20} MiB). Give large "
+            "time-varying coefficients as functions of time in Python instead."
+        )
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as e:
@@ -94,12 +107,45 @@ def _unique_keys(pairs: list) -> dict:
     if len(data) < len(pairs):
         seen = set()
         twice = next(k for k, _ in pairs if k in seen or seen.add(k))
-        raise ValueError(f"the key {twice!r} appears twice in one object")
+        raise ValueError(f"the key {brief(twice)} appears twice in one object")
     return data
 
 
 # a problem file nests 6 levels at most (`stages[k].dynamics.G[i][j][a]`)
 MAX_DEPTH = 32
+# the largest problem or route file read: n = 60 states with a (n, n, n) noise on 100
+# stages is about 30 MB of JSON
+MAX_FILE_BYTES = 64 * 2**20
+
+_BRIEF = reprlib.Repr()  # Python 3.11's takes no keywords
+_BRIEF.maxlevel, _BRIEF.maxlist, _BRIEF.maxdict = 3, 6, 6
+_BRIEF.maxstring, _BRIEF.maxother, _BRIEF.maxlong = 60, 60, 40
+
+
+def brief(value: Any) -> str:
+    """`value` as a short text for an error message: its start, and the shape of a long
+    nested list (a message never echoes a whole 50 MB value back).
+
+    **Arguments:**
+
+    - `value`: a value read from a file.
+
+    **Returns:**
+
+    Its `repr` if short, else a cut `repr` with the list's shape or the string's length.
+    """
+    text = _BRIEF.repr(value)
+    if "..." not in text:
+        return text
+    if isinstance(value, str):
+        return f"{text} (a string of {len(value):,} characters)"
+    if isinstance(value, list):
+        try:
+            shape = np.shape(np.asarray(value, dtype=object))
+        except ValueError:  # ragged
+            shape = (len(value),)
+        return f"{text} (a list of shape {shape})"
+    return text
 
 
 def _too_deep(path: Path, kind: str) -> str:
@@ -187,15 +233,19 @@ def file_array(value: Any, path: str) -> np.ndarray:
         return isinstance(v, bool) or not isinstance(v, (int, float))
 
     if bad(value):
-        raise ValueError(f"`{path}` must be a number or a nested list of numbers; got {value!r}.")
+        raise ValueError(
+            f"`{path}` must be a number or a nested list of numbers; got {brief(value)}."
+        )
     try:
         arr = np.asarray(value, dtype=float)
     except OverflowError:  # an integer beyond the float range, e.g. 400 digits
         raise ValueError(f"`{path}` must be finite; got a number too large for a float.") from None
     except ValueError:
-        raise ValueError(f"`{path}` must be a rectangular nested list; got {value!r}.") from None
+        raise ValueError(
+            f"`{path}` must be a rectangular nested list; got {brief(value)}."
+        ) from None
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"`{path}` must be finite; got {value!r}.")
+        raise ValueError(f"`{path}` must be finite; got {brief(value)}.")
     return arr
 
 
@@ -223,7 +273,7 @@ def file_header(data: dict, default_name: str, errors: FileErrors) -> tuple:
     data = check_keys(data, _TOP_KEYS, "", errors)
     name = data.get("name", default_name)
     if not isinstance(name, str):
-        errors.add(f"`name` must be a string; got {name!r}.")
+        errors.add(f"`name` must be a string; got {brief(name)}.")
     for key in ("x0", "stages"):
         if key not in data:
             errors.add(f"Missing required key `{key}`.")
@@ -235,7 +285,7 @@ def file_header(data: dict, default_name: str, errors: FileErrors) -> tuple:
     base |= {k: (v, f"cost.{k}") for k, v in cost.items()}
     stages = data.get("stages", [])
     if "stages" in data and (not isinstance(stages, list) or not stages):
-        errors.add(f"`stages` must be a non-empty list; got {stages!r}.")
+        errors.add(f"`stages` must be a non-empty list; got {brief(stages)}.")
         stages = []
     return name, x0, t0, base, stages
 
@@ -265,7 +315,7 @@ def labelled_problem_from_dict(data: dict, default_name: str = "problem") -> tup
         ok = isinstance(names, list) and all(isinstance(x, str) for x in names)
         if names is not None and not (ok and len(names) == size):
             errors.add(
-                f"`{key}` must be a list of {size} strings (one per component); got {names!r}."
+                f"`{key}` must be a list of {size} strings (one per component); got {brief(names)}."
             )
         labels[key] = names
     errors.raise_if_any()

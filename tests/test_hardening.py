@@ -229,12 +229,39 @@ def test_cli_names_the_file_it_cannot_read(capsys, tmp_path, monkeypatch):
     unreadable = tmp_path / "locked.json"
     unreadable.write_text("{}")
 
-    def denied(self):
+    def denied(self, *args, **kwargs):
         raise PermissionError(errno.EACCES, "Permission denied", str(self))
 
-    monkeypatch.setattr(Path, "read_bytes", denied)
+    monkeypatch.setattr(Path, "open", denied)
     rc, _, err = _cli(capsys, "solve", unreadable)
     assert rc == 2 and "locked.json` cannot be read: Permission denied." in err
+
+
+def test_a_file_too_large_is_refused_before_it_is_read(tmp_path, monkeypatch):
+    """A sparse 200 GB file is refused by its size, not read (which ended in a
+    MemoryError); so is a file that grows past the limit while it is read."""
+    from stochplan_jax import _io
+
+    sparse = tmp_path / "sparse.json"
+    with sparse.open("wb") as f:
+        f.truncate(200 * 2**30)
+    with pytest.raises(ValueError, match=r"sparse.json` is 214,748,364,800 bytes; a problem file may be at most 67,108,864 bytes \(64 MiB\)"):
+        sp.load_problem(sparse)
+    route = tmp_path / "route.json"
+    route.write_bytes(b"{}" + b" " * 200)
+    monkeypatch.setattr(_io, "MAX_FILE_BYTES", 100)
+    with pytest.raises(ValueError, match=r"route.json` is 20[0-9] bytes; a route file may be at most 100 bytes"):
+        sp.read_route_file(route)
+
+
+def test_a_bad_value_is_not_echoed_whole(tmp_path):
+    """A bad value of megabytes is cut to its start and its shape in the message."""
+    robot = json.loads(ROBOT.read_text())
+    path = tmp_path / "big.json"
+    path.write_text(json.dumps(robot | {"x0": [["a"] * 1000] * 1000}))
+    with pytest.raises(ValueError, match=r"`x0` must be a number or a nested list of numbers; got \[\['a', 'a', .*\(a list of shape \(1000, 1000\)\)") as info:
+        sp.load_problem(path)
+    assert len(str(info.value)) < 600
 
 
 def test_a_key_given_twice_is_refused(tmp_path):

@@ -303,6 +303,21 @@ def test_cli_route_matches_the_builder_and_reports_bad_files(capsys, tmp_path):
     assert "`--method beam` needs `--beam-width K`" in capsys.readouterr().err
 
 
+def test_brute_force_counts_the_sequences_before_enumerating_them():
+    """12 stages x 6 candidates (2.2e9 sequences) are refused at once, with the count
+    and the methods that scale; a limit of None or above the count runs."""
+    cands = [[float(j)] for j in range(6)]
+    big = sp.RouteProblem([0.0, 0.0], 0.0, [_stage(t1=k + 1.0, candidates=cands) for k in range(12)])
+    with pytest.raises(ValueError, match=r"the route has 2,176,782,336 admissible sequences, more than `max_sequences` = 1,000,000.*Use `Exact\(\)`"):
+        sp.search_route(big, method=sp.Brute())
+    route = sp.examples.robot_route()
+    with pytest.raises(ValueError, match=r"the route has 8 admissible sequences, more than `max_sequences` = 7"):
+        sp.search_route(route, method=sp.Brute(max_sequences=7))
+    for bad in (0, -1, 2.5, True, "10"):
+        with pytest.raises(ValueError, match=r"`max_sequences` must be a positive integer or None"):
+            sp.Brute(max_sequences=bad)
+
+
 def test_route_arguments_are_checked():
     route = sp.examples.robot_route()
     for call, match in [

@@ -6,6 +6,7 @@ from typing import Any
 
 from .._io import (
     FileErrors,
+    brief,
     check_keys,
     check_times,
     file_array,
@@ -62,7 +63,9 @@ def _route_stage_from_dict(data: Any, base: dict, path: str, errors: FileErrors)
     fields, arrays = stage_arrays(data, base, path, errors)
     candidates = data.get("candidates", [])
     if "candidates" in data and (not isinstance(candidates, list) or not candidates):
-        errors.add(f"`{path}.candidates` must be a non-empty list of targets; got {candidates!r}.")
+        errors.add(
+            f"`{path}.candidates` must be a non-empty list of targets; got {brief(candidates)}."
+        )
         candidates = []
     cands = [
         errors.attempt(file_array, c, f"{path}.candidates[{j}]") for j, c in enumerate(candidates)

@@ -121,10 +121,26 @@ class Brute(AbstractRouteMethod):
     """Every admissible node sequence solved by [`stochplan_jax.solve`][] (vmapped).
 
     The reference: exponential in the number of stages. Its result keeps the tails of
-    stage 0 only (the complete sequences).
+    stage 0 only (the complete sequences). The sequences are counted first: a route with
+    more than `max_sequences` is refused before any is enumerated, with the count and
+    the methods that scale ([`stochplan_jax.Exact`][] finds the same optimum).
+
+    **Arguments:**
+
+    - `max_sequences`: the most sequences to solve (a positive integer), or None for no
+      limit. The default, $10^6$, takes minutes on two CPU cores.
     """
 
+    max_sequences: int | None = eqx.field(static=True, default=10**6)
     name: ClassVar[str] = "brute"
+
+    def __check_init__(self):
+        m = self.max_sequences
+        bad = isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 1
+        if m is not None and bad:
+            raise ValueError(
+                f"`max_sequences` must be a positive integer or None for method 'brute'; got {m!r}."
+            )
 
 
 class RouteTails(eqx.Module):
@@ -224,7 +240,7 @@ def search_route(
                 )
     options = route_options(solver, stepsize_controller, max_steps)
     if isinstance(method, Brute):
-        return _brute_force(route, options)
+        return _brute_force(route, options, method.max_sequences)
     return _backward(route, method, options)
 
 
@@ -272,7 +288,15 @@ def _brute_chunk(problem, values, options: ODEOptions):
     return jax.vmap(one)(values)
 
 
-def _brute_force(route, options) -> RouteResult:
+def _brute_force(route, options, limit: int | None) -> RouteResult:
+    count = route.count_sequences()
+    if limit is not None and count > limit:
+        raise ValueError(
+            f"`method=Brute()`: the route has {count:,} admissible sequences, more than "
+            f"`max_sequences` = {limit:,}; brute force solves every one. Use `Exact()` (the "
+            "same optimum, by a pruned backward search) or `Beam(width)`, or pass "
+            "`Brute(max_sequences=None)` to solve them all anyway."
+        )
     seqs = sequence_batches(route)
     problem0 = _problem_of(route, seqs[0])
     chunk = padded_size(min(len(seqs), 256))
