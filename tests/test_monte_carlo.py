@@ -711,6 +711,51 @@ def test_checkpoint_of_another_run_is_refused(tmp_path, robot_plan):
         sp.monte_carlo(plan, jax.random.key(0), n_paths=64, dt=0.5, checkpoint=ckpt, engine=old)
 
 
+def _exits(level):
+    return sp.Event(lambda t, x: x[0] - level)
+
+
+def test_a_functional_is_fingerprinted_by_what_it_computes(tmp_path, robot_plan):
+    """Another function or threshold under the same name is another run, refused with
+    the functional's name; the same function, rebuilt or in another process, is not."""
+    import os
+    import subprocess
+    import sys
+
+    from stochplan_jax._monte_carlo._checkpoint import functional_digest
+
+    plan, _ = robot_plan
+    ckpt = tmp_path / "c.npz"
+    run = lambda f: sp.monte_carlo(  # noqa: E731
+        plan, jax.random.key(0), n_paths=64, dt=0.5, checkpoint=ckpt, functionals={"f": f}
+    )
+    run(sp.Terminal(lambda x: x[0]))
+    for other in (sp.Terminal(lambda x: 100 * x[1]), _exits(1.0)):
+        with pytest.raises(ValueError, match=r"belongs to another run \(it differs in functional 'f'\)"):
+            run(other)
+    digest = functional_digest
+    assert digest(_exits(1.0)) == digest(_exits(1.0)) != digest(_exits(2.0))
+    assert digest(sp.Terminal(lambda x: x[0])) != digest(sp.Terminal(lambda x: x[1]))
+    assert digest(sp.Integral(jnp.dot)) != digest(sp.RunningMaximum(jnp.dot))
+    # stable across processes: the digest of one module's functional, here and in another
+    (tmp_path / "fmod.py").write_text(
+        "import jax.numpy as jnp\nimport numpy as np\nimport stochplan_jax as sp\n"
+        "SCALE = np.array([1.0, 2.0])\nF = sp.Terminal(lambda x: jnp.dot(SCALE, x[:2]))\n"
+    )
+    code = "import fmod; from stochplan_jax._monte_carlo._checkpoint import functional_digest as d; print(d(fmod.F))"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), *sys.path]))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    sys.path.insert(0, str(tmp_path))
+    try:
+        import fmod
+    finally:
+        sys.path.remove(str(tmp_path))
+    assert out.stdout.strip() == digest(fmod.F)
+    fmod.SCALE = np.array([1.0, 3.0])  # a global it reads changed: another functional
+    assert out.stdout.strip() != digest(fmod.F)
+
+
 def test_streaming_sums_match_numpy():
     """Sums -> estimates equal numpy's sample statistics, for paths and for pairs."""
     from stochplan_jax._monte_carlo._statistics import estimate, unit_sums

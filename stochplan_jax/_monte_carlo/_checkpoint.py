@@ -7,11 +7,14 @@ each leaf's shape, the sums finite, the number of units summed equal to the chun
 done). Anything else is refused as corrupt, never resumed.
 """
 
+import dataclasses
+import functools
 import hashlib
 import io
 import json
 import os
 import stat
+import types
 import zipfile
 import zlib
 
@@ -42,6 +45,104 @@ def fingerprint(plan, config: dict) -> dict:
         if hasattr(leaf, "dtype"):
             digest.update(np.asarray(leaf).tobytes())
     return {**config, "plan_sha256": digest.hexdigest()}
+
+
+def functional_digest(functional) -> str:
+    """A SHA-256 of what a path functional computes, stable across processes.
+
+    It covers the functional's class and fields: arrays by their bytes, numbers and
+    strings by value, and functions by what they run: their bytecode and constants, their
+    defaults, the values their closures hold and the globals they read (functions among
+    them in turn). So `Terminal(lambda x: x[0])` and `Terminal(lambda x: 100 * x[1])`, or
+    an `Event` with another threshold, differ. An object of another kind counts by its
+    type only.
+
+    **Arguments:**
+
+    - `functional`: an [`stochplan_jax.AbstractPathFunctional`][].
+
+    **Returns:**
+
+    The digest, in hexadecimal.
+    """
+    digest = hashlib.sha256()
+    _digest_into(digest, functional, set(), 0)
+    return digest.hexdigest()
+
+
+_ATOMS = (str, bytes, int, float, complex, bool, type(None))
+
+
+def _digest_into(digest, obj, seen: set, depth: int) -> None:
+    """Feed `obj` into `digest`: see [`functional_digest`][]."""
+    put = lambda *parts: digest.update(repr(parts).encode())  # noqa: E731
+    if depth > 12 or id(obj) in seen:  # a function that reads itself, or a deep graph
+        put("seen", type(obj).__qualname__)
+        return
+    if isinstance(obj, _ATOMS):
+        put(type(obj).__name__, obj)
+        return
+    if isinstance(obj, (np.ndarray, np.generic, jax.Array)):
+        a = np.asarray(obj)
+        put("array", a.dtype.str, a.shape)
+        digest.update(np.ascontiguousarray(a).tobytes())
+        return
+    seen = seen | {id(obj)}
+    more = lambda x: _digest_into(digest, x, seen, depth + 1)  # noqa: E731
+    if isinstance(obj, (tuple, list)):
+        put(type(obj).__name__, len(obj))
+        for x in obj:
+            more(x)
+    elif isinstance(obj, dict):
+        put("dict", sorted(map(repr, obj)))
+        for k in sorted(obj, key=repr):
+            more(obj[k])
+    elif isinstance(obj, types.ModuleType):
+        put("module", obj.__name__)
+    elif isinstance(obj, types.CodeType):
+        put("code", obj.co_code, obj.co_names, obj.co_argcount, obj.co_kwonlyargcount)
+        for c in obj.co_consts:
+            more(c)
+    elif isinstance(obj, functools.partial):
+        put("partial")
+        more((obj.func, obj.args, obj.keywords))
+    elif isinstance(obj, types.MethodType):
+        put("method")
+        more((obj.__func__, obj.__self__))
+    elif isinstance(obj, types.FunctionType):
+        code = obj.__code__
+        cells = [c.cell_contents for c in obj.__closure__ or () if _filled(c)]
+        names = _global_names(code)
+        read = {k: obj.__globals__[k] for k in sorted(names) if k in obj.__globals__}
+        put("function")
+        more((code, obj.__defaults__, obj.__kwdefaults__, cells, read))
+    elif dataclasses.is_dataclass(obj) and not isinstance(obj, type):  # an eqx.Module
+        put("dataclass", type(obj).__module__, type(obj).__qualname__)
+        for f in dataclasses.fields(obj):
+            put(f.name)
+            more(getattr(obj, f.name, None))
+    elif hasattr(obj, "__wrapped__"):  # jax.jit, functools.wraps
+        put("wrapped", type(obj).__qualname__)
+        more(obj.__wrapped__)
+    else:  # a builtin, a ufunc, or an object we cannot see into: its kind
+        put("other", type(obj).__module__, type(obj).__qualname__, getattr(obj, "__name__", ""))
+
+
+def _filled(cell) -> bool:
+    try:
+        cell.cell_contents  # noqa: B018 - an empty cell raises
+    except ValueError:
+        return False
+    return True
+
+
+def _global_names(code: types.CodeType) -> set[str]:
+    """The names a function's code and its nested code read (globals among them)."""
+    names = set(code.co_names)
+    for c in code.co_consts:
+        if isinstance(c, types.CodeType):
+            names |= _global_names(c)
+    return names
 
 
 def _checksum(meta: str, next_chunk: int, leaves: list[np.ndarray]) -> str:

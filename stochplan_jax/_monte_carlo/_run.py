@@ -178,6 +178,11 @@ def monte_carlo(
                 "engine": repr(engine),
                 "engine_name": engine.name,  # repr leaves defaults out, e.g. the normals
                 "functionals": [name for name, _ in functionals],
+                # what each computes: another function under the same name is another run
+                **{
+                    f"functional {name!r}": _checkpoint.functional_digest(f)
+                    for name, f in functionals
+                },
                 "key": np.asarray(inputs.key_data).tolist(),
                 "impl": impl,
             },
