@@ -472,7 +472,8 @@ def _demo_command(args) -> int:
         log=_flush_print,
         normals=args.normals,
     )
-    names = {"state_names": result.example.state_labels}
+    # the plan's means are of the model's state: the chemostat's deviations are named so
+    names = {"state_names": result.example.state_names}
     example = result.example
     _say("")
     _say(summary(result_dict(example.title, result.plan, result.moments, names), example.problem))

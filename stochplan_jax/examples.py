@@ -431,9 +431,11 @@ class Example(eqx.Module):
     - `problem`: the [`stochplan_jax.Problem`][].
     - `name`, `title`: a short name (`"robot"`) and a title naming its source.
     - `time_unit`: the unit of $t$.
-    - `state_labels`, `control_labels`: a label with unit for each state and control.
+    - `state_labels`, `control_labels`: a label with unit for each physical state and
+      control (the model's plus its offset).
     - `state_offset`, `control_offset`: what to add to the model's state and control to
       get the physical quantity (the chemostat's operating point; zeros elsewhere).
+      The properties `state_names` and `control_names` name the model's own components.
     - `dt`: the Euler–Maruyama step the demo uses (small enough that its O(dt) bias is
       below the Monte Carlo error at $10^4$ paths).
     - `walls`: the map's walls as polylines `((x, y), ...)` (the robot; empty elsewhere).
@@ -451,6 +453,29 @@ class Example(eqx.Module):
     dt: float = eqx.field(static=True)
     walls: tuple = eqx.field(static=True, default=())
     note: str = eqx.field(static=True, default="")
+
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        """A name for each component of the model's own state, which is what a plan's
+        means and covariances are about: the label where the offset is zero, the
+        deviation from the operating point elsewhere (`biomass X - 4.85 (g/L)`)."""
+        return tuple(map(_deviation, self.state_labels, self.state_offset))
+
+    @property
+    def control_names(self) -> tuple[str, ...]:
+        """As `state_names`, for the model's control (`dilution rate D - 0.3 (1/h)`)."""
+        return tuple(map(_deviation, self.control_labels, self.control_offset))
+
+
+def _deviation(label: str, offset) -> str:
+    """`label` of a physical quantity, as the model's deviation from `offset`."""
+    if offset == 0:
+        return label
+    head, paren, unit = label.rpartition(" (")
+    if not (paren and head and label.endswith(")")):  # no unit to keep at the end
+        head, unit = label, ""
+    sign = "-" if offset > 0 else "+"
+    return f"{head} {sign} {abs(offset):.4g}" + (f" ({unit}" if unit else "")
 
 
 def robot_corridor() -> tuple:

@@ -1,10 +1,22 @@
-"""Figures for the paper's examples (matplotlib is imported here only).
+"""Figures of any plan, and of the paper's examples (matplotlib is imported here only).
 
-The layouts follow the paper's Figures 1 and 2. Every function takes the results of the
-library's own API (a plan, its exact moments, a Monte Carlo run with saved paths) and
-returns a `matplotlib.figure.Figure`; nothing is recomputed here, except the portfolio's
-closed-form reference curves (its frontier and the density of its terminal wealth).
+The general plots take any plan (or its problem, or an
+[`stochplan_jax.examples.Example`][]), its exact moments on a time grid and optionally a
+Monte Carlo run: [`stochplan_jax.plot.mean_path_plot`][] (the mean path in two outputs
+with covariance ellipses and the targets), [`stochplan_jax.plot.time_plot`][] (outputs
+and controls against time with bands) and [`stochplan_jax.plot.overview_figure`][]
+(both). They are labelled from the state and control names (a problem file's
+`state_names` and `control_names`, an example's labels, or `x1`, `u1`, ...) and their
+limits hold every path, ellipse and target drawn.
+
+The worked examples' figures follow the paper's Figures 1 and 2 and are built on the
+general plots where they draw the same thing, adding only what is particular to the
+example (the robot's corridor, the investment's cash value). Nothing is recomputed
+here, except the portfolio's closed-form reference curves (its frontier and the density
+of its terminal wealth).
 """
+
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -28,14 +40,647 @@ def close(fig) -> None:
     _pyplot().close(fig)
 
 
-def _ellipse(ax, mean, cov, color, label=None, ls="-"):
-    """The 2-sigma ellipse of a planar normal with this mean and covariance."""
+class _Source(NamedTuple):
+    """What a plot reads from its first argument (a plan, a problem or an example)."""
+
+    problem: Any
+    state_names: tuple[str, ...]
+    control_names: tuple[str, ...]
+    state_offset: np.ndarray
+    control_offset: np.ndarray
+    time_unit: str
+
+
+def _names(names, size: int, arg: str, what: str, prefix: str) -> tuple[str, ...]:
+    """`names` checked to be `size` strings; `prefix1, prefix2, ...` when None."""
+    if names is None:
+        return tuple(f"{prefix}{i + 1}" for i in range(size))
+    try:
+        out = tuple(names) if not isinstance(names, str) else None
+    except TypeError:
+        out = None
+    if out is None or len(out) != size or not all(isinstance(x, str) for x in out):
+        raise ValueError(f"`{arg}` must be {size} strings, one per {what}; got {names!r}.")
+    return out
+
+
+def _source(plan, state_names=None, control_names=None) -> _Source:
+    from ._problem import Problem
+    from ._solution import Plan
+    from .examples import Example
+
+    unit, offsets = "", (None, None)
+    if isinstance(plan, Example):
+        problem, unit = plan.problem, plan.time_unit
+        state_names = plan.state_labels if state_names is None else state_names
+        control_names = plan.control_labels if control_names is None else control_names
+        offsets = (plan.state_offset, plan.control_offset)
+    elif isinstance(plan, Plan):
+        problem = plan.problem
+    elif isinstance(plan, Problem):
+        problem = plan
+    else:
+        raise ValueError(
+            "`plan` must be a stochplan_jax.Plan, a Problem or an examples.Example; "
+            f"got {type(plan).__name__}."
+        )
+    n, m = problem.n, problem.stages[0].m
+    return _Source(
+        problem,
+        _names(state_names, n, "state_names", "state", "x"),
+        _names(control_names, m, "control_names", "control", "u"),
+        np.zeros(n) if offsets[0] is None else np.asarray(offsets[0], dtype=float),
+        np.zeros(m) if offsets[1] is None else np.asarray(offsets[1], dtype=float),
+        unit,
+    )
+
+
+def _combination(row, names) -> str:
+    """A linear output as text: `-P + V`, `x + 2 y`."""
+    terms = []
+    for a, name in zip(row, names, strict=True):
+        if abs(a) <= 1e-12 * np.abs(row).max():
+            continue
+        size = "" if np.isclose(abs(a), 1.0) else f"{abs(a):.3g} "
+        sign = "-" if a < 0 else "+"
+        terms.append(f"{sign} {size}{name}" if terms else f"{'-' if a < 0 else ''}{size}{name}")
+    return " ".join(terms) or "0"
+
+
+def _short(name: str) -> str:
+    """A label without its trailing unit: `x position (m)` -> `x position`."""
+    head, paren, _ = name.rpartition(" (")
+    return head if paren and name.endswith(")") and head else name
+
+
+def _indices(values, size: int, arg: str, what: str) -> list[int]:
+    """`values` checked to be indices in `0..size-1`."""
+    from ._checks import as_index
+
+    try:
+        idx = [as_index(v) for v in values]
+    except TypeError:
+        idx = [None]
+    if not all(i is not None and 0 <= i < size for i in idx):
+        raise ValueError(f"`{arg}` must be {what} indices in 0..{size - 1}; got {values!r}.")
+    return idx
+
+
+def _rows(outputs, n: int, names, output_names, arg: str = "outputs"):
+    """`(rows, labels)`: the outputs as the rows of a `(q, n)` matrix, and their names."""
+    bad = ValueError(
+        f"`{arg}` must be state indices in 0..{n - 1} or a (q, {n}) matrix whose rows are "
+        f"outputs; got {outputs!r}."
+    )
+    nested = isinstance(outputs, np.ndarray) and outputs.ndim != 1
+    if (
+        isinstance(outputs, list | tuple | range | np.ndarray)
+        and not nested
+        and not any(isinstance(v, list | tuple | np.ndarray) for v in outputs)
+    ):
+        try:
+            idx = _indices(outputs, n, arg, "state")
+        except ValueError:
+            raise bad from None
+        rows, labels = np.eye(n)[idx].reshape(len(idx), n), tuple(names[i] for i in idx)
+    else:
+        try:
+            rows = np.asarray(outputs, dtype=float)
+        except (TypeError, ValueError):
+            raise bad from None
+        if rows.ndim != 2 or rows.shape[1] != n or not np.isfinite(rows).all():
+            raise bad
+        labels = tuple(_combination(r, names) for r in rows)
+    if output_names is not None:
+        labels = _names(output_names, rows.shape[0], "output_names", "output", "y")
+    return rows, labels
+
+
+def _check_results(problem, mom, mc) -> None:
+    """`mom` (with a grid) and `mc` (or None) must be the results of this problem."""
+    from ._moments import Moments
+    from ._monte_carlo._results import MonteCarlo
+
+    N1, n = len(problem.stages) + 1, problem.n
+    if not isinstance(mom, Moments) or np.shape(mom.mean) != (N1, n):
+        what = type(mom).__name__ if not isinstance(mom, Moments) else np.shape(mom.mean)
+        raise ValueError(
+            f"`mom` must be the Moments of this problem (mean ({N1}, {n})); got {what}."
+        )
+    if mom.ts is None:
+        raise ValueError(
+            "`mom` must hold the moments on a time grid, from `moments(plan, ts)`; got "
+            "`mom.ts` None."
+        )
+    if mc is not None and (not isinstance(mc, MonteCarlo) or np.shape(mc.mean) != (N1, n)):
+        what = type(mc).__name__ if not isinstance(mc, MonteCarlo) else np.shape(mc.mean)
+        raise ValueError(
+            f"`mc` must be None or the MonteCarlo of this problem (mean ({N1}, {n})); got {what}."
+        )
+
+
+def _positive(value, arg: str) -> float:
+    from ._checks import is_nonnegative_real
+
+    if not is_nonnegative_real(value) or value == 0:
+        raise ValueError(f"`{arg}` must be a positive number; got {value!r}.")
+    return float(value)
+
+
+def _count(value, arg: str) -> int:
+    from ._checks import as_index
+
+    k = as_index(value)
+    if k is None or k < 0:
+        raise ValueError(f"`{arg}` must be an integer >= 0; got {value!r}.")
+    return k
+
+
+def _target(stage, row, off: float) -> float | None:
+    """The value of the output `row @ x` that stage's constraint fixes, or None.
+
+    The output is fixed when `row` lies in the row space of the constraint's `C`:
+    `row = w @ C` gives `row @ E{X} = w @ alpha`.
+    """
+    if stage.constraint is None:
+        return None
+    C, alpha = np.asarray(stage.constraint.C), np.asarray(stage.constraint.alpha)
+    w = np.linalg.lstsq(C.T, row, rcond=None)[0]
+    if np.linalg.norm(C.T @ w - row) > 1e-9 * max(1.0, np.linalg.norm(row)):
+        return None
+    return float(w @ alpha) + off
+
+
+def _plane_target(stage, rows, off):
+    """What stage's constraint fixes in the plane of two outputs.
+
+    **Returns:** `("point", (y1, y2))`, `("line", (a, b, v))` for the line
+    $a y_1 + b y_2 = v$ (one combination is fixed), or None.
+    """
+    if stage.constraint is None:
+        return None
+    C = np.asarray(stage.constraint.C)
+    basis = np.linalg.svd(C, full_matrices=False)[2]  # C has full row rank
+    outside = rows.T - basis.T @ (basis @ rows.T)  # the parts outside C's row space
+    _, s, vt = np.linalg.svd(outside)
+    rank = int(np.sum(s > 1e-9 * max(1.0, np.linalg.norm(rows))))
+    if rank == 0:
+        return "point", tuple(_target(stage, r, o) for r, o in zip(rows, off, strict=True))
+    if rank == 1:
+        v = vt[-1] / vt[-1][np.argmax(np.abs(vt[-1]))]  # the largest coefficient is 1
+        a, b = v if v[0] >= 0 else -v  # x + y, not -x - y
+        return "line", (a, b, _target(stage, a * rows[0] + b * rows[1], a * off[0] + b * off[1]))
+    return None
+
+
+def _ellipse_points(mean, cov, sigma: float) -> np.ndarray:
+    """The `sigma`-ellipse of a planar normal, as `(2, 200)` points."""
     vals, vecs = np.linalg.eigh(np.asarray(cov))
     angle = np.linspace(0, 2 * np.pi, 200)
     circle = np.stack([np.cos(angle), np.sin(angle)])
-    pts = np.asarray(mean)[:, None] + vecs @ (2 * np.sqrt(np.clip(vals, 0, None))[:, None] * circle)
-    ax.plot(pts[0], pts[1], color=color, lw=1.2, ls=ls, label=label)
-    return pts
+    half = sigma * np.sqrt(np.clip(vals, 0, None))[:, None]
+    return np.asarray(mean)[:, None] + vecs @ (half * circle)
+
+
+def _span(values, margin: float = 0.05, right: float = 0.0) -> tuple[float, float]:
+    """Limits holding every finite value, with a margin (`right`: more room above)."""
+    v = np.concatenate([np.ravel(np.asarray(x, dtype=float)) for x in values])
+    v = v[np.isfinite(v)]
+    lo, hi = (float(v.min()), float(v.max())) if v.size else (0.0, 1.0)
+    width = hi - lo if hi > lo else max(abs(lo), 1.0) * 0.2
+    return lo - margin * width, hi + (margin + right) * width
+
+
+def _axes(ax):
+    if ax is None:
+        fig, ax = _pyplot().subplots(figsize=(7, 6))
+        return fig, ax
+    return ax.figure, ax
+
+
+def _time_label(unit: str) -> str:
+    return f"time t ({unit})" if unit else "time t"
+
+
+def _at(t: float, unit: str) -> str:
+    return f"t = {t:g} {unit}" if unit else f"t = {t:g}"
+
+
+def mean_path_plot(
+    plan,
+    mom,
+    mc=None,
+    *,
+    outputs=(0, 1),
+    sigma: float = 2.0,
+    along: int = 6,
+    n_paths: int = 10,
+    state_names=None,
+    output_names=None,
+    control_names=None,
+    equal_aspect: bool = False,
+    ax=None,
+):
+    """The mean path in the plane of two outputs, with covariance ellipses and targets.
+
+    Draws the exact mean $E\\{y(t)\\}$ of two outputs $y = C X$ on the moments' grid,
+    the exact `sigma`-ellipses of $y$ at every waypoint (annotated with their times) and
+    at `along` times between them, the start, and what each waypoint constraint fixes in
+    this plane: a point (both outputs are constrained) or a line (one combination is,
+    as the robot's $E\\{x + y\\} = 0$). With a Monte Carlo run: its `sigma`-ellipses at
+    the waypoints (from all its paths) and, when it saved paths, `n_paths` of them and
+    the mean of all the saved ones. The limits hold every path, ellipse and target.
+
+    **Arguments:**
+
+    - `plan`: the [`stochplan_jax.Plan`][], its [`stochplan_jax.Problem`][], or an
+      [`stochplan_jax.examples.Example`][] (whose labels name the states, and whose
+      `state_offset` is added: the physical quantities are drawn).
+    - `mom`: the plan's [`stochplan_jax.Moments`][] on a time grid (`moments(plan, ts)`).
+    - `mc`: optional [`stochplan_jax.MonteCarlo`][] of the plan (`save_paths=k` for the
+      paths).
+    - `outputs`: two state indices (default the first two states), or a `(2, n)` matrix
+      whose rows are the outputs.
+    - `sigma`: the ellipses' size in standard deviations.
+    - `along`: how many ellipses to draw along the path between the waypoints.
+    - `n_paths`: how many saved paths to draw.
+    - `state_names`: a name per state (default: the example's labels, or `x1`, `x2`,
+      ...), such as a problem file's `state_names`.
+    - `output_names`: a name per output (default: from `state_names`).
+    - `control_names`: unused here, but checked and accepted, so that a problem file's
+      names pass as they come (`**labels`).
+    - `equal_aspect`: one unit is as long on both axes (outputs in the same unit).
+    - `ax`: a matplotlib `Axes` to draw in (default: a new figure).
+
+    **Returns:**
+
+    `(fig, ax)`: the matplotlib `Figure` and `Axes`.
+    """
+    src = _source(plan, state_names, control_names)
+    problem = src.problem
+    rows, labels = _rows(outputs, problem.n, src.state_names, output_names)
+    if rows.shape[0] != 2:
+        raise ValueError(f"`outputs` must name two outputs (the plane drawn); got {len(rows)}.")
+    sigma, along, n_paths = (
+        _positive(sigma, "sigma"),
+        _count(along, "along"),
+        _count(n_paths, "n_paths"),
+    )
+    _check_results(problem, mom, mc)
+    fig, ax = _axes(ax)
+    off = rows @ src.state_offset
+    times = np.asarray(problem.times)
+    drawn = []  # every point drawn: the limits hold them all
+    s = f"{sigma:g}-sigma"
+    # Monte Carlo first (underneath): saved paths and their mean
+    if mc is not None and mc.paths is not None:
+        _plane_paths(ax, mc, rows, off, n_paths, drawn)
+    # the exact mean, its ellipses along the path, then at the waypoints
+    ey = np.asarray(mom.ts_mean) @ rows.T + off
+    ecov = rows @ np.asarray(mom.ts_cov) @ rows.T
+    ax.plot(ey[:, 0], ey[:, 1], "--", color="k", lw=1, label="exact mean")
+    drawn.append(ey)
+    for j, i in enumerate(np.linspace(0, len(ey) - 1, along + 2).round().astype(int)[1:-1]):
+        pts = _ellipse_points(ey[i], ecov[i], sigma)  # strictly between the grid's ends
+        label = f"exact {s} ellipses along the path" if j == 0 else None
+        ax.plot(pts[0], pts[1], color="0.6", lw=0.7, label=label)
+        drawn.append(pts.T)
+    for k in range(1, len(times)):
+        _waypoint_ellipses(
+            ax, k, mom, mc, rows, off, sigma, _at(float(times[k]), src.time_unit), drawn
+        )
+    start = rows @ np.asarray(problem.x0) + off
+    ax.plot(*start, "o", color="tab:green", ms=8, label=f"start ({start[0]:.3g}, {start[1]:.3g})")
+    drawn.append(start[None])
+    _draw_plane_targets(ax, problem, rows, off, labels, src.time_unit, drawn)
+    ax.set_xlim(*_span([d[:, 0] for d in drawn], right=0.12))  # room for the times
+    ax.set_ylim(*_span([d[:, 1] for d in drawn]))
+    if equal_aspect:
+        ax.set_aspect("equal", adjustable="box")  # keeps the limits: shrinks the box
+    ax.set_xlabel(labels[0])
+    ax.set_ylabel(labels[1])
+    ax.set_title(f"Mean path, {s} ellipses" + (f" ({mc.n_paths} paths)" if mc is not None else ""))
+    ax.legend(fontsize=7, loc="best")
+    return fig, ax
+
+
+def _plane_paths(ax, mc, rows, off, n_paths: int, drawn: list) -> None:
+    """`n_paths` saved paths in the plane of `rows`, and the mean of all the saved ones."""
+    ys = np.asarray(mc.paths.x) @ rows.T + off
+    shown = min(n_paths, ys.shape[0])
+    for i in range(shown):
+        label = f"{shown} of the saved paths" if i == 0 else None
+        ax.plot(ys[i, :, 0], ys[i, :, 1], color="tan", lw=0.6, alpha=0.7, label=label)
+        drawn.append(ys[i])
+    mean = ys.mean(axis=0)
+    label = f"mean of the {ys.shape[0]} saved paths (of {mc.n_paths})"
+    ax.plot(mean[:, 0], mean[:, 1], color="tab:orange", lw=1.6, label=label)
+    drawn.append(mean)
+
+
+def _waypoint_ellipses(ax, k: int, mom, mc, rows, off, sigma: float, at: str, drawn) -> None:
+    """Waypoint `k`'s exact ellipse (dotted), the run's (dashed), and its time."""
+    s = f"{sigma:g}-sigma"
+    cov = rows @ np.asarray(mom.cov[k]) @ rows.T
+    pts = _ellipse_points(np.asarray(mom.mean[k]) @ rows.T + off, cov, sigma)
+    ax.plot(pts[0], pts[1], ":", color="k", lw=1.5, label=f"exact {s} ellipse" if k == 1 else None)
+    drawn.append(pts.T)
+    if mc is not None:
+        cov = rows @ np.asarray(mc.cov[k]) @ rows.T
+        mpts = _ellipse_points(np.asarray(mc.mean[k]) @ rows.T + off, cov, sigma)
+        label = f"{s} ellipse, all {mc.n_paths} MC paths" if k == 1 else None
+        ax.plot(mpts[0], mpts[1], "--", color="tab:blue", lw=1.2, label=label)
+        drawn.append(mpts.T)
+        pts = np.hstack([pts, mpts])
+    kw = {"xytext": (4, 0), "textcoords": "offset points", "fontsize": 8, "va": "center"}
+    ax.annotate(at, (pts[0].max(), pts[1].mean()), **kw)
+
+
+def _draw_plane_targets(ax, problem, rows, off, labels, unit, drawn) -> None:
+    """Each waypoint's target in the plane: a star, or a dotted line (not in the limits)."""
+    for stage in problem.stages:
+        target = _plane_target(stage, rows, off)
+        at = _at(float(stage.t1), unit)
+        if target is None:
+            continue
+        kind, value = target
+        if kind == "point":
+            ax.plot(
+                *value,
+                "*",
+                color="tab:red",
+                ms=12,
+                label=f"target at {at} ({value[0]:.3g}, {value[1]:.3g})",
+            )
+            drawn.append(np.asarray(value)[None])
+            continue
+        a, b, v = value
+        foot = v * np.array([a, b]) / (a * a + b * b)  # the line's point nearest the origin
+        text = f"{_combination((a, b), [_short(x) for x in labels])} = {v:.3g}"
+        ax.axline(
+            foot,
+            foot + np.array([-b, a]),
+            ls=":",
+            color="tab:purple",
+            lw=1.2,
+            label=f"target at {at}: {text}",
+        )
+
+
+def _fit_y(ax, lines, bands, sigma: float) -> None:
+    """y-limits holding every line and marker; the bands too, unless they dwarf them.
+
+    A band (a spread, not data) wider than ten times the lines' extent would flatten
+    them (heavy tails); then it is cut at the panel's edge and a note says so.
+    """
+    lo, hi = _span(lines)
+    blo, bhi = _span(lines + bands)
+    if bands and (bhi - blo) > 10 * (hi - lo):
+        width = hi - lo
+        ax.set_ylim(lo - 0.25 * width, hi + 0.25 * width)
+        ax.text(
+            0.99,
+            0.02,
+            f"the +- {sigma:g} bands reach [{blo:.3g}, {bhi:.3g}]: cut at the panel's edge",
+            transform=ax.transAxes,
+            ha="right",
+            va="bottom",
+            fontsize=6.5,
+            color="0.3",
+        )
+    else:
+        ax.set_ylim(blo, bhi)
+
+
+def _saved_band(ax, t, ys, sigma, mc_band, color) -> list:
+    """A saved paths' band: their spread (`"spread"`) or their mean's standard error."""
+    k = ys.shape[0]
+    if mc_band is None or k < 2:
+        return []
+    half = sigma * ys.std(axis=0, ddof=1)
+    label = f"saved paths: mean +- {sigma:g} std"
+    if mc_band == "stderr":
+        half = half / np.sqrt(k)
+        label = f"+- {sigma:g} standard errors ({k} saved paths)"
+    mean = ys.mean(axis=0)
+    ax.fill_between(t, mean - half, mean + half, color=color, alpha=0.25, lw=0, label=label)
+    return [mean - half, mean + half]
+
+
+def _waypoint_lines(ax, times) -> None:
+    for i, t in enumerate(times[1:]):
+        label = "waypoint times" if i == 0 else None
+        ax.axvline(float(t), color="0.8", lw=0.8, zorder=0, label=label)
+
+
+def _draw_saved(ax, t, ys, n_paths, mc) -> None:
+    shown = min(n_paths, ys.shape[0])
+    for i in range(shown):
+        label = f"{shown} of the saved paths" if i == 0 else None
+        ax.plot(t, ys[i], color="tan", lw=0.5, alpha=0.7, label=label)
+    label = f"mean of the {ys.shape[0]} saved paths (of {mc.n_paths})"
+    ax.plot(t, ys.mean(axis=0), color="tab:orange", lw=1.2, label=label)
+
+
+def _waypoint_estimates(ax, mc, row, off, sigma) -> list:
+    """All the run's paths at the waypoints, with error bars where the SE is known."""
+    times = np.asarray(mc.times)[1:]
+    mean = np.asarray(mc.mean)[1:] @ row + off
+    unit = np.flatnonzero(row)
+    if len(unit) == 1 and row[unit[0]] == 1:  # a state: the run's own standard errors
+        se = np.asarray(mc.mean_stderr)[1:, unit[0]]
+    elif not mc.antithetic:  # the sample variance of the output, over independent paths
+        se = np.sqrt(
+            np.clip(np.einsum("i,kij,j->k", row, np.asarray(mc.cov)[1:], row), 0, None) / mc.n_paths
+        )
+    else:
+        se = np.zeros_like(mean)
+    label = f"all {mc.n_paths} paths at t_k, +- {sigma:g} SE"
+    ax.errorbar(
+        times, mean, yerr=sigma * se, fmt="s", ms=4, color="tab:purple", capsize=3, label=label
+    )
+    return [mean - sigma * se, mean + sigma * se]
+
+
+def _output_panel(ax, src, mom, mc, row, off, sigma, exact_band, mc_band, n_paths) -> None:
+    ts = np.asarray(mom.ts)
+    mean = np.asarray(mom.ts_mean) @ row + off
+    std = np.sqrt(np.clip(np.einsum("i,tij,j->t", row, np.asarray(mom.ts_cov), row), 0, None))
+    lines, bands = [mean], []
+    _waypoint_lines(ax, np.asarray(src.problem.times))
+    if exact_band:
+        label = f"exact mean +- {sigma:g} std"
+        ax.fill_between(ts, mean - sigma * std, mean + sigma * std, color="0.8", lw=0, label=label)
+        bands += [mean - sigma * std, mean + sigma * std]
+    saved = None if mc is None else mc.paths
+    if saved is not None:
+        t, ys = np.asarray(saved.t), np.asarray(saved.x) @ row + off
+        bands += _saved_band(ax, t, ys, sigma, mc_band, "tab:orange")
+        _draw_saved(ax, t, ys, n_paths, mc)
+        lines += [ys[: min(n_paths, len(ys))], ys.mean(axis=0)]
+    ax.plot(ts, mean, "--", color="k", lw=1, label="exact mean")
+    if mc is not None:
+        lines += _waypoint_estimates(ax, mc, row, off, sigma)
+    targets = [(float(s.t1), _target(s, row, off)) for s in src.problem.stages]
+    targets = [(t, v) for t, v in targets if v is not None]
+    if targets:
+        ax.plot(*zip(*targets, strict=True), "o", color="tab:red", ms=6, label="targets", zorder=3)
+        lines.append(np.array([v for _, v in targets]))
+    _fit_y(ax, lines, bands, sigma)
+
+
+def _control_panel(ax, src, mc, j, sigma, mc_band, n_paths) -> None:
+    saved = mc.paths
+    t = np.asarray(saved.t)[:-1]  # the control applied on each step
+    ys = np.asarray(saved.u)[:, :, j] + src.control_offset[j]
+    _waypoint_lines(ax, np.asarray(src.problem.times))
+    bands = _saved_band(ax, t, ys, sigma, mc_band, "tab:orange")
+    _draw_saved(ax, t, ys, n_paths, mc)
+    _fit_y(ax, [ys[: min(n_paths, len(ys))], ys.mean(axis=0)], bands, sigma)
+
+
+def time_plot(
+    plan,
+    mom,
+    mc=None,
+    *,
+    outputs=None,
+    controls=None,
+    sigma: float = 2.0,
+    exact_band: bool = True,
+    mc_band: str | None = "spread",
+    n_paths: int = 5,
+    state_names=None,
+    control_names=None,
+    output_names=None,
+    axes=None,
+):
+    """Outputs (or states) and controls against time, with bands, waypoints and targets.
+
+    One panel per output: the exact mean on the moments' grid with its exact
+    $\\pm$ `sigma` standard-deviation band, the waypoint times, the targets the
+    constraints set (where they fix that output) and, with a Monte Carlo run, the
+    run's estimates at the waypoints ($\\pm$ `sigma` standard errors) and, from its
+    saved paths, `n_paths` of them, their mean and a band. One panel per control, from
+    the saved paths only (the exact moments hold no moments of the control). The
+    limits hold every line and marker; a band wider than ten times them is cut at the
+    panel's edge, with a note.
+
+    **Arguments:**
+
+    - `plan`, `mom`, `mc`, `state_names`, `output_names`: as for
+      [`stochplan_jax.plot.mean_path_plot`][].
+    - `outputs`: state indices, or a `(q, n)` matrix whose rows are outputs (default:
+      every state).
+    - `controls`: control indices (default: every control when `mc` has saved paths,
+      none otherwise); they need `mc` with saved paths.
+    - `sigma`: the bands' half-width, in standard deviations or standard errors.
+    - `exact_band`: draw the exact band.
+    - `mc_band`: the saved paths' band: `"spread"` ($\\pm$ `sigma` sample standard
+      deviations: the spread, against the exact band), `"stderr"` ($\\pm$ `sigma`
+      standard errors of their mean: the precision of the estimate) or None.
+    - `n_paths`: how many saved paths to draw in each panel.
+    - `control_names`: a name per control (default: the example's labels, or `u1`,
+      ...), such as a problem file's `control_names`.
+    - `axes`: matplotlib `Axes` to draw in, one per output then one per control
+      (default: a new figure, one panel per row).
+
+    **Returns:**
+
+    `(fig, axes)`: the matplotlib `Figure` and the list of `Axes`, outputs first.
+    """
+    src = _source(plan, state_names, control_names)
+    problem = src.problem
+    n, m = problem.n, problem.stages[0].m
+    rows, labels = _rows(range(n) if outputs is None else outputs, n, src.state_names, output_names)
+    sigma, n_paths = _positive(sigma, "sigma"), _count(n_paths, "n_paths")
+    if mc_band not in ("spread", "stderr", None):
+        raise ValueError(f"`mc_band` must be 'spread', 'stderr' or None; got {mc_band!r}.")
+    saved = None if mc is None else getattr(mc, "paths", None)
+    if controls is None:
+        controls = range(m) if saved is not None else ()
+    ctrl = _indices(controls, m, "controls", "control")
+    _check_results(problem, mom, mc)
+    if ctrl and saved is None:
+        got = "mc=None" if mc is None else "a run without saved paths"
+        raise ValueError(
+            "`controls` are drawn from saved Monte Carlo paths (the exact moments hold no "
+            f"moments of the control): pass `mc` from `monte_carlo(..., save_paths=k)`; got {got}."
+        )
+    count = len(rows) + len(ctrl)
+    if count == 0:
+        raise ValueError("`outputs` and `controls` are both empty: there is nothing to draw.")
+    fig, axes = _axes_list(axes, count)
+    off = rows @ src.state_offset
+    for ax, row, o, label in zip(axes, rows, off, labels, strict=False):
+        _output_panel(ax, src, mom, mc, row, o, sigma, exact_band, mc_band, n_paths)
+        ax.set_ylabel(label)
+    for ax, j in zip(axes[len(rows) :], ctrl, strict=True):
+        _control_panel(ax, src, mc, j, sigma, mc_band, n_paths)
+        ax.set_ylabel(src.control_names[j])
+    t0, t1 = float(problem.t0), float(problem.stages[-1].t1)
+    for i, ax in enumerate(axes):
+        ax.set_xlim(t0 - 0.02 * (t1 - t0), t1 + 0.02 * (t1 - t0))
+        if i in (0, len(rows)):  # one legend per kind of panel
+            ax.legend(fontsize=6.5, loc="best")
+    axes[-1].set_xlabel(_time_label(src.time_unit))
+    return fig, axes
+
+
+def _axes_list(axes, count: int):
+    if axes is None:
+        fig, grid = _pyplot().subplots(
+            count, 1, figsize=(7, 1.2 + 1.9 * count), sharex=True, squeeze=False
+        )
+        return fig, list(grid[:, 0])
+    axes = list(np.ravel(np.asarray(axes, dtype=object)))
+    if len(axes) != count:
+        raise ValueError(
+            f"`axes` must be {count} matplotlib Axes (one per output, then one per "
+            f"control); got {len(axes)}."
+        )
+    return axes[0].figure, axes
+
+
+def overview_figure(
+    plan, mom, mc=None, *, plane=(0, 1), sigma: float = 2.0, state_names=None, control_names=None
+):
+    """The general figure of a plan: its mean path in a plane, its states and controls.
+
+    On the left, [`stochplan_jax.plot.mean_path_plot`][] in the plane of two states (for
+    a problem with two states or more); on the right, [`stochplan_jax.plot.time_plot`][]
+    of every state and, when `mc` has saved paths, every control.
+    [`stochplan_jax.plot.figure`][] draws it for a problem that is not a worked example.
+
+    **Arguments:**
+
+    - `plan`, `mom`, `mc`, `sigma`, `state_names`: as for
+      [`stochplan_jax.plot.mean_path_plot`][].
+    - `plane`: the two state indices of the left panel.
+    - `control_names`: as for [`stochplan_jax.plot.time_plot`][].
+
+    **Returns:**
+
+    The matplotlib `Figure`.
+    """
+    src = _source(plan, state_names, control_names)
+    n, m = src.problem.n, src.problem.stages[0].m
+    if n >= 2:
+        _rows(plane, n, src.state_names, None, "plane")  # checked: its name in the error
+    panels = n + (m if mc is not None and mc.paths is not None else 0)
+    plt = _pyplot()
+    fig = plt.figure(figsize=(13 if n >= 2 else 7, max(5.5, 1.2 + 1.6 * panels)))
+    grid = fig.add_gridspec(panels, 2 if n >= 2 else 1, width_ratios=[1.15, 1] if n >= 2 else None)
+    names = {"state_names": state_names, "control_names": control_names}
+    column = 1 if n >= 2 else 0
+    first = fig.add_subplot(grid[0, column])
+    axes = [first] + [fig.add_subplot(grid[i, column], sharex=first) for i in range(1, panels)]
+    time_plot(plan, mom, mc, sigma=sigma, axes=axes, **names)
+    if n >= 2:
+        ax = fig.add_subplot(grid[:, 0])
+        mean_path_plot(plan, mom, mc, outputs=plane, sigma=sigma, ax=ax, **names)
+    fig.tight_layout()
+    return fig
 
 
 def robot_figure(example, mom, mc, path: int = 0):
@@ -52,33 +697,35 @@ def robot_figure(example, mom, mc, path: int = 0):
     **Returns:**
 
     A matplotlib `Figure` with four panels: the map (corridor, start, goal, switching
-    line), one realised path, its controls, and the Monte Carlo mean path with 2-sigma
-    ellipses at the waypoints against the exact mean.
+    line), one realised path, its controls, and
+    [`stochplan_jax.plot.mean_path_plot`][] of the position with the corridor: the
+    exact mean and 2-sigma ellipses against the Monte Carlo ones.
     """
     plt = _pyplot()
     problem = example.problem
     fig, axes = plt.subplots(2, 2, figsize=(10, 10.5))
-    start, goal = (
-        np.asarray(problem.x0)[[0, 2]],
-        np.asarray(problem.stages[-1].constraint.alpha)[[0, 2]],
-    )
+    rows, unit = np.eye(problem.n)[[0, 2]], example.time_unit  # the plane (x, y)
+    start = rows @ np.asarray(problem.x0)
     saved = mc.paths
     x, u, t = np.asarray(saved.x[path]), np.asarray(saved.u[path]), np.asarray(saved.t)
+    walls = [np.asarray(w) for w in example.walls]
 
-    def draw_map(ax):
-        for i, wall in enumerate(example.walls):
-            wall = np.asarray(wall)
+    def draw_walls(ax):
+        for i, wall in enumerate(walls):
             label = "walls (drawn only: not constraints of the planner)" if i == 0 else None
             ax.plot(wall[:, 0], wall[:, 1], color="0.3", lw=2, label=label)
-        line = np.linspace(-2.0, 0.0, 2)  # across the corridor's corner
-        ax.plot(line, -line, ":", color="tab:purple", lw=1.2, label="switching line x + y = 0")
-        ax.plot(*start, "o", color="tab:green", ms=8, label="start (-5, 1)")
-        ax.plot(*goal, "*", color="tab:red", ms=12, label="goal (-1, 5)")
-        ax.set_xlim(-6.2, 0.8)
-        ax.set_ylim(-0.8, 6.2)
-        ax.set_aspect("equal")
-        ax.set_xlabel("x position (m)")
-        ax.set_ylabel("y position (m)")
+
+    def draw_map(ax, path_xy=None):
+        draw_walls(ax)
+        drawn = [start[None], *walls] + ([] if path_xy is None else [path_xy])
+        # the switching line (stage 1) and the goal (stage 2), read from the constraints
+        _draw_plane_targets(ax, problem, rows, np.zeros(2), ("x", "y"), unit, drawn)
+        ax.plot(*start, "o", color="tab:green", ms=8, label=f"start ({start[0]:g}, {start[1]:g})")
+        ax.set_xlim(*_span([d[:, 0] for d in drawn]))
+        ax.set_ylim(*_span([d[:, 1] for d in drawn]))
+        ax.set_aspect("equal", adjustable="box")
+        ax.set_xlabel(example.state_labels[0])
+        ax.set_ylabel(example.state_labels[2])
 
     # the legends go below the maps, where they hide neither the goal nor an ellipse
     below = {"loc": "upper center", "bbox_to_anchor": (0.5, -0.13), "ncol": 2, "fontsize": 7}
@@ -88,70 +735,78 @@ def robot_figure(example, mom, mc, path: int = 0):
     ax.legend(**below)
 
     ax = axes[0, 1]
-    draw_map(ax)
+    draw_map(ax, x @ rows.T)
     ax.plot(x[:, 0], x[:, 2], color="tab:blue", lw=1.2, label="one realised path")
-    i3 = int(np.argmin(np.abs(t - float(problem.stages[0].t1))))
-    ax.plot(x[i3, 0], x[i3, 2], "s", color="tab:blue", ms=6, label="position at t = 3")
+    t1 = float(problem.stages[0].t1)
+    i1 = int(np.argmin(np.abs(t - t1)))
+    ax.plot(x[i1, 0], x[i1, 2], "s", color="tab:blue", ms=6, label=f"position at {_at(t1, unit)}")
     ax.set_title("One realisation of the optimal path")
     ax.legend(**below)
 
     ax = axes[1, 0]
-    ax.plot(t[:-1], u[:, 0], "-", color="k", lw=1, label=example.control_labels[0])
-    ax.plot(t[:-1], u[:, 1], "--", color="k", lw=1, label=example.control_labels[1])
-    ax.axvline(float(problem.stages[0].t1), color="0.6", lw=0.8, label="waypoint t = 3")
-    ax.set_xlabel(f"time t ({example.time_unit})")
+    for j, ls in zip(range(u.shape[1]), ("-", "--", ":", "-."), strict=False):
+        ax.plot(t[:-1], u[:, j], ls, color="k", lw=1, label=example.control_labels[j])
+    for tk in np.asarray(problem.times)[1:-1]:
+        ax.axvline(float(tk), color="0.6", lw=0.8, label=f"waypoint {_at(float(tk), unit)}")
+    ax.set_xlabel(_time_label(unit))
     ax.set_ylabel("control (m/s^2)")
     ax.set_title("Controls of that realisation")
     ax.legend(fontsize=8)
 
     ax = axes[1, 1]
-    draw_map(ax)
-    k_paths = saved.x.shape[0]
-    mean_path = np.asarray(saved.x).mean(axis=0)
-    ax.plot(
-        mean_path[:, 0],
-        mean_path[:, 2],
-        color="tab:orange",
-        lw=1.5,
-        label=f"mean of the {k_paths} saved paths (of {mc.n_paths})",
-    )
-    ax.plot(
-        np.asarray(mom.ts_mean)[:, 0],
-        np.asarray(mom.ts_mean)[:, 2],
-        "--",
-        color="k",
-        lw=1,
-        label="exact mean E{X(t)}",
-    )
-    pos = [0, 2]
-    extent = [ax.get_xlim(), ax.get_ylim()]
-    for k in range(1, len(problem.stages) + 1):
-        m = np.asarray(mc.mean[k])[pos]
-        c = np.asarray(mc.cov[k])[np.ix_(pos, pos)]
-        mc_label = f"2-sigma ellipse, all {mc.n_paths} MC paths" if k == 1 else None
-        pts = _ellipse(ax, m, c, "tab:orange", label=mc_label)
-        exact = np.asarray(mom.cov[k])[np.ix_(pos, pos)]
-        label = "exact 2-sigma ellipse" if k == 1 else None
-        pts = np.hstack([pts, _ellipse(ax, np.asarray(mom.mean[k])[pos], exact, "k", label, ":")])
-        t_k = float(problem.stages[k - 1].t1)
-        ax.annotate(
-            f"t = {t_k:g} {example.time_unit}",
-            (pts[0].max(), pts[1].mean()),
-            xytext=(4, 0),
-            textcoords="offset points",
-            fontsize=8,
-            va="center",
-        )
-        extent = [
-            (min(extent[0][0], pts[0].min() - 0.3), max(extent[0][1], pts[0].max() + 1.2)),
-            (min(extent[1][0], pts[1].min() - 0.3), max(extent[1][1], pts[1].max() + 0.3)),
-        ]
-    ax.set_xlim(*extent[0])
-    ax.set_ylim(*extent[1])  # the whole of every ellipse, the goal's included
-    ax.set_title(f"Mean path, 2-sigma ellipses ({mc.n_paths} paths)")
+    mean_path_plot(example, mom, mc, outputs=(0, 2), along=4, n_paths=0, ax=ax)
+    draw_walls(ax)
+    # the walls too (decoration: drawn after the general plot, which fits its own data)
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    wx, wy = _span([w[:, 0] for w in walls]), _span([w[:, 1] for w in walls])
+    ax.set_xlim(min(x0, wx[0]), max(x1, wx[1]))
+    ax.set_ylim(min(y0, wy[0]), max(y1, wy[1]))
+    ax.set_aspect("equal", adjustable="box")
     ax.legend(**below)
     fig.tight_layout()
     return fig
+
+
+def _where(ts, mask) -> str:
+    """The times where `mask` holds, as runs of neighbours: `t = 20`, `t in [18, 30]`.
+
+    A run whose ends print alike at three digits is one time (`t = 29.7`), never a
+    degenerate interval `[29.7, 29.7]`.
+    """
+    idx = np.flatnonzero(mask)
+    if not idx.size:
+        return "nowhere"
+    runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
+    parts = []
+    for run in runs[:3]:
+        a, b = f"{ts[run[0]]:.3g}", f"{ts[run[-1]]:.3g}"
+        parts.append(f"t = {a}" if a == b else f"t in [{a}, {b}]")
+    return ", ".join(parts) + (f" and {len(runs) - 3} more" if len(runs) > 3 else "")
+
+
+def _readable(ax, keep, t, m, half) -> str:
+    """Limit a panel's y-range to `keep` (+ margin) where the band `m +- half` dwarfs it.
+
+    A few extreme saved paths of the investment (Y is near log-normal) can throw the
+    mean of the saved paths and its band far out for a while; they are then cut at the
+    panel's edge, instead of flattening the exact mean, the targets and the run's
+    estimates at the waypoints.
+
+    **Returns:**
+
+    A note saying where the band leaves the panel and how far it goes ("" if it stays).
+    """
+    lo, hi = _span(keep, margin=0.1)
+    full_lo, full_hi = _span([*keep, m - half, m + half], margin=0.1)
+    if full_hi - full_lo <= 1.5 * (hi - lo):  # readable as it is
+        return ""
+    ax.set_ylim(lo, hi)
+    far = (m + half > hi) | (m - half < lo)
+    return (
+        f"the saved paths' mean and band leave the panel at\n{_where(t, far)} "
+        f"(they reach [{(m - half)[far].min():.3g}, {(m + half)[far].max():.3g}]:\n"
+        "a few extreme paths)"
+    )
 
 
 def investment_figure(example, mom, mc, path: int = 0):
@@ -168,9 +823,11 @@ def investment_figure(example, mom, mc, path: int = 0):
     **Returns:**
 
     A matplotlib `Figure`: one realised $Y = V - P$; the Monte Carlo estimate of
-    $E\\{Y(t)\\}$ (the mean of the saved paths, with a 2-standard-error band) against the
-    exact mean and the targets; the controls $u_1$ (solid) and $u_2$ (dashed); and $P$
-    (solid) and $V$ (dashed).
+    $E\\{Y(t)\\}$ ([`stochplan_jax.plot.time_plot`][] of the output $Y$: the mean of the
+    saved paths with a 2-standard-error band, the run's estimates at the waypoints)
+    against the exact mean and the targets, its y-range limited to those where a few
+    extreme paths would flatten them (a note says where and how far the band goes); the
+    controls $u_1$ (solid) and $u_2$ (dashed); and $P$ (solid) and $V$ (dashed).
     """
     plt = _pyplot()
     problem = example.problem
@@ -188,54 +845,51 @@ def investment_figure(example, mom, mc, path: int = 0):
 
     ax = axes[0, 1]
     k = Y.shape[0]
-    m, se = Y.mean(axis=0), Y.std(axis=0, ddof=1) / np.sqrt(k)
-    ax.fill_between(
-        t,
-        (m - 2 * se) / scale,
-        (m + 2 * se) / scale,
-        color="tab:blue",
-        alpha=0.25,
-        label="+- 2 standard errors (sample std)",
+    # the general plot of the output Y = V - P (in thousands): the saved paths' mean with
+    # its standard-error band, the exact mean, the run's estimates at t_k, the targets
+    rows = np.array([[-1.0, 1.0]]) / scale
+    time_plot(
+        example,
+        mom,
+        mc,
+        outputs=rows,
+        controls=(),
+        exact_band=False,
+        mc_band="stderr",
+        n_paths=0,
+        output_names=["E{Y} (thousands)"],
+        axes=[ax],
     )
-    ax.plot(t, m / scale, color="tab:blue", lw=1, label=f"mean of the {k} saved paths")
-    ts = np.asarray(mom.ts)
-    ey = np.asarray(mom.ts_mean)[:, 1] - np.asarray(mom.ts_mean)[:, 0]
-    ax.plot(ts, ey / scale, "--", color="k", lw=1, label="exact E{Y(t)}")
-    times = np.asarray(problem.times)[1:]
-    # every path of the run at the waypoints (the saved ones are a subset)
-    ym = [float(mc.output_mean[j][0]) for j in range(len(times))]
-    yse = [float(mc.output_mean_stderr[j][0]) for j in range(len(times))]
-    ax.errorbar(
-        times,
-        np.asarray(ym) / scale,
-        yerr=2 * np.asarray(yse) / scale,
-        fmt="s",
-        ms=4,
-        color="tab:purple",
-        capsize=3,
-        label=f"all {mc.n_paths} paths at t_k, +- 2 SE",
-    )
-    targets = [float(s.constraint.alpha[0]) for s in problem.stages]
-    ax.plot(times, np.asarray(targets) / scale, "o", color="tab:red", label="targets")
     ax.set_title(f"Estimate of E{{Y(t)}} ({mc.n_paths} paths, {k} saved)")
-    ax.set_xlabel(f"time t ({example.time_unit})")
-    ax.set_ylabel("E{Y} (thousands)")
     ax.legend(fontsize=7, loc="upper left")
-    # where the exact mean leaves the band, say why on the figure
-    # on the exact grid (a coarse grid's interpolation would miss the curvature)
+    ts = np.asarray(mom.ts)
+    ey = (np.asarray(mom.ts_mean) @ rows.T)[:, 0]
+    m, se = Y.mean(axis=0) / scale, Y.std(axis=0, ddof=1) / np.sqrt(k) / scale
+    times = np.asarray(problem.times)[1:]
+    est = np.array([float(mc.output_mean[j][0]) for j in range(len(times))]) / scale
+    est_se = np.array([float(mc.output_mean_stderr[j][0]) for j in range(len(times))]) / scale
+    targets = np.array([float(st.constraint.alpha[0]) for st in problem.stages]) / scale
+    notes = [_readable(ax, [ey, targets, est - 2 * est_se, est + 2 * est_se], t, m, 2 * se)]
+    # where the exact mean leaves the band, say where and why on the figure, on the exact
+    # grid (a coarse grid's interpolation would miss the curvature); a 2-SE band misses
+    # about 5% of the times by chance, so only a larger share is worth a note
     gap = np.abs(ey - np.interp(ts, t, m)) - 2 * np.interp(ts, t, se)
     outside = gap > 1e-3 * np.abs(ey).max()  # not the Euler bias of the first steps
-    if outside.any():
+    if outside.mean() > 0.1:
+        notes.append(
+            f"the exact mean is outside the band on {outside.sum()} of {len(ts)} grid "
+            f"times\n({_where(ts, outside)}): Y is heavy-tailed (near\nlog-normal), "
+            f"so the {k} saved paths' sample std and SE\nunderestimate the spread"
+        )
+    if any(notes):
         ax.text(
             0.02,
-            0.30,
-            f"exact mean outside the band on {100 * outside.mean():.0f}% of the grid\n"
-            f"(t in [{ts[outside].min():.0f}, {ts[outside].max():.0f}]): Y is heavy-tailed\n"
-            "(near log-normal), so the sample std and SE\nunderestimate the spread",
+            0.64,
+            "\n".join(n for n in notes if n),
             transform=ax.transAxes,
             ha="left",
-            va="bottom",
-            fontsize=7,
+            va="top",
+            fontsize=6.5,
             bbox={"facecolor": "white", "alpha": 0.8, "lw": 0},
         )
 
@@ -271,10 +925,6 @@ def investment_figure(example, mom, mc, path: int = 0):
     return fig
 
 
-def _band(ax, t, mean, half, color, label):
-    ax.fill_between(t, mean - half, mean + half, color=color, alpha=0.25, lw=0, label=label)
-
-
 def chemostat_figure(example, mom, mc, path: int = 0):
     """The investment-style layout for the chemostat, in physical units.
 
@@ -291,18 +941,14 @@ def chemostat_figure(example, mom, mc, path: int = 0):
     A matplotlib `Figure`: one realised biomass and substrate; the Monte Carlo estimate
     of $E\\{X(t)\\}$ (mean of the saved paths with a 2-standard-error band) against the
     exact mean, its exact $\\pm 2\\sigma$ band and the targets; that realisation's
-    dilution rate; and the substrate's mean and spread, exact and Monte Carlo.
+    dilution rate; and the substrate's mean and spread, exact and Monte Carlo (the last
+    two of [`stochplan_jax.plot.time_plot`][], in physical units).
     """
     plt = _pyplot()
-    problem = example.problem
     fig, axes = plt.subplots(2, 2, figsize=(10, 8))
     saved = mc.paths
-    t, ts = np.asarray(saved.t), np.asarray(mom.ts)
-    off = np.asarray(example.state_offset)
-    xs = np.asarray(saved.x) + off
-    mean = np.asarray(mom.ts_mean) + off
-    std = np.sqrt(np.clip(np.diagonal(np.asarray(mom.ts_cov), axis1=1, axis2=2), 0, None))
-    times = np.asarray(problem.times)[1:]
+    t = np.asarray(saved.t)
+    xs = np.asarray(saved.x) + np.asarray(example.state_offset)
     unit = example.time_unit
     X_label, S_label = example.state_labels[:2]
 
@@ -316,19 +962,13 @@ def chemostat_figure(example, mom, mc, path: int = 0):
 
     ax = axes[0, 1]
     k = xs.shape[0]
-    m, se = xs[:, :, 0].mean(axis=0), xs[:, :, 0].std(axis=0, ddof=1) / np.sqrt(k)
-    _band(ax, ts, mean[:, 0], 2 * std[:, 0], "0.7", "exact E{X} +- 2 std")
-    _band(ax, t, m, 2 * se, "tab:green", "+- 2 standard errors")
-    ax.plot(t, m, color="tab:green", lw=1, label=f"mean of the {k} saved paths (of {mc.n_paths})")
-    ax.plot(ts, mean[:, 0], "--", color="k", lw=1, label="exact E{X(t)}")
-    targets = [float(s.constraint.alpha[0]) + off[0] for s in problem.stages]
-    ax.plot(times, targets, "o", color="tab:red", label="targets")
-    ax.set_title(f"Estimate of the expected biomass E{{X(t)}} ({mc.n_paths} paths)")
-    ax.set_xlabel(f"time t ({unit})")
-    ax.set_ylabel(X_label)
-    lo, hi = min(targets + [float(mean[:, 0].min())]), float((mean[:, 0] + 2 * std[:, 0]).max())
-    ax.set_ylim(lo - 0.7 * (hi - lo), hi + 0.05 * (hi - lo))  # room below for the legend
-    ax.legend(loc="lower left", fontsize=8, ncol=2)
+    # the general plot of the biomass: exact mean and band, the saved paths' mean with its
+    # standard-error band, the run's estimates at t_k, the targets
+    time_plot(example, mom, mc, outputs=(0,), controls=(), mc_band="stderr", n_paths=0, axes=[ax])
+    ax.set_title(f"Estimate of the expected biomass E{{X(t)}} ({mc.n_paths} paths)", fontsize=10)
+    lo, hi = ax.get_ylim()
+    ax.set_ylim(lo - 0.25 * (hi - lo), hi)  # room below for the legend, right of the dip
+    ax.legend(loc="lower right", fontsize=6.5)
 
     ax = axes[1, 0]
     # D - D* on a symmetric log scale: the small feedback corrections and the large
@@ -346,15 +986,10 @@ def chemostat_figure(example, mom, mc, path: int = 0):
     ax.legend(fontsize=8, loc="upper left")
 
     ax = axes[1, 1]
-    _band(ax, ts, mean[:, 1], 2 * std[:, 1], "0.7", "exact E{S} +- 2 std")
-    ax.plot(
-        t, xs[:, :, 1].mean(axis=0), color="tab:brown", lw=1, label=f"mean of the {k} saved paths"
-    )
-    ax.plot(ts, mean[:, 1], "--", color="k", lw=1, label="exact E{S(t)}")
+    # the general plot of the substrate: exact band against the saved paths' spread
+    time_plot(example, mom, mc, outputs=(1,), controls=(), n_paths=0, axes=[ax])
     ax.set_title("Substrate: mean and spread (unconstrained)")
-    ax.set_xlabel(f"time t ({unit})")
-    ax.set_ylabel(S_label)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7)
     fig.tight_layout()
     return fig
 
@@ -551,13 +1186,40 @@ def portfolio_figure(example, mom, mc, frontier, path: int = 0):
     return fig
 
 
+# the worked examples with a figure of their own
+_WORKED = ("robot", "investment", "chemostat", "portfolio")
+
+
+def _shape(problem) -> tuple:
+    """What a figure's layout relies on: n, and each stage's m and constraint rows."""
+    rows = [None if s.constraint is None else s.constraint.C.shape[0] for s in problem.stages]
+    return problem.n, tuple(s.m for s in problem.stages), tuple(rows)
+
+
+def _worked_example(example) -> str | None:
+    """The worked example's name if `example` is one (its layout fits), else None."""
+    from . import examples
+
+    if not isinstance(example, examples.Example) or example.name not in _WORKED:
+        return None
+    if _shape(example.problem) != _shape(examples.example(example.name).problem):
+        return None  # a user's problem under a worked example's name
+    return example.name
+
+
 def figure(example, mom, mc, path: int = 0, *, frontier=None):
-    """The figure of a worked example, by its name.
+    """The figure of a worked example, or the general figure of any other problem.
+
+    A worked example ([`stochplan_jax.examples.example`][] `"robot"`, `"investment"`,
+    `"chemostat"` or `"portfolio"`, with its problem's structure) gets the layout of its
+    own function below; anything else, a user's own Example, Plan or Problem included,
+    gets [`stochplan_jax.plot.overview_figure`][].
 
     **Arguments:**
 
-    - `example`: a [`stochplan_jax.examples.Example`][].
-    - `mom`, `mc`, `path`: as for [`stochplan_jax.plot.robot_figure`][].
+    - `example`: a [`stochplan_jax.examples.Example`][] (or a Plan or Problem).
+    - `mom`, `mc`, `path`: as for [`stochplan_jax.plot.robot_figure`][] (`mc` may be
+      None for the general figure; `path` is unused there).
     - `frontier`: the portfolio's [`stochplan_jax.demo.Frontier`][] (required for
       `"portfolio"`, ignored otherwise).
 
@@ -569,17 +1231,17 @@ def figure(example, mom, mc, path: int = 0, *, frontier=None):
         "robot": robot_figure,
         "investment": investment_figure,
         "chemostat": chemostat_figure,
-        "portfolio": portfolio_figure,
     }
-    if example.name not in draw:
-        raise ValueError(f"`example.name` must be one of {sorted(draw)}; got {example.name!r}.")
-    if example.name == "portfolio":
+    name = _worked_example(example)
+    if name is None:
+        return overview_figure(example, mom, mc)
+    if name == "portfolio":
         if frontier is None:
             raise ValueError(
                 "`frontier` must be given for the portfolio (`stochplan_jax.demo.frontier()`)."
             )
         return portfolio_figure(example, mom, mc, frontier, path)
-    return draw[example.name](example, mom, mc, path)
+    return draw[name](example, mom, mc, path)
 
 
 def _node_positions(route, plane) -> list[np.ndarray]:

@@ -156,3 +156,143 @@ def test_z_column_is_na_without_a_usable_standard_error():
         row = _row("cost", 1.0, 1.5, se)
         assert row.split()[-1] == "n/a"
     assert _row("value", 1.0).split() == ["value", "1"]
+
+
+# -- the general plots, on the demo runs above (their programs are compiled already) --
+
+
+def _lines_inside(ax) -> None:
+    """Every point of every line (paths, ellipses, markers, error bars) is in the panel."""
+    import matplotlib.lines
+    import numpy as np
+
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    for line in ax.lines:
+        if isinstance(line, matplotlib.lines.AxLine) or line.get_transform() != ax.transData:
+            continue  # an infinite target line, or a waypoint time's vertical line
+        x, y = (np.asarray(v, dtype=float) for v in line.get_data())
+        assert x.min() >= x0 and x.max() <= x1, (line.get_label(), (x.min(), x.max()), (x0, x1))
+        assert y.min() >= y0 and y.max() <= y1, (line.get_label(), (y.min(), y.max()), (y0, y1))
+
+
+def test_general_plots_draw_a_users_problem_with_its_names(tmp_path):
+    """The investment's plan as a user's own (its file's names, no example): no robot."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from stochplan_jax import examples, plot
+    from stochplan_jax._io import read_problem
+
+    demo = run_demo(
+        "investment", n_paths=48, outdir=tmp_path, log=lambda line: None, progress=False
+    )
+    _, problem, labels = read_problem(Path(__file__).parents[1] / "examples" / "investment.json")
+    assert labels == {"state_names": ["P", "V"], "control_names": ["u1", "u2"]}
+    plan, mom, mc = demo.plan, demo.moments, demo.monte_carlo
+    mine = examples.Example(
+        plan.problem, "robot", "mine", "years", ("P", "V"), ("u1", "u2"), (0.0,) * 2, (0.0,) * 2, 1
+    )
+    for fig in (plot.overview_figure(plan, mom, mc, **labels), plot.figure(mine, mom, mc)):
+        text = _texts(fig)
+        assert "switching line" not in text and "walls" not in text and "(-5, 1)" not in text
+        assert "corridor" not in text and "x + y" not in text
+        assert "target at t = 10" in text and "P - V = " in text  # the constraint V - P
+        names = [ax.get_ylabel() for ax in fig.axes]
+        assert names[:4] == ["P", "V", "u1", "u2"] and fig.axes[4].get_xlabel() == "P"
+        for ax in fig.axes:
+            _lines_inside(ax)
+        plot.close(fig)
+    # the constrained output: its targets, and the limits hold them and every ellipse
+    fig, axes = plot.time_plot(plan, mom, mc, outputs=[[-1.0, 1.0]], controls=(), **labels)
+    (targets,) = [ln for ln in axes[0].lines if ln.get_label() == "targets"]
+    alpha = [float(s.constraint.alpha[0]) for s in plan.problem.stages]
+    np.testing.assert_allclose(targets.get_ydata(), alpha)
+    assert axes[0].get_ylabel() == "-P + V"
+    _lines_inside(axes[0])
+    plot.close(fig)
+    fig, ax = plot.mean_path_plot(plan, mom, mc, sigma=3.0, state_names=["P", "V"])
+    assert "exact 3-sigma ellipse" in _texts(fig) and ax.get_xlabel() == "P"
+    _lines_inside(ax)
+    plot.close(fig)
+    with pytest.raises(ValueError, match="`controls` are drawn from saved Monte Carlo paths"):
+        plot.time_plot(plan, mom, None, controls=(0,))
+    with pytest.raises(ValueError, match=r"`axes` must be 4 matplotlib Axes .*; got 1"):
+        plot.time_plot(plan, mom, mc, axes=[axes[0]])
+
+
+def test_robot_figure_draws_the_saved_mean_and_the_ellipses_apart(tmp_path):
+    from stochplan_jax import plot
+
+    demo = run_demo("robot", n_paths=48, outdir=tmp_path, log=lambda line: None, progress=False)
+    fig = plot.figure(demo.example, demo.moments, demo.monte_carlo)
+    lines = {ln.get_label(): ln for ln in fig.axes[3].lines}
+    saved = demo.monte_carlo.paths.x.shape[0]
+    style = [
+        (ln.get_color(), ln.get_linestyle())
+        for ln in (
+            lines[f"mean of the {saved} saved paths (of 48)"],
+            lines["2-sigma ellipse, all 48 MC paths"],
+            lines["exact mean"],
+            lines["exact 2-sigma ellipse"],
+        )
+    ]
+    assert len(set(style)) == 4, style  # four curves, four looks
+    text = _texts(fig)
+    assert "start (-5, 1)" in text and "target at t = 3 s: x + y = 0" in text
+    for ax in (fig.axes[0], fig.axes[1], fig.axes[3]):
+        _lines_inside(ax)
+    plot.close(fig)
+
+
+def test_investment_estimate_panel_stays_readable_under_an_extreme_path(tmp_path):
+    """One saved path 50 times larger after t = 24 (a heavy tail) must not flatten E{Y}."""
+    import re
+
+    import equinox as eqx
+    import numpy as np
+
+    from stochplan_jax import plot
+
+    demo = run_demo(
+        "investment", n_paths=48, outdir=tmp_path, log=lambda line: None, progress=False
+    )
+    mc = demo.monte_carlo
+    t = np.asarray(mc.paths.t)
+    x = np.asarray(mc.paths.x).copy()
+    x[0, t > 24] *= 50.0
+    mc = eqx.tree_at(lambda r: r.paths.x, mc, x)
+    fig = plot.figure(demo.example, demo.moments, mc)
+    ax = fig.axes[1]
+    # what the panel is about: the exact mean, and the run's estimates at the waypoints
+    ey = np.asarray(demo.moments.ts_mean) @ [-1.0, 1.0]
+    est = np.array([float(m[0]) for m in mc.output_mean])
+    se = np.array([float(s[0]) for s in mc.output_mean_stderr])
+    keep = np.concatenate([ey, est - 2 * se, est + 2 * se]) / 1e3
+    lo, hi = ax.get_ylim()
+    assert lo <= keep.min() and hi >= keep.max()  # they all fit
+    assert hi - lo < 1.5 * (keep.max() - keep.min())  # and the band does not flatten them
+    text = _texts(fig)
+    assert "leave the panel at" in text
+    for a, b in re.findall(r"\[([-+.e\d]+), ([-+.e\d]+)\]", text):
+        assert a != b, text  # never "t in [20, 20]"
+    plot.close(fig)
+
+
+def test_demo_prints_the_chemostats_state_as_deviations(tmp_path, capsys, monkeypatch):
+    """The plan's means are of the model's state, the deviation from the operating point."""
+    from stochplan_jax import demo as demo_module
+
+    example = sp.examples.example("chemostat")
+    plan = sp.solve(example.problem)
+    mom = sp.moments(plan)
+
+    def fake_run_demo(name, **kwargs):  # the printing only: no Monte Carlo, no figure
+        return demo_module.Demo(example, plan, mom, None, "(table)", str(tmp_path / "c.png"))
+
+    monkeypatch.setattr(demo_module, "run_demo", fake_run_demo)
+    assert cli.main(["demo", "chemostat", "--outdir", str(tmp_path)]) == 0
+    printed = capsys.readouterr().out
+    X = example.state_offset[0]
+    assert f"biomass X - {X:.4g} (g/L)=-1," in printed  # E{X(12)} - X* = -1
+    assert "biomass X (g/L)=-1" not in printed
