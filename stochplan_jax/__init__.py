@@ -18,6 +18,9 @@ if _TYPE_CHECKING:
     from ._io import read_problem_file as read_problem_file
     from ._moments import Moments as Moments
     from ._moments import moments as moments
+    from ._monte_carlo._check import MonteCarloCheck as MonteCarloCheck
+    from ._monte_carlo._check import StepBiasWarning as StepBiasWarning
+    from ._monte_carlo._check import check_monte_carlo as check_monte_carlo
     from ._monte_carlo._engine.base import AbstractEngine as AbstractEngine
     from ._monte_carlo._engine.base import SimulatedPaths as SimulatedPaths
     from ._monte_carlo._engine.diffrax import DiffraxEngine as DiffraxEngine

@@ -1,6 +1,7 @@
 """The `stochplan` command line: `demo` (the main job), `solve`, `compare` and `route`."""
 
 import argparse
+import functools
 import math
 import os
 import re
@@ -19,6 +20,11 @@ METHODS = ("exact", "brute", "dp", "beam")
 FORMULATIONS = ("stagewise", "precommitted")
 # `EulerMaruyama`'s `NORMALS` (`_monte_carlo/_engine/euler.py`), named here for the same reason
 NORMALS = ("float32", "float64")
+# the Monte Carlo step of every command that simulates (`solve --paths`, `route --paths`).
+# Euler-Maruyama's weak bias is about proportional to it: at 1e-3 the robot's estimates
+# at 1e4 paths are within 3 standard errors of the exact moments, at 1e-2 a waypoint mean
+# is 4.4 off (docs/monte-carlo.md); each run checks this and names a smaller step if not
+DT = 1e-3
 # `stochplan demo --help`: what each example is (`demo.DEMOS` holds the same names)
 DEMOS = {
     "robot": "the mobile robot of the paper's Sec. 4: a planar double integrator with "
@@ -32,6 +38,8 @@ DEMOS = {
     "control-dependent noise, the efficient frontier against its closed form, the "
     "probability of reaching the target",
 }
+
+
 
 
 def _fmt(x) -> str:
@@ -70,6 +78,7 @@ def summary(result: dict, problem) -> str:
         f"expected     cost of the policy (exact moments) = {result['expected_cost']:.10g}"
         f"  (relative difference {result['relative_identity_error']:.1e})",
     ]
+    lines += _control_lines(result.get("controls"), result.get("control_names"))
     for k, st in enumerate(result["stages"]):
         var = st["output_variance"]
         std = None if var is None else np.sqrt(np.clip(np.diag(np.asarray(var)), 0, None))
@@ -82,6 +91,95 @@ def summary(result: dict, problem) -> str:
             f"  expected running cost  {st['running_cost']:.6g}   penalty {st['penalty_cost']:.6g}",
         ]
     return "\n".join(lines)
+
+
+def _control_lines(controls: dict | None, names) -> list[str]:
+    """The summary's lines on the controls, from a `controls_dict`."""
+    if controls is None:
+        return []
+    lines = [
+        f"control      u(t0, x0) = {_named(controls['u_t0'], names)}  (the plan's control "
+        "at the start)",
+        f"  largest |E{{u(t)}}| per component (the mean control, from the exact moments on "
+        f"{controls['points_per_stage']} times per stage):",
+    ]
+    width = max(len(n) for n in names) if names else 0
+    for j, big in enumerate(controls["largest_mean"]):
+        label = names[j] if names else f"u_{j + 1}"
+        lines.append(f"    {label:<{max(width, 3)}}  {big['value']:.6g} at t = {big['t']:.6g}")
+    return lines
+
+
+# the mean control is evaluated on this many times per stage, both ends included
+CONTROL_POINTS = 41
+
+
+def control_grid(problem) -> tuple[np.ndarray, np.ndarray]:
+    """`CONTROL_POINTS` times on each stage, from its start to its end, and their stages."""
+    ts, stage_of, start = [], [], float(problem.t0)
+    for k, stage in enumerate(problem.stages):
+        ts.append(np.linspace(start, float(stage.t1), CONTROL_POINTS))
+        stage_of.append(np.full(CONTROL_POINTS, k))
+        start = float(stage.t1)
+    return np.concatenate(ts), np.concatenate(stage_of)
+
+
+def _mean_controls(plan, mean, groups):
+    """$u(t_0, x_0)$ and, per stage, $E\\{u(t)\\}$ at the times `groups[k][0]`.
+
+    The policy is affine in the state and the held multiplier, so its mean is the
+    control at the mean state $E\\{X(t)\\}$ (`groups[k][1]`) and the mean multiplier,
+    which is the multiplier of the mean state at the segment's start (held as the
+    engine holds it: the first $p_k$ entries on a stage inside a segment).
+    """
+    import jax
+
+    problem, lam, u0, out = plan.problem, None, None, []
+    for k, (sol, (t, x)) in enumerate(zip(plan.stages, groups, strict=True)):
+        p = 0 if sol.W0 is None else sol.W0.shape[0]
+        if sol.segment_start:
+            lam = plan.multiplier(k, mean[k])
+        held = None if lam is None or p == 0 else lam[:p]
+        lam = held if not sol.segment_start else lam
+        if k == 0:  # E{X(t0)} = x0: the control at the start itself
+            u0 = plan.control(0, problem.t0, problem.x0, held)
+        out.append(jax.vmap(lambda t, x, k=k, held=held: plan.control(k, t, x, held))(t, x))
+    return u0, tuple(out)
+
+
+@functools.cache
+def _jitted_mean_controls():
+    import equinox as eqx
+
+    return eqx.filter_jit(_mean_controls)
+
+
+def controls_dict(plan, mom, stage_of: np.ndarray) -> dict:
+    """The `"controls"` block of the result JSON: $u(t_0, x_0)$ and the mean control.
+
+    **Arguments:**
+
+    - `plan`: the [`stochplan_jax.Plan`][].
+    - `mom`: its [`stochplan_jax.Moments`][] on the grid of `control_grid`.
+    - `stage_of`: the stage of each time of that grid.
+
+    **Returns:**
+
+    `{"u_t0", "points_per_stage", "mean": {"t", "stage", "u"}, "largest_mean"}`, the
+    last one entry `{"t", "value"}` per control component: where $|E\\{u_j(t)\\}|$ is
+    largest on the grid (at a waypoint the control may jump: both sides are on it).
+    """
+    ts, ts_mean = np.asarray(mom.ts), np.asarray(mom.ts_mean)
+    groups = tuple((ts[stage_of == k], ts_mean[stage_of == k]) for k in range(len(plan.stages)))
+    u0, per_stage = _jitted_mean_controls()(plan, mom.mean, groups)
+    u = np.concatenate([np.asarray(v) for v in per_stage])
+    where = np.argmax(np.abs(u), axis=0)
+    return {
+        "u_t0": np.asarray(u0).tolist(),
+        "points_per_stage": CONTROL_POINTS,
+        "mean": {"t": ts.tolist(), "stage": stage_of.tolist(), "u": u.tolist()},
+        "largest_mean": [{"t": float(ts[i]), "value": float(u[i, j])} for j, i in enumerate(where)],
+    }
 
 
 def _se(x) -> str:
@@ -120,7 +218,22 @@ def monte_carlo_summary(mc: dict, result: dict) -> str:
             f"  stage {k + 1}      E{{X}} {_named(st['mean'], names)}  z {_fmt(zs)}  "
             f"({st['steps']} steps of {st['step_size']:.3g})"
         )
+    lines += check_lines(mc.get("check"))
     return "\n".join(lines)
+
+
+def check_lines(check: dict | None) -> list[str]:
+    """The verdict of a Monte Carlo check (`_monte_carlo._check.check_dict`), wrapped.
+
+    A flagged difference is printed as a warning, after a blank line.
+    """
+    if check is None:
+        return []
+    if not check["flagged"]:
+        return textwrap.wrap(
+            check["message"], 88, initial_indent="  check        ", subsequent_indent=" " * 15
+        )
+    return ["", *textwrap.wrap("warning: " + check["message"], 88, subsequent_indent="  ")]
 
 
 def _solve_command(args) -> int:
@@ -128,6 +241,7 @@ def _solve_command(args) -> int:
 
     from ._io import monte_carlo_dict, result_dict
     from ._moments import moments
+    from ._monte_carlo._check import check_dict, check_monte_carlo
     from ._monte_carlo._engine.euler import EulerMaruyama
     from ._monte_carlo._run import monte_carlo
     from ._sweep import solve
@@ -152,6 +266,11 @@ def _solve_command(args) -> int:
     plan = solve(problem, formulation=args.formulation, max_steps=args.max_steps)
     mom = moments(plan, max_steps=args.max_steps)
     result = result_dict(name, plan, mom, labels)
+    # the mean control needs the mean state on a grid: a second propagation (on a grid
+    # its rounding differs, so the moments reported at the waypoints stay the plain ones)
+    ts, stage_of = control_grid(problem)
+    on_grid = moments(plan, ts, max_steps=args.max_steps)
+    result["controls"] = controls_dict(plan, on_grid, stage_of)
     _say(summary(result, problem))
     if args.paths is not None:
         mc = monte_carlo(
@@ -167,6 +286,7 @@ def _solve_command(args) -> int:
             progress=True,
         )
         result["monte_carlo"] = monte_carlo_dict(mc, args.seed, args.dt, exact=mom)
+        result["monte_carlo"]["check"] = check_dict(check_monte_carlo(mc, mom, warn=False))
         _say(monte_carlo_summary(result["monte_carlo"], result))
     _write(result, args)
     return 0
@@ -266,7 +386,7 @@ _MONTE_CARLO_OPTIONS = {
     "force": "--force",
 }
 _SOLVE_DEFAULTS = {
-    "dt": 1e-3,
+    "dt": DT,
     "seed": 0,
     "chunk": None,
     "normals": "float32",
@@ -415,7 +535,48 @@ def route_summary(result: dict) -> str:
             f"  difference           {df:+.4g} +- {df_se:.2g}  ({100 * mc['switched']:.1f}% of "
             "paths switched route)",
         ]
+        lines += check_lines(mc.get("check"))
     return "\n".join(lines)
+
+
+def route_check(mc, engine: str) -> dict:
+    """The check of a route's Monte Carlo: the open-loop cost against its exact value.
+
+    **Arguments:**
+
+    - `mc`: a [`stochplan_jax.RouteMonteCarlo`][].
+    - `engine`: the engine's name, for the message.
+
+    **Returns:**
+
+    The `"check"` block: `flagged`, `threshold`, `cost_z`, `step` (the largest step of
+    the grid), `suggested_dt`, `heavy_tailed` and `message`, as for
+    [`stochplan_jax.check_monte_carlo`][].
+    """
+    from ._monte_carlo._check import THRESHOLD, verdict
+
+    mean, se, exact = (
+        float(x) for x in (mc.open_loop_mean, mc.open_loop_stderr, mc.open_loop_value)
+    )
+    z = (mean - exact) / se if math.isfinite(se) and se > 0 else math.nan
+    relative = abs(mean - exact) / abs(exact) if exact != 0 else math.nan
+    step = float(np.max(np.diff(np.asarray(mc.times))))
+    found = verdict(
+        [("open-loop route cost", z, relative)],
+        step=step,
+        n_paths=mc.n_paths,
+        threshold=THRESHOLD,
+        engine=engine,
+    )
+    return {
+        "flagged": bool(found.exceeding),
+        "threshold": THRESHOLD,
+        "cost_z": z if math.isfinite(z) else None,
+        "step": step,
+        "suggested_dt": found.suggested_dt,
+        "heavy_tailed": list(found.heavy_tailed),
+        "message": found.message,
+    }
 
 
 def _route_command(args) -> int:
@@ -453,6 +614,8 @@ def _route_command(args) -> int:
             normals=args.normals,
         )
     out = route_result_dict(name, result, mc, route)
+    if mc is not None:
+        out["reselection"]["check"] = route_check(mc, f"EulerMaruyama(normals={args.normals!r})")
     _say(route_summary(out))
     _write(out, args)
     return 0
@@ -471,6 +634,7 @@ def _demo_command(args) -> int:
         outdir=args.outdir,
         log=_flush_print,
         normals=args.normals,
+        dt=args.dt,
     )
     # the plan's means are of the model's state: the chemostat's deviations are named so
     names = {"state_names": result.example.state_names}
@@ -481,6 +645,13 @@ def _demo_command(args) -> int:
     _say(result.table)
     _say(f"\nwrote {result.figure}")
     return 0
+
+
+_DT_HELP = (
+    f"the Monte Carlo step (default {DT:g}, the same for `solve`, `route` and `demo`). "
+    "The Euler scheme's bias is about proportional to it; the run warns when an estimate is more "
+    "than 4 standard errors from its exact value, and names a smaller step"
+)
 
 
 def _add_normals(parser) -> None:
@@ -648,9 +819,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     mc = p_solve.add_argument_group("Monte Carlo (optional)")
     mc.add_argument("--paths", type=_count, default=None, help="simulate this many paths")
-    mc.add_argument(
-        "--dt", type=float, default=_SOLVE_DEFAULTS["dt"], help="nominal step size (default 1e-3)"
-    )
+    mc.add_argument("--dt", type=float, default=DT, help=_DT_HELP)
     mc.add_argument(
         "--seed", type=_seed, default=_SOLVE_DEFAULTS["seed"], help="random seed (default 0)"
     )
@@ -686,8 +855,14 @@ def main(argv: list[str] | None = None) -> int:
     p_demo = sub.add_parser(
         "demo",
         help="solve a paper example, check it by Monte Carlo, write its figure",
-        description="Solve a worked example, check its exact moments by Monte Carlo,\n"
-        "print the comparison and write its figure (PNG).",
+        description=textwrap.fill(
+            "Solve a worked example, check its exact moments by Monte Carlo, print the "
+            f"comparison and write its figure (PNG), at --dt {DT:g} unless given (the "
+            "default of every command that simulates); the comparison warns when an "
+            "estimate is more than 4 standard errors from its exact value, and names a "
+            "smaller step.",
+            80,
+        ),
         epilog="examples:\n"
         + "\n".join(
             textwrap.fill(f"{k}: {v}", 88, initial_indent="  ", subsequent_indent="    ")
@@ -705,6 +880,7 @@ def main(argv: list[str] | None = None) -> int:
         "--force", action="store_true", help=f"allow more than {MAX_PATHS:.0e} paths"
     )
     p_demo.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
+    p_demo.add_argument("--dt", type=float, default=DT, help=_DT_HELP)
     p_demo.add_argument("--outdir", default="stochplan-demo", help="where to write PNGs")
     _add_normals(p_demo)
     p_route = sub.add_parser(
@@ -726,7 +902,7 @@ def main(argv: list[str] | None = None) -> int:
     p_route.add_argument(
         "--force", action="store_true", help=f"allow more than {MAX_PATHS:.0e} paths"
     )
-    p_route.add_argument("--dt", type=float, default=1e-2, help="MC step size (default 1e-2)")
+    p_route.add_argument("--dt", type=float, default=DT, help=_DT_HELP)
     p_route.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
     _add_normals(p_route)
     args = parser.parse_args(argv)

@@ -6,6 +6,7 @@ an efficient frontier ([`stochplan_jax.demo.frontier`][]): one plan and one Mont
 run per target, against the closed form.
 """
 
+import dataclasses
 import math
 import textwrap
 from collections.abc import Callable
@@ -119,7 +120,12 @@ def comparison_table(example, plan: Plan, mom: Moments, mc: MonteCarlo) -> str:
     output's residual $E\\{C X\\} - \\alpha$ and variance. The z column is (Monte Carlo
     minus exact) in standard errors; it includes the Euler scheme's O(dt) bias. It reads
     n/a where the standard error is zero or not a number (too few paths to estimate it).
+    Below it, the verdict of [`stochplan_jax.check_monte_carlo`][] (which also scores
+    the state's moments at the waypoints): a warning that names the likely cause and a
+    smaller step where some $|z|$ exceeds 4.
     """
+    from ._monte_carlo._check import check_monte_carlo
+
     head = f"  {'':<34} {'exact':>14} {'Monte Carlo':>14}    {'std. error':<10} {'z':>6}"
     lines = [
         head,
@@ -148,6 +154,9 @@ def comparison_table(example, plan: Plan, mom: Moments, mc: MonteCarlo) -> str:
                 )
             )
             lines.append(_row(f"  {name} variance", var[i], mc_var[i], mc_var_se[i]))
+    check = check_monte_carlo(mc, mom, warn=False)
+    verdict = ("warning: " if check.flagged else "check: ") + check.message
+    lines += ["", *textwrap.wrap(verdict, 88, subsequent_indent="  ")]
     if example.note:
         lines += ["", *textwrap.wrap("Note: " + example.note, 88)]
     return "\n".join(lines)
@@ -320,6 +329,7 @@ def run_demo(
     log: Callable[[str], None] = print,
     progress: bool = True,
     normals: str = "float32",
+    dt: float | None = None,
 ) -> Demo:
     """Solve a worked example, compute its exact moments, check them by Monte Carlo, draw it.
 
@@ -336,6 +346,8 @@ def run_demo(
     - `normals`: the precision of the Monte Carlo's normals, `"float32"` (the default)
       or `"float64"` (the generator of earlier versions), as for
       [`stochplan_jax.EulerMaruyama`][].
+    - `dt`: the Monte Carlo step; None: the example's `dt` (1e-3 for all four, the
+      default step of every command of the CLI).
 
     **Returns:**
 
@@ -350,6 +362,8 @@ def run_demo(
     from . import plot  # matplotlib only when a figure is drawn
 
     example = examples.example(name)
+    if dt is not None:
+        example = dataclasses.replace(example, dt=dt)
     problem = example.problem
     log(f"demo: {example.title}")
     log("  solving the backward sweep (Riccati, multiplier and Gramian ODEs) ...")

@@ -524,7 +524,7 @@ def example(name: str, **params) -> Example:
             ("u1, x acceleration (m/s^2)", "u2, y acceleration (m/s^2)"),
             (0.0,) * 4,
             (0.0,) * 2,
-            1e-2,
+            1e-3,
             robot_corridor(),
         )
     if name == "investment":
@@ -537,7 +537,7 @@ def example(name: str, **params) -> Example:
             ("u1, amortisation rate ($/year)", "u2, investment rate ($/year)"),
             (0.0, 0.0),
             (0.0, 0.0),
-            1e-2,
+            1e-3,
             note=(
                 "With unit volatility per year the state is close to log-normal with a "
                 "log-variance that grows like t: sample variances (and their standard "

@@ -296,3 +296,26 @@ def test_demo_prints_the_chemostats_state_as_deviations(tmp_path, capsys, monkey
     X = example.state_offset[0]
     assert f"biomass X - {X:.4g} (g/L)=-1," in printed  # E{X(12)} - X* = -1
     assert "biomass X (g/L)=-1" not in printed
+
+
+def test_the_comparison_table_ends_with_the_monte_carlo_check():
+    """The table states the verdict of `check_monte_carlo`, and a warning when flagged."""
+    import textwrap
+
+    import equinox as eqx
+    import jax
+    import numpy as np
+
+    from stochplan_jax.demo import comparison_table
+
+    example = sp.examples.example("robot")
+    plan = sp.solve(example.problem)
+    mom = sp.moments(plan, np.linspace(0.0, 6.0, 121))  # the demo's run (figure test, 48 paths)
+    mc = sp.monte_carlo(plan, jax.random.key(0), n_paths=48, dt=example.dt, save_paths=48,
+                        engine=sp.EulerMaruyama(normals="float32"))
+    for run in (mc, eqx.tree_at(lambda m: m.cost_mean, mc, mc.cost_mean + 9 * mc.cost_stderr)):
+        check = sp.check_monte_carlo(run, mom, warn=False)
+        table = comparison_table(example, plan, mom, run)
+        verdict = ("warning: " if check.flagged else "check: ") + check.message
+        assert "\n".join(textwrap.wrap(verdict, 88, subsequent_indent="  ")) in table
+    assert check.flagged and "expected cost" in check.message and "\nwarning: " in table

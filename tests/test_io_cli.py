@@ -57,7 +57,8 @@ constraint = { C = [[1.0, 0.0], [0.0, 1.0]], alpha = [0.0, 0.0] }
     np.testing.assert_allclose(problem.stages[1].R, [[2.0]])
     np.testing.assert_allclose(problem.stages[1].Q, np.diag([1.0, 0.0]))
     np.testing.assert_allclose(problem.stages[0].Q, np.zeros((2, 2)))
-    np.testing.assert_allclose(problem.stages[0].penalty.beta, [1.0])
+    assert problem.stages[0].penalty.follows_constraint
+    np.testing.assert_allclose(problem.stages[0].penalised_output()[1], [1.0])
     mom = sp.moments(sp.solve(problem))
     np.testing.assert_allclose(mom.residuals[1], 0.0, atol=1e-9)
 
@@ -214,3 +215,79 @@ def test_the_package_loads_its_public_names_lazily():
     )
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
+
+
+def test_solve_prints_the_controls_at_t0_and_where_they_are_largest(capsys, tmp_path):
+    out = tmp_path / "r.json"
+    assert cli.main(["solve", str(ROOT / "examples" / "robot.toml"), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    result = json.loads(out.read_text())
+    controls = result["controls"]
+    plan = sp.solve(sp.load_problem(ROOT / "examples" / "robot.toml"))
+    x0 = plan.problem.x0
+    u0 = plan.control(0, plan.problem.t0, x0, plan.multiplier(0, x0))
+    np.testing.assert_allclose(controls["u_t0"], u0, rtol=1e-10)
+    assert f"u(t0, x0) = [ax={controls['u_t0'][0]:.6g}, ay={controls['u_t0'][1]:.6g}]" in printed
+    # the mean control against the mean dynamics: for the double integrator B u is the
+    # rate of the mean velocity, d/dt E{(vx, vy)}, here by central differences of the
+    # exact moments on the same grid (inside each stage: the control jumps at a waypoint)
+    t = np.asarray(controls["mean"]["t"])
+    stage = np.asarray(controls["mean"]["stage"])
+    u = np.asarray(controls["mean"]["u"])
+    mean = np.asarray(sp.moments(plan, t).ts_mean)
+    for k in range(len(plan.stages)):
+        idx = np.flatnonzero(stage == k)
+        h = t[idx[1]] - t[idx[0]]
+        rate = (mean[idx[2:]][:, [1, 3]] - mean[idx[:-2]][:, [1, 3]]) / (2 * h)
+        np.testing.assert_allclose(u[idx[1:-1]], rate, atol=2e-3 * np.abs(u).max())
+    for j, name in enumerate(result["control_names"]):
+        big = controls["largest_mean"][j]
+        assert abs(big["value"]) == pytest.approx(np.abs(u[:, j]).max())
+        assert f"    {name}   {big['value']:.6g} at t = {big['t']:.6g}" in printed
+
+
+def test_solve_warns_of_the_step_bias_and_records_it(capsys, tmp_path):
+    out = tmp_path / "r.json"
+    argv = ["solve", "--paths", "2048", "--dt", "0.05", "--seed", "3", "--out", str(out)]
+    assert cli.main(argv) == 0
+    printed = capsys.readouterr().out
+    check = json.loads(out.read_text())["monte_carlo"]["check"]
+    assert check["flagged"] and check["step"] == pytest.approx(0.05)
+    assert check["suggested_dt"] <= 0.05 / check["max_abs_z"]
+    lines = printed.split("\nwarning: ", 1)[1].split("\n\nwrote")[0]
+    assert " ".join(lines.split()) == check["message"]
+    assert f"Try dt = {check['suggested_dt']:g}" in check["message"]
+    assert "O(dt) weak bias of the time step" in check["message"]
+
+
+def test_one_monte_carlo_step_default_for_every_command(capsys):
+    for command in ("solve", "route", "demo"):
+        with pytest.raises(SystemExit):
+            cli.main([command, "--help"])
+        text = " ".join(capsys.readouterr().out.split())
+        assert f"the Monte Carlo step (default {cli.DT:g}, the same for `solve`, `route` and `demo`" in text
+    assert cli._SOLVE_DEFAULTS["dt"] == cli.DT
+    # the demos simulate at the same step: their examples' own, and `demo --dt`'s default
+    assert {examples.example(name).dt for name in cli.DEMOS} == {cli.DT}
+
+
+def test_route_summary_warns_when_the_open_loop_cost_is_off():
+    from types import SimpleNamespace
+
+    times = np.linspace(0.0, 8.0, 801)
+    mc = SimpleNamespace(open_loop_mean=34.9, open_loop_stderr=0.1, open_loop_value=34.3,
+                         times=times, n_paths=10_000)
+    check = cli.route_check(mc, "EulerMaruyama(normals='float32')")
+    assert check["flagged"] and check["cost_z"] == pytest.approx(6.0)
+    assert check["suggested_dt"] == 1e-3  # 0.01 / 6 = 1.7e-3, rounded down to 1-2-5
+    result = {"name": "r", "method": "exact", "beam_width": None, "route": [0], "value": 34.3,
+              "sequences_evaluated": 1, "sequences_total": 1, "sweeps": 1, "survivors": [1],
+              "tails_total": [1],
+              "reselection": {"paths": 10_000, "dt": 0.01, "open_loop_value": 34.3,
+                              "open_loop_mc": [34.9, 0.1], "feedback_mc": [34.0, 0.1],
+                              "difference": [-0.9, 0.05], "switched": 0.1, "check": check}}
+    text = cli.route_summary(result)
+    assert "\nwarning: Monte Carlo differs from the exact moments" in text
+    assert "open-loop route cost, z = +6.0" in " ".join(text.split())
+    calm = cli.route_check(SimpleNamespace(**{**vars(mc), "open_loop_mean": 34.5}), "E")
+    assert not calm["flagged"] and calm["suggested_dt"] is None

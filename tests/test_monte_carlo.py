@@ -1,6 +1,7 @@
 """The Monte Carlo engine against the exact moments, and its bookkeeping."""
 
 import math
+import warnings
 
 import diffrax as dfx
 import jax
@@ -862,3 +863,92 @@ def test_a_run_of_tables_whose_stages_differ_in_their_functions_of_time():
     _within(run.cost_mean, cost, run.cost_stderr)
     _within(run.mean[1:], means, run.mean_stderr[1:])
 
+
+
+def _round_down_125(x):
+    """The largest 1, 2 or 5 x 10^k not above x (written here apart from the library's)."""
+    return max(c * 10.0**e for e in range(-12, 3) for c in (1, 2, 5) if c * 10.0**e <= x * (1 + 1e-9))
+
+
+def test_check_monte_carlo_names_the_step_bias_and_a_smaller_step(robot_plan):
+    """At dt = 0.05 the robot's E{y(3)} is about 12 standard errors off at 2048 paths:
+    the Euler step's bias. The check scores every estimate against the exact moments,
+    warns, and suggests the step divided by the largest |z|, rounded down to 1-2-5."""
+    import equinox as eqx
+
+    from stochplan_jax._monte_carlo._check import StepBiasWarning, check_dict
+
+    plan, mom = robot_plan
+    mc = sp.monte_carlo(plan, jax.random.key(3), n_paths=2048, dt=0.05)  # as in the normals test
+    with pytest.warns(StepBiasWarning, match=r"more than 4 standard errors .* O\(dt\) weak bias"):
+        check = sp.check_monte_carlo(mc, mom)
+    # the z-scores, computed here from the fields
+    diff = np.asarray(mc.mean) - np.asarray(mom.mean)
+    z_mean = np.full(diff.shape, np.nan)
+    z_mean[1:] = diff[1:] / np.asarray(mc.mean_stderr)[1:]
+    np.testing.assert_allclose(check.mean_z[1:], z_mean[1:], rtol=1e-12)
+    assert np.all(np.isnan(check.mean_z[0]))  # X(t0) = x0: no spread
+    var_mc = np.diagonal(np.asarray(mc.cov), axis1=1, axis2=2)
+    var = np.diagonal(np.asarray(mom.cov), axis1=1, axis2=2)
+    z_var = (var_mc - var)[1:] / np.asarray(mc.var_stderr)[1:]
+    np.testing.assert_allclose(check.var_z[1:], z_var, rtol=1e-12)
+    cost_z = (float(mc.cost_mean) - float(mom.expected_cost)) / float(mc.cost_stderr)
+    assert check.cost_z == pytest.approx(cost_z, rel=1e-12)
+    res = np.asarray(mc.residuals[0]) - np.asarray(mom.residuals[0])
+    np.testing.assert_allclose(check.output_mean_z[0], res / np.asarray(mc.output_mean_stderr[0]))
+    k, i = np.unravel_index(np.nanargmax(np.abs(z_mean)), z_mean.shape)
+    assert check.flagged and check.max_abs_z == pytest.approx(abs(z_mean[k, i]), rel=1e-12)
+    assert check.worst == f"mean of X_{i + 1}(t = {float(mom.times[k]):g})"
+    assert check.worst in check.message and check.heavy_tailed == ()
+    assert check.step == pytest.approx(0.05)
+    assert check.suggested_dt == pytest.approx(_round_down_125(0.05 / check.max_abs_z))
+    assert f"Try dt = {check.suggested_dt:g}" in check.message
+    assert check_dict(check)["suggested_dt"] == check.suggested_dt
+    # the same run judged at a looser threshold: nothing flagged, and no warning
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        calm = sp.check_monte_carlo(mc, mom, threshold=100.0)
+    assert not calm.flagged and calm.suggested_dt is None and calm.exceeding == ()
+    assert calm.message.startswith("Monte Carlo agrees with the exact moments")
+    # variances 99% low are not a step bias (heavy tails): listed apart, and the step
+    # is still suggested from the mean alone
+    low = eqx.tree_at(lambda m: m.cov, mc, mc.cov * 0.01)
+    mixed = sp.check_monte_carlo(low, mom, warn=False)
+    assert mixed.suggested_dt == check.suggested_dt
+    assert mixed.heavy_tailed and all(q.startswith("variance of X_") for q in mixed.heavy_tailed)
+    assert "heavy tails" in mixed.message
+    exact_means = eqx.tree_at(lambda m: m.mean, low, mom.mean)
+    tails = sp.check_monte_carlo(exact_means, mom, warn=False)
+    assert tails.flagged and tails.suggested_dt is None and "Try dt" not in tails.message
+    assert "A smaller step will not help there" in tails.message
+
+
+def test_check_monte_carlo_refuses_what_it_cannot_compare(robot_plan):
+    import equinox as eqx
+
+    plan, mom = robot_plan
+    mc = sp.monte_carlo(plan, jax.random.key(0), n_paths=16, dt=0.7)  # as in the step test
+    with pytest.raises(ValueError, match=r"`mc` must be a `stochplan_jax.MonteCarlo` .*; got Moments"):
+        sp.check_monte_carlo(mom, mom)
+    with pytest.raises(ValueError, match=r"`mom` must be the `stochplan_jax.Moments` .*; got Plan"):
+        sp.check_monte_carlo(mc, plan)
+    other = eqx.tree_at(lambda m: m.times, mom, mom.times * 2)
+    with pytest.raises(ValueError, match=r"`mom` must be the moments of the plan that `mc` simulated"):
+        sp.check_monte_carlo(mc, other)
+    for bad in (0, -1.0, float("nan"), True, "4"):
+        with pytest.raises(ValueError, match=r"`threshold` must be a finite number > 0; got"):
+            sp.check_monte_carlo(mc, mom, threshold=bad)
+    with pytest.raises(ValueError, match="call it outside `jax.jit`"):
+        jax.jit(lambda m: sp.check_monte_carlo(m, mom).cost_z)(mc)
+
+
+@pytest.mark.extended
+def test_the_suggested_step_clears_the_flag():
+    """A run flagged for its step's bias, run again at the suggested step, passes."""
+    plan = sp.solve(_scalar_problem())
+    mom = sp.moments(plan)
+    kw = dict(n_paths=4096, engine=sp.EulerMaruyama(normals="float64"))
+    coarse = sp.check_monte_carlo(sp.monte_carlo(plan, jax.random.key(0), dt=0.1, **kw), mom, warn=False)
+    assert coarse.flagged and coarse.suggested_dt is not None and not coarse.heavy_tailed
+    fine = sp.monte_carlo(plan, jax.random.key(1), dt=coarse.suggested_dt, **kw)
+    assert not sp.check_monte_carlo(fine, mom, warn=False).flagged
