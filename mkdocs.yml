@@ -17,6 +17,7 @@ nav:
   - The problem class: problem.md
   - Corrections to the paper: corrections.md
   - Worked examples: examples.md
+  - Figures for any plan: plots.md
   - "Mean-variance portfolio": portfolio.md
   - Monte Carlo: monte-carlo.md
   - Gradients, tuning and studies: tuning.md
@@ -25,6 +26,14 @@ nav:
   - Performance: performance.md
   - Architecture: architecture.md
   - API reference: api.md
+  - Notebooks:  # executed at build time (docs/hooks.py)
+      - Quickstart: notebooks/quickstart.md
+      - The mobile robot: notebooks/robot.md
+      - Home investment: notebooks/investment.md
+      - Chemostat: notebooks/chemostat.md
+      - Mean-variance portfolio: notebooks/portfolio.md
+      - A Monte Carlo study: notebooks/monte_carlo.md
+      - Tuning: notebooks/tuning.md
 
 markdown_extensions:
   - admonition
@@ -50,6 +59,8 @@ hooks:
 
 exclude_docs: |
   hooks.py
+  generate_numbers.py
+  __pycache__/
 
 plugins:
   - search

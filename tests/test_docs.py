@@ -1,5 +1,7 @@
 """The python examples of the README and the docs pages, and the notebooks, run as written."""
 
+import base64
+import importlib.util
 import json
 import re
 from pathlib import Path
@@ -37,3 +39,114 @@ def test_notebooks_have_code_and_the_quickstart_a_figure():
         assert any(c["cell_type"] == "code" and "".join(c["source"]).strip() for c in cells)
     quick = json.loads((ROOT / "notebooks" / "quickstart.ipynb").read_text())["cells"]
     assert any("plt.show()" in "".join(c["source"]) for c in quick if c["cell_type"] == "code")
+
+
+def test_notebooks_are_committed_without_outputs():
+    # the docs execute them at build time (docs/hooks.py): a committed output would be
+    # a stale one
+    for path in NOTEBOOKS:
+        for cell in json.loads(path.read_text())["cells"]:
+            if cell["cell_type"] == "code":
+                assert not cell["outputs"] and cell["execution_count"] is None, path.name
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "docs" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_a_notebook_page_shows_outputs_and_figures():
+    nbformat = pytest.importorskip("nbformat")
+    pytest.importorskip("mkdocs")
+    hooks = _load("hooks")
+    v4 = nbformat.v4
+    png = b"\x89PNG\r\n\x1a\n not really"
+    nb = v4.new_notebook(
+        cells=[
+            v4.new_markdown_cell("# A title\n\nSome $x^2$ prose."),
+            v4.new_code_cell(
+                "print(1)\nfig",
+                outputs=[
+                    v4.new_output("stream", name="stderr", text="\x1b[32m 10%\r100% done\n"),
+                    v4.new_output(  # the same figure twice, as Jupyter's inline backend shows it
+                        "display_data", data={"image/png": base64.b64encode(png).decode()}
+                    ),
+                    v4.new_output(
+                        "execute_result",
+                        data={
+                            "image/png": base64.b64encode(png).decode(),
+                            "text/plain": "<Figure>",
+                        },
+                        execution_count=1,
+                    ),
+                ],
+            ),
+        ]
+    )
+    page, images = hooks.to_markdown(nb, "demo")
+    assert page.startswith("# A title\n\n*This page is `notebooks/demo.ipynb`, executed")
+    assert "Some $x^2$ prose." in page and "```python\nprint(1)\nfig\n```" in page
+    assert "```text\n100% done\n```" in page and "<Figure>" not in page
+    ((path, data),) = images.items()
+    assert data == png and f"]({path})" in page
+
+
+# The numbers the pages show come from docs/generate_numbers.py, between marker comments:
+# the cheap blocks (and the exact columns of the Monte Carlo tables) are checked here,
+# every block under `-m extended`.
+gen = _load("generate_numbers")
+CHEAP = [name for name, block in gen.BLOCKS.items() if block.cheap]
+COSTLY = [name for name, b in gen.BLOCKS.items() if not b.cheap or b.monte_carlo]
+
+
+def test_every_numbers_block_is_on_its_page_once():
+    on_pages = {}
+    for path in sorted((ROOT / "docs").glob("*.md")):
+        for name in gen.blocks_in(path.read_text(), path.name):  # raises on a duplicate
+            on_pages[name] = path.name
+    assert on_pages == {name: block.page for name, block in gen.BLOCKS.items()}
+
+
+def _check(name: str, monte_carlo: bool) -> None:
+    block = gen.BLOCKS[name]
+    current = gen.blocks_in((ROOT / "docs" / block.page).read_text())[name]
+    merged = gen.merge(current, gen.render(name, monte_carlo))
+    assert merged == current, (
+        f"docs/{block.page}, block {name!r}, differs from docs/generate_numbers.py "
+        f"(run it to rewrite the page):\n{merged}"
+    )
+
+
+@pytest.mark.parametrize("name", CHEAP)
+def test_the_pages_show_the_exact_numbers_of_today(name):
+    _check(name, monte_carlo=False)
+
+
+@pytest.mark.extended
+@pytest.mark.parametrize("name", COSTLY)
+def test_the_pages_show_the_numbers_of_today(name):
+    _check(name, monte_carlo=True)
+
+
+def test_a_stale_page_fails_the_numbers_check(tmp_path):
+    page = (ROOT / "docs" / "portfolio.md").read_text()
+    current = gen.blocks_in(page)["portfolio-market"]
+    stale = current.replace("0.191052", "0.191053")
+    assert stale != current
+    (tmp_path / "portfolio.md").write_text(page.replace(current, stale))
+    lines = []
+    assert (
+        gen.run(["portfolio-market"], exact=True, check=True, docs=tmp_path, log=lines.append) == 1
+    )
+    diff = "\n".join(lines).splitlines()
+    assert any(line.startswith("+") and "0.191052" in line for line in diff), diff
+    assert (
+        gen.run(["portfolio-market"], exact=True, check=False, docs=tmp_path, log=lines.append) == 0
+    )
+    assert (tmp_path / "portfolio.md").read_text() == page
+    # a Monte Carlo cell is kept as the page has it, an exact one is checked
+    table = "| z | exact | MC |\n| 1.2 | 0.5 | 0.4 ± 0.1 |"
+    assert gen.merge(table, f"| z | exact | MC |\n| 1.2 | 0.5 | {gen.ANY} |") == table
+    assert gen.merge(table, f"| z | exact | MC |\n| 1.2 | 0.6 | {gen.ANY} |") != table

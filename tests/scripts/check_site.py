@@ -3,8 +3,9 @@
     python tests/scripts/check_site.py SITE_DIR
 
 For each page (index, the problem class, the worked examples, the portfolio, getting
-started), at a 1280 x 900 window: the math was typeset (every `arithmatex` span holds a MathJax
-element and no raw `\\[`, `\\(` is left in the text), every image loaded
+started, and every notebook's page), at a 1280 x 900 window: the math was typeset
+(every `arithmatex` span holds a MathJax element and no raw `\\[`, `\\(` is left in
+the text), the notebooks' figures are there, every image loaded
 (`naturalWidth > 0`), every script, stylesheet and font came from the site itself
 (the browser resolves no other host), and no code block or equation is cut off at
 the right edge (code wraps; a wide equation scrolls in its own box). CI runs it after
@@ -25,18 +26,25 @@ from selenium import webdriver
 from selenium.webdriver.chrome.service import Service
 from selenium.webdriver.support.ui import WebDriverWait
 
+# the notebooks' pages, executed at build time (docs/hooks.py); all but the last draw
+# figures
+NOTEBOOKS = "quickstart robot investment chemostat portfolio monte_carlo tuning".split()
+NOTEBOOK_PAGES = tuple(f"notebooks/{name}/index.html" for name in NOTEBOOKS)
+FIGURE_PAGES = NOTEBOOK_PAGES[:-1]
 PAGES = (
     "index.html",
     "problem/index.html",
     "examples/index.html",
     "portfolio/index.html",
     "getting-started/index.html",
+    *NOTEBOOK_PAGES,
 )
 MATH_PAGES = (
     "problem/index.html",
     "examples/index.html",
     "portfolio/index.html",
     "getting-started/index.html",
+    "notebooks/portfolio/index.html",
 )
 
 # What the page shows, read from the DOM once MathJax has finished.
@@ -122,6 +130,8 @@ def check(site: Path) -> list[tuple[str, bool, str]]:
             r = driver.execute_script(REPORT)
             if page in MATH_PAGES:
                 checks.append((f"{page}: math present", r["spans"] > 0, f"{r['spans']} spans"))
+            if page in FIGURE_PAGES:
+                checks.append((f"{page}: figures present", r["images"] > 0, f"{r['images']}"))
             checks += [
                 (
                     f"{page}: math typeset",
