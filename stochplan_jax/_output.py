@@ -12,6 +12,15 @@ import tempfile
 from pathlib import Path
 
 
+class WriteError(OSError):
+    """An output file that could not be written, with a message naming it.
+
+    `OSError(errno, message)` itself becomes the subclass of its errno (a vanished
+    directory's ENOENT makes a `FileNotFoundError`, which reads as a missing input); a
+    subclass keeps `errno` and stays what it is: a failed write.
+    """
+
+
 def check_writable(path: str | os.PathLike, name: str, regular: bool = False) -> None:
     """Refuse, before any work, an output location that cannot be written.
 
@@ -93,8 +102,9 @@ def write_file(path: str | os.PathLike, data: bytes) -> None:
 
     **Returns:**
 
-    Nothing; an `OSError` (for example a full disk) is raised again with a message that
-    names `path`.
+    Nothing; an `OSError` (for example a full disk, or a directory removed since
+    [`check_writable`][]) is raised again as a [`WriteError`][] with a message that names
+    `path`.
     """
     target = os.path.realpath(path)
     try:
@@ -110,7 +120,11 @@ def write_file(path: str | os.PathLike, data: bytes) -> None:
             return
         _replace(target, data, st)
     except OSError as e:
-        raise OSError(e.errno, f"cannot write {os.fspath(path)}: {e.strerror or e}") from None
+        reason = e.strerror or str(e)
+        folder = os.path.dirname(target)
+        if e.errno == errno.ENOENT and not os.path.isdir(folder):
+            reason = f"its directory {folder} no longer exists"
+        raise WriteError(e.errno, f"cannot write {os.fspath(path)}: {reason}") from None
 
 
 def _replace(target: str, data: bytes, st: os.stat_result | None) -> None:

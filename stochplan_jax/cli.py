@@ -1,6 +1,7 @@
 """The `stochplan` command line: `demo` (the main job), `solve`, `compare` and `route`."""
 
 import argparse
+import decimal
 import functools
 import math
 import os
@@ -16,6 +17,9 @@ import numpy as np
 
 # `--method NAME`: the command line maps names to the library's method objects
 METHODS = ("exact", "brute", "dp", "beam")
+# the most sequences `--method brute` solves without `--force`: `Brute().max_sequences`
+# (`_routes/_search.py`), named here so that `--help` needs no JAX
+BRUTE_SEQUENCES = 10**6
 # the library's `FORMULATIONS` (`_sweep.py`), named here so that parsing needs no JAX
 FORMULATIONS = ("stagewise", "precommitted")
 # `EulerMaruyama`'s `NORMALS` (`_monte_carlo/_engine/euler.py`), named here for the same reason
@@ -319,6 +323,7 @@ def _same_file(a, b) -> bool:
 def _write(data: dict, args) -> None:
     """Write `--out`; if that fails, say where the finished result still is."""
     from ._io import write_json_atomic
+    from ._output import WriteError
 
     if args.out is None:
         return
@@ -331,7 +336,7 @@ def _write(data: dict, args) -> None:
                 f"the checkpoint {args.checkpoint} holds the finished run: rerun the same "
                 "command with another `--out` to write it without simulating again"
             )
-        raise OSError(e.errno, f"{e.strerror}; {keep}.") from None
+        raise WriteError(e.errno, f"{e.strerror}; {keep}.") from None
     _say(f"\nwrote {args.out}")
 
 
@@ -395,12 +400,26 @@ _SOLVE_DEFAULTS = {
     "force": False,
 }
 
-_FLAGS = {"n_paths": "--paths", "dt": "--dt", "chunk": "--chunk", "antithetic": "--antithetic"}
+# the library's argument names and the flags that set them
+_FLAGS = {
+    "n_paths": "--paths",
+    "dt": "--dt",
+    "chunk": "--chunk",
+    "antithetic": "--antithetic",
+    "checkpoint": "--checkpoint",
+    "restart": "--restart",
+    "max_steps": "--max-steps",
+    "cutoff": "--cutoff",
+}
 
 
-def _flag_names(message: str) -> str:
-    """A library message with its argument names as flags: `dt=0.1` becomes `--dt 0.1`."""
-    flags = "|".join(_FLAGS)
+def _flag_names(message: str, flags=None) -> str:
+    """A library message with its argument names as flags: `dt=0.1` becomes `--dt 0.1`.
+
+    Only names whose flag is in `flags` (a command's options; None: every command's)
+    are changed: a command without the flag keeps the library's name.
+    """
+    names = "|".join(k for k, v in _FLAGS.items() if flags is None or v in flags)
 
     def flag(m):
         value = m.group(2)
@@ -408,7 +427,7 @@ def _flag_names(message: str) -> str:
             return f"`{_FLAGS[m.group(1)]}`"
         return f"`{_FLAGS[m.group(1)]} {value}`"
 
-    return re.sub(rf"`({flags})(?:=([^`]*))?`", flag, message)
+    return re.sub(rf"`({names})(?:=([^`]*))?`", flag, message) if names else message
 
 
 def _duration(seconds: float) -> str:
@@ -582,10 +601,11 @@ def route_check(mc, engine: str) -> dict:
 def _route_command(args) -> int:
     import jax
 
-    from ._routes._feedback import reselect_route
+    from ._routes._feedback import check_reselection, reselect_route
     from ._routes._files import read_route_file, route_result_dict
     from ._routes._search import DP, Beam, Brute, Exact, search_route
 
+    # -- everything that can be refused is refused before the search
     if args.method == "beam" and args.beam_width is None:
         raise ValueError("`--method beam` needs `--beam-width K` (a positive integer).")
     if args.method != "beam" and args.beam_width is not None:
@@ -594,10 +614,16 @@ def _route_command(args) -> int:
         )
     if args.method == "beam":
         method = Beam(width=args.beam_width)
+    elif args.method == "brute":
+        method = Brute(max_sequences=None) if args.force else Brute()
     else:
-        method = {"exact": Exact, "brute": Brute, "dp": DP}[args.method]()
+        method = {"exact": Exact, "dp": DP}[args.method]()
     _check_outputs(args)
     name, route = read_route_file(args.file)
+    _check_brute(route, method)
+    if args.paths is not None:  # the re-selection's steps and memory, before the search
+        check_reselection(route, args.dt)
+    # -- the work
     result = search_route(route, method=method)
     mc = None
     if args.paths is not None:
@@ -619,6 +645,24 @@ def _route_command(args) -> int:
     _say(route_summary(out))
     _write(out, args)
     return 0
+
+
+def _check_brute(route, method) -> None:
+    """Refuse `--method brute` on more sequences than `Brute()` solves, in flags (the
+    library's message names `Brute(max_sequences=None)`)."""
+    from ._routes._search import Brute
+
+    limit = method.max_sequences if isinstance(method, Brute) else None
+    if limit is None:  # another method, or `--force`
+        return
+    count = route.count_sequences()
+    if count > limit:
+        raise ValueError(
+            f"`--method brute`: the route has {count:,} admissible sequences, more than "
+            f"{limit:,}; brute force solves every one. Use `--method exact` (the same "
+            "optimum, by a pruned backward search) or `--method beam --beam-width K`, or "
+            "pass `--force` to solve them all anyway."
+        )
 
 
 def _demo_command(args) -> int:
@@ -700,9 +744,17 @@ def _one_line(text):
     return text.replace("\r", "\\r").replace("\n", "\\n")
 
 
-def _clean_message(text: str) -> str:
-    """The library's own words from an error raised inside jit (no JAX stack frames)."""
-    marker = "EquinoxRuntimeError: "
+def _clean_message(text: str, flags=None) -> str:
+    """The library's own words from an error raised inside jit (no JAX stack frames),
+    with advice for a command-line user.
+
+    **Arguments:**
+
+    - `text`: `str` of the error.
+    - `flags`: the options of the command that failed (`_options`): the advice names
+      only these; None for every command's.
+    """
+    marker = "EquinoxRuntimeError: "  # as `_errors.library_message`, without importing JAX
     if marker in text:
         text = text.rsplit(marker, 1)[1]
     text = text.split("\n\n-------------------")[0].strip()
@@ -711,55 +763,97 @@ def _clean_message(text: str) -> str:
         return f"out of memory: {line.split('RESOURCE_EXHAUSTED:', 1)[-1].strip()}"
     if "maximum number of solver steps" in text:
         first = text.split("\n")[0].replace(" Try increasing `max_steps`.", "")
-        text = f"{first} {_MAX_STEPS_ADVICE}"
-    # the library's advice is for its callers; a command-line user edits the file
-    text = text.replace(_LIBRARY_ADVICE, _FILE_ADVICE)
-    text = text.replace("`restart=True`", "`--restart`").replace("`checkpoint` ", "`--checkpoint` ")
-    return _flag_names(text)
+        text = f"{first} {_max_steps_advice(flags)}"
+    # the library's remedy for a failed solve (`throw=False`) is for its callers; a
+    # command-line user edits the file, in the way that fits the cause
+    text, failed = _LIBRARY_ADVICE.subn("", text)
+    cause = next((c for c in _FILE_ADVICE if c in text), None) if failed else None
+    if cause is not None:
+        text = f"{text} {_FILE_ADVICE[cause]}"
+    return _flag_names(text, flags)
 
 
-_LIBRARY_ADVICE = "Pass `throw=False` to get `plan.result` instead of this error."
-_FILE_ADVICE = (
-    "In the problem file: check that `dynamics.B` moves the outputs that "
+# the library's remedy for a failure found while a solve or the moments run: it marks
+# the messages of those failures
+_LIBRARY_ADVICE = re.compile(r"\s*Pass `throw=False` to get `[\w.]+` instead of this error\.")
+# per cause, named by the library's words for it (`_sweep.py`, `RESULTS`), what to change
+# in the problem file; a cause not listed (an overflow: its message says how to scale the
+# problem) keeps the library's words alone; `stages[k]` is the stage the message names
+_FILE_ADVICE = {
+    "Gramian": "In the problem file: check that `dynamics.B` moves the outputs that "
     "`stages[k].constraint.C` constrains, give the stage more time (`stages[k].t`), or "
-    "replace the constraint by a penalty (`stages[k].penalty`)."
-)
+    "replace the constraint by a penalty (`stages[k].penalty`).",
+    "R + Lambda(P(t))": "In the problem file: make the control weight `cost.R` (or the "
+    "stage's own `stages[k].cost.R`) less negative, positive definite if need be, or give "
+    "the control noise `dynamics.H` (or `stages[k].dynamics.H`) full rank in the controls, "
+    "so that R + Lambda(P) stays positive definite.",
+}
 
 
-_MAX_STEPS_ADVICE = (
-    "A stage needed more than `--max-steps` steps (4096 unless given). Likely causes: a second "
-    "moment that diverges under the noise (the noise `dynamics.G`, `H` or `G0` too strong "
-    "for the feedback to hold the covariance), or a stiff stage (dynamics `A` much faster "
-    "than the stage is long). Check those, or pass a larger `--max-steps`."
-)
+def _max_steps_advice(flags) -> str:
+    """The likely causes of a stage that needs too many solver steps, and the remedies
+    that the command has flags for (`compare` has `--cutoff`, no `--max-steps`)."""
+    has = lambda flag: flags is None or flag in flags  # noqa: E731
+    words = []
+    if has("--max-steps"):
+        words.append("A stage needed more than `--max-steps` steps (4096 unless given).")
+    words.append(
+        "Likely causes: a second moment that diverges under the noise (the noise "
+        "`dynamics.G`, `H` or `G0` too strong for the feedback to hold the covariance), or "
+        "a stiff stage (dynamics `A` much faster than the stage is long)"
+        + (
+            ", or a re-planning `--cutoff` so small that the moments are carried almost to "
+            "each waypoint, where the re-planning gain grows without bound."
+            if has("--cutoff")
+            else "."
+        )
+    )
+    remedies = [f"pass a larger `{f}`" for f in ("--max-steps", "--cutoff") if has(f)]
+    words.append("Check those" + "".join(f", or {r}" for r in remedies) + ".")
+    return " ".join(words)
 
 
-def _count(text: str) -> int:
-    """A positive integer, also written as 1e6."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if not value.is_integer() or value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return int(value)
+# the largest count a flag takes: the path counter (and every loop counter) is an int64
+_MOST = (2**62, "2**62")
 
 
-def _seed(text: str) -> int:
-    """An integer seed in [0, 2**63), also written as 1e6."""
-    try:
-        value = int(text)
-    except ValueError:
+def _integer(low: int, most: tuple[int, str] = _MOST):
+    """An argparse type: an integer from `low` to `most` (the number and its text).
+
+    Read exactly, never through a float: `10000`, `1_000` or `1e4` (an integer written
+    with an exponent), never `2.7` or `1e400`, and a 17-digit count is not rounded.
+    """
+
+    def parse(text: str) -> int:
         try:
-            number = float(text)
-        except ValueError:
-            number = math.nan
-        if not number.is_integer():
-            raise argparse.ArgumentTypeError(f"expected an integer seed, got {text!r}") from None
-        value = int(number)
-    if not 0 <= value < 2**63:
-        raise argparse.ArgumentTypeError(f"expected a seed between 0 and 2**63 - 1, got {text!r}")
-    return value
+            number = decimal.Decimal(text.strip())
+        except decimal.InvalidOperation:
+            number = None
+        # the bounds first: an exponent of a billion is refused, never expanded
+        ok = number is not None and number.is_finite() and low <= number <= most[0]
+        if not ok or decimal.Decimal(int(number)) != number:
+            above = number is not None and number.is_finite() and number > most[0]
+            bounds = f"from {low} to {most[1]}" if above else f">= {low}"
+            raise argparse.ArgumentTypeError(f"must be an integer {bounds}; got {text!r}.")
+        return int(number)
+
+    return parse
+
+
+# a seed: `jax.random.key` takes an int64
+_SEED = _integer(0, (2**63 - 1, "2**63 - 1"))
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse's parser, whose error for a bad value names the flag once.
+
+    A type's message "must be ..." is put after its flag: "`--paths` must be an integer
+    >= 1; got '2.7'." (argparse would write "argument --paths: must be ...").
+    """
+
+    def error(self, message: str):
+        message = re.sub(r"^argument (\S+): must be ", r"`\1` must be ", message)
+        super().error(message)
 
 
 def _one_cpu_device_per_core() -> None:
@@ -797,7 +891,7 @@ def main(argv: list[str] | None = None) -> int:
     (SIGTERM). No error prints a traceback:
     each is one message naming the user's input.
     """
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="stochplan", description="Stochastic trajectory planning (stochplan_jax)."
     )
     sub = parser.add_subparsers(dest="command", required=True)
@@ -818,12 +912,14 @@ def main(argv: list[str] | None = None) -> int:
         "mean from (t0, x0): the printed problem's exact optimum)",
     )
     mc = p_solve.add_argument_group("Monte Carlo (optional)")
-    mc.add_argument("--paths", type=_count, default=None, help="simulate this many paths")
+    mc.add_argument("--paths", type=_integer(1), default=None, help="simulate this many paths")
     mc.add_argument("--dt", type=float, default=DT, help=_DT_HELP)
     mc.add_argument(
-        "--seed", type=_seed, default=_SOLVE_DEFAULTS["seed"], help="random seed (default 0)"
+        "--seed", type=_SEED, default=_SOLVE_DEFAULTS["seed"], help="random seed (default 0)"
     )
-    mc.add_argument("--chunk", type=_count, default=None, help="paths per chunk (memory bound)")
+    mc.add_argument(
+        "--chunk", type=_integer(1), default=None, help="paths per chunk (memory bound)"
+    )
     mc.add_argument("--antithetic", action="store_true", help="use antithetic pairs")
     _add_normals(mc)
     mc.add_argument(
@@ -837,7 +933,7 @@ def main(argv: list[str] | None = None) -> int:
     mc.add_argument("--force", action="store_true", help=f"allow more than {MAX_PATHS:.0e} paths")
     p_solve.add_argument(
         "--max-steps",
-        type=_count,
+        type=_integer(1),
         default=4096,
         help="the most ODE steps per stage of the solve and the moments (default 4096)",
     )
@@ -874,12 +970,12 @@ def main(argv: list[str] | None = None) -> int:
         "example", nargs="?", default="robot", choices=DEMOS, help="which (default: robot)"
     )
     p_demo.add_argument(
-        "--paths", type=_count, default=10_000, help="Monte Carlo paths (default 10000)"
+        "--paths", type=_integer(2), default=10_000, help="Monte Carlo paths (default 10000)"
     )
     p_demo.add_argument(
         "--force", action="store_true", help=f"allow more than {MAX_PATHS:.0e} paths"
     )
-    p_demo.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
+    p_demo.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
     p_demo.add_argument("--dt", type=float, default=DT, help=_DT_HELP)
     p_demo.add_argument("--outdir", default="stochplan-demo", help="where to write PNGs")
     _add_normals(p_demo)
@@ -895,17 +991,21 @@ def main(argv: list[str] | None = None) -> int:
         help="exact (pruned backward search, default), brute (every sequence), dp (square "
         "C_k only) or beam (needs --beam-width)",
     )
-    p_route.add_argument("--beam-width", type=_count, default=None, help="the beam's width K")
+    p_route.add_argument("--beam-width", type=_integer(1), default=None, help="the beam's width K")
     p_route.add_argument(
-        "--paths", type=_count, default=None, help="also compare feedback re-selection by MC"
+        "--paths", type=_integer(2), default=None, help="also compare feedback re-selection by MC"
     )
     p_route.add_argument(
-        "--force", action="store_true", help=f"allow more than {MAX_PATHS:.0e} paths"
+        "--force",
+        action="store_true",
+        help=f"allow more than {MAX_PATHS:.0e} paths, and `--method brute` on more than "
+        f"{BRUTE_SEQUENCES:.0e} sequences",
     )
     p_route.add_argument("--dt", type=float, default=DT, help=_DT_HELP)
-    p_route.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
+    p_route.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
     _add_normals(p_route)
     args = parser.parse_args(argv)
+    flags = _options(sub.choices[args.command])  # an error's advice names only these
     if argv is None:  # the command itself: a `kill` ends it like Ctrl-C
         signal.signal(signal.SIGTERM, _terminate)
     try:
@@ -926,7 +1026,7 @@ def main(argv: list[str] | None = None) -> int:
             os._exit(status)
         return status
     except (ValueError, FileNotFoundError, RuntimeError) as e:
-        _say(f"stochplan: error: {_clean_message(str(e))}", file=sys.stderr)
+        _say(f"stochplan: error: {_clean_message(str(e), flags)}", file=sys.stderr)
         return 2
     except OSError as e:  # a full disk, a permission: the message names the user's path
         message = e.strerror or str(e)
@@ -938,11 +1038,16 @@ def main(argv: list[str] | None = None) -> int:
         if os.environ.get("STOCHPLAN_TRACEBACK"):
             raise
         _say(
-            f"stochplan: internal error: {type(e).__name__}: {_clean_message(str(e))} "
+            f"stochplan: internal error: {type(e).__name__}: {_clean_message(str(e), flags)} "
             "(set STOCHPLAN_TRACEBACK=1 for the traceback, and please report it)",
             file=sys.stderr,
         )
         return 1
+
+
+def _options(parser: argparse.ArgumentParser) -> frozenset[str]:
+    """The option strings (`--dt`, `-h`, ...) that `parser` takes."""
+    return frozenset(s for action in parser._actions for s in action.option_strings)
 
 
 class _Terminated(KeyboardInterrupt):

@@ -198,7 +198,7 @@ def test_cli_refuses_bad_monte_carlo_options_before_the_solve(capsys, monkeypatc
         assert re.search(match, _one_line_error(err)), err
     assert "planned      1000000000000 paths in " in out and " days at " in out
     rc, _, err = _cli(capsys, "solve", "--seed", "1e23")
-    assert rc == 2 and "expected a seed between 0 and 2**63 - 1, got '1e23'" in err
+    assert rc == 2 and "`--seed` must be an integer from 0 to 2**63 - 1; got '1e23'." in err
 
 
 def test_cli_names_the_file_it_cannot_read(capsys, tmp_path, monkeypatch):
@@ -301,7 +301,7 @@ def test_the_checkpoint_cannot_be_the_problem_file(capsys, tmp_path):
 
 def test_cli_errors_name_the_flags(capsys, tmp_path):
     rc, _, err = _cli(capsys, "demo", "--paths", 1, "--outdir", tmp_path)
-    assert rc == 2 and "`--paths` must be an integer >= 2; got 1" in err
+    assert rc == 2 and "`--paths` must be an integer >= 2; got '1'." in err
     rc, _, err = _cli(capsys, "solve", ROBOT, "--antithetic")
     assert rc == 2 and "`--antithetic` pairs Monte Carlo paths: give `--paths` too." in err
     # the other Monte Carlo options were ignored without `--paths`, even `--dt -3`
@@ -551,3 +551,158 @@ def test_ctrl_c_keeps_the_checkpoint(tmp_path, how):
     )
     with np.load(ckpt) as data:
         assert int(data["next_chunk"]) >= 1 and "sha256" in data.files
+
+
+ROUTE = ROOT / "examples" / "robot_route.json"
+
+
+def test_each_solve_failure_keeps_its_own_advice():
+    from stochplan_jax import _sweep
+
+    def cleaned(message):
+        text = cli._clean_message(f"EquinoxRuntimeError: {message}\n\n-------------------\ntips")
+        assert "throw=False" not in text and "tips" not in text
+        return text
+
+    weight = cleaned(_sweep._weight_message(1))
+    assert weight.startswith("stages[1]: the control weight plus the control-noise term")
+    assert "`stages[k].cost.R`" in weight and "`dynamics.H`" in weight
+    assert "dynamics.B` moves" not in weight  # the singular Gramian's advice
+    singular = cleaned("stages[0]: " + _sweep._SINGULAR_MESSAGE)
+    assert "check that `dynamics.B` moves the outputs that `stages[k].constraint.C`" in singular
+    assert "cost.R" not in singular
+    # a cause without advice of its own (a new one, say) keeps the library's words alone
+    new = "stages[2]: something new went wrong. Pass `throw=False` to get `moments.result` instead of this error."
+    assert cleaned(new) == "stages[2]: something new went wrong."
+
+
+def test_advice_names_only_the_flags_of_the_command(capsys, monkeypatch):
+    def too_many_steps(args):
+        raise RuntimeError("The maximum number of solver steps was reached. Try increasing `max_steps`.")
+
+    argv = {"solve": ["solve"], "compare": ["compare"], "route": ["route", ROUTE], "demo": ["demo"]}
+    for command, args in argv.items():
+        monkeypatch.setattr(cli, f"_{command}_command", too_many_steps)
+        rc, _, err = _cli(capsys, *args)
+        line = _one_line_error(err)
+        named = set(re.findall(r"`(--[a-z-]+)", line))
+        with pytest.raises(SystemExit):
+            cli.main([command, "--help"])
+        helped = set(re.findall(r"(--[a-z-]+)", capsys.readouterr().out))
+        assert rc == 2 and "a second moment that diverges under the noise" in line
+        assert named <= helped, (command, named - helped)
+    rc, _, err = _cli(capsys, "compare")
+    assert "pass a larger `--cutoff`" in err and "--max-steps" not in err
+    rc, _, err = _cli(capsys, "solve")
+    assert "pass a larger `--max-steps`" in err and "--cutoff" not in err
+
+
+def test_integer_flags_are_read_exactly(capsys, monkeypatch):
+    seen = []
+    monkeypatch.setattr(cli, "_run", lambda args: seen.append(args) or 0)
+    cases = [
+        (["solve", "--paths", "9007199254740993"], "paths", 9007199254740993),
+        (["solve", "--paths", "1e4"], "paths", 10_000),
+        (["solve", "--max-steps", "1_000"], "max_steps", 1000),
+        (["solve", "--seed", "9223372036854775807"], "seed", 2**63 - 1),
+        (["route", ROUTE, "--beam-width", "2e0"], "beam_width", 2),
+    ]
+    for argv, dest, value in cases:
+        assert _cli(capsys, *argv)[0] == 0
+        assert getattr(seen[-1], dest) == value and type(getattr(seen[-1], dest)) is int, argv
+    refused = [
+        (["solve", "--paths", "2.7"], "`--paths` must be an integer >= 1; got '2.7'."),
+        (["solve", "--chunk", "1.0000000000000001e3"], "`--chunk` must be an integer >= 1; got"),
+        (["solve", "--max-steps", "1e400"], "`--max-steps` must be an integer from 1 to 2**62; got '1e400'."),
+        (["solve", "--seed", "-1"], "`--seed` must be an integer >= 0; got '-1'."),
+        (["solve", "--seed", "1e23"], "`--seed` must be an integer from 0 to 2**63 - 1; got '1e23'."),
+        (["demo", "--paths", "nan"], "`--paths` must be an integer >= 2; got 'nan'."),
+        (["route", ROUTE, "--paths", "1"], "`--paths` must be an integer >= 2; got '1'."),
+        (["route", ROUTE, "--beam-width", "1e-3"], "`--beam-width` must be an integer >= 1"),
+    ]
+    for argv, message in refused:
+        rc, _, err = _cli(capsys, *argv)
+        assert rc == 2 and f"error: {message}" in err.strip().splitlines()[-1], err
+
+
+def test_an_output_directory_removed_during_the_run_is_a_failed_write(capsys, monkeypatch, tmp_path):
+    folder = tmp_path / "results"
+    folder.mkdir()
+
+    def run_then_lose_the_folder(args):
+        cli._check_outputs(args)  # writable when the work starts
+        folder.rmdir()
+        cli._write({"value": 1.0}, args)
+        return 0
+
+    monkeypatch.setattr(cli, "_solve_command", run_then_lose_the_folder)
+    rc, _, err = _cli(capsys, "solve", "--out", folder / "r.json")
+    assert rc == 1  # a file that cannot be written, as documented; not bad input (2)
+    assert _one_line_error(err) == (
+        f"stochplan: error: cannot write {folder / 'r.json'}: its directory {folder} no longer "
+        "exists; the summary above is the result."
+    )
+    with pytest.raises(_output.WriteError) as info:
+        write_json_atomic({"a": 1}, folder / "r.json")
+    assert info.value.errno == errno.ENOENT and not isinstance(info.value, FileNotFoundError)
+
+
+def _no_search(monkeypatch, seen=None):
+    from stochplan_jax._routes import _search
+
+    def search(route, method=None, **kwargs):
+        if seen is None:
+            pytest.fail("searched before refusing")
+        seen.append(method)
+        raise ValueError("stopped after the method was chosen")
+
+    monkeypatch.setattr(_search, "search_route", search)
+
+
+def test_route_monte_carlo_too_large_is_refused_before_the_search(capsys, monkeypatch):
+    from stochplan_jax._routes import _feedback
+
+    _no_search(monkeypatch)
+    rc, _, err = _cli(capsys, "route", ROUTE, "--paths", 1000, "--dt", "5e-8")  # 15 TB
+    pattern = (r"`--dt`: the re-selection's policy tables and saved paths of 160000000 steps "
+               r"need about (\S+) GiB, but only (\S+) GiB is available on \w+; pass `--dt (\S+)` or more\.")
+    assert rc == 2 and re.search(pattern, _one_line_error(err)), err
+    monkeypatch.setattr(_feedback, "available_bytes", lambda device: 2**30)
+    rc, _, err = _cli(capsys, "route", ROUTE, "--paths", 1000, "--dt", "5e-8")
+    found = re.search(pattern, _one_line_error(err))
+    assert rc == 2 and found[2] == "1.00", err
+    _, route = sp.read_route_file(ROUTE)
+    least = float(found[3])
+    _feedback.check_reselection(route, least)  # the step named fits, a smaller one does not
+    with pytest.raises(ValueError, match="is available"):
+        _feedback.check_reselection(route, least * 0.99)
+    rc, _, err = _cli(capsys, "route", ROUTE, "--paths", 1000, "--dt", 3)  # longer than a stage
+    assert rc == 2 and "`--dt` must not exceed any stage's length" in err
+
+
+def test_route_brute_force_on_too_many_sequences_names_the_flags(capsys, monkeypatch, tmp_path):
+    from stochplan_jax._routes._search import Brute
+
+    data = json.loads(ROUTE.read_text())
+    for stage in data["stages"][:3]:  # 101**3 sequences, one more than a million
+        stage["candidates"] = [[0.01 * j, 0.0] for j in range(101)]
+        stage.pop("successors", None)
+    path = tmp_path / "many.json"
+    path.write_text(json.dumps(data))
+    seen = []
+    _no_search(monkeypatch, seen)
+    rc, _, err = _cli(capsys, "route", path, "--method", "brute")
+    assert rc == 2 and not seen
+    assert _one_line_error(err) == (
+        "stochplan: error: `--method brute`: the route has 1,030,301 admissible sequences, more "
+        f"than {Brute().max_sequences:,}; brute force solves every one. Use `--method exact` (the same "
+        "optimum, by a pruned backward search) or `--method beam --beam-width K`, or pass "
+        "`--force` to solve them all anyway."
+    )
+    rc, _, err = _cli(capsys, "route", path, "--method", "brute", "--force")
+    assert rc == 2 and "stopped after the method was chosen" in err
+    assert isinstance(seen[-1], Brute) and seen[-1].max_sequences is None
+    assert cli.BRUTE_SEQUENCES == Brute().max_sequences
+    with pytest.raises(SystemExit):
+        cli.main(["route", "--help"])
+    assert "`--method brute` on more than 1e+06 sequences" in " ".join(capsys.readouterr().out.split())

@@ -17,6 +17,9 @@ path) as [`stochplan_jax.monte_carlo`][]; the open-loop route's paths are exactl
 of `monte_carlo` on the sequence problem with the same key.
 """
 
+import math
+from types import SimpleNamespace
+
 import diffrax as dfx
 import equinox as eqx
 import jax
@@ -31,7 +34,7 @@ from .._monte_carlo._checks import check_dt, check_key, check_save_paths
 from .._monte_carlo._chunks import block_keys, group
 from .._monte_carlo._devices import host, jitted
 from .._monte_carlo._engine.euler import EulerMaruyama
-from .._monte_carlo._layout import BLOCK
+from .._monte_carlo._layout import BLOCK, available_bytes, table_bytes
 from .._monte_carlo._statistics import estimate, unit_sums, zero_sums
 from .._monte_carlo._tables import (
     AbstractBranching,
@@ -96,6 +99,93 @@ class _Reselection(AbstractBranching):
         scores = scores + self.allowed[self.previous_node[previous]]
         chosen = jnp.argmin(scores, axis=1)
         return jnp.where(self.feedback, chosen, self.previous_child[previous])
+
+
+def check_reselection(route: RouteProblem, dt, branches=None) -> list[int]:
+    """The checks of [`stochplan_jax.reselect_route`][] that need no search: the step
+    `dt`, and the memory of the run, with the least `dt` that fits.
+
+    **Arguments:**
+
+    - `route`: the [`stochplan_jax.RouteProblem`][].
+    - `dt`: the nominal step.
+    - `branches`: the kept tails of each stage, or None for one per stage (before the
+      search: the least the run can need, so that nothing that fits is refused).
+
+    **Returns:**
+
+    The steps per stage; raises `ValueError` naming `dt` where the tables and the saved
+    paths would take more than half of the device's free memory.
+    """
+    dt = check_dt(dt)
+    steps = _grid(route, dt)
+    device = jax.local_devices()[0]
+    available = available_bytes(device)
+    if available is None:
+        return steps
+    branches = [1] * len(steps) if branches is None else list(branches)
+    need = sum(_run_bytes(route, steps, branches))
+    if need > 0.5 * available:
+        least = _least_step(route, dt, branches, 0.5 * available)
+        raise ValueError(
+            f"`dt`: the re-selection's policy tables and saved paths of {sum(steps)} "
+            f"steps need about {need / 2**30:.3g} GiB, but only {available / 2**30:.2f} "
+            f"GiB is available on {device.platform}; "
+            + ("no step fits" if least is None else f"pass `dt={least}` or more")
+            + "."
+        )
+    return steps
+
+
+def _grid(route: RouteProblem, dt: float) -> list[int]:
+    """The steps per stage, by `monte_carlo`'s grid rule."""
+    starts = [float(route.t0)] + [float(s.t1) for s in route.stages[:-1]]
+    return grid_steps(starts, [float(s.t1) for s in route.stages], dt)
+
+
+def _least_step(route: RouteProblem, dt: float, branches, budget: float) -> str | None:
+    """The least step (three digits, as text) whose run fits in `budget` bytes, or None."""
+    per_steps, fixed = _run_bytes(route, _grid(route, dt), branches)
+    if fixed >= budget:
+        return None
+    least = dt * per_steps / (budget - fixed)  # the part that grows with the steps
+    for _ in range(10):  # each stage's steps are rounded: check, and step up if need be
+        text = _round_up(least)
+        try:
+            if sum(_run_bytes(route, _grid(route, float(text)), branches)) <= budget:
+                return text
+        except ValueError:  # longer than a stage
+            return None
+        least = float(text) * 1.001
+    return None
+
+
+def _run_bytes(route: RouteProblem, steps: list[int], branches: list[int]) -> tuple[int, int]:
+    """About the bytes of a re-selection run: the part that grows with the steps (the
+    tables of every kept tail, and the saved block of both policies at every step) and
+    the part that does not (a chunk of paths of both policies)."""
+    # `table_bytes` reads the state size and the stages' `p` and `m` alone
+    sizes = SimpleNamespace(n=route.n, stages=[s.template for s in route.stages])
+    tables = table_bytes(sizes, [b * k for b, k in zip(branches, steps, strict=True)])
+    n, m = route.n, max(s.template.m for s in route.stages)
+    itemsize = np.dtype(route.x0.dtype).itemsize
+    # `_saved` keeps one block's x and u at every step, for each policy
+    saved = 2 * itemsize * BLOCK * (n + m) * (sum(steps) + 1)
+    per_path = EulerMaruyama().bytes_per_path(
+        n=n,
+        nz=n + 1 + max(s.template.p for s in route.stages),
+        d=route.stages[0].template.d,
+        n_waypoints=len(steps) + 1,
+        steps=max(steps),
+    )
+    chunk = 2 * per_path * EulerMaruyama.blocks_per_device * BLOCK
+    return tables + saved, chunk
+
+
+def _round_up(x: float) -> str:
+    """`x` rounded up to three significant digits, as text."""
+    unit = 10.0 ** (math.floor(math.log10(x)) - 2)
+    return f"{math.ceil(x / unit * (1 - 1e-12)) * unit:.3g}"
 
 
 def _stage_table(route, k, start, steps, result, options) -> tuple[StageTable, np.ndarray]:
@@ -282,6 +372,8 @@ def reselect_route(
     dt = check_dt(dt)
     key = check_key(key)
     engine = EulerMaruyama(normals=normals)
+    # before the sweeps of the kept tails: their tables and the saved paths must fit
+    check_reselection(route, dt, [np.shape(t.nodes)[0] for t in result.tails])
     # at most a block; more than the run's paths, or 0, is clamped as before (the
     # default of 20 with a shorter run keeps them all; the plots need one)
     save = max(min(check_save_paths(save_paths, BLOCK), n_paths), 1)
