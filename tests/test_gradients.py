@@ -67,18 +67,22 @@ def _check_every_leaf(problem, grads, value, seed=0, h=1e-4, rtol=1e-5, skip=())
 
 
 def test_value_gradient_every_leaf_of_the_robot(robot):
-    """Every leaf (x0, t0, each t_k, A, B, G, Q, S, R, q, r, rho, C, alpha, w, beta)."""
+    """Every leaf (x0, t0, each t_k, A, B, G, Q, S, R, q, r, rho, C, alpha, w, beta;
+    stage 2's penalty follows its constraint, so it has no C and beta of its own)."""
     grads = jax.jit(jax.grad(_value))(robot)
     n_leaves = _check_every_leaf(robot, grads, _value)
-    assert n_leaves == 2 + 2 * 15  # x0, t0, and per stage t1, 9 coefficients, C, alpha, w, C, beta
+    # x0, t0, and per stage t1, 9 coefficients, C, alpha, w (and stage 1's own C, beta)
+    assert n_leaves == 2 + 15 + 13
     assert float(grads.stages[0].t1) != 0.0 and float(grads.t0) != 0.0
 
 
 def test_value_gradient_every_leaf_of_a_random_problem():
-    """Three stages with 2, 0 and 1 constrained outputs, cross terms, per-stage dynamics."""
+    """Three stages with 2, 0 and 1 constrained outputs, cross terms, per-stage dynamics;
+    the constrained stages' penalties follow their constraints (no C, beta of their own)."""
     problem = random_problem(3, n=3, m=2, d=2, n_stages=3, constraint_ranks=[2, 0, 1])
+    assert [s.penalty.follows_constraint for s in problem.stages] == [True, False, True]
     grads = jax.jit(jax.grad(_value))(problem)
-    assert _check_every_leaf(problem, grads, _value, seed=3) == 2 + 3 * 13 + 2 * 2
+    assert _check_every_leaf(problem, grads, _value, seed=3) == 2 + 3 * 13 + 2 * 2 - 2 * 2
 
 
 def test_two_adjoints_and_forward_mode_agree(robot):
@@ -114,7 +118,7 @@ def test_scanned_run_gradient_every_leaf():
     problem = sp.examples.investment(P0=1.0, weight=0.5)
     grads = jax.jit(jax.grad(_value))(problem)
     n = _check_every_leaf(problem, grads, _value, seed=1, skip=(".Q", ".S"))
-    assert n == 2 + 3 * 13
+    assert n == 2 + 3 * 11  # its penalties follow the constraints: no C, beta of their own
     assert all(float(s.t1) != 0.0 for s in grads.stages)
 
 
