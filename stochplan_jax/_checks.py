@@ -92,8 +92,10 @@ def check_convexity(Q, S, R) -> None:
     Rv = concrete_numpy(R)
     if Rv is not None:
         check_symmetric(R, "R")
+        check_control_scale(Rv, getattr(R, "dtype", Rv.dtype))
         eig = np.linalg.eigvalsh(Rv)
-        if eig[0] <= 1e-12 * max(1.0, abs(eig[-1])):
+        # relative to R's own size: the problem is the same for every scale of u
+        if not eig[0] > 1e-12 * abs(eig[-1]):
             raise ValueError(
                 "`R` must be positive definite (every control must cost: u^T R u > 0 "
                 f"for u != 0); its smallest eigenvalue is {eig[0]:.3g}."
@@ -104,10 +106,34 @@ def check_convexity(Q, S, R) -> None:
     check_symmetric(Q, "Q")
     big = np.block([[Qv, Sv], [Sv.T, Rv]])
     eig = np.linalg.eigvalsh(big)
-    if eig[0] < -1e-10 * max(1.0, abs(eig[-1])):
+    if eig[0] < -1e-10 * abs(eig[-1]):
         raise ValueError(
             "`[[Q, S], [S^T, R]]` must be positive semidefinite (condition (2.3)); its "
             f"smallest eigenvalue is {eig[0]:.3g}."
+        )
+
+
+# how the control can be rescaled without changing the problem
+CONTROL_SCALING = (
+    "the problem is the same for u = s v with B -> s B, R -> s^2 R, S -> s S, r -> s r, H -> s H"
+)
+
+
+def check_control_scale(R, dtype, name: str = "R") -> None:
+    """Refuse an `R` whose scale (its largest entry) `dtype` cannot carry.
+
+    The sweep forms $R^{-1}$ and gains that grow like $R^{-1/2}$: entries below the
+    smallest normal number (2.2e-308 in float64) keep fewer digits, and the inverse of
+    such an `R` overflows.
+    """
+    info = np.finfo(dtype if np.issubdtype(dtype, np.floating) else float)
+    scale = float(np.max(np.abs(R), initial=0.0))
+    if 0 < scale < info.tiny or scale > info.max / 16:
+        raise ValueError(
+            f"`{name}` has the scale {scale:.3g} (its largest entry), which "
+            f"{info.dtype.name} cannot carry (its normal numbers run from {info.tiny:.3g} "
+            f"to {info.max:.3g}, and the sweep forms the inverse of `{name}`): rescale the "
+            f"control, {CONTROL_SCALING}, so that `{name}` comes near 1."
         )
 
 

@@ -25,27 +25,31 @@ class ClosedLoop(eqx.Module):
     cost: Float[Array, "nz nz"]
 
 
-def closed_loop(sol: StageSolution, c: Coefficients, t) -> ClosedLoop:
-    """The [`ClosedLoop`][] of stage solution `sol` with coefficients `c` at time `t`.
+def optimal_loop(sol: StageSolution, c: Coefficients, offset) -> ClosedLoop:
+    """The [`ClosedLoop`][] of stage solution `sol` at `offset` $= t - t_k$ into the stage.
+
+    A time within a stage is carried as its offset from the stage's start $t_k$ (see
+    `StageSolution._dense_at`): $t_k + \\tau$ would lose the digits of $\\tau$ at a large
+    $t_k$. Only the coefficients are evaluated at the absolute time.
 
     **Arguments:**
 
     - `sol`: the stage's solution (dense).
-    - `c`: the stage's coefficients at `t`.
-    - `t`: the time.
+    - `c`: the stage's coefficients at $t = t_k + $ `offset`.
+    - `offset`: the time since the stage's start.
 
     **Returns:**
 
     The [`ClosedLoop`][].
     """
     n = c.A.shape[0]
-    K, L = stage_gains(sol, c, t)
+    K, L = stage_gains(sol, c, offset)
     parts = [-K[:, :n]] + ([] if L is None else [-L]) + [-K[:, n:]]
     return _loop(c, jnp.concatenate(parts, axis=1))
 
 
-def replanning_loop(sol: StageSolution, c: Coefficients, t) -> ClosedLoop:
-    r"""The closed loop of the re-planning policy at time `t`, in $z = \hat x = (x, 1)$.
+def replanning_loop(sol: StageSolution, c: Coefficients, offset) -> ClosedLoop:
+    r"""The closed loop of the re-planning policy, in $z = \hat x = (x, 1)$.
 
     The multiplier is re-solved from the current state at every instant,
     $\lambda(t) = W(t)^{-1} \hat N(t)^T \hat x(t)$, so
@@ -56,16 +60,17 @@ def replanning_loop(sol: StageSolution, c: Coefficients, t) -> ClosedLoop:
     **Arguments:**
 
     - `sol`: the stage's solution (dense, stagewise).
-    - `c`: the stage's coefficients at `t`.
-    - `t`: the time, before the stage's end if a constraint ends it.
+    - `c`: the stage's coefficients at $t = t_k + $ `offset`.
+    - `offset`: the time since the stage's start (as for [`optimal_loop`][]), before
+      the stage's end if a constraint ends it.
 
     **Returns:**
 
     The [`ClosedLoop`][], with `nz = n + 1`.
     """
-    K, L = stage_gains(sol, c, t)
+    K, L = stage_gains(sol, c, offset)
     if L is not None:
-        _, Nh, W, _ = sol._dense(t)  # unchecked: no run-time check in the program
+        _, Nh, W, _ = sol._dense_at(offset)  # unchecked: no run-time check in the program
         K = K + L @ jnp.linalg.solve(W, Nh.T)
     return _loop(c, -K)
 

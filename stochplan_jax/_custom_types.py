@@ -94,7 +94,33 @@ def as_float_array(x: ArrayLike, name: str) -> Float[Array, "..."]:
         if not (jnp.issubdtype(arr.dtype, jnp.integer) or jnp.issubdtype(arr.dtype, jnp.bool_)):
             raise ValueError(f"`{name}` must be an array of real numbers; got {arr.dtype}.")
         arr = arr.astype(jnp.result_type(float))
+    check_precision(arr.dtype, f"`{name}`")
     return arr
+
+
+# The floating dtypes the library computes in: half precision (float16, bfloat16, the
+# float8 kinds) resolves about three digits, and numpy's linear algebra refuses it
+FLOAT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
+
+
+def check_precision(dtype, what: str) -> None:
+    """Refuse a floating dtype other than float32 or float64.
+
+    **Arguments:**
+
+    - `dtype`: the dtype received.
+    - `what`: what has it, for the message, e.g. "`A`".
+
+    **Raises:**
+
+    A `ValueError` naming `what`, the dtypes accepted and the one received.
+    """
+    if jnp.issubdtype(dtype, jnp.floating) and np.dtype(dtype) not in FLOAT_DTYPES:
+        raise ValueError(
+            f"{what} must be float32 or float64 (integers and bools are converted); got "
+            f"{np.dtype(dtype).name}, whose precision is too low to plan with: convert "
+            "it with `.astype(np.float64)`."
+        )
 
 
 def on_device(x: Any) -> Array:

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from ._problem import Constraint, Penalty, Problem, Stage
+from ._problem import NOISE_DIMENSIONS_DIFFER, Constraint, Penalty, Problem, Stage
 
 _TOP_KEYS = {"name", "x0", "t0", "dynamics", "cost", "stages", "state_names", "control_names"}
 _DYNAMICS_KEYS = {"A", "B", "G", "H", "G0"}
@@ -375,6 +375,12 @@ def stage_error(e: ValueError, fields: dict, path: str) -> str:
     not the stage's; a stage's own key is named in full (`stages[1].cost.R`).
     """
     message = file_names(str(e))
+    if message.startswith(NOISE_DIMENSIONS_DIFFER):
+        # two fields, each maybe from another part of the file: name each by its key
+        for key in ("G", "H", "G0"):
+            if key in fields:
+                message = message.replace(f"`{key}` ", f"`{fields[key][1]}` ")
+        return f"{path}: {message}"
     named = re.match(r"`(\w+)`", str(e))
     key = named.group(1) if named else None
     if key in fields:

@@ -21,7 +21,7 @@ from jaxtyping import Array, Float
 
 from ._augmented import coefficient_source, hat, hat_output
 from ._checks import concrete_numpy
-from ._closed_loop import closed_loop, noise_map
+from ._closed_loop import noise_map, optimal_loop
 from ._custom_types import ArrayLike, Scalar, as_float_array, is_concrete
 from ._errors import raises_solve_error
 from ._jit import filter_jit
@@ -77,20 +77,24 @@ class Moments(eqx.Module):
 def _moment_rhs(s, y, args):
     """$d/ds$ of $(M, \\text{running cost}, \\text{energy})$ on one stage.
 
-    As in the sweep, the stage is mapped onto $s \\in [0, 1]$, $t = t_k + s L$, so the
-    stage's times reach the solve through `args` and every adjoint differentiates them.
+    As in the sweep, the stage is mapped onto $s \\in [0, 1]$, so the stage's times reach
+    the solve through `args` and every adjoint differentiates them. The plan is read at
+    the offset $s L$ into the stage, carried as such: rebuilding $t = t_k + s L$ and
+    reading the plan at $(t - t_k)/L$ would keep only a few digits of $s$ at a large
+    $t_k$. Only the coefficients see the absolute time.
     """
     sol, source, t_start, length, loop_fn = args
-    t = t_start + s * length
-    rate = _moment_rate(t, y[0], sol, source, loop_fn)
+    offset = s * length
+    rate = _moment_rate(offset, t_start + offset, y[0], sol, source, loop_fn)
     return jax.tree_util.tree_map(lambda r: length * r, rate)
 
 
-def _moment_rate(t, M, sol, source, loop_fn=closed_loop):
-    """$d/dt$ of $(M, \\text{running cost}, \\text{energy})$ at time `t`."""
+def _moment_rate(offset, t, M, sol, source, loop_fn=optimal_loop):
+    """$d/dt$ of $(M, \\text{running cost}, \\text{energy})$ at `offset` $= t - t_k$ into
+    the stage, `t` the same time in absolute terms (for the coefficients)."""
     c = source(t)
     n = c.A.shape[0]
-    loop = loop_fn(sol, c, t)
+    loop = loop_fn(sol, c, offset)
     nz = loop.F.shape[1]
     F = jnp.zeros((nz, nz), M.dtype).at[:n].set(loop.F)
     FM = mm(F, M)
@@ -194,6 +198,11 @@ def moments(
       `BacksolveAdjoint` works too but is impractical here: its adjoint state
       carries the cotangent of the plan's dense solution (the solver's whole
       interpolation buffer), which makes it orders of magnitude slower and heavier.
+      With `throw=False` a failure is reported in `result` instead of raised: a failed
+      solve here, or a plan that did not solve (`plan.result`, e.g. from
+      `solve(..., throw=False)`), so that under `jax.vmap` each element has its own
+      code. The stages after a failure are not integrated, and every value of a failed
+      result is NaN.
 
     - `policy`: [`stochplan_jax.Optimal`][]`()` (the plan's own policy, above) or
       [`stochplan_jax.Replanning`][]`(cutoff)`: the multiplier re-solved from the
@@ -216,7 +225,8 @@ def moments(
     A [`stochplan_jax.Moments`][].
     """
     check_policy(policy, plan)
-    plan = check_plan(plan, "its policy has no moments")
+    # throw=False: a failed plan's code is the result (per element under jax.vmap)
+    plan = check_plan(plan, "its policy has no moments", throw)
     if ts is not None:  # checked here, outside jit, while the values are visible
         ts = _check_grid(ts, plan.problem.t0, plan.problem.stages[-1].t1)
     check_dense(plan)  # a clear error now if the plan has no dense solution
@@ -301,7 +311,7 @@ def _moments(plan: Plan, ts, options: ODEOptions, policy: AbstractPolicy, presta
         None,
         jnp.zeros((n_grid, n), dtype),
         jnp.zeros((n_grid, n, n), dtype),
-        RESULTS.successful,
+        plan.result,  # successful, unless a failed plan was let through (throw=False)
     )
     pieces = []  # per single stage its outputs, per run one Stacked of them
     for r, run in enumerate(_moment_runs(plan, policy)):
@@ -339,12 +349,33 @@ def _moments(plan: Plan, ts, options: ODEOptions, policy: AbstractPolicy, presta
         penalty_cost=penalties,
         energy=per_stage("energy"),
         expected_cost=jnp.sum(running) + jnp.sum(penalties),
-        ts=ts,
         ts_mean=None if ts is None else ts_mean,
         ts_cov=None if ts is None else ts_cov,
-        result=result,
     )
-    return fields, constraint_pieces
+    # never a success with an expected cost or a moment that overflowed (the plan's
+    # own values are finite: `solve` reports those)
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in jax.tree.leaves(fields)]))
+    overflow = ~finite & (result == RESULTS.successful)
+    if options.throw:
+        fields = eqx.error_if(fields, overflow, _MOMENTS_OVERFLOW)
+    result = RESULTS.where(overflow, RESULTS.non_finite, result)
+    # after a failure (throw=False) no value is a plausible number: the stages after it
+    # were not integrated
+    failed = result != RESULTS.successful
+    fields, constraint_pieces = jax.tree_util.tree_map(
+        lambda a: jnp.where(failed, jnp.nan, a), (fields, constraint_pieces)
+    )
+    return dict(fields, times=times, ts=ts, result=result), constraint_pieces
+
+
+_MOMENTS_OVERFLOW = (
+    "the moments came out infinite or NaN (the expected cost, the energy, a mean or a "
+    "covariance) from a plan whose values are finite: they are beyond what float64 can "
+    "carry. Likely causes: a state, control or cost so large that its square overflows "
+    "(above about 1e154), e.g. a control scale with `R` near 1e-300. Scale the problem: "
+    "choose units that bring the state, the control and the targets near 1. Pass "
+    "`throw=False` to get `moments.result` instead of this error."
+)
 
 
 def _stage_moments(carry, args, ts, options: ODEOptions, policy: AbstractPolicy):
@@ -353,12 +384,16 @@ def _stage_moments(carry, args, ts, options: ODEOptions, policy: AbstractPolicy)
     stage, sol, ta, tb, is_first = args
     n, dtype = S.shape[0] - 1, S.dtype
     replanning = isinstance(policy, Replanning)
-    loop_fn, one = policy.loop, jnp.ones((), dtype)
+    loop_fn, zero = policy.loop, jnp.zeros((), dtype)
+    # the stage's end in s, or 0 after a failure (a failed plan let through by
+    # throw=False, or an earlier stage): no number of steps makes NaN finite, and one
+    # element's max_steps would hold up a whole jax.vmap batch
+    one = jnp.where(result == RESULTS.successful, 1.0, zero)
     end = one
     if replanning:  # z = xhat: no held multiplier
         M = S
         if stage.constraint is not None:  # W -> 0 at the waypoint: stop short of it
-            end = one - policy.checked_cutoff()
+            end = one * (1 - policy.checked_cutoff())
     elif sol.segment_start:  # the multiplier is reset from X(t_k)
         T = _reset_map(sol.multiplier_map, n, dtype)
         M = T @ S @ T.T
@@ -368,8 +403,7 @@ def _stage_moments(carry, args, ts, options: ODEOptions, policy: AbstractPolicy)
     if ts is None:
         save = one[None]
     else:  # the grid in the stage's normalised time, and its end
-        save = jnp.append(jnp.clip((ts - ta) / length, 0.0, 1.0), one)
-    zero = jnp.zeros((), dtype)
+        save = jnp.append(jnp.clip((ts - ta) / length, 0.0, one), one)
     source = coefficient_source(stage)
 
     def integrate(M, s0, s1, save_s, loop_fn):  # (M, cost, energy) from s0 to s1
@@ -396,11 +430,10 @@ def _stage_moments(carry, args, ts, options: ODEOptions, policy: AbstractPolicy)
     if replanning and stage.constraint is not None:
         # the last delta L: hold the multiplier re-solved at the cutoff (the optimal
         # policy from there on), so E{C X(t_{k+1}) | X(cutoff)} = alpha exactly
-        tc = ta + end * length
-        _, Nh_c, W_c, _ = sol._dense(tc)  # unchecked: no run-time check in the program
+        _, Nh_c, W_c, _ = sol._dense_at(end * length)  # unchecked: no run-time check
         T = _reset_map(jnp.linalg.solve(W_c, Nh_c.T), n, dtype)
         tail = integrate(
-            T @ M @ T.T, end, one, jnp.clip(save, end, one).at[-1].set(one), closed_loop
+            T @ M @ T.T, end, one, jnp.clip(save, end, one).at[-1].set(one), optimal_loop
         )
         result = RESULTS.where(result == RESULTS.successful, RESULTS.promote(tail.result), result)
         idx = jnp.array([*range(n), n + T.shape[0] - n - 1])

@@ -13,7 +13,7 @@ import jax
 
 from ._augmented import Coefficients
 from ._checks import concrete_numpy
-from ._closed_loop import ClosedLoop, closed_loop, replanning_loop
+from ._closed_loop import ClosedLoop, optimal_loop, replanning_loop
 from ._custom_types import Scalar
 from ._solution import Plan, StageSolution
 
@@ -33,14 +33,16 @@ class AbstractPolicy(eqx.Module):
     name: eqx.AbstractClassVar[str]
 
     @abc.abstractmethod
-    def loop(self, sol: StageSolution, c: Coefficients, t: Scalar) -> ClosedLoop:
-        """The policy's closed loop on one stage at time `t`.
+    def loop(self, sol: StageSolution, c: Coefficients, offset: Scalar) -> ClosedLoop:
+        """The policy's closed loop on one stage at time $t = t_k + $ `offset`.
 
         **Arguments:**
 
         - `sol`: the stage's solution (dense).
-        - `c`: the stage's coefficients at `t`.
-        - `t`: the time.
+        - `c`: the stage's coefficients at $t$.
+        - `offset`: $t - t_k$, the time since the stage's start: a time within a stage
+          is carried so, not as the absolute $t$, whose digits a large $t_k$ would
+          round away (`sol._dense_at` reads the plan at it).
 
         **Returns:**
 
@@ -67,8 +69,8 @@ class Optimal(AbstractPolicy):
 
     name: ClassVar[str] = "optimal"
 
-    def loop(self, sol: StageSolution, c: Coefficients, t: Scalar) -> ClosedLoop:
-        return closed_loop(sol, c, t)
+    def loop(self, sol: StageSolution, c: Coefficients, offset: Scalar) -> ClosedLoop:
+        return optimal_loop(sol, c, offset)
 
     def check(self, plan: Plan) -> None:
         pass
@@ -120,8 +122,8 @@ class Replanning(AbstractPolicy):
             return c
         return eqx.error_if(c, ~((0.0 < c) & (c < 0.5)), "`cutoff` must be in (0, 0.5).")
 
-    def loop(self, sol: StageSolution, c: Coefficients, t: Scalar) -> ClosedLoop:
-        return replanning_loop(sol, c, t)
+    def loop(self, sol: StageSolution, c: Coefficients, offset: Scalar) -> ClosedLoop:
+        return replanning_loop(sol, c, offset)
 
     def check(self, plan: Plan) -> None:
         if plan.formulation != "stagewise":

@@ -10,6 +10,8 @@ optional constraint $E\\{C X(t_{k+1})\\} = \\alpha$ and an optional penalty
 $w |C X(t_{k+1}) - \\beta|^2$.
 """
 
+import weakref
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -292,17 +294,51 @@ class Stage(eqx.Module):
 
 
 def _noise_dimension(t1, n: int, m: int, G, H, G0) -> int:
-    """The noise dimension `d`: the last axis of whichever of `G`, `H`, `G0` is given."""
-    for name, value, rank in (("H", H, 3), ("G0", G0, 2), ("G", G, 3)):
+    """The noise dimension `d`: the last axis of `G`, `H` and `G0`, which must agree.
+
+    A disagreement names every noise field given and its `d` (none is more likely to be
+    the wrong one than another).
+    """
+    expected = {"G": f"(n, n, d) = ({n}, {n}, d)", "H": f"(m, n, d) = ({m}, {n}, d)"}
+    expected["G0"] = f"(n, d) = ({n}, d)"
+    ds = {}
+    for name, value, rank in (("G", G, 3), ("H", H, 3), ("G0", G0, 2)):
         if value is None:
             continue
         shape = shape_of(as_coefficient(value, name), t1, name)
         if len(shape) != rank or shape[-1] == 0:
-            expected = {"H": f"(m, n, d) = ({m}, {n}, d)", "G0": f"(n, d) = ({n}, d)"}
-            expected["G"] = f"(n, n, d) = ({n}, {n}, d)"
             raise ValueError(f"`{name}` must have shape {expected[name]} with d >= 1; got {shape}.")
-        return shape[-1]
-    return 1
+        ds[name] = shape
+    if len({shape[-1] for shape in ds.values()}) > 1:
+        raise ValueError(noise_dimension_message(ds))
+    return next(iter(ds.values()), (1,))[-1]
+
+
+# the start of the message for noise fields of different `d` (`_io` names the file keys)
+NOISE_DIMENSIONS_DIFFER = "The noise fields disagree on the noise dimension d"
+
+
+def noise_dimension_message(shapes: dict) -> str:
+    """The error for noise fields whose last axes, the noise dimension `d`, differ.
+
+    **Arguments:**
+
+    - `shapes`: each noise field's name (e.g. `"G"`, `"stages[1].H"`) and its shape.
+    """
+    listed = ", ".join(f"`{name}` has d = {shape[-1]}" for name, shape in shapes.items())
+    options = []
+    for d in dict.fromkeys(shape[-1] for shape in shapes.values()):
+        others = [
+            f"`{name}` of shape {(*shape[:-1], d)}"
+            for name, shape in shapes.items()
+            if shape[-1] != d
+        ]
+        options.append(f"for d = {d}, {' and '.join(others)}")
+    return (
+        f"{NOISE_DIMENSIONS_DIFFER} (the number of Brownian motions, their last axis): "
+        f"{listed}. Give them one d: {'; or '.join(options)} (a Brownian motion that "
+        "does not act on a field is a zero column there)."
+    )
 
 
 def _checked_constraint(constraint, n: int) -> Constraint | None:
@@ -391,6 +427,136 @@ class Problem(eqx.Module):
     def times(self) -> Float[Array, " N1"]:
         """The waypoint times $(t_0, t_1, \\ldots, t_N)$ (`N1` = N + 1)."""
         return jnp.stack([self.t0, *(s.t1 for s in self.stages)])
+
+
+def check_problem_shapes(problem: Problem, name: str = "problem") -> None:
+    """Every array of `problem` must have the shape its dimensions give it.
+
+    `Problem` and `Stage` check the shapes when they are built; a problem changed since
+    with `eqx.tree_at` was never rebuilt, and a wrong shape would otherwise surface as a
+    shape error deep in the sweep that names no field. The shapes are known under
+    `jax.jit` too, so the check is the same there. The dimensions: `n` from `x0`, on
+    each stage `m` from `B` and `d` from `G`, `p` from the constraint's (or the
+    penalty's) `C`. Coefficients that are functions of time were checked at
+    construction and are not called again here.
+
+    **Arguments:**
+
+    - `problem`: the [`stochplan_jax.Problem`][].
+    - `name`: the argument's name, the start of each field's name in the error.
+
+    **Raises:**
+
+    A `ValueError` naming the field, the shape expected (and the field it follows) and
+    the shape received.
+    """
+    # an eager solve asks on every call: the problems (immutable) and the structures
+    # and shapes that passed are kept
+    if _PASSED.get(id(problem)) is problem:
+        return
+    leaves, treedef = jax.tree_util.tree_flatten(problem)
+    key = (name, treedef, tuple(getattr(x, "shape", None) for x in leaves))
+    try:
+        if key in _SHAPES_PASSED:
+            return
+    except TypeError:  # a static field that cannot be hashed: checked every time
+        key = None
+    _check_problem_shapes(problem, name)
+    _PASSED[id(problem)] = problem
+    if key is not None:
+        _SHAPES_PASSED[key] = None
+        while len(_SHAPES_PASSED) > 256:
+            _SHAPES_PASSED.pop(next(iter(_SHAPES_PASSED)))
+
+
+_SHAPES_PASSED: dict = {}
+_PASSED: weakref.WeakValueDictionary = weakref.WeakValueDictionary()
+
+
+def _check_problem_shapes(problem: Problem, name: str) -> None:
+    x0 = getattr(problem.x0, "shape", ())
+    if len(x0) != 1 or x0[0] == 0:
+        raise ValueError(f"`{name}.x0` must be a state vector of shape (n,); got {x0}.")
+    _expect(problem.t0, (), f"{name}.t0", "(a scalar time)")
+    n, ref = x0[0], f"`{name}.x0` {x0}"
+    for k, stage in enumerate(problem.stages):
+        where = f"{name}.stages[{k}]"
+        _expect(stage.t1, (), f"{where}.t1", "(a scalar time)")
+        _expect(stage.A, (n, n), f"{where}.A", f"to match {ref}")
+        B = _shape(stage.B)
+        if B is not None and (len(B) != 2 or B[0] != n or B[1] == 0):
+            raise ValueError(
+                f"`{where}.B` must have shape (n, m) = ({n}, m) with m >= 1 to match {ref}; "
+                f"got {B}."
+            )
+        m = stage.m if B is None else B[1]
+        b_ref = f"`{where}.B` ({n}, {m})"
+        ds = {}
+        for field, rank in (("G", 3), ("H", 3), ("G0", 2)):
+            shape = _shape(getattr(stage, field))
+            if shape is not None and len(shape) == rank:
+                ds[f"{where}.{field}"] = shape
+        if len({shape[-1] for shape in ds.values()}) > 1:
+            raise ValueError(noise_dimension_message(ds))
+        d = next(iter(ds.values()), (None,))[-1]
+        noise = "the noise dimension d" if d is None else f"the noise dimension d = {d}"
+        expected = {
+            "G": ((n, n, d), f"to match {ref} and {noise}"),
+            "H": ((m, n, d), f"to match {b_ref} and {noise}"),
+            "G0": ((n, d), f"to match {ref} and {noise}"),
+            "Q": ((n, n), f"to match {ref}"),
+            "S": ((n, m), f"to match {b_ref}"),
+            "R": ((m, m), f"to match {b_ref}"),
+            "q": ((n,), f"to match {ref}"),
+            "r": ((m,), f"to match {b_ref}"),
+            "rho": ((), "(a scalar)"),
+        }
+        for field, (shape, why) in expected.items():
+            _expect(getattr(stage, field), shape, f"{where}.{field}", why)
+        for part in ("constraint", "penalty"):
+            _check_output_shapes(getattr(stage, part), n, f"{where}.{part}", ref)
+
+
+def _check_output_shapes(obj, n: int, where: str, ref: str) -> None:
+    """The shapes of a constraint's `(C, alpha)` or a penalty's `(weight, C, beta)`."""
+    if obj is None:
+        return
+    if isinstance(obj, Penalty):
+        _expect(obj.weight, (), f"{where}.weight", "(a scalar)")
+        C, target = obj.C, obj.beta
+    else:
+        C, target = obj.C, obj.alpha
+    if C is None:
+        return
+    shape = _shape(C)
+    if len(shape) != 2 or shape[1] != n or shape[0] == 0:
+        raise ValueError(
+            f"`{where}.C` must have shape (p, n) = (p, {n}) with p >= 1 to match {ref}; "
+            f"got {shape}."
+        )
+    label = "beta" if isinstance(obj, Penalty) else "alpha"
+    _expect(target, (shape[0],), f"{where}.{label}", f"to match `{where}.C` {shape}")
+
+
+def _shape(x) -> tuple | None:
+    """The shape of an array (or tracer), None for a function of time or None."""
+    if x is None or is_function(x):
+        return None
+    return tuple(getattr(x, "shape", ()))
+
+
+def _expect(x, shape: tuple, name: str, why: str) -> None:
+    """Raise if array `x` (not a function of time, not None) has another shape than
+    `shape`; a None in `shape` matches any length."""
+    got = _shape(x)
+    if got is None:
+        return
+    if len(got) != len(shape) or any(
+        e is not None and g != e for g, e in zip(got, shape, strict=True)
+    ):
+        want = ", ".join("d" if e is None else str(e) for e in shape)
+        want = f"({want},)" if len(shape) == 1 else f"({want})"
+        raise ValueError(f"`{name}` must have shape {want} {why}; got {got}.")
 
 
 def constraint_rows(problem: Problem) -> int:

@@ -37,6 +37,14 @@ class RESULTS(dfx.RESULTS):
         "problem has no regular solution there (an indefinite or singular R that the "
         "control-dependent noise H does not make positive)."
     )
+    non_finite = (
+        "A value, gain, multiplier or moment came out infinite or NaN although the "
+        "problem's values are finite: they are beyond what float64 can carry. Likely "
+        "causes: a target (alpha, beta), x0 or weight so large that its square "
+        "overflows (above about 1e154), or a coefficient so small that its inverse does. "
+        "Scale the problem: choose units that bring the state, the control and the "
+        "targets near 1."
+    )
 
 
 def pack_riccati(Ph, Nh=None, W=None, V=None) -> Float[Array, " size"]:
@@ -84,6 +92,11 @@ class StageSolution(eqx.Module):
       stage and for every stage that follows a constrained waypoint. A stage that
       follows an unconstrained boundary continues the previous stage's multiplier, and
       its $\\hat N$, $W$ continue the previous stage's too.
+    - `row_scale`: the powers of two $D$, `(p,)`, that bring each row of the constraints'
+      $C$ to a norm in $[1, 2)$, or None. The sweep integrates $\\hat N D$, $D W D$ and
+      $D^2 V$, so that its tolerances see a constraint of any scale alike (the
+      constraint $E\\{D C X\\} = D \\alpha$ is the same one); the fields above, and
+      `riccati` as the methods below read it, are the unscaled ones.
     """
 
     # `n1` is n + 1, the size of the augmented state (x, 1). It is a dimension name of
@@ -102,14 +115,27 @@ class StageSolution(eqx.Module):
     result: RESULTS
     num_steps: Int[Array, ""]
     segment_start: bool = eqx.field(static=True)
+    row_scale: Float[Array, " p"] | None = None
 
     def _dense(self, t: ArrayLike):
-        """`(Phat, Nhat, W, V)` at `t`, unchecked: for the library's own traced callers,
-        whose programs carry no run-time check (the public methods check `t`)."""
+        """`(Phat, Nhat, W, V)` at the absolute time `t`, unchecked (see [`_dense_at`][])."""
+        return self._dense_at(jnp.asarray(t) - self.t0)
+
+    def _dense_at(self, offset: ArrayLike):
+        """`(Phat, Nhat, W, V)` at `offset` $= t - t_k$ into the stage, unchecked: for the
+        library's own traced callers, whose programs carry no run-time check (the public
+        methods check `t`).
+
+        The library's programs carry a time within a stage as this offset, never as
+        $t_k + \\tau$: at a large $t_k$ (a Unix-time origin, say) the sum keeps only a
+        few digits of $\\tau$, and reading it back as $(t - t_k)/L$ would quantise the
+        stage's time.
+        """
         check_dense(self)
         p = 0 if self.Nhat0 is None else self.Nhat0.shape[1]
-        s = (jnp.asarray(t) - self.t0) / (self.t1 - self.t0)  # the sweep's normalised time
-        return unpack_riccati(self.riccati.evaluate(s), self.Phat0.shape[0], p)
+        s = jnp.asarray(offset) / (self.t1 - self.t0)  # the sweep's normalised time
+        values = unpack_riccati(self.riccati.evaluate(s), self.Phat0.shape[0], p)
+        return unscaled(values, self.row_scale)
 
     def _at(self, t: ArrayLike):
         """[`_dense`][] at a time checked to lie in the stage."""
@@ -151,9 +177,20 @@ class StageSolution(eqx.Module):
         return None if Nh is None else Nh[-1]
 
 
-def stage_gains(sol: StageSolution, c, t: ArrayLike):
-    """The gains $(K, L)$ of [`Plan.gains`][] from a stage solution and its coefficients."""
-    Ph, Nh, _, _ = sol._dense(t)  # unchecked: the callers check `t`, or trace it
+def unscaled(values: tuple, D: Float[Array, " p"] | None) -> tuple:
+    """`(Phat, Nhat, W, V)` of the sweep's scaled rows (see `StageSolution.row_scale`)
+    as those of the constraints given: $\\hat N D^{-1}$, $D^{-1} W D^{-1}$, $D^{-2} V$
+    (exact: `D` holds powers of two)."""
+    Ph, Nh, W, V = values
+    if Nh is None or D is None:
+        return values
+    return Ph, Nh / D, W / (D[:, None] * D[None, :]), V / D**2
+
+
+def stage_gains(sol: StageSolution, c, offset: ArrayLike):
+    """The gains $(K, L)$ of [`Plan.gains`][] from a stage solution and its coefficients,
+    at `offset` $= t - t_k$ into the stage (`c`: the coefficients at $t$)."""
+    Ph, Nh, _, _ = sol._dense_at(offset)  # unchecked: the callers check `t`, or trace it
     ito = c.ito_terms(Ph[:-1, :-1])
     _, K = c.feedback_gain(Ph, ito)
     L = None if Nh is None else c.multiplier_gain(Nh, ito)[1]
@@ -335,7 +372,7 @@ class Plan(eqx.Module):
         sol = self._stage(k)
         t = checked_time(t, sol.t0, sol.t1, f"stage {k}")
         c = coefficients(self.problem.stages[operator.index(k)], t)
-        return stage_gains(sol, c, t)
+        return stage_gains(sol, c, t - sol.t0)
 
     def control(
         self, k: SupportsIndex, t: ArrayLike, x: ArrayLike, lam: ArrayLike | None = None
@@ -361,7 +398,7 @@ class Plan(eqx.Module):
         return u
 
 
-def check_plan(plan: Plan, what: str) -> Plan:
+def check_plan(plan: Plan, what: str, throw: bool = True) -> Plan:
     """Refuse a plan that did not solve, before its policy is used.
 
     A plan solved with `throw=False` may carry a failure in `plan.result` (a singular
@@ -375,6 +412,9 @@ def check_plan(plan: Plan, what: str) -> Plan:
     - `plan`: the [`stochplan_jax.Plan`][].
     - `what`: what the caller cannot do with a failed plan, completing "`plan` did not
       solve, so ...", e.g. `"its policy has no moments"`.
+    - `throw`: False to let a failed plan through, for a caller that reports
+      `plan.result` as its own result code (so that under `jax.vmap` one failed
+      element does not raise for the batch); only the type is checked then.
 
     **Returns:**
 
@@ -385,6 +425,8 @@ def check_plan(plan: Plan, what: str) -> Plan:
             f"`plan` must be a Plan from `sp.solve(problem)`; got {type(plan).__name__}."
             + (" Solve the problem first." if isinstance(plan, Problem) else "")
         )
+    if not throw:
+        return plan
     failed = plan.result != RESULTS.successful
     if is_concrete(failed):
         if bool(failed):

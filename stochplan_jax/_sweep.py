@@ -8,19 +8,19 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._augmented import coefficient_source, hat, hat_output
-from ._custom_types import Scalar, is_concrete
+from ._custom_types import Scalar, check_precision, is_concrete
 from ._dense_buffer import buffer_report, buffer_steps, may_fill, sized_solve
 from ._errors import raises_solve_error
 from ._jit import filter_jit
 from ._ode_options import ODEOptions, step_checkpointed
 from ._precision import check_one_dtype, check_tolerances
-from ._problem import Problem, Stage, constraint_rows
+from ._problem import Problem, Stage, check_problem_shapes, constraint_rows
 from ._runs import SHORT_RUN, Stacked, stack_before_the_program, unstack
 from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
 from ._runs import starts_segment as _starts_segment
 from ._small_products import matmul as mm
-from ._solution import RESULTS, Plan, StageSolution, pack_riccati, unpack_riccati
+from ._solution import RESULTS, Plan, StageSolution, pack_riccati, unpack_riccati, unscaled
 from ._value_checks import concrete_violations, violations
 
 # The scaled Gramian D W D has eigenvalues in (0, p]; below this it is treated as
@@ -130,8 +130,9 @@ def sweep_stage(
 
     - `stage`: the [`stochplan_jax.Stage`][].
     - `t_start`: the stage's start time $t_k$.
-    - `y1`: the values at the stage's end, $(\hat P,)$ or $(\hat P, \hat N, W, V)$, as
-      [`terminal_values`][] returns them.
+    - `y1`: the values at the stage's end, $(\hat P,)$ or $(\hat P, \hat N D, D W D,
+      D^2 V, D)$ with the row scale $D$ of the constraints (see
+      `StageSolution.row_scale`), as [`terminal_values`][] returns them.
     - `segment_start`: whether a multiplier is computed at $t_k$
       (`StageSolution.segment_start`).
     - `options`: the [`ODEOptions`][] of the solve.
@@ -139,7 +140,8 @@ def sweep_stage(
       Gramian raises `messages[index]`, and a control weight $M(P) = R + \\Lambda(P)$
       that is not positive definite somewhere on the stage (checked only with
       control-dependent noise `H`) raises `weight_messages[index]` (the index may be
-      traced, inside a scan).
+      traced, inside a scan). A fourth entry, `non_finite_messages`, is raised for a
+      non-finite cost-to-go, multiplier map or rate (so gain) at the stage's ends.
     - `quiet`: a (traced) bool, true when a later stage filled a dense buffer shorter
       than `max_steps` (see `_dense_buffer.py`): this stage's values are then
       meaningless, nothing is raised, and the solve runs again.
@@ -155,7 +157,8 @@ def sweep_stage(
     length = stage.t1 - t_start
     one = jnp.ones((), length.dtype)
     args = (coefficient_source(stage), n1, p, t_start, length)
-    y0 = pack_riccati(*y1)
+    D = y1[4] if len(y1) == 5 else None
+    y0 = pack_riccati(*y1[:4])
     # with control-dependent noise, M(P(t)) > 0 is checked on every accepted step (an
     # event: the sweep stops there) and at the stage's end; BacksolveAdjoint takes no
     # events, so there it is checked at the stage's two ends only
@@ -214,9 +217,22 @@ def sweep_stage(
             result = RESULTS.where(
                 singular & (result == RESULTS.successful), RESULTS.singular_gramian, result
             )
-            Lam = jnp.linalg.solve(W0, Nh0.T)
+            Lam = jnp.linalg.solve(W0, Nh0.T)  # of the scaled rows: D^{-1} Lambda
             Jhat = Ph0 + Nh0 @ Lam
+            Lam = Lam if D is None else D[:, None] * Lam
         Jhat = 0.5 * (Jhat + Jhat.T)
+    # never a success with a value, multiplier or gain that overflowed (the gains at
+    # the two ends, through the rates that hold them)
+    finite = _all_finite(Ph0, Jhat, Lam, _riccati_rhs(one, y0, args))
+    finite &= _all_finite(_riccati_rhs(jnp.zeros_like(one), sol.ys[-1], args))
+    overflow = ~finite & (result == RESULTS.successful)
+    if options.throw and len(check) > 3:
+        Ph0, Jhat, Lam = eqx.branched_error_if(
+            (Ph0, Jhat, Lam), overflow & ~hush, check[0], check[3]
+        )
+    result = RESULTS.where(overflow, RESULTS.non_finite, result)
+    if Nh0 is not None and D is not None:  # the fields hold the constraints as given
+        _, Nh0, W0, V0 = unscaled((Ph0, Nh0, W0, V0), D)
     # a filled buffer is what the retry looks for, whatever the sweep then made of it
     result = RESULTS.where(full, RESULTS.max_steps_reached, result)
     return StageSolution(
@@ -233,7 +249,29 @@ def sweep_stage(
         result=result,
         num_steps=sol.stats["num_steps"],
         segment_start=segment_start,
+        row_scale=D,
     )
+
+
+def _all_finite(*arrays) -> Array:
+    """Whether every entry of the arrays given (None skipped) is finite."""
+    checks = [jnp.all(jnp.isfinite(a)) for a in arrays if a is not None]
+    return jnp.all(jnp.stack(checks))
+
+
+def row_scale(C: Float[Array, "p n"]) -> Float[Array, " p"]:
+    r"""The powers of two $D$ that bring each row of `C` to a norm in $[1, 2)$.
+
+    Scaling a constraint's rows, $E\{D C X\} = D \alpha$, leaves it the same
+    constraint; the sweep integrates $\hat N$, $W$ of the scaled rows, so that its
+    absolute tolerance sees a row of norm 1e-150 (whose $W$ is 1e-300) as it sees one of
+    norm 1. Powers of two make the scaling and its undoing exact. A row of zeros (a
+    singular Gramian, reported as such) keeps the scale 1.
+    """
+    norms = jax.lax.stop_gradient(jnp.linalg.norm(C, axis=1))
+    _, e = jnp.frexp(norms)  # norm = f 2^e, f in [0.5, 1)
+    ones = jnp.ones_like(norms)
+    return jnp.where(norms > 0, jnp.ldexp(ones, 1 - e), ones)
 
 
 FORMULATIONS = ("stagewise", "precommitted")
@@ -342,7 +380,9 @@ def solve(
             f"`formulation` must be one of {', '.join(map(repr, FORMULATIONS))}; "
             f"got {formulation!r}."
         )
+    check_problem_shapes(problem, "problem")
     check_one_dtype(problem, "problem")
+    check_precision(problem.x0.dtype, "The problem's arrays")
     check_tolerances(problem.x0.dtype, stepsize_controller)
     if dense and isinstance(adjoint, dfx.BacksolveAdjoint):
         raise ValueError(
@@ -483,7 +523,21 @@ def _solve(problem: Problem, options: ODEOptions, formulation: str, failed, mess
     first = pieces[0]  # the first stage: a run's last element
     first = first.element(len(first) - 1) if isinstance(first, Stacked) else first
     value = xh0 @ first.Jhat @ xh0
+    # a finite cost-to-go may still overflow at a large x0
+    overflow = ~jnp.isfinite(value) & (result == RESULTS.successful)
+    if options.throw:
+        value = eqx.error_if(value, overflow & ~report[0], _VALUE_OVERFLOW)
+    result = RESULTS.where(overflow, RESULTS.non_finite, result)
     return tuple(_cut_if_short(piece) for piece in pieces), value, result, report
+
+
+_VALUE_OVERFLOW = (
+    "the value J_0(x0) = xhat0^T Jhat_0 xhat0 is infinite or NaN although the cost-to-go "
+    "Jhat_0 is finite: `x0` is beyond what float64 can carry in it (its square "
+    "overflows above about 1e154). Scale the problem: choose units that bring the "
+    "state, the control and the targets near 1. Pass `throw=False` to get "
+    "`plan.result` instead of this error."
+)
 
 
 def _cut_if_short(piece):
@@ -528,11 +582,12 @@ def _sweep_stagewise(problem, options, prestacked=None) -> list[StageSolution | 
             last = last.element(len(last) - 1) if isinstance(last, Stacked) else last
             carry = _carry(last, constrained)
         else:
-            carry = (jnp.zeros((n + 1, n + 1), dtype), None, None, None)
+            carry = (jnp.zeros((n + 1, n + 1), dtype), None, None, None, None)
         if len(run) == 1:
             k = run[0]
             y1 = terminal_values(stages[k], carry, n, dtype)
-            check = (0, (_singular_message(stages, k),), (weight[k],))
+            messages = ((_singular_message(stages, k),), (weight[k],), (_non_finite_message(k),))
+            check = (0, *messages)
             segment_start = _starts_segment(stages, k)
             sol = sweep_stage(stages[k], starts[k], y1, segment_start, options, check, quiet)
             solutions.append(sol)
@@ -562,7 +617,7 @@ def _sweep_precommitted(problem, options) -> list[StageSolution]:
     n, dtype = problem.n, problem.x0.dtype
     stages = problem.stages
     starts = _stage_starts(problem)
-    carry = (jnp.zeros((n + 1, n + 1), dtype), None, None, None)
+    carry = (jnp.zeros((n + 1, n + 1), dtype), None, None, None, None)
     message = (
         "the joint Gramian W(t_0) of the waypoint constraints is singular, so the "
         "unconditional means E{C_k X(t_k)} = alpha_k cannot all be reached from x0. "
@@ -575,11 +630,11 @@ def _sweep_precommitted(problem, options) -> list[StageSolution]:
     # stage by stage (no scan): the width of N grows at every constrained waypoint
     for k in reversed(range(len(stages))):
         y1 = _terminal_precommitted(stages[k], carry, n, dtype)
-        check = (0, (message,), (_weight_message(k),))
+        check = (0, (message,), (_weight_message(k),), (_non_finite_message(k),))
         sol = sweep_stage(stages[k], starts[k], y1, k == 0, options, check, quiet)
         solutions.append(sol)
         quiet = _still_quiet(quiet, sol, options)
-        carry = (sol.Phat0, sol.Nhat0, sol.W0, sol.W_scale)
+        carry = _carry(sol, False)
     return solutions
 
 
@@ -589,17 +644,38 @@ def _terminal_precommitted(stage: Stage, carry: tuple, n: int, dtype) -> tuple:
     A constraint appends its $\hat C^T$ as new columns of $\hat N$, and zero rows and
     columns to $W$ and its scale $V$: the new blocks $W_{ij}$ start at zero at $t_j$.
     """
-    P, Nh, W, V = carry
+    P, Nh, W, V, D = carry
     P = P + _penalty_matrix(stage, n, dtype)
     if stage.constraint is None:
-        return (P,) if Nh is None else (P, Nh, W, V)
-    Chat_T = hat_output(stage.constraint.C, stage.constraint.alpha).T
+        return (P,) if Nh is None else (P, Nh, W, V, D)
+    Chat_T, scale = _scaled_output(stage.constraint)
     p = Chat_T.shape[1]
     if Nh is None:
-        return P, Chat_T, jnp.zeros((p, p), dtype), jnp.zeros((p,), dtype)
+        return P, Chat_T, jnp.zeros((p, p), dtype), jnp.zeros((p,), dtype), scale
     q = Nh.shape[1]
     W = jnp.zeros((q + p, q + p), dtype).at[:q, :q].set(W)
-    return P, jnp.concatenate([Nh, Chat_T], axis=1), W, jnp.concatenate([V, jnp.zeros(p, dtype)])
+    V = jnp.concatenate([V, jnp.zeros(p, dtype)])
+    return P, jnp.concatenate([Nh, Chat_T], axis=1), W, V, jnp.concatenate([D, scale])
+
+
+def _scaled_output(constraint) -> tuple:
+    r"""$(D \hat C(\alpha))^T$ and $D$: a constraint with its rows scaled by
+    [`row_scale`][]."""
+    D = row_scale(constraint.C)
+    return (D[:, None] * hat_output(constraint.C, constraint.alpha)).T, D
+
+
+def _non_finite_message(k: int) -> str:
+    """The error for a stage whose cost-to-go, multiplier map or gains overflowed."""
+    return (
+        f"stages[{k}]: the sweep produced an infinite or NaN value (the cost-to-go, the "
+        "multiplier map or the feedback gains at the stage's ends) from finite problem "
+        "values: they are beyond what float64 can carry. Likely causes: a waypoint "
+        "target `alpha` or `beta`, a weight or a coefficient so large that its square "
+        "overflows (above about 1e154), or `R` so small that its inverse does. Scale the "
+        "problem: choose units that bring the state, the control and the targets near "
+        "1. Pass `throw=False` to get `plan.result` instead of this error."
+    )
 
 
 def _weight_message(k: int) -> str:
@@ -627,33 +703,38 @@ def terminal_values(stage: Stage, carry: tuple, n: int, dtype) -> tuple:
 
     - `stage`: the stage whose end $t_{k+1}$ this is.
     - `carry`: what the next stage left at $t_{k+1}$ (see `_carry`): its cost-to-go
-      $(\hat J, None, None, None)$ if `stage` ends at a constrained waypoint (zeros
-      after the last stage), else its $(\hat P, \hat N, W, V)$ at its start.
+      $(\hat J, None, None, None[, None])$ if `stage` ends at a constrained waypoint
+      (zeros after the last stage), else its $(\hat P, \hat N D, D W D, D^2 V, D)$ at
+      its start, of the rows scaled by $D$ (`StageSolution.row_scale`).
     - `n`: the state dimension.
     - `dtype`: the float dtype of the problem.
 
     **Returns:**
 
     `y1` for [`sweep_stage`][]: $\hat P$ plus the stage's penalty; at a constrained
-    waypoint with $\hat N = \hat C(\alpha)^T$, $W = 0$, $V = 0$ started afresh;
-    otherwise with $\hat N$, $W$, $V$ run on through the boundary.
+    waypoint with $\hat N = (D \hat C(\alpha))^T$, $W = 0$, $V = 0$ started afresh
+    (and the row scale $D$); otherwise with $\hat N$, $W$, $V$, $D$ run on through
+    the boundary.
     """
-    P, Nh, W, V = carry
+    P, Nh, W, V = carry[:4]
     P = P + _penalty_matrix(stage, n, dtype)
     if stage.constraint is not None:
         # a constrained waypoint: jump by the next cost-to-go, start N and W afresh
-        Chat = hat_output(stage.constraint.C, stage.constraint.alpha)
-        p = Chat.shape[0]
-        return P, Chat.T, jnp.zeros((p, p), dtype), jnp.zeros((p,), dtype)
+        Chat_T, D = _scaled_output(stage.constraint)
+        p = Chat_T.shape[1]
+        return P, Chat_T, jnp.zeros((p, p), dtype), jnp.zeros((p,), dtype), D
     # no constraint: P takes the penalty jump only, N and W run on through the boundary
-    return (P,) if Nh is None else (P, Nh, W, V)
+    return (P,) if Nh is None else (P, Nh, W, V, carry[4])
 
 
 def _carry(sol: StageSolution, constrained: bool) -> tuple:
-    """What the previous stage needs from `sol`: $\\hat J$, or $(\\hat P, \\hat N, W)$."""
-    if constrained:
-        return sol.Jhat, None, None, None
-    return sol.Phat0, sol.Nhat0, sol.W0, sol.W_scale
+    """What the previous stage needs from `sol`: $\\hat J$, or $(\\hat P, \\hat N, W, V)$
+    of the scaled rows and their scale $D$ (exact: powers of two)."""
+    if constrained or sol.Nhat0 is None:
+        return (sol.Jhat if constrained else sol.Phat0), None, None, None, None
+    D = sol.row_scale
+    scaled = (sol.Nhat0 * D, sol.W0 * (D[:, None] * D[None, :]), sol.W_scale * D**2)
+    return sol.Phat0, *scaled, D
 
 
 def _sweep_run(stages, starts, run, carry, options, n, dtype, weight, prestacked=None):
@@ -665,13 +746,14 @@ def _sweep_run(stages, starts, run, carry, options, n, dtype, weight, prestacked
     """
     messages = tuple(_singular_message(stages, k) for k in run)
     weight_messages = tuple(weight[k] for k in run)
+    non_finite_messages = tuple(_non_finite_message(k) for k in run)
     constrained = stages[run[0]].constraint is not None
     segment_start = _starts_segment(stages, run[0])
 
     def body(carry, x):
         (values, quiet), (stage, t_start, i) = carry, x
         y1 = terminal_values(stage, values, n, dtype)
-        check = (i, messages, weight_messages)
+        check = (i, messages, weight_messages, non_finite_messages)
         sol = sweep_stage(stage, t_start, y1, segment_start, options, check, quiet)
         return (_carry(sol, constrained), _still_quiet(quiet, sol, options)), sol
 

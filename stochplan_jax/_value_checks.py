@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool
 
+from ._checks import CONTROL_SCALING
 from ._custom_types import is_function
 from ._problem import Problem
 
@@ -91,15 +92,23 @@ def violations(
             continue  # flagged above; numpy's eigvalsh refuses non-finite input
         if stage.H is not None:
             continue  # with H, M(P) = R + Lambda(P) > 0 is checked by the sweep
+        # first: an R of a scale beyond the dtype also looks singular to eigvalsh
+        info, scale = xp.finfo(R.dtype), xp.max(xp.abs(R))
+        add(
+            ((scale > 0) & (scale < info.tiny)) | (scale > info.max / 16),
+            f"`{where}.R` has a scale (its largest entry) that {info.dtype.name} cannot "
+            "carry (beyond its normal numbers; the sweep forms the inverse of `R`): "
+            f"rescale the control, {CONTROL_SCALING}, so that `R` comes near 1.",
+        )
         eig = xp.linalg.eigvalsh(0.5 * (R + R.T))
         add(
-            eig[0] <= 1e-12 * xp.maximum(1.0, xp.abs(eig[-1])),
+            ~(eig[0] > 1e-12 * xp.abs(eig[-1])),  # relative: any scale of u is one problem
             f"`{where}.R` must be positive definite (every control must cost).",
         )
         big = xp.block([[Q, S], [S.T, R]])
         eig = xp.linalg.eigvalsh(0.5 * (big + big.T))
         add(
-            eig[0] < -1e-10 * xp.maximum(1.0, xp.abs(eig[-1])),
+            eig[0] < -1e-10 * xp.abs(eig[-1]),
             f"`{where}`: `[[Q, S], [S^T, R]]` must be positive semidefinite (condition (2.3)).",
         )
     return xp.stack(failed), tuple(messages)

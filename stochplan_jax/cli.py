@@ -343,6 +343,9 @@ def _write(data: dict, args) -> None:
 # a run of more paths needs `--force` (at the measured rate, 1e8 robot paths of 6000
 # steps take hours on a CPU)
 MAX_PATHS = 10**8
+# a Monte Carlo whose compilation alone is estimated to take longer needs `--force`: the
+# compiled program grows with the stages (1000 stages: about 13 minutes on 2 cores)
+MAX_COMPILE_SECONDS = 600.0
 # path-steps per second per device of the EulerMaruyama engine, float64, as measured on
 # one core of the 2-core CPU sandbox (benchmarks/README.md); GPUs are faster
 _RATE = 2.5e7
@@ -350,7 +353,7 @@ _RATE = 2.5e7
 
 def _plan_monte_carlo(problem, args) -> None:
     """Check the Monte Carlo options against the problem and print the planned work."""
-    from ._monte_carlo._layout import BLOCK
+    from ._monte_carlo._layout import BLOCK, compile_estimate
     from ._monte_carlo._run import check_run
 
     try:
@@ -363,15 +366,23 @@ def _plan_monte_carlo(problem, args) -> None:
 
     work = args.paths * sum(steps)
     seconds = work / (_RATE * len(jax.devices()))
+    compiling = compile_estimate(len(problem.stages))[0]
     chunk = lay.chunk_blocks * BLOCK
     _say(
         f"planned      {args.paths} paths in {lay.n_chunks} chunk"
         f"{'s' if lay.n_chunks > 1 else ''} of {chunk} paths, {sum(steps)} steps per path "
         f"({work:.3g} path-steps): about {_duration(seconds)} at {_RATE:.2g} path-steps/s "
         f"per device on {len(jax.devices())} {jax.devices()[0].platform} device"
-        f"{'s' if len(jax.devices()) > 1 else ''}",
+        f"{'s' if len(jax.devices()) > 1 else ''}, after about {_duration(compiling)} of "
+        f"compilation ({len(problem.stages)} stages, on a 2-core CPU)",
         flush=True,
     )
+    if compiling > MAX_COMPILE_SECONDS and not args.force:
+        raise ValueError(
+            f"compiling the Monte Carlo of {len(problem.stages)} stages would take about "
+            f"{_duration(compiling)} on a 2-core CPU (the compiled program grows with the "
+            "stages); pass `--force` to run it anyway, or simulate fewer stages."
+        )
     if args.paths > MAX_PATHS and not args.force:
         raise ValueError(
             f"`--paths` {args.paths} is more than {MAX_PATHS:.0e} (about "
@@ -930,7 +941,12 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="ignore an existing --checkpoint (corrupt or of another run) and start afresh",
     )
-    mc.add_argument("--force", action="store_true", help=f"allow more than {MAX_PATHS:.0e} paths")
+    mc.add_argument(
+        "--force",
+        action="store_true",
+        help=f"allow more than {MAX_PATHS:.0e} paths, or a Monte Carlo estimated to compile "
+        f"for more than {MAX_COMPILE_SECONDS / 60:.0f} minutes",
+    )
     p_solve.add_argument(
         "--max-steps",
         type=_integer(1),

@@ -701,3 +701,61 @@ def test_file_paths_and_path_functionals_are_checked(robot_plan):
     ]:
         with pytest.raises(ValueError, match=match):
             call()
+
+
+def test_half_precision_is_refused_naming_the_argument_and_the_dtypes():
+    """float16 (or bfloat16) is refused where it comes in, not by numpy's linear
+    algebra later; a problem turned float16 since is refused by the solve."""
+    import jax
+
+    half = np.float16
+    with pytest.raises(ValueError, match=r"`A` must be float32 or float64 .*got float16"):
+        sp.Stage(1.0, np.zeros((2, 2), half), B2)
+    with pytest.raises(ValueError, match=r"`x0` must be float32 or float64 .*got float16"):
+        sp.Problem(np.zeros(2, half), 0.0, stage())
+    with pytest.raises(ValueError, match=r"`C` must be float32 or float64 .*got bfloat16"):
+        sp.Constraint(jax.numpy.ones((1, 2), jax.numpy.bfloat16), [1.0])
+    problem16 = jax.tree_util.tree_map(lambda a: a.astype(half), _uncontrollable_problem())
+    with pytest.raises(ValueError, match=r"The problem's arrays must be float32 or float64 .*got float16"):
+        sp.solve(problem16)
+
+
+def test_a_shape_changed_with_tree_at_is_named_by_the_solve():
+    """Shapes are concrete under `jax.jit` too: the same error there, naming the field."""
+    import jax
+    import jax.numpy as jnp
+
+    problem = _uncontrollable_problem()
+    at = eqx.tree_at
+    bad = {
+        r"`problem.stages\[0\].A` must have shape \(2, 2\) to match `problem.x0` \(2,\); got \(3, 3\)": at(
+            lambda q: q.stages[0].A, problem, jnp.zeros((3, 3))
+        ),
+        r"`problem.stages\[1\].R` must have shape \(1, 1\) to match `problem.stages\[1\].B` \(2, 1\); got \(2, 2\)": at(
+            lambda q: q.stages[1].R, problem, jnp.eye(2)
+        ),
+        r"`problem.stages\[0\].constraint.alpha` must have shape \(1,\) to match `problem.stages\[0\].constraint.C` \(1, 2\); got \(2,\)": at(
+            lambda q: q.stages[0].constraint.alpha, problem, jnp.ones(2)
+        ),
+        r"`problem.stages\[1\].G` has d = 1, `problem.stages\[1\].H` has d = 3": at(
+            lambda q: q.stages[1].H, problem, jnp.zeros((1, 2, 3)), is_leaf=lambda x: x is None
+        ),
+    }
+    for match, q in bad.items():
+        with pytest.raises(ValueError, match=match):
+            sp.solve(q)
+        with pytest.raises(ValueError, match=match):
+            jax.jit(lambda q: sp.solve(q, dense=False).value)(q)
+
+
+def test_noise_dimensions_that_differ_name_both_fields(tmp_path):
+    """Neither `G` nor `H` is blamed alone: both are named with their d."""
+    both = r"noise dimension d .*: `G` has d = 2, `H` has d = 3\."
+    with pytest.raises(ValueError, match=both):
+        stage(G=np.zeros((2, 2, 2)), H=np.zeros((1, 2, 3)))
+    with pytest.raises(ValueError, match=r"`G` has d = 2, `G0` has d = 1\."):
+        stage(G=np.zeros((2, 2, 2)), G0=np.zeros((2, 1)))
+    data = _with(["dynamics", "G"], np.zeros((2, 2, 2)).tolist())
+    data["stages"][0]["dynamics"] = {"H": np.zeros((1, 2, 3)).tolist()}
+    with pytest.raises(ValueError, match=r"stages\[0\]: The noise fields .*`dynamics.G` has d = 2, `stages\[0\].dynamics.H` has d = 3"):
+        sp.load_problem(_write(tmp_path, data))

@@ -553,6 +553,94 @@ def test_ctrl_c_keeps_the_checkpoint(tmp_path, how):
         assert int(data["next_chunk"]) >= 1 and "sha256" in data.files
 
 
+# --- values beyond what float64 carries (issue "Hardening, second round") ---------
+
+
+def _with_values(problem, pick, values):
+    import equinox as eqx
+
+    return eqx.tree_at(pick, problem, values)
+
+
+def test_an_overflow_is_never_a_success(robot, robot_plan):
+    """A value, multiplier or gain that overflows has its own code and message: raised
+    with throw=True (eagerly the library's SolveError), returned with throw=False, also
+    under jit; `moments` refuses such a plan with that cause."""
+    import jax.numpy as jnp
+
+    far = _with_values(robot, lambda q: q.stages[0].constraint.alpha, jnp.array([1e200]))
+    with pytest.raises(sp.SolveError, match=r"stages\[0\]: the sweep produced an infinite or NaN value.*beyond what float64 can carry"):
+        sp.solve(far)
+    plan = sp.solve(far, throw=False)
+    assert plan.result == sp.RESULTS.non_finite and not np.isfinite(float(plan.value))
+    with pytest.raises(ValueError, match=r"`plan` did not solve, so its policy has no moments: A value, gain, multiplier or moment came out infinite"):
+        sp.moments(plan)
+    big = _with_values(robot, lambda q: q.x0, jnp.array([1e160, 0.0, 1.0, 0.0]))
+    with pytest.raises(sp.SolveError, match=r"the value J_0\(x0\).*`x0` is beyond what float64 can carry"):
+        sp.solve(big)
+    value = jax.jit(lambda q: sp.solve(q, dense=False, throw=False))
+    for bad in (far, big):
+        assert value(bad).result == sp.RESULTS.non_finite
+    assert value(robot).result == sp.RESULTS.successful
+
+
+def test_moments_that_overflow_are_never_a_success(robot_plan):
+    """The plan is finite, its moments' sum is not (penalty weights of a plan edited
+    to overflow the expected cost): an error naming the cause, not a success."""
+    plan, exact = robot_plan
+    # each penalty's expected cost near 1e308: finite alone, their sum is not
+    weights = [1e308 / float(c) * float(s.penalty.weight) for c, s in zip(exact.penalty_cost, plan.problem.stages, strict=True)]
+    pick = lambda p: [s.penalty.weight for s in p.problem.stages]  # noqa: E731
+    edited = _with_values(plan, pick, [jax.numpy.asarray(w) for w in weights])
+    with pytest.raises(sp.SolveError, match=r"the moments came out infinite or NaN"):
+        sp.moments(edited)
+
+
+def _rescaled(problem, field: str, s: float):
+    """The same problem in other units: the control u = v / s (B -> s B, R -> s^2 R,
+    S -> s S, r -> s r), or the constraint rows scaled by s (with a penalty that
+    follows the constraint weighted by 1 / s^2)."""
+    import equinox as eqx
+
+    out = problem
+    for k, st in enumerate(problem.stages):
+        if field == "B":
+            pick = lambda q, k=k: (q.stages[k].B, q.stages[k].R, q.stages[k].S, q.stages[k].r)  # noqa: E731
+            # in numpy: XLA flushes a subnormal product (R * 1e-320) to zero
+            values = tuple(np.asarray(x) * c for x, c in ((st.B, s), (st.R, s**2), (st.S, s), (st.r, s)))
+            out = eqx.tree_at(pick, out, values)
+        elif st.constraint is not None:
+            pick = lambda q, k=k: (q.stages[k].constraint.C, q.stages[k].constraint.alpha)  # noqa: E731
+            out = eqx.tree_at(pick, out, (st.constraint.C * s, st.constraint.alpha * s))
+            if st.penalty is not None and st.penalty.follows_constraint:
+                out = eqx.tree_at(lambda q, k=k: q.stages[k].penalty.weight, out, st.penalty.weight / s**2)
+    return out
+
+
+def test_the_scale_of_the_control_or_of_a_constraint_changes_nothing(robot, robot_plan):
+    """The same problem in other units has the same value and moments, in both
+    directions (constraint rows are scaled inside the sweep; the sweep's state does not
+    depend on the control's units); a scale beyond float64 is refused, naming `R`."""
+    plan, exact = robot_plan
+    for field in ("B", "C"):
+        for s in (1e-150, 1e100):
+            scaled = sp.solve(_rescaled(robot, field, s))
+            where = f"{field} scaled by {s:g}"
+            assert scaled.result == sp.RESULTS.successful, where
+            assert float(scaled.value) == pytest.approx(float(plan.value), rel=1e-12), where
+            m = sp.moments(scaled)
+            assert float(m.expected_cost) == pytest.approx(float(exact.expected_cost), rel=1e-10), where
+            np.testing.assert_allclose(m.mean, exact.mean, rtol=1e-10, atol=1e-9, err_msg=where)
+            np.testing.assert_allclose(m.cov, exact.cov, rtol=1e-10, atol=1e-9, err_msg=where)
+    with pytest.raises(ValueError, match=r"`stages\[0\].R` has a scale \(its largest entry\) that float64 cannot carry.*B -> s B, R -> s\^2 R"):
+        sp.solve(_rescaled(robot, "B", 1e-160))
+    with pytest.raises(ValueError, match=r"`R` has the scale 1e-320 \(its largest entry\), which float64 cannot carry"):
+        sp.Stage(1.0, np.zeros((1, 1)), [[1e-160]], R=[[1e-320]])
+
+
+# -- hardening, second round: advice per cause and per command, exact integers, the
+# output directory gone, the route's Monte Carlo and brute force refused before the search
+
 ROUTE = ROOT / "examples" / "robot_route.json"
 
 
@@ -706,3 +794,25 @@ def test_route_brute_force_on_too_many_sequences_names_the_flags(capsys, monkeyp
     with pytest.raises(SystemExit):
         cli.main(["route", "--help"])
     assert "`--method brute` on more than 1e+06 sequences" in " ".join(capsys.readouterr().out.split())
+
+
+def test_the_monte_carlo_compile_cost_is_estimated_and_refused_up_front(capsys, monkeypatch):
+    """The compiled program grows with the stages: the planned work states the compile
+    time, a run past the limit needs --force, and a compilation that would not fit in
+    memory is refused before any work."""
+    from stochplan_jax._monte_carlo import _layout
+    from stochplan_jax._monte_carlo._run import check_run
+
+    seconds, need = _layout.compile_estimate(1000)
+    assert 600 < seconds < 1200 and 6e9 < need < 7e9  # the probe: > 300 s, 6.4 GB
+    rc, out, err = _cli(capsys, "solve", ROBOT, "--paths", 100, "--dt", 0.5)
+    assert rc == 0 and "after about 0.65 s of compilation (2 stages, on a 2-core CPU)" in out
+    monkeypatch.setattr(cli, "MAX_COMPILE_SECONDS", 0.1)
+    rc, out, err = _cli(capsys, "solve", ROBOT, "--paths", 100, "--dt", 0.5)
+    assert rc == 2 and "compiling the Monte Carlo of 2 stages would take about 0.65 s" in err
+    assert "pass `--force` to run it anyway" in err and "value" not in out
+    problem = sp.load_problem(ROBOT)
+    monkeypatch.setattr(_layout, "available_bytes", lambda device: 2**28)
+    with pytest.raises(ValueError, match=r"`plan`: compiling the Monte Carlo of 2 stages needs about 0.35[0-9] GiB of host memory .* only 0.25 GiB is available"):
+        check_run(problem, n_paths=100, dt=0.5)
+

@@ -90,3 +90,61 @@ def test_monte_carlo_agrees_with_exact_moments(name, request):
         assert np.all(np.abs(xs.mean(axis=0) - mom.mean[k]) <= 4 * se + 1e-9), (k, xs.mean(0), mom.mean[k], se)
     se_cost = sim["cost"].std(ddof=1) / np.sqrt(n_paths)
     assert abs(sim["cost"].mean() - float(mom.expected_cost)) <= 4 * se_cost
+
+
+def _moved(problem, shift):
+    """`problem` with its start and every stage's end moved by `shift`, each sum rounded
+    as floating point rounds it (at 1e16 only even times are kept: the robot's t_1 = 3
+    becomes 4)."""
+    import equinox as eqx
+
+    where = lambda p: (p.t0, *(s.t1 for s in p.stages))  # noqa: E731
+    return eqx.tree_at(where, problem, tuple(t + shift for t in where(problem)))
+
+
+@pytest.mark.parametrize("origin", [1e9, 1e16])
+def test_moments_do_not_depend_on_the_time_origin(robot, origin):
+    """Moving every time by a constant changes nothing but the rounding of the moved
+    times. The reference is the moved problem moved back (the differences are exact), so
+    it has the times the move made. The plan used to be read at (t_k + s L - t_k) / L,
+    which keeps only a few digits of s at a large t_k: max steps at 1e9, and at 1e16 a
+    successful result 74% off, with residuals of 0.8."""
+    moved = _moved(robot, origin)
+    back = _moved(moved, -origin)
+    plan, ref_plan = sp.solve(moved), sp.solve(back)
+    assert float(plan.value) == pytest.approx(float(ref_plan.value), rel=1e-12)
+    ts = np.array([0.0, 1.0, 3.0, 4.5, 6.0]) + origin  # a grid keeps absolute times
+    mom, ref = sp.moments(plan, ts), sp.moments(ref_plan, ts - origin)
+    assert mom.result == sp.RESULTS.successful
+    _identity_holds(plan, mom, rel=1e-9)
+    np.testing.assert_array_equal(mom.times, moved.times)
+    assert float(mom.expected_cost) == pytest.approx(float(ref.expected_cost), rel=1e-11)
+    for name in ("mean", "cov", "ts_mean", "ts_cov", "energy", "penalty_cost"):
+        np.testing.assert_allclose(getattr(mom, name), getattr(ref, name), rtol=1e-10, atol=1e-12)
+    pairs = zip((*mom.residuals, *mom.output_variance), (*ref.residuals, *ref.output_variance), strict=True)
+    for a, b in pairs:
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_vmapped_moments_report_each_elements_result():
+    """`throw=False` under `jax.vmap`, over problems solved with `throw=False` inside: a
+    failed element (a singular Gramian: no control) gives its own code and NaN values,
+    without raising for the batch or integrating its NaNs up to `max_steps`; the other
+    is as alone. It used to raise for the batch."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    problem = random_problem(3, **STRUCTURES["scalar"])
+
+    def both(scale):
+        scaled = eqx.tree_at(lambda p: p.stages[0].B, problem, scale * problem.stages[0].B)
+        plan = sp.solve(scaled, throw=False)
+        mom = sp.moments(plan, throw=False)
+        return plan.value, plan.result, mom.result, mom.expected_cost, mom.mean
+
+    value, solved, result, cost, mean = jax.vmap(both)(jnp.array([1.0, 0.0]))
+    codes = [int(sp.RESULTS.successful._value), int(sp.RESULTS.singular_gramian._value)]
+    assert solved._value.tolist() == result._value.tolist() == codes
+    assert float(cost[0]) == pytest.approx(float(value[0]), rel=1e-6)
+    assert bool(jnp.all(jnp.isnan(mean[1, 1:]))) and bool(jnp.isnan(cost[1]))

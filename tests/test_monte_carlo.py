@@ -952,3 +952,131 @@ def test_the_suggested_step_clears_the_flag():
     assert coarse.flagged and coarse.suggested_dt is not None and not coarse.heavy_tailed
     fine = sp.monte_carlo(plan, jax.random.key(1), dt=coarse.suggested_dt, **kw)
     assert not sp.check_monte_carlo(fine, mom, warn=False).flagged
+
+
+def _moved(problem, shift):
+    """`problem` with its start and every stage's end moved by `shift`."""
+    import equinox as eqx
+
+    where = lambda p: (p.t0, *(s.t1 for s in p.stages))  # noqa: E731
+    return eqx.tree_at(where, problem, tuple(t + shift for t in where(problem)))
+
+
+def test_monte_carlo_does_not_depend_on_the_time_origin(robot):
+    """Every time moved by 1e9 or 1e16: the same key gives the same estimates (the robot
+    ends its first stage at 4 here, so that every move is exact). The tables used to
+    read the plan at (t_k + j h - t_k) / L, which at 1e16 keeps a multiple of 2 / L
+    (the robot's cost estimate at 256 paths, dt = 0.05, was 59% off)."""
+    import equinox as eqx
+
+    problem = eqx.tree_at(lambda p: p.stages[0].t1, robot, jnp.asarray(4.0))
+    kw = dict(n_paths=16, dt=0.5, devices=jax.devices()[:1])
+    runs = []
+    for origin in (0.0, 1e9, 1e16):
+        moved = _moved(problem, origin)
+        runs.append(sp.monte_carlo(sp.solve(moved), jax.random.key(8), **kw))
+        np.testing.assert_array_equal(runs[-1].times, moved.times)  # absolute, as given
+    first = runs[0]
+    for run in runs[1:]:
+        assert run.steps == first.steps
+        assert float(run.cost_mean) == pytest.approx(float(first.cost_mean), rel=1e-12)
+        for name in ("mean", "cov", "step_sizes"):
+            np.testing.assert_allclose(getattr(run, name), getattr(first, name), rtol=1e-12, atol=1e-12)
+        for a, b in zip(run.output_mean, first.output_mean, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_diffrax_engine_does_not_depend_on_the_time_origin():
+    """The problem of `test_diffrax_engine_grid_that_rounds_past_the_stage_end`, moved by
+    1e9 and 1e16: the same key gives the same paths. The engine used to step in absolute
+    time, where t + h = t at 1e16, and read its Brownian tree there."""
+
+    def stage(t1):
+        return sp.Stage(t1, [[0.0]], [[1.0]], G=[[[0.5]]], constraint=sp.Constraint([[1.0]], [1.0]))
+
+    problem = sp.Problem([1.0], 12.0, (stage(24.0),))
+    kw = dict(n_paths=4, dt=0.5, engine=sp.DiffraxEngine(), devices=jax.devices()[:1])
+    first = sp.monte_carlo(sp.solve(problem), jax.random.key(0), **kw)
+    for origin in (1e9, 1e16):
+        run = sp.monte_carlo(sp.solve(_moved(problem, origin)), jax.random.key(0), **kw)
+        assert float(run.cost_mean) == pytest.approx(float(first.cost_mean), rel=1e-12)
+        np.testing.assert_allclose(run.mean, first.mean, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(run.cov, first.cov, rtol=1e-12, atol=1e-12)
+
+
+def _every_term_problem():
+    """n = 2, with every term of the problem class: a time-varying `G` (a function of
+    time), control noise `H`, additive noise `G0`, cross terms `S`, `q`, `r`, `rho`; the
+    first stage with m = 1 control and d = 1 noise, the second (a function-free one)
+    with m = 2 and d = 2; a constraint on each."""
+    rng = np.random.default_rng(21)
+
+    def stage(t1, m, d, alpha):
+        G_a, G_b = 0.3 * rng.standard_normal((2, 2, 2, d))
+        Lf = 0.4 * rng.standard_normal((2 + m, 2 + m))
+        big = Lf @ Lf.T
+        return dict(
+            t1=t1, A=0.4 * rng.standard_normal((2, 2)),
+            B=rng.standard_normal((2, m)) + 0.3 * np.eye(2, m), G_a=G_a, G_b=G_b, H=0.3 * rng.standard_normal((m, 2, d)),
+            G0=0.3 * rng.standard_normal((2, d)), Q=big[:2, :2], S=big[:2, 2:],
+            R=big[2:, 2:] + np.eye(m), q=0.2 * rng.standard_normal(2),
+            r=0.2 * rng.standard_normal(m), rho=0.1,
+            constraint=sp.Constraint(rng.standard_normal((1, 2)), [alpha]),
+        )
+
+    first, second = stage(0.6, 1, 1, 0.5), stage(1.2, 2, 2, -0.3)
+    G_a, G_b = first.pop("G_a"), first.pop("G_b")
+    first["G"] = lambda t: jnp.asarray(G_a) + t * jnp.asarray(G_b)  # varies in time
+    second["G"] = second.pop("G_a")
+    del second["G_b"]
+    stages = tuple(sp.Stage(**s) for s in (first, second))
+    return sp.Problem([1.0, -0.5], 0.0, stages)
+
+
+@pytest.mark.parametrize("engine", [sp.EulerMaruyama(), sp.DiffraxEngine()], ids=lambda e: e.name)
+def test_every_engine_holds_the_whole_problem_class(engine):
+    """Each shipped engine against the exact moments on a problem with every term, whose
+    stages differ in their noise dimension d and their number of controls m, with saved
+    paths: within 4 standard errors (`check_monte_carlo`; at dt = 0.02 and 2048 paths the
+    largest |z| is 1.6 (Euler-Maruyama) and 2.6 (diffrax), at dt = 0.01 1.0 and 2.5: the
+    step bias is below the standard errors). The diffrax engine crashed on the d that
+    differs (its one Brownian motion had the first stage's d), and a saved run on the m
+    that differs (the stages' controls were concatenated as they were)."""
+    plan = sp.solve(_every_term_problem())
+    mom = sp.moments(plan)
+    mc = sp.monte_carlo(
+        plan, jax.random.key(3), n_paths=2048, dt=0.02, engine=engine, save_paths=3,
+        devices=jax.devices()[:1],
+    )
+    check = sp.check_monte_carlo(mc, mom, warn=False)
+    assert not check.flagged, check.message
+    assert mc.steps == (30, 30)
+    # u: (K, T, widest m); the first stage has no second control (NaN), the second has both
+    assert mc.paths.x.shape == (3, 61, 2) and mc.paths.u.shape == (3, 60, 2)
+    u = np.asarray(mc.paths.u)
+    assert np.isnan(u[:, :30, 1]).all() and np.isfinite(u[:, :30, 0]).all()
+    assert np.isfinite(u[:, 30:]).all()
+    assert np.isfinite(np.asarray(mc.paths.x)).all()
+
+
+def test_saved_paths_are_made_before_the_run(robot_plan, monkeypatch):
+    """A failure in making the saved paths comes before any chunk is simulated: it used
+    to come after the whole run, which it lost."""
+    from stochplan_jax._monte_carlo import _run
+
+    plan, _ = robot_plan
+    ran = []
+    runner = _run.chunk_runner
+
+    def counting(*args):
+        run = runner(*args)
+        return lambda *a: ran.append(1) or run(*a)
+
+    def failing(*args):
+        raise RuntimeError("saved paths failed")
+
+    monkeypatch.setattr(_run, "chunk_runner", counting)
+    monkeypatch.setattr(_run, "_saved_paths", failing)
+    with pytest.raises(RuntimeError, match="saved paths failed"):
+        sp.monte_carlo(plan, jax.random.key(0), n_paths=16, dt=0.5, save_paths=2)
+    assert not ran

@@ -80,6 +80,33 @@ def available_bytes(device) -> int | None:
         return None
 
 
+# The first call's compilation, measured on the 2-core CPU sandbox (n = 4, 2048 paths,
+# benchmarks/monte_carlo_stages.py): 56.5 s and 1.0 GB peak at 100 stages, 197 s and
+# 2.27 GB at 300. The tables program and the chunk program take every stage's arrays
+# as inputs and outputs of their own, so both grow with the stages even where the
+# engine scans over a run of them.
+_COMPILE_SECONDS_100 = 56.5
+_COMPILE_EXPONENT = 1.14  # log(197 / 56.5) / log(3)
+_COMPILE_BYTES_BASE = 0.37e9
+_COMPILE_BYTES_PER_STAGE = 6.35e6
+
+
+def compile_estimate(n_stages: int) -> tuple[float, float]:
+    """About the seconds and bytes the Monte Carlo's first call spends compiling.
+
+    **Arguments:**
+
+    - `n_stages`: the problem's number of stages.
+
+    **Returns:**
+
+    `(seconds, bytes)`, from the measured growth with the stages on a 2-core CPU
+    (faster machines compile faster; the memory is about the same).
+    """
+    seconds = _COMPILE_SECONDS_100 * (n_stages / 100) ** _COMPILE_EXPONENT
+    return seconds, _COMPILE_BYTES_BASE + _COMPILE_BYTES_PER_STAGE * n_stages
+
+
 def table_bytes(problem, steps) -> int:
     """About the bytes of a run's policy tables and their making, for `steps` per stage.
 
@@ -104,6 +131,16 @@ def check_memory(
     available = available_bytes(local[0])
     if available is None:
         return
+    host = available_bytes(jax.devices("cpu")[0]) if local[0].platform != "cpu" else available
+    seconds, compiling = compile_estimate(len(problem.stages))
+    if host is not None and compiling > 0.7 * host:
+        raise ValueError(
+            f"`plan`: compiling the Monte Carlo of {len(problem.stages)} stages needs about "
+            f"{compiling / 2**30:.3g} GiB of host memory (and about {seconds:.3g} s on a "
+            f"2-core CPU), but only {host / 2**30:.2f} GiB is available: the compiled "
+            "program grows with the number of stages. Simulate fewer stages (merge those "
+            "that need no waypoint of their own), or on a machine with more memory."
+        )
     tables = table_bytes(problem, steps)
     if tables > 0.5 * available:
         hint = "" if dt is None else f"; pass `dt={dt * tables / (0.5 * available):.3g}` or more"
@@ -118,7 +155,7 @@ def check_memory(
     per_path = engine.bytes_per_path(
         n=problem.n,
         nz=nz,
-        d=problem.stages[0].d,
+        d=max(s.d for s in problem.stages),  # the stages' noise may differ in d
         n_waypoints=len(problem.stages) + 1,
         steps=max(steps),
     )

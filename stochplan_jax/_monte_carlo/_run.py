@@ -197,6 +197,11 @@ def monte_carlo(
             loaded = _checkpoint.load(checkpoint, like, meta, lay.n_chunks, units_after)
         if loaded is not None:
             (total, shifts), start = loaded
+    # the saved paths before the chunks: whatever fails in their program fails before
+    # the run's work, not after it (where it would lose the finished statistics)
+    saved = None
+    if save_paths:
+        saved = _saved_paths(inputs, spec, key, save_paths)
     run_chunk = chunk_runner(inputs, spec, devices)
     bar = _progress(progress, lay, start)
     try:
@@ -215,9 +220,6 @@ def monte_carlo(
             bar.close()
 
     # -- estimates
-    saved = None
-    if save_paths:
-        saved = _saved_paths(inputs, spec, key, save_paths)
     record = RunRecord(
         layout=lay,
         steps=tuple(steps),

@@ -18,9 +18,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from .._augmented import CoefficientSource, coefficient_source
+from .._augmented import Coefficients, CoefficientSource, coefficient_source
 from .._checks import concrete_numpy
-from .._closed_loop import ClosedLoop, closed_loop
+from .._closed_loop import ClosedLoop, optimal_loop
 from .._custom_types import Scalar, is_function
 from .._jit import filter_jit
 from .._policies import AbstractPolicy, Optimal, Replanning
@@ -58,6 +58,11 @@ class WaypointPenalty(eqx.Module):
 class StagePolicy(eqx.Module):
     """The policy of one stage in continuous time, for engines that step adaptively.
 
+    Its methods take the time as `offset` $= t - t_k$, the time since the stage's start,
+    as an engine carries it: integrating in the absolute $t$ would keep only a few digits
+    of the stage's time at a large $t_k$. The coefficients are evaluated at
+    $t_k + $ `offset`.
+
     **Fields:** `solution`, the stage's dense [`stochplan_jax.StageSolution`][];
     `source`, its coefficients as a function of time.
     """
@@ -65,17 +70,22 @@ class StagePolicy(eqx.Module):
     solution: StageSolution
     source: CoefficientSource
 
-    def closed_loop(self, t: Scalar) -> ClosedLoop:
-        """The `ClosedLoop` at time `t`."""
-        return closed_loop(self.solution, self.source(t), t)
+    def coefficients(self, offset: Scalar) -> Coefficients:
+        """The stage's coefficients at `offset` into the stage."""
+        return self.source(self.solution.t0 + offset)
 
-    def G(self, t: Scalar) -> Float[Array, "n n d"]:
-        """The state-dependent noise matrices at time `t`."""
-        return self.source(t).G
+    def closed_loop(self, offset: Scalar) -> ClosedLoop:
+        """The `ClosedLoop` at `offset` into the stage."""
+        return optimal_loop(self.solution, self.coefficients(offset), offset)
 
-    def diffusion(self, t: Scalar, x: Float[Array, " n"], u: Float[Array, " m"] | None):
-        """$\\sigma(x, u) = \\sum_i x_i G_i + \\sum_j u_j H_j + G_0$ at time `t`, `(n, d)`."""
-        c = self.source(t)
+    def G(self, offset: Scalar) -> Float[Array, "n n d"]:
+        """The state-dependent noise matrices at `offset` into the stage."""
+        return self.coefficients(offset).G
+
+    def diffusion(self, offset: Scalar, x: Float[Array, " n"], u: Float[Array, " m"] | None):
+        """$\\sigma(x, u) = \\sum_i x_i G_i + \\sum_j u_j H_j + G_0$ at `offset` into the
+        stage, `(n, d)`."""
+        c = self.coefficients(offset)
         b = jnp.einsum("i,iac->ac", x, c.G)
         if c.H is not None:
             b = b + jnp.einsum("j,jac->ac", u, c.H)
@@ -352,20 +362,24 @@ def _table_arrays(stage, sol: StageSolution, n_steps: int, policy, replanning: b
     loop on it, the noise where it varies in time), and the stage's coefficients
     evaluated once if they are constant (`frozen`, else None)."""
     h = (sol.t1 - sol.t0) / n_steps
-    ts = sol.t0 + h * jnp.arange(n_steps, dtype=h.dtype)
+    # the policy is read at the steps' offsets into the stage; the absolute times (the
+    # grid reported, the coefficients) are t_k + offset, whose rounding at a large t_k
+    # must not reach the plan's time
+    offsets = h * jnp.arange(n_steps, dtype=h.dtype)
+    ts = sol.t0 + offsets
     source = coefficient_source(stage)
 
-    def at(t):
-        return policy.loop(sol, source(t), t)
+    def at(offset, t):
+        return policy.loop(sol, source(t), offset)
 
-    loop = jax.vmap(at)(ts)
+    loop = jax.vmap(at)(offsets, ts)
     out = dict(
         ts=ts,
         h=h,
         F=loop.F,
         Uu=loop.Uu,
         cost=loop.cost,
-        cost_end=None if replanning else at(sol.t1).cost,
+        cost_end=None if replanning else at(sol.t1 - sol.t0, sol.t1).cost,
         frozen=source.frozen,
     )
     if source.frozen is None:

@@ -193,7 +193,10 @@ def _stage_table(route, k, start, steps, result, options) -> tuple[StageTable, n
     stage = route.stages[k]
     tails = result.tails[k]
     length = float(stage.t1) - start
-    ts = start + length * np.arange(steps + 1) / steps  # the step starts and the stage end
+    # the step starts and the stage end, as offsets from the stage's start (the plan is
+    # read in the stage's own time, exact at any origin) and as the times they are
+    offsets = length * np.arange(steps + 1) / steps
+    ts = start + offsets
     first = np.asarray(tails.nodes[:, 0])
     child = np.asarray(tails.child)
     nxt = result.tails[k + 1].forms if k + 1 < len(route.stages) else None
@@ -201,7 +204,7 @@ def _stage_table(route, k, start, steps, result, options) -> tuple[StageTable, n
     terminals = zeros if nxt is None else np.asarray(nxt)[child]
     alphas = np.asarray(stage.candidates)[first]
     loop, Lam, forms, failed = stage_loop_tables(
-        stage.template, start, alphas, terminals, ts, options
+        stage.template, start, alphas, terminals, offsets, options
     )
     if np.any(np.asarray(failed)):
         raise ValueError(f"`stages[{k}]`: the dense sweep of a kept tail failed.")

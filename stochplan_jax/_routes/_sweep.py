@@ -17,7 +17,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._augmented import coefficients
-from .._closed_loop import closed_loop
+from .._closed_loop import optimal_loop
 from .._jit import filter_jit
 from .._ode_options import ODEOptions
 from .._problem import Stage
@@ -125,7 +125,8 @@ def _loop_tables(stage, t_start, alphas, terminals, options, grid):
 
     def one(alpha, Pi):
         st, sol = _one_stage(stage, t_start, alpha, Pi, options)
-        loop = jax.vmap(lambda t: closed_loop(sol, coefficients(st, t), t))(grid)
+        # the coefficients at their times, the plan in the stage's own time
+        loop = jax.vmap(lambda s: optimal_loop(sol, coefficients(st, t_start + s), s))(grid)
         return loop, sol.multiplier_map, sol.Jhat, sol.result != RESULTS.successful
 
     return jax.vmap(one)(alphas, terminals)
@@ -144,7 +145,8 @@ def stage_loop_tables(
     **Arguments:**
 
     - `stage`, `t_start`, `alphas`, `terminals`, `options`: as for [`stage_forms`][].
-    - `grid`: the times in $[t_k, t_{k+1}]$ at which to tabulate the closed loop.
+    - `grid`: the offsets in $[0, t_{k+1} - t_k]$ from the stage's start at which to
+      tabulate the closed loop.
 
     **Returns:**
 

@@ -8,6 +8,7 @@ An engine simulates one group of paths of the closed loop described by a tuple o
 import abc
 
 import equinox as eqx
+import jax.numpy as jnp
 from jaxtyping import Array, Float, Int, Key, PyTree
 
 from .._functionals import AbstractPathFunctional
@@ -26,7 +27,8 @@ class SimulatedPaths(eqx.Module):
     - `branches`: for branched tables, the branch each path followed on each stage
       (`(P,)` each); else None.
     - `x`, `u`: with `save`, the state `(steps+1, n, P)` and the control `(steps, m, P)`
-      on the tables' grid; else None.
+      on the tables' grid, `m` the widest stage's number of controls (a stage with
+      fewer, $m_k$, has NaN past its $m_k$: see [`saved_controls`][]); else None.
     """
 
     waypoints: tuple[Float[Array, "n P"], ...]
@@ -35,6 +37,32 @@ class SimulatedPaths(eqx.Module):
     branches: tuple[Int[Array, " P"], ...] | None = None
     x: Float[Array, "T1 n P"] | None = None
     u: Float[Array, "T m P"] | None = None
+
+
+def saved_controls(us: list, axis: int = 1) -> Float[Array, "..."]:
+    """The saved controls of every stage, concatenated along the steps (axis 0).
+
+    The stages may have different numbers of controls $m_k$: each is padded with NaN to
+    the widest along `axis` (its controls' axis), so that the concatenation cannot fail
+    and no entry looks like a control that a stage does not have.
+
+    **Arguments:**
+
+    - `us`: per stage (or run of stages), its controls, `(steps_k, ..., m_k, ...)`.
+    - `axis`: the controls' axis.
+
+    **Returns:**
+
+    The controls of all steps, `(steps, ..., m, ...)`, `m` the widest $m_k$.
+    """
+    m = max(u.shape[axis] for u in us)
+
+    def pad(u):
+        widths = [(0, 0)] * u.ndim
+        widths[axis] = (0, m - u.shape[axis])
+        return jnp.pad(u, widths, constant_values=jnp.nan)
+
+    return jnp.concatenate([u if u.shape[axis] == m else pad(u) for u in us])
 
 
 class AbstractEngine(eqx.Module):

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from .._tables import StageTable
-from .base import AbstractEngine, SimulatedPaths
+from .base import AbstractEngine, SimulatedPaths, saved_controls
 
 
 class DiffraxEngine(AbstractEngine):
@@ -113,38 +113,44 @@ def _z(x, lam):
     return jnp.concatenate([x] + ([] if lam is None else [lam]) + [jnp.ones((1,), x.dtype)])
 
 
-def _drift(t, y, args):
+def _drift(offset, y, args):
+    """The drift, at `offset` into the stage (each stage is solved in its own time)."""
     policy, lam, stratonovich = args
     x = y[:-1]
-    loop = policy.closed_loop(t)
+    loop = policy.closed_loop(offset)
     z = _z(x, lam)
     dx = loop.F @ z
     if stratonovich:
         n = x.shape[0]
-        c = policy.source(t)
+        c = policy.coefficients(offset)
         J = jnp.transpose(c.G, (2, 1, 0))  # J[c] = (G_i)_{a c} in (a, i)
         if c.H is not None:
             J = J + jnp.einsum("jac,ji->cai", c.H, loop.Uu[:, :n])
-        b = policy.diffusion(t, x, loop.Uu @ z)
+        b = policy.diffusion(offset, x, loop.Uu @ z)
         dx = dx - 0.5 * jnp.einsum("cai,ic->a", J, b)
     return jnp.concatenate([dx, (z @ loop.cost @ z)[None]])
 
 
-def _diffusion(t, y, args):
+def _diffusion(offset, y, args):
     policy, lam, _ = args
     x = y[:-1]
-    u = policy.closed_loop(t).Uu @ _z(x, lam) if policy.source(t).H is not None else None
-    b = policy.diffusion(t, x, u)
+    has_H = policy.coefficients(offset).H is not None
+    u = policy.closed_loop(offset).Uu @ _z(x, lam) if has_H else None
+    b = policy.diffusion(offset, x, u)
     return jnp.concatenate([b, jnp.zeros((1, b.shape[1]), b.dtype)])
 
 
 def _simulate(engine, x0, t0, tables, keys, block, antithetic, functionals, save) -> SimulatedPaths:
     """Simulate the paths with `diffeqsolve`, one per path (vmapped).
 
-    Each path's Brownian motion is a `VirtualBrownianTree` over $[t_0, t_N]$ keyed by
-    its block key and its index in the block; with `antithetic`, the second half of a
-    block uses the first half's keys and negated increments. Functionals and saved
-    states are evaluated on the fixed grid of the tables.
+    Each path's Brownian motion is a `VirtualBrownianTree` over the time since $t_0$,
+    $[0, t_N - t_0]$, keyed by its block key and its index in the block; with
+    `antithetic`, the second half of a block uses the first half's keys and negated
+    increments. Each stage is solved in its own time, the offset from its start, and
+    reads the tree from the stage's start on (`_StageNoise`): so the paths do not
+    depend on where the time origin lies, but for the rounding of the times
+    themselves. Functionals and saved states are evaluated on the fixed grid of the
+    tables.
     """
     width = block // 2 if antithetic else block
     ks = jax.vmap(lambda k: jax.random.split(k, width))(keys)
@@ -169,34 +175,48 @@ def _simulate(engine, x0, t0, tables, keys, block, antithetic, functionals, save
     )
 
 
-class _Signed(dfx.AbstractPath):
-    """A Brownian path times a sign (the antithetic partner of a path)."""
+class _StageNoise(dfx.AbstractPath):
+    """A path's Brownian motion seen from a stage: in the stage's own time (the offset
+    from its start `start`, itself a time since $t_0$), its first `d` components (the
+    stage's noise dimension; the tree has the widest stage's), times a sign (the
+    antithetic partner of a path)."""
 
     path: dfx.AbstractPath
+    start: jax.Array
     sign: jax.Array
+    d: int = eqx.field(static=True)
 
     @property
     def t0(self):
-        return self.path.t0
+        return self.path.t0 - self.start
 
     @property
     def t1(self):
-        return self.path.t1
+        return self.path.t1 - self.start
+
+    def _time(self, offset):
+        # the last stage's end, start + length, may round past the tree's end
+        return None if offset is None else jnp.minimum(self.start + offset, self.path.t1)
 
     def evaluate(self, t0, t1=None, left=True, use_levy=False):
-        out = self.path.evaluate(t0, t1, left, use_levy)
-        return jax.tree.map(lambda a: self.sign * a, out)
+        out = self.path.evaluate(self._time(t0), self._time(t1), left, use_levy)
+        # W (and a Levy area's H, K) per component; a Levy area's `dt` is a scalar,
+        # neither cut nor signed
+        return jax.tree.map(lambda a: a if a.ndim == 0 else self.sign * a[: self.d], out)
 
 
 def _one_path(engine, x0, t0, tables: tuple[StageTable, ...], key, sign, functionals, save):
     x = x0
     dtype = x.dtype
-    d = tables[0].G.shape[-1]
-    tN = tables[-1].policy.solution.t1
+    # one tree for the whole path, as wide as the widest stage's noise: a stage with
+    # fewer noise dimensions reads its first components (`_StageNoise`)
+    d = max(t.G.shape[-1] for t in tables)
+    horizon = tables[-1].policy.solution.t1 - t0
     stratonovich = isinstance(engine.solver, dfx.AbstractStratonovichSolver)
     tol = engine.tol_fraction * jnp.min(jnp.stack([t.h for t in tables]))
-    bm = dfx.VirtualBrownianTree(t0, tN, tol=tol, shape=(d,), key=key, levy_area=engine.levy_area)
-    bm = _Signed(bm, sign)
+    bm = dfx.VirtualBrownianTree(
+        jnp.zeros_like(horizon), horizon, tol=tol, shape=(d,), key=key, levy_area=engine.levy_area
+    )
     cost = jnp.zeros((), dtype)
     fstate = tuple(f.init(t0, x) for f in functionals)
     waypoints, xs_saved, us_saved = [x], [x[None]], []
@@ -211,21 +231,25 @@ def _one_path(engine, x0, t0, tables: tuple[StageTable, ...], key, sign, functio
             lam = lam[:p_k] if p_k else None
         args = (table.policy, lam, stratonovich)
         ode = dfx.ODETerm(_drift)
-        terms = dfx.MultiTerm(ode, dfx.ControlTerm(_diffusion, bm))
-        # the right ends of the grid's steps; t0 + k h can round past t1 on the last one
-        grid = jnp.minimum(table.ts + table.h, sol.t1)
+        noise = _StageNoise(bm, sol.t0 - t0, sign, table.G.shape[-1])
+        terms = dfx.MultiTerm(ode, dfx.ControlTerm(_diffusion, noise))
+        # the stage in its own time: [0, L], its grid's right ends j h (the last can
+        # round past L)
+        length = sol.t1 - sol.t0
+        steps = table.ts.shape[0]
+        grid = jnp.minimum(table.h * jnp.arange(1, steps + 1, dtype=dtype), length)
         on_grid = bool(functionals) or save  # else save the end only: memory per path
         sol_sde = dfx.diffeqsolve(
             terms,
             engine.solver,
-            t0=sol.t0,
-            t1=sol.t1,
+            t0=jnp.zeros_like(length),
+            t1=length,
             dt0=table.h,
             y0=jnp.concatenate([x, cost[None]]),
             args=args,
             saveat=dfx.SaveAt(ts=grid) if on_grid else dfx.SaveAt(t1=True),
             stepsize_controller=engine.stepsize_controller,
-            max_steps=int(engine.max_steps_factor) * table.ts.shape[0] + 16,
+            max_steps=int(engine.max_steps_factor) * steps + 16,
         )
         ys = sol_sde.ys  # (steps, n + 1), or (1, n + 1)
         if on_grid:
@@ -246,7 +270,7 @@ def _one_path(engine, x0, t0, tables: tuple[StageTable, ...], key, sign, functio
     }
     if save:
         out["x"] = jnp.concatenate(xs_saved)
-        out["u"] = jnp.concatenate(us_saved)
+        out["u"] = saved_controls(us_saved)  # (steps, m): stages may differ in m
     return out
 
 

@@ -20,7 +20,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int, Key
 
 from .._tables import StageTable, scan_run, table_runs
-from .base import AbstractEngine, SimulatedPaths
+from .base import AbstractEngine, SimulatedPaths, saved_controls
 
 _UNROLL = 16  # widest contraction written out term by term
 
@@ -231,7 +231,7 @@ def _simulate(
         values=values,
         branches=tuple(branches) if branches else None,
         x=jnp.concatenate(xs_saved) if save else None,
-        u=jnp.concatenate(us_saved) if save else None,
+        u=saved_controls(us_saved) if save else None,
     )
 
 
