@@ -49,11 +49,14 @@ def _compile_time(fn):
 
 
 def tuned_leaves(p):
-    """Every waypoint weight, target alpha and penalty centre beta."""
+    """Every waypoint weight, target alpha and penalty centre beta (a penalty that
+    follows its constraint has no beta of its own: its centre is the target alpha)."""
     leaves = []
     for s in p.stages:
         if s.penalty is not None:
-            leaves += [s.penalty.weight, s.penalty.beta]
+            leaves.append(s.penalty.weight)
+            if not s.penalty.follows_constraint:
+                leaves.append(s.penalty.beta)
         if s.constraint is not None:
             leaves.append(s.constraint.alpha)
     return leaves

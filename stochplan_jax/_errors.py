@@ -22,7 +22,8 @@ _TIPS = "\n\n-------------------"
 
 
 class SolveError(eqx.EquinoxRuntimeError):
-    """A solve, moment computation, Monte Carlo run or route search failed at run time.
+    """A solve, moment computation, Monte Carlo run, study, tuning or route search failed
+    at run time.
 
     The message is the library's: what failed, on which stage, the likely causes and what
     to do. It is a subclass of `equinox.EquinoxRuntimeError`, which a jitted call raises

@@ -289,6 +289,12 @@ class Stage(eqx.Module):
         if self.penalty is None:
             return None
         if self.penalty.follows_constraint:
+            if self.constraint is None:  # removed after the stage was built
+                raise ValueError(
+                    "`penalty` follows the stage's constraint (it has no `C` of its own), "
+                    "but `constraint` is None: give `Penalty(weight, C, beta)` or keep "
+                    "the constraint."
+                )
             return self.constraint.C, self.constraint.alpha
         return self.penalty.C, self.penalty.beta
 
@@ -515,6 +521,12 @@ def _check_problem_shapes(problem: Problem, name: str) -> None:
             _expect(getattr(stage, field), shape, f"{where}.{field}", why)
         for part in ("constraint", "penalty"):
             _check_output_shapes(getattr(stage, part), n, f"{where}.{part}", ref)
+        if stage.penalty is not None and stage.penalty.C is None and stage.constraint is None:
+            raise ValueError(
+                f"`{where}.penalty` follows the stage's constraint (it has no `C` of its "
+                f"own), but `{where}.constraint` is None: give `Penalty(weight, C, beta)` "
+                "or keep the constraint."
+            )
 
 
 def _check_output_shapes(obj, n: int, where: str, ref: str) -> None:

@@ -184,7 +184,8 @@ def unscaled(values: tuple, D: Float[Array, " p"] | None) -> tuple:
     Ph, Nh, W, V = values
     if Nh is None or D is None:
         return values
-    return Ph, Nh / D, W / (D[:, None] * D[None, :]), V / D**2
+    # one factor at a time: D_i D_j alone may overflow where W / (D_i D_j) does not
+    return Ph, Nh / D, W / D[:, None] / D[None, :], V / D / D
 
 
 def stage_gains(sol: StageSolution, c, offset: ArrayLike):

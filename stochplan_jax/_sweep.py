@@ -260,16 +260,17 @@ def _all_finite(*arrays) -> Array:
 
 
 def row_scale(C: Float[Array, "p n"]) -> Float[Array, " p"]:
-    r"""The powers of two $D$ that bring each row of `C` to a norm in $[1, 2)$.
+    r"""The powers of two $D$ that bring each row of `C` to a largest entry in $[1, 2)$.
 
     Scaling a constraint's rows, $E\{D C X\} = D \alpha$, leaves it the same
     constraint; the sweep integrates $\hat N$, $W$ of the scaled rows, so that its
     absolute tolerance sees a row of norm 1e-150 (whose $W$ is 1e-300) as it sees one of
     norm 1. Powers of two make the scaling and its undoing exact. A row of zeros (a
-    singular Gramian, reported as such) keeps the scale 1.
+    singular Gramian, reported as such) keeps the scale 1. The largest entry, not the
+    2-norm, whose squares would underflow below 1e-154 and overflow above 1e154.
     """
-    norms = jax.lax.stop_gradient(jnp.linalg.norm(C, axis=1))
-    _, e = jnp.frexp(norms)  # norm = f 2^e, f in [0.5, 1)
+    norms = jax.lax.stop_gradient(jnp.max(jnp.abs(C), axis=1))
+    _, e = jnp.frexp(norms)  # largest = f 2^e, f in [0.5, 1)
     ones = jnp.ones_like(norms)
     return jnp.where(norms > 0, jnp.ldexp(ones, 1 - e), ones)
 
@@ -733,7 +734,8 @@ def _carry(sol: StageSolution, constrained: bool) -> tuple:
     if constrained or sol.Nhat0 is None:
         return (sol.Jhat if constrained else sol.Phat0), None, None, None, None
     D = sol.row_scale
-    scaled = (sol.Nhat0 * D, sol.W0 * (D[:, None] * D[None, :]), sol.W_scale * D**2)
+    # one factor at a time: D_i D_j alone may overflow where W D_i D_j does not
+    scaled = (sol.Nhat0 * D, sol.W0 * D[:, None] * D[None, :], sol.W_scale * D * D)
     return sol.Phat0, *scaled, D
 
 

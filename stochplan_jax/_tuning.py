@@ -11,6 +11,7 @@ from jaxtyping import Array, Float, PyTree
 
 from ._checks import is_nonnegative_real
 from ._custom_types import Scalar
+from ._errors import raises_solve_error
 from ._jit import filter_jit
 from ._parametrisations import (
     AbstractParametrisation,
@@ -55,6 +56,7 @@ class Tuned(eqx.Module):
     message: str = eqx.field(static=True, default="")
 
 
+@raises_solve_error
 def tune(
     problem: Problem,
     objective: Callable[[Problem], Scalar],

@@ -759,3 +759,12 @@ def test_noise_dimensions_that_differ_name_both_fields(tmp_path):
     data["stages"][0]["dynamics"] = {"H": np.zeros((1, 2, 3)).tolist()}
     with pytest.raises(ValueError, match=r"stages\[0\]: The noise fields .*`dynamics.G` has d = 2, `stages\[0\].dynamics.H` has d = 3"):
         sp.load_problem(_write(tmp_path, data))
+
+
+def test_a_penalty_whose_constraint_was_removed_is_named(robot):
+    """Stage 2's `Penalty(w)` follows its constraint: with the constraint removed by
+    `eqx.tree_at`, the solve names both fields instead of failing on None."""
+    q = eqx.tree_at(lambda p: p.stages[1].constraint, robot, None)
+    with pytest.raises(ValueError, match=r"`problem.stages\[1\].penalty` follows the stage's constraint .* but `problem.stages\[1\].constraint` is None"):
+        sp.solve(q, dense=False)
+

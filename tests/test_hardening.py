@@ -622,6 +622,18 @@ def test_the_scale_of_the_control_or_of_a_constraint_changes_nothing(robot, robo
     directions (constraint rows are scaled inside the sweep; the sweep's state does not
     depend on the control's units); a scale beyond float64 is refused, naming `R`."""
     plan, exact = robot_plan
+    import jax.numpy as jnp
+
+    from stochplan_jax._sweep import row_scale
+
+    # the scale is a power of two from each row's largest entry: its 2-norm would under-
+    # or overflow past 1e+-154
+    for s in (1e-300, 1e-200, 1e-150, 1.0, 1e150, 1e200, 1e300):
+        C = jnp.array([[s, 0.5 * s], [0.0, -3 * s]])
+        D = row_scale(C)
+        assert np.all(np.log2(np.asarray(D)) == np.round(np.log2(np.asarray(D))))
+        largest = np.max(np.abs(np.asarray(C) * np.asarray(D)[:, None]), axis=1)
+        assert np.all((1 <= largest) & (largest < 2)), (s, largest)
     for field in ("B", "C"):
         for s in (1e-150, 1e100):
             scaled = sp.solve(_rescaled(robot, field, s))

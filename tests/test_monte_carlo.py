@@ -738,6 +738,11 @@ def test_a_functional_is_fingerprinted_by_what_it_computes(tmp_path, robot_plan)
     assert digest(_exits(1.0)) == digest(_exits(1.0)) != digest(_exits(2.0))
     assert digest(sp.Terminal(lambda x: x[0])) != digest(sp.Terminal(lambda x: x[1]))
     assert digest(sp.Integral(jnp.dot)) != digest(sp.RunningMaximum(jnp.dot))
+    import functools
+
+    keyed = lambda key: sp.Terminal(functools.partial(lambda x, k: x[0], k=key))  # noqa: E731
+    assert digest(keyed(jax.random.key(0))) == digest(keyed(jax.random.key(0)))
+    assert digest(keyed(jax.random.key(0))) != digest(keyed(jax.random.key(1)))
     # stable across processes: the digest of one module's functional, here and in another
     (tmp_path / "fmod.py").write_text(
         "import jax.numpy as jnp\nimport numpy as np\nimport stochplan_jax as sp\n"

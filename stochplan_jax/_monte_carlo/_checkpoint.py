@@ -82,9 +82,16 @@ def _digest_into(digest, obj, seen: set, depth: int) -> None:
     if isinstance(obj, _ATOMS):
         put(type(obj).__name__, obj)
         return
+    if isinstance(obj, jax.Array) and jax.dtypes.issubdtype(obj.dtype, jax.dtypes.prng_key):
+        put("key", str(jax.random.key_impl(obj)))
+        obj = jax.random.key_data(obj)
     if isinstance(obj, (np.ndarray, np.generic, jax.Array)):
         a = np.asarray(obj)
         put("array", a.dtype.str, a.shape)
+        if a.dtype.hasobject:  # its bytes are pointers: digest the elements instead
+            for x in a.ravel().tolist():
+                _digest_into(digest, x, seen, depth + 1)
+            return
         digest.update(np.ascontiguousarray(a).tobytes())
         return
     seen = seen | {id(obj)}

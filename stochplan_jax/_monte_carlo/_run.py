@@ -17,6 +17,7 @@ import numpy as np
 from jaxtyping import PRNGKeyArray
 
 from .._custom_types import is_concrete
+from .._errors import raises_solve_error
 from .._output import check_writable
 from .._policies import AbstractPolicy, Optimal
 from .._solution import Plan, check_dense, check_plan
@@ -44,6 +45,7 @@ from ._statistics import zero_sums
 from ._tables import grid_steps, stage_steps, stage_tables
 
 
+@raises_solve_error
 def monte_carlo(
     plan: Plan,
     key: PRNGKeyArray,
