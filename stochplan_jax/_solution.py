@@ -185,7 +185,7 @@ def unscaled(values: tuple, D: Float[Array, " p"] | None) -> tuple:
     if Nh is None or D is None:
         return values
     # one factor at a time: D_i D_j alone may overflow where W / (D_i D_j) does not
-    return Ph, Nh / D, W / D[:, None] / D[None, :], V / D / D
+    return Ph, Nh / D[None, :], W / D[:, None] / D[None, :], V / D / D
 
 
 def stage_gains(sol: StageSolution, c, offset: ArrayLike):

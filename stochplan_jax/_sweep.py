@@ -735,7 +735,7 @@ def _carry(sol: StageSolution, constrained: bool) -> tuple:
         return (sol.Jhat if constrained else sol.Phat0), None, None, None, None
     D = sol.row_scale
     # one factor at a time: D_i D_j alone may overflow where W D_i D_j does not
-    scaled = (sol.Nhat0 * D, sol.W0 * D[:, None] * D[None, :], sol.W_scale * D * D)
+    scaled = (sol.Nhat0 * D[None, :], sol.W0 * D[:, None] * D[None, :], sol.W_scale * D * D)
     return sol.Phat0, *scaled, D
 
 
