@@ -16,6 +16,11 @@ def _run(code: str) -> None:
 
 
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+# pages whose examples compile programs no other test does: run with the heaviest studies
+HEAVY_PAGES = ("plots.md",)
+DOCS = [
+    pytest.param(p, marks=pytest.mark.extended) if p.name in HEAVY_PAGES else p for p in DOCS
+]
 
 
 @pytest.mark.parametrize("path", DOCS, ids=lambda p: p.name)
@@ -27,8 +32,8 @@ def test_python_examples_in_the_docs_run(path):
         _run(block)
 
 
-# The notebooks run with nbmake, as a user would run them (CI: `pytest --nbmake
-# notebooks/`); here, that each has code, and the quickstart a figure.
+# The notebooks run in the docs build (docs/hooks.py), as nbmake would run them
+# (`pytest --nbmake notebooks/`); here, that each has code, and the quickstart a figure.
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 
 
@@ -125,9 +130,20 @@ def test_the_pages_show_the_exact_numbers_of_today(name):
 
 
 @pytest.mark.extended
-@pytest.mark.parametrize("name", COSTLY)
-def test_the_pages_show_the_numbers_of_today(name):
-    _check(name, monte_carlo=True)
+def test_the_pages_show_the_numbers_of_today():
+    """Every costly block as `docs/generate_numbers.py --check` computes it, in a process
+    of its own: with the compiler options a user has, not the harness's (LLVM -O0, see
+    conftest.py), under which the loose-tolerance rows round their last printed digit
+    the other way."""
+    import subprocess
+    import sys
+
+    script = ROOT / "docs" / "generate_numbers.py"
+    out = subprocess.run(
+        [sys.executable, str(script), "--check", *COSTLY],
+        capture_output=True, text=True, timeout=1800, cwd=ROOT,
+    )
+    assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-2000:]
 
 
 def test_a_stale_page_fails_the_numbers_check(tmp_path):

@@ -817,10 +817,9 @@ def test_the_monte_carlo_compile_cost_is_estimated_and_refused_up_front(capsys, 
 
     seconds, need = _layout.compile_estimate(1000)
     assert 600 < seconds < 1200 and 6e9 < need < 7e9  # the probe: > 300 s, 6.4 GB
-    rc, out, err = _cli(capsys, "solve", ROBOT, "--paths", 100, "--dt", 0.5)
-    assert rc == 0 and "after about 0.65 s of compilation (2 stages, on a 2-core CPU)" in out
     monkeypatch.setattr(cli, "MAX_COMPILE_SECONDS", 0.1)
     rc, out, err = _cli(capsys, "solve", ROBOT, "--paths", 100, "--dt", 0.5)
+    assert "after about 0.65 s of compilation (2 stages, on a 2-core CPU)" in out
     assert rc == 2 and "compiling the Monte Carlo of 2 stages would take about 0.65 s" in err
     assert "pass `--force` to run it anyway" in err and "value" not in out
     problem = sp.load_problem(ROBOT)

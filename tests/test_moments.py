@@ -126,6 +126,7 @@ def test_moments_do_not_depend_on_the_time_origin(robot, origin):
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.extended  # a vmapped moments program of its own
 def test_vmapped_moments_report_each_elements_result():
     """`throw=False` under `jax.vmap`, over problems solved with `throw=False` inside: a
     failed element (a singular Gramian: no control) gives its own code and NaN values,

@@ -991,6 +991,7 @@ def test_monte_carlo_does_not_depend_on_the_time_origin(robot):
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.extended  # the diffrax engine's own compilation
 def test_diffrax_engine_does_not_depend_on_the_time_origin():
     """The problem of `test_diffrax_engine_grid_that_rounds_past_the_stage_end`, moved by
     1e9 and 1e16: the same key gives the same paths. The engine used to step in absolute
@@ -1038,6 +1039,7 @@ def _every_term_problem():
     return sp.Problem([1.0, -0.5], 0.0, stages)
 
 
+@pytest.mark.extended  # a class-wide study that compiles programs of its own
 @pytest.mark.parametrize("engine", [sp.EulerMaruyama(), sp.DiffraxEngine()], ids=lambda e: e.name)
 def test_every_engine_holds_the_whole_problem_class(engine):
     """Each shipped engine against the exact moments on a problem with every term, whose
