@@ -28,7 +28,7 @@ class SimulatedPaths(eqx.Module):
       (`(P,)` each); else None.
     - `x`, `u`: with `save`, the state `(steps+1, n, P)` and the control `(steps, m, P)`
       on the tables' grid, `m` the widest stage's number of controls (a stage with
-      fewer, $m_k$, has NaN past its $m_k$: see [`saved_controls`][]); else None.
+      fewer, $m_k$, has NaN past its $m_k$: see `saved_controls`); else None.
     """
 
     waypoints: tuple[Float[Array, "n P"], ...]
