@@ -95,10 +95,35 @@ def read_data_file(path: Path, kind: str) -> Any:
     except RecursionError:
         raise ValueError(_too_deep(path, kind)) from None
     except ValueError as e:  # a syntax error, or an integer of more than 4300 digits
+        where = _long_integer(text) if "integer string conversion" in str(e) else None
+        if where is not None:
+            raise ValueError(f"`{path}`, {where}") from None
         raise ValueError(f"`{path}` is not valid {'TOML' if toml else 'JSON'}: {e}") from None
     if _depth(data) > MAX_DEPTH:
         raise ValueError(_too_deep(path, kind))
     return data
+
+
+# Python reads an integer of at most this many digits (`sys.get_int_max_str_digits`)
+_LONG_INTEGER = re.compile(r"(?<![\w.])[+-]?\d(?:_?\d){4300,}")
+
+
+def _long_integer(text: str) -> str | None:
+    """Where the file's first integer too long for Python to read is, and what it is
+    (the parsers' own error names neither), or None if there is none."""
+    found = _LONG_INTEGER.search(text)
+    if found is None:
+        return None
+    line = text.count("\n", 0, found.start()) + 1
+    column = found.start() - text.rfind("\n", 0, found.start())
+    before = text[max(text.rfind("\n", 0, found.start()) + 1, found.start() - 40) : found.start()]
+    number = found.group()
+    digits = len(number) - number.count("_") - (number[0] in "+-")
+    return (
+        f"line {line}, column {column} (after {before.strip()!r}): an integer of "
+        f"{digits:,} digits, beyond any value a problem takes (float64 ends near 1.8e308) "
+        "and longer than Python reads (4300 digits)."
+    )
 
 
 def _unique_keys(pairs: list) -> dict:

@@ -34,7 +34,7 @@ from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
 from ._small_products import congruence_sum
 from ._small_products import matmul as mm
-from ._solution import RESULTS, Plan, check_dense, check_plan
+from ._solution import RESULTS, Plan, check_dense, check_plan, classify_failure
 
 
 class Moments(eqx.Module):
@@ -406,42 +406,55 @@ def _stage_moments(carry, args, ts, options: ODEOptions, policy: AbstractPolicy)
         save = jnp.append(jnp.clip((ts - ta) / length, 0.0, one), one)
     source = coefficient_source(stage)
 
-    def integrate(M, s0, s1, save_s, loop_fn):  # (M, cost, energy) from s0 to s1
-        return dfx.diffeqsolve(
+    def integrate(M, s0, s1, save_s, loop_fn):
+        """(M, cost, energy) at `save_s` from s0 to s1, and the solve's result code."""
+        args = (sol, source, ta, length, loop_fn)
+        ode = dfx.diffeqsolve(
             dfx.ODETerm(_moment_rhs),
             options.solver,
             t0=s0,
             t1=s1,
             dt0=None,
             y0=(M, zero, zero),
-            args=(sol, source, ta, length, loop_fn),
-            saveat=dfx.SaveAt(ts=save_s),
+            args=args,
+            # the last accepted state too: what tells an overflow or a stiff stage from
+            # a solve that needed more steps
+            saveat=dfx.SaveAt(subs=[dfx.SubSaveAt(ts=save_s), dfx.SubSaveAt(t1=True)]),
             stepsize_controller=options.stepsize_controller,
             adjoint=options.adjoint,
             max_steps=options.max_steps,
-            throw=options.throw,
+            throw=False,  # raised below, with its cause
         )
+        s_last = ode.ts[1][-1]
+        y_last = jax.tree.map(lambda y: y[-1], ode.ys[1])
+        rate = _moment_rhs(s_last, y_last, args)
+        covered = (s_last - s0) / jnp.where(s1 > s0, s1 - s0, 1.0)
+        code = classify_failure(RESULTS.promote(ode.result), y_last, rate, covered)
+        ys = ode.ys[0]
+        if options.throw:
+            ys = code.error_if(ys, code != RESULTS.successful)
+        return ys, code
 
-    ode = integrate(M, zero, end, jnp.minimum(save, end), loop_fn)
-    result = RESULTS.where(result == RESULTS.successful, RESULTS.promote(ode.result), result)
-    Ms = ode.ys[0]
+    ys, code = integrate(M, zero, end, jnp.minimum(save, end), loop_fn)
+    result = RESULTS.where(result == RESULTS.successful, code, result)
+    Ms = ys[0]
     M = Ms[-1]
-    running, energy = ode.ys[1][-1], ode.ys[2][-1]
+    running, energy = ys[1][-1], ys[2][-1]
     if replanning and stage.constraint is not None:
         # the last delta L: hold the multiplier re-solved at the cutoff (the optimal
         # policy from there on), so E{C X(t_{k+1}) | X(cutoff)} = alpha exactly
         _, Nh_c, W_c, _ = sol._dense_at(end * length)  # unchecked: no run-time check
         T = _reset_map(jnp.linalg.solve(W_c, Nh_c.T), n, dtype)
-        tail = integrate(
+        tail, code = integrate(
             T @ M @ T.T, end, one, jnp.clip(save, end, one).at[-1].set(one), optimal_loop
         )
-        result = RESULTS.where(result == RESULTS.successful, RESULTS.promote(tail.result), result)
+        result = RESULTS.where(result == RESULTS.successful, code, result)
         idx = jnp.array([*range(n), n + T.shape[0] - n - 1])
-        tail_Ms = tail.ys[0][:, idx][:, :, idx]
+        tail_Ms = tail[0][:, idx][:, :, idx]
         Ms = jnp.where((save < end)[:, None, None], Ms, tail_Ms)
         Ms = Ms.at[-1].set(tail_Ms[-1])
         M = Ms[-1]
-        running, energy = running + tail.ys[1][-1], energy + tail.ys[2][-1]
+        running, energy = running + tail[1][-1], energy + tail[2][-1]
     idx = jnp.array([*range(n), M.shape[-1] - 1])
     S = M[idx][:, idx]
     mean = S[:n, n]

@@ -5,6 +5,7 @@ from typing import SupportsIndex
 
 import diffrax as dfx
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
@@ -45,6 +46,63 @@ class RESULTS(dfx.RESULTS):
         "Scale the problem: choose units that bring the state, the control and the "
         "targets near 1."
     )
+    stiff = (
+        "A stage's equation is too stiff for the solver: when it reached max_steps it "
+        "had covered less than a thousandth of the stage, so no feasible number of steps "
+        "would finish it. Likely causes: a control weight R tiny against what B does (the "
+        "control nearly free), dynamics A or noise far faster than the stage is long, or "
+        "a penalty weight far larger than the other costs. Choose units that bring these "
+        "near 1, or pass an implicit solver (diffrax.Kvaerno5())."
+    )
+
+
+def overflowed(result: RESULTS, y, rate) -> Array:
+    """Whether an ODE solve that ended in max_steps ran into an overflow.
+
+    Past a state whose rate is not finite, an adaptive step-size controller rejects
+    every step, so diffrax reports `max_steps_reached`: this tells that case (a value
+    beyond float64) from a solve that needed more steps.
+
+    **Arguments:**
+
+    - `result`: the solve's result code.
+    - `y`: a pytree, the solve's last accepted state (`SaveAt(t1=True)` holds it after a
+      failure too).
+    - `rate`: a pytree, the vector field at `y`.
+
+    **Returns:**
+
+    A bool array: the solve reached max_steps where `y` or `rate` is not finite.
+    """
+    leaves = jax.tree_util.tree_leaves((y, rate))
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+    return (result == RESULTS.max_steps_reached) & ~finite
+
+
+# a solve that reached max_steps having covered less than this fraction of its interval
+# is stiff: it would need over a thousand times max_steps
+_STALLED = 1e-3
+
+
+def classify_failure(result: RESULTS, y, rate, covered) -> RESULTS:
+    """The cause of a solve that ended in max_steps: an overflow ([`overflowed`][],
+    `RESULTS.non_finite`), a stiff equation (`RESULTS.stiff`: under a thousandth of the
+    interval covered), or too few steps (kept as `max_steps_reached`).
+
+    **Arguments:**
+
+    - `result`: the solve's result code.
+    - `y`, `rate`: as in [`overflowed`][].
+    - `covered`: the fraction of the solve's interval covered, in [0, 1].
+
+    **Returns:**
+
+    The result code, with max_steps replaced by its cause.
+    """
+    blown = overflowed(result, y, rate)
+    stalled = (result == RESULTS.max_steps_reached) & ~blown & (covered < _STALLED)
+    result = RESULTS.where(blown, RESULTS.non_finite, result)
+    return RESULTS.where(stalled, RESULTS.stiff, result)
 
 
 def pack_riccati(Ph, Nh=None, W=None, V=None) -> Float[Array, " size"]:

@@ -20,7 +20,15 @@ from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
 from ._runs import starts_segment as _starts_segment
 from ._small_products import matmul as mm
-from ._solution import RESULTS, Plan, StageSolution, pack_riccati, unpack_riccati, unscaled
+from ._solution import (
+    RESULTS,
+    Plan,
+    StageSolution,
+    classify_failure,
+    pack_riccati,
+    unpack_riccati,
+    unscaled,
+)
 from ._value_checks import concrete_violations, violations
 
 # The scaled Gramian D W D has eigenvalues in (0, p]; below this it is treated as
@@ -179,21 +187,23 @@ def sweep_stage(
         adjoint=options.adjoint,
         event=event,
         max_steps=buffer_steps(options),
-        # with H, a lost control weight usually ends in max_steps: raise its real cause;
-        # a short dense buffer that fills is reported and the solve retried
-        throw=options.throw and not weighted and not may_fill(options),
+        # raised below, each failure with its own cause (an overflow, a lost control
+        # weight, a short dense buffer that fills and is retried)
+        throw=False,
     )
     Ph0, Nh0, W0, V0 = unpack_riccati(sol.ys[-1], n1, p)
-    result = RESULTS.promote(sol.result)
+    # an overflow inside the solve (every step from there is rejected, so diffrax ends
+    # in max_steps) or a stiff stage: each its own code, and no retry of the buffer
+    rate = _riccati_rhs(sol.ts[-1], sol.ys[-1], args)
+    result = classify_failure(RESULTS.promote(sol.result), sol.ys[-1], rate, 1 - sol.ts[-1])
+    blown = result == RESULTS.non_finite
     full = may_fill(options) & (result == RESULTS.max_steps_reached)
     hush = full | quiet  # raise nothing: this sweep is run again with a longer buffer
-    if options.throw and may_fill(options) and not weighted:
-        Ph0 = result.error_if(Ph0, (result != RESULTS.successful) & ~hush)
     indefinite = jnp.asarray(False)
     if weighted:
         # at the stage's end, where the sweep stopped, and after a failed solve whose
         # M was nearly singular where it stopped
-        last = _weight_margin(jnp.zeros_like(one), sol.ys[-1], args)
+        last = _weight_margin(sol.ts[-1], sol.ys[-1], args)
         failed = (result != RESULTS.successful) & (result != RESULTS.event_occurred)
         indefinite = (
             (result == RESULTS.event_occurred)
@@ -204,19 +214,21 @@ def sweep_stage(
         result = RESULTS.where(result == RESULTS.event_occurred, RESULTS.successful, result)
         if options.throw:
             Ph0 = eqx.branched_error_if(Ph0, indefinite & ~hush, check[0], check[2])
-            Ph0 = result.error_if(Ph0, (result != RESULTS.successful) & ~indefinite & ~hush)
         result = RESULTS.where(indefinite, RESULTS.control_weight_indefinite, result)
+    blown &= ~indefinite  # raised below, with the other values that overflow
+    if options.throw:
+        other = (result != RESULTS.successful) & (result != RESULTS.control_weight_indefinite)
+        Ph0 = result.error_if(Ph0, other & ~blown & ~hush)
     Jhat = Lam = None
     if segment_start:
         Jhat = Ph0
         if Nh0 is not None:
-            # a lost control weight makes W meaningless: report that cause alone
-            singular = _gramian_is_singular(W0, V0) & ~indefinite
+            # after a failed solve (a lost control weight, an overflow, a stiff stage) W
+            # is meaningless: report that cause alone
+            singular = _gramian_is_singular(W0, V0) & (result == RESULTS.successful)
             if options.throw:
                 W0 = eqx.branched_error_if(W0, singular & ~hush, check[0], check[1])
-            result = RESULTS.where(
-                singular & (result == RESULTS.successful), RESULTS.singular_gramian, result
-            )
+            result = RESULTS.where(singular, RESULTS.singular_gramian, result)
             Lam = jnp.linalg.solve(W0, Nh0.T)  # of the scaled rows: D^{-1} Lambda
             Jhat = Ph0 + Nh0 @ Lam
             Lam = Lam if D is None else D[:, None] * Lam
@@ -224,12 +236,14 @@ def sweep_stage(
     # never a success with a value, multiplier or gain that overflowed (the gains at
     # the two ends, through the rates that hold them)
     finite = _all_finite(Ph0, Jhat, Lam, _riccati_rhs(one, y0, args))
-    finite &= _all_finite(_riccati_rhs(jnp.zeros_like(one), sol.ys[-1], args))
-    overflow = ~finite & (result == RESULTS.successful)
+    finite &= _all_finite(rate)
+    overflow = (~finite & (result == RESULTS.successful)) | blown
     if options.throw and len(check) > 3:
         Ph0, Jhat, Lam = eqx.branched_error_if(
             (Ph0, Jhat, Lam), overflow & ~hush, check[0], check[3]
         )
+    elif options.throw:
+        Ph0 = RESULTS.where(overflow, RESULTS.non_finite, result).error_if(Ph0, overflow & ~hush)
     result = RESULTS.where(overflow, RESULTS.non_finite, result)
     if Nh0 is not None and D is not None:  # the fields hold the constraints as given
         _, Nh0, W0, V0 = unscaled((Ph0, Nh0, W0, V0), D)

@@ -596,6 +596,33 @@ def test_moments_that_overflow_are_never_a_success(robot_plan):
         sp.moments(edited)
 
 
+def test_an_overflow_or_a_stiff_stage_inside_the_ode_has_its_own_cause(robot, robot_plan):
+    """Past an overflow inside a solve every step is rejected and diffrax ends in
+    max_steps: the sweep and the moments report the overflow (`non_finite`) or, for a
+    stage that stalls, a stiff equation (`stiff`), not "increase max_steps"."""
+    import jax.numpy as jnp
+
+    far = _with_values(robot, lambda q: q.stages[1].constraint.alpha, jnp.full(4, 1e200))
+    assert sp.solve(far, throw=False).result == sp.RESULTS.non_finite
+    with pytest.raises(sp.SolveError, match=r"stages\[1\]: the sweep produced an infinite or NaN value"):
+        sp.solve(far)
+    # the control nearly free: the Riccati equation's rate is ~1e150, a stage stalls
+    cheap = _with_values(robot, lambda q: [s.R for s in q.stages], [s.R * 1e-150 for s in robot.stages])
+    assert sp.solve(cheap, throw=False).result == sp.RESULTS.stiff
+    with pytest.raises(sp.SolveError, match=r"too stiff for the solver.*control nearly free"):
+        sp.solve(cheap)
+    # a finite plan (value ~6e300) whose moments overflow inside their ODE
+    weak = _with_values(robot, lambda q: [s.B for s in q.stages], [np.asarray(s.B) * 1e-150 for s in robot.stages])
+    plan = sp.solve(weak)
+    assert plan.result == sp.RESULTS.successful and np.isfinite(float(plan.value))
+    assert sp.moments(plan, throw=False).result == sp.RESULTS.non_finite
+    with pytest.raises(sp.SolveError, match=r"came out infinite or NaN"):
+        sp.moments(plan)
+    # and its Monte Carlo, whose cost variance overflows, names that estimate
+    with pytest.raises(sp.SolveError, match=r"monte_carlo: the cost's variance and standard error came out infinite or NaN.*beyond what float64"):
+        sp.monte_carlo(plan, jax.random.key(1), n_paths=8192, dt=0.01)
+
+
 def _rescaled(problem, field: str, s: float):
     """The same problem in other units: the control u = v / s (B -> s B, R -> s^2 R,
     S -> s S, r -> s r), or the constraint rows scaled by s (with a penalty that
@@ -654,6 +681,24 @@ def test_the_scale_of_the_control_or_of_a_constraint_changes_nothing(robot, robo
 # output directory gone, the route's Monte Carlo and brute force refused before the search
 
 ROUTE = ROOT / "examples" / "robot_route.json"
+
+
+def test_an_integer_too_long_to_read_is_placed_in_the_file(tmp_path):
+    """Python refuses to read an integer of more than 4300 digits, and its message names
+    neither the file's line nor the key: the loader says both."""
+    text = (ROOT / "examples" / "robot.toml").read_text()
+    assert "t0 = 0.0" in text
+    long = tmp_path / "long.toml"
+    long.write_text(text.replace("t0 = 0.0", "t0 = " + "7" * 10**6))
+    line = text[: text.index("t0 = 0.0")].count("\n") + 1
+    with pytest.raises(ValueError, match=rf"long.toml`, line {line}, column 6 \(after 't0 ='\): an integer of 1,000,000 digits, beyond any value"):
+        sp.load_problem(long)
+    data = json.loads((ROOT / "examples" / "robot.json").read_text())
+    data["t0"] = 12345
+    as_json = tmp_path / "long.json"
+    as_json.write_text(json.dumps(data, indent=1).replace("12345", "-" + "9" * 5000))
+    with pytest.raises(ValueError, match=r"long.json`, line \d+, column \d+ \(after '\"t0\":'\): an integer of 5,000 digits"):
+        sp.load_problem(as_json)
 
 
 def test_each_solve_failure_keeps_its_own_advice():

@@ -9,6 +9,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._custom_types import Scalar, is_concrete, on_device
+from .._errors import SolveError
 from ._chunks import ChunkSums, Shifts
 from ._layout import Layout
 from ._statistics import Estimate, estimate
@@ -146,6 +147,8 @@ def assemble(
     def stacked(get):
         return on_device(xp.stack([get(e) for e in wp]))
 
+    if xp is np:
+        _check_finite(wp, sc, problem, int(np.asarray(total.scalars.units)))
     return MonteCarlo(
         times=problem.times,
         mean=stacked(lambda e: e.mean[:n]),
@@ -175,3 +178,44 @@ def assemble(
         chunks=record.layout.n_chunks,
         resumed_chunks=record.resumed_chunks,
     )
+
+
+def _check_finite(wp: list[Estimate], sc: Estimate, problem, units: int) -> None:
+    """Refuse estimates that came out infinite or NaN (their sums overflowed float64, or
+    paths diverged): an error naming the first of them, never a NaN in the result.
+
+    One unit has no spread, so its standard errors and variances are NaN by design
+    (see `estimate`): only the means are checked then.
+    """
+    named = []  # (what, values, whether a spread: NaN by design with one unit)
+    n = problem.n
+    for k, e in enumerate(wp):
+        where = f"at the waypoint time times[{k}]"
+        named += [
+            (f"the mean of the state {where}", e.mean[:n], False),
+            (f"the covariance of the state {where}", e.cov[:n, :n], True),
+            (f"the standard errors of the state {where}", e.mean_stderr[:n], True),
+        ]
+        if k > 0 and problem.stages[k - 1].constraint is not None:
+            output = f"stages[{k - 1}]'s constrained output"
+            named += [
+                (f"the mean of {output}", e.mean[n:], False),
+                (f"the covariance of {output}", e.cov[n:, n:], True),
+                (f"the standard errors of {output}", e.mean_stderr[n:], True),
+            ]
+    named += [
+        ("the mean cost", sc.mean[:1], False),
+        ("the cost's variance and standard error", sc.cov[:1, :1], True),
+        ("a functional's mean", sc.mean[1:], False),
+        ("a functional's standard error", sc.mean_stderr[1:], True),
+    ]
+    for what, values, is_spread in named:
+        if not (is_spread and units < 2) and not np.all(np.isfinite(np.asarray(values))):
+            raise SolveError(
+                f"monte_carlo: {what} came out infinite or NaN, although the plan's values "
+                "are finite: the simulated values or their squares are beyond what float64 "
+                "can carry (a square overflows above about 1e154), or paths diverged (noise "
+                "too strong for the feedback, or a step `dt` too large for the dynamics). "
+                "Scale the problem (units that bring the state, the control and the "
+                "targets near 1), or take a smaller `dt`."
+            )

@@ -105,8 +105,9 @@ def estimate(s: Sums, q: int, shift: Float[HostArray, " k"], xp=np) -> Estimate:
     U, s1, s2, s11, s22, s12 = (xp.asarray(x) for x in (s.units, s.s1, s.s2, s.s11, s.s22, s.s12))
     N = q * U
     # one unit has no spread: its standard errors are NaN (reported as such, or as null
-    # with the reason in JSON), as jnp gives them, without numpy's warnings
-    with np.errstate(divide="ignore", invalid="ignore"):
+    # with the reason in JSON), as jnp gives them, without numpy's warnings; sums that
+    # overflow are refused by the caller (`_results._check_finite`)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         m = s1 / U
         var_a = (xp.diag(s11) - U * m * m) / (U - 1)
         cov = (q * s2 - N * xp.outer(m, m)) / (N - 1)
