@@ -374,6 +374,7 @@ def test_moments_of_a_failed_plan_is_a_clear_error():
         sp.moments(plan)
 
 
+@pytest.mark.extended
 def test_moments_of_a_failed_plan_is_refused_under_jit_and_grad():
     """Traced, `plan.result` cannot be read: the check runs inside the computation."""
     import jax

@@ -76,6 +76,7 @@ def test_value_gradient_every_leaf_of_the_robot(robot):
     assert float(grads.stages[0].t1) != 0.0 and float(grads.t0) != 0.0
 
 
+@pytest.mark.extended
 def test_value_gradient_every_leaf_of_a_random_problem():
     """Three stages with 2, 0 and 1 constrained outputs, cross terms, per-stage dynamics;
     the constrained stages' penalties follow their constraints (no C, beta of their own)."""
@@ -85,6 +86,7 @@ def test_value_gradient_every_leaf_of_a_random_problem():
     assert _check_every_leaf(problem, grads, _value, seed=3) == 2 + 3 * 13 + 2 * 2 - 2 * 2
 
 
+@pytest.mark.extended
 def test_two_adjoints_and_forward_mode_agree(robot):
     """Reverse through the steps, the continuous adjoint, and forward mode: one gradient."""
     recursive = jax.jit(jax.grad(_value))(robot)
@@ -122,6 +124,7 @@ def test_scanned_run_gradient_every_leaf():
     assert all(float(s.t1) != 0.0 for s in grads.stages)
 
 
+@pytest.mark.extended
 def test_vmap_of_grad_equals_grad_of_vmap(robot):
     ws = jnp.array([0.5, 7.0, 30.0])
     where = lambda p: p.stages[0].penalty.weight  # noqa: E731
@@ -133,6 +136,7 @@ def test_vmap_of_grad_equals_grad_of_vmap(robot):
     np.testing.assert_allclose(per_problem, fd, rtol=1e-6)
 
 
+@pytest.mark.extended
 def test_gradients_at_the_boundaries(robot):
     """A weight of exactly 0 and a stage without a constraint: finite, and = FD."""
     zero = eqx.tree_at(lambda p: p.stages[0].penalty.weight, robot, jnp.array(0.0))

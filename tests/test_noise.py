@@ -311,6 +311,7 @@ def test_problem_files_take_H_and_G0_and_the_cli_reports_a_lost_weight(tmp_path,
     assert "stages[0].dynamics.G0" in err and "(1, 2)" in err
 
 
+@pytest.mark.extended
 def test_route_with_control_noise_is_the_library_monte_carlo():
     """Routes take `H`: the exact search equals brute force, and the open-loop route's
     paths are `monte_carlo`'s on the sequence problem (the tables carry `H` and `G0`)."""

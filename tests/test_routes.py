@@ -188,6 +188,7 @@ def test_feedback_reselection_is_no_worse_than_the_open_loop_route():
     assert len(fig.axes) == 2 and fig.axes[0].get_xlabel().startswith("state component 0")
 
 
+@pytest.mark.extended
 def test_open_loop_route_simulation_is_the_library_monte_carlo(monkeypatch):
     """The route's open-loop paths are `monte_carlo`'s paths of the sequence problem.
 

@@ -209,6 +209,7 @@ def test_grad_through_a_scanned_run_matches_finite_differences():
     assert float(g) == pytest.approx(float(fd), rel=1e-6)
 
 
+@pytest.mark.extended
 def test_diffrax_options_pass_through(robot):
     import diffrax as dfx
 

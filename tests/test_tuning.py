@@ -83,6 +83,7 @@ def test_final_spread_meets_a_target_like_bisection(robot):
 
 
 @pytest.mark.strict
+@pytest.mark.extended
 def test_waypoint_time_matches_a_grid_search(robot):
     """(iii) Tune the intermediate waypoint time t_1 in (0.5, 5.5) to minimise J_0."""
     where = lambda p: p.stages[0].t1  # noqa: E731
