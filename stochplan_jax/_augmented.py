@@ -4,7 +4,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._custom_types import Scalar, evaluate, is_function
+from ._custom_types import COEFFICIENTS, Scalar, evaluate, is_function
 from ._problem import Stage
 from ._small_products import congruence_sum
 from ._small_products import matmul as mm
@@ -155,8 +155,6 @@ class ItoTerms(eqx.Module):
     Minv: Float[Array, "m m"]
 
 
-_NAMES = ("A", "B", "G", "Q", "S", "R", "q", "r", "rho")
-_OPTIONAL = ("H", "G0")  # None when the stage has no such noise
 
 
 def coefficients(stage: Stage, t: Scalar) -> Coefficients:
@@ -171,32 +169,21 @@ def coefficients(stage: Stage, t: Scalar) -> Coefficients:
 
     The [`Coefficients`][] at `t`.
     """
-    A, B, G, Q, S, R, q, r, rho = (jnp.asarray(evaluate(getattr(stage, k), t)) for k in _NAMES)
-    H, G0 = (
-        None if getattr(stage, k) is None else jnp.asarray(evaluate(getattr(stage, k), t))
-        for k in _OPTIONAL
-    )
+    c = {
+        k: None if getattr(stage, k) is None else jnp.asarray(evaluate(getattr(stage, k), t))
+        for k in COEFFICIENTS
+    }
     # the costs x^T Q x and u^T R u see only the symmetric parts: a Q or R changed with
     # eqx.tree_at (never rebuilt, so never checked for symmetry) is read as they are
-    Q, R = 0.5 * (Q + Q.T), 0.5 * (R + R.T)
-    Qhat = jnp.block([[Q, q[:, None]], [q[None, :], rho[None, None]]])
+    c["Q"], c["R"] = 0.5 * (c["Q"] + c["Q"].T), 0.5 * (c["R"] + c["R"].T)
+    q, rho = c["q"], c["rho"]
     return Coefficients(
-        A,
-        B,
-        G,
-        H,
-        G0,
-        Q,
-        S,
-        R,
-        q,
-        r,
-        rho,
-        Rinv=jnp.linalg.inv(R) if H is None else None,
-        Ahat=jnp.pad(A, ((0, 1), (0, 1))),
-        Bhat=jnp.pad(B, ((0, 1), (0, 0))),
-        Qhat=Qhat,
-        Shat=jnp.concatenate([S, r[None, :]], axis=0),
+        **c,
+        Rinv=jnp.linalg.inv(c["R"]) if c["H"] is None else None,
+        Ahat=jnp.pad(c["A"], ((0, 1), (0, 1))),
+        Bhat=jnp.pad(c["B"], ((0, 1), (0, 0))),
+        Qhat=jnp.block([[c["Q"], q[:, None]], [q[None, :], rho[None, None]]]),
+        Shat=jnp.concatenate([c["S"], c["r"][None, :]], axis=0),
     )
 
 
@@ -217,7 +204,7 @@ class CoefficientSource(eqx.Module):
 
 def coefficient_source(stage: Stage) -> CoefficientSource:
     """A [`CoefficientSource`][] for `stage`."""
-    constant = not any(is_function(getattr(stage, k)) for k in (*_NAMES, *_OPTIONAL))
+    constant = not any(is_function(getattr(stage, k)) for k in COEFFICIENTS)
     return CoefficientSource(stage, coefficients(stage, stage.t1) if constant else None)
 
 

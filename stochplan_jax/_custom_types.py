@@ -20,6 +20,31 @@ Coefficient: TypeAlias = Float[Array, "..."] | Callable[[Scalar], Float[Array, "
 # What a coefficient may be given as: anything array-like, or a function of time.
 CoefficientLike: TypeAlias = ArrayLike | Callable[[Scalar], Any]
 
+# The registry of a stage's coefficients, each a constant array or a function of time,
+# in the order of `Stage`'s keywords and of the fields of `_augmented.Coefficients`:
+# `Stage`, `RouteStage`, the problem files and every check iterate over these names.
+DYNAMICS = ("A", "B", "G", "H", "G0")
+COSTS = ("Q", "S", "R", "q", "r", "rho")
+COEFFICIENTS = DYNAMICS + COSTS
+NOISE = ("G", "H", "G0")  # their last axis is the noise dimension d
+OPTIONAL = ("H", "G0")  # None when the stage has no such noise
+
+
+def coefficient_shapes(n: int, m: int, d) -> dict[str, tuple]:
+    """Each coefficient's shape on a stage, in the registry's order (`COEFFICIENTS`).
+
+    **Arguments:**
+
+    - `n`, `m`, `d`: the state, control and noise dimensions (`d` may be None: any).
+
+    **Returns:**
+
+    The shapes by name.
+    """
+    shapes = {"A": (n, n), "B": (n, m), "G": (n, n, d), "H": (m, n, d), "G0": (n, d)}
+    shapes |= {"Q": (n, n), "S": (n, m), "R": (m, m), "q": (n,), "r": (m,), "rho": ()}
+    return shapes
+
 
 def is_function(x: Any) -> bool:
     """True for a time-dependent coefficient (a callable that is not an array)."""

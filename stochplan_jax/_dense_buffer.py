@@ -4,7 +4,7 @@ diffrax keeps a dense solution in a buffer of `max_steps` steps per solve (it mu
 know the length before the solve runs). At the default `max_steps=4096` that buffer
 dominates a plan: 200 stages of n = 4 held 4.1 GiB of it (and the process peaked at
 13 GiB), and filling and carrying it made a dense solve 3-5x slower than
-`dense=False` (benchmarks/README.md, "Memory"). A stage of the robot takes 24 to 36
+`dense=False` (benchmarks/README.md, "Memory"). A stage of the robot takes a few dozen
 steps. So an eager [`stochplan_jax.solve`][] first sweeps with a short buffer; a stage
 that fills it is reported (nothing is raised), and the solve runs again with a buffer
 [`GROWTH`][] times longer, up to `max_steps`. The steps, and so every value, are the

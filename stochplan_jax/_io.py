@@ -11,11 +11,13 @@ from typing import Any
 
 import numpy as np
 
+from ._checks import increasing_times
+from ._custom_types import COSTS, DYNAMICS, NOISE
 from ._problem import NOISE_DIMENSIONS_DIFFER, Constraint, Penalty, Problem, Stage
 
 _TOP_KEYS = {"name", "x0", "t0", "dynamics", "cost", "stages", "state_names", "control_names"}
-_DYNAMICS_KEYS = {"A", "B", "G", "H", "G0"}
-_COST_KEYS = {"Q", "S", "R", "q", "r", "rho"}
+_DYNAMICS_KEYS = set(DYNAMICS)
+_COST_KEYS = set(COSTS)
 _STAGE_KEYS = {"t", "constraint", "penalty", "dynamics", "cost"}
 _CONSTRAINT_KEYS = {"C", "alpha"}
 _PENALTY_KEYS = {"weight", "C", "beta"}
@@ -333,9 +335,16 @@ def labelled_problem_from_dict(data: dict, default_name: str = "problem") -> tup
     errors.raise_if_any()
     problem = errors.attempt(rethrow, "problem", Problem, x0, t0, tuple(built))
     errors.raise_if_any()
+    labels = file_labels(data, problem.n, problem.stages[0].m, errors)
+    errors.raise_if_any()
+    return name, problem, labels
+
+
+def file_labels(data: Any, n: int, m: int, errors: FileErrors) -> dict:
+    """The file's optional `state_names` and `control_names`, each checked to be a list
+    of `n` (`m`) strings; None where not given or in error (recorded in `errors`)."""
     labels = {}
-    sizes = {"state_names": problem.n, "control_names": problem.stages[0].m}
-    for key, size in sizes.items():
+    for key, size in {"state_names": n, "control_names": m}.items():
         names = data.get(key) if isinstance(data, dict) else None
         ok = isinstance(names, list) and all(isinstance(x, str) for x in names)
         if names is not None and not (ok and len(names) == size):
@@ -343,8 +352,7 @@ def labelled_problem_from_dict(data: dict, default_name: str = "problem") -> tup
                 f"`{key}` must be a list of {size} strings (one per component); got {brief(names)}."
             )
         labels[key] = names
-    errors.raise_if_any()
-    return name, problem, labels
+    return labels
 
 
 def check_times(t0, stages: list, errors: FileErrors) -> None:
@@ -358,8 +366,9 @@ def check_times(t0, stages: list, errors: FileErrors) -> None:
         number = isinstance(t, (int, float, np.ndarray)) and not isinstance(t, bool)
         if number and np.shape(t) == () and _finite(t):  # else: reported as malformed
             known.append((key, float(t)))
-    for (before, a), (key, b) in zip(known[:-1], known[1:], strict=True):
-        if not b > a:
+    increasing = increasing_times([t for _, t in known])
+    for (before, a), (key, b), ok in zip(known[:-1], known[1:], increasing, strict=True):
+        if not ok:
             errors.add(
                 f"problem: Stage times must be strictly increasing: `{key}` = {b} must be "
                 f"> `{before}` = {a}."
@@ -402,7 +411,7 @@ def stage_error(e: ValueError, fields: dict, path: str) -> str:
     message = file_names(str(e))
     if message.startswith(NOISE_DIMENSIONS_DIFFER):
         # two fields, each maybe from another part of the file: name each by its key
-        for key in ("G", "H", "G0"):
+        for key in NOISE:
             if key in fields:
                 message = message.replace(f"`{key}` ", f"`{fields[key][1]}` ")
         return f"{path}: {message}"

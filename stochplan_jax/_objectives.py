@@ -5,13 +5,11 @@ problem's leaves, so `jax.grad` of `lambda p: f(sp.moments(sp.solve(p)), ...)` t
 Waypoint indices `k` count the times $t_0, \\ldots, t_N$ (`k = 0` is the start).
 """
 
-import equinox as eqx
 import jax.numpy as jnp
-import numpy as np
 from jax.scipy.special import ndtr
 from jaxtyping import Array, Float
 
-from ._checks import as_index
+from ._checks import checked_index, checked_value
 from ._custom_types import ArrayLike, Scalar, is_concrete, real_array
 from ._moments import Moments
 
@@ -27,16 +25,7 @@ def _moments(mom) -> Moments:
 def _waypoint(mom: Moments, k):
     """`k` as a waypoint index in `0..N`: a Python or numpy integer now, a traced integer
     at run time (`eqx.error_if`: an index out of range would be clamped, silently)."""
-    count = mom.mean.shape[0]
-    if is_concrete(k):
-        index = as_index(k)
-        if index is not None and 0 <= index < count:
-            return index
-    if not is_concrete(k) and jnp.issubdtype(k.dtype, jnp.integer) and k.shape == ():
-        return eqx.error_if(
-            k, (k < 0) | (k >= count), f"`k` must be a waypoint index in 0..{count - 1}."
-        )
-    raise ValueError(f"`k` must be a waypoint index in 0..{count - 1}; got {k!r}.")
+    return checked_index(k, mom.mean.shape[0], "k", "a waypoint index")
 
 
 def _vector(x, size: int, name: str) -> Float[Array, " size"]:
@@ -57,14 +46,12 @@ def _scalar(x, name: str, positive: bool = False) -> Scalar:
     x = real_array(x, name)
     if x.shape != ():
         raise ValueError(f"`{name}` must be a scalar; got shape {x.shape}.")
-    if is_concrete(x):
-        v = float(x)
-        if not np.isfinite(v) or (positive and v <= 0):
-            kind = "a positive, finite number" if positive else "finite"
-            raise ValueError(f"`{name}` must be {kind}; got {v}.")
-        return x
-    bad = ~jnp.isfinite(x) | (x <= 0) if positive else ~jnp.isfinite(x)
-    return eqx.error_if(x, bad, f"`{name}` must be {'positive and ' if positive else ''}finite.")
+    if positive:
+        kind = "a positive, finite number" if is_concrete(x) else "positive and finite"
+        return checked_value(
+            x, lambda xp, v: ~xp.isfinite(v) | (v <= 0), f"`{name}` must be {kind}", float
+        )
+    return checked_value(x, lambda xp, v: ~xp.isfinite(v), f"`{name}` must be finite", float)
 
 
 def output_mean_and_variance(mom: Moments, k: int, c: ArrayLike) -> tuple[Scalar, Scalar]:

@@ -1,11 +1,10 @@
 """The diffrax options of every ODE solve: the sweep, the moments and the route sweeps."""
 
-import numbers
-
 import diffrax as dfx
 import equinox as eqx
 import numpy as np
 
+from ._checks import checked_count, flag, is_count, shown
 from ._custom_types import is_concrete
 
 
@@ -71,21 +70,16 @@ class ODEOptions(eqx.Module):
             if not isinstance(value, kind):
                 raise ValueError(
                     f"`{name}` must be a diffrax {kind.__name__.removeprefix('Abstract')}, "
-                    f"e.g. {example}; got {_shown(value)}."
+                    f"e.g. {example}; got {shown(value)}."
                 )
         for name in ("max_steps", "dense_steps"):
-            value = fields[name]
-            if value is not None and not _is_positive_int(value):
-                raise ValueError(
-                    f"`{name}` must be a positive integer or None; got {_shown(value)}."
-                )
+            checked_count(fields[name], name, none=True, show=shown)
         for name in ("dense", "throw"):
-            if type(fields[name]) is not bool:
-                raise ValueError(f"`{name}` must be True or False; got {_shown(fields[name])}.")
+            flag(fields[name], name, show=shown)
         if fields["dt0"] is not None and not _is_step(fields["dt0"]):
             raise ValueError(
                 "`dt0` must be None or a nonzero finite real number (the first step's "
-                f"magnitude, in t); got {_shown(fields['dt0'])}."
+                f"magnitude, in t); got {shown(fields['dt0'])}."
             )
 
 
@@ -98,21 +92,6 @@ _KINDS = (
     ),
     ("adjoint", dfx.AbstractAdjoint, "`diffrax.RecursiveCheckpointAdjoint()`"),
 )
-
-
-def _shown(value) -> str:
-    """A received value as an error message shows it: short, with its type."""
-    text = repr(value)
-    text = text if len(text) <= 60 else text[:57] + "..."
-    return f"{text} ({type(value).__name__})"
-
-
-def _is_positive_int(value) -> bool:
-    return (
-        isinstance(value, numbers.Integral)
-        and not isinstance(value, bool | np.bool_)
-        and value >= 1
-    )
 
 
 def _is_step(value) -> bool:
@@ -168,7 +147,7 @@ def step_checkpointed(
     if (
         type(adjoint) is not dfx.RecursiveCheckpointAdjoint
         or adjoint.checkpoints is not None
-        or not _is_positive_int(max_steps)  # None, or refused by `ODEOptions`
+        or not is_count(max_steps)  # None, or refused by `ODEOptions`
     ):
         return adjoint
     # a checkpoint holds the state and the solver's last derivative (FSAL), the times,

@@ -14,11 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._checks import concrete_numpy
-from ._custom_types import is_concrete, is_function
-
-# the coefficients of a stage that may be functions of time
-_COEFFICIENTS = ("A", "B", "G", "H", "G0", "Q", "S", "R", "q", "r", "rho")
-
+from ._custom_types import COEFFICIENTS, is_concrete, is_function
 
 _ARRAYS = (jax.Array, np.ndarray, jax.ShapeDtypeStruct)
 
@@ -105,7 +101,7 @@ def check_functions_return(stages, dtype, name: str = "stages") -> None:
     """
     for k, stage in enumerate(stages):
         t = jax.ShapeDtypeStruct((), dtype)
-        for field in _COEFFICIENTS:
+        for field in COEFFICIENTS:
             coefficient = getattr(stage, field)
             if coefficient is None or not is_function(coefficient):
                 continue

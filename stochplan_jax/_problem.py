@@ -25,14 +25,19 @@ from ._checks import (
     check_shape,
     check_symmetric,
     concrete_numpy,
+    increasing_times,
 )
 from ._custom_types import (
+    COEFFICIENTS,
+    COSTS,
+    NOISE,
     ArrayLike,
     Coefficient,
     CoefficientLike,
     Scalar,
     as_coefficient,
     as_float_array,
+    coefficient_shapes,
     evaluate,
     is_function,
     shape_of,
@@ -135,7 +140,10 @@ class Stage(eqx.Module):
     - `G0`: additive noise, `(n, d)`. None: none.
     - `Q`, `S`, `R`, `q`, `r`, `rho`: running cost, shapes `(n, n)`, `(n, m)`,
       `(m, m)`, `(n,)`, `(m,)`, `()`. Defaults: `R = I`, the rest zero, in the dtype
-      of the arrays given.
+      of the arrays given. `R = I` with control-dependent noise `H` too: a control that
+      costs only through its noise needs `R = 0` (or any symmetric `R`) given.
+      Functions of time among `Q`, `S`, `R` are checked for condition (2.3) at `t1`
+      here and along the stage by the sweep (`RESULTS.cost_not_convex`).
     - `constraint`: a [`stochplan_jax.Constraint`][] at `t1`, or None.
     - `penalty`: a [`stochplan_jax.Penalty`][] at `t1`, or None.
     """
@@ -200,44 +208,34 @@ class Stage(eqx.Module):
         d = _noise_dimension(self.t1, n, m, given["G"], self.H, self.G0)
         # built in numpy and put on the device (jnp.zeros, or jnp.asarray of a numpy
         # array, would compile a small program for every new shape)
-        defaults = {
-            name: jax.device_put(value)
-            for name, value in {
-                "G": np.zeros((n, n, d), dtype),
-                "Q": np.zeros((n, n), dtype),
-                "S": np.zeros((n, m), dtype),
-                "R": np.eye(m, dtype=dtype),
-                "q": np.zeros((n,), dtype),
-                "r": np.zeros((m,), dtype),
-                "rho": np.zeros((), dtype),
-            }.items()
-        }
+        shapes = coefficient_shapes(n, m, d)
         for name, value in given.items():
-            setattr(self, name, defaults[name] if value is None else value)
+            if value is None:  # R = I, the rest zero
+                value = np.eye(m, dtype=dtype) if name == "R" else np.zeros(shapes[name], dtype)
+                value = jax.device_put(value)
+            setattr(self, name, value)
         g_shape = shape_of(self.G, self.t1, "G")
         if len(g_shape) != 3 or g_shape[:2] != (n, n) or g_shape[2] == 0:
             raise ValueError(
                 f"`G` must have shape (n, n, d) = ({n}, {n}, d) to match `A` {a_shape} "
                 f"(G[i] is the n x d matrix multiplying x_i); got {g_shape}."
             )
-        noise_shapes = {"G": (n, n, d), "H": (m, n, d), "G0": (n, d)}
-        for name, shape in noise_shapes.items():
+        for name in NOISE:
             if getattr(self, name) is not None:
                 check_shape(
                     shape_of(getattr(self, name), self.t1, name),
-                    shape,
+                    shapes[name],
                     name,
                     f"to match `A` {a_shape}, `B` {b_shape} and the noise dimension d = {d}",
                 )
-        expected = {"Q": (n, n), "S": (n, m), "R": (m, m), "q": (n,), "r": (m,), "rho": ()}
-        for name, shape in expected.items():
+        for name in COSTS:
             check_shape(
                 shape_of(getattr(self, name), self.t1, name),
-                shape,
+                shapes[name],
                 name,
                 f"to match `A` {a_shape} and `B` {b_shape}",
             )
-        for name in ("A", "B", "G", "H", "G0", *expected):
+        for name in COEFFICIENTS:
             check_finite(getattr(self, name), name)
         timed = [k for k in ("Q", "S", "R") if is_function(getattr(self, k))]
         if self.H is not None:
@@ -308,7 +306,7 @@ def _noise_dimension(t1, n: int, m: int, G, H, G0) -> int:
     expected = {"G": f"(n, n, d) = ({n}, {n}, d)", "H": f"(m, n, d) = ({m}, {n}, d)"}
     expected["G0"] = f"(n, d) = ({n}, d)"
     ds = {}
-    for name, value, rank in (("G", G, 3), ("H", H, 3), ("G0", G0, 2)):
+    for name, value, rank in zip(NOISE, (G, H, G0), (3, 3, 2), strict=True):
         if value is None:
             continue
         shape = shape_of(as_coefficient(value, name), t1, name)
@@ -498,7 +496,7 @@ def _check_problem_shapes(problem: Problem, name: str) -> None:
         m = stage.m if B is None else B[1]
         b_ref = f"`{where}.B` ({n}, {m})"
         ds = {}
-        for field, rank in (("G", 3), ("H", 3), ("G0", 2)):
+        for field, rank in zip(NOISE, (3, 3, 2), strict=True):
             shape = _shape(getattr(stage, field))
             if shape is not None and len(shape) == rank:
                 ds[f"{where}.{field}"] = shape
@@ -506,18 +504,12 @@ def _check_problem_shapes(problem: Problem, name: str) -> None:
             raise ValueError(noise_dimension_message(ds))
         d = next(iter(ds.values()), (None,))[-1]
         noise = "the noise dimension d" if d is None else f"the noise dimension d = {d}"
-        expected = {
-            "G": ((n, n, d), f"to match {ref} and {noise}"),
-            "H": ((m, n, d), f"to match {b_ref} and {noise}"),
-            "G0": ((n, d), f"to match {ref} and {noise}"),
-            "Q": ((n, n), f"to match {ref}"),
-            "S": ((n, m), f"to match {b_ref}"),
-            "R": ((m, m), f"to match {b_ref}"),
-            "q": ((n,), f"to match {ref}"),
-            "r": ((m,), f"to match {b_ref}"),
-            "rho": ((), "(a scalar)"),
-        }
-        for field, (shape, why) in expected.items():
+        for field, shape in coefficient_shapes(n, m, d).items():
+            if field in ("A", "B"):  # checked above
+                continue
+            why = f"to match {b_ref if field in _HAS_M else ref}"
+            why = f"{why} and {noise}" if field in NOISE else why
+            why = why if shape else "(a scalar)"
             _expect(getattr(stage, field), shape, f"{where}.{field}", why)
         for part in ("constraint", "penalty"):
             _check_output_shapes(getattr(stage, part), n, f"{where}.{part}", ref)
@@ -527,6 +519,10 @@ def _check_problem_shapes(problem: Problem, name: str) -> None:
                 f"own), but `{where}.constraint` is None: give `Penalty(weight, C, beta)` "
                 "or keep the constraint."
             )
+
+
+# the coefficients whose shape follows `B`'s control dimension m (the rest follow `A`)
+_HAS_M = ("B", "H", "S", "R", "r")
 
 
 def _check_output_shapes(obj, n: int, where: str, ref: str) -> None:
@@ -605,8 +601,8 @@ def _check_times(t0, t1s) -> None:
     values = [concrete_numpy(t) for t in (t0, *t1s)]
     if any(v is None for v in values):
         return
-    for k in range(1, len(values)):
-        if not values[k] > values[k - 1]:
+    for k, increasing in enumerate(increasing_times(values), start=1):
+        if not increasing:
             before = "t0" if k == 1 else f"stages[{k - 2}].t1"
             raise ValueError(
                 f"Stage times must be strictly increasing: `stages[{k - 1}].t1` = "

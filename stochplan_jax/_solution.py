@@ -7,11 +7,11 @@ import diffrax as dfx
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._augmented import coefficients, hat
-from ._checks import as_index, concrete_numpy
+from ._checks import as_index, checked_value
+from ._checks import checked_time as checked_time_in
 from ._custom_types import ArrayLike, Scalar, is_concrete, real_array
 from ._problem import Problem
 
@@ -37,6 +37,12 @@ class RESULTS(dfx.RESULTS):
         "Lambda_jl = tr(H_j^T P(t) H_l), lost positive definiteness on a stage: the "
         "problem has no regular solution there (an indefinite or singular R that the "
         "control-dependent noise H does not make positive)."
+    )
+    cost_not_convex = (
+        "The running cost breaks condition (2.3) inside a stage: R(t) is not positive "
+        "definite, or [[Q, S], [S^T, R]](t) not positive semidefinite, at a time before "
+        "the stage's end (where the constructor checked it). Q, S or R depend on time "
+        "and lose convexity there; keep R(t) positive definite on the whole stage."
     )
     non_finite = (
         "A value, gain, multiplier or moment came out infinite or NaN although the "
@@ -133,7 +139,8 @@ class StageSolution(eqx.Module):
     - `Phat0`: $\\hat P_k(t_k)$, shape `(n+1, n+1)`.
     - `Nhat0`: $\\hat N_k(t_k)$, `(n+1, p)`, or None without a constraint.
     - `W0`: $W_k(t_k)$, `(p, p)`, or None.
-    - `W_scale`: $V_k(t_k) = \\int |N_{:,i}|^2 \\mathrm{tr}(B R^{-1} B^T) dt$, `(p,)`: an
+    - `W_scale`: $V_k(t_k) = \\int |N_{:,i}|^2 \\mathrm{tr}(B M^{-1} B^T) dt$, with
+      $M = R + \\Lambda(P)$, `(p,)`: an
       upper bound of $W_{ii}$ reached when $N_{:,i}$ lies in the range of $B$; the
       Gramian is singular when $D W D$, $D = \\mathrm{diag}(V)^{-1/2}$, is. Or None.
     - `Jhat`: at a segment start, the cost-to-go matrix,
@@ -278,15 +285,7 @@ def checked_time(t: ArrayLike, t0, t1, where: str) -> Scalar:
         raise ValueError(
             f"`t` must be a scalar time; got shape {t.shape} (evaluate a grid with `jax.vmap`)."
         )
-    a, b, tv = concrete_numpy(t0), concrete_numpy(t1), concrete_numpy(t)
-    if a is not None and b is not None and tv is not None:
-        if not a <= tv <= b:
-            raise ValueError(
-                f"`t` must lie in {where}'s interval [{float(a)}, {float(b)}]; got {float(tv)}."
-            )
-        return t
-    inside = (t0 <= t) & (t <= t1)
-    return eqx.error_if(t, ~inside, f"`t` must lie in {where}'s interval [t_k, t_(k+1)].")
+    return checked_time_in(t, t0, t1, where)
 
 
 def checked_vector(x: ArrayLike, size: int, name: str, what: str) -> Float[Array, " size"]:
@@ -306,11 +305,7 @@ def checked_vector(x: ArrayLike, size: int, name: str, what: str) -> Float[Array
     x = real_array(x, name)
     if x.shape != (size,):
         raise ValueError(f"`{name}` must be {what} of shape ({size},); got {x.shape}.")
-    if is_concrete(x):
-        if not np.all(np.isfinite(np.asarray(x))):
-            raise ValueError(f"`{name}` must be finite; got {np.asarray(x)}.")
-        return x
-    return eqx.error_if(x, ~jnp.all(jnp.isfinite(x)), f"`{name}` must be finite.")
+    return checked_value(x, lambda xp, v: ~xp.isfinite(v), f"`{name}` must be finite")
 
 
 class Plan(eqx.Module):

@@ -7,6 +7,7 @@ import jax
 import numpy as np
 from jaxtyping import PyTree
 
+from ._checks import checked_count
 from ._custom_types import as_float_array
 from ._errors import raises_solve_error
 from ._jit import filter_jit
@@ -76,10 +77,7 @@ def study(
     # real numbers only, integers as floats (an integer leaf failed inside numpy, a
     # string one inside equinox, and a complex one gave a complex value)
     values = jax.tree_util.tree_map(lambda v: as_float_array(v, "values"), values)
-    if batch_size is not None and (
-        isinstance(batch_size, bool) or not (isinstance(batch_size, int) and batch_size >= 1)
-    ):
-        raise ValueError(f"`batch_size` must be a positive integer or None; got {batch_size!r}.")
+    batch_size = checked_count(batch_size, "batch_size", none=True)
     return _study(fn, problem, where, values, batch_size)
 
 

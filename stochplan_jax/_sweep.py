@@ -8,7 +8,8 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._augmented import coefficient_source, hat, hat_output
-from ._custom_types import Scalar, check_precision, is_concrete
+from ._checks import convexity_failures
+from ._custom_types import Scalar, check_precision, is_concrete, is_function
 from ._dense_buffer import buffer_report, buffer_steps, may_fill, sized_solve
 from ._errors import raises_solve_error
 from ._jit import filter_jit
@@ -102,7 +103,66 @@ def _weight_is_indefinite(s: Scalar, y: Float[Array, " size"], args: tuple, **kw
     """Whether $M(P)$ is not positive definite at normalised time `s`: the condition of
     the `diffrax.Event` that stops the sweep on the first accepted step where it holds."""
     del kwargs
-    return ~(_weight_margin(s, y, args) > _WEIGHT_RCOND)
+    return ~(_weight_margin(_event_time(s), y, args) > _WEIGHT_RCOND)
+
+
+def _event_time(s: Scalar) -> Scalar:
+    """The normalised time at which diffrax calls an event's condition with `s`: it
+    integrates a backward solve (s from 1 to 0, as every sweep runs) in the negated
+    time -s, and passes that time to the condition unchanged."""
+    return -s
+
+
+# a sweep that failed (max_steps: the gain R^{-1}(...) grows without bound as R(t)
+# approaches singularity) with R this close to singular where it stopped has lost
+# condition (2.3) there
+_COST_RCOND_AT_FAILURE = 1e-6
+
+
+def _cost_is_nonconvex(s: Scalar, y: Float[Array, " size"], args: tuple, **kwargs):
+    """Whether the running cost breaks condition (2.3) at normalised time `s`: the
+    condition of the `diffrax.Event` that stops the sweep of a stage whose `Q`, `S` or
+    `R` depend on time (see [`_cost_fails`][])."""
+    del y, kwargs
+    return _cost_fails(_event_time(s), args)
+
+
+def _cost_fails(s: Scalar, args: tuple):
+    """Whether `R(t)` is not positive definite or `[[Q, S], [S^T, R]](t)` not positive
+    semidefinite at normalised time `s` (False where they are not finite: the sweep
+    reports that as a failed solve)."""
+    Q, S, R, finite = _costs_at(s, args)
+    r_fails, cost_fails = convexity_failures(Q, S, R, jnp)
+    return finite & (r_fails | cost_fails)
+
+
+def _r_nearly_singular(s: Scalar, args: tuple):
+    """Whether `R(t)` at normalised time `s` is nearly singular against its size at the
+    stage's end: its smallest eigenvalue below `_COST_RCOND_AT_FAILURE` times the
+    largest of `R(t_(k+1))` (for one control, R's own size would make any value pass)."""
+    R, finite = _costs_at(s, args)[2:]
+    R1 = _costs_at(jnp.ones_like(s), args)[2]
+    scale = jnp.max(jnp.abs(jnp.linalg.eigvalsh(R1)))
+    return finite & ~(jnp.linalg.eigvalsh(R)[0] > _COST_RCOND_AT_FAILURE * scale)
+
+
+def _costs_at(s: Scalar, args: tuple) -> tuple:
+    """`(Q, S, R, finite)` at normalised time `s`, outside the derivative (a yes/no test:
+    eigvalsh's derivative is undefined at repeated eigenvalues), with zeros and the
+    identity in place of non-finite values."""
+    source, _, _, t_start, length = args
+    c = source(t_start + s * length)
+    Q, S, R = jax.lax.stop_gradient((c.Q, c.S, c.R))
+    finite = jnp.all(jnp.isfinite(Q)) & jnp.all(jnp.isfinite(S)) & jnp.all(jnp.isfinite(R))
+    Q, S = (jnp.where(finite, x, jnp.zeros_like(x)) for x in (Q, S))
+    return Q, S, jnp.where(finite, R, jnp.eye(R.shape[0], dtype=R.dtype)), finite
+
+
+def _cost_varies(stage: Stage) -> bool:
+    """Whether condition (2.3) is checked along the stage: without control-dependent
+    noise (with it, `M(P)` is checked instead), for `Q`, `S` or `R` functions of time
+    (constant ones were checked when the stage was built, or by `_value_checks`)."""
+    return stage.H is None and any(is_function(getattr(stage, k)) for k in ("Q", "S", "R"))
 
 
 def _gramian_is_singular(W: Float[Array, "p p"], V: Float[Array, " p"]):
@@ -147,9 +207,11 @@ def sweep_stage(
     - `check`: `(index, messages, weight_messages)`: with `options.throw`, a singular
       Gramian raises `messages[index]`, and a control weight $M(P) = R + \\Lambda(P)$
       that is not positive definite somewhere on the stage (checked only with
-      control-dependent noise `H`) raises `weight_messages[index]` (the index may be
-      traced, inside a scan). A fourth entry, `non_finite_messages`, is raised for a
-      non-finite cost-to-go, multiplier map or rate (so gain) at the stage's ends.
+      control-dependent noise `H`), or, without `H`, a running cost whose `Q`, `S` or
+      `R` depend on time and break condition (2.3) somewhere on the stage, raises
+      `weight_messages[index]` (the index may be traced, inside a scan). A fourth
+      entry, `non_finite_messages`, is raised for a non-finite cost-to-go,
+      multiplier map or rate (so gain) at the stage's ends.
     - `quiet`: a (traced) bool, true when a later stage filled a dense buffer shorter
       than `max_steps` (see `_dense_buffer.py`): this stage's values are then
       meaningless, nothing is raised, and the solve runs again.
@@ -170,10 +232,11 @@ def sweep_stage(
     # with control-dependent noise, M(P(t)) > 0 is checked on every accepted step (an
     # event: the sweep stops there) and at the stage's end; BacksolveAdjoint takes no
     # events, so there it is checked at the stage's two ends only
-    weighted = stage.H is not None
+    # likewise condition (2.3) for a running cost that depends on time
+    weighted, convex = stage.H is not None, _cost_varies(stage)
     event = None
-    if weighted and not isinstance(options.adjoint, dfx.BacksolveAdjoint):
-        event = dfx.Event(_weight_is_indefinite)
+    if (weighted or convex) and not isinstance(options.adjoint, dfx.BacksolveAdjoint):
+        event = dfx.Event(_weight_is_indefinite if weighted else _cost_is_nonconvex)
     sol = dfx.diffeqsolve(
         dfx.ODETerm(_riccati_rhs),
         options.solver,
@@ -215,9 +278,25 @@ def sweep_stage(
         if options.throw:
             Ph0 = eqx.branched_error_if(Ph0, indefinite & ~hush, check[0], check[2])
         result = RESULTS.where(indefinite, RESULTS.control_weight_indefinite, result)
+    elif convex:
+        failed = (result != RESULTS.successful) & (result != RESULTS.event_occurred)
+        indefinite = (
+            (result == RESULTS.event_occurred)
+            | _cost_fails(one, args)
+            | _cost_fails(sol.ts[-1], args)
+            | (failed & _r_nearly_singular(sol.ts[-1], args))
+        )
+        result = RESULTS.where(result == RESULTS.event_occurred, RESULTS.successful, result)
+        if options.throw:
+            Ph0 = eqx.branched_error_if(Ph0, indefinite & ~hush, check[0], check[2])
+        result = RESULTS.where(indefinite, RESULTS.cost_not_convex, result)
     blown &= ~indefinite  # raised below, with the other values that overflow
     if options.throw:
-        other = (result != RESULTS.successful) & (result != RESULTS.control_weight_indefinite)
+        other = (
+            (result != RESULTS.successful)
+            & (result != RESULTS.control_weight_indefinite)
+            & (result != RESULTS.cost_not_convex)
+        )
         Ph0 = result.error_if(Ph0, other & ~blown & ~hush)
     Jhat = Lam = None
     if segment_start:
@@ -340,7 +419,8 @@ def solve(
     waypoint's $\\hat N_j$ starts at $\\hat C_j^T$ at $t_j$ and runs back through every
     earlier stage (stage $k$'s $\\hat N$ holds the columns of the waypoints after $t_k$,
     the latest first), the joint Gramian $W$ has blocks
-    $W_{ij}' = -N_i^T \\hat B R^{-1} \\hat B^T N_j$, zero at $\\min(t_i, t_j)$, and
+    $W_{ij}' = -N_i^T \\hat B M^{-1} \\hat B^T N_j$ ($M = R + \\Lambda(P)$, just $R$
+    without `H`), zero at $\\min(t_i, t_j)$, and
     $\\lambda = W(t_0)^{-1} \\hat N(t_0)^T \\hat x_0$. On stage $k$ the policy uses the
     first $p_k$ entries of $\\lambda$ (the waypoints still ahead). For two or more
     constrained waypoints its value is lower than the stagewise one (which it
@@ -588,7 +668,7 @@ def _sweep_stagewise(problem, options, prestacked=None) -> list[StageSolution | 
     stages = problem.stages
     starts = _stage_starts(problem)
     solutions: list[StageSolution | Stacked] = []  # filled from the last stage backward
-    weight = tuple(_weight_message(k) for k in range(len(stages)))
+    weight = tuple(_control_message(stages[k], k) for k in range(len(stages)))
     quiet = jnp.asarray(False)
     for r, run in enumerate(_runs(stages)):
         constrained = stages[run[0]].constraint is not None
@@ -645,7 +725,7 @@ def _sweep_precommitted(problem, options) -> list[StageSolution]:
     # stage by stage (no scan): the width of N grows at every constrained waypoint
     for k in reversed(range(len(stages))):
         y1 = _terminal_precommitted(stages[k], carry, n, dtype)
-        check = (0, (message,), (_weight_message(k),), (_non_finite_message(k),))
+        check = (0, (message,), (_control_message(stages[k], k),), (_non_finite_message(k),))
         sol = sweep_stage(stages[k], starts[k], y1, k == 0, options, check, quiet)
         solutions.append(sol)
         quiet = _still_quiet(quiet, sol, options)
@@ -690,6 +770,26 @@ def _non_finite_message(k: int) -> str:
         "overflows (above about 1e154), or `R` so small that its inverse does. Scale the "
         "problem: choose units that bring the state, the control and the targets near "
         "1. Pass `throw=False` to get `plan.result` instead of this error."
+    )
+
+
+def _control_message(stage: Stage, k: int) -> str:
+    """The error for a stage's control that loses its cost: [`_weight_message`][] with
+    control-dependent noise, else [`_convexity_message`][] (checked only for a running
+    cost that depends on time)."""
+    return _weight_message(k) if stage.H is not None else _convexity_message(k)
+
+
+def _convexity_message(k: int) -> str:
+    """The error for a running cost that breaks condition (2.3) inside a stage."""
+    return (
+        f"stages[{k}]: the running cost breaks condition (2.3) on this stage: `R(t)` "
+        "is not positive definite, or `[[Q, S], [S^T, R]](t)` not positive "
+        "semidefinite, at a time before the stage's end `t1` (where the stage was "
+        "checked when it was built): `Q`, `S` or `R` depend on time and lose "
+        "convexity there. Keep `R(t)` positive definite on the whole stage (e.g. "
+        "`R(t) = L(t) L(t)^T + eps I`). Pass `throw=False` to get `plan.result` "
+        "instead of this error."
     )
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float, PyTree
 
-from ._checks import is_nonnegative_real
+from ._checks import checked_count, is_nonnegative_real
 from ._custom_types import Scalar
 from ._errors import raises_solve_error
 from ._jit import filter_jit
@@ -110,8 +110,7 @@ def tune(
             "`optimizer` must be an optax GradientTransformation (e.g. `optax.adam(1e-2)`); "
             f"got {type(optimizer).__name__}."
         )
-    if isinstance(steps, bool) or not (isinstance(steps, (int, np.integer)) and steps >= 0):
-        raise ValueError(f"`steps` must be an integer >= 0; got {steps!r}.")
+    steps = checked_count(steps, "steps", minimum=0)
     if gtol is not None and not is_nonnegative_real(gtol):
         raise ValueError(f"`gtol` must be None or a finite number >= 0; got {gtol!r}.")
     start = where(problem)

@@ -19,8 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool
 
-from ._checks import CONTROL_SCALING
-from ._custom_types import is_function
+from ._checks import CONTROL_SCALING, convexity_failures, increasing_times
+from ._custom_types import COEFFICIENTS, is_function
 from ._problem import Problem
 
 
@@ -63,17 +63,16 @@ def violations(
 
     add(~_finite(problem.x0), "`x0` must be finite.")
     add(~_finite(problem.t0), "`t0` must be finite.")
-    previous, before = xp.asarray(problem.t0), "t0"
+    increasing = increasing_times([problem.t0, *(s.t1 for s in problem.stages)], xp)
     for k, stage in enumerate(problem.stages):
         where = f"stages[{k}]"
-        t1 = xp.asarray(stage.t1)
-        add(~_finite(t1), f"`{where}.t1` must be finite.")
+        add(~_finite(stage.t1), f"`{where}.t1` must be finite.")
+        before = "t0" if k == 0 else f"stages[{k - 1}].t1"
         add(
-            ~(t1 > previous),
+            ~increasing[k],
             f"Stage times must be strictly increasing: `{where}.t1` must be > `{before}`.",
         )
-        previous, before = t1, f"{where}.t1"
-        for name in ("A", "B", "G", "H", "G0", "Q", "S", "R", "q", "r", "rho"):
+        for name in COEFFICIENTS:
             value = getattr(stage, name)
             if value is not None and not is_function(value):
                 add(~_finite(value), f"`{where}.{name}` must be finite.")
@@ -100,15 +99,10 @@ def violations(
             "carry (beyond its normal numbers; the sweep forms the inverse of `R`): "
             f"rescale the control, {CONTROL_SCALING}, so that `R` comes near 1.",
         )
-        eig = xp.linalg.eigvalsh(0.5 * (R + R.T))
+        r_fails, cost_fails = convexity_failures(Q, S, R, xp)
+        add(r_fails, f"`{where}.R` must be positive definite (every control must cost).")
         add(
-            ~(eig[0] > 1e-12 * xp.abs(eig[-1])),  # relative: any scale of u is one problem
-            f"`{where}.R` must be positive definite (every control must cost).",
-        )
-        big = xp.block([[Q, S], [S.T, R]])
-        eig = xp.linalg.eigvalsh(0.5 * (big + big.T))
-        add(
-            eig[0] < -1e-10 * xp.abs(eig[-1]),
+            cost_fails,
             f"`{where}`: `[[Q, S], [S^T, R]]` must be positive semidefinite (condition (2.3)).",
         )
     return xp.stack(failed), tuple(messages)

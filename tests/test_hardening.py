@@ -219,7 +219,7 @@ def test_cli_names_the_file_it_cannot_read(capsys, tmp_path, monkeypatch):
         "deep.toml": r"deep.toml` nests lists or tables too deeply",
         "huge.json": r"`x0` must be finite; got a number too large for a float",
         "huge_t.json": r"`stages\[0\].t` must be finite; got a number too large",
-        "digits.json": r"digits.json` is not valid JSON: Exceeds the limit",
+        "digits.json": r"digits.json`, line 1, column \d+ .*: an integer of 5,000 digits",
     }
 
     for name, data in files.items():

@@ -11,6 +11,7 @@ from .._io import (
     check_times,
     file_array,
     file_header,
+    file_labels,
     read_data_file,
     rethrow,
     stage_arrays,
@@ -22,13 +23,15 @@ from ._search import Beam
 _ROUTE_STAGE_KEYS = {"t", "C", "candidates", "successors", "penalty", "dynamics", "cost"}
 
 
-def read_route_file(path: str | os.PathLike):
+def load_route(path: str | os.PathLike) -> RouteProblem:
     """Read a route file (`.json`, or `.toml` with the same structure).
 
-    Like a problem file, but each stage has `"t"`, `"C"`, `"candidates"` (a list of
-    targets), optional `"successors"` (per candidate, indices into the next stage's
-    candidates), optional `"penalty": {"weight": w}` and optional `"dynamics"` / `"cost"`
-    overrides.
+    Like a problem file (see [`stochplan_jax.load_problem`][]), but each stage has
+    `"t"`, `"C"`, `"candidates"` (a list of targets), optional `"successors"` (per
+    candidate, indices into the next stage's candidates), optional
+    `"penalty": {"weight": w}` and optional `"dynamics"` / `"cost"` overrides. The
+    checks and their errors are a problem file's: every error at once, each with its
+    key path.
 
     **Arguments:**
 
@@ -36,20 +39,33 @@ def read_route_file(path: str | os.PathLike):
 
     **Returns:**
 
-    `(name, route)` with `route` a [`stochplan_jax.RouteProblem`][].
+    The [`stochplan_jax.RouteProblem`][]; its name, if any, is not part of it (see
+    [`stochplan_jax.read_route_file`][]).
     """
+    return read_route_file(path)[1]
+
+
+def read_route_file(path: str | os.PathLike) -> tuple[str, RouteProblem]:
+    """Like `load_route`, returning `(name, route)`."""
     data = read_data_file(path, "Route")
     return route_from_dict(data, default_name=Path(path).stem)
 
 
-def route_from_dict(data: dict, default_name: str = "route"):
-    """Build `(name, route)` from the parsed contents of a route file."""
+def route_from_dict(data: dict, default_name: str = "route") -> tuple[str, RouteProblem]:
+    """Build `(name, route)` from the parsed contents of a route file.
+
+    Every error of the file is reported at once, each with its key path
+    (`stages[1].t`), in the order of the file, as for a problem file.
+    """
     errors = FileErrors("Route")
     name, x0, t0, base, stages = file_header(data, default_name, errors)
     built = [_route_stage_from_dict(s, base, f"stages[{k}]", errors) for k, s in enumerate(stages)]
     check_times(t0, stages, errors)
     errors.raise_if_any()
     route = errors.attempt(rethrow, "route", RouteProblem, x0, t0, tuple(built))
+    errors.raise_if_any()
+    # the labels a problem file may carry are checked alike (the route keeps none)
+    file_labels(data, route.n, route.stages[0].template.m, errors)
     errors.raise_if_any()
     return name, route
 
@@ -130,10 +146,10 @@ def route_result_dict(name: str, result, mc=None, route=None) -> dict:
         out["reselection"] = {
             "paths": mc.n_paths,
             "dt": mc.dt,
-            "open_loop_value": mc.open_loop_value,
-            "open_loop_mc": [mc.open_loop_mean, mc.open_loop_stderr],
-            "feedback_mc": [mc.feedback_mean, mc.feedback_stderr],
-            "difference": [mc.difference_mean, mc.difference_stderr],
-            "switched": mc.switched,
+            "open_loop_value": float(mc.open_loop_value),
+            "open_loop_mc": [float(mc.open_loop_mean), float(mc.open_loop_stderr)],
+            "feedback_mc": [float(mc.feedback_mean), float(mc.feedback_stderr)],
+            "difference": [float(mc.difference_mean), float(mc.difference_stderr)],
+            "switched": float(mc.switched),
         }
     return out

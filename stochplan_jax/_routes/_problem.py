@@ -14,7 +14,14 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._checks import as_index
-from .._custom_types import ArrayLike, CoefficientLike, Scalar, as_float_array, is_concrete
+from .._custom_types import (
+    COEFFICIENTS,
+    ArrayLike,
+    CoefficientLike,
+    Scalar,
+    as_float_array,
+    is_concrete,
+)
 from .._precision import common_dtype, promoted
 from .._problem import Constraint, Penalty, Problem, Stage, checked_stages
 
@@ -51,8 +58,9 @@ class RouteStage(eqx.Module):
     **Arguments:**
 
     - `t1`: the stage's end time $t_{k+1}$ (the waypoint's time).
-    - `A`, `B`, `G`, `H`, `G0`, `Q`, `S`, `R`, `q`, `r`, `rho`: as for
-      [`stochplan_jax.Stage`][].
+    - `A`, `B`, and the keywords `G`, `H`, `G0`, `Q`, `S`, `R`, `q`, `r`, `rho`: as
+      for [`stochplan_jax.Stage`][], which takes them as they are given (the affine
+      drift `c` too).
     - `C`: the constrained output at the waypoint, `(p, n)`, of full row rank.
     - `candidates`: the candidate targets $\\alpha_{k,j}$, a list of `J` vectors of
       length `p` (or a `(J, p)` array).
@@ -75,40 +83,25 @@ class RouteStage(eqx.Module):
         *,
         C: ArrayLike,
         candidates,
-        G: CoefficientLike | None = None,
-        H: CoefficientLike | None = None,
-        G0: CoefficientLike | None = None,
-        Q: CoefficientLike | None = None,
-        S: CoefficientLike | None = None,
-        R: CoefficientLike | None = None,
-        q: CoefficientLike | None = None,
-        r: CoefficientLike | None = None,
-        rho: CoefficientLike | None = None,
         successors=None,
         weight: ArrayLike | None = None,
+        **coefficients: CoefficientLike | None,
     ):
+        # the coefficients are `Stage`'s keywords, passed on as they are
+        unknown = [k for k in coefficients if k not in COEFFICIENTS]
+        if unknown:
+            raise ValueError(
+                f"`{unknown[0]}` is not an argument of RouteStage: it takes `C`, "
+                "`candidates`, `successors`, `weight` and the coefficients of a Stage "
+                f"({', '.join(f'`{k}`' for k in COEFFICIENTS[2:])}) as keywords."
+            )
         C = as_float_array(C, "C")
         if C.ndim != 2 or C.shape[0] == 0:
             raise ValueError(f"`C` must be a (p, n) matrix with p >= 1; got shape {C.shape}.")
         alphas = _candidate_array(candidates, C.shape[0])
         constraint = Constraint(C, alphas[0])
         penalty = None if weight is None else Penalty(weight)
-        self.template = Stage(
-            t1,
-            A,
-            B,
-            G=G,
-            H=H,
-            G0=G0,
-            Q=Q,
-            S=S,
-            R=R,
-            q=q,
-            r=r,
-            rho=rho,
-            constraint=constraint,
-            penalty=penalty,
-        )
+        self.template = Stage(t1, A, B, **coefficients, constraint=constraint, penalty=penalty)
         self.candidates = jnp.asarray(alphas)
         self.successors = None if successors is None else _successor_lists(successors, len(alphas))
 
