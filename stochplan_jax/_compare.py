@@ -12,7 +12,7 @@ ROWS = ("stagewise", "precommitted", "replanning")
 
 
 def compare_policies(
-    problem: Problem, *, replanning: Replanning = Replanning(cutoff=1e-2)
+    problem: Problem, *, replanning: Replanning = Replanning()
 ) -> list[dict]:
     """Solve `problem` both ways and evaluate the three policies by exact moments.
 
@@ -28,7 +28,7 @@ def compare_policies(
 
     - `problem`: the [`stochplan_jax.Problem`][].
     - `replanning`: the [`stochplan_jax.Replanning`][] policy to evaluate, with its
-      cutoff $\\delta$ (default $10^{-2}$).
+      cutoff $\\delta$ (default `Replanning()`'s, $10^{-2}$).
 
     **Returns:**
 

@@ -26,7 +26,7 @@ from ._custom_types import ArrayLike, Scalar, as_float_array, is_concrete
 from ._errors import raises_solve_error
 from ._jit import filter_jit
 from ._ode_options import ODEOptions, step_checkpointed
-from ._policies import AbstractPolicy, Optimal, Replanning, check_policy
+from ._policies import AbstractPolicy, Optimal, check_policy
 from ._precision import check_tolerances
 from ._problem import constraint_rows
 from ._runs import SHORT_RUN, Stacked, stack_before_the_program, unstack
@@ -253,9 +253,9 @@ def moments(
 
 def _moment_runs(plan: Plan, policy: AbstractPolicy) -> list[list[int]]:
     """The stages one scan propagates, forward in time, the first run first; stage by
-    stage for a precommitted plan or the re-planning policy."""
+    stage for a precommitted plan or a policy that holds no multiplier (re-planning)."""
     stages = plan.problem.stages
-    if plan.formulation == "precommitted" or isinstance(policy, Replanning):
+    if plan.formulation == "precommitted" or not policy.holds_multiplier:
         return [[k] for k in range(len(stages))]
     return [run[::-1] for run in reversed(_runs(stages))]
 
@@ -383,17 +383,20 @@ def _stage_moments(carry, args, ts, options: ODEOptions, policy: AbstractPolicy)
     S, M, ts_mean, ts_cov, result = carry
     stage, sol, ta, tb, is_first = args
     n, dtype = S.shape[0] - 1, S.dtype
-    replanning = isinstance(policy, Replanning)
+    # a policy of the current state alone (re-planning) holds no multiplier, and may
+    # stop short of a constrained waypoint, where its gain is unbounded
+    cutoff = None if policy.holds_multiplier else policy.waypoint_cutoff()
+    cut = cutoff is not None and stage.constraint is not None
     loop_fn, zero = policy.loop, jnp.zeros((), dtype)
     # the stage's end in s, or 0 after a failure (a failed plan let through by
     # throw=False, or an earlier stage): no number of steps makes NaN finite, and one
     # element's max_steps would hold up a whole jax.vmap batch
     one = jnp.where(result == RESULTS.successful, 1.0, zero)
     end = one
-    if replanning:  # z = xhat: no held multiplier
+    if not policy.holds_multiplier:  # z = xhat: no held multiplier
         M = S
-        if stage.constraint is not None:  # W -> 0 at the waypoint: stop short of it
-            end = one * (1 - policy.checked_cutoff())
+        if cut:  # W -> 0 at the waypoint: stop short of it
+            end = one * (1 - cutoff)
     elif sol.segment_start:  # the multiplier is reset from X(t_k)
         T = _reset_map(sol.multiplier_map, n, dtype)
         M = T @ S @ T.T
@@ -440,7 +443,7 @@ def _stage_moments(carry, args, ts, options: ODEOptions, policy: AbstractPolicy)
     Ms = ys[0]
     M = Ms[-1]
     running, energy = ys[1][-1], ys[2][-1]
-    if replanning and stage.constraint is not None:
+    if cut:
         # the last delta L: hold the multiplier re-solved at the cutoff (the optimal
         # policy from there on), so E{C X(t_{k+1}) | X(cutoff)} = alpha exactly
         _, Nh_c, W_c, _ = sol._dense_at(end * length)  # unchecked: no run-time check

@@ -56,8 +56,8 @@ STRICT = os.environ.get("STOCHPLAN_STRICT", "") == "1"
 # library's own ValueError), the diffrax engine (diffrax's dense interpolation
 # multiplies a float time by the solution's integer direction, strongly typed once the
 # tables have been to the host and back), `tune` (optax adds a Python float to an int32
-# step count) and the test-file engine of `test_a_third_engine_from_the_base_class_alone`
-# (which broadcasts by rank, as a user's engine may).
+# step count) and the test-file engine `PathByPath` of `tests/test_contracts.py` (which
+# broadcasts by rank, as a user's engine may).
 UNCHECKED: tuple[str, ...] = ()
 
 

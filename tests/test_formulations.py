@@ -209,7 +209,7 @@ def test_policy_arguments_are_checked(robot):
     plan = sp.solve(robot)
     with pytest.raises(
         ValueError,
-        match=r"`policy` must be `stochplan_jax.Optimal\(\)` or `stochplan_jax.Replanning\(cutoff\)`; got 'x'",
+        match=r"`policy` must be a policy \(a `stochplan_jax.AbstractPolicy`, such as `stochplan_jax.Optimal\(\)` or `stochplan_jax.Replanning\(cutoff\)`\); got 'x'",
     ):
         sp.moments(plan, policy="x")
     with pytest.raises(ValueError, match=r"needs a stagewise plan, got a precommitted one"):

@@ -9,28 +9,29 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import identical_stages, random_problem
+from test_contracts import PathByPath
 
 import stochplan_jax as sp
 
 
-def _within(mc_value, exact, stderr, k=4.0, floor=1e-12):
+def _within(mc_value, exact, stderr, n_se=4.0, floor=1e-12):
     mc_value, exact, stderr = (np.asarray(a, float) for a in (mc_value, exact, stderr))
     z = np.abs(mc_value - exact) / np.maximum(stderr, floor)
-    assert np.all((z <= k) | (np.abs(mc_value - exact) <= floor)), z
+    assert np.all((z <= n_se) | (np.abs(mc_value - exact) <= floor)), z
 
 
-def _agrees_with_moments(mc, plan, mom, k=4.0):
-    _within(mc.cost_mean, plan.value, mc.cost_stderr, k)
-    _within(mc.mean, mom.mean, mc.mean_stderr, k)
+def _agrees_with_moments(mc, plan, mom, n_se=4.0):
+    _within(mc.cost_mean, plan.value, mc.cost_stderr, n_se)
+    _within(mc.mean, mom.mean, mc.mean_stderr, n_se)
     var = np.diagonal(np.asarray(mc.cov), axis1=1, axis2=2)
-    _within(var, np.diagonal(np.asarray(mom.cov), axis1=1, axis2=2), mc.var_stderr, k)
-    for k_, (om, ov) in enumerate(zip(mc.output_mean, mc.output_cov, strict=True)):
+    _within(var, np.diagonal(np.asarray(mom.cov), axis1=1, axis2=2), mc.var_stderr, n_se)
+    for stage, (om, ov) in enumerate(zip(mc.output_mean, mc.output_cov, strict=True)):
         if om is None:
-            assert mom.residuals[k_] is None
+            assert mom.residuals[stage] is None
             continue
-        C = plan.problem.stages[k_].constraint.C
-        _within(om, C @ mom.mean[k_ + 1], mc.output_mean_stderr[k_], k)
-        _within(np.diag(ov), np.diag(mom.output_variance[k_]), mc.output_var_stderr[k_], k)
+        C = plan.problem.stages[stage].constraint.C
+        _within(om, C @ mom.mean[stage + 1], mc.output_mean_stderr[stage], n_se)
+        _within(np.diag(ov), np.diag(mom.output_variance[stage]), mc.output_var_stderr[stage], n_se)
 
 
 def test_robot_agrees_with_exact_moments(robot_plan):
@@ -364,52 +365,6 @@ def test_diffrax_euler_matches_the_fast_engine_noise_free(formulation):
     np.testing.assert_allclose(a.cost_mean, b.cost_mean + correction, rtol=1e-12)
 
 
-class _PathByPath(sp.AbstractEngine):
-    """A third engine, written from the base class and the table's documented fields only.
-
-    Each path is a separate Euler-Maruyama recursion (vmapped), paths first, with its own
-    normals (`normal(fold_in(key, step), (block, d))`, unlike `EulerMaruyama`'s) and the
-    left-point rule for the running cost.
-    """
-
-    supports_replanning = False
-    supports_branches = False
-    blocks_per_device = 2
-
-    def simulate(self, *, x0, t0, tables, keys, block, antithetic, functionals, save):
-        assert not antithetic and not functionals and not save
-        n_paths = keys.shape[0] * block
-        x = jnp.broadcast_to(x0, (n_paths, x0.shape[0]))
-        cost = jnp.zeros(n_paths, x0.dtype)
-        waypoints, lam, step = [x.T], None, 0
-        ones = jnp.ones((n_paths, 1), x0.dtype)
-        for tb in tables:
-            if tb.segment_start:
-                lam = None if tb.multiplier_map is None else jnp.concatenate([x, ones], 1) @ tb.multiplier_map.T
-            elif lam is not None:
-                lam = lam[:, : tb.F.shape[-1] - x0.shape[0] - 1]
-            def one_step(carry, table_step, tb=tb, lam=lam):
-                x, cost, step = carry
-                F, cost_matrix = table_step
-                z = jnp.concatenate([x] + ([] if lam is None or lam.shape[1] == 0 else [lam]) + [ones], 1)
-                cost = cost + tb.h * jnp.einsum("pa,ab,pb->p", z, cost_matrix, z)
-                dx = tb.h * z @ F.T
-                dZ = jax.vmap(lambda k, d=tb.G.shape[-1]: jax.random.normal(jax.random.fold_in(k, step), (block, d)))(keys)
-                dx = dx + jnp.sqrt(tb.h) * jnp.einsum("pi,iac,pc->pa", x, tb.G, dZ.reshape(n_paths, -1))
-                return (x + dx, cost, step + 1), None
-
-            # one traced step per stage (a Python loop over the steps would be unrolled)
-            (x, cost, step), _ = jax.lax.scan(one_step, (x, cost, jnp.asarray(step)), (tb.F, tb.cost))
-            if tb.penalty is not None:
-                res = x @ tb.penalty.C.T - tb.penalty.beta
-                cost = cost + tb.penalty.weight * jnp.sum(res * res, axis=1)
-            waypoints.append(x.T)
-        return sp.SimulatedPaths(waypoints=tuple(waypoints), cost=cost, values=())
-
-    def bytes_per_path(self, *, n, nz, d, n_waypoints, steps):
-        return 8 * (4 * nz + n * n_waypoints + d)
-
-
 def test_a_third_engine_from_the_base_class_alone():
     # noise free: the same Euler steps and the same (left-point) cost rule as diffrax's Euler
     A, B = [[0.0, 1.0], [0.0, 0.0]], [[0.0], [1.0]]
@@ -419,30 +374,30 @@ def test_a_third_engine_from_the_base_class_alone():
     )
     plan = sp.solve(sp.Problem(jnp.array([0.0, 0.0]), 0.0, stages))
     kw = dict(n_paths=8, dt=0.1, devices=jax.devices()[:1])
-    mine = sp.monte_carlo(plan, jax.random.key(0), engine=_PathByPath(), **kw)
+    mine = sp.monte_carlo(plan, jax.random.key(0), engine=PathByPath(), **kw)
     ref = sp.monte_carlo(plan, jax.random.key(0), engine=sp.DiffraxEngine(), **kw)
     np.testing.assert_allclose(mine.mean, ref.mean, rtol=1e-12, atol=1e-13)
     np.testing.assert_allclose(mine.cost_mean, ref.cost_mean, rtol=1e-12)
     # with noise (its own normals): the distribution of the fast engine's paths
     robot = sp.solve(sp.examples.robot())
     kw = dict(n_paths=2048, dt=0.2, devices=jax.devices()[:1])
-    mine = sp.monte_carlo(robot, jax.random.key(1), engine=_PathByPath(), **kw)
+    mine = sp.monte_carlo(robot, jax.random.key(1), engine=PathByPath(), **kw)
     fast = sp.monte_carlo(robot, jax.random.key(2), **kw)
-    assert mine.engine == "_PathByPath" and mine.chunks == 1
+    assert mine.engine == "PathByPath" and mine.chunks == 1
     se = np.hypot(mine.mean_stderr, fast.mean_stderr)
     assert np.all(np.abs(mine.mean - fast.mean) <= 4 * se + 1e-12)
     # the traits are enforced: this engine cannot run the re-planning policy
-    with pytest.raises(ValueError, match="runs on the `EulerMaruyama` engine, or another engine that supports it.*got _PathByPath"):
-        sp.monte_carlo(robot, jax.random.key(0), engine=_PathByPath(), policy=sp.Replanning(), **kw)
+    with pytest.raises(ValueError, match="runs on the `EulerMaruyama` engine, or another engine that supports it.*got PathByPath"):
+        sp.monte_carlo(robot, jax.random.key(0), engine=PathByPath(), policy=sp.Replanning(), **kw)
 
 
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        (dict(n_paths=0), "`n_paths` must be a positive integer"),
-        (dict(n_paths=-5), "`n_paths` must be a positive integer"),
-        (dict(n_paths=2.5), "`n_paths` must be a positive integer"),
-        (dict(n_paths=float("nan")), "`n_paths` must be a positive integer"),
+        (dict(n_paths=0), r"`n_paths` must be an integer from 1 to 2\*\*62"),
+        (dict(n_paths=-5), r"`n_paths` must be an integer from 1 to 2\*\*62"),
+        (dict(n_paths=2.5), r"`n_paths` must be an integer from 1 to 2\*\*62"),
+        (dict(n_paths=float("nan")), r"`n_paths` must be an integer from 1 to 2\*\*62"),
         (dict(dt=0.0), "`dt` must be a positive"),
         (dict(dt=-1e-3), "`dt` must be a positive"),
         (dict(dt=float("inf")), "`dt` must be a positive"),
@@ -454,7 +409,7 @@ def test_a_third_engine_from_the_base_class_alone():
         (dict(save_paths=2000), "`save_paths` must be an integer from 0 to 100; got 2000"),
         (dict(save_paths=2.7), "`save_paths` must be an integer from 0 to 100; got 2.7"),
         (dict(save_paths=True), "`save_paths` must be an integer .*got True"),
-        (dict(n_paths=1e20), r"`n_paths` must be at most 2\*\*62; got 1e\+20"),
+        (dict(n_paths=1e20), r"`n_paths` must be an integer from 1 to 2\*\*62; got 1e\+20"),
         (dict(antithetic="no"), "`antithetic` must be True or False; got 'no'"),
         (dict(restart=3), "`restart` must be True or False; got 3"),
         (dict(progress="no"), "`progress` must be True or False; got 'no'"),
@@ -871,7 +826,7 @@ def test_a_run_of_tables_whose_stages_differ_in_their_functions_of_time():
 
 
 def _round_down_125(x):
-    """The largest 1, 2 or 5 x 10^k not above x (written here apart from the library's)."""
+    """The largest 1, 2 or 5 x 10^e not above x (written here apart from the library's)."""
     return max(c * 10.0**e for e in range(-12, 3) for c in (1, 2, 5) if c * 10.0**e <= x * (1 + 1e-9))
 
 
@@ -1008,62 +963,6 @@ def test_diffrax_engine_does_not_depend_on_the_time_origin():
         assert float(run.cost_mean) == pytest.approx(float(first.cost_mean), rel=1e-12)
         np.testing.assert_allclose(run.mean, first.mean, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(run.cov, first.cov, rtol=1e-12, atol=1e-12)
-
-
-def _every_term_problem():
-    """n = 2, with every term of the problem class: a time-varying `G` (a function of
-    time), control noise `H`, additive noise `G0`, cross terms `S`, `q`, `r`, `rho`; the
-    first stage with m = 1 control and d = 1 noise, the second (a function-free one)
-    with m = 2 and d = 2; a constraint on each."""
-    rng = np.random.default_rng(21)
-
-    def stage(t1, m, d, alpha):
-        G_a, G_b = 0.3 * rng.standard_normal((2, 2, 2, d))
-        Lf = 0.4 * rng.standard_normal((2 + m, 2 + m))
-        big = Lf @ Lf.T
-        return dict(
-            t1=t1, A=0.4 * rng.standard_normal((2, 2)),
-            B=rng.standard_normal((2, m)) + 0.3 * np.eye(2, m), G_a=G_a, G_b=G_b, H=0.3 * rng.standard_normal((m, 2, d)),
-            G0=0.3 * rng.standard_normal((2, d)), Q=big[:2, :2], S=big[:2, 2:],
-            R=big[2:, 2:] + np.eye(m), q=0.2 * rng.standard_normal(2),
-            r=0.2 * rng.standard_normal(m), rho=0.1,
-            constraint=sp.Constraint(rng.standard_normal((1, 2)), [alpha]),
-        )
-
-    first, second = stage(0.6, 1, 1, 0.5), stage(1.2, 2, 2, -0.3)
-    G_a, G_b = first.pop("G_a"), first.pop("G_b")
-    first["G"] = lambda t: jnp.asarray(G_a) + t * jnp.asarray(G_b)  # varies in time
-    second["G"] = second.pop("G_a")
-    del second["G_b"]
-    stages = tuple(sp.Stage(**s) for s in (first, second))
-    return sp.Problem([1.0, -0.5], 0.0, stages)
-
-
-@pytest.mark.extended  # a class-wide study that compiles programs of its own
-@pytest.mark.parametrize("engine", [sp.EulerMaruyama(), sp.DiffraxEngine()], ids=lambda e: e.name)
-def test_every_engine_holds_the_whole_problem_class(engine):
-    """Each shipped engine against the exact moments on a problem with every term, whose
-    stages differ in their noise dimension d and their number of controls m, with saved
-    paths: within 4 standard errors (`check_monte_carlo`; at dt = 0.02 and 2048 paths the
-    largest |z| is 1.6 (Euler-Maruyama) and 2.6 (diffrax), at dt = 0.01 1.0 and 2.5: the
-    step bias is below the standard errors). The diffrax engine crashed on the d that
-    differs (its one Brownian motion had the first stage's d), and a saved run on the m
-    that differs (the stages' controls were concatenated as they were)."""
-    plan = sp.solve(_every_term_problem())
-    mom = sp.moments(plan)
-    mc = sp.monte_carlo(
-        plan, jax.random.key(3), n_paths=2048, dt=0.02, engine=engine, save_paths=3,
-        devices=jax.devices()[:1],
-    )
-    check = sp.check_monte_carlo(mc, mom, warn=False)
-    assert not check.flagged, check.message
-    assert mc.steps == (30, 30)
-    # u: (K, T, widest m); the first stage has no second control (NaN), the second has both
-    assert mc.paths.x.shape == (3, 61, 2) and mc.paths.u.shape == (3, 60, 2)
-    u = np.asarray(mc.paths.u)
-    assert np.isnan(u[:, :30, 1]).all() and np.isfinite(u[:, :30, 0]).all()
-    assert np.isfinite(u[:, 30:]).all()
-    assert np.isfinite(np.asarray(mc.paths.x)).all()
 
 
 def test_saved_paths_are_made_before_the_run(robot_plan, monkeypatch):

@@ -337,7 +337,7 @@ def test_route_with_control_noise_is_the_library_monte_carlo():
     result = sp.search_route(route)
     brute = sp.search_route(route, method=sp.Brute())
     assert float(result.value) == pytest.approx(float(brute.value), rel=1e-9)
-    mc = sp.reselect_route(route, result, jax.random.key(0), 1000, dt=0.02, save_paths=3)
+    mc = sp.reselect_route(route, result, jax.random.key(0), n_paths=1000, dt=0.02, save_paths=3)
     plan = sp.solve(sp.sequence_problem(route, result.route))
     assert float(plan.value) == pytest.approx(float(result.value), rel=1e-9)
     lib = sp.monte_carlo(

@@ -165,14 +165,24 @@ def test_prune_removes_only_dominated_convex_combinations():
     assert len(prune(np.stack([ends[0], ends[0] * (1 + 1e-14), ends[1]]), eye)) == 2
 
 
-def test_feedback_reselection_is_no_worse_than_the_open_loop_route():
+def test_feedback_reselection_is_no_worse_than_the_open_loop_route(tmp_path):
     route = examples.robot_route()
     result = sp.search_route(route)
     brute = sp.search_route(route, method=sp.Brute())
     assert result.value == pytest.approx(brute.value, rel=1e-10)
-    with pytest.raises(ValueError, match=r"`EulerMaruyama\(normals=...\)` must be one of"):
-        sp.reselect_route(route, result, jax.random.key(0), 2000, normals="float16")
-    mc = sp.reselect_route(route, result, jax.random.key(0), 2000, dt=0.02, save_paths=5)
+    # the engine is an argument, held to its trait; the normals are its field alone
+    with pytest.raises(ValueError, match=r"`engine` must follow branched tables .*got DiffraxEngine"):
+        sp.reselect_route(route, result, jax.random.key(0), n_paths=2000, engine=sp.DiffraxEngine())
+    with pytest.raises(TypeError, match="normals"):
+        sp.reselect_route(route, result, jax.random.key(0), n_paths=2000, normals="float64")
+    # `n_paths` keyword-only, checked by `monte_carlo`'s checker (an integral float too)
+    with pytest.raises(TypeError, match="positional"):
+        sp.reselect_route(route, result, jax.random.key(0), 2000)
+    for bad in (1, 2.5, True):
+        with pytest.raises(ValueError, match=rf"`n_paths` must be an integer from 2 to 2\*\*62; got {bad!r}\."):
+            sp.reselect_route(route, result, jax.random.key(0), n_paths=bad)
+    mc = sp.reselect_route(route, result, jax.random.key(0), n_paths=2000.0, dt=0.02, save_paths=5)
+    assert mc.n_paths == 2000 and type(mc.n_paths) is int
     assert mc.open_loop_value == pytest.approx(result.value)
     # re-selection is no worse: paired with the open-loop route (same normals, same
     # bias), and against the exact open-loop cost within Monte Carlo error
@@ -186,6 +196,13 @@ def test_feedback_reselection_is_no_worse_than_the_open_loop_route():
 
     fig = plot.route_figure(route, result, mc, walls=examples.robot_route_gates())
     assert len(fig.axes) == 2 and fig.axes[0].get_xlabel().startswith("state component 0")
+    # the command line runs the same re-selection and writes it to its JSON
+    out = tmp_path / "route.json"
+    argv = ["route", str(ROOT / "examples" / "robot_route.json"), "--paths", "2000", "--dt", "0.02"]
+    assert cli.main([*argv, "--seed", "0", "--out", str(out)]) == 0
+    written = json.loads(out.read_text())["reselection"]
+    assert written["paths"] == 2000 and written["open_loop_value"] == pytest.approx(float(result.value))
+    assert written["feedback_mc"] == pytest.approx([float(mc.feedback_mean), float(mc.feedback_stderr)], rel=1e-12)
 
 
 @pytest.mark.extended
@@ -197,19 +214,19 @@ def test_open_loop_route_simulation_is_the_library_monte_carlo(monkeypatch):
     chunks of 2 blocks, the 3 blocks of 2500 paths take two chunks of one width: one
     chunk program, whose last chunk's fourth block counts zero.
     """
-    from stochplan_jax._routes import _feedback
+    from stochplan_jax._monte_carlo import _scalars
 
     monkeypatch.setattr(sp.EulerMaruyama, "blocks_per_device", 2)
-    widths, original = [], _feedback._chunk
+    widths, original = [], _scalars._chunk
 
-    def chunk(pair, key, block_ids, *rest):  # a new function: traced afresh here
+    def chunk(data, key, block_ids, *rest):  # a new function: traced afresh here
         widths.append(block_ids.shape[0])
-        return original(pair, key, block_ids, *rest)
+        return original(data, key, block_ids, *rest)
 
-    monkeypatch.setattr(_feedback, "_chunk", chunk)
+    monkeypatch.setattr(_scalars, "_chunk", chunk)
     route = examples.robot_route()
     result = sp.search_route(route)
-    mc = sp.reselect_route(route, result, jax.random.key(0), 2500, dt=0.02, save_paths=5)
+    mc = sp.reselect_route(route, result, jax.random.key(0), n_paths=2500, dt=0.02, save_paths=5)
     assert widths == [2]  # traced once: both chunks have the same shape
     plan = sp.solve(sp.sequence_problem(route, result.route))
     lib = sp.monte_carlo(plan, jax.random.key(0), n_paths=2500, dt=0.02, save_paths=5)

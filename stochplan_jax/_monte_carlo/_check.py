@@ -17,6 +17,7 @@ import numpy as np
 
 from .._custom_types import is_concrete
 from .._moments import Moments
+from ._checks import check_n_paths
 from ._results import MonteCarlo
 
 # |z| beyond which an estimate and its exact value are said to disagree: the house's
@@ -101,7 +102,7 @@ def _diag(x):
 
 
 def round_down_125(x: float) -> float:
-    """The largest $\\{1, 2, 5\\} \\times 10^k$ not above `x > 0`."""
+    """The largest $\\{1, 2, 5\\} \\times 10^e$ not above `x > 0`."""
     power = 10.0 ** math.floor(math.log10(x))
     # a tolerance: 2e-4 / 1e-4 must read as 2, not 1.9999999999999998
     mantissa = max(c for c in (1.0, 2.0, 5.0) if c <= x / power * (1 + 1e-12))
@@ -144,6 +145,7 @@ def verdict(
 
     The [`Verdict`][].
     """
+    n_paths = check_n_paths(n_paths)
     defined = [(q, float(z), abs(float(r))) for q, z, r in scores if math.isfinite(z)]
     if not defined:
         message = (
@@ -177,7 +179,7 @@ def verdict(
             f" (largest: {name}, z = {z:+.1f}) is the O(dt) weak bias of the time step "
             f"({step:.3g}, {engine}), about proportional to the step and not reduced by "
             f"more paths. Try dt = {suggested:g} (the step / that |z|, rounded down to 1, 2 "
-            f"or 5 x 10^k: {step / suggested:.3g}x the steps), which should bring it to about "
+            f"or 5 x 10^e: {step / suggested:.3g}x the steps), which should bring it to about "
             f"one standard error at {n_paths} paths (more paths need a smaller step still); "
             "if it does not, look elsewhere."
         )

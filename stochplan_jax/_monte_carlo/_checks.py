@@ -9,35 +9,34 @@ import numpy as np
 from jaxtyping import PRNGKeyArray
 
 from .._checks import as_index
-from .._policies import AbstractPolicy, Replanning, check_policy
+from .._policies import AbstractPolicy, check_policy
 from ._engine.base import AbstractEngine
 from ._functionals import AbstractPathFunctional
 
 
-def positive_int(value, name: str) -> int:
-    """`value` as a positive `int` (an integral float is accepted), else an error naming `name`."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer, float, np.floating)):
-        raise ValueError(f"`{name}` must be a positive integer; got {value!r}.")
-    if not math.isfinite(value) or value <= 0 or int(value) != value:
-        raise ValueError(f"`{name}` must be a positive integer; got {value!r}.")
+def check_n_paths(value, least: int = 1) -> int:
+    """`n_paths` as an `int` from `least` to 2**62 (the path counter is an int64): the
+    one check of every entry point's `n_paths`.
+
+    An `int`, a numpy integer or an integral float is accepted (not a bool). One path
+    is accepted where `least` is 1: its standard errors are NaN, which the CLI and the
+    JSON results report as null with the reason.
+
+    **Arguments:**
+
+    - `value`: the `n_paths` argument received.
+    - `least`: the fewest paths the entry point can use (`reselect_route` compares two
+      policies' standard errors: 2).
+
+    **Returns:**
+
+    The number of paths, an `int`.
+    """
+    ok = not isinstance(value, bool) and isinstance(value, (int, np.integer, float, np.floating))
+    ok = ok and math.isfinite(value) and int(value) == value and least <= value <= 2**62
+    if not ok:
+        raise ValueError(f"`n_paths` must be an integer from {least} to 2**62; got {value!r}.")
     return int(value)
-
-
-def check_n_paths(value) -> int:
-    """`n_paths` as a positive `int`, at most 2**62 (the path counter is an int64). One
-    path is accepted: its standard errors are NaN, which the CLI and the JSON results
-    report as null with the reason."""
-    n = positive_int(value, "n_paths")
-    if n > 2**62:
-        raise ValueError(f"`n_paths` must be at most 2**62; got {value!r}.")
-    return n
-
-
-def check_flag(value, name: str) -> bool:
-    """`value` as a `bool`, if it is one (numpy's included), else an error naming `name`."""
-    if not isinstance(value, bool | np.bool_):
-        raise ValueError(f"`{name}` must be True or False; got {value!r}.")
-    return bool(value)
 
 
 def check_save_paths(value, most: int) -> int:
@@ -140,11 +139,20 @@ def check_engine(engine) -> AbstractEngine:
 
 
 def check_run_policy(policy: AbstractPolicy, plan, engine: AbstractEngine) -> None:
-    """Check `policy` against the plan and the engine."""
+    """Check `policy` against the plan and the engine.
+
+    **Arguments:**
+
+    - `policy`: the `policy` argument of `monte_carlo`.
+    - `plan`: the plan it is to run on.
+    - `engine`: the engine that is to simulate it: a policy whose gain is unbounded at
+      a constrained waypoint (`bounded_gain` False, as `Replanning()`) needs one with
+      `supports_replanning`.
+    """
     check_policy(policy, plan)
-    if isinstance(policy, Replanning) and not engine.supports_replanning:
+    if not policy.bounded_gain and not engine.supports_replanning:
         raise ValueError(
-            "`policy=Replanning()` runs on the `EulerMaruyama` engine, or another engine "
-            "that supports it (its gain, evaluated at each step's left end, stays finite); "
-            f"got {engine.name}."
+            f"`policy={type(policy).__name__}()` runs on the `EulerMaruyama` engine, or "
+            "another engine that supports it (its gain, evaluated at each step's left end, "
+            f"stays finite); got {engine.name}."
         )

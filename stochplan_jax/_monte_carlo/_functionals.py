@@ -19,11 +19,20 @@ from .._custom_types import Scalar
 class AbstractPathFunctional(eqx.Module):
     """A quantity of one path, accumulated step by step.
 
-    Subclasses define `init`, `step` and `value`; each acts on a single path.
+    Subclasses hold `fn` and define `init`, `step` and `value`; each acts on a single
+    path.
+
+    **Fields:**
+
+    - `fn`: the function of one path's values that the functional reduces (its
+      arguments are the subclass's to state, as `RunningMaximum`'s `fn(t, x)`); it is
+      checked to be callable when the functional is built.
     """
 
+    fn: eqx.AbstractVar[Callable]
+
     def __check_init__(self):
-        fn = getattr(self, "fn", callable)  # the library's functionals wrap a user's `fn`
+        fn = self.fn
         if not callable(fn):
             raise ValueError(
                 f"`{type(self).__name__}(fn)` needs a function of one path's values "

@@ -10,7 +10,7 @@ import os
 import equinox as eqx
 import jax
 
-from ._checks import positive_int
+from .._checks import checked_count
 from ._engine.base import AbstractEngine
 
 BLOCK = 1024  # paths per key; fixed, since it defines which path gets which noise
@@ -49,7 +49,7 @@ def layout(n_paths: int, chunk, n_devices: int, antithetic: bool, engine: Abstra
             per_device *= 32
         chunk_blocks = per_device * n_devices
     else:
-        chunk_blocks = -(-positive_int(chunk, "chunk") // BLOCK)
+        chunk_blocks = -(-checked_count(chunk, "chunk") // BLOCK)
     chunk_blocks = -(-min(chunk_blocks, n_blocks) // n_devices) * n_devices
     return Layout(
         n_paths=n_paths,

@@ -19,15 +19,16 @@ from ._tables import StageTable
 class SavedPaths(eqx.Module):
     """A few full paths on the simulation grid (for plotting).
 
-    **Fields:** `t` `(T+1,)`, `x` `(K, T+1, n)`, `u` `(K, T, m)` (the control applied on
-    each step), for the first `K` paths of the run. Where the stages have different
-    numbers of controls, `m` is the largest, and a stage with $m_k < m$ controls has
-    NaN in `u[:, j, m_k:]` on its steps `j` (no control there, rather than a zero one).
+    **Fields:** `t` `(T+1,)`, `x` `(saved, T+1, n)`, `u` `(saved, T, m)` (the control
+    applied on each step), for the first `saved` = `save_paths` paths of the run.
+    Where the stages have different numbers of controls, `m` is the largest, and a
+    stage with $m_k < m$ controls has NaN in `u[:, j, m_k:]` on its steps `j` (no
+    control there, rather than a zero one).
     """
 
     t: Float[Array, " T1"]
-    x: Float[Array, "K T1 n"]
-    u: Float[Array, "K T m"]
+    x: Float[Array, "saved T1 n"]
+    u: Float[Array, "saved T m"]
 
 
 class MonteCarlo(eqx.Module):

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import PRNGKeyArray
 
+from .._checks import flag
 from .._custom_types import is_concrete
 from .._errors import raises_solve_error
 from .._output import check_writable
@@ -26,7 +27,6 @@ from ._checks import (
     check_devices,
     check_dt,
     check_engine,
-    check_flag,
     check_functionals,
     check_key,
     check_n_paths,
@@ -101,16 +101,19 @@ def monte_carlo(
       after the first chunk).
     - `progress`: show a progress bar over chunks (tqdm).
 
-    - `policy`: [`stochplan_jax.Optimal`][]`()` (the plan's policy) or
+    - `policy`: [`stochplan_jax.Optimal`][]`()` (the plan's policy),
       [`stochplan_jax.Replanning`][]`()` (stagewise plans, an engine that supports it
-      such as `EulerMaruyama`; its `cutoff` is not used here): the multiplier re-solved
-      from the path's current state at the left end of every step, the paper's
-      "equivalent feedback form". It is not optimal under noise; its gain grows like
-      $1/(t_{k+1} - t)$ and is evaluated at most one step before each waypoint, so the
-      last step before a constrained waypoint nearly pins the output there. Its
-      expected cost depends on `dt` through that last step (and diverges like
-      $\\log(1/dt)$ where noise acts on a pinned output at its waypoint): report it
-      with its `dt`.
+      such as `EulerMaruyama`), or any [`stochplan_jax.AbstractPolicy`][].
+      `Replanning` is the multiplier re-solved from the path's current state at the
+      left end of every step, the paper's "equivalent feedback form"; its `cutoff` is
+      not used here (see `AbstractPolicy.waypoint_cutoff`: the grid reads the gain at
+      each step's left end, where it is finite, and `dt` takes the cutoff's part). It
+      is not optimal under noise; its gain grows like $1/(t_{k+1} - t)$ and is
+      evaluated at most one step before each waypoint, so the last step before a
+      constrained waypoint nearly pins the output there. Its expected cost depends on
+      `dt` through that last step (and diverges like $\\log(1/dt)$ where noise acts
+      on a pinned output at its waypoint): report it with its `dt`.
+
     **Returns:**
 
     A [`stochplan_jax.MonteCarlo`][].
@@ -118,9 +121,9 @@ def monte_carlo(
     # -- arguments, checked before any work
     plan = check_plan(plan, "it has no policy")
     check_dense(plan)
-    antithetic = check_flag(antithetic, "antithetic")
-    restart = check_flag(restart, "restart")
-    progress = check_flag(progress, "progress")
+    antithetic = flag(antithetic, "antithetic")
+    restart = flag(restart, "restart")
+    progress = flag(progress, "progress")
     n_paths = check_n_paths(n_paths)
     dt = check_dt(dt)
     engine = check_engine(engine)
@@ -257,7 +260,7 @@ def check_run(
 
     `(steps, layout)`: the steps per stage and the run's [`Layout`][].
     """
-    antithetic = check_flag(antithetic, "antithetic")
+    antithetic = flag(antithetic, "antithetic")
     n_paths = check_n_paths(n_paths)
     dt = check_dt(dt)
     engine = check_engine(engine)
@@ -290,12 +293,13 @@ def _devices(devices, traced: bool, checkpoint) -> list:
     return devices
 
 
-def _saved_paths(inputs: RunInputs, spec: ChunkSpec, key, K: int) -> SavedPaths:
-    """The first `K` paths of block 0, at every step (the same paths as in the run)."""
+def _saved_paths(inputs: RunInputs, spec: ChunkSpec, key, count: int) -> SavedPaths:
+    """The first `count` paths of block 0, at every step (the same paths as in the run)."""
     x, u = jitted(saved_run, jax.local_devices()[:1], static_argnums=(1,))(inputs, spec, key)
     tables = inputs.tables
     t = jnp.concatenate([tables[0].ts[:1]] + [tb.ts + tb.h for tb in tables])
-    return SavedPaths(t=t, x=jnp.moveaxis(x[..., :K], -1, 0), u=jnp.moveaxis(u[..., :K], -1, 0))
+    x, u = (jnp.moveaxis(a[..., :count], -1, 0) for a in (x, u))
+    return SavedPaths(t=t, x=x, u=u)
 
 
 def _progress(progress: bool, lay, start: int):

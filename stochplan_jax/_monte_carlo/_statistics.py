@@ -19,7 +19,7 @@ HostArray = Array | np.ndarray
 
 
 class Sums(eqx.Module):
-    """Sums over units of a shifted quantity $d$ of size `k`.
+    """Sums over units of a shifted quantity $d$ of size `size`.
 
     With $\\bar a_u$ the unit's average of $d$ and $\\bar b_u$ its average of $d^2$:
     `units` $= \\sum_u 1$, `s1` $= \\sum_u \\bar a_u$, `s2` $= \\sum_u
@@ -29,14 +29,14 @@ class Sums(eqx.Module):
     """
 
     units: Float[HostArray, ""]
-    s1: Float[HostArray, " k"]
-    s2: Float[HostArray, "k k"]
-    s11: Float[HostArray, "k k"]
-    s22: Float[HostArray, " k"]
-    s12: Float[HostArray, " k"]
+    s1: Float[HostArray, " size"]
+    s2: Float[HostArray, "size size"]
+    s11: Float[HostArray, "size size"]
+    s22: Float[HostArray, " size"]
+    s12: Float[HostArray, " size"]
 
 
-def unit_sums(d: Float[Array, "k q U"], mask: Bool[Array, " U"] | Float[Array, " U"]) -> Sums:
+def unit_sums(d: Float[Array, "size q U"], mask: Bool[Array, " U"] | Float[Array, " U"]) -> Sums:
     """The [`Sums`][] of `d`, grouped as `q` paths per unit, over the units with mask 1.
 
     **Arguments:**
@@ -61,13 +61,13 @@ def unit_sums(d: Float[Array, "k q U"], mask: Bool[Array, " U"] | Float[Array, "
     )
 
 
-def zero_sums(k: int, dtype, xp=np) -> Sums:
-    """Empty [`Sums`][] for a quantity of size `k`, as `xp` arrays.
+def zero_sums(size: int, dtype, xp=np) -> Sums:
+    """Empty [`Sums`][] for a quantity of size `size`, as `xp` arrays.
 
     The host adds each chunk's sums to them in numpy (the default: no small program is
     compiled per leaf's shape); a run being differentiated passes `xp=jax.numpy`.
     """
-    z1, z2 = xp.zeros((k,), dtype), xp.zeros((k, k), dtype)
+    z1, z2 = xp.zeros((size,), dtype), xp.zeros((size, size), dtype)
     return Sums(xp.zeros((), dtype), z1, z2, z2, z1, z1)
 
 
@@ -76,18 +76,18 @@ class Estimate(eqx.Module):
 
     **Fields:**
 
-    - `mean`, `mean_stderr`: the sample mean and its standard error, `(k,)`.
-    - `cov`: the sample covariance, `(k, k)` (divisor: paths minus one).
+    - `mean`, `mean_stderr`: the sample mean and its standard error, `(size,)`.
+    - `cov`: the sample covariance, `(size, size)` (divisor: paths minus one).
     - `var_stderr`: the standard error of the diagonal of `cov`, by the delta method.
     """
 
-    mean: Float[HostArray, " k"]
-    mean_stderr: Float[HostArray, " k"]
-    cov: Float[HostArray, "k k"]
-    var_stderr: Float[HostArray, " k"]
+    mean: Float[HostArray, " size"]
+    mean_stderr: Float[HostArray, " size"]
+    cov: Float[HostArray, "size size"]
+    var_stderr: Float[HostArray, " size"]
 
 
-def estimate(s: Sums, q: int, shift: Float[HostArray, " k"], xp=np) -> Estimate:
+def estimate(s: Sums, q: int, shift: Float[HostArray, " size"], xp=np) -> Estimate:
     """The [`Estimate`][] of sums `s` of a quantity shifted by `shift`.
 
     **Arguments:**

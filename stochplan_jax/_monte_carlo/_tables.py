@@ -20,10 +20,10 @@ from jaxtyping import Array, Float, Int
 
 from .._augmented import Coefficients, CoefficientSource, coefficient_source
 from .._checks import concrete_numpy
-from .._closed_loop import ClosedLoop, optimal_loop
+from .._closed_loop import ClosedLoop
 from .._custom_types import Scalar, is_function
 from .._jit import filter_jit
-from .._policies import AbstractPolicy, Optimal, Replanning
+from .._policies import AbstractPolicy, Optimal
 from .._runs import scan_trees, structure_runs
 from .._solution import Plan, StageSolution
 
@@ -63,12 +63,18 @@ class StagePolicy(eqx.Module):
     of the stage's time at a large $t_k$. The coefficients are evaluated at
     $t_k + $ `offset`.
 
-    **Fields:** `solution`, the stage's dense [`stochplan_jax.StageSolution`][];
-    `source`, its coefficients as a function of time.
+    **Fields:**
+
+    - `solution`: the stage's dense [`stochplan_jax.StageSolution`][].
+    - `source`: its coefficients as a function of time (a `CoefficientSource`).
+    - `rule`: the [`stochplan_jax.AbstractPolicy`][] whose closed loop is simulated
+      (default [`stochplan_jax.Optimal`][]`()`, the plan's own); one with
+      `bounded_gain` (the tables give other policies no `StagePolicy`).
     """
 
     solution: StageSolution
     source: CoefficientSource
+    rule: AbstractPolicy = Optimal()
 
     def coefficients(self, offset: Scalar) -> Coefficients:
         """The stage's coefficients at `offset` into the stage."""
@@ -76,7 +82,7 @@ class StagePolicy(eqx.Module):
 
     def closed_loop(self, offset: Scalar) -> ClosedLoop:
         """The `ClosedLoop` at `offset` into the stage."""
-        return optimal_loop(self.solution, self.coefficients(offset), offset)
+        return self.rule.loop(self.solution, self.coefficients(offset), offset)
 
     def G(self, offset: Scalar) -> Float[Array, "n n d"]:
         """The state-dependent noise matrices at `offset` into the stage."""
@@ -105,8 +111,9 @@ class StageTable(eqx.Module):
       $z = (x, \\lambda, 1)$, with `nz = n + p + 1` ($\\lambda$ the held multiplier).
       Branched: `(steps, B, ...)`.
     - `cost_end`: the running-cost matrix at the stage end $t_{k+1}$ (for the
-      trapezoidal rule), or None under the re-planning policy (its gain is unbounded at
-      a constrained waypoint; it keeps the left-point rule on every stage).
+      trapezoidal rule), or None for a policy without `bounded_gain` (the re-planning
+      policy, whose gain is unbounded at a constrained waypoint; it keeps the
+      left-point rule on every stage).
     - `G`: the state-dependent noise matrices, `(n, n, d)` if constant, else
       `(steps, n, n, d)`; `H` and `G0`: the control-dependent noise `(m, n, d)` and the
       additive noise `(n, d)` likewise (with a leading `steps` axis if not constant), or
@@ -116,10 +123,13 @@ class StageTable(eqx.Module):
       multiplier is computed at $t_k$ and a constraint lies ahead, else None;
       `segment_start`: whether the stage starts a segment (the multiplier is then
       computed from the path's $\\hat x(t_k)$; otherwise the previous one is held;
-      under the re-planning policy every stage starts one, with no multiplier).
+      under a policy that holds no multiplier, such as the re-planning policy, every
+      stage starts one, with no multiplier).
     - `penalty`: a [`stochplan_jax.WaypointPenalty`][] at $t_{k+1}$, or None.
-    - `policy`: the stage's [`stochplan_jax.StagePolicy`][] in continuous time (None for branched
-      tables and under the re-planning policy).
+    - `policy`: the stage's [`stochplan_jax.StagePolicy`][] in continuous time: the
+      plan's own policy, for engines that step adaptively (None for branched tables and
+      under any other policy, which such an engine then cannot run: see
+      `AbstractEngine.supports_replanning`).
     - `branching`: None, or the rule by which each path picks a branch.
     - `constant_noise`: whether `G` is constant; `noise_pattern`: for a constant,
       concrete `G`, the `(i, a, c)` of its nonzero entries (the simulation skips the
@@ -280,17 +290,19 @@ def stage_tables(
 
     - `plan`: a successful dense plan.
     - `steps`: per stage, its number of steps (see [`stage_steps`][]).
-    - `policy`: the policy tabulated: the plan's own (`Optimal()`), or `Replanning()`,
-      the multiplier re-solved from the current state at every step's left end (see
-      [`stochplan_jax.moments`][]); every stage then starts a segment, with no held
-      multiplier.
+    - `policy`: the policy tabulated, read through its traits: the plan's own
+      (`Optimal()`), or one that holds no multiplier such as `Replanning()`, the
+      multiplier re-solved from the current state at every step's left end (see
+      [`stochplan_jax.moments`][]); every stage then starts a segment. Its
+      `waypoint_cutoff` is not used: the grid reads the gain at each step's left end,
+      at most one step before the waypoint, where it is finite.
 
     **Returns:**
 
     One [`stochplan_jax.StageTable`][] per stage.
     """
     patterns = tuple(noise_pattern(stage.G) for stage in plan.problem.stages)
-    replanning = isinstance(policy, Replanning)
+    held = policy.holds_multiplier
     # the program computes the arrays that depend on the grid; what a table takes from
     # the stage and its solution as they are (the dense solution for `policy`, the
     # penalty, the multiplier map) is added here, not passed through the program, whose
@@ -316,13 +328,12 @@ def stage_tables(
                 cost=a["cost"],
                 cost_end=a["cost_end"],
                 G=G,
-                multiplier_map=None
-                if replanning
-                else (sol.multiplier_map if sol.segment_start else None),
+                multiplier_map=sol.multiplier_map if held and sol.segment_start else None,
                 penalty=penalty,
-                policy=None if replanning else StagePolicy(sol, source),
+                # in continuous time only a gain bounded to the stage's end is finite
+                policy=StagePolicy(sol, source, policy) if policy.bounded_gain else None,
                 branching=None,
-                segment_start=replanning or sol.segment_start,
+                segment_start=not held or sol.segment_start,
                 constant_noise=constant,
                 noise_pattern=pattern if constant else None,
                 H=H,
@@ -335,7 +346,6 @@ def stage_tables(
 @filter_jit
 def _plan_tables(plan: Plan, steps: tuple[int, ...], policy: AbstractPolicy) -> list[dict]:
     """Per stage, the arrays of its table that the program computes (`_table_arrays`)."""
-    replanning = isinstance(policy, Replanning)
     stages, solutions = plan.problem.stages, plan.stages
     arrays = [None] * len(stages)
     # a run of stages of one structure and grid is tabulated by one scan, so that the
@@ -346,7 +356,7 @@ def _plan_tables(plan: Plan, steps: tuple[int, ...], policy: AbstractPolicy) -> 
         n_steps = steps[run[0]]
 
         def one(carry, x, n_steps=n_steps):
-            return carry, _table_arrays(*x, n_steps, policy, replanning)
+            return carry, _table_arrays(*x, n_steps, policy)
 
         if len(run) == 1:
             outs = [one(None, xs[0])[1]]
@@ -357,7 +367,7 @@ def _plan_tables(plan: Plan, steps: tuple[int, ...], policy: AbstractPolicy) -> 
     return arrays
 
 
-def _table_arrays(stage, sol: StageSolution, n_steps: int, policy, replanning: bool) -> dict:
+def _table_arrays(stage, sol: StageSolution, n_steps: int, policy: AbstractPolicy) -> dict:
     """The arrays of one stage's table that depend on its grid (the grid, the closed
     loop on it, the noise where it varies in time), and the stage's coefficients
     evaluated once if they are constant (`frozen`, else None)."""
@@ -379,7 +389,7 @@ def _table_arrays(stage, sol: StageSolution, n_steps: int, policy, replanning: b
         F=loop.F,
         Uu=loop.Uu,
         cost=loop.cost,
-        cost_end=None if replanning else at(sol.t1 - sol.t0, sol.t1).cost,
+        cost_end=at(sol.t1 - sol.t0, sol.t1).cost if policy.bounded_gain else None,
         frozen=source.frozen,
     )
     if source.frozen is None:

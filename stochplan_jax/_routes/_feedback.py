@@ -9,8 +9,9 @@ among those kept, so by induction backward over the waypoints the expected cost 
 re-selection is never above the open-loop route's: at $t_k$ the cost-to-go of the chosen
 tail is at most the open-loop tail's at every realised state.
 
-Both policies run on the library's Monte Carlo engine (`EulerMaruyama`): each stage is
-a branched [`StageTable`][] (one branch per kept tail) whose branching rule is the
+Both policies run on a Monte Carlo engine that follows branches (`EulerMaruyama` by
+default), through the Monte Carlo family's entry points: each stage is a branched
+[`StageTable`][] (one branch per kept tail) whose branching rule is the
 re-selection (or, for the open-loop route, the tail's fixed child). Both use the same
 grid rule, cost rule (trapezoidal) and noise (the same keys, so the same normals path by
 path) as [`stochplan_jax.monte_carlo`][]; the open-loop route's paths are exactly those
@@ -30,19 +31,25 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 from .._augmented import coefficient_source
 from .._custom_types import on_device
 from .._errors import raises_solve_error
-from .._monte_carlo._checks import check_dt, check_key, check_save_paths
-from .._monte_carlo._chunks import block_keys, group
-from .._monte_carlo._devices import host, jitted
-from .._monte_carlo._engine.euler import EulerMaruyama
-from .._monte_carlo._layout import BLOCK, available_bytes, table_bytes
-from .._monte_carlo._statistics import estimate, unit_sums, zero_sums
-from .._monte_carlo._tables import (
+from .._monte_carlo import (
+    BLOCK,
     AbstractBranching,
+    AbstractEngine,
+    EulerMaruyama,
     StageTable,
     WaypointPenalty,
+    available_bytes,
+    check_dt,
+    check_engine,
+    check_key,
+    check_n_paths,
+    check_save_paths,
+    first_block,
     grid_steps,
     noise_pattern,
     noise_tables,
+    scalar_estimates,
+    table_bytes,
 )
 from .._ode_options import ODEOptions
 from ._problem import RouteProblem, check_route
@@ -63,8 +70,8 @@ class RouteMonteCarlo(eqx.Module):
     - `switched`: the fraction of paths whose realised node sequence differs from the
       open-loop route.
     - `times`: the simulation grid, `(T+1,)`; `paths`: the first saved paths under
-      re-selection, `(K, T+1, n)`; `open_loop_paths`: the same paths under the
-      open-loop route; `nodes`: the node sequence each saved path followed, `(K, N)`.
+      re-selection, `(saved, T+1, n)`; `open_loop_paths`: the same paths under the
+      open-loop route; `nodes`: the node sequence each saved path followed, `(saved, N)`.
     - `n_paths`, `dt`: the sample size and the nominal step.
     """
 
@@ -77,9 +84,9 @@ class RouteMonteCarlo(eqx.Module):
     difference_stderr: Float[Array, ""]
     switched: Float[Array, ""]
     times: Float[Array, " T1"]
-    paths: Float[Array, "K T1 n"]
-    open_loop_paths: Float[Array, "K T1 n"]
-    nodes: Int[Array, "K N"]
+    paths: Float[Array, "saved T1 n"]
+    open_loop_paths: Float[Array, "saved T1 n"]
+    nodes: Int[Array, "saved N"]
     n_paths: int = eqx.field(static=True)
     dt: float = eqx.field(static=True)
 
@@ -101,7 +108,9 @@ class _Reselection(AbstractBranching):
         return jnp.where(self.feedback, chosen, self.previous_child[previous])
 
 
-def check_reselection(route: RouteProblem, dt, branches=None) -> list[int]:
+def check_reselection(
+    route: RouteProblem, dt, branches=None, engine: AbstractEngine = EulerMaruyama()
+) -> list[int]:
     """The checks of [`stochplan_jax.reselect_route`][] that need no search: the step
     `dt`, and the memory of the run, with the least `dt` that fits.
 
@@ -111,6 +120,7 @@ def check_reselection(route: RouteProblem, dt, branches=None) -> list[int]:
     - `dt`: the nominal step.
     - `branches`: the kept tails of each stage, or None for one per stage (before the
       search: the least the run can need, so that nothing that fits is refused).
+    - `engine`: the engine of the run (its memory per path and its chunks' width).
 
     **Returns:**
 
@@ -124,9 +134,9 @@ def check_reselection(route: RouteProblem, dt, branches=None) -> list[int]:
     if available is None:
         return steps
     branches = [1] * len(steps) if branches is None else list(branches)
-    need = sum(_run_bytes(route, steps, branches))
+    need = sum(_run_bytes(route, steps, branches, engine))
     if need > 0.5 * available:
-        least = _least_step(route, dt, branches, 0.5 * available)
+        least = _least_step(route, dt, branches, 0.5 * available, engine)
         raise ValueError(
             f"`dt`: the re-selection's policy tables and saved paths of {sum(steps)} "
             f"steps need about {need / 2**30:.3g} GiB, but only {available / 2**30:.2f} "
@@ -143,16 +153,16 @@ def _grid(route: RouteProblem, dt: float) -> list[int]:
     return grid_steps(starts, [float(s.t1) for s in route.stages], dt)
 
 
-def _least_step(route: RouteProblem, dt: float, branches, budget: float) -> str | None:
+def _least_step(route: RouteProblem, dt: float, branches, budget: float, engine) -> str | None:
     """The least step (three digits, as text) whose run fits in `budget` bytes, or None."""
-    per_steps, fixed = _run_bytes(route, _grid(route, dt), branches)
+    per_steps, fixed = _run_bytes(route, _grid(route, dt), branches, engine)
     if fixed >= budget:
         return None
     least = dt * per_steps / (budget - fixed)  # the part that grows with the steps
     for _ in range(10):  # each stage's steps are rounded: check, and step up if need be
         text = _round_up(least)
         try:
-            if sum(_run_bytes(route, _grid(route, float(text)), branches)) <= budget:
+            if sum(_run_bytes(route, _grid(route, float(text)), branches, engine)) <= budget:
                 return text
         except ValueError:  # longer than a stage
             return None
@@ -160,7 +170,9 @@ def _least_step(route: RouteProblem, dt: float, branches, budget: float) -> str 
     return None
 
 
-def _run_bytes(route: RouteProblem, steps: list[int], branches: list[int]) -> tuple[int, int]:
+def _run_bytes(
+    route: RouteProblem, steps: list[int], branches: list[int], engine: AbstractEngine
+) -> tuple[int, int]:
     """About the bytes of a re-selection run: the part that grows with the steps (the
     tables of every kept tail, and the saved block of both policies at every step) and
     the part that does not (a chunk of paths of both policies)."""
@@ -171,14 +183,14 @@ def _run_bytes(route: RouteProblem, steps: list[int], branches: list[int]) -> tu
     itemsize = np.dtype(route.x0.dtype).itemsize
     # `_saved` keeps one block's x and u at every step, for each policy
     saved = 2 * itemsize * BLOCK * (n + m) * (sum(steps) + 1)
-    per_path = EulerMaruyama().bytes_per_path(
+    per_path = engine.bytes_per_path(
         n=n,
         nz=n + 1 + max(s.template.p for s in route.stages),
         d=route.stages[0].template.d,
         n_waypoints=len(steps) + 1,
         steps=max(steps),
     )
-    chunk = 2 * per_path * EulerMaruyama.blocks_per_device * BLOCK
+    chunk = 2 * per_path * engine.blocks_per_device * BLOCK
     return tables + saved, chunk
 
 
@@ -281,7 +293,7 @@ class _Pair(eqx.Module):
     open_loop: tuple[StageTable, ...]
     first_nodes: tuple[Int[Array, " _T"], ...]  # T differs per stage
     route: Int[Array, " N"]
-    engine: EulerMaruyama = eqx.field(static=True)
+    engine: AbstractEngine = eqx.field(static=True)
 
 
 def _both(pair: _Pair, keys, save: bool):
@@ -306,19 +318,13 @@ def _scalars(pair: _Pair, fb, ol):
     return jnp.stack([fb.cost, ol.cost, fb.cost - ol.cost, switched]), nodes
 
 
-def _chunk(pair: _Pair, key, block_ids, shift, first, n_paths):
-    """The sums of the blocks `block_ids`, relative to the shift (the first chunk takes
-    its own path 0 as the shift, as `monte_carlo`'s chunks do), and the shift."""
-    fb, ol = _both(pair, block_keys(key, block_ids), save=False)
-    scalars, _ = _scalars(pair, fb, ol)
-    shift = jnp.where(first, scalars[:, 0], shift)
-    paths = block_ids[:, None] * BLOCK + jnp.arange(BLOCK)[None, :]
-    sums = unit_sums(group(scalars - shift[:, None], 1), (paths < n_paths).reshape(-1))
-    return sums, shift
+def _per_path(pair: _Pair, keys):
+    """The per-path scalars of `_scalars` for the blocks of paths keyed by `keys`."""
+    return _scalars(pair, *_both(pair, keys, save=False))[0]
 
 
-def _saved(pair: _Pair, key):
-    fb, ol = _both(pair, jax.random.fold_in(key, 0)[None], save=True)
+def _saved(pair: _Pair, keys):
+    fb, ol = _both(pair, keys, save=True)
     return fb.x, ol.x, _scalars(pair, fb, ol)[1]
 
 
@@ -327,14 +333,14 @@ def reselect_route(
     route: RouteProblem,
     result: RouteResult,
     key: PRNGKeyArray,
-    n_paths: int = 10_000,
     *,
+    n_paths: int = 10_000,
     dt: float = 1e-2,
     save_paths: int = 20,
+    engine: AbstractEngine = EulerMaruyama(),
     solver: dfx.AbstractSolver = ODEOptions.solver,
     stepsize_controller: dfx.AbstractStepSizeController = ODEOptions.stepsize_controller,
     max_steps: int | None = ODEOptions.max_steps,
-    normals: str = "float32",
 ) -> RouteMonteCarlo:
     """Feedback re-selection against the open-loop route, by Monte Carlo.
 
@@ -346,14 +352,15 @@ def reselect_route(
     - `key`: a PRNG key; both policies use the same normals, path by path, and the
       open-loop route's paths are those of [`stochplan_jax.monte_carlo`][] on the
       sequence problem with this key.
-    - `n_paths`: the number of paths (at least 2).
-    - `dt`: the nominal Euler-Maruyama step: each stage takes the whole number of steps
-      nearest to its length / `dt`, as in `monte_carlo`.
+    - `n_paths`: the number of paths (at least 2; checked as `monte_carlo` checks it).
+    - `dt`: the nominal step: each stage takes the whole number of steps nearest to its
+      length / `dt`, as in `monte_carlo`.
     - `save_paths`: how many paths to keep for plotting (at most 1024).
+    - `engine`: the Monte Carlo engine, one that follows branched tables
+      (`supports_branches`): [`stochplan_jax.EulerMaruyama`][]`()` (the default; its
+      `normals` field sets the precision of the normals).
     - `solver`, `stepsize_controller`, `max_steps`: passed to diffrax for the dense
       sweeps of the kept tails (`solve`'s defaults).
-    - `normals`: the precision of the normals, as in
-      [`stochplan_jax.EulerMaruyama`][]: `"float32"` (default) or `"float64"`.
 
     **Returns:**
 
@@ -370,13 +377,18 @@ def reselect_route(
             "`result` must come from a backward search (method `Exact()`, `DP()` or "
             f"`Beam(width)`), which keeps the tails of every stage; got {result.method.name!r}."
         )
-    if isinstance(n_paths, bool) or not isinstance(n_paths, (int, np.integer)) or n_paths < 2:
-        raise ValueError(f"`n_paths` must be an integer >= 2; got {n_paths!r}.")
+    n_paths = check_n_paths(n_paths, least=2)
     dt = check_dt(dt)
     key = check_key(key)
-    engine = EulerMaruyama(normals=normals)
+    engine = check_engine(engine)
+    if not engine.supports_branches:
+        raise ValueError(
+            "`engine` must follow branched tables (`supports_branches`), as "
+            f"`stochplan_jax.EulerMaruyama()` does: re-selection switches tails per path; "
+            f"got {engine.name}."
+        )
     # before the sweeps of the kept tails: their tables and the saved paths must fit
-    check_reselection(route, dt, [np.shape(t.nodes)[0] for t in result.tails])
+    check_reselection(route, dt, [np.shape(t.nodes)[0] for t in result.tails], engine)
     # at most a block; more than the run's paths, or 0, is clamped as before (the
     # default of 20 with a shorter run keeps them all; the plots need one)
     save = max(min(check_save_paths(save_paths, BLOCK), n_paths), 1)
@@ -391,24 +403,12 @@ def reselect_route(
         route=on_device(np.asarray(result.route)),
         engine=engine,
     )
-    device = jax.local_devices()[:1]
 
     # -- the paths, in chunks of blocks, reduced to sums (the same statistics as monte_carlo)
-    n_blocks = -(-int(n_paths) // BLOCK)
-    # as few chunks as the engine's width allows, all of one width (one program), and
-    # as even as can be, so that fewer blocks are padded than there are chunks
-    n_chunks = -(-n_blocks // EulerMaruyama.blocks_per_device)
-    chunk_blocks = -(-n_blocks // n_chunks)
-    dtype = route.x0.dtype
-    shift, total = np.zeros((4,), dtype), zero_sums(4, dtype)
-    run = jitted(_chunk, device, static_argnums=())
-    for i in range(0, n_blocks, chunk_blocks):
-        # the last chunk's blocks past the run count zero (masked by `n_paths`)
-        ids = on_device(np.arange(i, i + chunk_blocks))
-        sums, shift = host(run(pair, key, ids, shift, jnp.asarray(i == 0), int(n_paths)))
-        total = jax.tree.map(np.add, total, sums)
-    est = estimate(total, 1, shift)
-    fb_x, ol_x, nodes = jitted(_saved, device, static_argnums=())(pair, key)
+    est = scalar_estimates(
+        _per_path, pair, key, n_paths=n_paths, width=4, dtype=route.x0.dtype, engine=engine
+    )
+    fb_x, ol_x, nodes = first_block(_saved, pair, key)
     times = np.concatenate([np.asarray(t.ts) for t in tables] + [[float(route.stages[-1].t1)]])
     return RouteMonteCarlo(
         open_loop_value=jnp.asarray(result.value),
@@ -423,6 +423,6 @@ def reselect_route(
         paths=jnp.moveaxis(fb_x[..., :save], -1, 0),
         open_loop_paths=jnp.moveaxis(ol_x[..., :save], -1, 0),
         nodes=jnp.moveaxis(nodes[:, :save], -1, 0),
-        n_paths=int(n_paths),
+        n_paths=n_paths,
         dt=float(dt),
     )

@@ -18,6 +18,7 @@ its own parameters (as diffrax's `adjoint=BacksolveAdjoint()`):
 All use the stagewise formulation.
 """
 
+import abc
 from typing import ClassVar
 
 import diffrax as dfx
@@ -28,7 +29,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from .._augmented import hat
-from .._checks import is_nonnegative_real
+from .._checks import checked_count, is_nonnegative_real
 from .._errors import raises_solve_error
 from .._jit import filter_jit
 from .._ode_options import ODEOptions
@@ -42,12 +43,65 @@ from ._sweep import padded_size, route_options, stage_forms
 class AbstractRouteMethod(eqx.Module):
     """How [`stochplan_jax.search_route`][] searches: `Exact`, `Beam`, `DP` or `Brute`.
 
+    A method is known by what it does: `check` refuses a route it cannot search, and
+    `select` chooses the tails kept after each node in the backward search that
+    `search` runs (Brute force's `search` enumerates every sequence instead, and keeps
+    every tail). A method written from this class alone, with `name`, `check` and
+    `select`, runs in `search_route` and its result in
+    [`stochplan_jax.reselect_route`][].
+
     **Class attributes:**
 
     - `name`: the method's name on the command line and in the result JSON.
     """
 
     name: eqx.AbstractClassVar[str]
+
+    @abc.abstractmethod
+    def check(self, route: RouteProblem) -> None:
+        """Raise a `ValueError` if this method cannot search `route`.
+
+        **Arguments:**
+
+        - `route`: the [`stochplan_jax.RouteProblem`][] to be searched.
+        """
+
+    @abc.abstractmethod
+    def select(
+        self,
+        forms: Float[np.ndarray, "T n1 n1"],
+        C: Float[np.ndarray, "p n"],
+        alpha: Float[np.ndarray, " p"],
+        x0hat: Float[np.ndarray, " n1"],
+    ) -> Int[np.ndarray, " kept"]:
+        """The tails kept after one node $\\{C_k x = \\alpha\\}$ of stage $k - 1$.
+
+        **Arguments:**
+
+        - `forms`: the cost-to-go forms $\\hat J_k$ of the (at least two) tails from
+          stage $k$ that may follow the node.
+        - `C`, `alpha`: the node's output and target.
+        - `x0hat`: the route's augmented initial state $(x_0, 1)$.
+
+        **Returns:**
+
+        The indices (into `forms`, increasing) of the tails kept, at least one.
+        """
+
+    def search(self, route: RouteProblem, options: ODEOptions) -> "RouteResult":
+        """The search itself: backward over the stages, keeping after each node the
+        tails of `select`.
+
+        **Arguments:**
+
+        - `route`: the route, checked (`check`).
+        - `options`: the diffrax options of the stage sweeps.
+
+        **Returns:**
+
+        A [`stochplan_jax.RouteResult`][].
+        """
+        return _backward(route, self, options)
 
 
 def _check_pruning(pruning, rtol) -> None:
@@ -81,6 +135,12 @@ class Exact(AbstractRouteMethod):
     def __check_init__(self):
         _check_pruning(self.pruning, self.rtol)
 
+    def check(self, route: RouteProblem) -> None:
+        pass
+
+    def select(self, forms, C, alpha, x0hat):
+        return prune(forms, node_frame(C, alpha, self.pruning), self.rtol)
+
 
 class Beam(AbstractRouteMethod):
     """Pruned backward search keeping at most `width` tails after each node: a heuristic.
@@ -102,10 +162,21 @@ class Beam(AbstractRouteMethod):
     name: ClassVar[str] = "beam"
 
     def __check_init__(self):
-        w = self.width
-        if isinstance(w, bool) or not isinstance(w, (int, np.integer)) or w < 1:
-            raise ValueError(f"`width` must be a positive integer for method 'beam'; got {w!r}.")
+        checked_count(self.width, "width", why=" for method 'beam'")
         _check_pruning(self.pruning, self.rtol)
+
+    def check(self, route: RouteProblem) -> None:
+        pass
+
+    def select(self, forms, C, alpha, x0hat):
+        kept = prune(forms, node_frame(C, alpha, self.pruning), self.rtol)
+        if len(kept) <= self.width:
+            return kept
+        # the reference state: x0 moved onto the node's subspace {C x = alpha}
+        x0 = x0hat[:-1]
+        xhat = np.append(x0 + np.linalg.pinv(C) @ (alpha - C @ x0), 1.0)
+        scores = np.einsum("a,rab,b->r", xhat, forms[kept], xhat)
+        return np.sort(kept[np.argsort(scores, kind="stable")[: self.width]])
 
 
 class DP(AbstractRouteMethod):
@@ -115,6 +186,21 @@ class DP(AbstractRouteMethod):
     """
 
     name: ClassVar[str] = "dp"
+
+    def check(self, route: RouteProblem) -> None:
+        for k, s in enumerate(route.stages):
+            p, n = s.C.shape
+            if p != n:
+                raise ValueError(
+                    f"method 'dp' needs every `C_k` square (a node is a full state); "
+                    f"`stages[{k}].C` has shape {(p, n)}. Use `method=Exact()`."
+                )
+
+    def select(self, forms, C, alpha, x0hat):
+        # a node is a full state: compare the tails' cost-to-go at it
+        xhat = np.append(np.linalg.solve(C, alpha), 1.0)
+        scores = np.einsum("a,rab,b->r", xhat, forms, xhat)
+        return np.array([int(np.argmin(scores))])
 
 
 class Brute(AbstractRouteMethod):
@@ -135,12 +221,23 @@ class Brute(AbstractRouteMethod):
     name: ClassVar[str] = "brute"
 
     def __check_init__(self):
-        m = self.max_sequences
-        bad = isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 1
-        if m is not None and bad:
+        checked_count(self.max_sequences, "max_sequences", none=True, why=" for method 'brute'")
+
+    def check(self, route: RouteProblem) -> None:
+        count, limit = route.count_sequences(), self.max_sequences
+        if limit is not None and count > limit:
             raise ValueError(
-                f"`max_sequences` must be a positive integer or None for method 'brute'; got {m!r}."
+                f"`method=Brute()`: the route has {count:,} admissible sequences, more than "
+                f"`max_sequences` = {limit:,}; brute force solves every one. Use `Exact()` "
+                "(the same optimum, by a pruned backward search) or `Beam(width)`, or pass "
+                "`Brute(max_sequences=None)` to solve them all anyway."
             )
+
+    def select(self, forms, C, alpha, x0hat):
+        return np.arange(len(forms))  # every tail
+
+    def search(self, route: RouteProblem, options: ODEOptions) -> "RouteResult":
+        return _brute_force(route, options, self)
 
 
 class RouteTails(eqx.Module):
@@ -230,18 +327,9 @@ def search_route(
             "`method` must be one of `stochplan_jax.Exact()`, `Brute()`, `DP()` or "
             f"`Beam(width)`; got {method!r}."
         )
-    if isinstance(method, DP):
-        for k, s in enumerate(route.stages):
-            p, n = s.C.shape
-            if p != n:
-                raise ValueError(
-                    f"method 'dp' needs every `C_k` square (a node is a full state); "
-                    f"`stages[{k}].C` has shape {(p, n)}. Use `method=Exact()`."
-                )
+    method.check(route)
     options = route_options(solver, stepsize_controller, max_steps)
-    if isinstance(method, Brute):
-        return _brute_force(route, options, method.max_sequences)
-    return _backward(route, method, options)
+    return method.search(route, options)
 
 
 def tails_total(route: RouteProblem) -> tuple[int, ...]:
@@ -288,15 +376,7 @@ def _brute_chunk(problem, values, options: ODEOptions):
     return jax.vmap(one)(values)
 
 
-def _brute_force(route, options, limit: int | None) -> RouteResult:
-    count = route.count_sequences()
-    if limit is not None and count > limit:
-        raise ValueError(
-            f"`method=Brute()`: the route has {count:,} admissible sequences, more than "
-            f"`max_sequences` = {limit:,}; brute force solves every one. Use `Exact()` (the "
-            "same optimum, by a pruned backward search) or `Beam(width)`, or pass "
-            "`Brute(max_sequences=None)` to solve them all anyway."
-        )
+def _brute_force(route, options, method: "Brute") -> RouteResult:
     seqs = sequence_batches(route)
     problem0 = _problem_of(route, seqs[0])
     chunk = padded_size(min(len(seqs), 256))
@@ -315,7 +395,7 @@ def _brute_force(route, options, limit: int | None) -> RouteResult:
     return RouteResult(
         route=tuple(int(j) for j in seqs[best]),
         value=np.asarray(values[best]),
-        method=Brute(),
+        method=method,
         sequences_total=len(seqs),
         sequences_evaluated=len(seqs),
         sweeps=N * len(seqs),
@@ -433,17 +513,10 @@ def _select(forms, C, alpha, valid, method, x0hat) -> np.ndarray:
     """The tails kept after one candidate: indices into the stage's tails."""
     if len(valid) <= 1:
         return valid
-    if isinstance(method, DP):
-        # a node is a full state: compare the tails' cost-to-go at it
-        xhat = np.append(np.linalg.solve(C, alpha), 1.0)
-        scores = np.einsum("a,rab,b->r", xhat, forms, xhat)
-        return valid[[int(np.argmin(scores))]]
-    kept = prune(forms, node_frame(C, alpha, method.pruning), method.rtol)
-    if isinstance(method, Beam) and len(kept) > method.width:
-        # the reference state: x0 moved onto the node's subspace {C x = alpha}
-        x0 = x0hat[:-1]
-        xref = x0 + np.linalg.pinv(C) @ (alpha - C @ x0)
-        xhat = np.append(xref, 1.0)
-        scores = np.einsum("a,rab,b->r", xhat, forms[kept], xhat)
-        kept = np.sort(kept[np.argsort(scores, kind="stable")[: method.width]])
-    return valid[kept]
+    kept = np.asarray(method.select(forms, C, alpha, x0hat), dtype=np.int64)
+    if kept.ndim != 1 or not len(kept) or kept.min() < 0 or kept.max() >= len(forms):
+        raise ValueError(
+            f"`method={type(method).__name__}(...)`: its `select` must return the indices "
+            f"of at least one of the {len(forms)} tails; got {kept.tolist()}."
+        )
+    return valid[np.unique(kept)]

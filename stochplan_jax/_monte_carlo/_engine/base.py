@@ -2,7 +2,8 @@
 
 An engine simulates one group of paths of the closed loop described by a tuple of
 [`stochplan_jax.StageTable`][]s. It needs nothing else: a new engine is written from this module and
-`_tables.py` alone (see `tests/test_monte_carlo.py`, which defines one).
+`_tables.py` alone (see `tests/test_contracts.py`, which defines one and holds every
+engine to the exact moments on a problem with every term).
 """
 
 import abc
@@ -71,16 +72,31 @@ class AbstractEngine(eqx.Module):
     An engine is an `eqx.Module` (its options are its fields) with three class-level
     traits and two methods:
 
-    - `supports_replanning`: whether it can run the re-planning policy (whose gain is
-      unbounded at a constrained waypoint: only fixed left-point steps keep it finite).
+    - `supports_replanning`: whether it can run a policy whose gain is unbounded at a
+      constrained waypoint (`AbstractPolicy.bounded_gain` False, as the re-planning
+      policy's: only fixed left-point steps keep it finite). Such a policy's tables
+      have no `policy` (no continuous-time closed loop) and no `cost_end`.
     - `supports_branches`: whether it can follow branched tables (per-path closed
-      loops, as the routes' feedback re-selection needs).
+      loops, as the routes' feedback re-selection needs): `reselect_route` refuses an
+      engine without it.
     - `blocks_per_device`: how many blocks of paths a chunk gives each CPU device by
       default (32 times more on an accelerator): a fast engine wants wide chunks, a
       memory-hungry one narrow chunks.
     - `simulate(...)`: the paths' waypoint states, costs and functionals.
     - `bytes_per_path(...)`: an upper estimate of one path's working memory, for the
       check that a chunk fits in memory.
+
+    What an engine must simulate: the whole of each table, on every stage. The drift
+    $F z$ and the control $U_u z$ in $z = (x, \\lambda, 1)$ (its width `nz` and the
+    number of controls `m` may differ from stage to stage); the multiplier computed
+    from $\\hat x(t_k)$ by `multiplier_map` at a segment start, else the previous one's
+    first entries held; the noise $\\sigma(x, u) = \\sum_i x_i G_i + \\sum_j u_j H_j +
+    G_0$, with `G` possibly varying per step and `H` and `G0` wherever they are not
+    None (the noise dimension `d` may differ from stage to stage); the running cost
+    and each stage's `penalty`; and with `save` the state and control on the grid
+    (`saved_controls`). `tests/test_contracts.py` holds an engine to the exact moments
+    on a problem with every term; an engine that cannot simulate a term must raise a
+    `ValueError` naming it, never ignore it.
 
     The noise must depend on `keys` and on the path's index within its block only (not
     on how many blocks are simulated together), so that a run's result does not depend

@@ -17,6 +17,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from ..._checks import checked_count
 from .._tables import StageTable
 from .base import AbstractEngine, SimulatedPaths, saved_controls
 
@@ -84,11 +85,7 @@ class DiffraxEngine(AbstractEngine):
                 "Brownian tree resolves each step to this fraction of it (0.5, the "
                 f"default, is the coarsest the library checks); got {tol!r}."
             )
-        steps = self.max_steps_factor
-        if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 1:
-            raise ValueError(
-                f"`DiffraxEngine(max_steps_factor=...)` must be a positive integer; got {steps!r}."
-            )
+        checked_count(self.max_steps_factor, "DiffraxEngine(max_steps_factor=...)")
 
     supports_replanning = False
     supports_branches = False
