@@ -103,7 +103,7 @@ MARKET = sp.examples.PORTFOLIO_MARKET
 def _portfolio_exact() -> dict:
     """The frontier's exact columns, by the calls `sp.demo.frontier` makes."""
     z = np.asarray(sp.demo.PORTFOLIO_TARGETS)
-    exact, rho = sp.examples.portfolio_frontier(z)
+    exact, kappa = sp.examples.portfolio_frontier(z)
     value = np.array([float(sp.solve(sp.examples.portfolio(z=float(a))).value) for a in z])
     z_mid = np.sqrt(MARKET["x0"] * z)
     mid_value = np.array(
@@ -118,7 +118,7 @@ def _portfolio_exact() -> dict:
         z=z,
         exact=exact,
         value=value,
-        rho=rho,
+        kappa=kappa,
         z_mid=z_mid,
         mid_value=mid_value,
         mid_exact=mid_exact,
@@ -138,7 +138,7 @@ def _market_table(monte_carlo: bool) -> str:
     b, sigma = np.asarray(MARKET["b"]), np.asarray(MARKET["sigma"])
     vol = np.linalg.norm(sigma, axis=1)
     corr = (sigma @ sigma.T) / np.outer(vol, vol)
-    _, rho = sp.examples.portfolio_frontier(1.0)
+    _, kappa = sp.examples.portfolio_frontier(1.0)
     T, r, x0 = MARKET["T"], MARKET["r"], MARKET["x0"]
     loadings = ["(" + ", ".join(f"{v:.2f}" if v else "0" for v in row) + ")" for row in sigma]
     lines = [
@@ -151,7 +151,8 @@ def _market_table(monte_carlo: bool) -> str:
         _wrap(
             f"with the riskless rate $r = {r:g}$, correlations {corr[0, 1]:.2f} (stocks 1–2), "
             f"{corr[0, 2]:.2f} (1–3) and {corr[1, 2]:.2f} (2–3), horizon $T = {T:g}$ years and "
-            f"$x_0 = {x0:g}$. Then $\\rho = {rho:.6f}$ per year ($\\rho T = {rho * T:.3f}$) "
+            f"$x_0 = {x0:g}$. Then $\\kappa = {kappa:.6f}$ per year "
+            f"($\\kappa T = {kappa * T:.3f}$) "
             f"and $x_0 e^{{rT}} = {x0 * np.exp(r * T):.6f}$. The example's default target is "
             f"$z = {float(sp.examples.portfolio().stages[-1].constraint.alpha[0]):g}$."
         ),
@@ -221,15 +222,15 @@ def _mid_table(monte_carlo: bool) -> str:
 
 @_block("portfolio-mid-ratio", "portfolio.md", cheap=True, inline=True)
 def _mid_ratio(monte_carlo: bool) -> str:
-    _, rho = sp.examples.portfolio_frontier(1.0)
-    return f"{1 + np.exp(-rho * MARKET['T'] / 2):.4f}"
+    _, kappa = sp.examples.portfolio_frontier(1.0)
+    return f"{1 + np.exp(-kappa * MARKET['T'] / 2):.4f}"
 
 
 def _gamma_and_kurtosis(z: float = 1.3) -> tuple[float, float]:
-    _, rho = sp.examples.portfolio_frontier(1.0)
+    _, kappa = sp.examples.portfolio_frontier(1.0)
     r, T, x0 = MARKET["r"], MARKET["T"], MARKET["x0"]
-    gamma = (z - x0 * np.exp((r - rho) * T)) / (1 - np.exp(-rho * T))
-    s2 = rho * T  # the log-normal's log-variance; an affine image keeps the kurtosis
+    gamma = (z - x0 * np.exp((r - kappa) * T)) / (1 - np.exp(-kappa * T))
+    s2 = kappa * T  # the log-normal's log-variance; an affine image keeps the kurtosis
     return gamma, np.exp(4 * s2) + 2 * np.exp(3 * s2) + 3 * np.exp(2 * s2) - 3
 
 
@@ -245,8 +246,8 @@ def _kurtosis(monte_carlo: bool) -> str:
 
 @_block("portfolio-hit", "portfolio.md", cheap=True, inline=True)
 def _hit(monte_carlo: bool) -> str:
-    _, rho = sp.examples.portfolio_frontier(1.0)
-    return f"{sp.examples.portfolio_hit_probability(rho, MARKET['T']):.4f}"
+    _, kappa = sp.examples.portfolio_frontier(1.0)
+    return f"{sp.examples.portfolio_hit_probability(kappa, MARKET['T']):.4f}"
 
 
 @_block("portfolio-hit-min", "portfolio.md", cheap=True, inline=True)
@@ -257,7 +258,7 @@ def _hit_min(monte_carlo: bool) -> str:
         method="bounded",
         options={"xatol": 1e-8},
     )
-    return f"{best.fun:.4f} (at $\\rho T = {best.x:.3f}$)"
+    return f"{best.fun:.4f} (at $\\kappa T = {best.x:.3f}$)"
 
 
 @_block("portfolio-precommitted", "portfolio.md", cheap=False)
@@ -279,8 +280,8 @@ def _precommitted(monte_carlo: bool) -> str:
 
 @_block("portfolio-tuned", "portfolio.md", cheap=True, inline=True)
 def _tuned(monte_carlo: bool) -> str:
-    _, rho = sp.examples.portfolio_frontier(1.0)
-    V, q = 0.1, np.exp(-rho * MARKET["T"])
+    _, kappa = sp.examples.portfolio_frontier(1.0)
+    V, q = 0.1, np.exp(-kappa * MARKET["T"])
     riskless = MARKET["x0"] * np.exp(MARKET["r"] * MARKET["T"])
     return f"{riskless + np.sqrt(V * (1 - q) / q):.10f}"
 

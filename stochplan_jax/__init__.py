@@ -1,15 +1,16 @@
 """stochplan_jax: stochastic trajectory planning for linear SDEs with multiplicative noise."""
 
 # underscored, so that `dir(stochplan_jax)` lists the library's names only
-import ast as _ast
 import importlib as _importlib
 import importlib.metadata as _metadata
-import importlib.util as _util
 from typing import TYPE_CHECKING as _TYPE_CHECKING
 
-# The public names, imported lazily: `import stochplan_jax` (and so `stochplan --help`)
-# does not import JAX until a name is used. The block below is the one list of them: type
-# checkers and the API docs read it as written, and `__getattr__` reads it from this file.
+# The public names are imported lazily (PEP 562's module `__getattr__`): `import
+# stochplan_jax`, and so `stochplan --help`, does not import JAX (about 1.5 s) until a
+# name is first used. Type checkers and the API docs read the imports below; at run time
+# `__getattr__` reads the table `_MODULES` after them. tests/test_structure.py checks
+# that the two list the same names from the same modules.
+
 if _TYPE_CHECKING:
     from . import examples as examples
     from ._compare import compare_policies as compare_policies
@@ -58,6 +59,7 @@ if _TYPE_CHECKING:
     from ._problem import Stage as Stage
     from ._routes._feedback import RouteMonteCarlo as RouteMonteCarlo
     from ._routes._feedback import reselect_route as reselect_route
+    from ._routes._files import load_route as load_route
     from ._routes._files import read_route_file as read_route_file
     from ._routes._problem import RouteProblem as RouteProblem
     from ._routes._problem import RouteStage as RouteStage
@@ -70,6 +72,7 @@ if _TYPE_CHECKING:
     from ._routes._search import RouteResult as RouteResult
     from ._routes._search import RouteTails as RouteTails
     from ._routes._search import search_route as search_route
+    from ._sampled import Sampled as Sampled
     from ._solution import RESULTS as RESULTS
     from ._solution import Plan as Plan
     from ._solution import StageSolution as StageSolution
@@ -79,39 +82,78 @@ if _TYPE_CHECKING:
     from ._tuning import tune as tune
 
 
-def _exports() -> dict[str, str]:
-    """Each public name and the module it comes from, read from the block above."""
-    with open(__file__, encoding="utf-8") as f:
-        tree = _ast.parse(f.read())
-    block = next(node for node in tree.body if isinstance(node, _ast.If))
-    return {
-        alias.asname: node.module or alias.name
-        for node in block.body
-        for alias in node.names
-        if isinstance(node, _ast.ImportFrom)
-    }
-
-
-_EXPORTS = _exports()
-__all__ = sorted(_EXPORTS)
+# each module and the public names it gives, as in the block above
+_MODULES: dict[str, tuple[str, ...]] = {
+    "_compare": ("compare_policies",),
+    "_errors": ("SolveError",),
+    "_io": ("load_problem", "read_problem_file"),
+    "_moments": ("Moments", "moments"),
+    "_monte_carlo._check": ("MonteCarloCheck", "StepBiasWarning", "check_monte_carlo"),
+    "_monte_carlo._engine.base": ("AbstractEngine", "SimulatedPaths"),
+    "_monte_carlo._engine.diffrax": ("DiffraxEngine",),
+    "_monte_carlo._engine.euler": ("EulerMaruyama",),
+    "_monte_carlo._functionals": (
+        "AbstractPathFunctional",
+        "Event",
+        "Integral",
+        "RunningMaximum",
+        "Terminal",
+    ),
+    "_monte_carlo._results": ("MonteCarlo", "SavedPaths"),
+    "_monte_carlo._run": ("monte_carlo",),
+    "_monte_carlo._tables": ("AbstractBranching", "StagePolicy", "StageTable", "WaypointPenalty"),
+    "_objectives": (
+        "ball_exit_bound",
+        "cantelli_tail",
+        "expected_energy",
+        "gaussian_tail",
+        "output_mean_and_variance",
+        "position_spread",
+    ),
+    "_parametrisations": (
+        "AbstractParametrisation",
+        "Interval",
+        "Map",
+        "Positive",
+        "PositiveDefinite",
+        "Unconstrained",
+    ),
+    "_policies": ("AbstractPolicy", "Optimal", "Replanning"),
+    "_problem": ("Constraint", "Penalty", "Problem", "Stage"),
+    "_routes._feedback": ("RouteMonteCarlo", "reselect_route"),
+    "_routes._files": ("load_route", "read_route_file"),
+    "_routes._problem": ("RouteProblem", "RouteStage", "sequence_problem"),
+    "_routes._search": (
+        "AbstractRouteMethod",
+        "Beam",
+        "Brute",
+        "DP",
+        "Exact",
+        "RouteResult",
+        "RouteTails",
+        "search_route",
+    ),
+    "_sampled": ("Sampled",),
+    "_solution": ("Plan", "RESULTS", "StageSolution"),
+    "_study": ("study",),
+    "_sweep": ("solve",),
+    "_tuning": ("Tuned", "tune"),
+}
+_EXPORTS = {name: module for module, names in _MODULES.items() for name in names}
+# the public modules beside the names: the edge (CLI, demos, figures, examples)
+_PUBLIC_MODULES = ("cli", "demo", "examples", "plot")
+__all__ = sorted([*_EXPORTS, "examples"])
 
 
 def __getattr__(name: str):
-    if name not in _EXPORTS:
-        if _util.find_spec(f"{__name__}.{name}") is not None:  # a submodule
-            return _importlib.import_module(f".{name}", __name__)
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    module = _EXPORTS[name]
-    if module == name:  # `from . import examples`
+    if name in _EXPORTS:
+        value = getattr(_importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    elif name in _PUBLIC_MODULES:
         value = _importlib.import_module(f".{name}", __name__)
     else:
-        value = getattr(_importlib.import_module(f".{module}", __name__), name)
-    globals()[name] = value
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value  # the next use is a plain attribute
     return value
-
-
-# the public modules beside the names: the edge (CLI, demos, figures, examples)
-_PUBLIC_MODULES = ("cli", "demo", "examples", "plot")
 
 
 def __dir__() -> list[str]:

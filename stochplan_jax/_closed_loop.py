@@ -53,8 +53,9 @@ def replanning_loop(sol: StageSolution, c: Coefficients, offset) -> ClosedLoop:
 
     The multiplier is re-solved from the current state at every instant,
     $\lambda(t) = W(t)^{-1} \hat N(t)^T \hat x(t)$, so
-    $u = -R^{-1}(\hat B^T(\hat P + \hat N W^{-1} \hat N^T) + \hat S^T)\hat x$: the
-    paper's "equivalent feedback form". Its gain grows like $1/(t_{k+1} - t)$ towards a
+    $u = -M^{-1}(\hat B^T(\hat P + \hat N W^{-1} \hat N^T) + \hat S^T + \hat\Gamma(P)^T)\hat x$
+    with $M = R + \Lambda(P)$: the paper's "equivalent feedback form" (there $M = R$ and
+    $\hat\Gamma = 0$). Its gain grows like $1/(t_{k+1} - t)$ towards a
     constrained waypoint, where $W \to 0$.
 
     **Arguments:**

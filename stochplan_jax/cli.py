@@ -612,6 +612,7 @@ def route_check(mc, engine: str) -> dict:
 def _route_command(args) -> int:
     import jax
 
+    from ._monte_carlo._engine.euler import EulerMaruyama
     from ._routes._feedback import check_reselection, reselect_route
     from ._routes._files import read_route_file, route_result_dict
     from ._routes._search import DP, Beam, Brute, Exact, search_route
@@ -646,9 +647,9 @@ def _route_command(args) -> int:
             route,
             result_for_mc,
             jax.random.key(args.seed),
-            args.paths,
+            n_paths=args.paths,
             dt=args.dt,
-            normals=args.normals,
+            engine=EulerMaruyama(normals=args.normals),
         )
     out = route_result_dict(name, result, mc, route)
     if mc is not None:
@@ -794,6 +795,9 @@ _FILE_ADVICE = {
     "Gramian": "In the problem file: check that `dynamics.B` moves the outputs that "
     "`stages[k].constraint.C` constrains, give the stage more time (`stages[k].t`), or "
     "replace the constraint by a penalty (`stages[k].penalty`).",
+    "condition (2.3)": "In the problem file: keep the running cost convex on the whole "
+    "stage: `cost.R` (or the stage's own `stages[k].cost.R`) positive definite and "
+    "`[[Q, S], [S^T, R]]` positive semidefinite at every time.",
     "R + Lambda(P(t))": "In the problem file: make the control weight `cost.R` (or the "
     "stage's own `stages[k].cost.R`) less negative, positive definite if need be, or give "
     "the control noise `dynamics.H` (or `stages[k].dynamics.H`) full rank in the controls, "
@@ -1044,6 +1048,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         _say(f"stochplan: error: {_clean_message(str(e), flags)}", file=sys.stderr)
         return 2
+    except ModuleNotFoundError as e:  # an optional extra not installed: its message says which
+        _say(f"stochplan: error: {e}", file=sys.stderr)
+        return 1
     except OSError as e:  # a full disk, a permission: the message names the user's path
         message = e.strerror or str(e)
         if e.filename is not None:

@@ -18,6 +18,7 @@ import numpy as np
 
 from . import examples
 from ._moments import Moments, moments
+from ._monte_carlo import check_n_paths
 from ._monte_carlo._engine.euler import EulerMaruyama
 from ._monte_carlo._run import MonteCarlo, monte_carlo
 from ._solution import Plan
@@ -41,7 +42,7 @@ class Frontier(eqx.Module):
 
     - `z`: the targets of $E\\{x(T)\\}$.
     - `exact`: the closed-form minimal $\\mathrm{Var}\\,x(T)$
-      ([`stochplan_jax.examples.portfolio_frontier`][]); `rho`: the market's $\\rho$.
+      ([`stochplan_jax.examples.portfolio_frontier`][]); `kappa`: the market's $\\kappa$.
     - `value`: the solver's `plan.value` (the same variance, from the backward sweep).
     - `mc_mean`, `mc_mean_se`, `mc_var`, `mc_var_se`: the Monte Carlo mean and variance
       of $x(T)$ with their standard errors.
@@ -68,7 +69,7 @@ class Frontier(eqx.Module):
     mid_value: np.ndarray
     mid_exact: np.ndarray
     best_mid_exact: np.ndarray
-    rho: float = eqx.field(static=True)
+    kappa: float = eqx.field(static=True)
     hit_exact: float = eqx.field(static=True)
     n_paths: int = eqx.field(static=True)
     dt: float = eqx.field(static=True)
@@ -203,7 +204,7 @@ def frontier(
     engine = EulerMaruyama(normals=normals)
     full = _market(market)
     z = np.asarray(targets, dtype=float)
-    exact, rho = examples.portfolio_frontier(z, **full)
+    exact, kappa = examples.portfolio_frontier(z, **full)
     hit = examples.portfolio_target_hit(z, full["r"], full["T"])
     rows = []
     for k, zk in enumerate(z):
@@ -245,8 +246,8 @@ def frontier(
         mid_value=np.array(mid_value),
         mid_exact=examples.portfolio_frontier(z, **full, z_mid=z_mid)[0],
         best_mid_exact=best[0],
-        rho=rho,
-        hit_exact=examples.portfolio_hit_probability(rho, full["T"]),
+        kappa=kappa,
+        hit_exact=examples.portfolio_hit_probability(kappa, full["T"]),
         n_paths=n_paths,
         dt=dt,
     )
@@ -275,7 +276,7 @@ def frontier_table(front: Frontier, market: dict | None = None) -> str:
     full = _market(market or {})
     lines = [
         f"efficient frontier: min Var x(T) subject to E x(T) = z (T = {full['T']:g} years, "
-        f"x0 = {full['x0']:g}, rho = {front.rho:.6g})",
+        f"x0 = {full['x0']:g}, kappa = {front.kappa:.6g})",
         f"  {'z':>5} {'closed form':>15} {'plan.value':>15} {'rel. diff':>10}",
     ]
     for z, exact, value in zip(front.z, front.exact, front.value, strict=True):
@@ -312,10 +313,10 @@ def frontier_table(front: Frontier, market: dict | None = None) -> str:
             f" {abs(value - exact) / exact:>10.1e} {front.exact[k]:>11.6g}"
             f" {front.best_mid_exact[k]:>11.6g}"
         )
-    ratio = 1 + np.exp(-front.rho * full["T"] / 2)
+    ratio = 1 + np.exp(-front.kappa * full["T"] / 2)
     lines += [
         "composed: the closed form on each half; best z_mid: the least variance over z_mid,",
-        f"(1 + e^(-rho T/2)) = {ratio:.4f} times one target's",
+        f"(1 + e^(-kappa T/2)) = {ratio:.4f} times one target's",
     ]
     return "\n".join(lines)
 
@@ -355,11 +356,11 @@ def run_demo(
     """
     if name not in DEMOS:
         raise ValueError(f"`name` must be one of {DEMOS}; got {name!r}.")
-    if isinstance(n_paths, bool) or not isinstance(n_paths, int) or n_paths < 2:
-        # the figures' standard-error bands need two saved paths at least
-        raise ValueError(f"`n_paths` must be an integer >= 2; got {n_paths!r}.")
+    check_n_paths(n_paths, least=2)  # the figures' standard-error bands need two paths
     engine = EulerMaruyama(normals=normals)  # checked before any work
     from . import plot  # matplotlib only when a figure is drawn
+
+    plot.require_matplotlib()  # a missing extra ends the demo here, before the work
 
     example = examples.example(name)
     if dt is not None:

@@ -199,7 +199,7 @@ PORTFOLIO_MARKET = {
 
 
 def _market(r, b, sigma) -> tuple[np.ndarray, np.ndarray, float]:
-    """`(b, sigma, rho)`, checked: $\\rho = (b - r1)^T (\\sigma\\sigma^T)^{-1} (b - r1)$."""
+    """`(b, sigma, kappa)`, checked: $\\kappa = (b - r1)^T (\\sigma\\sigma^T)^{-1} (b - r1)$."""
     b, sigma = np.asarray(b, dtype=float), np.asarray(sigma, dtype=float)
     if b.ndim != 1 or b.shape[0] == 0:
         raise ValueError(f"`b` must be a vector (m,) of mean returns; got shape {b.shape}.")
@@ -294,11 +294,11 @@ def portfolio_frontier(
     """The minimal terminal variance of [`stochplan_jax.examples.portfolio`][], in closed form.
 
     Zhou and Li (2000):
-    $\\mathrm{Var}\\,x(T) = \\frac{e^{-\\rho T}}{1 - e^{-\\rho T}} (z - x_0 e^{rT})^2$ with
-    $\\rho = (b - r\\mathbf{1})^T (\\sigma\\sigma^T)^{-1} (b - r\\mathbf{1})$: the efficient
+    $\\mathrm{Var}\\,x(T) = \\frac{e^{-\\kappa T}}{1 - e^{-\\kappa T}} (z - x_0 e^{rT})^2$ with
+    $\\kappa = (b - r\\mathbf{1})^T (\\sigma\\sigma^T)^{-1} (b - r\\mathbf{1})$: the efficient
     frontier, a straight line in (standard deviation, mean). With `z_mid` (the stagewise
     two-waypoint problem), the same formula on each half $h = T/2$ composes: with
-    $c = e^{-\\rho h} / (1 - e^{-\\rho h})$,
+    $c = e^{-\\kappa h} / (1 - e^{-\\kappa h})$,
     $\\mathrm{Var}\\,x(T) = c\\,[c\\,e^{rT} (z_{mid} - x_0 e^{rh})^2 + (z_{mid} e^{rh} - z)^2]$.
 
     **Arguments:**
@@ -310,19 +310,19 @@ def portfolio_frontier(
 
     **Returns:**
 
-    `(variance, rho)`: the minimal $\\mathrm{Var}\\,x(T)$ for each `z` (an array of the
-    shape of `z`), and $\\rho$.
+    `(variance, kappa)`: the minimal $\\mathrm{Var}\\,x(T)$ for each `z` (an array of the
+    shape of `z`), and $\\kappa$.
     """
-    _, _, rho = _market(r, b, sigma)
+    _, _, kappa = _market(r, b, sigma)
     z = np.asarray(z, dtype=float)
     if z_mid is None:
-        variance = np.exp(-rho * T) / (-np.expm1(-rho * T)) * (z - x0 * np.exp(r * T)) ** 2
-        return np.asarray(variance), rho
+        variance = np.exp(-kappa * T) / (-np.expm1(-kappa * T)) * (z - x0 * np.exp(r * T)) ** 2
+        return np.asarray(variance), kappa
     h = T / 2
-    c = np.exp(-rho * h) / (-np.expm1(-rho * h))
+    c = np.exp(-kappa * h) / (-np.expm1(-kappa * h))
     z_mid = np.asarray(z_mid, dtype=float)
     first = c * np.exp(r * T) * (z_mid - x0 * np.exp(r * h)) ** 2
-    return np.asarray(c * (first + (z_mid * np.exp(r * h) - z) ** 2)), rho
+    return np.asarray(c * (first + (z_mid * np.exp(r * h) - z) ** 2)), kappa
 
 
 def portfolio_best_mid(
@@ -337,9 +337,9 @@ def portfolio_best_mid(
 
     Minimising the composed variance of [`stochplan_jax.examples.portfolio_frontier`][]
     over $z_{mid}$ gives $z_{mid}^* = q\\,x_0 e^{rh} + (1 - q)\\,z e^{-rh}$ with
-    $q = e^{-\\rho h}$, $h = T/2$, and the variance
-    $\\frac{e^{-\\rho T}}{1 - e^{-\\rho h}} (z - x_0 e^{rT})^2$: the single-target
-    variance times $1 + e^{-\\rho h}$ (the stagewise reading fixes the final mean given
+    $q = e^{-\\kappa h}$, $h = T/2$, and the variance
+    $\\frac{e^{-\\kappa T}}{1 - e^{-\\kappa h}} (z - x_0 e^{rT})^2$: the single-target
+    variance times $1 + e^{-\\kappa h}$ (the stagewise reading fixes the final mean given
     $x(T/2)$, a stronger requirement).
 
     **Arguments:**
@@ -351,29 +351,29 @@ def portfolio_best_mid(
 
     $z_{mid}^*$ for each `z`.
     """
-    _, _, rho = _market(r, b, sigma)
+    _, _, kappa = _market(r, b, sigma)
     h = T / 2
-    q = np.exp(-rho * h)
+    q = np.exp(-kappa * h)
     z = np.asarray(z, dtype=float)
     return np.asarray(q * x0 * np.exp(r * h) + (1 - q) * z * np.exp(-r * h))
 
 
-def portfolio_hit_probability(rho: float, T: float) -> float:
+def portfolio_hit_probability(kappa: float, T: float) -> float:
     """The probability that the efficient strategy's discounted wealth reaches the
     discounted target, $e^{-rt} x(t) \\ge e^{-rT} z$ for some $t \\le T$ (ours).
 
     Under the efficient feedback the distance $D(t) = e^{-rt}(\\gamma e^{-r(T-t)} - x(t))$
     to the strategy's bliss point $\\gamma$ is a geometric Brownian motion,
-    $dD = -\\rho D\\,dt - D\\,\\theta^T dW$ with $|\\theta|^2 = \\rho$, and the target is
-    reached when $D$ has fallen by the factor $e^{-\\rho T}$, whatever $z > x_0 e^{rT}$.
+    $dD = -\\kappa D\\,dt - D\\,\\theta^T dW$ with $|\\theta|^2 = \\kappa$, and the target is
+    reached when $D$ has fallen by the factor $e^{-\\kappa T}$, whatever $z > x_0 e^{rT}$.
     The first-passage law of a drifted Brownian motion then gives
-    $\\Phi(\\tfrac12\\sqrt{\\rho T}) + e^{3\\rho T}\\,\\Phi(-\\tfrac52\\sqrt{\\rho T})$,
-    continuously monitored. Its minimum over $\\rho T$ is 0.8105 (at $\\rho T = 0.587$),
+    $\\Phi(\\tfrac12\\sqrt{\\kappa T}) + e^{3\\kappa T}\\,\\Phi(-\\tfrac52\\sqrt{\\kappa T})$,
+    continuously monitored. Its minimum over $\\kappa T$ is 0.8105 (at $\\kappa T = 0.587$),
     above the universal bound 0.8072 of Li and Zhou (2006).
 
     **Arguments:**
 
-    - `rho`: $\\rho$ of the market (from [`stochplan_jax.examples.portfolio_frontier`][]).
+    - `kappa`: $\\kappa$ of the market (from [`stochplan_jax.examples.portfolio_frontier`][]).
     - `T`: the horizon.
 
     **Returns:**
@@ -382,8 +382,8 @@ def portfolio_hit_probability(rho: float, T: float) -> float:
     """
     from scipy.special import ndtr
 
-    s = float(np.sqrt(rho * T))
-    return float(ndtr(0.5 * s) + np.exp(3 * rho * T) * ndtr(-2.5 * s))
+    s = float(np.sqrt(kappa * T))
+    return float(ndtr(0.5 * s) + np.exp(3 * kappa * T) * ndtr(-2.5 * s))
 
 
 class _DiscountedExcess(eqx.Module):

@@ -20,9 +20,27 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+MISSING_MATPLOTLIB = (
+    "the figures need matplotlib, which is not installed; it comes with the `demo` extra: "
+    "pip install 'stochplan_jax[demo]' (from the repository: pip install '.[demo]')"
+)
+
+
+def require_matplotlib() -> None:
+    """Import matplotlib, or fail at once with the install command (before any work).
+
+    **Raises:**
+
+    `ModuleNotFoundError` naming the `demo` extra when matplotlib is not installed.
+    """
+    _pyplot()
+
 
 def _pyplot():
-    import matplotlib
+    try:
+        import matplotlib
+    except ImportError as e:  # the core installs without it: name the extra that has it
+        raise ModuleNotFoundError(MISSING_MATPLOTLIB, name="matplotlib") from e
 
     matplotlib.use("Agg")  # files only: works on machines without a display
     import matplotlib.pyplot as plt
@@ -1007,20 +1025,20 @@ def _portfolio_market(problem) -> dict:
     }
 
 
-def _terminal_density(x, z: float, rho: float, market: dict) -> np.ndarray:
+def _terminal_density(x, z: float, kappa: float, market: dict) -> np.ndarray:
     """The exact density of the efficient strategy's terminal wealth $x(T)$.
 
     $x(T) = \\gamma - e^{rT} D(T)$ with $D$ the geometric Brownian motion of
     [`stochplan_jax.examples.portfolio_hit_probability`][]: $\\log D(T)$ is normal with
-    mean $\\log D_0 - \\frac32 \\rho T$ and variance $\\rho T$, where
-    $\\gamma = (z - x_0 e^{(r - \\rho)T}) / (1 - e^{-\\rho T})$ bounds the wealth above
+    mean $\\log D_0 - \\frac32 \\kappa T$ and variance $\\kappa T$, where
+    $\\gamma = (z - x_0 e^{(r - \\kappa)T}) / (1 - e^{-\\kappa T})$ bounds the wealth above
     and $D_0 = \\gamma e^{-rT} - x_0$.
     """
     r, T, x0 = market["r"], market["T"], market["x0"]
-    gamma = (z - x0 * np.exp((r - rho) * T)) / (-np.expm1(-rho * T))
+    gamma = (z - x0 * np.exp((r - kappa) * T)) / (-np.expm1(-kappa * T))
     gap = np.clip(gamma - np.asarray(x), 1e-300, None)  # e^{rT} D(T)
-    mu = np.log(np.exp(r * T) * (gamma * np.exp(-r * T) - x0)) - 1.5 * rho * T
-    s2 = rho * T
+    mu = np.log(np.exp(r * T) * (gamma * np.exp(-r * T) - x0)) - 1.5 * kappa * T
+    s2 = kappa * T
     pdf = np.exp(-((np.log(gap) - mu) ** 2) / (2 * s2)) / (gap * np.sqrt(2 * np.pi * s2))
     return np.where(np.asarray(x) < gamma, pdf, 0.0)
 
@@ -1139,7 +1157,7 @@ def portfolio_figure(example, mom, mc, frontier, path: int = 0):
 
     # (c) the terminal wealth of the example's target, and the hitting probability
     xT = np.asarray(mc.paths.x)[:, -1, 0]
-    gamma = (z_target - x0 * np.exp((r - f.rho) * T)) / (-np.expm1(-f.rho * T))
+    gamma = (z_target - x0 * np.exp((r - f.kappa) * T)) / (-np.expm1(-f.kappa * T))
     # bins over the bulk: the left tail is long (an affine image of a log-normal); the
     # density stays normalised over all saved paths
     lo = float(np.quantile(xT, 0.005))
@@ -1155,7 +1173,7 @@ def portfolio_figure(example, mom, mc, frontier, path: int = 0):
         label=label,
     )
     grid_x = np.linspace(lo, gamma, 400)
-    density = _terminal_density(grid_x, z_target, f.rho, market)
+    density = _terminal_density(grid_x, z_target, f.kappa, market)
     cx.plot(grid_x, density, color="k", lw=1, label="exact density")
     cx.axvline(z_target, color="tab:blue", lw=1, label=f"target mean z = {z_target:g}")
     cx.axvline(gamma, color="0.4", ls=":", lw=1, label=f"upper bound gamma = {gamma:.4g}")

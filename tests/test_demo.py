@@ -1,5 +1,7 @@
 """`stochplan demo`: runs end to end, writes its figure, prints the library's numbers."""
 
+import sys
+
 import pytest
 
 import stochplan_jax as sp
@@ -40,10 +42,26 @@ def test_demo_runs_and_prints_the_librarys_numbers(name, tmp_path, capsys):
     assert abs(residual[1]) <= 4 * residual[2]  # Monte Carlo: within 4 standard errors
 
 
+def test_demo_without_matplotlib_names_the_extra_in_one_line(tmp_path, capsys, monkeypatch):
+    # matplotlib hidden: None in sys.modules makes its import fail, as if not installed
+    for name in ("matplotlib", "matplotlib.pyplot"):
+        monkeypatch.setitem(sys.modules, name, None)
+    assert cli.main(["demo", "robot", "--paths", "2", "--outdir", str(tmp_path)]) == 1
+    captured = capsys.readouterr()
+    assert "solving" not in captured.out  # it ends before any work
+    assert captured.err.count("\n") == 1 and "Traceback" not in captured.err
+    assert captured.err.startswith("stochplan: error: the figures need matplotlib")
+    assert "pip install 'stochplan_jax[demo]'" in captured.err
+    assert "pip install '.[demo]'" in captured.err
+    with pytest.raises(ModuleNotFoundError, match=r"stochplan_jax\[demo\]"):
+        run_demo("robot", n_paths=2, outdir=tmp_path)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_run_demo_refuses_bad_arguments(tmp_path):
     with pytest.raises(ValueError, match="`name` must be one of"):
         run_demo("pendulum", outdir=tmp_path)
-    with pytest.raises(ValueError, match="`n_paths` must be an integer >= 2; got 1"):
+    with pytest.raises(ValueError, match=r"`n_paths` must be an integer from 2 to 2\*\*62; got 1"):
         run_demo("robot", n_paths=1, outdir=tmp_path)
     with pytest.raises(ValueError, match=r"`EulerMaruyama\(normals=...\)` must be one of"):
         run_demo("robot", normals="float16", outdir=tmp_path)

@@ -33,17 +33,30 @@ def test_python_examples_in_the_docs_run(path):
 
 
 # The notebooks run in the docs build (docs/hooks.py), as nbmake would run them
-# (`pytest --nbmake notebooks/`); here, that each has code, and the quickstart a figure.
+# (`pytest --nbmake notebooks/`); here, what the build cannot see: that each is reachable
+# and starts in the precision the library's numbers need.
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
+X64 = 'jax.config.update("jax_enable_x64", True)'
 
 
-def test_notebooks_have_code_and_the_quickstart_a_figure():
+def _code_cells(path: Path) -> list[str]:
+    cells = json.loads(path.read_text())["cells"]
+    return ["".join(c["source"]) for c in cells if c["cell_type"] == "code"]
+
+
+def test_every_notebook_is_a_page_listed_in_the_readme_and_starts_in_float64():
+    nav = (ROOT / "mkdocs.yml").read_text()
+    readme = (ROOT / "README.md").read_text()
     assert NOTEBOOKS
     for path in NOTEBOOKS:
-        cells = json.loads(path.read_text())["cells"]
-        assert any(c["cell_type"] == "code" and "".join(c["source"]).strip() for c in cells)
-    quick = json.loads((ROOT / "notebooks" / "quickstart.ipynb").read_text())["cells"]
-    assert any("plt.show()" in "".join(c["source"]) for c in quick if c["cell_type"] == "code")
+        # the build executes every notebook, but only those in the nav can be reached
+        assert f"notebooks/{path.stem}.md" in nav, f"{path.name} is not in mkdocs.yml's nav"
+        assert f"`{path.stem}`" in readme, f"{path.name} is not in README.md's list"
+        # float64 before anything of the library's runs (the library never sets it)
+        first = _code_cells(path)[0]
+        assert X64 in first and first.index(X64) < first.index("import stochplan_jax"), path.name
+    quick = _code_cells(ROOT / "notebooks" / "quickstart.ipynb")
+    assert any("plt.show()" in code for code in quick)  # the quickstart shows a figure
 
 
 def test_notebooks_are_committed_without_outputs():

@@ -1,5 +1,7 @@
 """The general plots' arguments, and the pieces of the figures that need no plan."""
 
+import sys
+
 import matplotlib
 import numpy as np
 import pytest
@@ -13,6 +15,17 @@ matplotlib.use("Agg")
 @pytest.fixture(scope="module")
 def problem():
     return examples.investment()  # two states, two controls, a constraint on V - P
+
+
+def test_without_matplotlib_a_figure_names_the_extra_that_installs_it(monkeypatch):
+    # matplotlib hidden: None in sys.modules makes its import fail, as if not installed;
+    # every figure reaches matplotlib through the one helper that `close` calls too
+    for name in ("matplotlib", "matplotlib.pyplot"):
+        monkeypatch.setitem(sys.modules, name, None)
+    with pytest.raises(ModuleNotFoundError, match=r"pip install 'stochplan_jax\[demo\]'"):
+        plot.close(None)
+    with pytest.raises(ModuleNotFoundError, match=r"the `demo` extra"):
+        plot.require_matplotlib()
 
 
 def test_general_plots_refuse_bad_arguments_by_name(problem):

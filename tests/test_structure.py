@@ -72,7 +72,7 @@ def _time_varying_problem(amp=0.7):
 
 
 @pytest.mark.strict
-def test_time_varying_identity_and_monotone_in_noise():
+def test_time_varying_problem_value_equals_expected_cost_and_meets_its_waypoint():
     problem = _time_varying_problem()
     plan = sp.solve(problem)
     mom = sp.moments(plan)
@@ -285,9 +285,13 @@ def test_a_dense_plan_holds_the_steps_taken_and_a_full_buffer_is_retried(
     robot, robot_plan, monkeypatch
 ):
     robot_plan = robot_plan[0]
-    # the robot's stages take 36 and 24 steps: the default first buffer (64) holds both,
+    from stochplan_jax._dense_buffer import FIRST_LENGTH
+
+    # the robot's stages take a few dozen adaptive steps each (the count moves with the
+    # solver's version, so no exact number): the default first buffer (64) holds both,
     # whatever `max_steps` (4096) would allow
-    assert [int(s.num_steps) for s in robot_plan.stages] == [36, 24]
+    steps = [int(s.num_steps) for s in robot_plan.stages]
+    assert FIRST_LENGTH == 64 and all(8 <= k <= FIRST_LENGTH for k in steps), steps
     assert _buffer_length(robot_plan) == {64}
     # a buffer of 1 step is filled at once; with throw=True nothing is raised, and the
     # retry with 64 gives the same plan, value for value
@@ -382,6 +386,30 @@ def test_the_remembered_buffer_length_is_keyed_on_the_options_values(robot):
     for change in (dict(max_steps=100), dict(throw=False)):
         assert _dense_buffer._key(robot, options | change, "stagewise") != key
     assert _dense_buffer._key(robot, options, "precommitted") != key
+
+
+def test_the_lazy_table_and_the_type_checking_imports_name_the_same_things():
+    """`__init__.py` lists its public names twice: the imports under `TYPE_CHECKING`, which
+    type checkers and the API docs read, and the table `_MODULES`, which `__getattr__`
+    reads at run time. They must agree, name for name and module for module."""
+    import ast
+    import inspect
+
+    tree = ast.parse(inspect.getsource(sp))
+    block = next(node for node in tree.body if isinstance(node, ast.If))
+    imported = {
+        alias.asname: node.module or alias.name
+        for node in block.body
+        if isinstance(node, ast.ImportFrom)
+        for alias in node.names
+    }
+    assert all(
+        isinstance(node, ast.ImportFrom) and all(a.asname == a.name for a in node.names)
+        for node in block.body
+    )  # `from ._x import y as y` only: the explicit re-export type checkers recognise
+    assert imported.pop("examples") == "examples"  # `from . import examples`: a module
+    assert imported == sp._EXPORTS
+    assert sorted(sp.__all__) == sorted([*imported, "examples"])
 
 
 def test_dir_lists_the_librarys_names_only():

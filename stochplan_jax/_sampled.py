@@ -1,0 +1,131 @@
+"""Coefficients given by their values on a time grid: [`stochplan_jax.Sampled`][]."""
+
+from typing import Literal
+
+import diffrax as dfx
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from ._custom_types import Scalar, is_concrete, real_array
+
+_KINDS = ("linear", "cubic")
+
+
+class Sampled(eqx.Module):
+    """A coefficient sampled on a time grid and interpolated between its knots.
+
+    Any coefficient of a [`stochplan_jax.Stage`][] may be one (`A=Sampled(ts, As)`), as
+    it may be any function of time. Linear interpolation is exact for piecewise-linear
+    data; cubic interpolation is diffrax's Hermite cubic with derivatives from backward
+    differences (`diffrax.backward_hermite_coefficients`), continuously differentiable
+    at the knots. The values are leaves: `jax.grad` and [`stochplan_jax.tune`][] reach
+    them.
+
+    The grid must cover every stage the coefficient is used on: a stage refuses a
+    `Sampled` whose knots end before the stage does, or start after it, rather than
+    extrapolate. Between knots the interpolant is smooth but its derivative jumps at
+    them (linear) or its second derivative does (cubic), so the sweep and the moments
+    step onto each knot inside a stage (`knots`).
+
+    **Arguments:**
+
+    - `ts`: the knots, strictly increasing, shape `(k,)` with `k >= 2`.
+    - `values`: the coefficient at each knot, shape `(k, ...)`: `values[i]` is the
+      coefficient at `ts[i]`.
+    - `interpolation`: `"linear"` (default) or `"cubic"`.
+    """
+
+    ts: Float[Array, " k"]
+    values: Float[Array, "k ..."]
+    interpolation: Literal["linear", "cubic"] = eqx.field(static=True)
+    coeffs: tuple | None
+
+    def __init__(
+        self,
+        ts: ArrayLike,
+        values: ArrayLike,
+        interpolation: Literal["linear", "cubic"] = "linear",
+    ):
+        if interpolation not in _KINDS:
+            raise ValueError(
+                f"`interpolation` must be one of {_KINDS}; got {interpolation!r}."
+            )
+        ts = real_array(ts, "ts")
+        values = real_array(values, "values")
+        if ts.ndim != 1 or ts.shape[0] < 2:
+            raise ValueError(
+                f"`ts` must be a 1-d array of at least 2 knots; got shape {tuple(ts.shape)}."
+            )
+        if values.ndim < 1 or values.shape[0] != ts.shape[0]:
+            raise ValueError(
+                f"`values` must have one entry per knot, shape ({ts.shape[0]}, ...) for "
+                f"{ts.shape[0]} knots; got shape {tuple(values.shape)}."
+            )
+        dtype = jnp.result_type(ts, values, jnp.float32)
+        ts, values = ts.astype(dtype), values.astype(dtype)
+        if is_concrete(ts):
+            t = np.asarray(ts)
+            if not np.all(np.isfinite(t)) or not np.all(np.diff(t) > 0):
+                raise ValueError(
+                    f"`ts` must be finite and strictly increasing; got {t.tolist()[:8]}"
+                    + (" ..." if t.size > 8 else "")
+                    + "."
+                )
+        if is_concrete(values) and not np.all(np.isfinite(np.asarray(values))):
+            raise ValueError("`values` must be finite; some entries are infinite or NaN.")
+        self.ts = ts
+        self.values = values
+        self.interpolation = interpolation
+        self.coeffs = None
+        if interpolation == "cubic":
+            self.coeffs = dfx.backward_hermite_coefficients(ts, values)
+
+    def __call__(self, t: Scalar) -> Float[Array, "..."]:
+        """The interpolated coefficient at time `t`.
+
+        **Arguments:**
+
+        - `t`: a scalar time within `[ts[0], ts[-1]]`.
+
+        **Returns:**
+
+        An array of shape `values.shape[1:]`.
+        """
+        if self.interpolation == "linear":
+            path = dfx.LinearInterpolation(self.ts, self.values)
+        else:
+            path = dfx.CubicInterpolation(self.ts, self.coeffs)
+        return path.evaluate(t)
+
+    def knots(self, t0: Scalar, t1: Scalar) -> Float[Array, " k"]:
+        """The knots strictly inside `(t0, t1)`, the others replaced by `t1`.
+
+        A fixed-length array (as `jax.jit` needs), for a step-size controller's
+        `jump_ts`: repeated entries and entries at the interval's end change nothing.
+
+        **Arguments:**
+
+        - `t0`, `t1`: an interval, `t0 < t1`.
+
+        **Returns:**
+
+        An array of shape `(k,)`.
+        """
+        inside = (self.ts > t0) & (self.ts < t1)
+        return jnp.where(inside, self.ts, t1)
+
+    def covers(self, t0: Scalar, t1: Scalar) -> jax.Array:
+        """Whether the knots cover `[t0, t1]` (a bool array, traced under `jit`).
+
+        **Arguments:**
+
+        - `t0`, `t1`: an interval.
+
+        **Returns:**
+
+        `ts[0] <= t0` and `t1 <= ts[-1]`.
+        """
+        return (self.ts[0] <= t0) & (t1 <= self.ts[-1])
