@@ -13,9 +13,10 @@ from ._small_products import matmul as mm
 class Coefficients(eqx.Module):
     """A stage's coefficients at one time, with the augmented ones of (2.7) formed.
 
-    `Ahat = [[A, 0], [0, 0]]`, `Bhat = [B; 0]`, `Qhat = [[Q, q], [q^T, rho]]`,
-    `Shat = [S; r^T]`, `Rinv` $= R^{-1}$ (None with control-dependent noise, where
-    the control weight $M(P) = R + \\Lambda(P)$ depends on $P$ and $R$ may be singular).
+    `Ahat = [[A, c], [0, 0]]` (`c` the affine drift, zero if absent), `Bhat = [B; 0]`,
+    `Qhat = [[Q, q], [q^T, rho]]`, `Shat = [S; r^T]`, `Rinv` $= R^{-1}$ (None with
+    control-dependent noise, where the control weight $M(P) = R + \\Lambda(P)$ depends on
+    $P$ and $R$ may be singular).
     The noise is $\\sigma(\\hat x, u) = \\sum_i x_i G_i + G_0 + \\sum_j u_j H_j$: in the
     augmented notation `G0` is the noise of the constant component. Build it with
     [`coefficients`][].
@@ -23,6 +24,7 @@ class Coefficients(eqx.Module):
 
     A: Float[Array, "n n"]
     B: Float[Array, "n m"]
+    c: Float[Array, " n"] | None
     G: Float[Array, "n n d"]
     H: Float[Array, "m n d"] | None
     G0: Float[Array, "n d"] | None
@@ -169,43 +171,83 @@ def coefficients(stage: Stage, t: Scalar) -> Coefficients:
 
     The [`Coefficients`][] at `t`.
     """
-    c = {
-        k: None if getattr(stage, k) is None else jnp.asarray(evaluate(getattr(stage, k), t))
-        for k in COEFFICIENTS
-    }
-    # the costs x^T Q x and u^T R u see only the symmetric parts: a Q or R changed with
-    # eqx.tree_at (never rebuilt, so never checked for symmetry) is read as they are
-    c["Q"], c["R"] = 0.5 * (c["Q"] + c["Q"].T), 0.5 * (c["R"] + c["R"].T)
-    q, rho = c["q"], c["rho"]
-    return Coefficients(
-        **c,
-        Rinv=jnp.linalg.inv(c["R"]) if c["H"] is None else None,
-        Ahat=jnp.pad(c["A"], ((0, 1), (0, 1))),
-        Bhat=jnp.pad(c["B"], ((0, 1), (0, 0))),
-        Qhat=jnp.block([[c["Q"], q[:, None]], [q[None, :], rho[None, None]]]),
-        Shat=jnp.concatenate([c["S"], c["r"][None, :]], axis=0),
+    values = {k: getattr(stage, k) for k in COEFFICIENTS}
+    return _formed(
+        {k: None if v is None else jnp.asarray(evaluate(v, t)) for k, v in values.items()}
     )
 
 
-class CoefficientSource(eqx.Module):
-    """The coefficients of one stage as a function of time, evaluated once if constant.
+def _formed(c: dict, old: "Coefficients | None" = None) -> Coefficients:
+    """The [`Coefficients`][] from the values `c` of the registry's coefficients.
 
-    A stage whose coefficients are all constant arrays is evaluated (and `R` inverted)
-    once, outside the ODE, so that every right-hand-side evaluation is matrix products
-    only: small linear solves are a LAPACK call each, slow inside a loop on CPU.
+    With `old`, `c` holds only the coefficients that changed: the others, and the blocks
+    and the inverse that depend on them alone, are kept from `old`.
+    """
+    if old is not None:
+        changed = set(c)
+        c = {k: getattr(old, k) for k in COEFFICIENTS} | c
+    else:
+        changed = set(COEFFICIENTS)
+    # the costs x^T Q x and u^T R u see only the symmetric parts: a Q or R changed with
+    # eqx.tree_at (never rebuilt, so never checked for symmetry) is read as they are
+    for k in {"Q", "R"} & changed:
+        c[k] = 0.5 * (c[k] + c[k].T)
+    keep = lambda *names: old is not None and not changed & set(names)  # noqa: E731
+    q, rho = c["q"], c["rho"]
+    return Coefficients(
+        **c,
+        Rinv=old.Rinv
+        if keep("R", "H")
+        else (jnp.linalg.inv(c["R"]) if c["H"] is None else None),
+        Ahat=old.Ahat if keep("A", "c") else _drift_hat(c["A"], c["c"]),
+        Bhat=old.Bhat if keep("B") else jnp.pad(c["B"], ((0, 1), (0, 0))),
+        Qhat=old.Qhat
+        if keep("Q", "q", "rho")
+        else jnp.block([[c["Q"], q[:, None]], [q[None, :], rho[None, None]]]),
+        Shat=old.Shat
+        if keep("S", "r")
+        else jnp.concatenate([c["S"], c["r"][None, :]], axis=0),
+    )
+
+
+def _drift_hat(A: Float[Array, "n n"], c: Float[Array, " n"] | None) -> Float[Array, "n+1 n+1"]:
+    """$\\hat A = [[A, c], [0, 0]]$: the affine drift is the constant component's column."""
+    Ahat = jnp.pad(A, ((0, 1), (0, 1)))
+    return Ahat if c is None else Ahat.at[:-1, -1].set(c)
+
+
+class CoefficientSource(eqx.Module):
+    """The coefficients of one stage as a function of time, constant ones evaluated once.
+
+    The constant coefficients, and the augmented blocks and the inverse of `R` that
+    depend on them alone, are formed once, outside the ODE; at each time only the
+    functions of time are evaluated and what depends on them re-formed. A time-varying
+    `G` so leaves a constant `R` inverted once: small linear solves are a LAPACK call
+    each, slow inside a loop on CPU.
     """
 
     stage: Stage
-    frozen: Coefficients | None
+    frozen: Coefficients | None  # None: every coefficient evaluated at each time
+    varying: tuple[str, ...] = eqx.field(static=True, default=())
+
+    @property
+    def constant(self) -> bool:
+        """Whether every coefficient of the stage is constant (`frozen` is then all)."""
+        return self.frozen is not None and not self.varying
 
     def __call__(self, t: Scalar) -> Coefficients:
-        return self.frozen if self.frozen is not None else coefficients(self.stage, t)
+        if self.frozen is None:
+            return coefficients(self.stage, t)
+        if not self.varying:
+            return self.frozen
+        c = {k: jnp.asarray(evaluate(getattr(self.stage, k), t)) for k in self.varying}
+        return _formed(c, self.frozen)
 
 
 def coefficient_source(stage: Stage) -> CoefficientSource:
     """A [`CoefficientSource`][] for `stage`."""
-    constant = not any(is_function(getattr(stage, k)) for k in COEFFICIENTS)
-    return CoefficientSource(stage, coefficients(stage, stage.t1) if constant else None)
+    varying = tuple(k for k in COEFFICIENTS if is_function(getattr(stage, k)))
+    return CoefficientSource(stage, coefficients(stage, stage.t1), varying)
 
 
 def hat(x: Float[Array, " n"]) -> Float[Array, " n+1"]:

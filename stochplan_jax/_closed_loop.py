@@ -14,7 +14,7 @@ class ClosedLoop(eqx.Module):
 
     With the held multiplier $\\lambda$ (absent without a constraint ahead):
 
-    - `F`: the drift, $A x + B u = F z$, shape `(n, nz)`;
+    - `F`: the drift, $A x + B u + c = F z$, shape `(n, nz)`;
     - `Uu`: the control, $u = U_u z$, shape `(m, nz)`;
     - `cost`: the running cost $\\sigma = z^T \\Sigma_z z$, shape `(nz, nz)`
       (symmetric), with `nz = n + p + 1`.
@@ -107,6 +107,8 @@ def _loop(c: Coefficients, Uu) -> ClosedLoop:
     nz = Uu.shape[1]
     Ex = jnp.eye(n, nz, dtype=Uu.dtype)
     F = jnp.pad(c.A, ((0, 0), (0, nz - n))) + mm(c.B, Uu)
+    if c.c is not None:  # the affine drift, on the constant component of z
+        F = F.at[:, -1].add(c.c)
     # sigma = y^T Sigma y with y = (x, u, 1) = U z
     U = jnp.concatenate([Ex, Uu, jnp.eye(1, nz, nz - 1, dtype=Uu.dtype)], axis=0)
     Sigma = jnp.block(

@@ -23,11 +23,11 @@ CoefficientLike: TypeAlias = ArrayLike | Callable[[Scalar], Any]
 # The registry of a stage's coefficients, each a constant array or a function of time,
 # in the order of `Stage`'s keywords and of the fields of `_augmented.Coefficients`:
 # `Stage`, `RouteStage`, the problem files and every check iterate over these names.
-DYNAMICS = ("A", "B", "G", "H", "G0")
+DYNAMICS = ("A", "B", "c", "G", "H", "G0")
 COSTS = ("Q", "S", "R", "q", "r", "rho")
 COEFFICIENTS = DYNAMICS + COSTS
 NOISE = ("G", "H", "G0")  # their last axis is the noise dimension d
-OPTIONAL = ("H", "G0")  # None when the stage has no such noise
+OPTIONAL = ("c", "H", "G0")  # None when the stage has no such term
 
 
 def coefficient_shapes(n: int, m: int, d) -> dict[str, tuple]:
@@ -41,7 +41,8 @@ def coefficient_shapes(n: int, m: int, d) -> dict[str, tuple]:
 
     The shapes by name.
     """
-    shapes = {"A": (n, n), "B": (n, m), "G": (n, n, d), "H": (m, n, d), "G0": (n, d)}
+    shapes = {"A": (n, n), "B": (n, m), "c": (n,), "G": (n, n, d), "H": (m, n, d)}
+    shapes |= {"G0": (n, d)}
     shapes |= {"Q": (n, n), "S": (n, m), "R": (m, m), "q": (n,), "r": (m,), "rho": ()}
     return shapes
 

@@ -32,6 +32,7 @@ from ._problem import constraint_rows
 from ._runs import SHORT_RUN, Stacked, stack_before_the_program, unstack
 from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
+from ._sampled import stage_knots, with_knots
 from ._small_products import congruence_sum
 from ._small_products import matmul as mm
 from ._solution import RESULTS, Plan, check_dense, check_plan, classify_failure
@@ -423,7 +424,9 @@ def _stage_moments(carry, args, ts, options: ODEOptions, policy: AbstractPolicy)
             # the last accepted state too: what tells an overflow or a stiff stage from
             # a solve that needed more steps
             saveat=dfx.SaveAt(subs=[dfx.SubSaveAt(ts=save_s), dfx.SubSaveAt(t1=True)]),
-            stepsize_controller=options.stepsize_controller,
+            stepsize_controller=with_knots(
+                options.stepsize_controller, stage_knots(stage, ta, length)
+            ),
             adjoint=options.adjoint,
             max_steps=options.max_steps,
             throw=False,  # raised below, with its cause

@@ -121,7 +121,7 @@ class Penalty(eqx.Module):
 class Stage(eqx.Module):
     """One stage $[t_k, t_{k+1}]$ of the problem, ending at `t1` $= t_{k+1}$.
 
-    Each of `A, B, G, H, G0, Q, S, R, q, r, rho` is a constant array or a function of time
+    Each of `A, B, c, G, H, G0, Q, S, R, q, r, rho` is a constant array or a function of time
     returning one (a plain function, or an `eqx.Module` whose array fields are then
     differentiable). Everything after `B` is keyword-only: `Stage(t1, A, B, G=G, R=R)`.
 
@@ -130,6 +130,8 @@ class Stage(eqx.Module):
     - `t1`: the stage's end time $t_{k+1}$.
     - `A`: drift, `(n, n)`.
     - `B`: control matrix, `(n, m)`.
+    - `c`: affine drift, `(n,)`: $dX = (A X + B u + c)\\,dt + \\dots$ (a gravity, an
+      inflow, a linearisation's offset). None: none.
     - `G`: state-dependent noise, `(n, n, d)`: `G[i]` multiplies `x_i`. None: none.
     - `H`: control-dependent noise, `(m, n, d)`: `H[j]` is the `n x d` matrix that
       control `u_j` scales (the convention of `G`). None: none. With `H`, `R` need only
@@ -151,6 +153,7 @@ class Stage(eqx.Module):
     t1: Scalar
     A: Coefficient
     B: Coefficient
+    c: Coefficient | None
     G: Coefficient
     H: Coefficient | None
     G0: Coefficient | None
@@ -169,6 +172,7 @@ class Stage(eqx.Module):
         A: CoefficientLike,
         B: CoefficientLike,
         *,
+        c: CoefficientLike | None = None,
         G: CoefficientLike | None = None,
         H: CoefficientLike | None = None,
         G0: CoefficientLike | None = None,
@@ -197,14 +201,14 @@ class Stage(eqx.Module):
                 f"got {b_shape}."
             )
         m = b_shape[1]
+        self.c = None if c is None else as_coefficient(c, "c")
         self.H = None if H is None else as_coefficient(H, "H")
         self.G0 = None if G0 is None else as_coefficient(G0, "G0")
         given = {"G": G, "Q": Q, "S": S, "R": R, "q": q, "r": r, "rho": rho}
         given = {k: None if v is None else as_coefficient(v, k) for k, v in given.items()}
         # the defaults take the dtype of the arrays given (float32 stays float32)
-        dtype = common_dtype(
-            [output_of(v, self.t1) for v in (self.A, self.B, self.H, self.G0, *given.values())]
-        )
+        given_first = (self.A, self.B, self.c, self.H, self.G0, *given.values())
+        dtype = common_dtype([output_of(v, self.t1) for v in given_first])
         d = _noise_dimension(self.t1, n, m, given["G"], self.H, self.G0)
         # built in numpy and put on the device (jnp.zeros, or jnp.asarray of a numpy
         # array, would compile a small program for every new shape)
@@ -228,6 +232,8 @@ class Stage(eqx.Module):
                     name,
                     f"to match `A` {a_shape}, `B` {b_shape} and the noise dimension d = {d}",
                 )
+        if self.c is not None:
+            check_shape(shape_of(self.c, self.t1, "c"), shapes["c"], "c", f"to match `A` {a_shape}")
         for name in COSTS:
             check_shape(
                 shape_of(getattr(self, name), self.t1, name),
@@ -417,6 +423,7 @@ class Problem(eqx.Module):
                     f"n = {n} (the dimension of `x0`)."
                 )
         _check_times(self.t0, [s.t1 for s in self.stages])
+        _check_sampled_cover(self.t0, self.stages)
         # one floating dtype for all the arrays (JAX's promotion, as for `x0 + t0`)
         dtype = common_dtype((self.x0, self.t0, self.stages))
         self.x0, self.t0, self.stages = promoted((self.x0, self.t0, self.stages), dtype)
@@ -595,6 +602,29 @@ def checked_stages(stages, kind: type) -> tuple:
                 f"`stages[{k}]` must be a {kind.__name__}; got {type(stage).__name__}."
             )
     return tuple(stages)
+
+
+def _check_sampled_cover(t0, stages) -> None:
+    """Refuse a `Sampled` coefficient whose knots do not cover a stage it is used on: it is
+    never extrapolated (checked where the times and knots are concrete)."""
+    from ._sampled import Sampled
+
+    start = concrete_numpy(t0)
+    for k, stage in enumerate(stages):
+        end = concrete_numpy(stage.t1)
+        for name in COEFFICIENTS:
+            value = getattr(stage, name)
+            knots = concrete_numpy(value.ts) if isinstance(value, Sampled) else None
+            if knots is None or start is None or end is None:
+                continue
+            if knots[0] > start or knots[-1] < end:
+                raise ValueError(
+                    f"`stages[{k}].{name}` is sampled on [{knots[0]}, {knots[-1]}], which does "
+                    f"not cover the stage [{float(start)}, {float(end)}]: a `Sampled` "
+                    "coefficient is not extrapolated; give knots from the stage's start to "
+                    "its end."
+                )
+        start = end
 
 
 def _check_times(t0, t1s) -> None:

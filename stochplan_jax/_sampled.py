@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._custom_types import Scalar, is_concrete, real_array
+from ._custom_types import COEFFICIENTS, Scalar, is_concrete, real_array
 
 _KINDS = ("linear", "cubic")
 
@@ -129,3 +129,54 @@ class Sampled(eqx.Module):
         `ts[0] <= t0` and `t1 <= ts[-1]`.
         """
         return (self.ts[0] <= t0) & (t1 <= self.ts[-1])
+
+
+def stage_knots(stage, t_start: Scalar, length: Scalar) -> Float[Array, " k"] | None:
+    """The knots of a stage's `Sampled` coefficients in its normalised time.
+
+    **Arguments:**
+
+    - `stage`: a [`stochplan_jax.Stage`][].
+    - `t_start`, `length`: the stage's start $t_k$ and length $L$.
+
+    **Returns:**
+
+    The knots as $s = (t - t_k)/L$, clipped to $[0, 1]$ (one array for every `Sampled`
+    coefficient of the stage), or None if it has none.
+    """
+    grids = [getattr(stage, k).ts for k in COEFFICIENTS if isinstance(getattr(stage, k), Sampled)]
+    if not grids:
+        return None
+    return jnp.clip((jnp.concatenate(grids) - t_start) / length, 0.0, 1.0)
+
+
+def with_knots(
+    controller: dfx.AbstractStepSizeController, knots: Float[Array, " k"] | None
+) -> dfx.AbstractStepSizeController:
+    """`controller`, made to step onto `knots` (where a sampled coefficient's derivative
+    jumps, so that an adaptive solver does not grind on the kink).
+
+    **Arguments:**
+
+    - `controller`: the solve's step-size controller.
+    - `knots`: times in the solve's own time, or None.
+
+    **Returns:**
+
+    A `diffrax.ClipStepSizeController` around an adaptive `controller` with the knots
+    added to its `step_ts` (merged with those of a `ClipStepSizeController` given);
+    `controller` itself without knots or with a constant step size.
+    """
+    if knots is None:
+        return controller
+    if isinstance(controller, dfx.ClipStepSizeController):
+        given = controller.step_ts
+        return dfx.ClipStepSizeController(
+            controller.controller,
+            step_ts=knots if given is None else jnp.concatenate([given, knots]),
+            jump_ts=controller.jump_ts,
+            store_rejected_steps=controller.store_rejected_steps,
+        )
+    if not isinstance(controller, dfx.AbstractAdaptiveStepSizeController):
+        return controller
+    return dfx.ClipStepSizeController(controller, step_ts=knots)

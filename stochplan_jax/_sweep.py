@@ -20,6 +20,7 @@ from ._runs import SHORT_RUN, Stacked, stack_before_the_program, unstack
 from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
 from ._runs import starts_segment as _starts_segment
+from ._sampled import stage_knots, with_knots
 from ._small_products import matmul as mm
 from ._solution import (
     RESULTS,
@@ -246,7 +247,9 @@ def sweep_stage(
         y0=y0,
         args=args,
         saveat=dfx.SaveAt(t1=True, dense=options.dense),
-        stepsize_controller=options.stepsize_controller,
+        stepsize_controller=with_knots(
+            options.stepsize_controller, stage_knots(stage, t_start, length)
+        ),
         adjoint=options.adjoint,
         event=event,
         max_steps=buffer_steps(options),

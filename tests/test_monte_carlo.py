@@ -749,6 +749,7 @@ def test_streaming_sums_match_numpy():
     np.testing.assert_allclose(e2.cov, np.cov(kept.reshape(3, -1)), rtol=1e-11)
 
 
+@pytest.mark.extended
 def test_diffrax_engine_grid_that_rounds_past_the_stage_end():
     """The save times t_k + j h could round above t_{k+1} (here on [12, 24] at h = 0.01),
     and diffrax refused them ("saveat.ts must lie between t0 and t1")."""

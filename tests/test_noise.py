@@ -122,6 +122,7 @@ def test_exact_moment_identity_with_control_and_additive_noise(noisy):
     np.testing.assert_allclose(pre_mom.residuals[0], 0.0, atol=1e-9)
 
 
+@pytest.mark.extended
 def test_monte_carlo_engines_agree_with_the_exact_moments(noisy):
     problem, plan, mom = noisy
     checks = [
@@ -141,6 +142,7 @@ def test_monte_carlo_engines_agree_with_the_exact_moments(noisy):
 
 
 @pytest.mark.strict
+@pytest.mark.extended
 def test_replanning_policy_with_control_noise(noisy):
     # With noise proportional to the control, the re-planning gain ~ 1/(t_{k+1} - t)
     # feeds noise ~ x / (t_{k+1} - t) back into the state: the second moments grow like

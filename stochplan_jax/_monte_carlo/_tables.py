@@ -167,7 +167,7 @@ def noise_tables(source: CoefficientSource, ts: Float[Array, " steps"]) -> tuple
     `(G, H, G0)`: each constant if the stage's coefficients are, else one per step; `H`
     and `G0` None where the stage has no such noise.
     """
-    if source.frozen is not None:
+    if source.constant:
         c = source.frozen
         return c.G, c.H, c.G0
     c = jax.vmap(source)(ts)
@@ -312,10 +312,11 @@ def stage_tables(
     for stage, sol, pattern, a in zip(
         plan.problem.stages, plan.stages, patterns, arrays, strict=True
     ):
-        source = CoefficientSource(stage, a["frozen"])
-        constant = source.frozen is not None
+        frozen = a["frozen"]
+        constant = frozen is not None
+        source = CoefficientSource(stage, frozen)  # None: evaluated at each time
         # constant: the frozen coefficients' (no work); else as the program tabulated them
-        G, H, G0 = noise_tables(source, a["ts"]) if constant else (a["G"], a["H"], a["G0"])
+        G, H, G0 = (frozen.G, frozen.H, frozen.G0) if constant else (a["G"], a["H"], a["G0"])
         penalty = None
         if stage.penalty is not None:
             penalty = WaypointPenalty(stage.penalty.weight, *stage.penalised_output())
@@ -390,8 +391,8 @@ def _table_arrays(stage, sol: StageSolution, n_steps: int, policy: AbstractPolic
         Uu=loop.Uu,
         cost=loop.cost,
         cost_end=at(sol.t1 - sol.t0, sol.t1).cost if policy.bounded_gain else None,
-        frozen=source.frozen,
+        frozen=source.frozen if source.constant else None,
     )
-    if source.frozen is None:
+    if not source.constant:
         out["G"], out["H"], out["G0"] = noise_tables(source, ts)
     return out

@@ -221,7 +221,7 @@ def _stage_table(route, k, start, steps, result, options) -> tuple[StageTable, n
     if np.any(np.asarray(failed)):
         raise ValueError(f"`stages[{k}]`: the dense sweep of a kept tail failed.")
     source = coefficient_source(stage.template)
-    constant = source.frozen is not None
+    constant = source.constant
     pen = stage.template.penalty
     by_step = lambda a: jnp.swapaxes(a[:, :-1], 0, 1)  # noqa: E731 (B, S+1, ...) -> (S, B, ...)
     G, H, G0 = noise_tables(source, jnp.asarray(ts[:-1]))

@@ -58,9 +58,8 @@ class RouteStage(eqx.Module):
     **Arguments:**
 
     - `t1`: the stage's end time $t_{k+1}$ (the waypoint's time).
-    - `A`, `B`, and the keywords `G`, `H`, `G0`, `Q`, `S`, `R`, `q`, `r`, `rho`: as
-      for [`stochplan_jax.Stage`][], which takes them as they are given (the affine
-      drift `c` too).
+    - `A`, `B`, and the keywords `c`, `G`, `H`, `G0`, `Q`, `S`, `R`, `q`, `r`, `rho`: as
+      for [`stochplan_jax.Stage`][], which takes them as they are given.
     - `C`: the constrained output at the waypoint, `(p, n)`, of full row rank.
     - `candidates`: the candidate targets $\\alpha_{k,j}$, a list of `J` vectors of
       length `p` (or a `(J, p)` array).
