@@ -428,7 +428,7 @@ def _route_mc():
     route = sp.examples.robot_route()
     result = sp.search_route(route)
     # `stochplan route examples/robot_route.json --paths 10000`: key 0, dt 1e-2
-    return result, sp.reselect_route(route, result, jax.random.key(0), 10_000, dt=1e-2)
+    return result, sp.reselect_route(route, result, jax.random.key(0), n_paths=10_000, dt=1e-2)
 
 
 @_block("routes-reselect", "routes.md", cheap=False, mc=True)
