@@ -281,6 +281,7 @@ def test_cli_escapes_terminal_control_characters(capsys, tmp_path):
     assert cli._printable("a\x07b\u202ec\nd\te") == "a\\x07b\\u202ec\nd\te"
 
 
+@pytest.mark.extended
 def test_a_name_from_the_file_cannot_forge_an_output_line(capsys, tmp_path):
     robot = json.loads(ROBOT.read_text())
     path = tmp_path / "p.json"

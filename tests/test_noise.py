@@ -221,6 +221,7 @@ def test_ornstein_uhlenbeck_variance_closed_form():
     assert float(mom.cov[-1, 0, 0]) == pytest.approx(var, rel=1e-10)
 
 
+@pytest.mark.extended
 def test_value_gradient_matches_finite_differences():
     """d value / d (r, sigma, z, t_mid, H) on a two-waypoint portfolio."""
     _, b, _ = MARKETS[2]

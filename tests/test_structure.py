@@ -228,6 +228,7 @@ def test_diffrax_options_pass_through(robot):
     assert float(direct.value) == pytest.approx(ref, rel=1e-12)
 
 
+@pytest.mark.extended
 def test_moments_jit_and_vmap(robot):
     ts = jnp.linspace(0.0, 6.0, 7)
     cost = jax.jit(lambda p, ts: sp.moments(sp.solve(p), ts).expected_cost)(robot, ts)
