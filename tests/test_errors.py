@@ -505,6 +505,7 @@ def _bad_values(robot):
     }
 
 
+@pytest.mark.extended
 def test_value_checks_hold_eagerly_and_under_jit_vmap_and_grad(robot):
     """Never a plausible number from values eager construction would refuse (issue 18)."""
     import jax

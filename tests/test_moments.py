@@ -52,6 +52,7 @@ def test_identity_on_random_problems(shape, seed, per_stage):
 
 
 @pytest.mark.strict
+@pytest.mark.extended
 def test_moments_on_a_time_grid(robot):
     """Grid moments equal the waypoint moments of the same problem split at the grid.
 
