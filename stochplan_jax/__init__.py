@@ -50,6 +50,8 @@ if _TYPE_CHECKING:
     from ._parametrisations import Positive as Positive
     from ._parametrisations import PositiveDefinite as PositiveDefinite
     from ._parametrisations import Unconstrained as Unconstrained
+    from ._plan_grid import PlanGrid as PlanGrid
+    from ._plan_grid import StageGrid as StageGrid
     from ._policies import AbstractPolicy as AbstractPolicy
     from ._policies import Optimal as Optimal
     from ._policies import Replanning as Replanning
@@ -133,6 +135,7 @@ _MODULES: dict[str, tuple[str, ...]] = {
         "RouteTails",
         "search_route",
     ),
+    "_plan_grid": ("PlanGrid", "StageGrid"),
     "_sampled": ("Sampled",),
     "_solution": ("Plan", "RESULTS", "StageSolution"),
     "_study": ("study",),

@@ -16,7 +16,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ._custom_types import is_concrete, is_function
+from ._custom_types import as_float_array, is_concrete, is_function
 
 # Condition (2.3) counts `R` as positive definite while its smallest eigenvalue exceeds
 # this fraction of its largest (relative to R's own size: the problem is the same for
@@ -173,6 +173,54 @@ def checked_time(t, t0, t1, where: str, slack=0.0, name: str = "t"):
         return t
     inside = jnp.all((t0 - slack <= t) & (t <= t1 + slack))
     return eqx.error_if(t, ~inside, f"`{name}` must lie in {where}'s interval [t_k, t_(k+1)].")
+
+
+def checked_grid(ts, t0, tN, name: str = "ts"):
+    """A grid of times checked to be non-decreasing, finite and within `[t0, tN]`.
+
+    A relative slack of 1e-12 admits rounding (`0.7 * 3 != 2.1` exactly); the times are
+    then clipped into the interval.
+
+    **Arguments:**
+
+    - `ts`: the times, a 1-D array, concrete or traced.
+    - `t0`, `tN`: the interval's ends (the problem's first and last times).
+    - `name`: the argument's name in the message.
+
+    **Returns:**
+
+    `ts` as a float array, checked now (a `ValueError`) if it and the ends are
+    concrete, else at run time (`eqx.error_if`).
+    """
+    ts = as_float_array(ts, name)
+    if ts.ndim != 1:
+        raise ValueError(f"`{name}` must be a 1-D array of times; got shape {ts.shape}.")
+    tv, a, b = concrete_numpy(ts), concrete_numpy(t0), concrete_numpy(tN)
+    if tv is not None and a is not None and b is not None:
+        slack = 1e-12 * max(1.0, abs(float(a)), abs(float(b)))
+        if tv.size and (
+            not np.all(np.isfinite(tv))
+            or tv.min() < a - slack
+            or tv.max() > b + slack
+            or not (tv[1:] >= tv[:-1]).all()
+        ):
+            raise ValueError(
+                f"`{name}` must be non-decreasing times within [t0, t_N] = [{float(a)}, "
+                f"{float(b)}]; got {tv.tolist()}."
+            )
+        return jnp.clip(ts, a, b)
+    if ts.size == 0:
+        return ts
+    # traced (under jax.jit, jax.vmap or jax.grad): the same check at run time
+    slack = 1e-12 * jnp.maximum(1.0, jnp.maximum(jnp.abs(t0), jnp.abs(tN)))
+    bad = (
+        ~jnp.all(jnp.isfinite(ts))
+        | (jnp.min(ts) < t0 - slack)
+        | (jnp.max(ts) > tN + slack)
+        | ~jnp.all(ts[1:] >= ts[:-1])
+    )
+    message = f"`{name}` must be non-decreasing times within [t0, t_N]."
+    return jnp.clip(eqx.error_if(ts, bad, message), t0, tN)
 
 
 def increasing_times(times, xp=np):

@@ -13,6 +13,7 @@ from ._augmented import coefficients, hat
 from ._checks import as_index, checked_value
 from ._checks import checked_time as checked_time_in
 from ._custom_types import ArrayLike, Scalar, is_concrete, real_array
+from ._plan_grid import PlanGrid, StageGrid, plan_grid
 from ._problem import Problem
 
 
@@ -59,6 +60,17 @@ class RESULTS(dfx.RESULTS):
         "control nearly free), dynamics A or noise far faster than the stage is long, or "
         "a penalty weight far larger than the other costs. Choose units that bring these "
         "near 1, or pass an implicit solver (diffrax.Kvaerno5())."
+    )
+    max_iterations = (
+        "The nonlinear iteration reached max_iterations without converging: the last "
+        "step and the waypoint residuals are in the plan's history. Raise "
+        "max_iterations, loosen the tolerance, or warm-start from a closer nominal."
+    )
+    line_search_failed = (
+        "The nonlinear iteration found no step that lowers the merit, even with the "
+        "feed-forward scaled down and the damping raised: the linearisation does not "
+        "describe the model near the nominal (a drift or cost that is not smooth "
+        "there), or the iteration has converged as far as the tolerances allow."
     )
 
 
@@ -162,6 +174,9 @@ class StageSolution(eqx.Module):
       $D^2 V$, so that its tolerances see a constraint of any scale alike (the
       constraint $E\\{D C X\\} = D \\alpha$ is the same one); the fields above, and
       `riccati` as the methods below read it, are the unscaled ones.
+    - `grid`: with `solve(problem, ts=...)`, the stage's values and gains at every time
+      of `ts` clipped into the stage (a [`StageGrid`][], see `_plan_grid.py`); else
+      None. [`stochplan_jax.Plan.on_grid`][] reads each time from its own stage.
     """
 
     # `n1` is n + 1, the size of the augmented state (x, 1). It is a dimension name of
@@ -181,6 +196,7 @@ class StageSolution(eqx.Module):
     num_steps: Int[Array, ""]
     segment_start: bool = eqx.field(static=True)
     row_scale: Float[Array, " p"] | None = None
+    grid: StageGrid | None = None
 
     def _dense(self, t: ArrayLike):
         """`(Phat, Nhat, W, V)` at the absolute time `t`, unchecked (see [`_dense_at`][])."""
@@ -324,6 +340,8 @@ class Plan(eqx.Module):
       `"precommitted"`: each holds for the unconditional mean from $(t_0, x_0)$, with all
       multipliers fixed at $t_0$ (only stage 0 starts a segment; stage $k$ holds the first
       $p_k$ entries of $\\lambda$).
+    - `ts`: the times given as `solve(problem, ts=...)`, at which every stage saved its
+      values and gains (see [`on_grid`][]), or None.
     """
 
     problem: Problem
@@ -331,6 +349,26 @@ class Plan(eqx.Module):
     value: Scalar
     result: RESULTS
     formulation: str = eqx.field(static=True, default="stagewise")
+    ts: Float[Array, " T"] | None = None
+
+    def on_grid(self) -> PlanGrid:
+        """The plan at the times given as `solve(problem, ts=...)`: $\\hat P$, $\\hat N$,
+        $W$ and the gains $K$, $L$ of $u = -K \\hat x - L \\lambda$ at each time, read
+        from the stage that holds it ($t_k \\le t < t_{k+1}$; the last stage holds
+        $t_N$). The sweep saved them as it passed those times, so this works for a plan
+        solved with `dense=False` (no dense solution held, under `jax.jit` too).
+
+        **Returns:**
+
+        A [`PlanGrid`][].
+        """
+        if self.ts is None:
+            raise ValueError(
+                "This plan was solved without a grid: call `solve(problem, ts=times)` to "
+                "save its values and gains at `times` (or evaluate `plan.gains(k, t)` of a "
+                "dense plan)."
+            )
+        return plan_grid(self.stages, self.ts)
 
     def _stage(self, k: SupportsIndex) -> StageSolution:
         index = as_index(k)

@@ -8,12 +8,13 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._augmented import coefficient_source, hat, hat_output
-from ._checks import convexity_failures
-from ._custom_types import Scalar, check_precision, is_concrete, is_function
+from ._checks import checked_grid, convexity_failures
+from ._custom_types import ArrayLike, Scalar, check_precision, is_concrete, is_function
 from ._dense_buffer import buffer_report, buffer_steps, may_fill, sized_solve
 from ._errors import raises_solve_error
 from ._jit import filter_jit
 from ._ode_options import ODEOptions, step_checkpointed
+from ._plan_grid import stage_grid, stage_times
 from ._precision import check_one_dtype, check_tolerances
 from ._problem import Problem, Stage, check_problem_shapes, constraint_rows
 from ._runs import SHORT_RUN, Stacked, stack_before_the_program, unstack
@@ -188,6 +189,7 @@ def sweep_stage(
     options: ODEOptions,
     check: tuple,
     quiet=False,
+    grid=None,
 ) -> StageSolution:
     r"""Integrate one stage backward from its end `stage.t1` to `t_start`.
 
@@ -216,6 +218,8 @@ def sweep_stage(
     - `quiet`: a (traced) bool, true when a later stage filled a dense buffer shorter
       than `max_steps` (see `_dense_buffer.py`): this stage's values are then
       meaningless, nothing is raised, and the solve runs again.
+    - `grid`: the checked times of `solve(..., ts=...)`, `(T,)`, at which the stage's
+      values and gains are saved (each clipped into the stage), or None.
 
     **Returns:**
 
@@ -246,7 +250,7 @@ def sweep_stage(
         dt0=None if dt0 is None else -abs(dt0) / length,
         y0=y0,
         args=args,
-        saveat=dfx.SaveAt(t1=True, dense=options.dense),
+        saveat=_save_at(grid, t_start, stage.t1, length, options.dense),
         stepsize_controller=with_knots(
             options.stepsize_controller, stage_knots(stage, t_start, length)
         ),
@@ -329,6 +333,11 @@ def sweep_stage(
     result = RESULTS.where(overflow, RESULTS.non_finite, result)
     if Nh0 is not None and D is not None:  # the fields hold the constraints as given
         _, Nh0, W0, V0 = unscaled((Ph0, Nh0, W0, V0), D)
+    saved = None
+    if grid is not None:  # the saved times, the last first (the solve runs backward)
+        values = jax.vmap(lambda y: unscaled(unpack_riccati(y, n1, p), D))(sol.ys[-2::-1])
+        times = stage_times(grid, t_start, stage.t1)
+        saved = stage_grid(stage, times, *values[:3])
     # a filled buffer is what the retry looks for, whatever the sweep then made of it
     result = RESULTS.where(full, RESULTS.max_steps_reached, result)
     return StageSolution(
@@ -346,7 +355,18 @@ def sweep_stage(
         num_steps=sol.stats["num_steps"],
         segment_start=segment_start,
         row_scale=D,
+        grid=saved,
     )
+
+
+def _save_at(grid, t_start, t1, length, dense: bool) -> dfx.SaveAt:
+    """The sweep's `SaveAt`: its end, the dense solution if asked for, and the grid's
+    times clipped into the stage, in the normalised time $s$ (decreasing: the sweep runs
+    from $s = 1$ back to $s = 0$)."""
+    if grid is None:
+        return dfx.SaveAt(t1=True, dense=dense)
+    s = (stage_times(grid, t_start, t1) - t_start) / length
+    return dfx.SaveAt(ts=jnp.clip(s, 0, 1)[::-1], t1=True, dense=dense)
 
 
 def _all_finite(*arrays) -> Array:
@@ -402,6 +422,7 @@ def solve(
     dense: bool = ODEOptions.dense,
     throw: bool = ODEOptions.throw,
     formulation: str = "stagewise",
+    ts: ArrayLike | None = None,
 ) -> Plan:
     """Solve the problem by a backward sweep: stagewise (Prop. 2.3) or precommitted.
 
@@ -463,6 +484,13 @@ def solve(
     - `formulation`: `"stagewise"` (the paper's dynamic programme: each constraint holds
       given the state at the previous constrained waypoint) or `"precommitted"` (each
       holds for the mean from $(t_0, x_0)$). `plan.formulation` records it.
+    - `ts`: times in $[t_0, t_N]$, non-decreasing, at which each stage's sweep saves
+      $\\hat P$, $\\hat N$, $W$ and the gains $K$, $L$ as it passes them (no dense
+      solution needed): [`stochplan_jax.Plan.on_grid`][] reads them. With
+      `dense=False` this is how a plan's policy is tabulated under `jax.jit` without a
+      dense buffer of `max_steps` steps per stage; each stage holds the whole grid
+      (its times clipped into the stage), so the grid costs `len(ts)` values per
+      stage. None (the default) saves no grid.
 
     **Returns:**
 
@@ -504,10 +532,12 @@ def solve(
     )
     failed, messages = _value_checks(problem, throw)
     prestacked = _stacked_runs(problem) if formulation == "stagewise" else None
+    if ts is not None:
+        ts = checked_grid(ts, problem.t0, problem.stages[-1].t1).astype(problem.x0.dtype)
 
     def solve_once(opts: ODEOptions) -> tuple[Plan, tuple]:
         pieces, value, result, report = _solve(
-            problem, opts, formulation, failed, messages, prestacked
+            problem, opts, formulation, failed, messages, prestacked, ts
         )
         stages = []
         for piece in pieces:  # a run holds its stages from the last back
@@ -523,6 +553,7 @@ def solve(
             value=value,
             result=result,
             formulation=formulation,
+            ts=ts,
         )
         return plan, report
 
@@ -590,7 +621,9 @@ def _run_inputs(stages, starts, run, index=jnp.asarray) -> list:
 
 
 @filter_jit
-def _solve(problem: Problem, options: ODEOptions, formulation: str, failed, messages, prestacked):
+def _solve(
+    problem: Problem, options: ODEOptions, formulation: str, failed, messages, prestacked, grid
+):
     """The compiled sweep: `(pieces, value, result, report)`.
 
     `pieces` are the stage solutions from the first stage to the last, a run of
@@ -598,7 +631,8 @@ def _solve(problem: Problem, options: ODEOptions, formulation: str, failed, mess
     program does not unstack them (see `_runs.Stacked`), or, for a short run, as a
     tuple of its stage solutions (the last first); the report is for
     `_dense_buffer.sized_solve`. The plan is assembled by `solve`. `prestacked` holds
-    the runs' inputs stacked before the program (see `_stacked_runs`), or None.
+    the runs' inputs stacked before the program (see `_stacked_runs`), or None; `grid`
+    the times of `solve(..., ts=...)`, or None.
     """
     invalid = None
     if failed is not None:  # traced values: the constructors' checks, at run time
@@ -606,9 +640,9 @@ def _solve(problem: Problem, options: ODEOptions, formulation: str, failed, mess
         if options.throw:
             problem = eqx.branched_error_if(problem, invalid, jnp.argmax(failed), messages)
     if formulation == "precommitted":
-        pieces = tuple(reversed(_sweep_precommitted(problem, options)))
+        pieces = tuple(reversed(_sweep_precommitted(problem, options, grid)))
     else:
-        pieces = tuple(reversed(_sweep_stagewise(problem, options, prestacked)))
+        pieces = tuple(reversed(_sweep_stagewise(problem, options, prestacked, grid)))
     result = RESULTS.successful
     # Report the first failure of the backward sweep (the latest failing stage): the
     # stages before it inherit non-finite terminal values and fail as a consequence.
@@ -663,10 +697,10 @@ def _latest_failure(codes: RESULTS) -> RESULTS:
     return jax.tree_util.tree_map(lambda c: c[latest], codes)
 
 
-def _sweep_stagewise(problem, options, prestacked=None) -> list[StageSolution | Stacked]:
+def _sweep_stagewise(problem, options, prestacked=None, grid=None) -> list[StageSolution | Stacked]:
     """The stagewise sweep (Prop. 2.3); the stage solutions from the last stage back,
     each run of identical stages as one [`Stacked`][] (its stages from the last back).
-    `prestacked`: as for `_solve`."""
+    `prestacked`, `grid`: as for `_solve`."""
     n, dtype = problem.n, problem.x0.dtype
     stages = problem.stages
     starts = _stage_starts(problem)
@@ -687,13 +721,13 @@ def _sweep_stagewise(problem, options, prestacked=None) -> list[StageSolution | 
             messages = ((_singular_message(stages, k),), (weight[k],), (_non_finite_message(k),))
             check = (0, *messages)
             segment_start = _starts_segment(stages, k)
-            sol = sweep_stage(stages[k], starts[k], y1, segment_start, options, check, quiet)
+            sol = sweep_stage(stages[k], starts[k], y1, segment_start, options, check, quiet, grid)
             solutions.append(sol)
             quiet = _still_quiet(quiet, sol, options)
         else:
             inputs = None if prestacked is None else prestacked[r]
             run_solutions, quiet = _sweep_run(
-                stages, starts, run, (carry, quiet), options, n, dtype, weight, inputs
+                stages, starts, run, (carry, quiet), options, n, dtype, weight, inputs, grid
             )
             solutions.append(run_solutions)
     return solutions
@@ -707,10 +741,10 @@ def _still_quiet(quiet, sol: StageSolution, options: ODEOptions):
     return quiet | (sol.result == RESULTS.max_steps_reached)
 
 
-def _sweep_precommitted(problem, options) -> list[StageSolution]:
+def _sweep_precommitted(problem, options, grid=None) -> list[StageSolution]:
     r"""The precommitted sweep: one segment from $t_0$, every constraint's $\hat N$ kept.
 
-    Returns the stage solutions from the last stage back.
+    Returns the stage solutions from the last stage back. `grid`: as for `_solve`.
     """
     n, dtype = problem.n, problem.x0.dtype
     stages = problem.stages
@@ -729,7 +763,7 @@ def _sweep_precommitted(problem, options) -> list[StageSolution]:
     for k in reversed(range(len(stages))):
         y1 = _terminal_precommitted(stages[k], carry, n, dtype)
         check = (0, (message,), (_control_message(stages[k], k),), (_non_finite_message(k),))
-        sol = sweep_stage(stages[k], starts[k], y1, k == 0, options, check, quiet)
+        sol = sweep_stage(stages[k], starts[k], y1, k == 0, options, check, quiet, grid)
         solutions.append(sol)
         quiet = _still_quiet(quiet, sol, options)
         carry = _carry(sol, False)
@@ -856,12 +890,12 @@ def _carry(sol: StageSolution, constrained: bool) -> tuple:
     return sol.Phat0, *scaled, D
 
 
-def _sweep_run(stages, starts, run, carry, options, n, dtype, weight, prestacked=None):
+def _sweep_run(stages, starts, run, carry, options, n, dtype, weight, prestacked=None, grid=None):
     """Sweep a run of structurally identical stages (last first) with one scan.
 
     `carry` is `(values, quiet)`; `prestacked` the run's inputs stacked before the
-    program, or None (see `_stacked_runs`). Returns the run's stage solutions as one
-    [`Stacked`][] (the last stage first) and the final `quiet`.
+    program, or None (see `_stacked_runs`); `grid` as for `_solve`. Returns the run's
+    stage solutions as one [`Stacked`][] (the last stage first) and the final `quiet`.
     """
     messages = tuple(_singular_message(stages, k) for k in run)
     weight_messages = tuple(weight[k] for k in run)
@@ -873,7 +907,7 @@ def _sweep_run(stages, starts, run, carry, options, n, dtype, weight, prestacked
         (values, quiet), (stage, t_start, i) = carry, x
         y1 = terminal_values(stage, values, n, dtype)
         check = (i, messages, weight_messages, non_finite_messages)
-        sol = sweep_stage(stage, t_start, y1, segment_start, options, check, quiet)
+        sol = sweep_stage(stage, t_start, y1, segment_start, options, check, quiet, grid)
         return (_carry(sol, constrained), _still_quiet(quiet, sol, options)), sol
 
     xs = _run_inputs(stages, starts, run)
