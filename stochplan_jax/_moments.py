@@ -16,13 +16,12 @@ import diffrax as dfx
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Float
 
 from ._augmented import coefficient_source, hat, hat_output
-from ._checks import concrete_numpy
+from ._checks import checked_grid
 from ._closed_loop import noise_map, optimal_loop
-from ._custom_types import ArrayLike, Scalar, as_float_array, is_concrete
+from ._custom_types import ArrayLike, Scalar, is_concrete
 from ._errors import raises_solve_error
 from ._jit import filter_jit
 from ._ode_options import ODEOptions, step_checkpointed
@@ -135,37 +134,6 @@ def _keep_multipliers(M, n: int, p: int):
     return M[idx][:, idx]
 
 
-def _check_grid(ts, t0, tN):
-    ts = as_float_array(ts, "ts")
-    if ts.ndim != 1:
-        raise ValueError(f"`ts` must be a 1-D array of times; got shape {ts.shape}.")
-    tv, a, b = concrete_numpy(ts), concrete_numpy(t0), concrete_numpy(tN)
-    if tv is not None and a is not None and b is not None:
-        slack = 1e-12 * max(1.0, abs(float(a)), abs(float(b)))  # 0.7 * 3 != 2.1 exactly
-        if tv.size and (
-            not np.all(np.isfinite(tv))
-            or tv.min() < a - slack
-            or tv.max() > b + slack
-            or not (tv[1:] >= tv[:-1]).all()
-        ):
-            raise ValueError(
-                f"`ts` must be non-decreasing times within [t0, t_N] = [{float(a)}, "
-                f"{float(b)}]; got {tv.tolist()}."
-            )
-        return jnp.clip(ts, a, b)
-    if ts.size == 0:
-        return ts
-    # traced (under jax.jit, jax.vmap or jax.grad): the same check at run time
-    slack = 1e-12 * jnp.maximum(1.0, jnp.maximum(jnp.abs(t0), jnp.abs(tN)))
-    bad = (
-        ~jnp.all(jnp.isfinite(ts))
-        | (jnp.min(ts) < t0 - slack)
-        | (jnp.max(ts) > tN + slack)
-        | ~jnp.all(ts[1:] >= ts[:-1])
-    )
-    return eqx.error_if(ts, bad, "`ts` must be non-decreasing times within [t0, t_N].")
-
-
 @raises_solve_error
 def moments(
     plan: Plan,
@@ -174,6 +142,7 @@ def moments(
     solver: dfx.AbstractSolver = ODEOptions.solver,
     stepsize_controller: dfx.AbstractStepSizeController = ODEOptions.stepsize_controller,
     adjoint: dfx.AbstractAdjoint = ODEOptions.adjoint,
+    dt0: float | None = ODEOptions.dt0,
     max_steps: int | None = ODEOptions.max_steps,
     throw: bool = ODEOptions.throw,
     policy: AbstractPolicy = Optimal(),
@@ -190,20 +159,24 @@ def moments(
     - `plan`: a [`stochplan_jax.Plan`][] from `solve(..., dense=True)`.
     - `ts`: optional non-decreasing times in $[t_0, t_N]$ at which to report the mean and
       covariance of $X$.
-    - `solver`, `stepsize_controller`, `adjoint`, `max_steps`, `throw`: passed to
-      `diffrax.diffeqsolve` on every stage (the defaults are `solve`'s). Each stage is
-      integrated in its normalised time $s = (t - t_k)/(t_{k+1} - t_k) \\in [0, 1]$, so
-      a controller's `dtmin`, `dtmax`, `step_ts` and `jump_ts` are read in $s$. The
-      default adjoint differentiates with respect to every leaf, the waypoint times
-      included, with one checkpoint per step where that fits (as in `solve`).
-      `BacksolveAdjoint` works too but is impractical here: its adjoint state
-      carries the cotangent of the plan's dense solution (the solver's whole
-      interpolation buffer), which makes it orders of magnitude slower and heavier.
-      With `throw=False` a failure is reported in `result` instead of raised: a failed
-      solve here, or a plan that did not solve (`plan.result`, e.g. from
-      `solve(..., throw=False)`), so that under `jax.vmap` each element has its own
-      code. The stages after a failure are not integrated, and every value of a failed
-      result is NaN.
+    - `solver`, `stepsize_controller`, `adjoint`, `dt0`, `max_steps`, `throw`: passed
+      to `diffrax.diffeqsolve` on every stage, as [`stochplan_jax.solve`][] passes
+      them (the same names and defaults). Each stage is integrated forward in its
+      normalised time $s = (t - t_k)/(t_{k+1} - t_k) \\in [0, 1]$, so a controller's
+      `dtmin`, `dtmax`, `step_ts` and `jump_ts` are read in $s$; `dt0` is in $t$ (its
+      magnitude), converted to $|dt_0|/(t_{k+1} - t_k)$ on each stage; None lets the
+      controller choose, and a `ConstantStepSize` needs it. The default adjoint
+      differentiates with respect to every leaf, the waypoint times included, with one
+      checkpoint per step where that fits (as in `solve`); `DirectAdjoint` and
+      `ForwardMode` run as well. `BacksolveAdjoint` is refused: the moments save each
+      stage at its grid times and at its last step (`SaveAt(subs=...)`, which tells a
+      stiff stage from one that needed more steps), which diffrax's `BacksolveAdjoint`
+      does not support. With `throw=False` a failure is reported in `result` instead
+      of raised: a failed solve here, or a plan that did not solve (`plan.result`,
+      e.g. from `solve(..., throw=False)`), so that under `jax.vmap` each element has
+      its own code. The stages after a failure are not integrated, and every value of
+      a failed result is NaN. There is no `dense`: the moments keep no dense solution
+      (the values on a grid come from `ts`).
 
     - `policy`: [`stochplan_jax.Optimal`][]`()` (the plan's own policy, above) or
       [`stochplan_jax.Replanning`][]`(cutoff)`: the multiplier re-solved from the
@@ -226,13 +199,9 @@ def moments(
     A [`stochplan_jax.Moments`][].
     """
     check_policy(policy, plan)
-    # throw=False: a failed plan's code is the result (per element under jax.vmap)
-    plan = check_plan(plan, "its policy has no moments", throw)
-    if ts is not None:  # checked here, outside jit, while the values are visible
-        ts = _check_grid(ts, plan.problem.t0, plan.problem.stages[-1].t1)
-    check_dense(plan)  # a clear error now if the plan has no dense solution
-    check_tolerances(plan.problem.x0.dtype, stepsize_controller)
+    plan = check_plan(plan, "its policy has no moments", throw=False)  # its type alone
     problem = plan.problem
+    # every ODE argument checked first, naming it (as `solve` checks them)
     nz = problem.n + 1 + constraint_rows(problem)  # z = (x, 1, the held multipliers)
     options = ODEOptions(
         solver=solver,
@@ -240,9 +209,24 @@ def moments(
         adjoint=step_checkpointed(
             adjoint, max_steps, nz * nz + 2, len(problem.stages), problem.x0.dtype.itemsize
         ),
+        dt0=dt0,
         max_steps=max_steps,
+        dense=False,
         throw=throw,
     )
+    if isinstance(adjoint, dfx.BacksolveAdjoint):  # diffrax refused it while tracing
+        raise ValueError(
+            "`adjoint=BacksolveAdjoint()` cannot run the moments: they save each stage at "
+            "its grid times and its last step (`SaveAt(subs=...)`), which diffrax's "
+            "BacksolveAdjoint does not support. Use the default "
+            "`RecursiveCheckpointAdjoint()`, or `DirectAdjoint()`."
+        )
+    check_tolerances(problem.x0.dtype, stepsize_controller)
+    # throw=False: a failed plan's code is the result (per element under jax.vmap)
+    plan = check_plan(plan, "its policy has no moments", options.throw)
+    if ts is not None:  # checked here, outside jit, while the values are visible
+        ts = checked_grid(ts, problem.t0, problem.stages[-1].t1)
+    check_dense(plan)  # a clear error now if the plan has no dense solution
     fields, constraint_pieces = _moments(plan, ts, options, policy, _stacked_runs(plan, policy))
     residuals, output_variance = [], []
     for piece in constraint_pieces:  # per stage; a run's cut after the program
@@ -410,6 +394,10 @@ def _stage_moments(carry, args, ts, options: ODEOptions, policy: AbstractPolicy)
         save = jnp.append(jnp.clip((ts - ta) / length, 0.0, one), one)
     source = coefficient_source(stage)
 
+    # `dt0` is in t: in s it is |dt0| / L on the whole stage, on both of its pieces
+    # when a cutoff splits it (the pieces are in the same s)
+    dt0 = None if options.dt0 is None else abs(options.dt0) / length
+
     def integrate(M, s0, s1, save_s, loop_fn):
         """(M, cost, energy) at `save_s` from s0 to s1, and the solve's result code."""
         args = (sol, source, ta, length, loop_fn)
@@ -418,7 +406,7 @@ def _stage_moments(carry, args, ts, options: ODEOptions, policy: AbstractPolicy)
             options.solver,
             t0=s0,
             t1=s1,
-            dt0=None,
+            dt0=dt0,
             y0=(M, zero, zero),
             args=args,
             # the last accepted state too: what tells an overflow or a stiff stage from

@@ -22,19 +22,37 @@ class ODEOptions(eqx.Module):
     """How the library's ODEs are integrated: the arguments given to `diffrax.diffeqsolve`.
 
     The defaults are [`stochplan_jax.solve`][]'s, written here once: every entry point
-    that takes these options as keyword arguments uses `ODEOptions.<field>` as its
-    default, so that the route searches, the moments and `solve` agree.
+    that integrates an ODE takes these options as keyword-only arguments of the same
+    names, with `ODEOptions.<field>` as their defaults, so that `solve`, the moments and
+    the route searches agree:
+
+    - [`stochplan_jax.solve`][]: every field but `dense_steps`;
+    - [`stochplan_jax.moments`][] and [`stochplan_jax.search_route`][]: every field but
+      `dense` (the moments and the route's forms need no dense solution) and
+      `dense_steps`;
+    - [`stochplan_jax.reselect_route`][]: `solver`, `stepsize_controller`, `adjoint`,
+      `dt0` and `max_steps` (its sweeps are dense, for the policy tables; and like
+      `monte_carlo` it returns no `result` code, so it takes no `throw`).
+
+    An option that has no meaning for an entry point is not one of its arguments (so
+    passing it is a `TypeError`, never ignored), and its docstring says why.
+    [`stochplan_jax.study`][] and [`stochplan_jax.tune`][] integrate nothing themselves:
+    the options go to the `solve` and `moments` calls of their `fn` or `objective`.
 
     **Fields:**
 
     - `solver`: the diffrax solver; default `diffrax.Dopri8()`.
     - `stepsize_controller`: default `diffrax.PIDController(rtol=1e-12, atol=1e-12)`.
+      Every solve runs in a stage's normalised time $s = (t - t_k)/(t_{k+1} - t_k)$, so
+      its `dtmin`, `dtmax`, `step_ts` and `jump_ts` are read in $s$.
     - `adjoint`: default `diffrax.RecursiveCheckpointAdjoint()`, which `solve` and
       `moments` give one checkpoint per step where that fits (see
       [`step_checkpointed`][]).
-    - `dt0`: the initial step's magnitude in $t$, or None to let the controller choose.
+    - `dt0`: the initial step's magnitude in $t$ (each solve converts it to its
+      normalised time and direction), or None to let the controller choose; a
+      `diffrax.ConstantStepSize()` needs it.
     - `max_steps`: the most steps per solve (default 4096).
-    - `dense`: keep the dense solution of the sweep (the moments ignore it).
+    - `dense`: keep the dense solution of the sweep (`solve` alone takes it).
     - `dense_steps`: the length of the sweep's dense buffer (diffrax sizes it by the
       solve's `max_steps`), or None for `max_steps`. [`stochplan_jax.solve`][] sets it:
       a stage that fills a shorter buffer is reported, not raised, and the solve is
@@ -43,9 +61,9 @@ class ODEOptions(eqx.Module):
       False the failure is reported in a `RESULTS` code.
 
     Every field is checked when the options are built (a `ValueError` naming the
-    argument, what it must be and what it got), so `solve`, `moments` and the route
-    searches refuse a bad argument before anything is traced; a numpy integer or bool
-    is taken as the Python one.
+    argument, what it must be and what it got), so every entry point refuses a bad
+    argument before anything is traced; a numpy integer or bool is taken as the Python
+    one.
     """
 
     solver: dfx.AbstractSolver = dfx.Dopri8()
@@ -80,6 +98,13 @@ class ODEOptions(eqx.Module):
             raise ValueError(
                 "`dt0` must be None or a nonzero finite real number (the first step's "
                 f"magnitude, in t); got {shown(fields['dt0'])}."
+            )
+        # diffrax raised this one while tracing, in its own words
+        controller = fields["stepsize_controller"]
+        if fields["dt0"] is None and isinstance(controller, dfx.ConstantStepSize):
+            raise ValueError(
+                "`dt0` must be given with `stepsize_controller=diffrax.ConstantStepSize()`: "
+                "it is the step (its magnitude, in t); got None."
             )
 
 

@@ -35,6 +35,11 @@ def study(
     **Arguments:**
 
     - `fn`: `problem -> pytree of arrays`, e.g. `lambda p: sp.solve(p, dense=False).value`.
+      `study` integrates nothing itself, so it takes no ODE options: they go to the
+      calls inside `fn`, by the keywords that [`stochplan_jax.solve`][] and
+      [`stochplan_jax.moments`][] share (`solver`, `stepsize_controller`, `adjoint`,
+      `dt0`, `max_steps`, `throw`), e.g.
+      `lambda p: sp.solve(p, dense=False, max_steps=256).value`.
     - `problem`: the base [`stochplan_jax.Problem`][].
     - `where`: `problem -> leaf or pytree of leaves`, as for `eqx.tree_at`.
     - `values`: the new leaves, matching `where(problem)` with one leading batch axis on

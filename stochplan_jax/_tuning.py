@@ -83,7 +83,10 @@ def tune(
     - `problem`: the starting [`stochplan_jax.Problem`][].
     - `objective`: `problem -> scalar`, differentiable: for instance
       `lambda p: sp.solve(p, dense=False).value`, or an expression in
-      `sp.moments(sp.solve(p))`.
+      `sp.moments(sp.solve(p))`. `tune` integrates nothing itself, so it takes no ODE
+      options: they go to the calls inside `objective`, by the keywords that
+      [`stochplan_jax.solve`][] and [`stochplan_jax.moments`][] share (`solver`,
+      `stepsize_controller`, `adjoint`, `dt0`, `max_steps`, `throw`).
     - `where`: `problem -> leaf or pytree of leaves` naming what to tune, as for
       `eqx.tree_at` (and [`stochplan_jax.study`][]):
       `lambda p: [s.penalty.weight for s in p.stages]`.

@@ -52,6 +52,7 @@ from .._monte_carlo import (
     table_bytes,
 )
 from .._ode_options import ODEOptions
+from .._solution import RESULTS
 from ._problem import RouteProblem, check_route
 from ._search import RouteResult
 from ._sweep import route_options, stage_loop_tables
@@ -340,6 +341,8 @@ def reselect_route(
     engine: AbstractEngine = EulerMaruyama(),
     solver: dfx.AbstractSolver = ODEOptions.solver,
     stepsize_controller: dfx.AbstractStepSizeController = ODEOptions.stepsize_controller,
+    adjoint: dfx.AbstractAdjoint = ODEOptions.adjoint,
+    dt0: float | None = ODEOptions.dt0,
     max_steps: int | None = ODEOptions.max_steps,
 ) -> RouteMonteCarlo:
     """Feedback re-selection against the open-loop route, by Monte Carlo.
@@ -359,14 +362,39 @@ def reselect_route(
     - `engine`: the Monte Carlo engine, one that follows branched tables
       (`supports_branches`): [`stochplan_jax.EulerMaruyama`][]`()` (the default; its
       `normals` field sets the precision of the normals).
-    - `solver`, `stepsize_controller`, `max_steps`: passed to diffrax for the dense
-      sweeps of the kept tails (`solve`'s defaults).
+    - `solver`, `stepsize_controller`, `adjoint`, `dt0`, `max_steps`: passed to
+      `diffrax.diffeqsolve` for the dense sweeps of the kept tails, as
+      [`stochplan_jax.solve`][] and [`stochplan_jax.search_route`][] pass them (the
+      same names and defaults; `dt0` is in $t$, a `ConstantStepSize` needs it).
+      Nothing here is differentiated, and the sweeps are dense (the policy tables are
+      read from them), so `BacksolveAdjoint`, which diffrax runs without a dense
+      solution only, is refused.
+
+    There is no `dense` (the sweeps are always dense) and no `throw`: like
+    [`stochplan_jax.monte_carlo`][], the result has no `result` code, and a failed
+    sweep raises (the search swept the same tails already).
 
     **Returns:**
 
     A [`stochplan_jax.RouteMonteCarlo`][].
     """
     check_route(route)
+    # every ODE argument checked first, naming it (as `solve` and `search_route` check them)
+    options = route_options(
+        route.x0.dtype,
+        solver=solver,
+        stepsize_controller=stepsize_controller,
+        adjoint=adjoint,
+        dt0=dt0,
+        max_steps=max_steps,
+    )
+    if isinstance(adjoint, dfx.BacksolveAdjoint):  # diffrax refused it while tracing
+        raise ValueError(
+            "`adjoint=BacksolveAdjoint()` cannot run re-selection's sweeps: they are dense "
+            "(the policy tables are read from them), which diffrax's BacksolveAdjoint does "
+            "not support. Use the default `RecursiveCheckpointAdjoint()` (nothing here is "
+            "differentiated)."
+        )
     if not isinstance(result, RouteResult):
         raise ValueError(
             "`result` must be the RouteResult of `sp.search_route(route)`; got "
@@ -376,6 +404,11 @@ def reselect_route(
         raise ValueError(
             "`result` must come from a backward search (method `Exact()`, `DP()` or "
             f"`Beam(width)`), which keeps the tails of every stage; got {result.method.name!r}."
+        )
+    if not result.route:
+        raise ValueError(
+            "`result` holds no route: no sequence solved in its search "
+            f"(`search_route(..., throw=False)`): {RESULTS[result.result]}"
         )
     n_paths = check_n_paths(n_paths, least=2)
     dt = check_dt(dt)
@@ -392,7 +425,6 @@ def reselect_route(
     # at most a block; more than the run's paths, or 0, is clamped as before (the
     # default of 20 with a shorter run keeps them all; the plots need one)
     save = max(min(check_save_paths(save_paths, BLOCK), n_paths), 1)
-    options = route_options(solver, stepsize_controller, max_steps)
     tables, rules, _ = _route_tables(route, result, dt, options)
     pair = _Pair(
         x0=route.x0,

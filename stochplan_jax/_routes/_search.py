@@ -34,10 +34,11 @@ from .._errors import raises_solve_error
 from .._jit import filter_jit
 from .._ode_options import ODEOptions
 from .._problem import Problem
+from .._solution import RESULTS
 from .._sweep import solve
 from ._problem import RouteProblem, check_route, sequence_batches, with_target
 from ._prune import PRUNINGS, node_frame, prune
-from ._sweep import padded_size, route_options, stage_forms
+from ._sweep import flagging, padded_size, route_options, stage_forms
 
 
 class AbstractRouteMethod(eqx.Module):
@@ -95,7 +96,9 @@ class AbstractRouteMethod(eqx.Module):
         **Arguments:**
 
         - `route`: the route, checked (`check`).
-        - `options`: the diffrax options of the stage sweeps.
+        - `options`: the diffrax options of the stage sweeps, as
+          [`stochplan_jax.search_route`][] was given them; with `options.throw` False a
+          failed sweep is reported in the result's `result` instead of raised.
 
         **Returns:**
 
@@ -265,9 +268,11 @@ class RouteResult(eqx.Module):
 
     **Fields:**
 
-    - `route`: the chosen candidate index per stage.
+    - `route`: the chosen candidate index per stage; `()` if no sequence solved (with
+      `throw=False`).
     - `value`: its stagewise value $J_0(x_0; \\text{route})$, a 0-d numpy array (the
-      search compares values on the host; `float(result.value)` for a number).
+      search compares values on the host; `float(result.value)` for a number); NaN if
+      no sequence solved.
     - `method`: the method object used: [`stochplan_jax.Exact`][],
       [`stochplan_jax.Beam`][], [`stochplan_jax.DP`][] or [`stochplan_jax.Brute`][].
     - `sequences_total`: the number of admissible node sequences.
@@ -280,6 +285,9 @@ class RouteResult(eqx.Module):
     - `values`: the values at $x_0$ of the complete sequences evaluated
       (`tails[0].nodes` in the same order).
     - `tails`: one [`stochplan_jax.RouteTails`][] per stage (for `Brute()`, stage 0 only).
+    - `result`: a [`stochplan_jax.RESULTS`][] code: successful, or (with `throw=False`)
+      the cause of the first sweep that failed, or `RESULTS.non_finite` for a value
+      that overflowed.
     """
 
     route: tuple[int, ...] = eqx.field(static=True)
@@ -292,6 +300,7 @@ class RouteResult(eqx.Module):
     survivors: tuple[int, ...] = eqx.field(static=True)
     values: Float[Array, " S"]
     tails: tuple[RouteTails, ...]
+    result: RESULTS
 
 
 @raises_solve_error
@@ -301,7 +310,10 @@ def search_route(
     method: AbstractRouteMethod = Exact(),
     solver: dfx.AbstractSolver = ODEOptions.solver,
     stepsize_controller: dfx.AbstractStepSizeController = ODEOptions.stepsize_controller,
+    adjoint: dfx.AbstractAdjoint = ODEOptions.adjoint,
+    dt0: float | None = ODEOptions.dt0,
     max_steps: int | None = ODEOptions.max_steps,
+    throw: bool = ODEOptions.throw,
 ) -> RouteResult:
     """Find the node sequence minimising the stagewise value from $x_0$.
 
@@ -313,8 +325,19 @@ def search_route(
       [`stochplan_jax.DP`][]`()` (dynamic programming over nodes, for square $C_k$ only)
       or [`stochplan_jax.Beam`][]`(width)` (pruned search keeping at most `width` tails
       after each node). `Exact` and `Beam` carry the `pruning` test and its `rtol`.
-    - `solver`, `stepsize_controller`, `max_steps`: passed to diffrax for the sweeps
-      (`solve`'s defaults, so that values agree with `solve` on the sequence problems).
+    - `solver`, `stepsize_controller`, `adjoint`, `dt0`, `max_steps`: passed to
+      `diffrax.diffeqsolve` for every stage's sweep, as [`stochplan_jax.solve`][]
+      passes them (the same names and defaults, so that values agree with `solve` on
+      the sequence problems; `dt0` is in $t$, a `ConstantStepSize` needs it). The
+      search runs on the host and is not differentiated, so the adjoint changes how
+      diffrax runs its loop, not the values.
+    - `throw`: raise a `ValueError` naming the stage and candidate when a sweep fails (a
+      singular Gramian, a failed ODE solve, a value that overflows). With False the
+      failure is reported in `result.result` instead: the tails whose sweep failed are
+      left out of the search (every sequence through one fails too), so `route` and
+      `value` are the best over the sequences that solved (`()` and NaN if none did).
+
+    There is no `dense`: the search keeps each tail's cost-to-go form alone.
 
     **Returns:**
 
@@ -327,8 +350,16 @@ def search_route(
             "`method` must be one of `stochplan_jax.Exact()`, `Brute()`, `DP()` or "
             f"`Beam(width)`; got {method!r}."
         )
+    options = route_options(
+        route.x0.dtype,
+        solver=solver,
+        stepsize_controller=stepsize_controller,
+        adjoint=adjoint,
+        dt0=dt0,
+        max_steps=max_steps,
+        throw=throw,
+    )
     method.check(route)
-    options = route_options(solver, stepsize_controller, max_steps)
     return method.search(route, options)
 
 
@@ -371,7 +402,7 @@ def _brute_chunk(problem, values, options: ODEOptions):
             dense=False,
             throw=options.throw,
         )
-        return plan.value, plan.stages[0].Jhat
+        return plan.value, plan.stages[0].Jhat, plan.result
 
     return jax.vmap(one)(values)
 
@@ -380,21 +411,30 @@ def _brute_force(route, options, method: "Brute") -> RouteResult:
     seqs = sequence_batches(route)
     problem0 = _problem_of(route, seqs[0])
     chunk = padded_size(min(len(seqs), 256))
-    values, forms = [], []
+    values, forms, results = [], [], []
     for start in range(0, len(seqs), chunk):
         block = seqs[start : start + chunk]
         padded = np.concatenate([block, np.repeat(block[-1:], chunk - len(block), axis=0)])
         alphas = [np.asarray(s.candidates)[padded[:, k]] for k, s in enumerate(route.stages)]
-        v, f = _brute_chunk(problem0, tuple(jnp.asarray(a) for a in alphas), options)
+        v, f, r = _brute_chunk(problem0, tuple(jnp.asarray(a) for a in alphas), flagging(options))
         values.append(np.asarray(v[: len(block)]))
         forms.append(np.asarray(f[: len(block)]))
+        results.append(_code_at(r, slice(len(block))))
     values, forms = np.concatenate(values), np.concatenate(forms)
-    _check_finite_values(values, seqs)
-    best = int(np.argmin(values))
+    codes = jax.tree.map(lambda *c: jnp.concatenate(c), *results)
+    failed = np.asarray(codes != RESULTS.successful)
+    result = RESULTS.successful
+    if failed.any():  # the first failure, as the backward search reports it
+        first = int(np.flatnonzero(failed)[0])
+        result = _code_at(codes, first)
+        if options.throw:
+            raise ValueError(_sequence_failed(seqs[first], result))
+        values = np.where(failed, np.nan, values)  # no plausible number
+    best, result = _best(values, seqs, result, options.throw)
     N = len(route.stages)
     return RouteResult(
-        route=tuple(int(j) for j in seqs[best]),
-        value=np.asarray(values[best]),
+        route=() if best is None else tuple(int(j) for j in seqs[best]),
+        value=np.asarray(np.nan if best is None else values[best]),
         method=method,
         sequences_total=len(seqs),
         sequences_evaluated=len(seqs),
@@ -410,6 +450,7 @@ def _brute_force(route, options, method: "Brute") -> RouteResult:
                 (tuple(range(len(seqs))),),
             ),
         ),
+        result=result,
     )
 
 
@@ -420,14 +461,37 @@ def _problem_of(route, seq):
     return Problem(route.x0, route.t0, stages)
 
 
-def _check_finite_values(values, seqs) -> None:
-    bad = np.flatnonzero(~np.isfinite(values))
-    if len(bad):
-        raise ValueError(
-            f"the sweep of node sequence {list(map(int, seqs[bad[0]]))} failed (non-finite "
-            "value): a singular Gramian or a failed ODE solve. Likely causes: an output "
-            "the control cannot move over a stage, or a stage too short for the tolerances."
-        )
+def _code_at(codes: RESULTS, i: int | slice) -> RESULTS:
+    """Entry (or entries) `i` of a batch of result codes."""
+    return jax.tree.map(lambda c: c[i], codes)
+
+
+def _sequence_failed(seq, code: RESULTS) -> str:
+    return (
+        f"the sweep of node sequence {list(map(int, seq))} failed: {RESULTS[code]} Pass "
+        "`throw=False` to get `result.result` instead of this error."
+    )
+
+
+def _best(values, seqs, result: RESULTS, throw: bool) -> tuple[int | None, RESULTS]:
+    """The row of the least finite value (None if there is none), and the result code:
+    with `throw`, a non-finite value raises; without, it is `RESULTS.non_finite` (after
+    an earlier failure, that failure's code)."""
+    finite = np.isfinite(values)
+    if not finite.all() and bool(result == RESULTS.successful):
+        # the sweeps succeeded, but a value at x0 overflowed
+        if throw:
+            seq = list(map(int, seqs[np.flatnonzero(~finite)[0]]))
+            raise ValueError(
+                f"the value of node sequence {seq} from x0 came out infinite or NaN, from "
+                f"finite forms: {RESULTS[RESULTS.non_finite]} Pass `throw=False` to get "
+                "`result.result` instead of this error."
+            )
+        result = RESULTS.non_finite
+    if not finite.any():
+        return None, result
+    rows = np.flatnonzero(finite)
+    return int(rows[np.argmin(values[rows])]), result
 
 
 # -- backward search (exact, dp, beam) -----------------------------------------------------
@@ -442,6 +506,7 @@ def _backward(route, method, options) -> RouteResult:
     forms = np.zeros((1, n + 1, n + 1))
     tails: list[RouteTails] = []
     survivors, sweeps = [], 0
+    result = RESULTS.successful
     for k in reversed(range(N)):
         stage = route.stages[k]
         alphas = np.asarray(stage.candidates)
@@ -456,36 +521,47 @@ def _backward(route, method, options) -> RouteResult:
         if k + 1 < N:
             tails[0] = _with_after(tails[0], tuple(after))
         pairs = [(j, i) for j in range(stage.n_candidates) for i in after[j]]
-        new_forms, failed = stage_forms(
-            stage.template,
-            starts[k],
-            alphas[[j for j, _ in pairs]],
-            forms[[i for _, i in pairs]],
-            options,
-        )
         sweeps += len(pairs)
-        if np.any(failed):
-            j, i = pairs[int(np.flatnonzero(failed)[0])]
-            raise ValueError(
-                f"`stages[{k}]` candidate {j}: the stage's sweep failed (a singular Gramian "
-                f"W(t_{k}) or a failed ODE solve), with the tail {list(map(int, nodes[i]))} "
-                "after it. Likely causes: the output C cannot be steered over the stage, or "
-                "the stage is too short for the tolerances."
+        if pairs:
+            forms, failed, codes = stage_forms(
+                stage.template,
+                starts[k],
+                alphas[[j for j, _ in pairs]],
+                forms[[i for _, i in pairs]],
+                options,
             )
+        else:  # throw=False, and every tail after this stage failed
+            forms, failed = np.zeros((0, n + 1, n + 1)), np.zeros(0, bool)
+        if np.any(failed):
+            row = int(np.flatnonzero(failed)[0])
+            j, i = pairs[row]
+            code = _code_at(codes, row)
+            if options.throw:
+                raise ValueError(
+                    f"`stages[{k}]` candidate {j}: the stage's sweep failed (a singular "
+                    f"Gramian W(t_{k}) or a failed ODE solve), with the tail "
+                    f"{list(map(int, nodes[i]))} after it. Likely causes: the output C "
+                    "cannot be steered over the stage, or the stage is too short for the "
+                    f"tolerances. The sweep reported: {RESULTS[code]} Pass `throw=False` "
+                    "to get `result.result` instead of this error."
+                )
+            if bool(result == RESULTS.successful):
+                result = code
+            # every sequence through a failed tail fails: search the others
+            pairs = [pair for pair, bad in zip(pairs, failed, strict=True) if not bad]
+            forms = forms[~failed]
         nodes = np.array([(j, *nodes[i]) for j, i in pairs], dtype=np.int64).reshape(
             len(pairs), N - k
         )
-        forms = new_forms
-        child = [i if k + 1 < N else -1 for _, i in pairs]
+        child = np.array([i if k + 1 < N else -1 for _, i in pairs], dtype=np.int64)
         tails.insert(0, RouteTails(jnp.asarray(nodes), jnp.asarray(forms), jnp.asarray(child), ()))
         survivors.insert(0, len(pairs))
     values = np.einsum("a,rab,b->r", x0hat, forms, x0hat)
-    _check_finite_values(values, nodes)
     tails[0] = _with_after(tails[0], (tuple(range(len(nodes))),))
-    best = int(np.argmin(values))
+    best, result = _best(values, nodes, result, options.throw)
     return RouteResult(
-        route=tuple(int(j) for j in nodes[best]),
-        value=np.asarray(values[best]),
+        route=() if best is None else tuple(int(j) for j in nodes[best]),
+        value=np.asarray(np.nan if best is None else values[best]),
         method=method,
         sequences_total=route.count_sequences(),
         sequences_evaluated=len(nodes),
@@ -494,6 +570,7 @@ def _backward(route, method, options) -> RouteResult:
         survivors=tuple(survivors),
         values=jnp.asarray(values),
         tails=tuple(tails),
+        result=result,
     )
 
 

@@ -20,6 +20,7 @@ from .._augmented import coefficients
 from .._closed_loop import optimal_loop
 from .._jit import filter_jit
 from .._ode_options import ODEOptions
+from .._precision import check_tolerances
 from .._problem import Stage
 from .._solution import RESULTS
 from .._sweep import sweep_stage, terminal_values
@@ -31,21 +32,51 @@ ROUTE_OPTIONS = ODEOptions(dense=False, throw=False)
 
 
 def route_options(
-    solver: dfx.AbstractSolver, stepsize_controller: dfx.AbstractStepSizeController, max_steps
+    dtype,
+    *,
+    solver: dfx.AbstractSolver,
+    stepsize_controller: dfx.AbstractStepSizeController,
+    adjoint: dfx.AbstractAdjoint,
+    dt0: float | None,
+    max_steps: int | None,
+    throw: bool = ODEOptions.throw,
 ) -> ODEOptions:
-    """The options of the one-stage sweeps: [`ROUTE_OPTIONS`][] with these three replaced.
+    """The options of a route entry point's one-stage sweeps, from its ODE arguments.
+
+    Each argument is checked here, before anything is traced: by [`ODEOptions`][] (a
+    `ValueError` naming it), and `stepsize_controller`'s tolerances against `dtype`, as
+    [`stochplan_jax.solve`][] checks them.
 
     **Arguments:**
 
-    - `solver`, `stepsize_controller`, `max_steps`: as for [`stochplan_jax.solve`][].
+    - `dtype`: the route's floating dtype.
+    - `solver`, `stepsize_controller`, `adjoint`, `dt0`, `max_steps`, `throw`: as for
+      [`stochplan_jax.solve`][].
 
     **Returns:**
 
-    The [`ODEOptions`][].
+    The [`ODEOptions`][], without dense output. Their `throw` is the caller's: the
+    sweeps themselves never raise (see [`stage_forms`][]), and the entry point raises
+    or reports what they flag.
     """
-    return dataclasses.replace(
-        ROUTE_OPTIONS, solver=solver, stepsize_controller=stepsize_controller, max_steps=max_steps
+    options = ODEOptions(
+        solver=solver,
+        stepsize_controller=stepsize_controller,
+        adjoint=adjoint,
+        dt0=dt0,
+        max_steps=max_steps,
+        dense=False,
+        throw=throw,
     )
+    check_tolerances(dtype, stepsize_controller)
+    return options
+
+
+def flagging(options: ODEOptions) -> ODEOptions:
+    """`options` with `throw=False`: a vmapped sweep that raised would stop the batch
+    at its first failure, without the stage and candidate, so each failure is flagged
+    instead (set before the compiled program, which then does not depend on `throw`)."""
+    return dataclasses.replace(options, throw=False) if options.throw else options
 
 
 _MIN_BATCH = 32  # batches are padded to a power of two >= this: few distinct compiles
@@ -70,7 +101,7 @@ def _batched(fn, stage, t_start, alphas, terminals, options, *extra):
         jnp.asarray(t_start),
         jnp.asarray(_pad(np.asarray(alphas), size)),
         jnp.asarray(_pad(np.asarray(terminals), size)),
-        options,
+        flagging(options),
         *extra,
     )
     return jax.tree.map(lambda o: o[:B], out)
@@ -86,7 +117,7 @@ def _one_stage(stage: Stage, t_start, alpha, Pi, options: ODEOptions):
 def _forms(stage, t_start, alphas, terminals, options):
     def one(alpha, Pi):
         sol = _one_stage(stage, t_start, alpha, Pi, options)[1]
-        return sol.Jhat, sol.result != RESULTS.successful
+        return sol.Jhat, sol.result != RESULTS.successful, sol.result
 
     return jax.vmap(one)(alphas, terminals)
 
@@ -97,7 +128,7 @@ def stage_forms(
     alphas: Float[Array | np.ndarray, "B p"],
     terminals: Float[Array | np.ndarray, "B n1 n1"],
     options: ODEOptions = ROUTE_OPTIONS,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, RESULTS]:
     """The cost-to-go forms $\\hat J_k(t_k)$ of one stage for a batch of targets.
 
     **Arguments:**
@@ -108,15 +139,17 @@ def stage_forms(
     - `terminals`: the next stage's forms $\\hat J_{k+1}(t_{k+1})$, `(B, n+1, n+1)`
       (zeros after the last stage); the stage's penalty is added here.
     - `options`: the [`ODEOptions`][] of the sweep (default [`ROUTE_OPTIONS`][]:
-      `solve`'s, without dense output or raising).
+      `solve`'s, without dense output or raising); the sweeps run with `throw=False`
+      whatever their `throw` (see [`flagging`][]).
 
     **Returns:**
 
-    `(forms, failed)`: the forms `(B, n+1, n+1)` and a boolean `(B,)` that flags a
-    singular Gramian or a failed ODE solve.
+    `(forms, failed, results)`: the forms `(B, n+1, n+1)`, a boolean `(B,)` that flags
+    a singular Gramian or a failed ODE solve, and each sweep's
+    [`stochplan_jax.RESULTS`][] code (one code of shape `(B,)`).
     """
-    forms, failed = _batched(_forms, stage, t_start, alphas, terminals, options)
-    return np.asarray(forms), np.asarray(failed)
+    forms, failed, results = _batched(_forms, stage, t_start, alphas, terminals, options)
+    return np.asarray(forms), np.asarray(failed), results
 
 
 @filter_jit
@@ -144,7 +177,8 @@ def stage_loop_tables(
 
     **Arguments:**
 
-    - `stage`, `t_start`, `alphas`, `terminals`, `options`: as for [`stage_forms`][].
+    - `stage`, `t_start`, `alphas`, `terminals`, `options`: as for [`stage_forms`][]
+      (the sweeps are dense whatever `options.dense`).
     - `grid`: the offsets in $[0, t_{k+1} - t_k]$ from the stage's start at which to
       tabulate the closed loop.
 
