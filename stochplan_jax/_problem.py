@@ -607,14 +607,14 @@ def checked_stages(stages, kind: type) -> tuple:
 def _check_sampled_cover(t0, stages) -> None:
     """Refuse a `Sampled` coefficient whose knots do not cover a stage it is used on: it is
     never extrapolated (checked where the times and knots are concrete)."""
-    from ._sampled import Sampled
+    from ._sampled import AbstractSampled
 
     start = concrete_numpy(t0)
     for k, stage in enumerate(stages):
         end = concrete_numpy(stage.t1)
         for name in COEFFICIENTS:
             value = getattr(stage, name)
-            knots = concrete_numpy(value.ts) if isinstance(value, Sampled) else None
+            knots = concrete_numpy(value.ts) if isinstance(value, AbstractSampled) else None
             if knots is None or start is None or end is None:
                 continue
             if knots[0] > start or knots[-1] < end:

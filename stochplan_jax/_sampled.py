@@ -1,5 +1,6 @@
 """Coefficients given by their values on a time grid: [`stochplan_jax.Sampled`][]."""
 
+import abc
 from typing import Literal
 
 import diffrax as dfx
@@ -14,7 +15,53 @@ from ._custom_types import COEFFICIENTS, Scalar, is_concrete, real_array
 _KINDS = ("linear", "cubic")
 
 
-class Sampled(eqx.Module):
+class AbstractSampled(eqx.Module):
+    """A coefficient known through its knots `ts`, between which it is interpolated.
+
+    The sweep and the moments step onto the knots inside a stage (the interpolant's
+    derivative jumps there), and a stage refuses one whose knots do not cover it. A
+    subclass holds `ts` and defines `__call__(t)`; [`Sampled`][] is the one users build,
+    and the nonlinear planner's deviation coefficients are others.
+    """
+
+    ts: eqx.AbstractVar[Float[Array, " k"]]
+
+    @abc.abstractmethod
+    def __call__(self, t: Scalar) -> Float[Array, "..."]:
+        """The coefficient at time `t`, within `[ts[0], ts[-1]]`."""
+
+    def knots(self, t0: Scalar, t1: Scalar) -> Float[Array, " k"]:
+        """The knots strictly inside `(t0, t1)`, the others replaced by `t1`.
+
+        A fixed-length array (as `jax.jit` needs), for a step-size controller's
+        `jump_ts`: repeated entries and entries at the interval's end change nothing.
+
+        **Arguments:**
+
+        - `t0`, `t1`: an interval, `t0 < t1`.
+
+        **Returns:**
+
+        An array of shape `(k,)`.
+        """
+        inside = (self.ts > t0) & (self.ts < t1)
+        return jnp.where(inside, self.ts, t1)
+
+    def covers(self, t0: Scalar, t1: Scalar) -> jax.Array:
+        """Whether the knots cover `[t0, t1]` (a bool array, traced under `jit`).
+
+        **Arguments:**
+
+        - `t0`, `t1`: an interval.
+
+        **Returns:**
+
+        `ts[0] <= t0` and `t1 <= ts[-1]`.
+        """
+        return (self.ts[0] <= t0) & (t1 <= self.ts[-1])
+
+
+class Sampled(AbstractSampled):
     """A coefficient sampled on a time grid and interpolated between its knots.
 
     Any coefficient of a [`stochplan_jax.Stage`][] may be one (`A=Sampled(ts, As)`), as
@@ -50,9 +97,7 @@ class Sampled(eqx.Module):
         interpolation: Literal["linear", "cubic"] = "linear",
     ):
         if interpolation not in _KINDS:
-            raise ValueError(
-                f"`interpolation` must be one of {_KINDS}; got {interpolation!r}."
-            )
+            raise ValueError(f"`interpolation` must be one of {_KINDS}; got {interpolation!r}.")
         ts = real_array(ts, "ts")
         values = real_array(values, "values")
         if ts.ndim != 1 or ts.shape[0] < 2:
@@ -83,6 +128,24 @@ class Sampled(eqx.Module):
         if interpolation == "cubic":
             self.coeffs = dfx.backward_hermite_coefficients(ts, values)
 
+    def _path(self):
+        if self.interpolation == "linear":
+            return dfx.LinearInterpolation(self.ts, self.values)
+        return dfx.CubicInterpolation(self.ts, self.coeffs)
+
+    def derivative(self, t: Scalar) -> Float[Array, "..."]:
+        """The interpolant's derivative in time at `t` (one-sided at a knot).
+
+        **Arguments:**
+
+        - `t`: a scalar time within `[ts[0], ts[-1]]`.
+
+        **Returns:**
+
+        An array of shape `values.shape[1:]`.
+        """
+        return self._path().derivative(t)
+
     def __call__(self, t: Scalar) -> Float[Array, "..."]:
         """The interpolated coefficient at time `t`.
 
@@ -94,41 +157,7 @@ class Sampled(eqx.Module):
 
         An array of shape `values.shape[1:]`.
         """
-        if self.interpolation == "linear":
-            path = dfx.LinearInterpolation(self.ts, self.values)
-        else:
-            path = dfx.CubicInterpolation(self.ts, self.coeffs)
-        return path.evaluate(t)
-
-    def knots(self, t0: Scalar, t1: Scalar) -> Float[Array, " k"]:
-        """The knots strictly inside `(t0, t1)`, the others replaced by `t1`.
-
-        A fixed-length array (as `jax.jit` needs), for a step-size controller's
-        `jump_ts`: repeated entries and entries at the interval's end change nothing.
-
-        **Arguments:**
-
-        - `t0`, `t1`: an interval, `t0 < t1`.
-
-        **Returns:**
-
-        An array of shape `(k,)`.
-        """
-        inside = (self.ts > t0) & (self.ts < t1)
-        return jnp.where(inside, self.ts, t1)
-
-    def covers(self, t0: Scalar, t1: Scalar) -> jax.Array:
-        """Whether the knots cover `[t0, t1]` (a bool array, traced under `jit`).
-
-        **Arguments:**
-
-        - `t0`, `t1`: an interval.
-
-        **Returns:**
-
-        `ts[0] <= t0` and `t1 <= ts[-1]`.
-        """
-        return (self.ts[0] <= t0) & (t1 <= self.ts[-1])
+        return self._path().evaluate(t)
 
 
 def stage_knots(stage, t_start: Scalar, length: Scalar) -> Float[Array, " k"] | None:
@@ -144,7 +173,9 @@ def stage_knots(stage, t_start: Scalar, length: Scalar) -> Float[Array, " k"] | 
     The knots as $s = (t - t_k)/L$, clipped to $[0, 1]$ (one array for every `Sampled`
     coefficient of the stage), or None if it has none.
     """
-    grids = [getattr(stage, k).ts for k in COEFFICIENTS if isinstance(getattr(stage, k), Sampled)]
+    grids = [
+        getattr(stage, k).ts for k in COEFFICIENTS if isinstance(getattr(stage, k), AbstractSampled)
+    ]
     if not grids:
         return None
     return jnp.clip((jnp.concatenate(grids) - t_start) / length, 0.0, 1.0)
