@@ -1,4 +1,8 @@
-"""Shared test helpers: random problems and an independent numpy Euler-Maruyama loop."""
+"""Shared test helpers: random problems, an independent numpy Euler-Maruyama loop, and the
+bad-input tests' small problems, example files and in-process command line."""
+
+import json
+from pathlib import Path
 
 import equinox as eqx
 import jax
@@ -230,3 +234,57 @@ STRUCTURES = {
         penalty_follows=[False, True, False, True],
     ),
 }
+
+
+# The bad-input tests' shared pieces (tests/test_errors_*.py): the shipped example files,
+# a small two-state problem and its stage, a problem whose second stage is unreachable,
+# and the command line run in this process.
+
+ROOT = Path(__file__).resolve().parents[1]
+ROBOT = ROOT / "examples" / "robot.json"
+ROUTE = ROOT / "examples" / "robot_route.json"
+
+A2, B2 = np.zeros((2, 2)), np.array([[0.0], [1.0]])
+
+
+def stage(**kw):
+    base = dict(t1=1.0, A=A2, B=B2)
+    base.update(kw)
+    return sp.Stage(**base)
+
+
+def _uncontrollable_problem():
+    # x2 is not driven by the control, yet the second stage constrains it
+    B = np.array([[1.0], [0.0]])
+    s1 = sp.Stage(1.0, A2, B, constraint=sp.Constraint([[1.0, 0.0]], [1.0]))
+    s2 = sp.Stage(2.0, A2, B, constraint=sp.Constraint([[0.0, 1.0]], [1.0]))
+    return sp.Problem([0.0, 0.0], 0.0, (s1, s2))
+
+
+def _with_values(problem, pick, values):
+    return eqx.tree_at(pick, problem, values)
+
+
+def _write(tmp_path, data, name="p.json"):
+    path = tmp_path / name
+    path.write_text(data if isinstance(data, str) else json.dumps(data))
+    return path
+
+
+def _cli(capsys, *argv) -> tuple[int, str, str]:
+    """`cli.main(argv)` in this process: its exit status, stdout and stderr."""
+    from stochplan_jax import cli
+
+    try:
+        rc = cli.main([str(a) for a in argv])
+    except SystemExit as e:  # argparse
+        rc = e.code
+    out, err = capsys.readouterr()
+    assert "Traceback" not in err
+    return rc, out, err
+
+
+def _one_line_error(err: str) -> str:
+    lines = [x for x in err.splitlines() if x.strip()]
+    assert len(lines) == 1, err
+    return lines[0]

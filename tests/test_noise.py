@@ -1,4 +1,4 @@
-"""Control-dependent noise `H`, additive noise `G0` and indefinite control weights (issue 15).
+"""Control-dependent noise `H`, additive noise `G0` and indefinite control weights.
 
 Every check here is against something that shares no code with the sweep: the Zhou–Li
 closed form of the mean–variance frontier, the Ornstein–Uhlenbeck variance, the same

@@ -1,4 +1,4 @@
-"""Route optimisation (issue 6): exact search, DP, beam and pruning against brute force."""
+"""Route optimisation: exact search, DP, beam and pruning against brute force."""
 
 import json
 from pathlib import Path

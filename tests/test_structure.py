@@ -223,7 +223,7 @@ def test_diffrax_options_pass_through(robot):
     with pytest.raises(eqx.EquinoxRuntimeError, match="maximum number of solver steps"):
         sp.solve(robot, max_steps=5)
 
-    # another adjoint passes through (gradients through both adjoints: the tuning issue)
+    # another adjoint passes through (gradients through both: tests/test_gradients.py)
     direct = sp.solve(robot, adjoint=dfx.DirectAdjoint(), dense=False)
     assert float(direct.value) == pytest.approx(ref, rel=1e-12)
 
