@@ -23,6 +23,7 @@ nav:
   - Gradients, tuning and studies: tuning.md
   - Stagewise or precommitted: formulations.md
   - Route optimisation: routes.md
+  - Nonlinear models: nonlinear.md
   - Performance: performance.md
   - Architecture: architecture.md
   - API reference: api.md

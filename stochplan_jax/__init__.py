@@ -38,6 +38,12 @@ if _TYPE_CHECKING:
     from ._monte_carlo._tables import StagePolicy as StagePolicy
     from ._monte_carlo._tables import StageTable as StageTable
     from ._monte_carlo._tables import WaypointPenalty as WaypointPenalty
+    from ._nonlinear._iteration import History as History
+    from ._nonlinear._iteration import NonlinearPlan as NonlinearPlan
+    from ._nonlinear._iteration import solve_nonlinear as solve_nonlinear
+    from ._nonlinear._model import NonlinearProblem as NonlinearProblem
+    from ._nonlinear._model import NonlinearStage as NonlinearStage
+    from ._nonlinear._nominal import Nominal as Nominal
     from ._objectives import ball_exit_bound as ball_exit_bound
     from ._objectives import cantelli_tail as cantelli_tail
     from ._objectives import expected_energy as expected_energy
@@ -135,6 +141,9 @@ _MODULES: dict[str, tuple[str, ...]] = {
         "RouteTails",
         "search_route",
     ),
+    "_nonlinear._iteration": ("History", "NonlinearPlan", "solve_nonlinear"),
+    "_nonlinear._model": ("NonlinearProblem", "NonlinearStage"),
+    "_nonlinear._nominal": ("Nominal",),
     "_plan_grid": ("PlanGrid", "StageGrid"),
     "_sampled": ("Sampled",),
     "_solution": ("Plan", "RESULTS", "StageSolution"),

@@ -187,7 +187,7 @@ def shape_of(coefficient: Coefficient, t: Scalar, name: str) -> tuple[int, ...]:
         return tuple(coefficient.shape)
     t_struct = jax.ShapeDtypeStruct((), jnp.result_type(t))
     try:
-        out = jax.eval_shape(coefficient, t_struct)
+        out = jax.eval_shape(_called(coefficient), t_struct)
     except Exception as e:  # noqa: BLE001 - re-raised with the field named
         raise ValueError(
             f"`{name}` must be an array or a function of time alone, `{name}(t)`; calling "
@@ -200,3 +200,10 @@ def shape_of(coefficient: Coefficient, t: Scalar, name: str) -> tuple[int, ...]:
     if not hasattr(out, "shape"):
         raise ValueError(f"`{name}` is a function of time and must return one array; got {out!r}.")
     return tuple(out.shape)
+
+
+def _called(coefficient):
+    """`coefficient` as a plain function for `jax.eval_shape`: given an equinox Module,
+    JAX takes its `repr` for the trace's source information, which pretty-prints every
+    array it holds (0.6 s of a nonlinear deviation problem's 0.9 s construction)."""
+    return lambda t: coefficient(t)

@@ -7,7 +7,7 @@ dense solution is kept. With `dense=False` under `jax.jit` the plan then holds n
 of `max_steps` steps per stage: only the grid, once per stage. Each stage saves every
 time of the grid, clipped into the stage (a time before the stage reads its start, one
 after it its end), so that the shapes do not depend on where the times fall;
-[`PlanGrid`][] takes each time from the stage that holds it.
+[`stochplan_jax.PlanGrid`][] takes each time from the stage that holds it.
 """
 
 import equinox as eqx
@@ -55,7 +55,7 @@ def stage_grid(stage, times, Phat, Nhat, W) -> StageGrid:
 
     **Returns:**
 
-    The stage's [`StageGrid`][].
+    The stage's [`stochplan_jax.StageGrid`][].
     """
 
     def gains(t, Ph, Nh):
@@ -128,12 +128,12 @@ class PlanGrid(eqx.Module):
 
 
 def plan_grid(solutions: tuple, ts: Float[Array, " T"]) -> PlanGrid:
-    """The [`PlanGrid`][] of a plan's stage solutions.
+    """The [`stochplan_jax.PlanGrid`][] of a plan's stage solutions.
 
     **Arguments:**
 
     - `solutions`: the plan's [`stochplan_jax.StageSolution`][]s, first to last, each
-      with a [`StageGrid`][] in `grid`.
+      with a [`stochplan_jax.StageGrid`][] in `grid`.
     - `ts`: the grid's times.
 
     **Returns:**

@@ -29,7 +29,7 @@ def output_of(coefficient, t):
     if not is_function(coefficient):
         return coefficient
     try:
-        return jax.eval_shape(coefficient, jax.ShapeDtypeStruct((), jnp.result_type(t)))
+        return jax.eval_shape(_called(coefficient), jax.ShapeDtypeStruct((), jnp.result_type(t)))
     except Exception:  # noqa: BLE001 - the shape checks that follow name the field
         return None
 
@@ -105,7 +105,7 @@ def check_functions_return(stages, dtype, name: str = "stages") -> None:
             coefficient = getattr(stage, field)
             if coefficient is None or not is_function(coefficient):
                 continue
-            out = jax.eval_shape(coefficient, t)
+            out = jax.eval_shape(_called(coefficient), t)
             if out.dtype != dtype:
                 raise ValueError(
                     f"`{name}[{k}].{field}` is a function of time that returns {out.dtype}, "
@@ -168,3 +168,10 @@ def check_tolerances(dtype, stepsize_controller) -> None:
             "float64 (with `jax.config.update('jax_enable_x64', True)` first, if it is "
             "off), or pass a looser `stepsize_controller`."
         )
+
+
+def _called(coefficient):
+    """`coefficient` as a plain function for `jax.eval_shape`: given an equinox Module,
+    JAX takes its `repr` for the trace's source information, which pretty-prints every
+    array it holds (0.6 s of a nonlinear deviation problem's 0.9 s construction)."""
+    return lambda t: coefficient(t)

@@ -175,7 +175,7 @@ class StageSolution(eqx.Module):
       constraint $E\\{D C X\\} = D \\alpha$ is the same one); the fields above, and
       `riccati` as the methods below read it, are the unscaled ones.
     - `grid`: with `solve(problem, ts=...)`, the stage's values and gains at every time
-      of `ts` clipped into the stage (a [`StageGrid`][], see `_plan_grid.py`); else
+      of `ts` clipped into the stage (a [`stochplan_jax.StageGrid`][], see `_plan_grid.py`); else
       None. [`stochplan_jax.Plan.on_grid`][] reads each time from its own stage.
     """
 
@@ -341,7 +341,7 @@ class Plan(eqx.Module):
       multipliers fixed at $t_0$ (only stage 0 starts a segment; stage $k$ holds the first
       $p_k$ entries of $\\lambda$).
     - `ts`: the times given as `solve(problem, ts=...)`, at which every stage saved its
-      values and gains (see [`on_grid`][]), or None.
+      values and gains (see [`stochplan_jax.Plan.on_grid`][]), or None.
     """
 
     problem: Problem
@@ -360,7 +360,7 @@ class Plan(eqx.Module):
 
         **Returns:**
 
-        A [`PlanGrid`][].
+        A [`stochplan_jax.PlanGrid`][].
         """
         if self.ts is None:
             raise ValueError(

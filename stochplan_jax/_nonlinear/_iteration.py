@@ -1,0 +1,366 @@
+"""The iteration: iterative stochastic LQ with hard mean waypoints (notes §10), and
+the [`stochplan_jax.NonlinearPlan`][] it returns."""
+
+import diffrax as dfx
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .._checks import checked_count, flag, is_nonnegative_real
+from .._custom_types import ArrayLike, Scalar, as_float_array
+from .._errors import SolveError
+from .._ode_options import ODEOptions
+from .._solution import RESULTS, Plan
+from .._sweep import FORMULATIONS, solve
+from ._linearise import deviation_problem
+from ._merit import merit
+from ._model import NonlinearProblem
+from ._nominal import Nominal, forward, knots
+
+
+class History(eqx.Module):
+    """What each iteration did; entry 0 is the first nominal.
+
+    **Fields:**
+
+    - `value`: the merit of each accepted nominal: the expected cost of the linearised
+      model around it under its plan's feedback (no feed-forward), plus an exact
+      penalty on its waypoint residuals.
+    - `residual`: the largest waypoint residual $|C_k \\bar x(t_k) - \\alpha_k|$ of the
+      nominal.
+    - `step`: the largest change of the nominal control at a knot.
+    - `scale`: the feed-forward's scale $\\epsilon$ the line search accepted.
+    - `damping`: the Levenberg–Marquardt damping $\\mu$ on $R$.
+    """
+
+    value: Float[Array, " I"]
+    residual: Float[Array, " I"]
+    step: Float[Array, " I"]
+    scale: Float[Array, " I"]
+    damping: Float[Array, " I"]
+
+    def __str__(self) -> str:
+        rows = ["iteration  value                  residual   step       scale  damping"]
+        columns = [np.asarray(getattr(self, f)) for f in _FIELDS]
+        for i, (value, residual, step, scale, damping) in enumerate(zip(*columns, strict=True)):
+            rows.append(
+                f"{i:9d}  {value:21.14e}  {residual:9.2e}  {step:9.2e}  {scale:5.3f}  "
+                f"{damping:7.1e}"
+            )
+        return "\n".join(rows)
+
+
+_FIELDS = ("value", "residual", "step", "scale", "damping")
+
+
+class NonlinearPlan(eqx.Module):
+    """The converged plan of a [`stochplan_jax.NonlinearProblem`][].
+
+    The control is $u = \\bar u(t) + v(t, X - \\bar x(t))$, with $v$ the deviation
+    plan's affine policy around the nominal (its multiplier held from each segment
+    start, as in the linear library).
+
+    **Fields:**
+
+    - `problem`: the problem solved.
+    - `nominal`: the converged [`stochplan_jax.Nominal`][] trajectory (noise-free, on
+      the waypoints).
+    - `deviation`: the deviation problem's [`stochplan_jax.Plan`][] around it (its
+      `problem` is the deviation problem).
+    - `value`: its value: the expected cost of the linearised model under the plan's
+      policy.
+    - `iterations`: the iterations taken.
+    - `result`: `RESULTS.successful`, `max_iterations`, `line_search_failed`, or a
+      failure of a sweep or a forward pass (`non_finite`, `singular_gramian`, ...).
+    - `history`: a [`stochplan_jax.History`][] (print it for a table).
+    - `formulation`: `"stagewise"` or `"precommitted"`.
+    """
+
+    problem: NonlinearProblem
+    nominal: Nominal
+    deviation: Plan
+    value: Scalar
+    iterations: int = eqx.field(static=True)
+    result: RESULTS
+    history: History
+    formulation: str = eqx.field(static=True)
+
+    def multiplier(self, k: int, x: ArrayLike):
+        """The multiplier held from the start of stage `k` (a segment start), from the
+        realised state `x` there."""
+        xbar = self.nominal.state(self.problem, k)(self.nominal.times(self.problem, k)[0])
+        return self.deviation.multiplier(k, as_float_array(x, "x") - xbar)
+
+    def control(self, k: int, t: ArrayLike, x: ArrayLike, lam: ArrayLike | None = None):
+        """The control $u(t, x, \\lambda_k)$ on stage `k`.
+
+        **Arguments:**
+
+        - `k`: the stage index.
+        - `t`: a time in the stage.
+        - `x`: the state, `(n,)`.
+        - `lam`: the held multiplier ([`stochplan_jax.NonlinearPlan.multiplier`][] at
+          the segment's start), where a constraint lies ahead.
+
+        **Returns:**
+
+        The control, `(m,)`.
+        """
+        xbar = self.nominal.state(self.problem, k)(t)
+        ubar = self.nominal.control(self.problem, k)(t)
+        return ubar + self.deviation.control(k, t, as_float_array(x, "x") - xbar, lam)
+
+
+def _residual(problem: NonlinearProblem, nominal: Nominal) -> Array:
+    res = [jnp.zeros(())]
+    for k, stage in enumerate(problem.stages):
+        if stage.constraint is not None:
+            c = stage.constraint
+            res.append(jnp.max(jnp.abs(c.C @ nominal.xs[k, -1] - c.alpha)))
+    return jnp.max(jnp.stack(res))
+
+
+def solve_nonlinear(
+    problem: NonlinearProblem,
+    *,
+    knots_per_stage: int = 33,
+    nominal: Nominal | ArrayLike | None = None,
+    formulation: str = "stagewise",
+    max_iterations: int = 50,
+    tolerance: float = 1e-8,
+    damping: float = 0.0,
+    solver: dfx.AbstractSolver = ODEOptions.solver,
+    stepsize_controller: dfx.AbstractStepSizeController = ODEOptions.stepsize_controller,
+    dt0: float | None = ODEOptions.dt0,
+    max_steps: int | None = ODEOptions.max_steps,
+    throw: bool = ODEOptions.throw,
+) -> NonlinearPlan:
+    """Plan for a nonlinear SDE by successive linearisation (iterative stochastic LQ
+    with hard mean waypoints, notes §10).
+
+    Each iteration solves the deviation problem around the nominal
+    ([`stochplan_jax.solve`][] on a linear problem whose coefficients are the model's
+    derivatives at the knots), then runs the forward pass: the noise-free nonlinear
+    closed loop under that plan's policy, its feed-forward scaled by $\\epsilon$. The
+    merit of a nominal is the expected cost of the linearised model around it under its
+    own plan's feedback (without the feed-forward), plus an exact penalty on its
+    waypoint residuals; a step is accepted when the merit falls below the largest of
+    the last five accepted merits by at least 1e-4 $\\epsilon$ times the fall the model
+    predicts (a non-monotone Armijo rule). Otherwise $\\epsilon$ is
+    halved, and after twelve halvings the damping $\\mu$ on $Q$ and $R$ is raised
+    tenfold (Levenberg–Marquardt), lowered again after each accepted step. The
+    iteration has converged when the nominal control changes by at most `tolerance`
+    (relative to its size) at every knot and the waypoint residuals of the nominal are
+    below `tolerance` (relative to the targets). The iteration is Gauss–Newton (iLQG:
+    the dynamics' second derivatives are left out of the model), so it converges
+    linearly: on the unicycle of `tests/test_nonlinear.py` the step falls by about 0.6
+    per iteration, 39 iterations to 1e-8.
+
+    The nominal is noise-free: it sits on the waypoints, and the nonlinear SDE's mean
+    differs from it at second order in the noise (notes §10).
+
+    **Arguments:**
+
+    - `problem`: the [`stochplan_jax.NonlinearProblem`][].
+    - `knots_per_stage`: the knots on each stage (at least 3) at which the nominal and
+      the deviation problem's coefficients are sampled.
+    - `nominal`: a warm start: a [`stochplan_jax.Nominal`][] (e.g. `plan.nominal` of a nearby
+      problem, with the same knots), or the nominal control at the knots, shape
+      `(N, K, m)`; default zero control. The first nominal state is the open loop of
+      that control from $x_0$.
+    - `formulation`: `"stagewise"` or `"precommitted"`, as for `solve`.
+    - `max_iterations`: the most iterations.
+    - `tolerance`: the convergence tolerance (see above).
+    - `damping`: the initial damping $\\mu \\ge 0$.
+    - `solver`, `stepsize_controller`, `dt0`, `max_steps`: the ODE options of every
+      sweep and forward pass, as for `solve`.
+    - `throw`: raise a failure (a `SolveError` naming its cause); with False it is
+      reported in `plan.result`.
+
+    **Returns:**
+
+    A [`stochplan_jax.NonlinearPlan`][].
+    """
+    if not isinstance(problem, NonlinearProblem):
+        raise ValueError(
+            "`problem` must be a stochplan_jax.NonlinearProblem; got "
+            f"{type(problem).__name__} (a linear Problem is solved by `solve`)."
+        )
+    if formulation not in FORMULATIONS:
+        raise ValueError(
+            f"`formulation` must be one of {', '.join(map(repr, FORMULATIONS))}; "
+            f"got {formulation!r}."
+        )
+    count = checked_count(knots_per_stage, "knots_per_stage", minimum=3)
+    iterations = checked_count(max_iterations, "max_iterations")
+    throw = flag(throw, "throw")
+    for name, value in (("tolerance", tolerance), ("damping", damping)):
+        if not is_nonnegative_real(value) or (name == "tolerance" and not value > 0):
+            raise ValueError(
+                f"`{name}` must be a finite real number "
+                + ("> 0" if name == "tolerance" else ">= 0")
+                + f"; got {value!r}."
+            )
+    options = ODEOptions(
+        solver=solver,
+        stepsize_controller=stepsize_controller,
+        dt0=dt0,
+        max_steps=max_steps,
+        throw=False,
+    )
+    sweep = dict(
+        solver=solver,
+        stepsize_controller=stepsize_controller,
+        dt0=dt0,
+        max_steps=max_steps,
+        throw=False,
+        formulation=formulation,
+    )
+    dtype = problem.x0.dtype
+    nominal = _first_nominal(problem, nominal, count, dtype)
+    nominal, code = forward(problem, nominal, None, None, jnp.asarray(1.0, dtype), options)
+    _raise_if(code, "the first nominal's forward pass (the open loop of its control)", throw)
+    mu = float(damping)
+    deviation, plan = _deviation(problem, nominal, mu, sweep)
+    _raise_if(plan.result, "the deviation problem around the first nominal", throw)
+    weight = _penalty_weight(plan, problem.x0.shape[0], 0.0)
+    phi = _phi(merit(problem, nominal, deviation, plan, options), weight)
+    rows = [(phi, _residual(problem, nominal), jnp.inf, 1.0, mu)]
+    parts_seen = [merit(problem, nominal, deviation, plan, options)]
+    result = plan.result
+    done = 0
+    while result == RESULTS.successful and done < iterations:
+        done += 1
+        # the fall the model promises for the full step (the exact penalty's weight
+        # raised until it is positive where the residuals are not zero)
+        predicted = float(phi - plan.value)
+        residual = float(_residual(problem, nominal))
+        if predicted <= 0 and residual > 0:
+            weight = weight + 2 * (-predicted + 1e-8 * (1 + abs(float(phi)))) / residual
+            phi = _phi(merit(problem, nominal, deviation, plan, options), weight)
+            predicted = float(phi - plan.value)
+        accepted = None
+        eps = 1.0
+        for _ in range(_HALVINGS):
+            new, code = forward(problem, nominal, deviation, plan, jnp.asarray(eps, dtype), options)
+            if code == RESULTS.successful:
+                trial = _deviation(problem, new, mu, sweep)
+                if trial[1].result == RESULTS.successful:
+                    parts = merit(problem, new, *trial, options)
+                    phi_new = _phi(parts, weight)
+                    slack = 1e-12 * (1 + abs(float(phi)))
+                    # non-monotone (Grippo, Lampariello and Lucidi): against the largest
+                    # merit of the last few accepted nominals, so that rounding in the
+                    # merit near the fixed point does not stall the iteration
+                    reference = max([float(phi), *(_phi(p, weight) for p in parts_seen[-_MEMORY:])])
+                    if phi_new <= reference - _ARMIJO * eps * max(predicted, 0.0) + slack:
+                        accepted = new, trial, phi_new, parts
+                        break
+            eps /= 2
+        if accepted is None:
+            if mu >= _MAX_DAMPING:
+                result = RESULTS.line_search_failed
+                break
+            mu = max(10 * mu, _MIN_DAMPING)
+            deviation, plan = _deviation(problem, nominal, mu, sweep)
+            result = plan.result
+            if result == RESULTS.successful:
+                phi = _phi(merit(problem, nominal, deviation, plan, options), weight)
+            continue
+        new, (deviation, plan), phi, parts = accepted
+        parts_seen.append(parts)
+        step = jnp.max(jnp.abs(new.us - nominal.us))
+        nominal = new
+        residual = _residual(problem, nominal)
+        rows.append((phi, residual, step, eps, mu))
+        weight = _penalty_weight(plan, problem.x0.shape[0], weight)
+        size = 1 + jnp.max(jnp.abs(nominal.us))
+        targets = 1 + max(
+            [float(jnp.max(jnp.abs(s.constraint.alpha))) for s in problem.stages if s.constraint]
+            or [0.0]
+        )
+        if step <= tolerance * size and residual <= tolerance * targets:
+            break
+        if mu > 0:
+            mu = 0.0 if mu <= _MIN_DAMPING else mu / 10
+            deviation, plan = _deviation(problem, nominal, mu, sweep)
+            result = plan.result
+        phi = _phi(merit(problem, nominal, deviation, plan, options), weight)
+    else:
+        if result == RESULTS.successful:
+            result = RESULTS.max_iterations
+    if result == RESULTS.successful and mu > 0:  # the value without the damping
+        final = _deviation(problem, nominal, 0.0, sweep)
+        if final[1].result == RESULTS.successful:
+            deviation, plan = final
+    _raise_if(result, "the nonlinear iteration", throw)
+    history = History(*(jnp.asarray([float(r[i]) for r in rows]) for i in range(5)))
+    return NonlinearPlan(
+        problem=problem,
+        nominal=nominal,
+        deviation=plan,
+        value=plan.value,
+        iterations=done,
+        result=result,
+        history=history,
+        formulation=formulation,
+    )
+
+
+# the line search: halvings of the feed-forward's scale, the fraction of the predicted
+# fall the merit must achieve (Armijo), and the Levenberg–Marquardt damping's range
+_HALVINGS = 12
+_MEMORY = 5
+_ARMIJO = 1e-4
+_MIN_DAMPING = 1e-6
+_MAX_DAMPING = 1e8
+
+
+def _phi(parts, weight: float) -> float:
+    """The merit from its parts `(expected cost, residual)` and the penalty's weight."""
+    return float(parts[0]) + weight * float(parts[1])
+
+
+def _penalty_weight(plan: Plan, n: int, weight: float) -> float:
+    """The exact penalty's weight: at least four times the largest multiplier of the
+    deviation plan at the nominal (each segment's $\\Lambda_k \\hat e_{n+1}$), and
+    never lowered."""
+    held = [
+        float(jnp.max(jnp.abs(sol.multiplier_map[:, n])))
+        for sol in plan.stages
+        if sol.segment_start and sol.multiplier_map is not None
+    ]
+    return max([weight, *(4 * h for h in held)])
+
+
+def _first_nominal(problem, nominal, count: int, dtype) -> Nominal:
+    N, n, m = len(problem.stages), problem.x0.shape[0], problem.m
+    if isinstance(nominal, Nominal):
+        if nominal.us.shape != (N, nominal.s.shape[0], m):
+            raise ValueError(
+                f"`nominal` must hold the control of {N} stages of m = {m} controls; got "
+                f"its `us` of shape {nominal.us.shape}."
+            )
+        return nominal
+    s = knots(count, dtype)
+    if nominal is None:
+        us = jnp.zeros((N, count, m), dtype)
+    else:
+        us = as_float_array(nominal, "nominal").astype(dtype)
+        if us.shape != (N, count, m):
+            raise ValueError(
+                f"`nominal` must be the control at the knots, shape ({N}, {count}, {m}) "
+                f"(stages, knots_per_stage, m); got {us.shape}."
+            )
+    return Nominal(s, jnp.zeros((N, count, n), dtype), us)
+
+
+def _deviation(problem, nominal, mu: float, sweep: dict):
+    deviation = deviation_problem(problem, nominal, mu)
+    return deviation, solve(deviation, **sweep)
+
+
+def _raise_if(code, what: str, throw: bool) -> None:
+    if throw and code != RESULTS.successful:
+        raise SolveError(f"{what} failed: {RESULTS[code]} Pass `throw=False` to get `plan.result`.")

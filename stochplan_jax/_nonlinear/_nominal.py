@@ -1,0 +1,138 @@
+"""The nominal trajectory on each stage's knots, and the forward pass that makes the
+next one: the noise-free nonlinear closed loop under a deviation plan."""
+
+import diffrax as dfx
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from .._augmented import coefficients
+from .._jit import filter_jit
+from .._ode_options import ODEOptions
+from .._problem import Problem
+from .._sampled import Sampled, with_knots
+from .._solution import RESULTS, Plan, overflowed, stage_gains
+from ._model import NonlinearProblem
+
+
+class Nominal(eqx.Module):
+    """A nominal trajectory $(\\bar x, \\bar u)$ at each stage's knots.
+
+    Stage $k$'s knots are $t_k (1 - s_j) + t_{k+1} s_j$ for the normalised knots
+    $s_j$ (so the first and last are the stage's ends exactly); between knots both are
+    interpolated by diffrax's Hermite cubic ([`stochplan_jax.Sampled`][]).
+
+    **Fields:**
+
+    - `s`: the normalised knots, `(K,)`, from 0 to 1.
+    - `xs`: $\\bar x$ at the knots, `(N, K, n)`.
+    - `us`: $\\bar u$ at the knots, `(N, K, m)`.
+    """
+
+    s: Float[Array, " K"]
+    xs: Float[Array, "N K n"]
+    us: Float[Array, "N K m"]
+
+    def times(self, problem: NonlinearProblem, k: int) -> Float[Array, " K"]:
+        """Stage `k`'s knots in $t$."""
+        t0 = problem.t0 if k == 0 else problem.stages[k - 1].t1
+        return t0 * (1 - self.s) + problem.stages[k].t1 * self.s
+
+    def state(self, problem: NonlinearProblem, k: int) -> Sampled:
+        """$\\bar x(t)$ on stage `k`, interpolated."""
+        return Sampled(self.times(problem, k), self.xs[k], "cubic")
+
+    def control(self, problem: NonlinearProblem, k: int) -> Sampled:
+        """$\\bar u(t)$ on stage `k`, interpolated."""
+        return Sampled(self.times(problem, k), self.us[k], "cubic")
+
+
+def knots(count: int, dtype) -> Float[Array, " K"]:
+    """`count` equally spaced normalised knots on [0, 1]."""
+    return jnp.linspace(0.0, 1.0, count, dtype=dtype)
+
+
+@filter_jit
+def forward(
+    problem: NonlinearProblem,
+    nominal: Nominal,
+    deviation: Problem | None,
+    plan: Plan | None,
+    eps,
+    options: ODEOptions,
+) -> tuple[Nominal, RESULTS]:
+    """The forward pass: the noise-free nonlinear closed loop from $x_0$.
+
+    Under the deviation plan's policy around `nominal`, with its feed-forward (the
+    constant column of $K$ and the multiplier's constant part) scaled by `eps`:
+    $u = \\bar u(t) - K_x (x - \\bar x(t)) - \\epsilon K_1 - L \\lambda$, with
+    $\\lambda = \\Lambda_x (x - \\bar x)(t_k) + \\epsilon \\Lambda_1$ at each segment
+    start. With `plan` None: the open loop $u = \\bar u(t)$.
+
+    **Arguments:**
+
+    - `problem`: the [`stochplan_jax.NonlinearProblem`][].
+    - `nominal`: the current [`stochplan_jax.Nominal`][].
+    - `deviation`, `plan`: the deviation problem around it and its dense plan, or None.
+    - `eps`: the feed-forward's scale, in (0, 1].
+    - `options`: the ODE options of the solve.
+
+    **Returns:**
+
+    `(nominal, result)`: the new nominal at the same knots, and the solve's code
+    (`RESULTS.non_finite` where the drift overflowed).
+    """
+    n = problem.x0.shape[0]
+    x = problem.x0
+    xs, us = [], []
+    result = RESULTS.successful
+    lam = None
+    for k, stage in enumerate(problem.stages):
+        ts = nominal.times(problem, k)
+        t_start = ts[0]
+        ubar = nominal.control(problem, k)
+        xbar = nominal.state(problem, k)
+        sol = None if plan is None else plan.stages[k]
+        if sol is not None and sol.segment_start:
+            lam = None
+            if sol.multiplier_map is not None:
+                Lam = sol.multiplier_map
+                lam = Lam[:, :n] @ (x - xbar(t_start)) + eps * Lam[:, n]
+
+        def control(t, x, sol=sol, ubar=ubar, xbar=xbar, k=k, t_start=t_start, lam=lam):
+            if sol is None:
+                return ubar(t)
+            xi = x - xbar(t)
+            K, L = stage_gains(sol, coefficients(deviation.stages[k], t), t - t_start)
+            v = -K[:, :n] @ xi - eps * K[:, n]
+            if L is not None:
+                v = v - L @ lam[: L.shape[1]]
+            return ubar(t) + v
+
+        def rate(t, x, args, stage=stage, control=control):
+            return stage.drift(t, x, control(t, x), args)
+
+        out = dfx.diffeqsolve(
+            dfx.ODETerm(rate),
+            options.solver,
+            t0=t_start,
+            t1=ts[-1],
+            dt0=options.dt0,
+            y0=x,
+            args=problem.args,
+            saveat=dfx.SaveAt(ts=ts, t1=True),  # t1: the last accepted state, on failure too
+            stepsize_controller=with_knots(options.stepsize_controller, ts[1:-1]),
+            max_steps=options.max_steps,
+            throw=False,
+        )
+        X, last = out.ys[:-1], out.ys[-1]
+        code = RESULTS.promote(out.result)
+        blown = overflowed(code, last, rate(out.ts[-1], last, problem.args))
+        blown |= (code == RESULTS.successful) & ~jnp.all(jnp.isfinite(X))
+        code = RESULTS.where(blown, RESULTS.non_finite, code)
+        result = RESULTS.where(result == RESULTS.successful, code, result)
+        xs.append(X)
+        us.append(jax.vmap(control)(ts, X))
+        x = X[-1]
+    return Nominal(nominal.s, jnp.stack(xs), jnp.stack(us)), result
