@@ -393,6 +393,16 @@ def row_scale(C: Float[Array, "p n"]) -> Float[Array, " p"]:
 
 FORMULATIONS = ("stagewise", "precommitted")
 
+
+def check_formulation(formulation) -> None:
+    """Refuse a `formulation` that is not one of [`FORMULATIONS`][], naming it."""
+    if formulation not in FORMULATIONS:
+        raise ValueError(
+            f"`formulation` must be one of {', '.join(map(repr, FORMULATIONS))}; "
+            f"got {formulation!r}."
+        )
+
+
 _SINGULAR_MESSAGE = (
     "the Gramian W(t_k) of this stage's constraint is singular, so the waypoint "
     "E{C X(t_{k+1})} = alpha cannot be reached from every state. Likely causes: the "
@@ -501,11 +511,7 @@ def solve(
             "`problem` must be a stochplan_jax.Problem (e.g. `sp.Problem(x0, t0, stages)` "
             f"or `sp.load_problem(path)`); got {type(problem).__name__}."
         )
-    if formulation not in FORMULATIONS:
-        raise ValueError(
-            f"`formulation` must be one of {', '.join(map(repr, FORMULATIONS))}; "
-            f"got {formulation!r}."
-        )
+    check_formulation(formulation)
     check_problem_shapes(problem, "problem")
     check_one_dtype(problem, "problem")
     check_precision(problem.x0.dtype, "The problem's arrays")

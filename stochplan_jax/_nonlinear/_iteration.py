@@ -12,7 +12,7 @@ from .._custom_types import ArrayLike, Scalar, as_float_array
 from .._errors import SolveError
 from .._ode_options import ODEOptions
 from .._solution import RESULTS, Plan
-from .._sweep import FORMULATIONS, solve
+from .._sweep import check_formulation, solve
 from ._linearise import deviation_problem
 from ._merit import merit
 from ._model import NonlinearProblem
@@ -187,11 +187,7 @@ def solve_nonlinear(
             "`problem` must be a stochplan_jax.NonlinearProblem; got "
             f"{type(problem).__name__} (a linear Problem is solved by `solve`)."
         )
-    if formulation not in FORMULATIONS:
-        raise ValueError(
-            f"`formulation` must be one of {', '.join(map(repr, FORMULATIONS))}; "
-            f"got {formulation!r}."
-        )
+    check_formulation(formulation)
     count = checked_count(knots_per_stage, "knots_per_stage", minimum=3)
     iterations = checked_count(max_iterations, "max_iterations")
     throw = flag(throw, "throw")
@@ -209,14 +205,10 @@ def solve_nonlinear(
         max_steps=max_steps,
         throw=False,
     )
-    sweep = dict(
-        solver=solver,
-        stepsize_controller=stepsize_controller,
-        dt0=dt0,
-        max_steps=max_steps,
-        throw=False,
-        formulation=formulation,
-    )
+    # the sweeps' options are the forward passes' (a failure is a result code: the
+    # line search reads it)
+    sweep = {k: getattr(options, k) for k in ("solver", "stepsize_controller", "dt0", "max_steps")}
+    sweep |= dict(throw=False, formulation=formulation)
     dtype = problem.x0.dtype
     nominal = _first_nominal(problem, nominal, count, dtype)
     nominal, code = forward(problem, nominal, None, None, jnp.asarray(1.0, dtype), options)
