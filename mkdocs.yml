@@ -22,6 +22,7 @@ nav:
   - Monte Carlo: monte-carlo.md
   - Gradients, tuning and studies: tuning.md
   - Stagewise or precommitted: formulations.md
+  - Bounds and chance constraints: bounds.md
   - Route optimisation: routes.md
   - Performance: performance.md
   - Architecture: architecture.md

@@ -26,7 +26,12 @@ Prints markdown tables to stdout, all in float64:
 3. The mean–variance portfolio (control-dependent noise `H`, `R = 0`; Zhou & Li 2000):
    JAX defaults against the scipy sweep on the same equations, at rtol=atol=1e-12, and
    the closed-form value.
-4. With `--before PATH` (a checkout of an earlier commit, e.g.
+4. Bounds (`--only-bounds`, or in the full run): the robot with a Markov ball at t_1 and a
+   Cantelli tail at t_2, both active (`docs/bounds.md`), against the robot without them,
+   timed in the same run, alternately: per solve (steady median), the ratio, the
+   multiplier search's Newton iterations and its share of the time; both formulations,
+   `dense=True` and `dense=False`.
+5. With `--before PATH` (a checkout of an earlier commit, e.g.
    `git worktree add --detach ../before HEAD~1`): the robot and investment solves of
    that library and of this one, timed in the same run, alternately, each in its own
    process, so that a change of the right-hand side is measured against its baseline.
@@ -402,6 +407,84 @@ def before_after_table(before: Path, repeats: int, min_total: float, rounds: int
     print(flush=True)
 
 
+def bounded_robot() -> sj.Problem:
+    """The robot with P(|(x, y)(3) - (-1, 1)| < 1) >= 0.8 (Markov) and
+    P(x(6) <= -1.5) <= 0.1 (Cantelli), both active: `docs/bounds.md`'s example."""
+    import equinox as eqx
+
+    robot = examples.robot()
+    position = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
+    ball = sj.ChanceConstraint(position, [-1.0, 1.0], 1.0, 0.8)
+    tail = sj.ChanceConstraint([[1.0, 0, 0, 0]], [-1.0], 0.5, 0.9, bound="cantelli")
+    stages = (
+        eqx.tree_at(lambda s: s.bounds, robot.stages[0], (ball,)),
+        eqx.tree_at(lambda s: s.bounds, robot.stages[1], (tail,)),
+    )
+    return sj.Problem(robot.x0, robot.t0, stages)
+
+
+def bounds_table(repeats: int, min_total: float, rounds: int = 3) -> None:
+    """The bounded robot against the plain robot, alternately in one process."""
+    from stochplan_jax import _dual
+
+    plain, bounded = examples.robot(), bounded_robot()
+    rows = []
+    for formulation in ("precommitted", "stagewise"):
+        for dense in (True, False):
+            kw = dict(formulation=formulation, dense=dense)
+
+            def solve(problem, kw=kw):
+                return jax.block_until_ready(sj.solve(problem, **kw))
+
+            t = time.perf_counter()
+            plan = solve(bounded)
+            first = time.perf_counter() - t
+            solve(plain)
+            where = _dual.slots(bounded)
+            opts = dict(
+                solver=dfx.Dopri8(),
+                stepsize_controller=dfx.PIDController(rtol=1e-12, atol=1e-12),
+                dt0=None,
+                max_steps=4096,
+            )
+            checks = (False, _dual.failure_messages(bounded, where))
+
+            def search(opts=opts, formulation=formulation, where=where, checks=checks):
+                return jax.block_until_ready(
+                    _dual.search(
+                        bounded, _dual.search_options(opts), formulation, where, checks, True
+                    )
+                )
+
+            times = {"plain": [], "bounded": [], "search": []}
+            for _ in range(rounds):  # alternately, so that a drift of the machine hits both
+                times["plain"].append(median_time(lambda: solve(plain), repeats, min_total))
+                times["bounded"].append(median_time(lambda: solve(bounded), repeats, min_total))
+                times["search"].append(median_time(search, repeats, min_total))
+            t_p, t_b, t_s = (statistics.median(times[k]) for k in ("plain", "bounded", "search"))
+            rows.append(
+                f"| {formulation} | {dense} | {fmt_s(t_p)} | {fmt_s(t_b)} | {t_b / t_p:.1f}x "
+                f"| {int(plan.bounds.iterations)} | {fmt_s(t_s)} ({t_s / t_b:.0%}) "
+                f"| {fmt_s(first)} |"
+            )
+            print(rows[-1], flush=True, file=sys.stderr)
+    print("## Bounds: the robot with two active chance constraints\n")
+    print(
+        "Per solve: steady median, JAX defaults; the plain robot and the bounded one timed "
+        f"alternately in this process ({rounds} rounds, the median of the rounds' medians). "
+        "Ratio = bounded / plain. Iterations: the multiplier search's Newton iterations "
+        "(each one sweep with its first and second derivatives in the multipliers). "
+        "Search: the multiplier search alone, and its share of the bounded solve. "
+        "First call: trace + compile + one run of the bounded solve.\n"
+    )
+    print(
+        "| formulation | dense | plain robot | bounded robot | ratio | iterations "
+        "| search (share) | first call |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    print("\n".join(rows) + "\n", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument(
@@ -417,6 +500,11 @@ def main() -> None:
         "against this commit's, in the same run",
     )
     parser.add_argument(
+        "--only-bounds",
+        action="store_true",
+        help="only the bounds table (and --before's comparison)",
+    )
+    parser.add_argument(
         "--only-noise",
         action="store_true",
         help="only the portfolio table (and --before's comparison)",
@@ -427,11 +515,15 @@ def main() -> None:
     header()
     if args.before is not None:
         before_after_table(args.before, repeats, min_total)
+    if args.only_bounds:
+        bounds_table(repeats, min_total)
+        return
     portfolio_table(repeats, min_total)
     if args.only_noise:
         return
     if not args.only_scaling:
         examples_tables(repeats, min_total)
+        bounds_table(repeats, min_total)
     if not args.no_scaling:
         scaling_table(
             "Scaling in the state dimension n (2 stages)", [(n, 2) for n in ns], repeats, min_total

@@ -13,6 +13,8 @@ from typing import TYPE_CHECKING as _TYPE_CHECKING
 
 if _TYPE_CHECKING:
     from . import examples as examples
+    from ._bounds import ChanceConstraint as ChanceConstraint
+    from ._bounds import SecondMomentBound as SecondMomentBound
     from ._compare import compare_policies as compare_policies
     from ._errors import SolveError as SolveError
     from ._io import load_problem as load_problem
@@ -74,6 +76,7 @@ if _TYPE_CHECKING:
     from ._routes._search import search_route as search_route
     from ._sampled import Sampled as Sampled
     from ._solution import RESULTS as RESULTS
+    from ._solution import BoundsReport as BoundsReport
     from ._solution import Plan as Plan
     from ._solution import StageSolution as StageSolution
     from ._study import study as study
@@ -84,6 +87,7 @@ if _TYPE_CHECKING:
 
 # each module and the public names it gives, as in the block above
 _MODULES: dict[str, tuple[str, ...]] = {
+    "_bounds": ("ChanceConstraint", "SecondMomentBound"),
     "_compare": ("compare_policies",),
     "_errors": ("SolveError",),
     "_io": ("load_problem", "read_problem_file"),
@@ -134,7 +138,7 @@ _MODULES: dict[str, tuple[str, ...]] = {
         "search_route",
     ),
     "_sampled": ("Sampled",),
-    "_solution": ("Plan", "RESULTS", "StageSolution"),
+    "_solution": ("BoundsReport", "Plan", "RESULTS", "StageSolution"),
     "_study": ("study",),
     "_sweep": ("solve",),
     "_tuning": ("Tuned", "tune"),

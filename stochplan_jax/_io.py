@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from ._bounds import ChanceConstraint, SecondMomentBound
 from ._checks import increasing_times
 from ._custom_types import COSTS, DYNAMICS, NOISE
 from ._problem import NOISE_DIMENSIONS_DIFFER, Constraint, Penalty, Problem, Stage
@@ -18,9 +19,12 @@ from ._problem import NOISE_DIMENSIONS_DIFFER, Constraint, Penalty, Problem, Sta
 _TOP_KEYS = {"name", "x0", "t0", "dynamics", "cost", "stages", "state_names", "control_names"}
 _DYNAMICS_KEYS = set(DYNAMICS)
 _COST_KEYS = set(COSTS)
-_STAGE_KEYS = {"t", "constraint", "penalty", "dynamics", "cost"}
+_STAGE_KEYS = {"t", "constraint", "penalty", "bounds", "dynamics", "cost"}
 _CONSTRAINT_KEYS = {"C", "alpha"}
 _PENALTY_KEYS = {"weight", "C", "beta"}
+# a second-moment bound, or (with `radius` and `probability`) a chance constraint, whose
+# `bound` is then its method's name
+_BOUND_KEYS = {"C", "beta", "bound", "radius", "probability"}
 
 
 def load_problem(path: str | os.PathLike) -> Problem:
@@ -449,6 +453,7 @@ def _stage_from_dict(data: Any, base: dict, path: str, errors: FileErrors) -> St
         if "weight" in opt and all(v is not None for v in opt.values()):
             weight = opt.pop("weight")
             penalty = errors.attempt(rethrow, f"{path}.penalty", Penalty, weight, **opt)
+    bounds = _bounds_from_list(data["bounds"], path, errors) if "bounds" in data else ()
     t1 = errors.attempt(file_array, data["t"], f"{path}.t") if "t" in data else None
     failed = errors.failures > before
     arrays = {k: v for k, v in arrays.items() if v is not None}
@@ -457,11 +462,52 @@ def _stage_from_dict(data: Any, base: dict, path: str, errors: FileErrors) -> St
     # the rest of the stage is checked even when a part failed: a stand-in end time, and
     # no constraint or penalty where those failed (each failure is recorded already)
     try:
-        stage = Stage(0.0 if t1 is None else t1, constraint=constraint, penalty=penalty, **arrays)
+        stage = Stage(
+            0.0 if t1 is None else t1,
+            constraint=constraint,
+            penalty=penalty,
+            bounds=tuple(b for b in bounds if b is not None),
+            **arrays,
+        )
     except ValueError as e:
         errors.add(stage_error(e, fields, path))
         return None
     return None if failed else stage
+
+
+def _bounds_from_list(data: Any, path: str, errors: FileErrors) -> list:
+    """A stage's `bounds`: a list of tables, each a second-moment bound (`C`, `beta`,
+    `bound` a number or a matrix) or, with `radius` and `probability`, a chance
+    constraint (`bound`: "markov", "cantelli" or "gaussian", default "markov"). A bound
+    in error is None (its error recorded)."""
+    if not isinstance(data, list):
+        errors.add(f"`{path}.bounds` must be a list of tables; got {brief(data)}.")
+        return []
+    out = []
+    for j, table in enumerate(data):
+        where = f"{path}.bounds[{j}]"
+        table = check_keys(table, _BOUND_KEYS, where, errors)
+        chance = "radius" in table or "probability" in table
+        needed = ("C", "beta", "radius", "probability") if chance else ("C", "beta", "bound")
+        missing = [k for k in needed if k not in table]
+        for key in missing:
+            errors.add(f"Missing required key `{where}.{key}`.")
+        if missing:
+            out.append(None)
+            continue
+        if chance:
+            method = table.get("bound", "markov")
+            parts = {k: errors.attempt(file_array, table[k], f"{where}.{k}") for k in needed}
+            build = ChanceConstraint
+            args = (*parts.values(), method)
+        else:
+            parts = {k: errors.attempt(file_array, table[k], f"{where}.{k}") for k in needed}
+            build, args = SecondMomentBound, tuple(parts.values())
+        if any(v is None for v in parts.values()):
+            out.append(None)
+            continue
+        out.append(errors.attempt(rethrow, where, build, *args))
+    return out
 
 
 def _tolist(x) -> Any:
@@ -508,6 +554,51 @@ def result_dict(name: str, plan, moments, labels: dict | None = None) -> dict:
         "x0": _tolist(plan.problem.x0),
         **{k: list(v) for k, v in (labels or {}).items() if v is not None},
         "stages": stages,
+        **({} if plan.bounds is None else {"bounds": bounds_dict(plan.bounds)}),
+    }
+
+
+# what each kind of bound promises, as the result JSON and the CLI say it
+GUARANTEES = {
+    "second moment": "a bound on the second moment itself",
+    "markov": "a guarantee for any distribution (Markov's inequality)",
+    "cantelli": "a guarantee for any distribution (Cantelli's inequality)",
+    "gaussian": "an approximation (the Gaussian quantile), not a guarantee",
+}
+
+
+def bounds_dict(report) -> dict:
+    """The `"bounds"` block of the result JSON: each bound's multiplier, second moment
+    and bound, whether it is active and what its probability rests on; the dual value,
+    the gap and the search's iterations.
+
+    **Arguments:**
+
+    - `report`: a plan's [`stochplan_jax.BoundsReport`][].
+
+    **Returns:**
+
+    A JSON-serialisable dict.
+    """
+    entries = []
+    for i, label in enumerate(report.labels):
+        method = report.methods[i]
+        entries.append(
+            {
+                "where": label,
+                "method": method,
+                "guarantee": GUARANTEES[method],
+                "bound": _tolist(report.bounds[i]),
+                "second_moment": _tolist(report.second_moments[i]),
+                "multiplier": _tolist(report.multipliers[i]),
+                "active": bool(report.active[i]),
+            }
+        )
+    return {
+        "dual_value": float(report.dual_value),
+        "gap": float(report.gap),
+        "iterations": int(report.iterations),
+        "entries": entries,
     }
 
 

@@ -28,7 +28,7 @@ from ._jit import filter_jit
 from ._ode_options import ODEOptions, step_checkpointed
 from ._policies import AbstractPolicy, Optimal, check_policy
 from ._precision import check_tolerances
-from ._problem import constraint_rows
+from ._problem import constraint_rows, penalty_form
 from ._runs import SHORT_RUN, Stacked, stack_before_the_program, unstack
 from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
@@ -469,8 +469,8 @@ def _stage_moments(carry, args, ts, options: ODEOptions, policy: AbstractPolicy)
     out = dict(mean=mean, cov=cov, running=running, energy=energy)
     out["penalty"] = jnp.zeros((), dtype)
     if stage.penalty is not None:
-        Ch = hat_output(*stage.penalised_output())
-        out["penalty"] = stage.penalty.weight * jnp.sum((Ch.T @ Ch) * S)
+        form = penalty_form(stage.penalty.weight, hat_output(*stage.penalised_output()))
+        out["penalty"] = jnp.sum(form * S)
     out["residual"] = out["output_variance"] = None
     if stage.constraint is not None:
         C = stage.constraint.C

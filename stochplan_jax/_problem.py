@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._bounds import AnyBound, ChanceConstraint, SecondMomentBound, bound_conditions, checked_bounds
 from ._checks import (
     check_convexity,
     check_finite,
@@ -69,7 +70,8 @@ class Constraint(eqx.Module):
 
 
 class Penalty(eqx.Module):
-    """A waypoint penalty $w |C X(t_{k+1}) - \\beta|^2$ at the end of a stage.
+    """A waypoint penalty $w |C X(t_{k+1}) - \\beta|^2$ at the end of a stage, or, with a
+    matrix weight $W \\succeq 0$, $(C X(t_{k+1}) - \\beta)^T W (C X(t_{k+1}) - \\beta)$.
 
     With `C` and `beta` left out the penalty follows the stage's constraint: it is
     $w |C X(t_{k+1}) - \\alpha|^2$ with the constraint's `C` and `alpha` as they are when
@@ -81,12 +83,13 @@ class Penalty(eqx.Module):
 
     **Arguments:**
 
-    - `weight`: $w \\ge 0$, a scalar.
+    - `weight`: $w \\ge 0$, a scalar, or $W \\succeq 0$, a symmetric `(p, p)` matrix (`p`
+      the rows of the penalised output): a weight per output and between outputs.
     - `C`: the penalised output, shape `(p, n)`, or None.
     - `beta`: the penalty's centre, shape `(p,)`, or None.
     """
 
-    weight: Scalar
+    weight: Scalar | Float[Array, "p p"]
     C: Float[Array, "p n"] | None = None
     beta: Float[Array, " p"] | None = None
 
@@ -94,11 +97,15 @@ class Penalty(eqx.Module):
         self, weight: ArrayLike, C: ArrayLike | None = None, beta: ArrayLike | None = None
     ):
         self.weight = as_float_array(weight, "weight")
-        check_shape(self.weight.shape, (), "weight", "(a scalar)")
+        if self.weight.ndim not in (0, 2) or (
+            self.weight.ndim == 2 and self.weight.shape[0] != self.weight.shape[1]
+        ):
+            raise ValueError(
+                "`weight` must be a scalar or a square (p, p) matrix; got shape "
+                f"{self.weight.shape}."
+            )
         check_finite(self.weight, "weight")
-        w = concrete_numpy(self.weight)
-        if w is not None and w < 0:
-            raise ValueError(f"`weight` must be >= 0; got {float(w)}.")
+        check_weight_value(self.weight, "weight")
         self.C = None if C is None else as_float_array(C, "C")
         if self.C is not None and self.C.ndim != 2:
             raise ValueError(f"`C` must be a (p, n) matrix; got shape {self.C.shape}.")
@@ -111,11 +118,80 @@ class Penalty(eqx.Module):
             check_shape(self.beta.shape, (self.C.shape[0],), "beta", f"to match `C` {self.C.shape}")
             check_finite(self.C, "C")
             check_finite(self.beta, "beta")
+            if self.weight.ndim == 2:
+                p = self.C.shape[0]
+                check_shape(self.weight.shape, (p, p), "weight", f"to match `C` {self.C.shape}")
 
     @property
     def follows_constraint(self) -> bool:
         """Whether the penalty takes its `C` and `beta` from the stage's constraint."""
         return self.C is None
+
+
+# a matrix weight counts as positive semidefinite while its smallest eigenvalue is above
+# minus this fraction of its largest (rounding)
+_WEIGHT_RTOL = 1e-10
+
+
+def weight_failure(weight, xp=np):
+    """Whether a penalty weight fails $w \\ge 0$ (a scalar) or $W = W^T \\succeq 0$ (a
+    matrix), to rounding, in numpy or `jax.numpy`.
+
+    **Arguments:**
+
+    - `weight`: the weight, `()` or `(p, p)`.
+    - `xp`: numpy or `jax.numpy`.
+
+    **Returns:**
+
+    A bool.
+    """
+    weight = xp.asarray(weight)
+    if weight.ndim == 0:
+        return weight < 0
+    finite = xp.all(xp.isfinite(weight))
+    W = xp.where(finite, weight, xp.zeros_like(weight))
+    scale = xp.max(xp.abs(W))
+    eig = xp.linalg.eigvalsh(0.5 * (W + W.T))
+    asymmetric = xp.max(xp.abs(W - W.T)) > 1e-10 * xp.maximum(scale, 1.0)
+    return finite & (asymmetric | (eig[0] < -_WEIGHT_RTOL * scale))
+
+
+def check_weight_value(weight, name: str) -> None:
+    """Raise if a concrete penalty weight is negative, or a matrix weight not symmetric
+    positive semidefinite."""
+    value = concrete_numpy(weight)
+    if value is None or not np.all(np.isfinite(value)) or not weight_failure(value):
+        return
+    if value.ndim == 0:
+        raise ValueError(f"`{name}` must be >= 0; got {float(value)}.")
+    raise ValueError(
+        f"`{name}` must be a symmetric positive semidefinite matrix; got {value.tolist()}."
+    )
+
+
+def weight_matrix(weight, p: int) -> Float[Array, "p p"]:
+    """A penalty weight as a `(p, p)` matrix: $w I$ for a scalar $w$."""
+    weight = jnp.asarray(weight)
+    return weight * jnp.eye(p, dtype=weight.dtype) if weight.ndim == 0 else weight
+
+
+def penalty_form(weight, Chat: Float[Array, "p n1"]) -> Float[Array, "n1 n1"]:
+    """$\\hat C^T W \\hat C$ (or $w \\hat C^T \\hat C$): the penalty as a quadratic form in
+    $\\hat x = (x, 1)$, with $\\hat C = [C, -\\beta]$.
+
+    **Arguments:**
+
+    - `weight`: the penalty's weight, a scalar or `(p, p)`.
+    - `Chat`: $\\hat C$, `(p, n + 1)`.
+
+    **Returns:**
+
+    The `(n + 1, n + 1)` matrix.
+    """
+    if jnp.ndim(weight) == 0:
+        return weight * Chat.T @ Chat
+    return Chat.T @ weight @ Chat
 
 
 class Stage(eqx.Module):
@@ -148,6 +224,9 @@ class Stage(eqx.Module):
       here and along the stage by the sweep (`RESULTS.cost_not_convex`).
     - `constraint`: a [`stochplan_jax.Constraint`][] at `t1`, or None.
     - `penalty`: a [`stochplan_jax.Penalty`][] at `t1`, or None.
+    - `bounds`: bounds at `t1`: a [`stochplan_jax.SecondMomentBound`][] or a
+      [`stochplan_jax.ChanceConstraint`][], or a tuple of them (default none).
+      [`stochplan_jax.solve`][] meets them by finding their multipliers.
     """
 
     t1: Scalar
@@ -165,6 +244,7 @@ class Stage(eqx.Module):
     rho: Coefficient
     constraint: Constraint | None
     penalty: Penalty | None
+    bounds: tuple[AnyBound, ...]
 
     def __init__(
         self,
@@ -184,6 +264,7 @@ class Stage(eqx.Module):
         rho: CoefficientLike | None = None,
         constraint: Constraint | None = None,
         penalty: Penalty | None = None,
+        bounds: AnyBound | tuple[AnyBound, ...] | None = None,
     ):
         self.t1 = as_float_array(t1, "t1")
         check_shape(self.t1.shape, (), "t1", "(a scalar time)")
@@ -261,6 +342,7 @@ class Stage(eqx.Module):
                 raise ValueError(f"{e} ({where})") from None
         self.constraint = _checked_constraint(constraint, n)
         self.penalty = _checked_penalty(penalty, self.constraint, n)
+        self.bounds = checked_bounds(bounds, self.constraint, n)
 
     @property
     def n(self) -> int:
@@ -378,6 +460,14 @@ def _checked_penalty(penalty, constraint: Constraint | None, n: int) -> Penalty 
                 "`penalty` has no `C` and the stage has no constraint to take it from: "
                 "give `Penalty(weight, C, beta)` or add a constraint."
             )
+        p = constraint.C.shape[0]
+        if penalty.weight.ndim == 2:
+            check_shape(
+                penalty.weight.shape,
+                (p, p),
+                "penalty.weight",
+                f"to match the constraint's `C` {constraint.C.shape}, which the penalty follows",
+            )
         return penalty
     p, cols = penalty.C.shape
     if cols != n:
@@ -424,6 +514,7 @@ class Problem(eqx.Module):
                 )
         _check_times(self.t0, [s.t1 for s in self.stages])
         _check_sampled_cover(self.t0, self.stages)
+        _check_bounds(self.stages)
         # one floating dtype for all the arrays (JAX's promotion, as for `x0 + t0`)
         dtype = common_dtype((self.x0, self.t0, self.stages))
         self.x0, self.t0, self.stages = promoted((self.x0, self.t0, self.stages), dtype)
@@ -520,11 +611,22 @@ def _check_problem_shapes(problem: Problem, name: str) -> None:
             _expect(getattr(stage, field), shape, f"{where}.{field}", why)
         for part in ("constraint", "penalty"):
             _check_output_shapes(getattr(stage, part), n, f"{where}.{part}", ref)
+        for j, bound in enumerate(getattr(stage, "bounds", ())):
+            _check_output_shapes(bound, n, f"{where}.bounds[{j}]", ref)
         if stage.penalty is not None and stage.penalty.C is None and stage.constraint is None:
             raise ValueError(
                 f"`{where}.penalty` follows the stage's constraint (it has no `C` of its "
                 f"own), but `{where}.constraint` is None: give `Penalty(weight, C, beta)` "
                 "or keep the constraint."
+            )
+        pen, con = stage.penalty, stage.constraint
+        if pen is not None and pen.C is None and len(_shape(pen.weight)) == 2:
+            rows = _shape(con.C)[0]
+            _expect(
+                pen.weight,
+                (rows, rows),
+                f"{where}.penalty.weight",
+                f"to match `{where}.constraint.C`, which the penalty follows",
             )
 
 
@@ -537,10 +639,13 @@ def _check_output_shapes(obj, n: int, where: str, ref: str) -> None:
     if obj is None:
         return
     if isinstance(obj, Penalty):
-        _expect(obj.weight, (), f"{where}.weight", "(a scalar)")
+        if len(_shape(obj.weight)) != 2:
+            _expect(obj.weight, (), f"{where}.weight", "(a scalar or a (p, p) matrix)")
         C, target = obj.C, obj.beta
-    else:
+    elif isinstance(obj, Constraint):
         C, target = obj.C, obj.alpha
+    else:  # a bound
+        C, target = obj.C, obj.beta
     if C is None:
         return
     shape = _shape(C)
@@ -549,8 +654,16 @@ def _check_output_shapes(obj, n: int, where: str, ref: str) -> None:
             f"`{where}.C` must have shape (p, n) = (p, {n}) with p >= 1 to match {ref}; "
             f"got {shape}."
         )
-    label = "beta" if isinstance(obj, Penalty) else "alpha"
+    label = "alpha" if isinstance(obj, Constraint) else "beta"
     _expect(target, (shape[0],), f"{where}.{label}", f"to match `{where}.C` {shape}")
+    p = shape[0]
+    if isinstance(obj, Penalty) and len(_shape(obj.weight)) == 2:
+        _expect(obj.weight, (p, p), f"{where}.weight", f"to match `{where}.C` {shape}")
+    if isinstance(obj, SecondMomentBound) and len(_shape(obj.bound)) != 0:
+        _expect(obj.bound, (p, p), f"{where}.bound", f"to match `{where}.C` {shape}")
+    if isinstance(obj, ChanceConstraint):
+        for name in ("radius", "probability"):
+            _expect(getattr(obj, name), (), f"{where}.{name}", "(a scalar)")
 
 
 def _shape(x) -> tuple | None:
@@ -625,6 +738,23 @@ def _check_sampled_cover(t0, stages) -> None:
                     "its end."
                 )
         start = end
+
+
+def _check_bounds(stages) -> None:
+    """The bounds' value conditions that involve their stage (a Cantelli bound's mean
+    fixed by the constraint), where the values are concrete, naming the stage."""
+    for k, stage in enumerate(stages):
+        for j, bound in enumerate(stage.bounds):
+            if not all(
+                concrete_numpy(x) is not None
+                for x in jax.tree_util.tree_leaves((bound, stage.constraint))
+            ):
+                continue
+            for failed, message in bound_conditions(
+                bound, stage.constraint, f"stages[{k}].bounds[{j}]"
+            ):
+                if bool(failed):
+                    raise ValueError(message)
 
 
 def _check_times(t0, t1s) -> None:

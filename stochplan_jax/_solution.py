@@ -7,7 +7,7 @@ import diffrax as dfx
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from ._augmented import coefficients, hat
 from ._checks import as_index, checked_value
@@ -51,6 +51,19 @@ class RESULTS(dfx.RESULTS):
         "overflows (above about 1e154), or a coefficient so small that its inverse does. "
         "Scale the problem: choose units that bring the state, the control and the "
         "targets near 1."
+    )
+    bounds_infeasible = (
+        "A second-moment bound or chance constraint cannot be met: its multiplier grew "
+        "without bound (the dual is unbounded) while the second moment stayed above the "
+        "bound, so no policy that meets the mean constraints (and the other bounds) "
+        "reaches it, or only with gains beyond what the sweep resolves. Solve with "
+        "throw=True for the stage, the bound and the smallest second moment reached."
+    )
+    bounds_not_converged = (
+        "The search for the bounds' multipliers stopped before their optimality "
+        "conditions held (its iterations ran out, or its steps stopped improving the "
+        "dual). Likely causes: bounds so tight that the multipliers make the sweep stiff; "
+        "loose ODE tolerances that blur the second moments."
     )
     stiff = (
         "A stage's equation is too stiff for the solver: when it reached max_steps it "
@@ -308,6 +321,58 @@ def checked_vector(x: ArrayLike, size: int, name: str, what: str) -> Float[Array
     return checked_value(x, lambda xp, v: ~xp.isfinite(v), f"`{name}` must be finite")
 
 
+class BoundsReport(eqx.Module):
+    """What [`stochplan_jax.solve`][] found for a problem's bounds: `plan.bounds`.
+
+    The entries follow the bounds in the order of the stages, then of each stage's
+    `bounds` (`labels` names them, e.g. `"stages[1].bounds[0]"`). A scalar bound has a
+    scalar multiplier $w \\ge 0$ and second moment $E|C X - \\beta|^2$; a matrix bound a
+    `(p, p)` multiplier $W \\succeq 0$ and the matrix $E\\{(CX - \\beta)(CX - \\beta)^T\\}$.
+
+    **Fields:**
+
+    - `labels`: each bound's place, `"stages[k].bounds[j]"`.
+    - `methods`: `"second moment"`, or the chance constraint's `"markov"`, `"cantelli"`
+      or `"gaussian"` (an approximation, not a guarantee).
+    - `multipliers`: $w^*$ (or $W^*$) per bound.
+    - `bounds`: the second-moment bound $b$ (or $\\Sigma$) each stands for.
+    - `second_moments`: $E|C X - \\beta|^2$ (or the matrix) under the plan's policy.
+    - `active`: whether the bound holds with equality (its multiplier is positive).
+    - `dual_value`: $g(w^*) = V(w^*) - \\sum_k \\langle w_k^*, b_k \\rangle$, which is
+      `plan.value`.
+    - `gap`: the policy's expected cost minus `dual_value`,
+      $\\sum_k \\langle w_k^*, b_k - E|\\cdot|^2 \\rangle$ (complementary slackness: zero
+      to the tolerances at an optimum).
+    - `iterations`: the multiplier search's Newton iterations (each one sweep with its
+      first and second derivatives in the multipliers).
+    - `result`: `RESULTS.successful`, or why the search failed
+      (`RESULTS.bounds_infeasible`, `RESULTS.bounds_not_converged`).
+    """
+
+    labels: tuple[str, ...] = eqx.field(static=True)
+    methods: tuple[str, ...] = eqx.field(static=True)
+    multipliers: tuple[Float[Array, "..."], ...]
+    bounds: tuple[Float[Array, "..."], ...]
+    second_moments: tuple[Float[Array, "..."], ...]
+    active: tuple[Bool[Array, ""], ...]
+    dual_value: Scalar
+    gap: Scalar
+    iterations: Int[Array, ""]
+    result: RESULTS
+
+    def slackness(self) -> tuple[Float[Array, ""], ...]:
+        """Each bound's complementary slackness $\\langle w_k, E|\\cdot|^2 - b_k\\rangle$.
+
+        **Returns:**
+
+        A scalar per bound: zero at an optimum (up to the tolerances).
+        """
+        return tuple(
+            jnp.sum(w * (s - b))
+            for w, s, b in zip(self.multipliers, self.second_moments, self.bounds, strict=True)
+        )
+
+
 class Plan(eqx.Module):
     """The optimal stagewise plan returned by [`stochplan_jax.solve`][].
 
@@ -324,6 +389,13 @@ class Plan(eqx.Module):
       `"precommitted"`: each holds for the unconditional mean from $(t_0, x_0)$, with all
       multipliers fixed at $t_0$ (only stage 0 starts a segment; stage $k$ holds the first
       $p_k$ entries of $\\lambda$).
+    - `bounds`: for a problem with second-moment bounds or chance constraints, the
+      [`stochplan_jax.BoundsReport`][] of their multipliers; None without bounds. The
+      stage solutions are then those of the problem with the multiplier penalties
+      added, so the policy (and `cost_to_go`, which includes those penalties) is the
+      penalised one, and `value` is the dual value
+      $V(w^*) - \\sum_k \\langle w_k^*, b_k \\rangle$: the policy's expected cost
+      (what [`stochplan_jax.moments`][] gives) minus `bounds.gap`.
     """
 
     problem: Problem
@@ -331,6 +403,7 @@ class Plan(eqx.Module):
     value: Scalar
     result: RESULTS
     formulation: str = eqx.field(static=True, default="stagewise")
+    bounds: BoundsReport | None = None
 
     def _stage(self, k: SupportsIndex) -> StageSolution:
         index = as_index(k)

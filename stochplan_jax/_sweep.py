@@ -11,11 +11,11 @@ from ._augmented import coefficient_source, hat, hat_output
 from ._checks import convexity_failures
 from ._custom_types import Scalar, check_precision, is_concrete, is_function
 from ._dense_buffer import buffer_report, buffer_steps, may_fill, sized_solve
-from ._errors import raises_solve_error
-from ._jit import filter_jit
+from ._errors import SolveError, raises_solve_error
+from ._jit import filter_jit, inside_a_transform
 from ._ode_options import ODEOptions, step_checkpointed
 from ._precision import check_one_dtype, check_tolerances
-from ._problem import Problem, Stage, check_problem_shapes, constraint_rows
+from ._problem import Problem, Stage, check_problem_shapes, constraint_rows, penalty_form
 from ._runs import SHORT_RUN, Stacked, stack_before_the_program, unstack
 from ._runs import runs as _runs
 from ._runs import scan_trees as _scan_trees
@@ -260,7 +260,9 @@ def sweep_stage(
     Ph0, Nh0, W0, V0 = unpack_riccati(sol.ys[-1], n1, p)
     # an overflow inside the solve (every step from there is rejected, so diffrax ends
     # in max_steps) or a stiff stage: each its own code, and no retry of the buffer
-    rate = _riccati_rhs(sol.ts[-1], sol.ys[-1], args)
+    # a yes/no test of the values: no derivative (the bounds' search differentiates the
+    # sweep twice, and would carry these rates' derivatives in its program)
+    rate = _riccati_rhs(sol.ts[-1], jax.lax.stop_gradient(sol.ys[-1]), args)
     result = classify_failure(RESULTS.promote(sol.result), sol.ys[-1], rate, 1 - sol.ts[-1])
     blown = result == RESULTS.non_finite
     full = may_fill(options) & (result == RESULTS.max_steps_reached)
@@ -317,7 +319,7 @@ def sweep_stage(
         Jhat = 0.5 * (Jhat + Jhat.T)
     # never a success with a value, multiplier or gain that overflowed (the gains at
     # the two ends, through the rates that hold them)
-    finite = _all_finite(Ph0, Jhat, Lam, _riccati_rhs(one, y0, args))
+    finite = _all_finite(Ph0, Jhat, Lam, _riccati_rhs(one, jax.lax.stop_gradient(y0), args))
     finite &= _all_finite(rate)
     overflow = (~finite & (result == RESULTS.successful)) | blown
     if options.throw and len(check) > 3:
@@ -383,11 +385,11 @@ _SINGULAR_MESSAGE = (
 
 
 def _penalty_matrix(stage: Stage, n: int, dtype) -> Float[Array, "n1 n1"]:
-    """$w \\hat C(\\beta)^T \\hat C(\\beta)$, or zero without a penalty."""
+    """$w \\hat C(\\beta)^T \\hat C(\\beta)$ (or $\\hat C^T W \\hat C$ for a matrix weight),
+    or zero without a penalty."""
     if stage.penalty is None:
         return jnp.zeros((n + 1, n + 1), dtype)
-    Ch = hat_output(*stage.penalised_output())
-    return stage.penalty.weight * Ch.T @ Ch
+    return penalty_form(stage.penalty.weight, hat_output(*stage.penalised_output()))
 
 
 @raises_solve_error
@@ -464,6 +466,18 @@ def solve(
       given the state at the previous constrained waypoint) or `"precommitted"` (each
       holds for the mean from $(t_0, x_0)$). `plan.formulation` records it.
 
+    A problem whose stages have `bounds` ([`stochplan_jax.SecondMomentBound`][],
+    [`stochplan_jax.ChanceConstraint`][]) is solved through their multipliers $w$: for
+    fixed $w$ the problem with the penalties $w_k |C_k X - \\beta_k|^2$ added has the
+    value $V(w)$, and a projected Newton search maximises the concave dual
+    $g(w) = V(w) - \\sum_k \\langle w_k, b_k \\rangle$ over $w \\ge 0$ (a handful of
+    sweeps, each with its first and second derivatives in $w$). The plan is the sweep of
+    the penalised problem at $w^*$, `plan.value` is $g(w^*)$ and `plan.bounds` reports
+    the search. Precommitted, this is the optimum over all policies; stagewise, a plan
+    that meets the bounds (see the page "Bounds and chance constraints"). A bound that
+    cannot be met raises a `ValueError` naming the stage and the bound, with the
+    smallest second moment reached (`RESULTS.bounds_infeasible` with `throw=False`).
+
     **Returns:**
 
     A [`stochplan_jax.Plan`][].
@@ -503,11 +517,16 @@ def solve(
         throw=throw,
     )
     failed, messages = _value_checks(problem, throw)
-    prestacked = _stacked_runs(problem) if formulation == "stagewise" else None
+    inner, bounds = problem, None
+    refused = failed is not None and is_concrete(failed) and bool(np.any(failed))
+    if any(stage.bounds for stage in problem.stages) and not refused:
+        # the bounds' multipliers first; the plan is the sweep of the penalised problem
+        inner, bounds = _multipliers(problem, options, formulation, throw)
+    prestacked = _stacked_runs(inner) if formulation == "stagewise" else None
 
     def solve_once(opts: ODEOptions) -> tuple[Plan, tuple]:
         pieces, value, result, report = _solve(
-            problem, opts, formulation, failed, messages, prestacked
+            inner, opts, formulation, failed, messages, prestacked
         )
         stages = []
         for piece in pieces:  # a run holds its stages from the last back
@@ -517,16 +536,60 @@ def solve(
                 stages.extend(reversed(piece))
             else:
                 stages.append(piece)
+        summary = None
+        if bounds is not None:  # the dual value: V(w*) - sum_k <w_k*, b_k>
+            from . import _dual
+
+            search, where, weights = bounds
+            value = value - _dual.price(weights, problem, where)
+            summary = _dual.report(search, problem, where, value)
+            # a failed search is the first cause (its plan is the unbounded one)
+            result = RESULTS.where(summary.result != RESULTS.successful, summary.result, result)
         plan = Plan(
             problem=problem,
             stages=tuple(stages),
             value=value,
             result=result,
             formulation=formulation,
+            bounds=summary,
         )
         return plan, report
 
-    return sized_solve(solve_once, problem, options, formulation)
+    return sized_solve(solve_once, inner, options, formulation)
+
+
+def _multipliers(problem: Problem, options: dict, formulation: str, throw: bool) -> tuple:
+    """The bounds' multipliers (`_dual.search`) and the penalised problem they make.
+
+    With `throw`, a failed search raises: eagerly a `ValueError` naming each bound it
+    could not meet, with the smallest second moment reached; under a transform the
+    search's program raises (Equinox's run-time error).
+
+    **Returns:**
+
+    `(inner, (search, slots, weights))`: the problem to sweep, and what the report needs.
+    """
+    from . import _dual  # it sweeps with this module's `sweep_value`
+
+    where = _dual.slots(problem)
+    traced = inside_a_transform((problem,), {})
+    checks = (throw and traced, _dual.failure_messages(problem, where))
+    search = _dual.search(
+        problem, _dual.search_options(options), formulation, where, checks, not traced
+    )
+    if throw and not traced:
+        status = int(search.status)
+        if status in (2, 3, 4):
+            message = _dual.failure_message(search, problem, where)
+            s, b = np.asarray(search.second_moments), np.asarray(search.bounds)
+            violated = bool(np.any(s > b * (1 + 1e-8)))
+            raise (ValueError if violated else SolveError)(message)
+    # the multipliers are held fixed: by the envelope theorem the dual value's derivative
+    # in the problem's leaves is its derivative at fixed multipliers (so that in a bound
+    # b_k it is -w_k)
+    weights = jax.lax.stop_gradient(search.planned)
+    inner = search.inner if search.inner is not None else _dual.penalised(problem, weights, where)
+    return inner, (search, where, weights)
 
 
 def _value_checks(problem: Problem, throw: bool):
@@ -605,6 +668,21 @@ def _solve(problem: Problem, options: ODEOptions, formulation: str, failed, mess
         invalid = jnp.any(failed)
         if options.throw:
             problem = eqx.branched_error_if(problem, invalid, jnp.argmax(failed), messages)
+    pieces, value, result = _sweep_pieces(problem, options, formulation, prestacked)
+    report = buffer_report(options, result, _per_piece(pieces, lambda s: s.num_steps, jnp.max))
+    if invalid is not None:  # the first cause: what the sweep of bad values then did
+        result = RESULTS.where(invalid, RESULTS.invalid_problem, result)
+    # a finite cost-to-go may still overflow at a large x0
+    overflow = ~jnp.isfinite(value) & (result == RESULTS.successful)
+    if options.throw:
+        value = eqx.error_if(value, overflow & ~report[0], _VALUE_OVERFLOW)
+    result = RESULTS.where(overflow, RESULTS.non_finite, result)
+    return tuple(_cut_if_short(piece) for piece in pieces), value, result, report
+
+
+def _sweep_pieces(problem: Problem, options: ODEOptions, formulation: str, prestacked=None):
+    """The sweep's `(pieces, value, result)`: the stage solutions (as `_solve` returns
+    them, before the short runs are cut), $J_0(x_0)$, and the sweep's first failure."""
     if formulation == "precommitted":
         pieces = tuple(reversed(_sweep_precommitted(problem, options)))
     else:
@@ -614,19 +692,28 @@ def _solve(problem: Problem, options: ODEOptions, formulation: str, failed, mess
     # stages before it inherit non-finite terminal values and fail as a consequence.
     for code in _per_piece(pieces, lambda s: s.result, _latest_failure):
         result = RESULTS.where(code != RESULTS.successful, code, result)
-    report = buffer_report(options, result, _per_piece(pieces, lambda s: s.num_steps, jnp.max))
-    if invalid is not None:  # the first cause: what the sweep of bad values then did
-        result = RESULTS.where(invalid, RESULTS.invalid_problem, result)
     xh0 = hat(problem.x0)
     first = pieces[0]  # the first stage: a run's last element
     first = first.element(len(first) - 1) if isinstance(first, Stacked) else first
-    value = xh0 @ first.Jhat @ xh0
-    # a finite cost-to-go may still overflow at a large x0
-    overflow = ~jnp.isfinite(value) & (result == RESULTS.successful)
-    if options.throw:
-        value = eqx.error_if(value, overflow & ~report[0], _VALUE_OVERFLOW)
-    result = RESULTS.where(overflow, RESULTS.non_finite, result)
-    return tuple(_cut_if_short(piece) for piece in pieces), value, result, report
+    return pieces, xh0 @ first.Jhat @ xh0, result
+
+
+def sweep_value(problem: Problem, options: ODEOptions, formulation: str) -> tuple:
+    """The value $J_0(x_0)$ and the sweep's result code, without a plan: the inner solve
+    of the bounds' multiplier search (`_dual.py`), which differentiates it.
+
+    **Arguments:**
+
+    - `problem`: the problem (traced, inside the search's program).
+    - `options`: the [`ODEOptions`][]; `dense=False` and `throw=False` in the search.
+    - `formulation`: `"stagewise"` or `"precommitted"`.
+
+    **Returns:**
+
+    `(value, result)`.
+    """
+    _, value, result = _sweep_pieces(problem, options, formulation)
+    return value, result
 
 
 _VALUE_OVERFLOW = (

@@ -19,9 +19,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool
 
+from ._bounds import bound_conditions
 from ._checks import CONTROL_SCALING, convexity_failures, increasing_times
 from ._custom_types import COEFFICIENTS, is_function
-from ._problem import Problem
+from ._problem import Problem, weight_failure
 
 
 def violations(
@@ -30,7 +31,9 @@ def violations(
     """Every value condition a problem must meet, and a message for each.
 
     The same conditions as the constructors: finite leaves, strictly increasing times,
-    penalty weights $\\ge 0$, and for a stage without control-dependent noise `R`
+    penalty weights $\\ge 0$ (matrix weights symmetric positive semidefinite), the bounds'
+    values (a bound $> 0$, a probability in $(0, 1)$, a radius $> 0$, a Cantelli bound's
+    mean fixed by the stage's constraint), and for a stage without control-dependent noise `R`
     positive definite and $[[Q, S], [S^T, R]] \\succeq 0$ (condition (2.3)), both of
     their symmetric parts. Symmetry itself is checked at construction only: a finite
     difference in one entry of `Q` or `R` is not a user's error. Coefficients that are
@@ -83,7 +86,16 @@ def violations(
             for leaf in jax.tree_util.tree_leaves(obj):
                 add(~_finite(leaf), f"`{where}.{part}` must be finite.")
         if stage.penalty is not None:
-            add(xp.asarray(stage.penalty.weight) < 0, f"`{where}.penalty.weight` must be >= 0.")
+            matrix = xp.asarray(stage.penalty.weight).ndim == 2
+            add(
+                weight_failure(stage.penalty.weight, xp),
+                f"`{where}.penalty.weight` must be "
+                + ("a symmetric positive semidefinite matrix." if matrix else ">= 0."),
+            )
+        for j, bound in enumerate(stage.bounds):
+            name = f"{where}.bounds[{j}]"
+            for bad, message in bound_conditions(bound, stage.constraint, name, xp):
+                add(bad, message)
         if any(is_function(getattr(stage, k)) for k in ("Q", "S", "R")):
             continue
         Q, S, R = (xp.asarray(x) for x in (stage.Q, stage.S, stage.R))

@@ -83,6 +83,7 @@ def summary(result: dict, problem) -> str:
         f"  (relative difference {result['relative_identity_error']:.1e})",
     ]
     lines += _control_lines(result.get("controls"), result.get("control_names"))
+    lines += _bound_lines(result.get("bounds"))
     for k, st in enumerate(result["stages"]):
         var = st["output_variance"]
         std = None if var is None else np.sqrt(np.clip(np.diag(np.asarray(var)), 0, None))
@@ -95,6 +96,25 @@ def summary(result: dict, problem) -> str:
             f"  expected running cost  {st['running_cost']:.6g}   penalty {st['penalty_cost']:.6g}",
         ]
     return "\n".join(lines)
+
+
+def _bound_lines(bounds: dict | None) -> list[str]:
+    """The summary's lines on the bounds and chance constraints, from a `bounds_dict`."""
+    if bounds is None:
+        return []
+    lines = [
+        f"bounds       {len(bounds['entries'])}, met by multipliers found in "
+        f"{bounds['iterations']} Newton iterations (dual value {bounds['dual_value']:.10g}, "
+        f"gap {bounds['gap']:.2g})",
+    ]
+    for entry in bounds["entries"]:
+        state = "active" if entry["active"] else "inactive"
+        lines.append(
+            f"  {entry['where']} ({entry['method']}: {entry['guarantee']}): E|C X - beta|^2 "
+            f"= {_fmt(entry['second_moment'])}, bound {_fmt(entry['bound'])}, multiplier "
+            f"{_fmt(entry['multiplier'])} ({state})"
+        )
+    return lines
 
 
 def _control_lines(controls: dict | None, names) -> list[str]:

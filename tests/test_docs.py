@@ -17,7 +17,7 @@ def _run(code: str) -> None:
 
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 # pages whose examples compile programs no other test does: run with the heaviest studies
-HEAVY_PAGES = ("plots.md", "getting-started.md")
+HEAVY_PAGES = ("plots.md", "getting-started.md", "bounds.md")
 DOCS = [
     pytest.param(p, marks=pytest.mark.extended) if p.name in HEAVY_PAGES else p for p in DOCS
 ]

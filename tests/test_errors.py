@@ -86,7 +86,8 @@ def test_constraint_errors(args, match):
     [
         (dict(weight=-1.0), r"`weight` must be >= 0; got -1.0"),
         (dict(weight=np.nan), r"`weight` must be finite"),
-        (dict(weight=[1.0, 2.0]), r"`weight` must have shape \(\)"),
+        (dict(weight=[1.0, 2.0]), r"`weight` must be a scalar or a square \(p, p\) matrix; got shape \(2,\)"),
+        (dict(weight=[[1.0, 0.0], [0.0, -1.0]], C=np.eye(2)), r"`weight` must be a symmetric positive semidefinite matrix"),
         (dict(weight=1.0, beta=[1.0]), r"`beta` was given without `C`"),
         (dict(weight=1.0, C=[[1.0, 0.0]], beta=[1.0, 2.0]), r"`beta` must have shape \(1,\)"),
     ],

@@ -55,6 +55,19 @@ class WaypointPenalty(eqx.Module):
     beta: Float[Array, "*B p"]
 
 
+def _waypoint_penalty(stage) -> WaypointPenalty:
+    """The stage's penalty as a [`WaypointPenalty`][]: a matrix weight $W = L L^T$ as the
+    weight 1 on the output $L^T C$ about $L^T \\beta$ (the same form, which the engines
+    add as $w |C x - \\beta|^2$)."""
+    weight = stage.penalty.weight
+    C, beta = stage.penalised_output()
+    if weight.ndim == 0:
+        return WaypointPenalty(weight, C, beta)
+    e, U = jnp.linalg.eigh(0.5 * (weight + weight.T))
+    L = U * jnp.sqrt(jnp.maximum(e, 0.0))[None, :]
+    return WaypointPenalty(jnp.ones((), weight.dtype), L.T @ C, L.T @ beta)
+
+
 class StagePolicy(eqx.Module):
     """The policy of one stage in continuous time, for engines that step adaptively.
 
@@ -317,9 +330,7 @@ def stage_tables(
         source = CoefficientSource(stage, frozen)  # None: evaluated at each time
         # constant: the frozen coefficients' (no work); else as the program tabulated them
         G, H, G0 = (frozen.G, frozen.H, frozen.G0) if constant else (a["G"], a["H"], a["G0"])
-        penalty = None
-        if stage.penalty is not None:
-            penalty = WaypointPenalty(stage.penalty.weight, *stage.penalised_output())
+        penalty = None if stage.penalty is None else _waypoint_penalty(stage)
         tables.append(
             StageTable(
                 ts=a["ts"],

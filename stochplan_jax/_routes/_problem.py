@@ -100,6 +100,11 @@ class RouteStage(eqx.Module):
         alphas = _candidate_array(candidates, C.shape[0])
         constraint = Constraint(C, alphas[0])
         penalty = None if weight is None else Penalty(weight)
+        if penalty is not None and penalty.weight.ndim != 0:
+            raise ValueError(
+                f"`weight` must be a scalar (a route's penalty is w |C X - alpha|^2); got "
+                f"shape {penalty.weight.shape}."
+            )
         self.template = Stage(t1, A, B, **coefficients, constraint=constraint, penalty=penalty)
         self.candidates = jnp.asarray(alphas)
         self.successors = None if successors is None else _successor_lists(successors, len(alphas))

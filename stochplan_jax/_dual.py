@@ -1,0 +1,619 @@
+r"""The bounds' multipliers: a projected Newton search on the dual (math notes 11).
+
+For multipliers $w$ (a $w_k \ge 0$ per scalar bound, a $W_k \succeq 0$ per matrix bound)
+the inner problem is the library's own: the problem with the penalties
+$w_k |C_k X - \beta_k|^2$ (or $(C_k X - \beta_k)^T W_k (C_k X - \beta_k)$) added at the
+bounds' waypoints, whose value is $V(w)$. The dual $g(w) = V(w) - \sum_k \langle w_k, b_k
+\rangle$ is concave, with $\nabla g = E|C_k X - \beta_k|^2(w) - b_k$ (Danskin); the
+search maximises it over $w \ge 0$ with Newton steps, the derivatives of $V$ by forward
+differentiation of the sweep.
+
+The variables are one vector $y$: a scalar multiplier as it is, a matrix one by its
+upper triangle, the off-diagonal entries times $\sqrt 2$, so that $\langle W, S \rangle =
+y \cdot s$ and the projection onto $W \succeq 0$ (eigenvalues clipped at zero) is the
+Euclidean one. A step:
+
+- for a scalar bound that is *free* ($w_k > 0$ or the bound violated), Newton on
+  $\log E|\cdot|^2 = \log b_k$ in the variable $\log(w_k + w_{0,k})$: the second moment
+  falls off like a power of the weight, so that this converges in a few steps where
+  Newton on $E|\cdot|^2 = b_k$ itself creeps from $w = 0$ to a large $w^*$; a bound
+  with $w_k = 0$ and $E|\cdot|^2 \le b_k$ stays at zero;
+- for a matrix bound, the semismooth Newton step on $W = \Pi(W + c\,\nabla_W g)$;
+- the step is projected, and halved until the dual does not fall.
+
+The first steps run at loosened tolerances (a `PIDController`'s $r_{tol}, a_{tol}$ times
+$10^5$, at most $10^{-7}$), the last at the solve's own; the last Newton step, taken
+where the optimality conditions hold to $10^{-7}$, is not evaluated again (its second
+moments are predicted to second order, and the plan's sweep at the multipliers follows).
+"""
+
+from typing import NamedTuple
+
+import diffrax as dfx
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._bounds import ChanceConstraint, describe, is_matrix, second_moment
+from ._jit import filter_jit
+from ._ode_options import ODEOptions
+from ._problem import Penalty, Problem, weight_matrix
+from ._solution import RESULTS, BoundsReport
+from ._sweep import sweep_value
+
+# the most evaluations (each a sweep with its first and second derivatives)
+MAX_ITERATIONS = 40
+# the phase with loosened tolerances ends where the optimality conditions hold to this
+# (one Newton step from there brings them to about its square, or to the loosened
+# tolerances' error, whichever is larger)
+_LOOSE_DONE = 1e-3
+# ... and the search where they hold to this at the solve's tolerances (one more Newton
+# step, not evaluated, then brings them to about its square)
+_TIGHT_DONE = 1e-6
+# a multiplier this many times the weight that makes its bound's penalty as large as the
+# unbounded value, with the bound still violated: the dual is unbounded
+_CAP = 1e12
+# a Newton step multiplies a scalar multiplier (plus its offset) by at most this
+_MAX_GROWTH = 1e4
+
+
+class Slot(NamedTuple):
+    """Where one bound's multiplier lies in the search's vector $y$."""
+
+    k: int  # the stage
+    j: int  # the bound's index in `stage.bounds`
+    p: int  # the output's rows
+    matrix: bool  # a matrix bound (a (p, p) multiplier)
+    start: int  # its first entry in y
+    size: int  # its entries in y: 1, or p (p + 1) / 2
+
+
+def slots(problem: Problem) -> tuple[Slot, ...]:
+    """The bounds of `problem`, stage by stage, as [`Slot`][]s (empty without bounds)."""
+    out, start = [], 0
+    for k, stage in enumerate(problem.stages):
+        for j, bound in enumerate(stage.bounds):
+            p, matrix = bound.C.shape[0], is_matrix(bound)
+            size = p * (p + 1) // 2 if matrix else 1
+            out.append(Slot(k, j, p, matrix, start, size))
+            start += size
+    return tuple(out)
+
+
+def has_bounds(problem: Problem) -> bool:
+    """Whether any stage of `problem` has second-moment bounds or chance constraints."""
+    return any(stage.bounds for stage in problem.stages)
+
+
+def _triangle(p: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rows, columns and scales ($1$ on the diagonal, $\\sqrt 2$ off it) of the
+    upper triangle of a `(p, p)` matrix, in the order of $y$."""
+    rows, cols = np.triu_indices(p)
+    return rows, cols, np.where(rows == cols, 1.0, np.sqrt(2.0))
+
+
+def to_vector(S: Float[Array, "p p"]) -> Float[Array, " q"]:
+    """A symmetric matrix as its entries in $y$ (see the module's docstring)."""
+    rows, cols, scale = _triangle(S.shape[0])
+    return S[rows, cols] * jnp.asarray(scale, S.dtype)
+
+
+def to_matrix(v: Float[Array, " q"], p: int) -> Float[Array, "p p"]:
+    """The inverse of [`to_vector`][]."""
+    rows, cols, scale = _triangle(p)
+    half = jnp.zeros((p, p), v.dtype).at[rows, cols].set(v / jnp.asarray(scale, v.dtype))
+    return half + jnp.triu(half, 1).T
+
+
+def multipliers(y: Float[Array, " q"], where: tuple[Slot, ...]) -> tuple:
+    """The multipliers in $y$, per bound: a scalar, or a `(p, p)` matrix."""
+    out = []
+    for s in where:
+        v = y[s.start : s.start + s.size]
+        out.append(to_matrix(v, s.p) if s.matrix else v[0])
+    return tuple(out)
+
+
+def bound_values(problem: Problem, where: tuple[Slot, ...]) -> tuple:
+    """Each bound's $b_k$ (a scalar, or the matrix $\\Sigma_k$)."""
+    return tuple(second_moment(problem.stages[s.k].bounds[s.j])[2] for s in where)
+
+
+def _vector(values: tuple, where: tuple[Slot, ...]) -> Float[Array, " q"]:
+    """Per-bound scalars or matrices as one vector in the coordinates of $y$."""
+    parts = [
+        to_vector(v) if s.matrix else jnp.reshape(v, (1,))
+        for v, s in zip(values, where, strict=True)
+    ]
+    return jnp.concatenate(parts)
+
+
+def penalised(problem: Problem, weights: tuple, where: tuple[Slot, ...]) -> Problem:
+    """The inner problem: each bounded stage's penalty joined by its bounds' penalties
+    with the multipliers `weights` (one [`stochplan_jax.Penalty`][] with a block-diagonal
+    weight on the stacked outputs), and no bounds.
+
+    **Arguments:**
+
+    - `problem`: the problem with bounds.
+    - `weights`: a multiplier per bound (see [`multipliers`][]).
+    - `where`: the bounds' [`Slot`][]s.
+
+    **Returns:**
+
+    The [`stochplan_jax.Problem`][] whose value is $V(w)$.
+    """
+    stages = list(problem.stages)
+    for k, stage in enumerate(stages):
+        mine = [(s, w) for s, w in zip(where, weights, strict=True) if s.k == k]
+        if not mine:
+            continue
+        Cs, betas, blocks = [], [], []
+        if stage.penalty is not None:
+            C, beta = stage.penalised_output()
+            Cs.append(C)
+            betas.append(beta)
+            blocks.append(weight_matrix(stage.penalty.weight, C.shape[0]))
+        for s, w in mine:
+            C, beta, _ = second_moment(stage.bounds[s.j])
+            Cs.append(C)
+            betas.append(beta)
+            blocks.append(weight_matrix(w, s.p))
+        dtype = problem.x0.dtype
+        W = jax.scipy.linalg.block_diag(*[b.astype(dtype) for b in blocks])
+        C = jnp.concatenate([c.astype(dtype) for c in Cs])
+        beta = jnp.concatenate([b.astype(dtype) for b in betas])
+        stages[k] = eqx.tree_at(
+            lambda st: (st.penalty, st.bounds),
+            stage,
+            (Penalty(W, C, beta), ()),
+            is_leaf=lambda x: x is None,
+        )
+    return eqx.tree_at(lambda p: p.stages, problem, tuple(stages))
+
+
+def _loosened(controller, factor: float = 1e5, most: float = 1e-7):
+    """The search's first controller: a `PIDController`'s tolerances times `factor`, at
+    most `most` (never tighter than the solve's); another controller as it is.
+
+    **Returns:**
+
+    `(loose, tight)`, the controllers of the two phases, or `(None, controller)` where
+    the tolerances cannot be loosened.
+    """
+    if not isinstance(controller, dfx.PIDController):
+        return None, controller
+
+    def loosen(tol):
+        tol = jnp.asarray(tol, dtype=float)
+        return jnp.maximum(tol, jnp.minimum(tol * factor, most))
+
+    rtol, atol = jnp.asarray(controller.rtol, float), jnp.asarray(controller.atol, float)
+    tight = eqx.tree_at(lambda c: (c.rtol, c.atol), controller, (rtol, atol))
+    loose = eqx.tree_at(lambda c: (c.rtol, c.atol), controller, (loosen(rtol), loosen(atol)))
+    return loose, tight
+
+
+def _with_tolerances(controller, rtol, atol):
+    return eqx.tree_at(lambda c: (c.rtol, c.atol), controller, (rtol, atol))
+
+
+def _derivatives(y, problem, options, formulation, where, b):
+    """$g(y)$, $\\nabla g(y)$, $\\nabla^2 g(y)$ and the sweep's result code at $y$ (forward
+    differentiation of the sweep, twice: a handful of variables)."""
+
+    def dual(y):
+        inner = penalised(problem, multipliers(y, where), where)
+        value, result = sweep_value(inner, options, formulation)
+        g = value - y @ b
+        return g, (g, value, result)
+
+    def gradient(y):
+        grad, aux = jax.jacfwd(dual, has_aux=True)(y)
+        return grad, (grad, aux)
+
+    hess, (grad, (g, value, result)) = jax.jacfwd(gradient, has_aux=True)(y)
+    return g, grad, 0.5 * (hess + hess.T), value, result
+
+
+def _project(y, where):
+    """$y$ projected onto the multipliers' cone: scalars clipped at zero, matrices'
+    eigenvalues clipped at zero."""
+    parts = []
+    for s in where:
+        v = y[s.start : s.start + s.size]
+        if s.matrix:
+            e, U = jnp.linalg.eigh(to_matrix(v, s.p))
+            v = to_vector((U * jnp.maximum(e, 0.0)[None, :]) @ U.T)
+        else:
+            v = jnp.maximum(v, 0.0)
+        parts.append(v)
+    return jnp.concatenate(parts)
+
+
+def _projection_derivative(Y: Float[Array, "p p"]) -> Float[Array, "q q"]:
+    """The derivative of the projection onto $\\{W \\succeq 0\\}$ at a symmetric `Y`, as a
+    matrix in the coordinates of $y$: $E \\mapsto U (\\Omega \\circ U^T E U) U^T$ with
+    $\\Omega_{ij} = (\\lambda_i^+ - \\lambda_j^+)/(\\lambda_i - \\lambda_j)$ (1 where both
+    are positive, 0 where neither is)."""
+    p = Y.shape[0]
+    lam, U = jnp.linalg.eigh(Y)
+    plus = jnp.maximum(lam, 0.0)
+    li, lj = lam[:, None], lam[None, :]
+    differ = jnp.abs(li - lj) > 1e-14 * (jnp.max(jnp.abs(lam)) + 1e-300)
+    ratio = (plus[:, None] - plus[None, :]) / jnp.where(differ, li - lj, 1.0)
+    same = ((li > 0) & (lj > 0)).astype(Y.dtype)
+    omega = jnp.where(differ, ratio, same)
+    q = p * (p + 1) // 2
+
+    def apply(e):
+        E = to_matrix(e, p)
+        return to_vector(U @ (omega * (U.T @ E @ U)) @ U.T)
+
+    return jax.vmap(apply, out_axes=1)(jnp.eye(q, dtype=Y.dtype))
+
+
+def _newton_target(y, s, H, b, w0, where):
+    """The Newton point from $y$ with second moments `s` and their derivative `H`
+    (before the step length and the projection): see the module's docstring."""
+    q = y.shape[0]
+    grad = s - b
+    eye = jnp.eye(q, dtype=y.dtype)
+    rows, rhs = [], []
+    scale = jnp.ones(q, y.dtype)  # the unknowns: d log(w + w0) for scalars, dy else
+    for sl in where:
+        i = sl.start
+        if sl.matrix:
+            block = slice(i, i + sl.size)
+            G = to_matrix(grad[block], sl.p)
+            c = 1.0 / jnp.maximum(jnp.max(jnp.abs(jnp.diag(H)[block])), 1e-300)
+            Y = to_matrix(y[block], sl.p) + c * G
+            D = _projection_derivative(Y)
+            # a floor on the curvature: a flat direction gives a long step, not a singular one
+            Hb = H[block] - 1e-9 * jnp.max(jnp.abs(H[block])) * eye[block]
+            rows.append(eye[block] - D @ (eye[block] + c * Hb))
+            rhs.append(to_vector(_project_matrix(Y)) - y[block])
+        else:
+            free = (y[i] > 0) | (grad[i] > 0)
+            si = jnp.maximum(s[i], 1e-300)
+            scale = scale.at[i].set(y[i] + w0[i])
+            row = H[i] / si
+            # d log s / d log(w + w0) is at most -1e-3: a flat second moment (one that
+            # the weight no longer moves) gives the longest step, not a singular system
+            slope = row[i] * scale[i]
+            row = row.at[i].set(jnp.where(slope > -1e-3, -1e-3 / scale[i], row[i]))
+            rows.append(jnp.where(free, row, eye[i])[None, :])
+            rhs.append(jnp.where(free, -jnp.log(si / b[i]), 0.0)[None])
+    J = jnp.concatenate(rows) * scale[None, :]
+    z = jnp.linalg.solve(J, jnp.concatenate(rhs))
+    z = jnp.where(jnp.all(jnp.isfinite(z)), z, jnp.zeros_like(z))
+    target = y + z
+    for sl in where:
+        if not sl.matrix:
+            i = sl.start
+            grown = (y[i] + w0[i]) * jnp.exp(jnp.clip(z[i], -50.0, np.log(_MAX_GROWTH))) - w0[i]
+            target = target.at[i].set(grown)
+    return target
+
+
+def _project_matrix(Y):
+    e, U = jnp.linalg.eigh(Y)
+    return (U * jnp.maximum(e, 0.0)[None, :]) @ U.T
+
+
+def _residual(y, s, H, b, where):
+    """How far $y$ is from the optimality conditions, relative: $|\\log(s_k / b_k)|$ for a
+    free scalar bound, the natural residual over $c \\|\\Sigma\\|$ for a matrix bound."""
+    out = []
+    grad = s - b
+    for sl in where:
+        i = sl.start
+        if sl.matrix:
+            block = slice(i, i + sl.size)
+            c = 1.0 / jnp.maximum(jnp.max(jnp.abs(jnp.diag(H)[block])), 1e-300)
+            Y = to_matrix(y[block], sl.p) + c * to_matrix(grad[block], sl.p)
+            F = to_vector(_project_matrix(Y)) - y[block]
+            out.append(jnp.linalg.norm(F) / (c * jnp.linalg.norm(b[block])))
+        else:
+            free = (y[i] > 0) | (grad[i] > 0)
+            out.append(jnp.where(free, jnp.abs(jnp.log(jnp.maximum(s[i], 1e-300) / b[i])), 0.0))
+    return jnp.max(jnp.stack(out))
+
+
+class Search(eqx.Module):
+    """The outcome of [`search`][]: the multipliers and what the report needs."""
+
+    y: Float[Array, " q"]
+    second_moments: Float[Array, " q"]
+    bounds: Float[Array, " q"]
+    largest: Float[Array, " q"]  # the largest multiplier reached (for the messages)
+    iterations: Array
+    status: Array  # 1 converged, 2 unbounded, 3 stalled, 4 iterations spent, 5 failed
+    first_result: RESULTS  # the sweep's code at y = 0 (a failure there is the problem's)
+    residual: Array
+    reference: Float[Array, " q"]  # the weight scale of each bound (see `search`)
+    # per bound, for the report: the multipliers, the second moments, whether active
+    weights: tuple
+    moments: tuple
+    active: tuple
+    gap: Array
+    planned: tuple  # the multipliers of the plan: `weights`, or zeros after a failure
+    # the penalised problem at the multipliers, built in the program (an eager solve,
+    # which needs no derivatives through it), or None
+    inner: Problem | None
+
+
+@filter_jit
+def search(
+    problem: Problem,
+    options: ODEOptions,
+    formulation: str,
+    where: tuple,
+    checks: tuple,
+    build_inner: bool = False,
+) -> "Search":
+    """The multiplier search, compiled: one `lax.while_loop` whose body is one sweep with
+    its derivatives.
+
+    **Arguments:**
+
+    - `problem`: the problem with bounds; `options`: the search's [`ODEOptions`][]
+      (forward-mode adjoint, `dense=False`, `throw=False`); `formulation`: the sweep's.
+    - `where`: the bounds' [`Slot`][]s.
+    - `checks`: `(raise, messages)`: with `raise` (under a transform with `throw=True`)
+      a failed search raises the message of the bound it names (Equinox's run-time
+      error), eagerly the caller raises its own (with the numbers).
+    - `build_inner`: build the penalised problem at the multipliers here (eagerly: in
+      the program it costs nothing; under a transform the caller builds it from the
+      differentiable problem).
+
+    **Returns:**
+
+    A [`Search`][].
+    """
+    problem = jax.tree_util.tree_map(
+        lambda x: jax.lax.stop_gradient(x) if eqx.is_array(x) else x, problem
+    )
+    b = _vector(bound_values(problem, where), where)
+    q, dtype = b.shape[0], b.dtype
+    b = b.astype(dtype)
+    loose, tight = _loosened(options.stepsize_controller)
+    phased = loose is not None
+
+    def evaluate(y, phase):
+        opts = options
+        if phased:
+            rtol = jnp.where(phase == 0, loose.rtol, tight.rtol)
+            atol = jnp.where(phase == 0, loose.atol, tight.atol)
+            opts = eqx.tree_at(
+                lambda o: o.stepsize_controller, options, _with_tolerances(tight, rtol, atol)
+            )
+        return _derivatives(y, problem, opts, formulation, where, b)
+
+    scalar = np.zeros(q, bool)
+    for sl in where:
+        if not sl.matrix:
+            scalar[sl.start] = True
+    # bounds the constructors would refuse (set under a transform): no search; the
+    # plan's sweep reports them
+    invalid = jnp.any(~jnp.isfinite(b)) | jnp.any(jnp.asarray(scalar) & ~(b > 0))
+    zero = jnp.zeros((), dtype)
+    init = dict(
+        it=jnp.asarray(0),
+        y=jnp.zeros(q, dtype),
+        g=zero,
+        s=jnp.zeros(q, dtype),
+        H=jnp.zeros((q, q), dtype),
+        value0=zero,
+        alpha=jnp.ones((), dtype),
+        phase=jnp.asarray(0 if phased else 1),
+        w0=jnp.ones(q, dtype),
+        wref=jnp.ones(q, dtype),
+        largest=jnp.zeros(q, dtype),
+        status=jnp.asarray(0),
+        first_result=RESULTS.successful,
+        residual=jnp.asarray(jnp.inf, dtype),
+        final=jnp.zeros(q, dtype),
+        s_final=jnp.zeros(q, dtype),
+    )
+
+    def body(c):
+        first = c["it"] == 0
+        target = _newton_target(c["y"], c["s"], c["H"], b, c["w0"], where)
+        trial = jnp.where(first, c["y"], _project(c["y"] + c["alpha"] * (target - c["y"]), where))
+        g, grad, H, value, result = evaluate(trial, c["phase"])
+        s = grad + b
+        ok = (result == RESULTS.successful) & jnp.isfinite(g) & jnp.all(jnp.isfinite(H))
+        ok &= jnp.all(jnp.isfinite(s))
+        # the dual's values are as accurate as the tolerances of the phase
+        noise = 1e-6 if phased else 1e-10
+        accept = first | (ok & (g >= c["g"] - noise * (jnp.abs(value) + jnp.abs(trial @ b))))
+        new = dict(c)
+        new["it"] = c["it"] + 1
+        new["first_result"] = RESULTS.where(first, result, c["first_result"])
+        # the scales, from the unbounded problem: the weight at which a bound's penalty
+        # is as large as the unbounded value, and the offset of the log-weight steps
+        wref = (jnp.abs(value) + 1e-300) / jnp.maximum(b, 1e-300)
+        offset = jnp.clip(s / jnp.maximum(jnp.abs(jnp.diag(H)), 1e-300), 1e-6 * wref, 1e6 * wref)
+        new["wref"] = jnp.where(first, wref, c["wref"])
+        new["w0"] = jnp.where(first, jnp.where(scalar, offset, 1.0), c["w0"])
+        new["value0"] = jnp.where(first, value, c["value0"])
+        for key, v in (("y", trial), ("g", g), ("s", s), ("H", H)):
+            new[key] = jnp.where(accept, v, c[key])
+        new["alpha"] = jnp.where(accept, 1.0, 0.25 * c["alpha"])
+        new["largest"] = jnp.where(accept, jnp.maximum(c["largest"], trial), c["largest"])
+        residual = _residual(new["y"], new["s"], new["H"], b, where)
+        new["residual"] = residual
+        tight_phase = c["phase"] == 1  # the evaluation ran at the solve's tolerances
+        done = accept & tight_phase & (residual < _TIGHT_DONE)
+        new["phase"] = jnp.where(accept & (residual < _LOOSE_DONE), 1, c["phase"])
+        # the last Newton step, predicted to second order
+        last = _project(_newton_target(new["y"], new["s"], new["H"], b, new["w0"], where), where)
+        last = jnp.where(residual < 1e-13, new["y"], last)
+        new["final"] = jnp.where(done, last, new["y"])
+        new["s_final"] = jnp.where(done, new["s"] + new["H"] @ (last - new["y"]), new["s"])
+        violated = new["s"] > b * (1 + 1e-8)
+        unbounded = jnp.any(scalar & violated & (new["y"] > _CAP * new["wref"]))
+        status = jnp.where(done, 1, 0)
+        status = jnp.where(unbounded & ~done, 2, status)
+        status = jnp.where(~accept & (new["alpha"] < 1e-3), 3, status)
+        status = jnp.where((status == 0) & (new["it"] >= MAX_ITERATIONS), 4, status)
+        status = jnp.where(first & (~ok | invalid), 5, status)
+        new["status"] = status
+        return new
+
+    c = jax.lax.while_loop(lambda c: c["status"] == 0, body, init)
+    y, s = c["final"], c["s_final"]
+    weights = multipliers(y, where)
+    # the plan's multipliers: a failed search's plan is the unbounded one (its result
+    # says why; the report keeps where the search stopped)
+    planned = tuple(jnp.where(c["status"] == 1, w, jnp.zeros_like(w)) for w in weights)
+    out = Search(
+        y=y,
+        second_moments=s,
+        bounds=b,
+        largest=c["largest"],
+        iterations=c["it"],
+        status=c["status"],
+        first_result=c["first_result"],
+        residual=c["residual"],
+        reference=c["wref"],
+        weights=weights,
+        moments=multipliers(s, where),
+        active=tuple(
+            jnp.trace(w) > 0 if sl.matrix else w > 0 for w, sl in zip(weights, where, strict=True)
+        ),
+        gap=y @ (b - s),
+        planned=planned,
+        inner=penalised(problem, planned, where) if build_inner else None,
+    )
+    raise_inside, messages = checks
+    if raise_inside:
+        failed = (out.status != 1) & (out.status != 5)
+        index = _first_violated(out, where)
+        out = eqx.branched_error_if(out, failed, index, messages)
+    return out
+
+
+def _first_violated(out: Search, where: tuple) -> Array:
+    """The index of the first bound still violated at the search's end (0 if none)."""
+    bad = jnp.stack([out.second_moments[s.start] > out.bounds[s.start] * (1 + 1e-8) for s in where])
+    return jnp.argmax(bad)
+
+
+def result_of(out: Search, where: tuple) -> RESULTS:
+    """The search's result code: successful, the sweep's failure at zero multipliers,
+    `bounds_infeasible` (a bound still violated) or `bounds_not_converged`."""
+    violated = jnp.any(out.second_moments > out.bounds * (1 + 1e-8))
+    failed = RESULTS.where(violated, RESULTS.bounds_infeasible, RESULTS.bounds_not_converged)
+    result = RESULTS.where(out.status == 1, RESULTS.successful, failed)
+    return RESULTS.where(out.status == 5, out.first_result, result)
+
+
+def report(out: Search, problem: Problem, where: tuple, value: Array) -> BoundsReport:
+    """The [`stochplan_jax.BoundsReport`][] of a search whose plan has the value `value`
+    (the dual value)."""
+    methods = tuple(
+        bound.bound if isinstance(bound, ChanceConstraint) else "second moment"
+        for bound in (problem.stages[s.k].bounds[s.j] for s in where)
+    )
+    return BoundsReport(
+        labels=tuple(f"stages[{s.k}].bounds[{s.j}]" for s in where),
+        methods=methods,
+        multipliers=out.weights,
+        bounds=bound_values(problem, where),  # differentiable where the problem is
+        second_moments=out.moments,
+        active=out.active,
+        dual_value=value,
+        gap=out.gap,
+        iterations=out.iterations,
+        result=result_of(out, where),
+    )
+
+
+def price(weights: tuple, problem: Problem, where: tuple) -> Array:
+    """$\\sum_k \\langle w_k, b_k \\rangle$: what the dual subtracts from $V(w)$."""
+    return sum(jnp.sum(w * b) for w, b in zip(weights, bound_values(problem, where), strict=True))
+
+
+def failure_messages(problem: Problem, where: tuple) -> tuple[str, ...]:
+    """The run-time message of a failed search, per bound (under a transform; eagerly
+    [`failure_message`][] gives the numbers too)."""
+    return tuple(
+        f"stages[{s.k}].bounds[{s.j}]: the bound cannot be met: the multiplier search "
+        "found no multipliers that meet it (the dual grew without bound, or stalled). "
+        "Solve eagerly (outside jax.jit) for the smallest second moment it reached, or "
+        "pass `throw=False` to get `plan.result` instead of this error."
+        for s in where
+    )
+
+
+def _reference(out: Search, sl: Slot) -> float:
+    return float(np.asarray(out.reference)[sl.start])
+
+
+def failure_message(out: Search, problem: Problem, where: tuple) -> str:
+    """The eager error of a failed search: each violated bound named, with the smallest
+    second moment reached and the multiplier at which it was."""
+    s_all, b_all = np.asarray(out.second_moments), np.asarray(out.bounds)
+    y_all, big = np.asarray(out.y), np.asarray(out.largest)
+    status = int(out.status)
+    # an unbounded dual names the bounds whose multipliers grew past the cap; a search
+    # that stalled or ran out, every bound still violated
+    capped = {
+        sl.start for sl in where if not sl.matrix and big[sl.start] > _CAP * _reference(out, sl)
+    }
+    lines = []
+    for sl in where:
+        i = sl.start
+        met = s_all[i] <= b_all[i] * (1 + 1e-8)
+        if not sl.matrix and (met or (status == 2 and i not in capped)):
+            continue
+        bound = problem.stages[sl.k].bounds[sl.j]
+        b = second_moment(bound)[2]
+        if sl.matrix:
+            lines.append(f"stages[{sl.k}].bounds[{sl.j}] ({describe(bound, 0.0)})")
+            continue
+        lines.append(
+            f"stages[{sl.k}].bounds[{sl.j}] ({describe(bound, b)}): the smallest "
+            f"E|C X(t) - beta|^2 reached is {s_all[i]:.6g}, above the bound {b_all[i]:.6g}, "
+            f"at the multiplier {max(y_all[i], big[i]):.3g}"
+        )
+    if status in (2, 3, 4) and lines:
+        why = {
+            2: "The multipliers grew without bound (the dual is unbounded)",
+            3: "The search's steps stopped improving the dual (the sweep fails at larger "
+            "multipliers: the penalty makes it stiff)",
+            4: f"The search ran out of iterations ({MAX_ITERATIONS})",
+        }[status]
+        return (
+            "A bound cannot be met: " + "; ".join(lines) + f". {why}: no policy that meets "
+            "the mean constraints and the other bounds reaches it (or only with gains "
+            "beyond what the sweep resolves). Raise the bound (or, for a chance "
+            "constraint, lower the probability or widen the radius), or relax the other "
+            "bounds and constraints. Pass `throw=False` to get `plan.result` instead of "
+            "this error."
+        )
+    return (
+        f"The bounds' multiplier search did not converge in {int(out.iterations)} "
+        f"iterations (its optimality conditions hold to {float(out.residual):.2g}, not "
+        f"{_TIGHT_DONE:g}): {RESULTS[RESULTS.bounds_not_converged]} Pass `throw=False` to "
+        "get `plan.result` instead of this error."
+    )
+
+
+def search_options(options: dict) -> ODEOptions:
+    """The search's [`ODEOptions`][] from the solve's: forward-mode differentiation of
+    the sweep, no dense output, failures reported (a trial point whose sweep fails is
+    a rejected step)."""
+    return ODEOptions(
+        solver=options["solver"],
+        stepsize_controller=options["stepsize_controller"],
+        adjoint=dfx.ForwardMode(),
+        dt0=options["dt0"],
+        max_steps=options["max_steps"],
+        dense=False,
+        throw=False,
+    )
