@@ -21,6 +21,7 @@ if _TYPE_CHECKING:
     from ._io import read_problem_file as read_problem_file
     from ._moments import Moments as Moments
     from ._moments import moments as moments
+    from ._monte_carlo._chance import chance_functionals as chance_functionals
     from ._monte_carlo._check import MonteCarloCheck as MonteCarloCheck
     from ._monte_carlo._check import StepBiasWarning as StepBiasWarning
     from ._monte_carlo._check import check_monte_carlo as check_monte_carlo
@@ -29,6 +30,7 @@ if _TYPE_CHECKING:
     from ._monte_carlo._engine.diffrax import DiffraxEngine as DiffraxEngine
     from ._monte_carlo._engine.euler import EulerMaruyama as EulerMaruyama
     from ._monte_carlo._functionals import AbstractPathFunctional as AbstractPathFunctional
+    from ._monte_carlo._functionals import AtTime as AtTime
     from ._monte_carlo._functionals import Event as Event
     from ._monte_carlo._functionals import Integral as Integral
     from ._monte_carlo._functionals import RunningMaximum as RunningMaximum
@@ -100,12 +102,14 @@ _MODULES: dict[str, tuple[str, ...]] = {
     "_errors": ("SolveError",),
     "_io": ("load_problem", "read_problem_file"),
     "_moments": ("Moments", "moments"),
+    "_monte_carlo._chance": ("chance_functionals",),
     "_monte_carlo._check": ("MonteCarloCheck", "StepBiasWarning", "check_monte_carlo"),
     "_monte_carlo._engine.base": ("AbstractEngine", "SimulatedPaths"),
     "_monte_carlo._engine.diffrax": ("DiffraxEngine",),
     "_monte_carlo._engine.euler": ("EulerMaruyama",),
     "_monte_carlo._functionals": (
         "AbstractPathFunctional",
+        "AtTime",
         "Event",
         "Integral",
         "RunningMaximum",

@@ -13,7 +13,7 @@ import numpy as np
 from jax.scipy.special import ndtri
 from jaxtyping import Array, Float
 
-from ._checks import check_finite, check_shape, concrete_numpy
+from ._checks import check_finite, check_shape, checked_entries, concrete_numpy
 from ._custom_types import ArrayLike, Scalar, as_float_array
 
 # a symmetric matrix counts as positive (semi)definite while its smallest eigenvalue is
@@ -234,17 +234,16 @@ def checked_bounds(bounds, constraint, n: int) -> tuple:
         return ()
     if isinstance(bounds, AnyBound):
         bounds = (bounds,)
-    if not isinstance(bounds, (tuple, list)):
-        raise ValueError(
-            "`bounds` must be a SecondMomentBound, a ChanceConstraint, or a tuple of them; "
-            f"got {type(bounds).__name__}."
-        )
+    if isinstance(bounds, tuple | list) and not bounds:
+        return ()
+    bounds = checked_entries(
+        bounds,
+        AnyBound,
+        "bounds",
+        "a SecondMomentBound, a ChanceConstraint, or a tuple of them",
+        "a SecondMomentBound or a ChanceConstraint",
+    )
     for j, bound in enumerate(bounds):
-        if not isinstance(bound, AnyBound):
-            raise ValueError(
-                f"`bounds[{j}]` must be a SecondMomentBound or a ChanceConstraint; got "
-                f"{type(bound).__name__}."
-            )
         p, cols = bound.C.shape
         if cols != n:
             raise ValueError(
@@ -335,3 +334,30 @@ def bound_conditions(bound: AnyBound, constraint, where: str, xp=np) -> list:
     if needs_pinned_mean(bound) and constraint is not None:
         out.append((pinned_mean_failure(bound, constraint, xp), unpinned_message(where)))
     return out
+
+
+def bound_values(problem, mean, cov) -> tuple[tuple, tuple]:
+    """Each bound's second moment under a policy, and its slack, from the policy's
+    moments at the waypoints.
+
+    **Arguments:**
+
+    - `problem`: the [`stochplan_jax.Problem`][].
+    - `mean`, `cov`: $E X(t_k)$ and $\\mathrm{Cov} X(t_k)$, `(N + 1, n)` and
+      `(N + 1, n, n)`.
+
+    **Returns:**
+
+    `(second_moments, slacks)`, a tuple each, per bound in the order of the stages and
+    of each stage's `bounds`: $E|C X - \\beta|^2$ (or the matrix) and the bound minus it.
+    """
+    second, slack = [], []
+    for k, stage in enumerate(problem.stages):
+        for bound in stage.bounds:
+            C, beta, b = second_moment(bound)
+            r = C @ mean[k + 1] - beta
+            S = C @ cov[k + 1] @ C.T + r[:, None] * r[None, :]
+            S = S if is_matrix(bound) else S.trace()
+            second.append(S)
+            slack.append(b - S)
+    return tuple(second), tuple(slack)

@@ -94,6 +94,46 @@ def flag(value, name: str, show: Callable = repr) -> bool:
     return bool(value)
 
 
+def check_type(value, types, name: str, expected: str, hint: str = "") -> None:
+    """Refuse `value` unless it is an instance of `types`, naming the argument.
+
+    **Arguments:**
+
+    - `value`: what was given; `types`: a class or a tuple of classes.
+    - `name`: the argument's name, e.g. `"problem"` or `"stages[2]"`.
+    - `expected`: what it must be, in words, e.g. `"a stochplan_jax.Problem"`.
+    - `hint`: words after the type received, e.g. `" (a linear Problem is solved by
+      `solve`)"`.
+
+    **Raises:**
+
+    A `ValueError`: "`name` must be expected; got type-name hint."
+    """
+    if not isinstance(value, types):
+        raise ValueError(f"`{name}` must be {expected}; got {type(value).__name__}{hint}.")
+
+
+def checked_entries(values, types, name: str, expected: str, each: str) -> tuple:
+    """A non-empty list or tuple whose every entry is an instance of `types`, as a tuple.
+
+    **Arguments:**
+
+    - `values`: what was given; `types`: a class or a tuple of classes.
+    - `name`: the argument's name, e.g. `"stages"`.
+    - `expected`: what the whole must be, in words; `each`: what an entry must be.
+
+    **Returns:**
+
+    The tuple; a `ValueError` names the argument, or the first entry of another type
+    (`name[k]`).
+    """
+    if not isinstance(values, list | tuple) or not values:
+        raise ValueError(f"`{name}` must be {expected}; got {type(values).__name__}.")
+    for k, value in enumerate(values):
+        check_type(value, types, f"{name}[{k}]", each)
+    return tuple(values)
+
+
 def checked_value(x, bad: Callable, message: str, got: Callable | None = None):
     """Check a value now if it is concrete, at run time if it is traced.
 

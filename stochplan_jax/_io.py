@@ -554,7 +554,7 @@ def result_dict(name: str, plan, moments, labels: dict | None = None) -> dict:
         "x0": _tolist(plan.problem.x0),
         **{k: list(v) for k, v in (labels or {}).items() if v is not None},
         "stages": stages,
-        **({} if plan.bounds is None else {"bounds": bounds_dict(plan.bounds)}),
+        **({} if plan.bounds is None else {"bounds": bounds_dict(plan.bounds, plan.problem)}),
     }
 
 
@@ -567,14 +567,16 @@ GUARANTEES = {
 }
 
 
-def bounds_dict(report) -> dict:
+def bounds_dict(report, problem=None) -> dict:
     """The `"bounds"` block of the result JSON: each bound's multiplier, second moment
-    and bound, whether it is active and what its probability rests on; the dual value,
-    the gap and the search's iterations.
+    and bound, whether it is active and what its probability rests on (with `problem`,
+    a chance constraint's radius and promised probability too); the dual value, the gap
+    and the search's iterations.
 
     **Arguments:**
 
     - `report`: a plan's [`stochplan_jax.BoundsReport`][].
+    - `problem`: the plan's [`stochplan_jax.Problem`][], or None.
 
     **Returns:**
 
@@ -594,12 +596,20 @@ def bounds_dict(report) -> dict:
                 "active": bool(report.active[i]),
             }
         )
+        if problem is not None and method != "second moment":
+            k, j = (int(v) for v in re.findall(r"\d+", label))
+            bound = problem.stages[k].bounds[j]
+            entries[-1]["radius"] = float(bound.radius)
+            entries[-1]["probability"] = float(bound.probability)
     return {
         "dual_value": float(report.dual_value),
         "gap": float(report.gap),
         "iterations": int(report.iterations),
         "entries": entries,
     }
+
+
+_CHANCE_PLACE = re.compile(r"stages\[\d+\]\.bounds\[\d+\]")
 
 
 def monte_carlo_dict(mc, seed: int, dt: float, exact=None) -> dict:
@@ -645,11 +655,20 @@ def monte_carlo_dict(mc, seed: int, dt: float, exact=None) -> dict:
         "cost_var": float(mc.cost_var),
         "stages": stages,
     }
+    # the chance constraints' events (the run adds them under their places)
+    chance = {k: v for k, v in mc.functionals.items() if _CHANCE_PLACE.fullmatch(k)}
+    if chance:
+        out["chance"] = [
+            {"where": k, "probability": float(m), "stderr": float(se)}
+            for k, (m, se) in chance.items()
+        ]
     units = mc.n_paths // (2 if mc.antithetic else 1)
     if units < 2:  # no spread from one sample: null, with the reason beside it
         for entry in [out, *stages]:
             for k in _SPREAD_KEYS & set(entry):
                 entry[k] = None
+        for entry in out.get("chance", []):
+            entry["stderr"] = None
         out["null_values"] = (
             "the standard errors, variances and covariances need at least 2 sampling units "
             f"(paths, or antithetic pairs); this run has {units}"

@@ -19,12 +19,13 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._augmented import coefficient_source, hat, hat_output
+from ._bounds import bound_values
 from ._checks import checked_grid
 from ._closed_loop import noise_map, optimal_loop
 from ._custom_types import ArrayLike, Scalar, is_concrete
 from ._errors import raises_solve_error
 from ._jit import filter_jit
-from ._ode_options import ODEOptions, step_checkpointed
+from ._ode_options import ODEOptions, refuse_backsolve, step_checkpointed
 from ._policies import AbstractPolicy, Optimal, check_policy
 from ._precision import check_tolerances
 from ._problem import constraint_rows, penalty_form
@@ -54,6 +55,13 @@ class Moments(eqx.Module):
     - `ts`, `ts_mean`, `ts_cov`: the requested grid and the moments on it (None if no
       grid was asked for).
     - `result`: a [`stochplan_jax.RESULTS`][] code.
+    - `bound_moments`, `bound_slacks`: per second-moment bound or chance constraint of
+      the problem, in the order of `plan.bounds` (stage by stage, then each stage's
+      `bounds`): the second moment $E|C X(t_{k+1}) - \\beta|^2$ under the policy (the
+      matrix $E\\{(C X - \\beta)(C X - \\beta)^T\\}$ for a matrix bound) and its
+      slack, the bound minus it (non-negative where the bound holds; for a matrix bound
+      the matrix $\\Sigma - E\\{\\cdot\\}$, positive semidefinite where it holds).
+      Empty tuples without bounds.
     """
 
     # `N1` is N + 1, the number of waypoint times: jaxtyping evaluates a symbolic "N+1"
@@ -72,6 +80,8 @@ class Moments(eqx.Module):
     ts_mean: Float[Array, "T n"] | None
     ts_cov: Float[Array, "T n n"] | None
     result: RESULTS
+    bound_moments: tuple[Float[Array, "..."], ...] = ()
+    bound_slacks: tuple[Float[Array, "..."], ...] = ()
 
 
 def _moment_rhs(s, y, args):
@@ -214,13 +224,12 @@ def moments(
         dense=False,
         throw=throw,
     )
-    if isinstance(adjoint, dfx.BacksolveAdjoint):  # diffrax refused it while tracing
-        raise ValueError(
-            "`adjoint=BacksolveAdjoint()` cannot run the moments: they save each stage at "
-            "its grid times and its last step (`SaveAt(subs=...)`), which diffrax's "
-            "BacksolveAdjoint does not support. Use the default "
-            "`RecursiveCheckpointAdjoint()`, or `DirectAdjoint()`."
-        )
+    refuse_backsolve(
+        adjoint,
+        "the moments",
+        "they save each stage at its grid times and its last step (`SaveAt(subs=...)`)",
+        "the default `RecursiveCheckpointAdjoint()`, or `DirectAdjoint()`",
+    )
     check_tolerances(problem.x0.dtype, stepsize_controller)
     # throw=False: a failed plan's code is the result (per element under jax.vmap)
     plan = check_plan(plan, "its policy has no moments", options.throw)
@@ -233,7 +242,14 @@ def moments(
         for r, v in unstack(piece) if isinstance(piece, Stacked) else [piece]:
             residuals.append(r)
             output_variance.append(v)
-    return Moments(**fields, residuals=tuple(residuals), output_variance=tuple(output_variance))
+    second, slack = bound_values(problem, fields["mean"], fields["cov"])
+    return Moments(
+        **fields,
+        residuals=tuple(residuals),
+        output_variance=tuple(output_variance),
+        bound_moments=second,
+        bound_slacks=slack,
+    )
 
 
 def _moment_runs(plan: Plan, policy: AbstractPolicy) -> list[list[int]]:

@@ -181,3 +181,45 @@ def step_checkpointed(
     if max_steps * per_step * solves > STEP_CHECKPOINT_BYTES:
         return adjoint
     return dfx.RecursiveCheckpointAdjoint(checkpoints=int(max_steps))
+
+
+def solve_arguments(options: ODEOptions, **replaced) -> dict:
+    """`options` as the keyword arguments of [`stochplan_jax.solve`][], for a solve
+    inside another entry point that runs with that entry point's options.
+
+    **Arguments:**
+
+    - `options`: the [`ODEOptions`][].
+    - `replaced`: fields to give another value (e.g. `dense=False`).
+
+    **Returns:**
+
+    A dict of every field but `dense_steps` (which `solve` sets itself), by name.
+    """
+    fields = vars(options)
+    return {name: fields[name] for name in _SOLVE_FIELDS} | replaced
+
+
+_SOLVE_FIELDS = ("solver", "stepsize_controller", "adjoint", "dt0", "max_steps", "dense", "throw")
+
+
+def refuse_backsolve(adjoint: dfx.AbstractAdjoint, what: str, because: str, instead: str) -> None:
+    """Refuse `diffrax.BacksolveAdjoint()` where an entry point saves what diffrax's
+    `BacksolveAdjoint` cannot (diffrax raised it while tracing, in its own words).
+
+    **Arguments:**
+
+    - `adjoint`: the entry point's `adjoint`.
+    - `what`: what cannot be run, e.g. `"the moments"`.
+    - `because`: what those solves save that `BacksolveAdjoint` does not support.
+    - `instead`: the adjoints to use instead.
+
+    **Raises:**
+
+    A `ValueError` naming the argument, if `adjoint` is a `BacksolveAdjoint`.
+    """
+    if isinstance(adjoint, dfx.BacksolveAdjoint):
+        raise ValueError(
+            f"`adjoint=BacksolveAdjoint()` cannot run {what}: {because}, which diffrax's "
+            f"BacksolveAdjoint does not support. Use {instead}."
+        )

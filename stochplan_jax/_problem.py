@@ -218,8 +218,9 @@ class Stage(eqx.Module):
     - `G0`: additive noise, `(n, d)`. None: none.
     - `Q`, `S`, `R`, `q`, `r`, `rho`: running cost, shapes `(n, n)`, `(n, m)`,
       `(m, m)`, `(n,)`, `(m,)`, `()`. Defaults: `R = I`, the rest zero, in the dtype
-      of the arrays given. `R = I` with control-dependent noise `H` too: a control that
-      costs only through its noise needs `R = 0` (or any symmetric `R`) given.
+      of the arrays given. With control-dependent noise `H`, `R` must be given (any
+      symmetric matrix, `R = 0` for a control that costs only through its noise): the
+      default `R = I` would add a cost the control-noise class does not assume.
       Functions of time among `Q`, `S`, `R` are checked for condition (2.3) at `t1`
       here and along the stage by the sweep (`RESULTS.cost_not_convex`).
     - `constraint`: a [`stochplan_jax.Constraint`][] at `t1`, or None.
@@ -315,6 +316,13 @@ class Stage(eqx.Module):
                 )
         if self.c is not None:
             check_shape(shape_of(self.c, self.t1, "c"), shapes["c"], "c", f"to match `A` {a_shape}")
+        if self.H is not None and R is None:
+            raise ValueError(
+                "`R` must be given with `H` (control-dependent noise): any symmetric (m, m) "
+                f"= ({m}, {m}) matrix, `np.zeros(({m}, {m}))` for a control that costs only "
+                f"through its noise, or `np.eye({m})` for the cost |u|^2 that `R` defaults "
+                "to without `H`; got none."
+            )
         for name in COSTS:
             check_shape(
                 shape_of(getattr(self, name), self.t1, name),

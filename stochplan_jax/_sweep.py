@@ -8,7 +8,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._augmented import coefficient_source, hat, hat_output
-from ._checks import checked_grid, convexity_failures
+from ._checks import check_type, checked_grid, convexity_failures
 from ._custom_types import ArrayLike, Scalar, check_precision, is_concrete, is_function
 from ._dense_buffer import buffer_report, buffer_steps, may_fill, sized_solve
 from ._errors import SolveError, raises_solve_error
@@ -520,11 +520,13 @@ def solve(
 
     A [`stochplan_jax.Plan`][].
     """
-    if not isinstance(problem, Problem):
-        raise ValueError(
-            "`problem` must be a stochplan_jax.Problem (e.g. `sp.Problem(x0, t0, stages)` "
-            f"or `sp.load_problem(path)`); got {type(problem).__name__}."
-        )
+    check_type(
+        problem,
+        Problem,
+        "problem",
+        "a stochplan_jax.Problem (e.g. `sp.Problem(x0, t0, stages)` or "
+        "`sp.load_problem(path)`)",
+    )
     check_formulation(formulation)
     check_problem_shapes(problem, "problem")
     check_one_dtype(problem, "problem")

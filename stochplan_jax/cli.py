@@ -33,6 +33,9 @@ DT = 1e-3
 DEMOS = {
     "robot": "the mobile robot of the paper's Sec. 4: a planar double integrator with "
     "velocity noise, steered through two waypoints in a corridor (4 states, 2 controls)",
+    "gates": "the mobile robot through a gate at each waypoint: a Markov chance constraint "
+    "P(|(x, y) - c| < r) >= 0.9 at t = 3 and 6, solved precommitted; the multipliers, the "
+    "second moments against their bounds, and the Monte Carlo probability of each gate",
     "investment": "the home investment of the paper's Sec. 3: principal P and home value "
     "V with one shared market noise; the cash value V - P meets targets at 10, 20, 30 years",
     "chemostat": "a chemostat (our model, named in the paper's Sec. 1): biomass and "
@@ -40,7 +43,8 @@ DEMOS = {
     "returned at 24 h",
     "portfolio": "the mean-variance portfolio of Zhou & Li (2000) in a 3-stock market: "
     "control-dependent noise, the efficient frontier against its closed form, the "
-    "probability of reaching the target",
+    "probability of reaching the target, and the plan with the shortfall constraint "
+    "P(x(3) <= 0.9) <= 5% (Cantelli) beside the frontier",
 }
 
 
@@ -241,6 +245,16 @@ def monte_carlo_summary(mc: dict, result: dict) -> str:
         lines.append(
             f"  stage {k + 1}      E{{X}} {_named(st['mean'], names)}  z {_fmt(zs)}  "
             f"({st['steps']} steps of {st['step_size']:.3g})"
+        )
+    promised = {e["where"]: e for e in (result.get("bounds") or {}).get("entries", [])}
+    for entry in mc.get("chance", []):
+        bound = promised.get(entry["where"], {})
+        one_sided = bound.get("method") == "cantelli"
+        event = "C X > beta - radius" if one_sided else "|C X - beta| < radius"
+        lines.append(
+            f"  {entry['where']}  P({event}) {entry['probability']:.4f} +- "
+            f"{_se(entry['stderr'])} (promised >= {bound.get('probability', float('nan')):g}, "
+            f"{bound.get('method', '?')})"
         )
     lines += check_lines(mc.get("check"))
     return "\n".join(lines)

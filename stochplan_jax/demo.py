@@ -1,9 +1,12 @@
 """The main job: solve a worked example, check it by Monte Carlo, write its figure.
 
-`stochplan demo [robot|investment|chemostat|portfolio]` is this module's
+`stochplan demo [robot|gates|investment|chemostat|portfolio]` is this module's
 [`stochplan_jax.demo.run_demo`][]; notebooks may call it too. The portfolio's demo adds
 an efficient frontier ([`stochplan_jax.demo.frontier`][]): one plan and one Monte Carlo
-run per target, against the closed form.
+run per target, against the closed form, and the plan with a shortfall constraint
+([`stochplan_jax.demo.shortfall`][]). The gates demo is the robot with a chance
+constraint at each waypoint ([`stochplan_jax.examples.robot_gates`][]), solved in the
+precommitted formulation, with the table of [`stochplan_jax.demo.gates_table`][].
 """
 
 import dataclasses
@@ -24,11 +27,13 @@ from ._monte_carlo._run import MonteCarlo, monte_carlo
 from ._solution import Plan
 from ._sweep import solve
 
-DEMOS = ("robot", "investment", "chemostat", "portfolio")
+DEMOS = ("robot", "gates", "investment", "chemostat", "portfolio")
 # full paths kept for the figure: the investment's and the chemostat's mean-path panels
 # average them (the chemostat's grid has 24,000 steps, so fewer); the portfolio's
 # histogram of terminal wealth takes as many as a run may save (one block)
-_SAVED = {"robot": 100, "investment": 1000, "chemostat": 200, "portfolio": 1024}
+_SAVED = {"robot": 100, "gates": 100, "investment": 1000, "chemostat": 200, "portfolio": 1024}
+# the shortfall constraint of the portfolio's demo: P(x(T) <= level) <= epsilon
+SHORTFALL = {"level": 0.9, "epsilon": 0.05}
 # the portfolio's frontier: the targets of E x(T) (the example's default z among them)
 PORTFOLIO_TARGETS = (1.2, 1.3, 1.4, 1.5, 1.6)
 
@@ -87,6 +92,8 @@ class Demo(eqx.Module):
     - `figure`: the path of the PNG written.
     - `frontier`: the portfolio's [`stochplan_jax.demo.Frontier`][] (None for the
       other examples).
+    - `shortfall`: the portfolio's [`stochplan_jax.demo.Shortfall`][] (None for the
+      other examples).
     """
 
     example: examples.Example
@@ -96,6 +103,7 @@ class Demo(eqx.Module):
     table: str = eqx.field(static=True)
     figure: str = eqx.field(static=True)
     frontier: Frontier | None = None
+    shortfall: "Shortfall | None" = None
 
 
 def _row(label: str, exact: float, mc: float | None = None, se: float | None = None) -> str:
@@ -253,6 +261,216 @@ def frontier(
     )
 
 
+class Shortfall(eqx.Module):
+    """The portfolio's plan with a shortfall constraint, beside the frontier.
+
+    The constraint $P(x(T) \\le \\text{level}) \\le \\epsilon$ on the terminal wealth
+    ([`stochplan_jax.examples.portfolio_shortfall`][], a Cantelli chance constraint):
+    its plan at the largest admissible target less $10^{-3}$, solved precommitted, and
+    per frontier target what the constraint says of that target's efficient plan.
+
+    **Fields:**
+
+    - `level`, `epsilon`: the constraint.
+    - `z`: the shortfall plan's target; `z_max`: the largest target the constraint
+      admits ([`stochplan_jax.examples.portfolio_shortfall_target`][]).
+    - `value`: its `plan.value`, $\\mathrm{Var}\\,x(T)$; `bound`: Cantelli's bound on it,
+      $\\frac{\\epsilon}{1 - \\epsilon}(z - \\text{level})^2$; `second_moment`: the exact
+      moments' $\\mathrm{Var}\\,x(T)$ (`bound_moments`); `multiplier`: its multiplier.
+    - `exact`: the exact $P(x(T) \\le \\text{level})$
+      ([`stochplan_jax.examples.portfolio_shortfall_probability`][]); `mc`, `mc_se`:
+      its Monte Carlo estimate and standard error.
+    - `z_targets`: the frontier's targets; `cantelli`: Cantelli's bound on
+      $P(x(T) \\le \\text{level})$ for each target's efficient plan,
+      $\\mathrm{Var} / (\\mathrm{Var} + (z - \\text{level})^2)$; `target_exact`: the
+      exact probability there (arrays over the targets).
+    - `n_paths`, `dt`: the Monte Carlo run.
+    """
+
+    z: float
+    z_max: float
+    value: float
+    bound: float
+    second_moment: float
+    multiplier: float
+    exact: float
+    mc: float
+    mc_se: float
+    z_targets: np.ndarray
+    cantelli: np.ndarray
+    target_exact: np.ndarray
+    level: float = eqx.field(static=True)
+    epsilon: float = eqx.field(static=True)
+    n_paths: int = eqx.field(static=True)
+    dt: float = eqx.field(static=True)
+
+
+def shortfall(
+    targets=PORTFOLIO_TARGETS,
+    *,
+    level: float = SHORTFALL["level"],
+    epsilon: float = SHORTFALL["epsilon"],
+    n_paths: int = 10_000,
+    seed: int = 0,
+    dt: float = 1e-3,
+    progress: bool = False,
+    normals: str = "float32",
+    **market,
+) -> Shortfall:
+    """The portfolio with the shortfall constraint $P(x(T) \\le \\text{level}) \\le
+    \\epsilon$: its plan, exact moments and Monte Carlo run, and the frontier's targets.
+
+    The plan is [`stochplan_jax.examples.portfolio_shortfall`][] (default target),
+    solved with `formulation="precommitted"`; its Monte Carlo run (key `key(seed)`)
+    estimates the constraint's event $x(T) > \\text{level}$ by itself (the run's
+    functional `"stages[0].bounds[0]"`), so the shortfall probability is one minus it.
+
+    **Arguments:**
+
+    - `targets`: the frontier's targets $z$, for the per-target columns.
+    - `level`, `epsilon`: the constraint.
+    - `n_paths`, `seed`, `dt`, `progress`, `normals`: the Monte Carlo run, as for
+      [`stochplan_jax.demo.frontier`][].
+    - `market`: keyword arguments `r`, `b`, `sigma`, `T`, `x0` of the builder.
+
+    **Returns:**
+
+    The [`stochplan_jax.demo.Shortfall`][].
+    """
+    engine = EulerMaruyama(normals=normals)
+    full = _market(market)
+    problem = examples.portfolio_shortfall(level, epsilon, **full)
+    z = float(problem.stages[0].constraint.alpha[0])
+    plan = solve(problem, formulation="precommitted")
+    mom = moments(plan)
+    mc = monte_carlo(
+        plan, jax.random.key(seed), n_paths=n_paths, dt=dt, engine=engine, progress=progress
+    )
+    good, good_se = mc.functionals["stages[0].bounds[0]"]
+    zs = np.asarray(targets, dtype=float)
+    var = examples.portfolio_frontier(zs, **full)[0]
+    return Shortfall(
+        z=z,
+        z_max=examples.portfolio_shortfall_target(level, epsilon, **full),
+        value=float(plan.value),
+        bound=float(plan.bounds.bounds[0]),
+        second_moment=float(mom.bound_moments[0]),
+        multiplier=float(plan.bounds.multipliers[0]),
+        exact=float(examples.portfolio_shortfall_probability(level, z, **full)),
+        mc=1.0 - float(good),
+        mc_se=float(good_se),
+        z_targets=zs,
+        cantelli=var / (var + (zs - level) ** 2),
+        target_exact=examples.portfolio_shortfall_probability(level, zs, **full),
+        level=float(level),
+        epsilon=float(epsilon),
+        n_paths=n_paths,
+        dt=dt,
+    )
+
+
+def shortfall_table(short: Shortfall, market: dict | None = None) -> str:
+    """The portfolio demo's shortfall table, beside the frontier's.
+
+    **Arguments:**
+
+    - `short`: the [`stochplan_jax.demo.Shortfall`][].
+    - `market`: the market it was computed for (default: the example's).
+
+    **Returns:**
+
+    The table as text: per frontier target, Cantelli's bound on $P(x(T) \\le
+    \\text{level})$ for its efficient plan and the exact probability, and whether the
+    constraint admits it; then the shortfall plan's row: its target, variance against
+    Cantelli's bound, multiplier, and $P(x(T) \\le \\text{level})$ exact and by Monte
+    Carlo against $\\epsilon$.
+    """
+    full = _market(market or {})
+    lv, eps, T = short.level, short.epsilon, full["T"]
+    lines = [
+        f"shortfall constraint P(x(T) <= {lv:g}) <= {eps:g} at T = {T:g} years (Cantelli: "
+        f"Var x(T) <= {eps:g}/{1 - eps:g} (z - {lv:g})^2)",
+        f"  {'z':>5} {'Cantelli: P <=':>15} {'exact P':>10} {'admitted':>9}",
+    ]
+    for z, bound, exact in zip(short.z_targets, short.cantelli, short.target_exact, strict=True):
+        admitted = "yes" if bound <= eps else "no"
+        lines.append(f"  {z:>5.3g} {bound:>15.4g} {exact:>10.4g} {admitted:>9}")
+    lines += [
+        f"the constraint admits the targets z <= z_max = {short.z_max:.6g}; the objective is "
+        "Var x(T) itself,",
+        "so the bound is inactive (multiplier 0) or infeasible: it selects targets, it does "
+        "not move a plan",
+        "",
+        f"the shortfall plan (precommitted), z = z_max - 0.001; Monte Carlo {short.n_paths} "
+        f"paths, dt = {short.dt:g}",
+        f"  {'z':>8} {'Var x(T)':>11} {'bound':>11} {'moments':>11} {'multiplier':>10}"
+        f" {'exact P':>9} {'MC P':>9} {'+- SE':>8} {'epsilon':>8}",
+        f"  {short.z:>8.6g} {short.value:>11.6g} {short.bound:>11.6g}"
+        f" {short.second_moment:>11.6g} {short.multiplier:>10.3g} {short.exact:>9.4g}"
+        f" {short.mc:>9.4g} {short.mc_se:>8.2g} {eps:>8.3g}",
+        "P: P(x(T) <= level) under the plan, exact (the log-normal law of x(T)) and by Monte "
+        "Carlo;",
+        "Cantelli's guarantee is conservative: the plan's probability is below epsilon",
+    ]
+    return "\n".join(lines)
+
+
+def gates_table(example, plan: Plan, mom: Moments, mc: MonteCarlo) -> str:
+    """The chance constraints of a plan: what each promises, its bound, and Monte Carlo.
+
+    **Arguments:**
+
+    - `example`: the [`stochplan_jax.examples.Example`][] (for its time unit).
+    - `plan`, `mom`, `mc`: its plan (with `plan.bounds`), exact moments and Monte Carlo
+      run (whose functionals hold each chance constraint's event).
+
+    **Returns:**
+
+    The table as text, a row per [`stochplan_jax.ChanceConstraint`][]: the waypoint and
+    its time, the centre (its components), the radius, the promised probability, the
+    second-moment bound it stands for, the exact second moment ($E|C X - \\beta|^2$ from
+    `mom.bound_moments`), the multiplier, and the Monte Carlo probability of the promised
+    event with its standard error. Below it, whether each Monte Carlo probability is at least the
+    promised one less its standard error.
+    """
+    from ._bounds import ChanceConstraint
+
+    report = plan.bounds
+    lines = [
+        "chance constraints: P(|C X(t_k) - c| < r) >= p, met by E|C X(t_k) - c|^2 <= bound",
+        f"  {'k':>2} {'t':>5} {'centre':>13} {'radius':>7} {'promised':>8}"
+        f" {'bound':>9} {'E|.|^2':>9} {'multiplier':>10} {'MC P':>8} {'+- SE':>7}",
+    ]
+    verdicts = []
+    index = 0
+    for k, stage in enumerate(plan.problem.stages):
+        for j, bound in enumerate(stage.bounds):
+            i, index = index, index + 1
+            if not isinstance(bound, ChanceConstraint):
+                continue
+            label = f"stages[{k}].bounds[{j}]"
+            estimate, se = (float(v) for v in mc.functionals[label])
+            p = float(bound.probability)
+            centre = " ".join(f"{v:>6g}" for v in np.asarray(bound.beta))
+            lines.append(
+                f"  {k + 1:>2} {float(stage.t1):>5g} {centre:>13} {float(bound.radius):>7.4g}"
+                f" {p:>8.4g} {float(report.bounds[i]):>9.4g}"
+                f" {float(mom.bound_moments[i]):>9.4g} {float(report.multipliers[i]):>10.4g}"
+                f" {estimate:>8.4f} {se:>7.4f}"
+            )
+            met = estimate >= p - se
+            verdicts.append(
+                f"waypoint {k + 1} at t = {float(stage.t1):g} {example.time_unit} ({bound.bound}): "
+                f"Monte Carlo {estimate:.4f} +- {se:.4f} {'>=' if met else '<'} promised {p:g} "
+                "- SE: " + ("met" if met else "NOT met")
+            )
+    notes = [
+        "bound: (1 - p) r^2 (Markov); E|.|^2: the exact moments'; MC P: the run's "
+        "probability of |C X - c| < r",
+    ]
+    return "\n".join(lines + notes + [""] + verdicts)
+
+
 def _z_score(estimate: float, exact: float, se: float) -> float:
     return (estimate - exact) / se if se > 0 else float("nan")
 
@@ -336,9 +554,12 @@ def run_demo(
 
     **Arguments:**
 
-    - `name`: `"robot"` (paper Sec. 4), `"investment"` (Sec. 3), `"chemostat"` (ours) or
-      `"portfolio"` (Zhou and Li 2000, our market; adds the efficient frontier of
-      [`stochplan_jax.demo.frontier`][], a plan and a Monte Carlo run per target).
+    - `name`: `"robot"` (paper Sec. 4), `"gates"` (the robot with a chance constraint
+      at each waypoint, [`stochplan_jax.examples.robot_gates`][], solved precommitted;
+      adds [`stochplan_jax.demo.gates_table`][]), `"investment"` (Sec. 3),
+      `"chemostat"` (ours) or `"portfolio"` (Zhou and Li 2000, our market; adds the
+      efficient frontier of [`stochplan_jax.demo.frontier`][], a plan and a Monte Carlo
+      run per target, and the shortfall plan of [`stochplan_jax.demo.shortfall`][]).
     - `n_paths`: the number of Monte Carlo paths.
     - `seed`: the Monte Carlo seed.
     - `outdir`: where to write `{name}.png`.
@@ -347,7 +568,7 @@ def run_demo(
     - `normals`: the precision of the Monte Carlo's normals, `"float32"` (the default)
       or `"float64"` (the generator of earlier versions), as for
       [`stochplan_jax.EulerMaruyama`][].
-    - `dt`: the Monte Carlo step; None: the example's `dt` (1e-3 for all four, the
+    - `dt`: the Monte Carlo step; None: the example's `dt` (1e-3 for all five, the
       default step of every command of the CLI).
 
     **Returns:**
@@ -368,7 +589,11 @@ def run_demo(
     problem = example.problem
     log(f"demo: {example.title}")
     log("  solving the backward sweep (Riccati, multiplier and Gramian ODEs) ...")
-    plan = solve(problem)
+    if name == "gates":  # the bounds' multipliers: exact in the precommitted formulation
+        log("  and the chance constraints' multipliers (precommitted, by Newton) ...")
+        plan = solve(problem, formulation="precommitted")
+    else:
+        plan = solve(problem)
     log("  exact closed-loop moments ...")
     ts = np.linspace(float(problem.t0), float(problem.stages[-1].t1), 121)
     mom = moments(plan, ts)
@@ -387,7 +612,9 @@ def run_demo(
         engine=engine,
     )
     table = comparison_table(example, plan, mom, mc)
-    front = None
+    if name == "gates":
+        table += "\n\n" + gates_table(example, plan, mom, mc)
+    front = short = None
     if name == "portfolio":
         count = len(PORTFOLIO_TARGETS)
         log(f"  the efficient frontier: {count} targets, a plan and a Monte Carlo run each ...")
@@ -395,11 +622,20 @@ def run_demo(
             n_paths=n_paths, seed=seed + 1, dt=example.dt, progress=progress, normals=normals
         )
         table += "\n\n" + frontier_table(front)
+        log("  the shortfall constraint: its plan (precommitted) and a Monte Carlo run ...")
+        short = shortfall(
+            n_paths=n_paths,
+            seed=seed + 1 + count,
+            dt=example.dt,
+            progress=progress,
+            normals=normals,
+        )
+        table += "\n\n" + shortfall_table(short)
     log("  drawing the figure ...")
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
-    fig = plot.figure(example, mom, mc, frontier=front)
+    fig = plot.figure(example, mom, mc, frontier=front, shortfall=short)
     path = out / f"{name}.png"
     fig.savefig(path, dpi=110)
     plot.close(fig)
-    return Demo(example, plan, mom, mc, table, str(path), front)
+    return Demo(example, plan, mom, mc, table, str(path), front, short)

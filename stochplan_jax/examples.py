@@ -11,6 +11,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from ._bounds import ChanceConstraint
 from ._monte_carlo._functionals import Event
 from ._problem import Constraint, Penalty, Problem, Stage
 
@@ -44,8 +45,23 @@ def robot(w1: float = 7.0, w2: float = 1.0) -> Problem:
 
     The [`stochplan_jax.Problem`][].
     """
+    return _robot_problem(w1, w2, ((), ()))
+
+
+# the robot's position (x, y) as an output of its state (x, vx, y, vy)
+_POSITION = ((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 1.0, 0.0))
+# the robot's goal at t = 6: at rest at (-1, 5)
+_ROBOT_GOAL = (-1.0, 0.0, 5.0, 0.0)
+# the gates of `robot_gates`: the corner (-1, 1), stage 1's penalty centre, at t = 3 and
+# the goal's position (-1, 5) at t = 6
+ROBOT_GATE_CENTRES = ((-1.0, 1.0), (-1.0, 5.0))
+ROBOT_GATE_RADII = (1.0, 1.5)
+
+
+def _robot_problem(w1: float, w2: float, bounds: tuple) -> Problem:
+    """The robot of [`stochplan_jax.examples.robot`][] with `bounds[k]` on stage `k`."""
     A, B, G = _robot_dynamics()
-    position = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
+    position = np.array(_POSITION)
     stage1 = Stage(
         3.0,
         A,
@@ -53,10 +69,55 @@ def robot(w1: float = 7.0, w2: float = 1.0) -> Problem:
         G=G,
         constraint=Constraint([[1.0, 0, 1.0, 0]], [0.0]),
         penalty=Penalty(w1, position, [-1.0, 1.0]),
+        bounds=bounds[0],
     )
-    goal = np.array([-1.0, 0, 5.0, 0])
-    stage2 = Stage(6.0, A, B, G=G, constraint=Constraint(np.eye(4), goal), penalty=Penalty(w2))
+    goal = np.array(_ROBOT_GOAL)
+    stage2 = Stage(
+        6.0,
+        A,
+        B,
+        G=G,
+        constraint=Constraint(np.eye(4), goal),
+        penalty=Penalty(w2),
+        bounds=bounds[1],
+    )
     return Problem(jnp.array([-5.0, 0.0, 1.0, 0.0]), 0.0, (stage1, stage2))
+
+
+def robot_gates(
+    radius=ROBOT_GATE_RADII, probability: float = 0.9, w1: float = 7.0, w2: float = 1.0
+) -> Problem:
+    """The robot of [`stochplan_jax.examples.robot`][] passing each waypoint through a gate.
+
+    At each waypoint the position must lie within `radius` of the gate's centre with
+    probability at least `probability`, for any distribution: a Markov
+    [`stochplan_jax.ChanceConstraint`][], met through the second-moment bound
+    $E|(x, y)(t_k) - c_k|^2 \\le (1 - p)\\,r_k^2$. The gates are centred at the corner
+    $(-1, 1)$ at $t = 3$ (stage 1's penalty centre; its constraint keeps the mean on the
+    line $x + y = 0$, through the corner) and at the goal $(-1, 5)$ at $t = 6$ (where the
+    constraint fixes the mean, so the bound caps $\\mathrm{tr}\\,\\mathrm{Var}$ of the
+    position). With the default radii, 1 and 1.5, both bounds are active in the
+    precommitted formulation (`solve(problem, formulation="precommitted")`, the exact
+    one): the unbounded precommitted plan's second moments, 0.769 and 1.59, exceed the
+    bounds 0.1 and 0.225, and it passes within the radii with probabilities of about
+    0.74 and 0.88 (by Monte Carlo), below the 0.9 promised here.
+
+    **Arguments:**
+
+    - `radius`: the gates' radii, one for both or a pair `(r_1, r_2)` (m).
+    - `probability`: the promised probability $p \\in (0, 1)$ at each gate.
+    - `w1`, `w2`: the waypoint weights of [`stochplan_jax.examples.robot`][].
+
+    **Returns:**
+
+    The [`stochplan_jax.Problem`][], with one bound per stage.
+    """
+    radii = np.broadcast_to(np.asarray(radius, dtype=float), (2,))
+    bounds = tuple(
+        (ChanceConstraint(np.array(_POSITION), centre, float(r), probability),)
+        for centre, r in zip(ROBOT_GATE_CENTRES, radii, strict=True)
+    )
+    return _robot_problem(w1, w2, bounds)
 
 
 def investment_targets(P0: float = 1e5, horizon: float = 30.0, n_targets: int = 3) -> np.ndarray:
@@ -265,6 +326,11 @@ def portfolio(
     The [`stochplan_jax.Problem`][], state $x$ (wealth), controls $u$ (amounts in each
     stock).
     """
+    return _portfolio_problem(r, b, sigma, T, x0, z, z_mid, ())
+
+
+def _portfolio_problem(r, b, sigma, T, x0, z, z_mid, bounds) -> Problem:
+    """The problem of [`stochplan_jax.examples.portfolio`][], `bounds` on its last stage."""
     b, sigma, _ = _market(r, b, sigma)
     if not T > 0:
         raise ValueError(f"`T` must be > 0; got {T}.")
@@ -275,7 +341,9 @@ def portfolio(
         "H": sigma[:, None, :],  # H[j]: the 1 x d noise row that u_j scales
         "R": np.zeros((m, m)),  # no running cost: Var x(T) alone
     }
-    final = Stage(T, constraint=Constraint([[1.0]], [z]), penalty=Penalty(1.0), **dynamics)
+    final = Stage(
+        T, constraint=Constraint([[1.0]], [z]), penalty=Penalty(1.0), bounds=bounds, **dynamics
+    )
     stages = (final,)
     if z_mid is not None:
         stages = (Stage(T / 2, constraint=Constraint([[1.0]], [z_mid]), **dynamics), final)
@@ -323,6 +391,149 @@ def portfolio_frontier(
     z_mid = np.asarray(z_mid, dtype=float)
     first = c * np.exp(r * T) * (z_mid - x0 * np.exp(r * h)) ** 2
     return np.asarray(c * (first + (z_mid * np.exp(r * h) - z) ** 2)), kappa
+
+
+def portfolio_shortfall_target(
+    level: float = 0.9,
+    epsilon: float = 0.05,
+    r: float = PORTFOLIO_MARKET["r"],
+    b=PORTFOLIO_MARKET["b"],
+    sigma=PORTFOLIO_MARKET["sigma"],
+    T: float = PORTFOLIO_MARKET["T"],
+    x0: float = PORTFOLIO_MARKET["x0"],
+) -> float:
+    """The largest target on the efficient frontier whose plan Cantelli's inequality
+    guarantees $P(x(T) \\le \\text{level}) \\le \\epsilon$.
+
+    With the mean pinned at $z$, Cantelli gives $P(x(T) \\le \\text{level}) \\le
+    \\epsilon$ when $\\mathrm{Var}\\,x(T) \\le \\frac{\\epsilon}{1 - \\epsilon}
+    (z - \\text{level})^2$. The efficient plan's standard deviation is
+    $c\\,(z - x_0 e^{rT})$ with $c^2 = e^{-\\kappa T} / (1 - e^{-\\kappa T})$
+    ([`stochplan_jax.examples.portfolio_frontier`][]), and no plan with $E\\{x(T)\\} = z$
+    has less; so the guarantee holds for the targets $z \\le z_{max}$ with
+    $c\\,(z_{max} - x_0 e^{rT}) = s\\,(z_{max} - \\text{level})$, $s^2 = \\epsilon / (1 -
+    \\epsilon)$ (and for every target above the level where $c \\le s$).
+
+    **Arguments:**
+
+    - `level`: the shortfall level, below the riskless wealth $x_0 e^{rT}$.
+    - `epsilon`: the shortfall probability allowed, in $(0, 1)$.
+    - `r`, `b`, `sigma`, `T`, `x0`: the market, as for
+      [`stochplan_jax.examples.portfolio`][].
+
+    **Returns:**
+
+    $z_{max}$ (`inf` where $c \\le s$).
+    """
+    _, _, kappa = _market(r, b, sigma)
+    if not 0 < epsilon < 1:
+        raise ValueError(f"`epsilon` must be in (0, 1); got {epsilon}.")
+    riskless = x0 * np.exp(r * T)
+    if not level < riskless:
+        raise ValueError(
+            f"`level` must be below the riskless wealth x0 e^(rT) = {riskless:.6g} (a "
+            f"shortfall the riskless plan avoids); got {level}."
+        )
+    c = np.sqrt(np.exp(-kappa * T) / -np.expm1(-kappa * T))
+    s = np.sqrt(epsilon / (1 - epsilon))
+    if c <= s:
+        return float("inf")
+    return float((c * riskless - s * level) / (c - s))
+
+
+def portfolio_shortfall(
+    level: float = 0.9,
+    epsilon: float = 0.05,
+    z: float | None = None,
+    r: float = PORTFOLIO_MARKET["r"],
+    b=PORTFOLIO_MARKET["b"],
+    sigma=PORTFOLIO_MARKET["sigma"],
+    T: float = PORTFOLIO_MARKET["T"],
+    x0: float = PORTFOLIO_MARKET["x0"],
+) -> Problem:
+    """The portfolio of [`stochplan_jax.examples.portfolio`][] with a shortfall constraint
+    on its terminal wealth: $P(x(T) \\le \\text{level}) \\le \\epsilon$.
+
+    A Cantelli [`stochplan_jax.ChanceConstraint`][] at $T$ (the example's only
+    waypoint, $T = 3$ years by default), whose constraint pins $E\\{x(T)\\} = z$:
+    `ChanceConstraint([[1]], [z], radius=z - level, probability=1 - epsilon,
+    bound="cantelli")`, the bound $\\mathrm{Var}\\,x(T) \\le \\frac{\\epsilon}{1 -
+    \\epsilon} (z - \\text{level})^2$, a guarantee for any distribution. The objective
+    is $\\mathrm{Var}\\,x(T)$ itself, so the bound does not move the plan: the efficient
+    plan of target $z$ meets it (an inactive bound, multiplier 0) or no plan does
+    (`solve` raises: the bound is infeasible). The constraint selects targets, those up
+    to [`stochplan_jax.examples.portfolio_shortfall_target`][]; the default `z` is that
+    largest target less $10^{-3}$, where the bound is just inactive (a target exactly at
+    it leaves no policy that meets the bound strictly).
+
+    **Arguments:**
+
+    - `level`: the shortfall level (below $x_0 e^{rT}$).
+    - `epsilon`: the shortfall probability allowed, in $(0, 1)$.
+    - `z`: the target of $E\\{x(T)\\}$, above `level`; None: the largest admissible
+      target less $10^{-3}$.
+    - `r`, `b`, `sigma`, `T`, `x0`: the market.
+
+    **Returns:**
+
+    The [`stochplan_jax.Problem`][], one stage with one bound.
+    """
+    market = {"r": r, "b": b, "sigma": sigma, "T": T, "x0": x0}
+    if z is None:
+        z_max = portfolio_shortfall_target(level, epsilon, **market)
+        if not np.isfinite(z_max):
+            raise ValueError(
+                "Every target above `level` meets the shortfall constraint in this market: "
+                "give `z`."
+            )
+        z = z_max - 1e-3
+    if not z > level:
+        raise ValueError(
+            f"`z` must be above `level` = {level} (the mean above the shortfall); got {z}."
+        )
+    z = float(z)
+    tail = ChanceConstraint([[1.0]], [z], z - level, 1.0 - epsilon, bound="cantelli")
+    return _portfolio_problem(r, b, sigma, T, x0, z, None, (tail,))
+
+
+def portfolio_shortfall_probability(
+    level: float,
+    z,
+    r: float = PORTFOLIO_MARKET["r"],
+    b=PORTFOLIO_MARKET["b"],
+    sigma=PORTFOLIO_MARKET["sigma"],
+    T: float = PORTFOLIO_MARKET["T"],
+    x0: float = PORTFOLIO_MARKET["x0"],
+) -> np.ndarray:
+    """The exact probability $P(x(T) \\le \\text{level})$ under the efficient plan of
+    target $z$ (ours).
+
+    As for [`stochplan_jax.examples.portfolio_hit_probability`][], $x(T) = \\gamma -
+    e^{rT} D(T)$ with $\\gamma = (z - x_0 e^{(r - \\kappa)T}) / (1 - e^{-\\kappa T})$ and
+    $\\log D(T)$ normal with mean $\\log(\\gamma e^{-rT} - x_0) - \\frac32 \\kappa T$ and
+    variance $\\kappa T$; so $P(x(T) \\le L) = 1 - \\Phi((\\log(e^{-rT}(\\gamma - L)) -
+    \\log(\\gamma e^{-rT} - x_0) + \\frac32 \\kappa T) / \\sqrt{\\kappa T})$ for $L <
+    \\gamma$.
+
+    **Arguments:**
+
+    - `level`: the level $L$.
+    - `z`: the targets of $E\\{x(T)\\}$, above $x_0 e^{rT}$ (a scalar or an array).
+    - `r`, `b`, `sigma`, `T`, `x0`: the market.
+
+    **Returns:**
+
+    The probability for each `z` (an array of the shape of `z`).
+    """
+    from scipy.special import ndtr
+
+    _, _, kappa = _market(r, b, sigma)
+    z = np.asarray(z, dtype=float)
+    gamma = (z - x0 * np.exp((r - kappa) * T)) / (-np.expm1(-kappa * T))
+    gap = np.clip(gamma - level, 1e-300, None)
+    s = np.sqrt(kappa * T)
+    u = (np.log(np.exp(-r * T) * gap) - np.log(gamma * np.exp(-r * T) - x0) + 1.5 * kappa * T) / s
+    return np.asarray(np.where(level < gamma, 1.0 - ndtr(u), 1.0))
 
 
 def portfolio_best_mid(
@@ -500,13 +711,26 @@ def _chemostat_operating_point(mu_max, K_s, yield_, S_in, D_star) -> tuple[float
     return yield_ * (S_in - S), S
 
 
+# the robot's and the gates' time unit, labels, origins, Monte Carlo step and corridor
+_ROBOT_LABELS = (
+    "s",
+    ("x position (m)", "x velocity (m/s)", "y position (m)", "y velocity (m/s)"),
+    ("u1, x acceleration (m/s^2)", "u2, y acceleration (m/s^2)"),
+    (0.0,) * 4,
+    (0.0,) * 2,
+    1e-3,
+    robot_corridor(),
+)
+
+
 def example(name: str, **params) -> Example:
     """A worked example with its metadata, by name.
 
     **Arguments:**
 
-    - `name`: `"robot"`, `"investment"`, `"chemostat"` or `"portfolio"`.
+    - `name`: `"robot"`, `"gates"`, `"investment"`, `"chemostat"` or `"portfolio"`.
     - `params`: keyword arguments of that builder ([`stochplan_jax.examples.robot`][],
+      [`stochplan_jax.examples.robot_gates`][],
       [`stochplan_jax.examples.investment`][], [`stochplan_jax.examples.chemostat`][],
       [`stochplan_jax.examples.portfolio`][]).
 
@@ -515,17 +739,19 @@ def example(name: str, **params) -> Example:
     The [`stochplan_jax.examples.Example`][].
     """
     if name == "robot":
+        return Example(robot(**params), "robot", "mobile robot (paper Sec. 4)", *_ROBOT_LABELS)
+    if name == "gates":
         return Example(
-            robot(**params),
-            "robot",
-            "mobile robot (paper Sec. 4)",
-            "s",
-            ("x position (m)", "x velocity (m/s)", "y position (m)", "y velocity (m/s)"),
-            ("u1, x acceleration (m/s^2)", "u2, y acceleration (m/s^2)"),
-            (0.0,) * 4,
-            (0.0,) * 2,
-            1e-3,
-            robot_corridor(),
+            robot_gates(**params),
+            "gates",
+            "mobile robot through gates: a chance constraint at each waypoint (paper Sec. 4; ours)",
+            *_ROBOT_LABELS,
+            note=(
+                "Markov's inequality guarantees each gate's probability for any "
+                "distribution, so it is conservative: the Monte Carlo probabilities lie "
+                "above the promised ones. Solved in the precommitted formulation, where "
+                "the bounds' multipliers are exact (docs/bounds.md)."
+            ),
         )
     if name == "investment":
         return Example(
@@ -584,7 +810,8 @@ def example(name: str, **params) -> Example:
             ),
         )
     raise ValueError(
-        f"`name` must be one of 'robot', 'investment', 'chemostat', 'portfolio'; got {name!r}."
+        "`name` must be one of 'robot', 'gates', 'investment', 'chemostat', 'portfolio'; "
+        f"got {name!r}."
     )
 
 

@@ -785,6 +785,129 @@ def robot_figure(example, mom, mc, path: int = 0):
     return fig
 
 
+def _plane_gates(problem, rows) -> list:
+    """The chance constraints that are balls in the plane of `rows`: `(k, label, bound)`
+    each, with `label` its place `"stages[k].bounds[j]"` (its Monte Carlo key)."""
+    from ._bounds import ChanceConstraint
+
+    out = []
+    for k, stage in enumerate(problem.stages):
+        for j, bound in enumerate(stage.bounds):
+            C = np.asarray(bound.C)
+            if isinstance(bound, ChanceConstraint) and C.shape == rows.shape:
+                if np.allclose(C, rows) and bound.bound != "cantelli":
+                    out.append((k, f"stages[{k}].bounds[{j}]", bound))
+    return out
+
+
+def gates_figure(example, mom, mc, path: int = 0):
+    """The robot through its gates: the chance constraints at the waypoints.
+
+    **Arguments:**
+
+    - `example`: the gates' [`stochplan_jax.examples.Example`][]
+      (`examples.example("gates")`), for its problem, its chance constraints and its
+      corridor.
+    - `mom`: its exact [`stochplan_jax.Moments`][] on a time grid (`ts=...`).
+    - `mc`: its [`stochplan_jax.MonteCarlo`][] run with `save_paths >= 1`; its
+      functionals hold each chance constraint's event (`monte_carlo` adds them).
+    - `path`: unused (every saved path is drawn at the gates).
+
+    **Returns:**
+
+    A matplotlib `Figure` with two panels: (a) the position plane, the
+    [`stochplan_jax.plot.mean_path_plot`][] of the plan with saved sample paths, the
+    corridor, each gate as a circle of its radius about its centre, and the saved paths'
+    positions at each gate's time; (b) per gate, the promised probability against the
+    Monte Carlo probability of passing within the radius, with 2-standard-error bars.
+    """
+    plt = _pyplot()
+    problem = example.problem
+    rows, unit = np.eye(problem.n)[[0, 2]], example.time_unit
+    gates = _plane_gates(problem, rows)
+    if not gates:
+        raise ValueError(
+            "`example` has no chance constraint on the position (x, y): no gate to draw."
+        )
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(13, 6.4), width_ratios=(1.25, 1))
+    mean_path_plot(example, mom, mc, outputs=(0, 2), along=2, n_paths=20, ax=ax)
+    walls = [np.asarray(w) for w in example.walls]
+    drawn = [np.column_stack([ax.get_xlim(), ax.get_ylim()])]
+    for i, wall in enumerate(walls):
+        label = "walls (drawn only: not constraints of the planner)" if i == 0 else None
+        ax.plot(wall[:, 0], wall[:, 1], color="0.3", lw=2, label=label)
+        drawn.append(wall)
+    angle = np.linspace(0.0, 2 * np.pi, 241)
+    t = np.asarray(mc.paths.t)
+    ys = np.asarray(mc.paths.x) @ rows.T
+    colours = ("tab:green", "tab:cyan", "tab:olive", "tab:pink")
+    times = np.asarray(problem.times)
+    for g, (k, _, bound) in enumerate(gates):
+        c, r = np.asarray(bound.beta, dtype=float), float(bound.radius)
+        p, colour = float(bound.probability), colours[g % len(colours)]
+        circle = np.column_stack([c[0] + r * np.cos(angle), c[1] + r * np.sin(angle)])
+        at = _at(float(times[k + 1]), unit)
+        ax.plot(
+            circle[:, 0],
+            circle[:, 1],
+            color=colour,
+            lw=2.2,
+            label=f"gate at {at}: radius {r:g} about ({c[0]:g}, {c[1]:g}), P >= {p:g}",
+        )
+        i = int(np.argmin(np.abs(t - float(times[k + 1]))))
+        ax.plot(
+            ys[:, i, 0],
+            ys[:, i, 1],
+            ".",
+            color=colour,
+            ms=3,
+            alpha=0.8,
+            label=f"the {ys.shape[0]} saved paths at {at}",
+        )
+        drawn += [circle, ys[:, i]]
+    ax.set_xlim(*_span([d[:, 0] for d in drawn], margin=0.02))
+    ax.set_ylim(*_span([d[:, 1] for d in drawn], margin=0.02))
+    ax.set_aspect("equal", adjustable="box")
+    ax.set_title(f"(a) Mean path and the gates ({mc.n_paths} paths)")
+    ax.legend(fontsize=6.5, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2)
+
+    xs = np.arange(len(gates))
+    est = np.array([float(mc.functionals[label][0]) for _, label, _ in gates])
+    se = np.array([float(mc.functionals[label][1]) for _, label, _ in gates])
+    promised = np.array([float(b.probability) for _, _, b in gates])
+    bx.errorbar(
+        xs,
+        est,
+        yerr=2 * se,
+        fmt="s",
+        ms=6,
+        color="tab:orange",
+        capsize=4,
+        label=f"Monte Carlo, {mc.n_paths} paths, +- 2 SE",
+    )
+    bx.plot(
+        xs,
+        promised,
+        "_",
+        ms=40,
+        mew=2.5,
+        color="tab:red",
+        label="promised (Markov: for any distribution)",
+    )
+    bx.set_xticks(
+        xs, [f"gate {g + 1}\n{_at(float(times[k + 1]), unit)}" for g, (k, _, _) in enumerate(gates)]
+    )
+    bx.set_xlim(-0.6, len(gates) - 0.4)
+    low = float(min(promised.min(), (est - 3 * se).min()))
+    bx.set_ylim(max(0.0, low - 0.05), 1.0 + 0.25 * (1.0 - low))  # room for the legend
+    bx.axhline(1.0, color="0.7", lw=0.8)
+    bx.set_ylabel("P(|(x, y)(t_k) - c_k| < r_k)")
+    bx.set_title("(b) Each gate's probability: promised and by Monte Carlo")
+    bx.legend(fontsize=8, loc="upper right")
+    fig.tight_layout()
+    return fig
+
+
 def _where(ts, mask) -> str:
     """The times where `mask` holds, as runs of neighbours: `t = 20`, `t in [18, 30]`.
 
@@ -1043,7 +1166,7 @@ def _terminal_density(x, z: float, kappa: float, market: dict) -> np.ndarray:
     return np.where(np.asarray(x) < gamma, pdf, 0.0)
 
 
-def portfolio_figure(example, mom, mc, frontier, path: int = 0):
+def portfolio_figure(example, mom, mc, frontier, path: int = 0, *, shortfall=None):
     """The efficient frontier, the two-waypoint frontier and the terminal wealth.
 
     **Arguments:**
@@ -1112,6 +1235,25 @@ def portfolio_figure(example, mom, mc, frontier, path: int = 0):
     ax.plot(
         0.0, riskless, "D", color="tab:green", ms=6, label=f"riskless: x0 e^(rT) = {riskless:.4g}"
     )
+    if shortfall is not None:
+        sh, lv, eps = shortfall, shortfall.level, shortfall.epsilon
+        ax.plot(
+            np.sqrt(eps / (1 - eps)) * (line - lv),
+            line,
+            "--",
+            color="tab:red",
+            lw=1,
+            label=f"Cantelli: P(x(T) <= {lv:g}) <= {eps:g} left of this line",
+        )
+        ax.plot(
+            np.sqrt(sh.value),
+            sh.z,
+            "*",
+            color="tab:red",
+            ms=13,
+            label=f"shortfall plan z = {sh.z:.4g}: P(x(T) <= {lv:g}) = {sh.mc:.4f} "
+            f"+- {sh.mc_se:.4f} (MC)",
+        )
     ax.set_xlabel("standard deviation of terminal wealth x(T)")
     ax.set_ylabel("expected terminal wealth E{x(T)} = z")
     ax.set_title(f"(a) Efficient frontier (3 stocks, T = {T:g} {example.time_unit})")
@@ -1205,7 +1347,7 @@ def portfolio_figure(example, mom, mc, frontier, path: int = 0):
 
 
 # the worked examples with a figure of their own
-_WORKED = ("robot", "investment", "chemostat", "portfolio")
+_WORKED = ("robot", "gates", "investment", "chemostat", "portfolio")
 
 
 def _shape(problem) -> tuple:
@@ -1225,13 +1367,13 @@ def _worked_example(example) -> str | None:
     return example.name
 
 
-def figure(example, mom, mc, path: int = 0, *, frontier=None):
+def figure(example, mom, mc, path: int = 0, *, frontier=None, shortfall=None):
     """The figure of a worked example, or the general figure of any other problem.
 
-    A worked example ([`stochplan_jax.examples.example`][] `"robot"`, `"investment"`,
-    `"chemostat"` or `"portfolio"`, with its problem's structure) gets the layout of its
-    own function below; anything else, a user's own Example, Plan or Problem included,
-    gets [`stochplan_jax.plot.overview_figure`][].
+    A worked example ([`stochplan_jax.examples.example`][] `"robot"`, `"gates"`,
+    `"investment"`, `"chemostat"` or `"portfolio"`, with its problem's structure) gets
+    the layout of its own function below; anything else, a user's own Example, Plan or
+    Problem included, gets [`stochplan_jax.plot.overview_figure`][].
 
     **Arguments:**
 
@@ -1240,6 +1382,8 @@ def figure(example, mom, mc, path: int = 0, *, frontier=None):
       None for the general figure; `path` is unused there).
     - `frontier`: the portfolio's [`stochplan_jax.demo.Frontier`][] (required for
       `"portfolio"`, ignored otherwise).
+    - `shortfall`: optionally the portfolio's [`stochplan_jax.demo.Shortfall`][]
+      (ignored for the other examples).
 
     **Returns:**
 
@@ -1247,6 +1391,7 @@ def figure(example, mom, mc, path: int = 0, *, frontier=None):
     """
     draw = {
         "robot": robot_figure,
+        "gates": gates_figure,
         "investment": investment_figure,
         "chemostat": chemostat_figure,
     }
@@ -1258,7 +1403,7 @@ def figure(example, mom, mc, path: int = 0, *, frontier=None):
             raise ValueError(
                 "`frontier` must be given for the portfolio (`stochplan_jax.demo.frontier()`)."
             )
-        return portfolio_figure(example, mom, mc, frontier, path)
+        return portfolio_figure(example, mom, mc, frontier, path, shortfall=shortfall)
     return draw[name](example, mom, mc, path)
 
 

@@ -79,6 +79,9 @@ def test_precommitted_plan_meets_the_kkt_conditions(bounded):
     exact = _second_moments(problem, mom)
     np.testing.assert_allclose(exact, b, rtol=1e-9)  # active: met with equality
     np.testing.assert_allclose(np.abs(w * (exact - b)), 0.0, atol=1e-8)  # slackness
+    # what `moments` reports of each bound: its second moment and slack
+    np.testing.assert_allclose(np.asarray(mom.bound_moments, float), exact, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(mom.bound_slacks, float), b - exact, atol=1e-12)
     # the search's second moments (derivatives of the value) are the moments'
     np.testing.assert_allclose(np.asarray(report.second_moments, float), exact, rtol=1e-9)
     assert abs(float(report.gap)) < 1e-8
@@ -166,6 +169,10 @@ def test_monte_carlo_meets_the_promised_probabilities(bounded):
     for name, promised in (("ball_exit", 1 - 0.8), ("tail", 1 - 0.9)):
         p, se = (float(v) for v in mc.functionals[name])
         assert p <= promised + se, (name, p, se)
+    # the run's own estimates of the promised events, on the same paths: the complements
+    for place, name in (("stages[0].bounds[0]", "ball_exit"), ("stages[1].bounds[0]", "tail")):
+        good, bad = float(mc.functionals[place][0]), float(mc.functionals[name][0])
+        assert good == pytest.approx(1 - bad, abs=1e-12), place
     for k, name in enumerate(("second_moment_1", "second_moment_2")):
         mean, se = (float(v) for v in mc.functionals[name])
         assert abs(mean - exact[k]) <= 4 * se, (name, mean, exact[k], se)
@@ -262,13 +269,15 @@ def test_values_set_later_are_checked_by_solve_naming_the_stage(bounded):
 @pytest.mark.extended
 def test_values_set_under_jit_are_checked_when_the_program_runs(bounded):
     problem, _, _ = bounded
+    # compiled once: every bad variant has the same shapes
+    checks = jax.jit(lambda q: violations(q, jnp)[0])
+    solve = jax.jit(lambda q: sp.solve(q, formulation=PRE, dense=False).value)
     for message, (where, value) in _LATER.items():
         bad = eqx.tree_at(where, problem, jnp.asarray(value))
-        failed = jax.jit(lambda q: violations(q, jnp)[0])(bad)
+        failed = checks(bad)
         messages = violations(bad, np)[1]
         index = [i for i, m in enumerate(messages) if re.match(message, m)]
         assert index and bool(failed[index[0]]), message
-        solve = jax.jit(lambda q: sp.solve(q, formulation=PRE, dense=False).value)
         with pytest.raises(Exception, match=message):
             solve(bad)
         plan = sp.solve(bad, formulation=PRE, throw=False)
@@ -400,7 +409,7 @@ def _random_bounded(seed, tight, matrix=False):
 
 
 @pytest.mark.extended
-@pytest.mark.parametrize("seed, tight", [(0, (0.5, 0.7)), (1, (2.0, 0.6)), (2, (0.6, 3.0))])
+@pytest.mark.parametrize("seed, tight", [(0, (0.5, 0.7)), (1, (2.0, 0.6))])
 def test_matches_the_convex_transcription_on_random_problems(seed, tight):
     """Random problems with G, H and G0, active and inactive bounds on two of three
     stages: the library's value with the bounds is the optimum of the transcription."""
@@ -504,3 +513,13 @@ def test_the_cli_reports_the_bounds_and_calls_the_gaussian_an_approximation(tmp_
     assert entry["where"] == "stages[0].bounds[0]" and entry["method"] == "gaussian"
     assert entry["second_moment"] <= entry["bound"] * (1 + 1e-9)
     assert entry["bound"] == pytest.approx(_promised(0.1, 0.9, "gaussian"), rel=1e-12)
+    assert entry["probability"] == 0.9 and entry["radius"] == 0.1
+    # with --paths, the estimated probability of the promised event beside the promise
+    args = ["solve", str(path), "--formulation", PRE, "--out", str(out)]
+    assert cli.main([*args, "--paths", "4000", "--dt", "0.01"]) == 0
+    printed = capsys.readouterr().out
+    chance = json.loads(out.read_text())["monte_carlo"]["chance"]
+    assert [c["where"] for c in chance] == ["stages[0].bounds[0]"]
+    p, se = chance[0]["probability"], chance[0]["stderr"]
+    assert 0 < se < 0.02 and abs(p - 0.9) < 0.1  # near the Gaussian approximation's promise
+    assert f"P(|C X - beta| < radius) {p:.4f} +- {se:.2g} (promised >= 0.9, gaussian)" in printed

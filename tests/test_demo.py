@@ -150,6 +150,25 @@ def test_demo_portfolio_prints_the_frontier_and_writes_the_figure(tmp_path, caps
         assert abs(hit - 0.8105) <= 4 * hit_se + 0.01  # + the grid's discrete monitoring
     assert "Li & Zhou's universal lower bound 0.8072" in printed
     assert "two waypoints (stagewise)" in printed
+    # the shortfall constraint P(x(3) <= 0.9) <= 0.05: Cantelli's bound on the variance,
+    # Var x(T) <= (0.05 / 0.95) (z - 0.9)^2, against the frontier's sd c (z - e^{rT})
+    c, s_ = np.sqrt(q / (1 - q)), np.sqrt(0.05 / 0.95)
+    z_max = (c * np.exp(0.09) - s_ * 0.9) / (c - s_)
+    assert f"z <= z_max = {z_max:.6g}" in printed
+    table = printed.split("shortfall constraint P(x(T) <= 0.9) <= 0.05", 1)[1].splitlines()
+    per_target = [ln.split() for ln in table[2 : 2 + len(PORTFOLIO_TARGETS)]]
+    for (z, cantelli, exact, admitted), z_k in zip(per_target, PORTFOLIO_TARGETS, strict=True):
+        var = q / (1 - q) * (z_k - np.exp(0.09)) ** 2
+        assert float(z) == z_k and admitted == ("yes" if z_k <= z_max else "no")
+        assert float(cantelli) == pytest.approx(var / (var + (z_k - 0.9) ** 2), rel=1e-3)
+        assert 0 < float(exact) < float(cantelli)  # Cantelli's is a bound
+    ((z, var, bound, second, w, exact, mc, se, eps),) = _rows_after(printed, "the shortfall plan")
+    assert z == pytest.approx(z_max - 1e-3, abs=1e-5) and eps == 0.05
+    # (z is printed to 6 digits: z - e^{rT} to 1e-4)
+    assert var == pytest.approx(q / (1 - q) * (z - np.exp(0.09)) ** 2, rel=5e-4)
+    assert bound == pytest.approx(0.05 / 0.95 * (z - 0.9) ** 2, rel=5e-4)
+    assert second == pytest.approx(var, rel=1e-5) and var < bound and w == 0  # inactive
+    assert mc <= eps + se and abs(mc - exact) <= 4 * se + 0.002  # + the Euler grid's bias
 
     # the figure states the numbers of its run (a second run, 64 paths)
     demo = run_demo("portfolio", n_paths=64, outdir=tmp_path, log=lambda line: None, progress=False)
@@ -337,3 +356,41 @@ def test_the_comparison_table_ends_with_the_monte_carlo_check():
         verdict = ("warning: " if check.flagged else "check: ") + check.message
         assert "\n".join(textwrap.wrap(verdict, 88, subsequent_indent="  ")) in table
     assert check.flagged and "expected cost" in check.message and "\nwarning: " in table
+
+
+# -- the chance constraints: the robot through its gates, the portfolio's shortfall --
+
+
+@pytest.mark.extended
+def test_demo_gates_meets_each_promised_probability(tmp_path, capsys):
+    """Each gate's bound is active (its exact second moment is the Markov bound, its
+    multiplier positive, below the unbounded plan's second moment), and the Monte Carlo
+    probability of passing within the radius is at least the promised one less its SE."""
+    import numpy as np
+
+    assert cli.main(["demo", "gates", "--paths", "400", "--outdir", str(tmp_path)]) == 0
+    png = tmp_path / "gates.png"
+    assert png.exists() and png.stat().st_size > 20_000
+    printed = capsys.readouterr().out
+    assert "formulation  precommitted" in printed
+    rows = _rows_after(printed, "chance constraints: P(|C X(t_k) - c| < r) >= p")
+    assert [row[0] for row in rows] == [1, 2]
+    problem = sp.examples.robot_gates()
+    plan = sp.solve(problem, formulation="precommitted")
+    assert f"J_0(x0) = {float(plan.value):.10g}" in printed
+    unbounded = sp.moments(sp.solve(sp.examples.robot(), formulation="precommitted"))
+    for k, row in enumerate(rows):
+        # k, t, centre (2), radius, promised, bound, E|.|^2, multiplier, MC P, SE
+        bound = problem.stages[k].bounds[0]
+        p, r = float(bound.probability), float(bound.radius)
+        assert row[1] == float(problem.stages[k].t1)
+        *_, b, second, w, estimate, se = row
+        assert b == pytest.approx((1 - p) * r**2, rel=1e-3)
+        assert second == pytest.approx(b, rel=1e-3) and w > 0  # active
+        C, c = np.asarray(bound.C), np.asarray(bound.beta)
+        mean, cov = np.asarray(unbounded.mean[k + 1]), np.asarray(unbounded.cov[k + 1])
+        assert np.trace(C @ cov @ C.T) + np.sum((C @ mean - c) ** 2) > 1.2 * b  # it binds
+        assert row[2:6] == [*np.asarray(bound.beta), r, p]
+        assert se < 0.05 and estimate >= p - se
+        assert f"waypoint {k + 1} at t = {float(problem.stages[k].t1):g} s (markov): Monte" in printed
+    assert "NOT met" not in printed

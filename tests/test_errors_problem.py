@@ -48,6 +48,10 @@ import stochplan_jax as sp
         ),
         (dict(penalty=sp.Penalty(1.0)), r"`penalty` has no `C` and the stage has no constraint"),
         (
+            dict(H=np.zeros((1, 2, 1))),
+            r"`R` must be given with `H` \(control-dependent noise\).*np.zeros\(\(1, 1\)\)",
+        ),
+        (
             dict(penalty=sp.Penalty(1.0, np.eye(3))),
             r"`penalty.C` must have shape \(p, n\) = \(3, 2\)",
         ),

@@ -175,3 +175,41 @@ def test_portfolio_builder_errors():
     problem = sp.examples.portfolio(z_mid=1.1)
     assert [float(s.t1) for s in problem.stages] == [1.5, 3.0]
     assert problem.stages[0].penalty is None
+
+
+@pytest.mark.strict
+def test_portfolio_shortfall_closed_forms_and_builders():
+    """Cantelli's largest target meets the frontier's sd with equality; the exact
+    shortfall probability against a simulation of x(T) = gamma - e^{rT} D(T) (written
+    here); the builders' bound and errors."""
+    var, rho = _zhou_li(1.3, **MARKET)
+    r, T, x0 = MARKET["r"], MARKET["T"], MARKET["x0"]
+    z_max = sp.examples.portfolio_shortfall_target(0.9, 0.05)
+    var_max, _ = _zhou_li(z_max, **MARKET)
+    assert var_max == pytest.approx(0.05 / 0.95 * (z_max - 0.9) ** 2, rel=1e-12)
+    # the efficient wealth: D(T) = D0 exp(-3/2 rho T + sqrt(rho T) N), x(T) = gamma - e^{rT} D
+    gamma = (1.3 - x0 * np.exp((r - rho) * T)) / (1 - np.exp(-rho * T))
+    d0 = gamma * np.exp(-r * T) - x0
+    rng = np.random.default_rng(1)
+    xT = gamma - np.exp(r * T) * d0 * np.exp(
+        -1.5 * rho * T + np.sqrt(rho * T) * rng.standard_normal(400_000)
+    )
+    assert xT.mean() == pytest.approx(1.3, abs=4 * xT.std() / 630) and xT.var() == pytest.approx(
+        var, rel=0.05
+    )
+    hits = xT <= 0.9
+    exact = float(sp.examples.portfolio_shortfall_probability(0.9, 1.3))
+    assert abs(hits.mean() - exact) < 4 * hits.std() / np.sqrt(hits.size)
+    problem = sp.examples.portfolio_shortfall()
+    (bound,) = problem.stages[0].bounds
+    assert bound.bound == "cantelli" and float(bound.probability) == pytest.approx(0.95)
+    assert float(bound.beta[0]) == pytest.approx(z_max - 1e-3)
+    assert float(bound.second_moment_bound()) == pytest.approx(0.05 / 0.95 * (z_max - 0.901) ** 2)
+    with pytest.raises(ValueError, match="`level` must be below the riskless wealth"):
+        sp.examples.portfolio_shortfall_target(1.2)
+    with pytest.raises(ValueError, match="`z` must be above `level`"):
+        sp.examples.portfolio_shortfall(z=0.8)
+    gates = sp.examples.robot_gates((1.0, 2.0), 0.8)
+    assert [float(s.bounds[0].second_moment_bound()) for s in gates.stages] == pytest.approx(
+        [0.2, 0.8]
+    )

@@ -332,6 +332,7 @@ def test_route_with_control_noise_is_the_library_monte_carlo():
             candidates=[[-0.5], [0.5], [1.0 + k]],
             H=H,
             G0=G0,
+            R=np.eye(1),
             weight=0.5,
         )
         for k in range(2)

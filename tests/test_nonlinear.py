@@ -118,7 +118,7 @@ def _transcribed_unicycle(M: int) -> float:
     return float(result.fun)
 
 
-@pytest.mark.extended
+@pytest.mark.slow
 def test_the_deterministic_unicycle_meets_a_direct_transcription():
     stages = [
         sp.NonlinearStage(t, _unicycle_drift, None, _energy, constraint=sp.Constraint(POSITION, g))

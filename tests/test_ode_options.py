@@ -157,6 +157,7 @@ def test_the_options_reach_every_solve(robot_plan, route_result):
             assert (seen["dt0"] is None) == (dt0 is None), name
 
 
+@pytest.mark.extended
 def test_moments_with_a_constant_step_match_the_adaptive_default(robot_plan):
     """`dt0` reaches each stage's solve converted to its normalised time: the robot's
     stages are 3 long, so a step of 0.01 in t is 300 steps a stage, which
@@ -184,6 +185,7 @@ def test_moments_with_a_constant_step_match_the_adaptive_default(robot_plan):
     assert np.isnan(float(short.expected_cost))
 
 
+@pytest.mark.extended
 def test_route_search_with_a_constant_step_matches_the_adaptive_default(route_result):
     """As for the moments: the last stage is 1.5 long, so a step of 0.05 is 30 steps,
     which `max_steps=30` allows, and a step of 0.049 (31 steps) is not; with

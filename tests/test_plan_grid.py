@@ -17,7 +17,9 @@ ROBOT = sp.examples.robot()
 TS = jnp.linspace(0.0, 6.0, 41)
 
 
-@pytest.mark.parametrize("formulation", ["stagewise", "precommitted"])
+@pytest.mark.parametrize(
+    "formulation", ["stagewise", pytest.param("precommitted", marks=pytest.mark.extended)]
+)
 def test_the_grid_holds_the_dense_plans_values_and_gains(formulation):
     dense = sp.solve(ROBOT, formulation=formulation)
     plan = sp.solve(ROBOT, dense=False, ts=TS, formulation=formulation)
@@ -61,6 +63,7 @@ def test_a_grid_under_jit_holds_no_dense_buffer():
     np.testing.assert_allclose(traced.K, plan.on_grid().K, rtol=1e-13, atol=1e-13)
 
 
+@pytest.mark.extended
 def test_a_solve_inside_a_while_loop_carries_arrays():
     # bisection on the first waypoint's weight for the value to reach a level: the loop
     # carries arrays; each step builds the problem from them and solves it

@@ -135,3 +135,39 @@ class Terminal(AbstractPathFunctional):
 
     def value(self, state):
         return state
+
+
+class AtTime(AbstractPathFunctional):
+    """$f(X(t^*))$ at a given time $t^*$: the value at the first grid time at or after
+    it (the engines step onto every stage's end, so at a waypoint this is the state
+    there), e.g. an indicator at a waypoint, whose mean is a probability.
+
+    **Arguments:**
+
+    - `fn`: `fn(x) -> scalar or array` for one path.
+    - `t`: the time $t^*$, a Python number (part of the compiled program's identity).
+    """
+
+    fn: Callable
+    t: float = eqx.field(static=True)
+
+    def __init__(self, fn: Callable, t: float):
+        self.fn = fn
+        self.t = float(t)
+
+    def _reached(self, t):
+        # a grid time that lands on t* up to rounding counts as t*
+        return t >= self.t - 1e-9 * max(1.0, abs(self.t))
+
+    def init(self, t, x):
+        value = jnp.asarray(self.fn(x), x.dtype)
+        reached = self._reached(t)
+        return reached, jnp.where(reached, value, jnp.zeros_like(value))
+
+    def step(self, t, x, u, h, state):
+        done, value = state
+        now = ~done & self._reached(t)
+        return done | now, jnp.where(now, jnp.asarray(self.fn(x), value.dtype), value)
+
+    def value(self, state):
+        return state[1]

@@ -23,6 +23,7 @@ from .._output import check_writable
 from .._policies import AbstractPolicy, Optimal
 from .._solution import Plan, check_dense, check_plan
 from . import _checkpoint
+from ._chance import with_chance_functionals
 from ._checks import (
     check_devices,
     check_dt,
@@ -86,7 +87,10 @@ def monte_carlo(
       then count pairs.
     - `functionals`: `{name: path functional}` reduced along every path (see
       [`stochplan_jax.RunningMaximum`][], [`stochplan_jax.Event`][],
-      [`stochplan_jax.Integral`][], [`stochplan_jax.Terminal`][]).
+      [`stochplan_jax.Integral`][], [`stochplan_jax.Terminal`][],
+      [`stochplan_jax.AtTime`][]). A problem's chance constraints add their own, under
+      their places `"stages[k].bounds[j]"`: the probability of each promised event
+      ([`stochplan_jax.chance_functionals`][]), read as `mc.functionals[place]`.
     - `save_paths`: keep this many full paths (at most 1024) for plotting.
     - `devices`: the devices to spread each chunk over; default `jax.devices()`, i.e.
       all local devices, or all devices of all processes after
@@ -138,6 +142,8 @@ def monte_carlo(
     functionals = check_functionals(functionals)
     check_run_policy(policy, plan, engine)
     traced = not all(is_concrete(x) for x in jax.tree.leaves((plan, key)))
+    # each chance constraint's promised event, estimated beside the caller's functionals
+    functionals = with_chance_functionals(functionals, plan.problem)
     devices = _devices(devices, traced, checkpoint)
     steps = stage_steps(plan, dt)
     lay = layout(n_paths, chunk, len(devices), antithetic, engine)

@@ -7,10 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .._checks import checked_count, flag, is_nonnegative_real
+from .._checks import check_type, checked_count, flag, is_nonnegative_real
 from .._custom_types import ArrayLike, Scalar, as_float_array
 from .._errors import SolveError
-from .._ode_options import ODEOptions
+from .._ode_options import ODEOptions, solve_arguments
 from .._solution import RESULTS, Plan
 from .._sweep import check_formulation, solve
 from ._linearise import deviation_problem
@@ -182,11 +182,13 @@ def solve_nonlinear(
 
     A [`stochplan_jax.NonlinearPlan`][].
     """
-    if not isinstance(problem, NonlinearProblem):
-        raise ValueError(
-            "`problem` must be a stochplan_jax.NonlinearProblem; got "
-            f"{type(problem).__name__} (a linear Problem is solved by `solve`)."
-        )
+    check_type(
+        problem,
+        NonlinearProblem,
+        "problem",
+        "a stochplan_jax.NonlinearProblem",
+        " (a linear Problem is solved by `solve`)",
+    )
     check_formulation(formulation)
     count = checked_count(knots_per_stage, "knots_per_stage", minimum=3)
     iterations = checked_count(max_iterations, "max_iterations")
@@ -207,8 +209,7 @@ def solve_nonlinear(
     )
     # the sweeps' options are the forward passes' (a failure is a result code: the
     # line search reads it)
-    sweep = {k: getattr(options, k) for k in ("solver", "stepsize_controller", "dt0", "max_steps")}
-    sweep |= dict(throw=False, formulation=formulation)
+    sweep = solve_arguments(options, formulation=formulation)
     dtype = problem.x0.dtype
     nominal = _first_nominal(problem, nominal, count, dtype)
     nominal, code = forward(problem, nominal, None, None, jnp.asarray(1.0, dtype), options)

@@ -9,10 +9,9 @@ from .._augmented import coefficients
 from .._jit import filter_jit
 from .._ode_options import ODEOptions
 from .._problem import Problem
-from .._sampled import with_knots
 from .._solution import Plan, stage_gains
 from ._model import NonlinearProblem
-from ._nominal import Nominal
+from ._nominal import Nominal, across_knots
 
 
 def residuals(problem: NonlinearProblem, nominal: Nominal) -> list:
@@ -79,18 +78,7 @@ def merit(
             weight_ = c.Q - c.S @ K - K.T @ c.S.T + K.T @ c.R @ K
             return Acl @ S_ + S_ @ Acl.T + noise, c.rho + jnp.sum(weight_ * S_)
 
-        out = dfx.diffeqsolve(
-            dfx.ODETerm(rate),
-            options.solver,
-            t0=t_start,
-            t1=ts[-1],
-            dt0=options.dt0,
-            y0=(Sigma, jnp.zeros((), dtype)),
-            saveat=dfx.SaveAt(t1=True),
-            stepsize_controller=with_knots(options.stepsize_controller, ts[1:-1]),
-            max_steps=options.max_steps,
-            throw=False,
-        )
+        out = across_knots(rate, ts, (Sigma, jnp.zeros((), dtype)), dfx.SaveAt(t1=True), options)
         Sigma = out.ys[0][-1]
         total = total + out.ys[1][-1]
         end = nominal.xs[k, -1]

@@ -9,7 +9,7 @@ import jax
 import numpy as np
 from jaxtyping import Array, Float
 
-from .._checks import check_finite, check_shape, checked_count, increasing_times
+from .._checks import check_finite, check_shape, checked_count, checked_entries, increasing_times
 from .._custom_types import ArrayLike, Scalar, as_float_array, is_concrete
 from .._problem import Constraint, Penalty
 
@@ -130,17 +130,13 @@ class NonlinearProblem(eqx.Module):
         check_shape(self.t0.shape, (), "t0", "(a scalar time)")
         check_finite(self.t0, "t0")
         self.m = checked_count(m, "m")
-        stages = tuple(stages) if isinstance(stages, list | tuple) else stages
-        if not isinstance(stages, tuple) or not stages:
-            raise ValueError(
-                f"`stages` must be a non-empty list of NonlinearStage; got {type(stages).__name__}."
-            )
-        for k, stage in enumerate(stages):
-            if not isinstance(stage, NonlinearStage):
-                raise ValueError(
-                    f"`stages[{k}]` must be a stochplan_jax.NonlinearStage; got "
-                    f"{type(stage).__name__}."
-                )
+        stages = checked_entries(
+            stages,
+            NonlinearStage,
+            "stages",
+            "a non-empty list of NonlinearStage",
+            "a stochplan_jax.NonlinearStage",
+        )
         self.stages = stages
         self.args = args
         times = [self.t0, *(s.t1 for s in stages)]

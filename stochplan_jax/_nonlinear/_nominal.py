@@ -53,6 +53,39 @@ def knots(count: int, dtype) -> Float[Array, " K"]:
     return jnp.linspace(0.0, 1.0, count, dtype=dtype)
 
 
+def across_knots(rate, ts, y0, saveat: dfx.SaveAt, options: ODEOptions, args=None) -> dfx.Solution:
+    """One stage's ODE solve from its first knot to its last, made to step onto the
+    knots between (where the interpolated nominal's derivative jumps).
+
+    **Arguments:**
+
+    - `rate`: the vector field, `rate(t, y, args)`.
+    - `ts`: the stage's knots in $t$.
+    - `y0`: the state at the first knot.
+    - `saveat`: what to save.
+    - `options`: the ODE options (their `throw` aside: the solve never raises, its
+      `result` says how it went).
+    - `args`: passed to `rate`.
+
+    **Returns:**
+
+    The `diffrax.Solution`.
+    """
+    return dfx.diffeqsolve(
+        dfx.ODETerm(rate),
+        options.solver,
+        t0=ts[0],
+        t1=ts[-1],
+        dt0=options.dt0,
+        y0=y0,
+        args=args,
+        saveat=saveat,
+        stepsize_controller=with_knots(options.stepsize_controller, ts[1:-1]),
+        max_steps=options.max_steps,
+        throw=False,
+    )
+
+
 @filter_jit
 def forward(
     problem: NonlinearProblem,
@@ -113,19 +146,8 @@ def forward(
         def rate(t, x, args, stage=stage, control=control):
             return stage.drift(t, x, control(t, x), args)
 
-        out = dfx.diffeqsolve(
-            dfx.ODETerm(rate),
-            options.solver,
-            t0=t_start,
-            t1=ts[-1],
-            dt0=options.dt0,
-            y0=x,
-            args=problem.args,
-            saveat=dfx.SaveAt(ts=ts, t1=True),  # t1: the last accepted state, on failure too
-            stepsize_controller=with_knots(options.stepsize_controller, ts[1:-1]),
-            max_steps=options.max_steps,
-            throw=False,
-        )
+        # t1: the last accepted state, on failure too
+        out = across_knots(rate, ts, x, dfx.SaveAt(ts=ts, t1=True), options, problem.args)
         X, last = out.ys[:-1], out.ys[-1]
         code = RESULTS.promote(out.result)
         blown = overflowed(code, last, rate(out.ts[-1], last, problem.args))

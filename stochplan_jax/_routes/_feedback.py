@@ -51,7 +51,7 @@ from .._monte_carlo import (
     scalar_estimates,
     table_bytes,
 )
-from .._ode_options import ODEOptions
+from .._ode_options import ODEOptions, refuse_backsolve
 from .._solution import RESULTS
 from ._problem import RouteProblem, check_route
 from ._search import RouteResult
@@ -388,13 +388,12 @@ def reselect_route(
         dt0=dt0,
         max_steps=max_steps,
     )
-    if isinstance(adjoint, dfx.BacksolveAdjoint):  # diffrax refused it while tracing
-        raise ValueError(
-            "`adjoint=BacksolveAdjoint()` cannot run re-selection's sweeps: they are dense "
-            "(the policy tables are read from them), which diffrax's BacksolveAdjoint does "
-            "not support. Use the default `RecursiveCheckpointAdjoint()` (nothing here is "
-            "differentiated)."
-        )
+    refuse_backsolve(
+        adjoint,
+        "re-selection's sweeps",
+        "they are dense (the policy tables are read from them)",
+        "the default `RecursiveCheckpointAdjoint()` (nothing here is differentiated)",
+    )
     if not isinstance(result, RouteResult):
         raise ValueError(
             "`result` must be the RouteResult of `sp.search_route(route)`; got "

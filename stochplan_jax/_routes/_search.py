@@ -32,7 +32,7 @@ from .._augmented import hat
 from .._checks import checked_count, is_nonnegative_real
 from .._errors import raises_solve_error
 from .._jit import filter_jit
-from .._ode_options import ODEOptions
+from .._ode_options import ODEOptions, solve_arguments
 from .._problem import Problem
 from .._solution import RESULTS
 from .._sweep import solve
@@ -392,16 +392,7 @@ def _where(problem):
 @filter_jit
 def _brute_chunk(problem, values, options: ODEOptions):
     def one(v):
-        plan = solve(
-            eqx.tree_at(_where, problem, v),
-            solver=options.solver,
-            stepsize_controller=options.stepsize_controller,
-            adjoint=options.adjoint,
-            dt0=options.dt0,
-            max_steps=options.max_steps,
-            dense=False,
-            throw=options.throw,
-        )
+        plan = solve(eqx.tree_at(_where, problem, v), **solve_arguments(options, dense=False))
         return plan.value, plan.stages[0].Jhat, plan.result
 
     return jax.vmap(one)(values)
