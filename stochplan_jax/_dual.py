@@ -434,9 +434,17 @@ def search(
         new["it"] = c["it"] + 1
         new["first_result"] = RESULTS.where(first, result, c["first_result"])
         # the scales, from the unbounded problem: the weight at which a bound's penalty
-        # is as large as the unbounded value, and the offset of the log-weight steps
-        wref = (jnp.abs(value) + 1e-300) / jnp.maximum(b, 1e-300)
-        offset = jnp.clip(s / jnp.maximum(jnp.abs(jnp.diag(H)), 1e-300), 1e-6 * wref, 1e6 * wref)
+        # is as large as the unbounded value, or (where that value is near zero, a
+        # problem whose costs are all in the penalties) the weight at which the second
+        # moment's slope would take it to zero, whichever is larger; and the offset of
+        # the log-weight steps
+        # (a second moment the weight hardly moves would make the slope's scale
+        # enormous: it is held within 1e6 of the value's, or of 1/b where that is zero)
+        slope_scale = s / jnp.maximum(jnp.abs(jnp.diag(H)), 1e-300)
+        value_scale = (jnp.abs(value) + 1e-300) / jnp.maximum(b, 1e-300)
+        most = 1e6 * jnp.maximum(value_scale, 1.0 / jnp.maximum(b, 1e-300))
+        wref = jnp.maximum(value_scale, jnp.minimum(slope_scale, most))
+        offset = jnp.clip(slope_scale, 1e-6 * wref, 1e6 * wref)
         new["wref"] = jnp.where(first, wref, c["wref"])
         new["w0"] = jnp.where(first, jnp.where(scalar, offset, 1.0), c["w0"])
         new["value0"] = jnp.where(first, value, c["value0"])
@@ -512,9 +520,12 @@ def result_of(out: Search, where: tuple) -> RESULTS:
     return RESULTS.where(out.status == 5, out.first_result, result)
 
 
-def report(out: Search, problem: Problem, where: tuple, value: Array) -> BoundsReport:
+def report(
+    out: Search, problem: Problem, where: tuple, value: Array, result: RESULTS | None = None
+) -> BoundsReport:
     """The [`stochplan_jax.BoundsReport`][] of a search whose plan has the value `value`
-    (the dual value)."""
+    (the dual value); `result`, where given, is the search's code decided after it (by
+    its floors, see [`verdict`][]), else [`result_of`][] gives it."""
     methods = tuple(
         bound.bound if isinstance(bound, ChanceConstraint) else "second moment"
         for bound in (problem.stages[s.k].bounds[s.j] for s in where)
@@ -529,7 +540,7 @@ def report(out: Search, problem: Problem, where: tuple, value: Array) -> BoundsR
         dual_value=value,
         gap=out.gap,
         iterations=out.iterations,
-        result=result_of(out, where),
+        result=result_of(out, where) if result is None else result,
     )
 
 
@@ -550,58 +561,104 @@ def failure_messages(problem: Problem, where: tuple) -> tuple[str, ...]:
     )
 
 
-def _reference(out: Search, sl: Slot) -> float:
-    return float(np.asarray(out.reference)[sl.start])
-
-
-def failure_message(out: Search, problem: Problem, where: tuple) -> str:
+def failure_message(out: Search, problem: Problem, where: tuple, floors: dict) -> str:
     """The eager error of a failed search: each violated bound named, with the smallest
-    second moment reached and the multiplier at which it was."""
+    second moment any policy reaches (its [`Floor`][]) where that was computed.
+
+    **Arguments:**
+
+    - `out`: the failed [`Search`][]; `problem`, `where`: as for [`search`][].
+    - `floors`: `{index in where: Floor or None}` of the violated scalar bounds.
+
+    **Returns:**
+
+    The message: "A bound cannot be met" where a computed floor is above its bound,
+    else why the search stopped.
+    """
     s_all, b_all = np.asarray(out.second_moments), np.asarray(out.bounds)
-    y_all, big = np.asarray(out.y), np.asarray(out.largest)
-    status = int(out.status)
-    # an unbounded dual names the bounds whose multipliers grew past the cap; a search
-    # that stalled or ran out, every bound still violated
-    capped = {
-        sl.start for sl in where if not sl.matrix and big[sl.start] > _CAP * _reference(out, sl)
-    }
-    lines = []
-    for sl in where:
-        i = sl.start
-        met = s_all[i] <= b_all[i] * (1 + 1e-8)
-        if not sl.matrix and (met or (status == 2 and i not in capped)):
+    lines, below = [], []  # every violated bound; those below their floors
+    for i, sl in enumerate(where):
+        k = sl.start
+        if not sl.matrix and s_all[k] <= b_all[k] * (1 + 1e-8):
             continue
         bound = problem.stages[sl.k].bounds[sl.j]
-        b = second_moment(bound)[2]
+        place = f"stages[{sl.k}].bounds[{sl.j}]"
         if sl.matrix:
-            lines.append(f"stages[{sl.k}].bounds[{sl.j}] ({describe(bound, 0.0)})")
+            lines.append(f"{place} ({describe(bound, 0.0)})")
             continue
-        lines.append(
-            f"stages[{sl.k}].bounds[{sl.j}] ({describe(bound, b)}): the smallest "
-            f"E|C X(t) - beta|^2 reached is {s_all[i]:.6g}, above the bound {b_all[i]:.6g}, "
-            f"at the multiplier {max(y_all[i], big[i]):.3g}"
-        )
-    if status in (2, 3, 4) and lines:
-        why = {
-            2: "The multipliers grew without bound (the dual is unbounded)",
-            3: "The search's steps stopped improving the dual (the sweep fails at larger "
-            "multipliers: the penalty makes it stiff)",
-            4: f"The search ran out of iterations ({MAX_ITERATIONS})",
-        }[status]
+        b = b_all[k]
+        head = f"{place} ({describe(bound, second_moment(bound)[2])}): "
+        f = floors.get(i)
+        if f is None:
+            lines.append(head + f"E|C X(t) - beta|^2 is {s_all[k]:.6g}, above the bound {b:.6g}")
+        elif f.settled and f.value > b * (1 + 1e-8):
+            below.append(len(lines))
+            lines.append(
+                head + f"the smallest E|C X(t) - beta|^2 any policy reaches under the mean "
+                f"constraints is {f.value:.6g}, above the bound {b:.6g} (the limit of that "
+                f"output's weight alone, grown to {f.weight:.3g})"
+            )
+        elif f.value > b * (1 + 1e-8):
+            lines.append(
+                head + f"the smallest E|C X(t) - beta|^2 reached is {f.value:.6g}, above the "
+                f"bound {b:.6g}, with that output's weight alone grown to {f.weight:.3g} "
+                "and still falling: it may be met only with gains beyond what the sweep "
+                "resolves"
+            )
+        else:
+            lines.append(
+                head + f"alone it can be met (its smallest E|C X(t) - beta|^2 is "
+                f"{f.value:.6g}, within the bound {b:.6g}), so the bounds conflict or the "
+                "search did not converge"
+            )
+    if below:  # the bounds at fault alone: the others' state follows from the search
         return (
-            "A bound cannot be met: " + "; ".join(lines) + f". {why}: no policy that meets "
-            "the mean constraints and the other bounds reaches it (or only with gains "
-            "beyond what the sweep resolves). Raise the bound (or, for a chance "
-            "constraint, lower the probability or widen the radius), or relax the other "
-            "bounds and constraints. Pass `throw=False` to get `plan.result` instead of "
-            "this error."
+            "A bound cannot be met: " + "; ".join(lines[i] for i in below) + ". No policy "
+            "that meets the mean "
+            "constraints reaches it. Raise the bound (or, for a chance constraint, lower "
+            "the probability or widen the radius), or relax the constraints. Pass "
+            "`throw=False` to get `plan.result` instead of this error."
         )
+    why = {
+        2: "its multipliers grew without bound",
+        3: "its steps stopped improving the dual (the sweep fails at larger multipliers: "
+        "the penalty makes it stiff)",
+        4: f"it ran out of iterations ({MAX_ITERATIONS})",
+    }.get(int(out.status), "it did not converge")
     return (
-        f"The bounds' multiplier search did not converge in {int(out.iterations)} "
-        f"iterations (its optimality conditions hold to {float(out.residual):.2g}, not "
-        f"{_TIGHT_DONE:g}): {RESULTS[RESULTS.bounds_not_converged]} Pass `throw=False` to "
-        "get `plan.result` instead of this error."
+        f"The bounds' multiplier search stopped after {int(out.iterations)} iterations: "
+        f"{why}, its optimality conditions holding to {float(out.residual):.2g}, not "
+        f"{_TIGHT_DONE:g}. " + ("; ".join(lines) + ". " if lines else "")
+        + f"{RESULTS[RESULTS.bounds_not_converged]} Pass `throw=False` to get `plan.result` "
+        "instead of this error."
     )
+
+
+def floors_of_violated(out: Search, problem: Problem, options, formulation: str, where) -> dict:
+    """The [`Floor`][] of each scalar bound that a failed search left violated.
+
+    **Returns:**
+
+    `{index in where: Floor or None}`.
+    """
+    s_all, b_all = np.asarray(out.second_moments), np.asarray(out.bounds)
+    return {
+        i: floor(out, problem, options, formulation, where, i)
+        for i, sl in enumerate(where)
+        if not sl.matrix and s_all[sl.start] > b_all[sl.start] * (1 + 1e-8)
+    }
+
+
+def verdict(floors: dict, out: Search, where: tuple) -> RESULTS:
+    """A failed search's code from the floors (see [`floors_of_violated`][]):
+    `bounds_infeasible` where a computed floor is above its bound, else
+    `bounds_not_converged`."""
+    b_all = np.asarray(out.bounds)
+    below = any(
+        f is not None and f.settled and f.value > b_all[where[i].start] * (1 + 1e-8)
+        for i, f in floors.items()
+    )
+    return RESULTS.bounds_infeasible if below else RESULTS.bounds_not_converged
 
 
 def search_options(options: dict) -> ODEOptions:
@@ -617,3 +674,77 @@ def search_options(options: dict) -> ODEOptions:
         dense=False,
         throw=False,
     )
+
+
+# the weights of the floor's ladder, as powers of ten times the bound's reference weight
+# (the weight at which its penalty is as large as the unbounded value)
+_FLOOR_DECADES = np.arange(-2.0, 13.0)
+# the floor counts as reached where the last decade of weights lowered the second moment
+# by at most this fraction (its error is then about a tenth of it)
+_FLOOR_SETTLED = 1e-3
+
+
+class Floor(NamedTuple):
+    """The smallest second moment of one scalar bound's output that any policy meeting
+    the mean constraints reaches: see [`floor`][]."""
+
+    value: float  # the second moment at the largest weight whose sweep solved
+    weight: float  # that weight
+    settled: bool  # whether the last decade of weights left it unchanged (a limit)
+
+
+@filter_jit
+def _floor_ladder(
+    problem: Problem, options: ODEOptions, formulation: str, where: tuple, index, weights
+):
+    """$E|C X - \\beta|^2$ of bound `index` under the plan that penalises it alone with
+    each of `weights` (the other bounds' weights zero), and whether each sweep solved."""
+    problem = jax.tree_util.tree_map(
+        lambda x: jax.lax.stop_gradient(x) if eqx.is_array(x) else x, problem
+    )
+    start = where[index].start
+    q = sum(s.size for s in where)
+
+    def one(carry, w):
+        def value(y):
+            inner = penalised(problem, multipliers(y, where), where)
+            return sweep_value(inner, options, formulation)
+
+        y = jnp.zeros(q, weights.dtype).at[start].set(w)
+        grad, result = jax.jacfwd(value, has_aux=True)(y)
+        s = grad[start]
+        return carry, (s, (result == RESULTS.successful) & jnp.isfinite(s))
+
+    return jax.lax.scan(one, None, weights)[1]
+
+
+def floor(out: "Search", problem: Problem, options: ODEOptions, formulation: str, where, index):
+    """The smallest $E|C X(t_{k+1}) - \\beta|^2$ of scalar bound `index` that any policy
+    meeting the mean constraints reaches: the limit, as its weight $W$ grows, of the second
+    moment under the plan that penalises that output alone, $W |C X - \\beta|^2$ beside
+    the running cost (no other bound). Every policy's second moment is at least this
+    limit, and the plans at large $W$ approach it; a bound below it cannot be met.
+
+    **Arguments:**
+
+    - `out`: the failed [`Search`][] (for the bound's reference weight).
+    - `problem`, `options`, `formulation`, `where`: as for [`search`][].
+    - `index`: the bound's index in `where`.
+
+    **Returns:**
+
+    A [`Floor`][], or None where no sweep of the ladder solved.
+    """
+    sl = where[index]
+    reference = float(np.asarray(out.reference)[sl.start])
+    weights = jnp.asarray(reference * 10.0**_FLOOR_DECADES, problem.x0.dtype)
+    s, ok = (
+        np.asarray(v) for v in _floor_ladder(problem, options, formulation, where, index, weights)
+    )
+    solved = np.flatnonzero(ok)
+    if solved.size == 0:
+        return None
+    last = int(solved[-1])
+    value = float(s[last])
+    settled = last > 0 and bool(ok[last - 1]) and s[last - 1] - value <= _FLOOR_SETTLED * value
+    return Floor(value, float(weights[last]), settled)

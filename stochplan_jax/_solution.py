@@ -54,11 +54,11 @@ class RESULTS(dfx.RESULTS):
         "targets near 1."
     )
     bounds_infeasible = (
-        "A second-moment bound or chance constraint cannot be met: its multiplier grew "
-        "without bound (the dual is unbounded) while the second moment stayed above the "
-        "bound, so no policy that meets the mean constraints (and the other bounds) "
-        "reaches it, or only with gains beyond what the sweep resolves. Solve with "
-        "throw=True for the stage, the bound and the smallest second moment reached."
+        "A second-moment bound or chance constraint cannot be met: eagerly, its floor "
+        "(the smallest second moment any policy meeting the mean constraints reaches, "
+        "the limit of that output's weight alone) is above it; under a transform, its "
+        "multiplier grew without bound while the second moment stayed above it. Solve "
+        "eagerly with throw=True for the stage, the bound and the floor."
     )
     bounds_not_converged = (
         "The search for the bounds' multipliers stopped before their optimality "

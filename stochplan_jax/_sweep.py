@@ -578,9 +578,9 @@ def solve(
         if bounds is not None:  # the dual value: V(w*) - sum_k <w_k*, b_k>
             from . import _dual
 
-            search, where, weights = bounds
+            search, where, weights, decided = bounds
             value = value - _dual.price(weights, problem, where)
-            summary = _dual.report(search, problem, where, value)
+            summary = _dual.report(search, problem, where, value, decided)
             # a failed search is the first cause (its plan is the unbounded one)
             result = RESULTS.where(summary.result != RESULTS.successful, summary.result, result)
         plan = Plan(
@@ -600,35 +600,41 @@ def solve(
 def _multipliers(problem: Problem, options: dict, formulation: str, throw: bool) -> tuple:
     """The bounds' multipliers (`_dual.search`) and the penalised problem they make.
 
-    With `throw`, a failed search raises: eagerly a `ValueError` naming each bound it
-    could not meet, with the smallest second moment reached; under a transform the
-    search's program raises (Equinox's run-time error).
+    After a failed search (eagerly), each violated bound's floor is computed (the
+    smallest second moment any policy meeting the mean constraints reaches,
+    `_dual.floor`): a bound below its floor is infeasible. With `throw` a failed search
+    raises: eagerly a `ValueError` naming each bound below its floor, with the floor,
+    else a `SolveError`; under a transform the search's program raises (Equinox's
+    run-time error).
 
     **Returns:**
 
-    `(inner, (search, slots, weights))`: the problem to sweep, and what the report needs.
+    `(inner, (search, slots, weights, decided))`: the problem to sweep, and what the
+    report needs (`decided`: a failed search's code from the bounds' floors, eagerly).
     """
     from . import _dual  # it sweeps with this module's `sweep_value`
 
     where = _dual.slots(problem)
     traced = inside_a_transform((problem,), {})
     checks = (throw and traced, _dual.failure_messages(problem, where))
-    search = _dual.search(
-        problem, _dual.search_options(options), formulation, where, checks, not traced
-    )
-    if throw and not traced:
-        status = int(search.status)
-        if status in (2, 3, 4):
-            message = _dual.failure_message(search, problem, where)
-            s, b = np.asarray(search.second_moments), np.asarray(search.bounds)
-            violated = bool(np.any(s > b * (1 + 1e-8)))
-            raise (ValueError if violated else SolveError)(message)
+    search_options = _dual.search_options(options)
+    search = _dual.search(problem, search_options, formulation, where, checks, not traced)
+    decided = None
+    if not traced and int(search.status) in (2, 3, 4):
+        # feasibility decided by each violated bound's floor, the smallest second moment
+        # any policy reaches, computed: not by the search's failure
+        floors = _dual.floors_of_violated(search, problem, search_options, formulation, where)
+        decided = _dual.verdict(floors, search, where)
+        if throw:
+            message = _dual.failure_message(search, problem, where, floors)
+            infeasible = decided == RESULTS.bounds_infeasible
+            raise (ValueError if infeasible else SolveError)(message)
     # the multipliers are held fixed: by the envelope theorem the dual value's derivative
     # in the problem's leaves is its derivative at fixed multipliers (so that in a bound
     # b_k it is -w_k)
     weights = jax.lax.stop_gradient(search.planned)
     inner = search.inner if search.inner is not None else _dual.penalised(problem, weights, where)
-    return inner, (search, where, weights)
+    return inner, (search, where, weights, decided)
 
 
 def _value_checks(problem: Problem, throw: bool):

@@ -307,7 +307,7 @@ def test_an_infeasible_bound_names_the_stage_and_the_smallest_second_moment(boun
         problem,
         (jnp.array([3.0, 3.0]), jnp.asarray(7.0)),  # E|.|^2 <= 0.2 * 49 = 9.8
     )
-    with pytest.raises(ValueError, match=r"A bound cannot be met: stages\[0\].bounds\[0\] \(P\(\|C X - beta\| < radius\) >= probability \(Markov\), i.e. E\|C X - beta\|\^2 <= 9.8\): the smallest E\|C X\(t\) - beta\|\^2 reached is 18, above the bound 9.8") as info:
+    with pytest.raises(ValueError, match=r"A bound cannot be met: stages\[0\].bounds\[0\] \(P\(\|C X - beta\| < radius\) >= probability \(Markov\), i.e. E\|C X - beta\|\^2 <= 9.8\): the smallest E\|C X\(t\) - beta\|\^2 any policy reaches under the mean constraints is 18, above the bound 9.8") as info:
         sp.solve(moved, formulation=PRE)
     assert "stages[1]" not in str(info.value)  # the other bound is not the one at fault
 
@@ -321,13 +321,33 @@ def test_an_infeasible_bound_on_the_portfolio_reports_zhou_and_lis_variance():
     plan = sp.solve(_portfolio(0.1), formulation=PRE, dense=False)
     assert float(plan.bounds.multipliers[0]) == 0.0
     assert float(plan.value) == pytest.approx(least, rel=1e-9)
-    with pytest.raises(ValueError, match=r"stages\[0\].bounds\[0\] \(E\|C X - beta\|\^2 <= 0.05\): the smallest E\|C X\(t\) - beta\|\^2 reached is 0.0780126, above the bound 0.05"):
+    with pytest.raises(ValueError, match=r"stages\[0\].bounds\[0\] \(E\|C X - beta\|\^2 <= 0.05\): the smallest E\|C X\(t\) - beta\|\^2 any policy reaches under the mean constraints is 0.0780126, above the bound 0.05"):
         sp.solve(_portfolio(0.05), formulation=PRE, dense=False)
     plan = sp.solve(_portfolio(0.05), formulation=PRE, dense=False, throw=False)
     assert plan.result == sp.RESULTS.bounds_infeasible
     assert float(plan.bounds.second_moments[0]) == pytest.approx(least, rel=1e-8)
     # the plan of a failed search is the unbounded one
     assert float(plan.value) == pytest.approx(least, rel=1e-9)
+
+
+@pytest.mark.extended
+def test_a_bound_only_unbounded_gains_meet_is_not_called_infeasible():
+    """dx = u dt + dW with E x(1) = 0: any variance above zero is reached with a large
+    enough gain (the floor is 0, approached, never attained), so a bound of 1e-14 is not
+    refused as infeasible; it is a search that could not meet it, with the numbers."""
+    stage = sp.Stage(
+        1.0, [[0.0]], [[1.0]], G0=[[1.0]], constraint=sp.Constraint([[1.0]], [0.0]),
+        bounds=sp.SecondMomentBound([[1.0]], [0.0], 1e-14),
+    )
+    problem = sp.Problem([0.0], 0.0, (stage,))
+    with pytest.raises(sp.SolveError, match=r"still falling: it may be met only with gains"):
+        sp.solve(problem, formulation=PRE, dense=False)
+    plan = sp.solve(problem, formulation=PRE, dense=False, throw=False)
+    assert plan.result == sp.RESULTS.bounds_not_converged
+    # a bound above what moderate gains reach is met
+    easy = eqx.tree_at(lambda q: q.stages[0].bounds[0].bound, problem, jnp.asarray(0.05))
+    plan = sp.solve(easy, formulation=PRE, dense=False)
+    assert float(plan.bounds.second_moments[0]) == pytest.approx(0.05, rel=1e-8)
 
 
 def test_problem_files_take_bounds_and_matrix_weights(tmp_path):
