@@ -482,6 +482,57 @@ def test_the_gradient_under_jax_grad(bounded):
 
 
 @pytest.mark.extended
+def test_gradients_in_the_targets_times_and_weights_are_those_of_the_resolved_value(bounded):
+    """jax.grad of the bounded value in a waypoint's target, its time and the penalty's
+    weight equals central differences of the value re-solved (new multipliers each
+    time) at theta +- h: the multipliers' own change does not enter (Danskin)."""
+    problem, _, _ = bounded
+    picks = {
+        "alpha": lambda q: q.stages[0].constraint.alpha,
+        "t1": lambda q: q.stages[0].t1,
+        "weight": lambda q: q.stages[0].penalty.weight,
+    }
+
+    def value(q):
+        return sp.solve(q, formulation=PRE, dense=False).value
+
+    g = eqx.filter_grad(value)(problem)
+    for name, pick in picks.items():
+        base = np.asarray(pick(problem), float)
+        flat = np.ravel(base)
+        for i in range(flat.size):
+            h = 1e-4 * max(1.0, abs(flat[i]))
+
+            def moved(d, i=i, pick=pick, base=base, h=h):
+                v = np.ravel(base.copy())
+                v[i] += d * h
+                return float(value(eqx.tree_at(pick, problem, jnp.asarray(v.reshape(base.shape)))))
+
+            fd = (moved(1) - moved(-1)) / (2 * h)
+            assert float(np.ravel(pick(g))[i]) == pytest.approx(fd, rel=1e-5, abs=1e-8), name
+
+
+@pytest.mark.extended
+def test_study_and_tune_take_bounded_problems(bounded):
+    """`study` of the bounded value over the ball's radius equals a loop of solves, and
+    `tune` lowers it over the ball's radius (a wider ball costs less)."""
+    problem, _, _ = bounded
+    where = lambda q: q.stages[0].bounds[0].radius  # noqa: E731
+    radii = jnp.array([0.9, 1.0, 1.1])
+
+    def value(q):
+        return sp.solve(q, formulation=PRE, dense=False).value
+
+    batched = np.asarray(sp.study(value, problem, where=where, values=radii))
+    looped = [float(value(eqx.tree_at(where, problem, r))) for r in radii]
+    np.testing.assert_allclose(batched, looped, rtol=1e-9)
+    assert looped[0] > looped[1] > looped[2]
+    tuned = sp.tune(problem, value, where=where, parametrisation=sp.Interval(0.5, 1.5), steps=3)
+    assert float(tuned.problem.stages[0].bounds[0].radius) > 1.0
+    assert float(value(tuned.problem)) < looped[1]
+
+
+@pytest.mark.extended
 def test_the_gaussian_approximation_is_looser_and_named(robot):
     """The Gaussian quantile asks less of the second moment than Markov for the same
     promise; the report names it."""
