@@ -376,6 +376,26 @@ def test_problem_files_take_bounds_and_matrix_weights(tmp_path):
     kinds = [type(b).__name__ for b in stage.bounds]
     assert kinds == ["SecondMomentBound", "ChanceConstraint", "SecondMomentBound"]
     assert stage.bounds[1].bound == "cantelli" and stage.bounds[2].bound.shape == (2, 2)
+    # the same problem in TOML: the same bounds
+    toml = tmp_path / "p.toml"
+    toml.write_text(
+        "x0 = [0.0, 0.0]\n"
+        "[dynamics]\nA = [[0.0, 1.0], [0.0, 0.0]]\nB = [[0.0], [1.0]]\n"
+        "G = [[[0.0], [0.0]], [[0.0], [0.1]]]\n"
+        "[[stages]]\nt = 1.0\n"
+        "constraint = { C = [[1.0, 0.0]], alpha = [1.0] }\n"
+        "penalty = { weight = [[2.0]] }\n"
+        "[[stages.bounds]]\nC = [[1.0, 0.0]]\nbeta = [1.0]\nbound = 0.01\n"
+        "[[stages.bounds]]\nC = [[1.0, 0.0]]\nbeta = [1.0]\nradius = 0.2\n"
+        "probability = 0.9\nbound = \"cantelli\"\n"
+        "[[stages.bounds]]\nC = [[1.0, 0.0], [0.0, 1.0]]\nbeta = [1.0, 0.0]\n"
+        "bound = [[0.1, 0.0], [0.0, 0.2]]\n"
+    )
+    from_toml = sp.load_problem(toml).stages[0]
+    for a, b in zip(from_toml.bounds, stage.bounds, strict=True):
+        assert type(a) is type(b)
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+            np.testing.assert_array_equal(x, y)
     data["stages"][0]["bounds"][1]["probability"] = 2.0
     data["stages"][0]["bounds"][0]["colour"] = 1
     path.write_text(json.dumps(data))
