@@ -226,7 +226,7 @@ class CoefficientSource(eqx.Module):
     each, slow inside a loop on CPU.
     """
 
-    stage: Stage
+    stage: Stage = eqx.field(converter=lambda stage: _coefficients_only(stage))
     frozen: Coefficients | None  # None: every coefficient evaluated at each time
     varying: tuple[str, ...] = eqx.field(static=True, default=())
 
@@ -242,6 +242,15 @@ class CoefficientSource(eqx.Module):
             return self.frozen
         c = {k: jnp.asarray(evaluate(getattr(self.stage, k), t)) for k in self.varying}
         return _formed(c, self.frozen)
+
+
+def _coefficients_only(stage: Stage) -> Stage:
+    """`stage` without its bounds, which a source never reads: an empty `bounds` tuple
+    inside an ODE's arguments breaks diffrax's `BacksolveAdjoint`, whose `eqx.tree_at`
+    with a `replace_fn` passes an empty tuple's placeholder to `lax.stop_gradient`."""
+    if isinstance(stage, Stage) and stage.bounds == ():
+        return eqx.tree_at(lambda s: s.bounds, stage, None)
+    return stage
 
 
 def coefficient_source(stage: Stage) -> CoefficientSource:

@@ -291,10 +291,14 @@ def pinned_mean_failure(bound: AnyBound, constraint, xp=np):
     C, beta = xp.asarray(bound.C), xp.asarray(bound.beta)
     Cc, alpha = xp.asarray(constraint.C), xp.asarray(constraint.alpha)
     T = C @ xp.linalg.pinv(Cc)
+    # relative to the sizes, and never below the rounding of the dtype (float32's
+    # pinv alone is off by about 1e-7)
+    tol = max(1e-8, 100 * float(np.finfo(np.dtype(C.dtype)).eps))
     scale = xp.max(xp.abs(C)) + xp.max(xp.abs(T)) * xp.max(xp.abs(Cc))
-    off_rows = xp.max(xp.abs(C - T @ Cc)) > 1e-8 * scale
+    off_rows = xp.max(xp.abs(C - T @ Cc)) > tol * scale
     target = xp.max(xp.abs(beta)) + xp.max(xp.abs(T)) * xp.max(xp.abs(alpha))
-    off_target = xp.max(xp.abs(beta - T @ alpha)) > 1e-8 * xp.maximum(target, 1e-300)
+    tiny = float(np.finfo(np.dtype(C.dtype)).tiny)
+    off_target = xp.max(xp.abs(beta - T @ alpha)) > tol * xp.maximum(target, tiny)
     return off_rows | off_target
 
 
@@ -331,7 +335,9 @@ def bound_conditions(bound: AnyBound, constraint, where: str, xp=np) -> list:
         r, p = xp.asarray(bound.radius), xp.asarray(bound.probability)
         out.append((~(xp.isfinite(r) & (r > 0)), f"`{where}.radius` must be finite and > 0."))
         out.append((~((p > 0) & (p < 1)), f"`{where}.probability` must be in (0, 1)."))
-    if needs_pinned_mean(bound) and constraint is not None:
+    if needs_pinned_mean(bound) and constraint is None:  # the constraint removed later
+        out.append((xp.asarray(True), _UNPINNED.format(where=where, extra=" has no constraint")))
+    elif needs_pinned_mean(bound):
         out.append((pinned_mean_failure(bound, constraint, xp), unpinned_message(where)))
     return out
 

@@ -19,7 +19,7 @@ Euclidean one. A step:
   Newton on $E|\cdot|^2 = b_k$ itself creeps from $w = 0$ to a large $w^*$; a bound
   with $w_k = 0$ and $E|\cdot|^2 \le b_k$ stays at zero;
 - for a matrix bound, the semismooth Newton step on $W = \Pi(W + c\,\nabla_W g)$;
-- the step is projected, and halved until the dual does not fall.
+- the step is projected, and quartered until the dual does not fall.
 
 The first steps run at loosened tolerances (a `PIDController`'s $r_{tol}, a_{tol}$ times
 $10^5$, at most $10^{-7}$), the last at the solve's own; the last Newton step, taken
@@ -57,6 +57,9 @@ _TIGHT_DONE = 1e-6
 _CAP = 1e12
 # a Newton step multiplies a scalar multiplier (plus its offset) by at most this
 _MAX_GROWTH = 1e4
+# the guard against division by zero: the smallest normal float32 (a float64 guard such
+# as 1e-300 would be zero in float32)
+_TINY = float(np.finfo(np.float32).tiny)
 
 
 class Slot(NamedTuple):
@@ -242,7 +245,7 @@ def _projection_derivative(Y: Float[Array, "p p"]) -> Float[Array, "q q"]:
     lam, U = jnp.linalg.eigh(Y)
     plus = jnp.maximum(lam, 0.0)
     li, lj = lam[:, None], lam[None, :]
-    differ = jnp.abs(li - lj) > 1e-14 * (jnp.max(jnp.abs(lam)) + 1e-300)
+    differ = jnp.abs(li - lj) > 1e-14 * (jnp.max(jnp.abs(lam)) + _TINY)
     ratio = (plus[:, None] - plus[None, :]) / jnp.where(differ, li - lj, 1.0)
     same = ((li > 0) & (lj > 0)).astype(Y.dtype)
     omega = jnp.where(differ, ratio, same)
@@ -268,7 +271,7 @@ def _newton_target(y, s, H, b, w0, where):
         if sl.matrix:
             block = slice(i, i + sl.size)
             G = to_matrix(grad[block], sl.p)
-            c = 1.0 / jnp.maximum(jnp.max(jnp.abs(jnp.diag(H)[block])), 1e-300)
+            c = 1.0 / jnp.maximum(jnp.max(jnp.abs(jnp.diag(H)[block])), _TINY)
             Y = to_matrix(y[block], sl.p) + c * G
             D = _projection_derivative(Y)
             # a floor on the curvature: a flat direction gives a long step, not a singular one
@@ -277,7 +280,7 @@ def _newton_target(y, s, H, b, w0, where):
             rhs.append(to_vector(_project_matrix(Y)) - y[block])
         else:
             free = (y[i] > 0) | (grad[i] > 0)
-            si = jnp.maximum(s[i], 1e-300)
+            si = jnp.maximum(s[i], _TINY)
             scale = scale.at[i].set(y[i] + w0[i])
             row = H[i] / si
             # d log s / d log(w + w0) is at most -1e-3: a flat second moment (one that
@@ -312,13 +315,13 @@ def _residual(y, s, H, b, where):
         i = sl.start
         if sl.matrix:
             block = slice(i, i + sl.size)
-            c = 1.0 / jnp.maximum(jnp.max(jnp.abs(jnp.diag(H)[block])), 1e-300)
+            c = 1.0 / jnp.maximum(jnp.max(jnp.abs(jnp.diag(H)[block])), _TINY)
             Y = to_matrix(y[block], sl.p) + c * to_matrix(grad[block], sl.p)
             F = to_vector(_project_matrix(Y)) - y[block]
             out.append(jnp.linalg.norm(F) / (c * jnp.linalg.norm(b[block])))
         else:
             free = (y[i] > 0) | (grad[i] > 0)
-            out.append(jnp.where(free, jnp.abs(jnp.log(jnp.maximum(s[i], 1e-300) / b[i])), 0.0))
+            out.append(jnp.where(free, jnp.abs(jnp.log(jnp.maximum(s[i], _TINY) / b[i])), 0.0))
     return jnp.max(jnp.stack(out))
 
 
@@ -409,6 +412,7 @@ def search(
         value0=zero,
         alpha=jnp.ones((), dtype),
         phase=jnp.asarray(0 if phased else 1),
+        g_phase=jnp.asarray(0 if phased else 1),  # the phase that evaluated `g`
         w0=jnp.ones(q, dtype),
         wref=jnp.ones(q, dtype),
         largest=jnp.zeros(q, dtype),
@@ -427,9 +431,12 @@ def search(
         s = grad + b
         ok = (result == RESULTS.successful) & jnp.isfinite(g) & jnp.all(jnp.isfinite(H))
         ok &= jnp.all(jnp.isfinite(s))
-        # the dual's values are as accurate as the tolerances of the phase
+        # the dual's values are as accurate as the tolerances of the phase; the first
+        # evaluation at the solve's tolerances is not compared with one at the loosened
+        # ones (their difference may be the loosened tolerances' error)
         noise = 1e-6 if phased else 1e-10
-        accept = first | (ok & (g >= c["g"] - noise * (jnp.abs(value) + jnp.abs(trial @ b))))
+        rise = g >= c["g"] - noise * (jnp.abs(value) + jnp.abs(trial @ b))
+        accept = first | (ok & (rise | (c["g_phase"] != c["phase"])))
         new = dict(c)
         new["it"] = c["it"] + 1
         new["first_result"] = RESULTS.where(first, result, c["first_result"])
@@ -440,9 +447,9 @@ def search(
         # the log-weight steps
         # (a second moment the weight hardly moves would make the slope's scale
         # enormous: it is held within 1e6 of the value's, or of 1/b where that is zero)
-        slope_scale = s / jnp.maximum(jnp.abs(jnp.diag(H)), 1e-300)
-        value_scale = (jnp.abs(value) + 1e-300) / jnp.maximum(b, 1e-300)
-        most = 1e6 * jnp.maximum(value_scale, 1.0 / jnp.maximum(b, 1e-300))
+        slope_scale = s / jnp.maximum(jnp.abs(jnp.diag(H)), _TINY)
+        value_scale = (jnp.abs(value) + _TINY) / jnp.maximum(b, _TINY)
+        most = 1e6 * jnp.maximum(value_scale, 1.0 / jnp.maximum(b, _TINY))
         wref = jnp.maximum(value_scale, jnp.minimum(slope_scale, most))
         offset = jnp.clip(slope_scale, 1e-6 * wref, 1e6 * wref)
         new["wref"] = jnp.where(first, wref, c["wref"])
@@ -451,6 +458,7 @@ def search(
         for key, v in (("y", trial), ("g", g), ("s", s), ("H", H)):
             new[key] = jnp.where(accept, v, c[key])
         new["alpha"] = jnp.where(accept, 1.0, 0.25 * c["alpha"])
+        new["g_phase"] = jnp.where(accept, c["phase"], c["g_phase"])
         new["largest"] = jnp.where(accept, jnp.maximum(c["largest"], trial), c["largest"])
         residual = _residual(new["y"], new["s"], new["H"], b, where)
         new["residual"] = residual
@@ -500,22 +508,57 @@ def search(
     raise_inside, messages = checks
     if raise_inside:
         failed = (out.status != 1) & (out.status != 5)
-        index = _first_violated(out, where)
+        # a bound named as unmeetable only where its multiplier passed the cap with the
+        # bound violated; any other failure is the search's (the last message)
+        bad = violated(out.second_moments, out.bounds, where, jnp)
+        capped = (out.status == 2) & jnp.any(bad)
+        index = jnp.where(capped, jnp.argmax(bad), len(where))
         out = eqx.branched_error_if(out, failed, index, messages)
     return out
 
 
-def _first_violated(out: Search, where: tuple) -> Array:
-    """The index of the first bound still violated at the search's end (0 if none)."""
-    bad = jnp.stack([out.second_moments[s.start] > out.bounds[s.start] * (1 + 1e-8) for s in where])
-    return jnp.argmax(bad)
+def violated(second_moments, bounds, where: tuple, xp=np):
+    """Per bound, whether its second moment exceeds it: a scalar above $b (1 + 10^{-8})$,
+    a matrix $S$ with $\\lambda_{max}(S - \\Sigma) > 10^{-8} \\|\\Sigma\\|$ ($S \\preceq
+    \\Sigma$ is not an entrywise relation).
+
+    **Arguments:**
+
+    - `second_moments`, `bounds`: in the coordinates of $y$ (see the module's docstring).
+    - `where`: the bounds' [`Slot`][]s; `xp`: numpy or `jax.numpy`.
+
+    **Returns:**
+
+    A bool array, one per bound.
+    """
+    out = []
+    for sl in where:
+        if sl.matrix:
+            block = slice(sl.start, sl.start + sl.size)
+            S, B = (_as_matrix(v[block], sl.p, xp) for v in (second_moments, bounds))
+            top = xp.linalg.eigvalsh(0.5 * (S - B + (S - B).T))[-1]
+            out.append(top > 1e-8 * xp.max(xp.abs(xp.linalg.eigvalsh(B))))
+        else:
+            out.append(second_moments[sl.start] > bounds[sl.start] * (1 + 1e-8))
+    return xp.stack(out)
+
+
+def _as_matrix(v, p: int, xp):
+    """[`to_matrix`][] in numpy or `jax.numpy`."""
+    if xp is jnp:
+        return to_matrix(v, p)
+    rows, cols, scale = _triangle(p)
+    half = np.zeros((p, p), np.asarray(v).dtype)
+    half[rows, cols] = np.asarray(v) / scale
+    return half + np.triu(half, 1).T
 
 
 def result_of(out: Search, where: tuple) -> RESULTS:
-    """The search's result code: successful, the sweep's failure at zero multipliers,
-    `bounds_infeasible` (a bound still violated) or `bounds_not_converged`."""
-    violated = jnp.any(out.second_moments > out.bounds * (1 + 1e-8))
-    failed = RESULTS.where(violated, RESULTS.bounds_infeasible, RESULTS.bounds_not_converged)
+    """The search's result code under a transform (eagerly, [`verdict`][] decides a
+    failure): successful, the sweep's failure at zero multipliers, `bounds_infeasible`
+    (a multiplier past the cap with its bound violated) or `bounds_not_converged`."""
+    capped = (out.status == 2) & jnp.any(violated(out.second_moments, out.bounds, where, jnp))
+    failed = RESULTS.where(capped, RESULTS.bounds_infeasible, RESULTS.bounds_not_converged)
     result = RESULTS.where(out.status == 1, RESULTS.successful, failed)
     return RESULTS.where(out.status == 5, out.first_result, result)
 
@@ -552,13 +595,20 @@ def price(weights: tuple, problem: Problem, where: tuple) -> Array:
 def failure_messages(problem: Problem, where: tuple) -> tuple[str, ...]:
     """The run-time message of a failed search, per bound (under a transform; eagerly
     [`failure_message`][] gives the numbers too)."""
-    return tuple(
-        f"stages[{s.k}].bounds[{s.j}]: the bound cannot be met: the multiplier search "
-        "found no multipliers that meet it (the dual grew without bound, or stalled). "
-        "Solve eagerly (outside jax.jit) for the smallest second moment it reached, or "
-        "pass `throw=False` to get `plan.result` instead of this error."
+    per_bound = tuple(
+        f"stages[{s.k}].bounds[{s.j}]: the bound cannot be met: its multiplier grew "
+        "without bound with the bound still violated (the dual is unbounded). Solve "
+        "eagerly (outside jax.jit) for its floor, the smallest second moment any policy "
+        "reaches, or pass `throw=False` to get `plan.result` instead of this error."
         for s in where
     )
+    search = (
+        "The bounds' multiplier search did not converge (it stalled or ran out of "
+        f"iterations): {RESULTS[RESULTS.bounds_not_converged]} Solve eagerly (outside "
+        "jax.jit) for the numbers, or pass `throw=False` to get `plan.result` instead "
+        "of this error."
+    )
+    return (*per_bound, search)
 
 
 def failure_message(out: Search, problem: Problem, where: tuple, floors: dict) -> str:
@@ -576,15 +626,16 @@ def failure_message(out: Search, problem: Problem, where: tuple, floors: dict) -
     else why the search stopped.
     """
     s_all, b_all = np.asarray(out.second_moments), np.asarray(out.bounds)
+    bad = violated(s_all, b_all, where)
     lines, below = [], []  # every violated bound; those below their floors
     for i, sl in enumerate(where):
         k = sl.start
-        if not sl.matrix and s_all[k] <= b_all[k] * (1 + 1e-8):
+        if not bad[i]:
             continue
         bound = problem.stages[sl.k].bounds[sl.j]
         place = f"stages[{sl.k}].bounds[{sl.j}]"
-        if sl.matrix:
-            lines.append(f"{place} ({describe(bound, 0.0)})")
+        if sl.matrix:  # no floor is computed for a matrix bound
+            lines.append(f"{place} ({describe(bound, 0.0)}): still violated")
             continue
         b = b_all[k]
         head = f"{place} ({describe(bound, second_moment(bound)[2])}): "
@@ -641,11 +692,11 @@ def floors_of_violated(out: Search, problem: Problem, options, formulation: str,
 
     `{index in where: Floor or None}`.
     """
-    s_all, b_all = np.asarray(out.second_moments), np.asarray(out.bounds)
+    bad = violated(np.asarray(out.second_moments), np.asarray(out.bounds), where)
     return {
         i: floor(out, problem, options, formulation, where, i)
         for i, sl in enumerate(where)
-        if not sl.matrix and s_all[sl.start] > b_all[sl.start] * (1 + 1e-8)
+        if not sl.matrix and bad[i]
     }
 
 

@@ -51,7 +51,8 @@ class Moments(eqx.Module):
       without a constraint).
     - `running_cost`, `penalty_cost`, `energy`: per stage, the expected running cost
       $E\\int \\sigma\\,dt$, the expected penalty, and $E\\int |u|^2 dt$; shapes `(N,)`.
-    - `expected_cost`: the policy's total expected cost; equals `plan.value`.
+    - `expected_cost`: the policy's total expected cost; equals `plan.value` (for a plan
+      with bounds, `plan.value + plan.bounds.gap`: the value is the dual value).
     - `ts`, `ts_mean`, `ts_cov`: the requested grid and the moments on it (None if no
       grid was asked for).
     - `result`: a [`stochplan_jax.RESULTS`][] code.

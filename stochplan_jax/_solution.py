@@ -408,7 +408,9 @@ class Plan(eqx.Module):
     - `ts`: the times given as `solve(problem, ts=...)`, at which every stage saved its
       values and gains (see [`stochplan_jax.Plan.on_grid`][]), or None.
     - `bounds`: for a problem with second-moment bounds or chance constraints, the
-      [`stochplan_jax.BoundsReport`][] of their multipliers; None without bounds. The
+      [`stochplan_jax.BoundsReport`][] of their multipliers; None without bounds, and
+      for a problem refused with `throw=False` (`RESULTS.invalid_problem`) before any
+      search. The
       stage solutions are then those of the problem with the multiplier penalties
       added, so the policy (and `cost_to_go`, which includes those penalties) is the
       penalised one, and `value` is the dual value

@@ -244,6 +244,49 @@ def test_a_cantelli_bound_needs_its_mean_fixed(robot):
         sp.Problem(robot.x0, 0.0, (sp.Stage(3.0, A, B, G=G, constraint=pinned, bounds=off),))
     ok = sp.ChanceConstraint([[2.0, 0, 0, 0]], [-2.0], 0.5, 0.9, bound="cantelli")
     sp.Problem(robot.x0, 0.0, (sp.Stage(3.0, A, B, G=G, constraint=pinned, bounds=ok),))
+    # the constraint removed after the stage was built: the guarantee would be lost
+    unpinned = eqx.tree_at(
+        lambda s: s.constraint,
+        sp.Stage(3.0, A, B, G=G, constraint=pinned, bounds=ok),
+        None,
+        is_leaf=lambda x: x is None,
+    )
+    with pytest.raises(ValueError, match=r"`stages\[0\].bounds\[0\]` is a ChanceConstraint.*has no constraint"):
+        sp.Problem(robot.x0, 0.0, (unpinned,))
+    # float32: C equal to the constraint's row is pinned, whatever pinv's rounding
+    f32 = lambda v: np.asarray(v, np.float32)  # noqa: E731
+    row = [[1.0, 0.0, 1.0, 0.0]]
+    stage32 = sp.Stage(
+        3.0, f32(A), f32(B), G=f32(G), constraint=sp.Constraint(f32(row), f32([-1.0])),
+        bounds=sp.ChanceConstraint(f32(row), f32([-1.0]), 0.5, 0.9, bound="cantelli"),
+    )
+    sp.Problem(f32(robot.x0), 0.0, (stage32,))
+
+
+def test_a_waypoint_functional_reads_the_state_at_its_time_in_float32():
+    """In float32 t0 + k h may land an ulp short of the stage's end: the functional
+    still reads the state there (within half a step), once."""
+    f = sp.AtTime(lambda x: x[0], 0.3)
+    h = np.float32(0.3) / np.float32(24)
+    t_end = np.float32(23) * h + h  # 0.29999998 < 0.3
+    assert t_end < np.float32(0.3)
+    state = f.init(jnp.float32(0.0), jnp.zeros(1, jnp.float32))
+    for t, x in ((t_end - h, 1.0), (t_end, 2.0), (t_end + h, 3.0)):
+        state = f.step(jnp.float32(t), jnp.full(1, x, jnp.float32), None, jnp.float32(h), state)
+    assert float(f.value(state)) == 2.0
+
+
+def test_a_matrix_bound_is_violated_by_its_eigenvalues_not_its_entries():
+    from stochplan_jax import _dual
+
+    where = (_dual.Slot(0, 0, 2, True, 0, 3),)
+    vec = lambda M: np.asarray(_dual.to_vector(jnp.asarray(M)))  # noqa: E731
+    Sigma = [[1.0, 0.5], [0.5, 1.0]]
+    below = [[0.5, 0.6], [0.6, 0.9]]  # Sigma - S = [[0.5, -0.1], [-0.1, 0.1]] is PSD
+    above = [[0.9, 0.0], [0.0, 0.9]]  # every entry below Sigma's; Sigma - S indefinite
+    assert not _dual.violated(vec(below), vec(Sigma), where)[0]
+    assert _dual.violated(vec(above), vec(Sigma), where)[0]
+    assert not bool(_dual.violated(jnp.asarray(vec(below)), jnp.asarray(vec(Sigma)), where, jnp)[0])
 
 
 _LATER = {

@@ -138,9 +138,10 @@ class Terminal(AbstractPathFunctional):
 
 
 class AtTime(AbstractPathFunctional):
-    """$f(X(t^*))$ at a given time $t^*$: the value at the first grid time at or after
-    it (the engines step onto every stage's end, so at a waypoint this is the state
-    there), e.g. an indicator at a waypoint, whose mean is a probability.
+    """$f(X(t^*))$ at a given time $t^*$: the value at the first grid time within half a
+    step of it or after it (the engines step onto every stage's end, so at a waypoint
+    this is the state there), e.g. an indicator at a waypoint, whose mean is a
+    probability.
 
     **Arguments:**
 
@@ -155,18 +156,16 @@ class AtTime(AbstractPathFunctional):
         self.fn = fn
         self.t = float(t)
 
-    def _reached(self, t):
-        # a grid time that lands on t* up to rounding counts as t*
-        return t >= self.t - 1e-9 * max(1.0, abs(self.t))
-
     def init(self, t, x):
         value = jnp.asarray(self.fn(x), x.dtype)
-        reached = self._reached(t)
+        reached = t >= self.t
         return reached, jnp.where(reached, value, jnp.zeros_like(value))
 
     def step(self, t, x, u, h, state):
+        # the grid time within half a step of t* is t* (the engines step onto a stage's
+        # end, which the rounding of t0 + k h may leave an ulp short of, in float32)
         done, value = state
-        now = ~done & self._reached(t)
+        now = ~done & (t >= self.t - 0.5 * h)
         return done | now, jnp.where(now, jnp.asarray(self.fn(x), value.dtype), value)
 
     def value(self, state):
