@@ -85,11 +85,6 @@ def slots(problem: Problem) -> tuple[Slot, ...]:
     return tuple(out)
 
 
-def has_bounds(problem: Problem) -> bool:
-    """Whether any stage of `problem` has second-moment bounds or chance constraints."""
-    return any(stage.bounds for stage in problem.stages)
-
-
 def _triangle(p: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The rows, columns and scales ($1$ on the diagonal, $\\sqrt 2$ off it) of the
     upper triangle of a `(p, p)` matrix, in the order of $y$."""
@@ -331,7 +326,6 @@ class Search(eqx.Module):
     y: Float[Array, " q"]
     second_moments: Float[Array, " q"]
     bounds: Float[Array, " q"]
-    largest: Float[Array, " q"]  # the largest multiplier reached (for the messages)
     iterations: Array
     status: Array  # 1 converged, 2 unbounded, 3 stalled, 4 iterations spent, 5 failed
     first_result: RESULTS  # the sweep's code at y = 0 (a failure there is the problem's)
@@ -415,7 +409,6 @@ def search(
         g_phase=jnp.asarray(0 if phased else 1),  # the phase that evaluated `g`
         w0=jnp.ones(q, dtype),
         wref=jnp.ones(q, dtype),
-        largest=jnp.zeros(q, dtype),
         status=jnp.asarray(0),
         first_result=RESULTS.successful,
         residual=jnp.asarray(jnp.inf, dtype),
@@ -459,7 +452,6 @@ def search(
             new[key] = jnp.where(accept, v, c[key])
         new["alpha"] = jnp.where(accept, 1.0, 0.25 * c["alpha"])
         new["g_phase"] = jnp.where(accept, c["phase"], c["g_phase"])
-        new["largest"] = jnp.where(accept, jnp.maximum(c["largest"], trial), c["largest"])
         residual = _residual(new["y"], new["s"], new["H"], b, where)
         new["residual"] = residual
         tight_phase = c["phase"] == 1  # the evaluation ran at the solve's tolerances
@@ -490,7 +482,6 @@ def search(
         y=y,
         second_moments=s,
         bounds=b,
-        largest=c["largest"],
         iterations=c["it"],
         status=c["status"],
         first_result=c["first_result"],
