@@ -36,6 +36,7 @@ nav:
       - Mean-variance portfolio: notebooks/portfolio.md
       - A Monte Carlo study: notebooks/monte_carlo.md
       - Tuning: notebooks/tuning.md
+      - A nonlinear SDE: notebooks/nonlinear.md
 
 markdown_extensions:
   - admonition

@@ -28,13 +28,17 @@ Prints markdown tables to stdout, all in float64:
    the closed-form value.
 4. Bounds (`--only-bounds`, or in the full run): the robot with a Markov ball at t_1 and a
    Cantelli tail at t_2, both active (`docs/bounds.md`), against the robot without them,
-   timed in the same run, alternately: per solve (steady median), the ratio, the
-   multiplier search's Newton iterations and its share of the time; both formulations,
-   `dense=True` and `dense=False`.
+   timed in the same run, alternately: per solve (steady median), the ratio (the bounded
+   solve's cost in plain solves), the multiplier search's iterations (those with the
+   Hessian, Newton steps, and those without it, chord steps) and its share of the time;
+   both formulations, `dense=True` and `dense=False`.
 5. With `--before PATH` (a checkout of an earlier commit, e.g.
    `git worktree add --detach ../before HEAD~1`): the robot and investment solves of
    that library and of this one, timed in the same run, alternately, each in its own
-   process, so that a change of the right-hand side is measured against its baseline.
+   process, so that a change of the right-hand side is measured against its baseline;
+   with `--only-bounds`, the plain and the bounded robot (`dense=False`, both
+   formulations; the median and the fastest solve of each process) instead, and the
+   bounded solve's cost in plain solves of each library.
 """
 
 import jax
@@ -360,32 +364,75 @@ def portfolio_table(repeats: int, min_total: float) -> None:
     print("\n".join(rows) + "\n", flush=True)
 
 
-_TIMER = """
+# the timers' processes: the per-solve times of `run()` after a first call
+_TIMES = """
 import json, statistics, sys, time
 import jax
 jax.config.update("jax_enable_x64", True)
 import stochplan_jax as sj
 from stochplan_jax import examples
+
+
+def timed(run):
+    run()
+    times = []
+    start = time.perf_counter()
+    while len(times) < REPEATS or time.perf_counter() - start < MIN_TOTAL:
+        t = time.perf_counter(); run(); times.append(time.perf_counter() - t)
+    return times
+"""
+
+_TIMER = (
+    _TIMES
+    + """
 out = {}
 for name in ("robot", "investment"):
     problem = getattr(examples, name)()
     for dense in (False, True):
-        run = lambda: jax.block_until_ready(sj.solve(problem, dense=dense))
-        run()
-        times = []
-        start = time.perf_counter()
-        while len(times) < REPEATS or time.perf_counter() - start < MIN_TOTAL:
-            t = time.perf_counter(); run(); times.append(time.perf_counter() - t)
+        times = timed(lambda: jax.block_until_ready(sj.solve(problem, dense=dense)))
         out[f"{name} dense={dense}"] = statistics.median(times)
 print(json.dumps(out))
 """
+)
+
+# the plain and the bounded robot (`bounded_robot`, built here from the public API, so
+# that a checkout without this file's function runs it), in one process per library: the
+# median and the fastest solve (on a shared machine the fastest is the steadier)
+_BOUNDS_TIMER = (
+    _TIMES
+    + """
+import equinox as eqx
+import numpy as np
+robot = examples.robot()
+position = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
+ball = sj.ChanceConstraint(position, [-1.0, 1.0], 1.0, 0.8)
+tail = sj.ChanceConstraint([[1.0, 0, 0, 0]], [-1.0], 0.5, 0.9, bound="cantelli")
+bounded = sj.Problem(robot.x0, robot.t0, (
+    eqx.tree_at(lambda s: s.bounds, robot.stages[0], (ball,)),
+    eqx.tree_at(lambda s: s.bounds, robot.stages[1], (tail,)),
+))
+out = {}
+for formulation in ("precommitted", "stagewise"):
+    for name, problem in (("robot", robot), ("bounded robot", bounded)):
+        times = timed(
+            lambda: jax.block_until_ready(sj.solve(problem, formulation=formulation, dense=False))
+        )
+        out[f"{name} {formulation} dense=False"] = statistics.median(times)
+        out[f"{name} {formulation} dense=False, fastest"] = min(times)
+print(json.dumps(out))
+"""
+)
 
 
-def before_after_table(before: Path, repeats: int, min_total: float, rounds: int = 3) -> None:
-    """Per-solve times of the library at `before` and of this one, alternately."""
+def before_after_table(
+    before: Path, repeats: int, min_total: float, rounds: int = 3, bounds: bool = False
+) -> None:
+    """Per-solve times of the library at `before` and of this one, alternately: the
+    robot and investment, or (`bounds`) the plain and the bounded robot."""
     from _fresh import run_json
 
-    code = _TIMER.replace("REPEATS", str(repeats)).replace("MIN_TOTAL", str(min_total))
+    code = (_BOUNDS_TIMER if bounds else _TIMER).replace("REPEATS", str(repeats))
+    code = code.replace("MIN_TOTAL", str(min_total))
     libraries = {"before": before.resolve(), "this commit": REPO}
     times: dict[str, list[dict]] = {k: [] for k in libraries}
     for _ in range(rounds):
@@ -400,10 +447,18 @@ def before_after_table(before: Path, repeats: int, min_total: float, rounds: int
     )
     print("| problem | before | this commit | this / before |")
     print("|---|---|---|---|")
-    for key in times["before"][0]:
-        a = statistics.median(t[key] for t in times["before"])
-        b = statistics.median(t[key] for t in times["this commit"])
+    medians = {
+        label: {key: statistics.median(t[key] for t in runs) for key in runs[0]}
+        for label, runs in times.items()
+    }
+    for key, a in medians["before"].items():
+        b = medians["this commit"][key]
         print(f"| {key} | {fmt_s(a)} | {fmt_s(b)} | {b / a:.2f} |")
+    if bounds:  # the bounded solve in plain solves, of each library
+        for formulation in ("precommitted", "stagewise"):
+            for key in (f"{formulation} dense=False", f"{formulation} dense=False, fastest"):
+                a, b = (m[f"bounded robot {key}"] / m[f"robot {key}"] for m in medians.values())
+                print(f"| bounded / plain, {key} | {a:.1f}x | {b:.1f}x | {b / a:.2f} |")
     print(flush=True)
 
 
@@ -456,6 +511,9 @@ def bounds_table(repeats: int, min_total: float, rounds: int = 3) -> None:
                     )
                 )
 
+            out = search()
+            newton, chord = int(out.newton), int(out.iterations) - int(out.newton)
+
             times = {"plain": [], "bounded": [], "search": []}
             for _ in range(rounds):  # alternately, so that a drift of the machine hits both
                 times["plain"].append(median_time(lambda: solve(plain), repeats, min_total))
@@ -464,22 +522,24 @@ def bounds_table(repeats: int, min_total: float, rounds: int = 3) -> None:
             t_p, t_b, t_s = (statistics.median(times[k]) for k in ("plain", "bounded", "search"))
             rows.append(
                 f"| {formulation} | {dense} | {fmt_s(t_p)} | {fmt_s(t_b)} | {t_b / t_p:.1f}x "
-                f"| {int(plan.bounds.iterations)} | {fmt_s(t_s)} ({t_s / t_b:.0%}) "
-                f"| {fmt_s(first)} |"
+                f"| {int(plan.bounds.iterations)} ({newton} + {chord}) "
+                f"| {fmt_s(t_s)} ({t_s / t_b:.0%}) | {fmt_s(first)} |"
             )
             print(rows[-1], flush=True, file=sys.stderr)
     print("## Bounds: the robot with two active chance constraints\n")
     print(
         "Per solve: steady median, JAX defaults; the plain robot and the bounded one timed "
         f"alternately in this process ({rounds} rounds, the median of the rounds' medians). "
-        "Ratio = bounded / plain. Iterations: the multiplier search's Newton iterations "
-        "(each one sweep with its first and second derivatives in the multipliers). "
+        "Ratio = bounded / plain. Iterations: the multiplier search's, Newton + chord "
+        "(each one sweep with its first derivatives in the multipliers, a Newton step's "
+        "with its second derivatives too, at loosened tolerances; a chord step's at the "
+        "solve's, the last Newton step's Hessian held). "
         "Search: the multiplier search alone, and its share of the bounded solve. "
         "First call: trace + compile + one run of the bounded solve.\n"
     )
     print(
-        "| formulation | dense | plain robot | bounded robot | ratio | iterations "
-        "| search (share) | first call |"
+        "| formulation | dense | plain robot | bounded robot | ratio "
+        "| iterations (Newton + chord) | search (share) | first call |"
     )
     print("|---|---|---|---|---|---|---|---|")
     print("\n".join(rows) + "\n", flush=True)
@@ -502,7 +562,7 @@ def main() -> None:
     parser.add_argument(
         "--only-bounds",
         action="store_true",
-        help="only the bounds table (and --before's comparison)",
+        help="only the bounds table (and --before's comparison of the plain and the bounded robot)",
     )
     parser.add_argument(
         "--only-noise",
@@ -514,7 +574,7 @@ def main() -> None:
     ns, Ns = ((2, 8), (1, 10)) if args.quick else ((2, 4, 8, 16, 32, 50), (1, 10, 100))
     header()
     if args.before is not None:
-        before_after_table(args.before, repeats, min_total)
+        before_after_table(args.before, repeats, min_total, bounds=args.only_bounds)
     if args.only_bounds:
         bounds_table(repeats, min_total)
         return

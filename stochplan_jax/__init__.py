@@ -35,13 +35,17 @@ if _TYPE_CHECKING:
     from ._monte_carlo._functionals import Integral as Integral
     from ._monte_carlo._functionals import RunningMaximum as RunningMaximum
     from ._monte_carlo._functionals import Terminal as Terminal
+    from ._monte_carlo._mean import MeanCorrection as MeanCorrection
+    from ._monte_carlo._mean import correct_mean as correct_mean
     from ._monte_carlo._results import MonteCarlo as MonteCarlo
     from ._monte_carlo._results import SavedPaths as SavedPaths
     from ._monte_carlo._run import monte_carlo as monte_carlo
     from ._monte_carlo._tables import AbstractBranching as AbstractBranching
+    from ._monte_carlo._tables import ModelTable as ModelTable
     from ._monte_carlo._tables import StagePolicy as StagePolicy
     from ._monte_carlo._tables import StageTable as StageTable
     from ._monte_carlo._tables import WaypointPenalty as WaypointPenalty
+    from ._nonlinear._gradients import converged_value as converged_value
     from ._nonlinear._iteration import History as History
     from ._nonlinear._iteration import NonlinearPlan as NonlinearPlan
     from ._nonlinear._iteration import solve_nonlinear as solve_nonlinear
@@ -115,9 +119,16 @@ _MODULES: dict[str, tuple[str, ...]] = {
         "RunningMaximum",
         "Terminal",
     ),
+    "_monte_carlo._mean": ("MeanCorrection", "correct_mean"),
     "_monte_carlo._results": ("MonteCarlo", "SavedPaths"),
     "_monte_carlo._run": ("monte_carlo",),
-    "_monte_carlo._tables": ("AbstractBranching", "StagePolicy", "StageTable", "WaypointPenalty"),
+    "_monte_carlo._tables": (
+        "AbstractBranching",
+        "ModelTable",
+        "StagePolicy",
+        "StageTable",
+        "WaypointPenalty",
+    ),
     "_objectives": (
         "ball_exit_bound",
         "cantelli_tail",
@@ -149,6 +160,7 @@ _MODULES: dict[str, tuple[str, ...]] = {
         "RouteTails",
         "search_route",
     ),
+    "_nonlinear._gradients": ("converged_value",),
     "_nonlinear._iteration": ("History", "NonlinearPlan", "solve_nonlinear"),
     "_nonlinear._model": ("NonlinearProblem", "NonlinearStage"),
     "_nonlinear._nominal": ("Nominal",),

@@ -21,10 +21,16 @@ Euclidean one. A step:
 - for a matrix bound, the semismooth Newton step on $W = \Pi(W + c\,\nabla_W g)$;
 - the step is projected, and quartered until the dual does not fall.
 
-The first steps run at loosened tolerances (a `PIDController`'s $r_{tol}, a_{tol}$ times
-$10^5$, at most $10^{-7}$), the last at the solve's own; the last Newton step, taken
-where the optimality conditions hold to $10^{-7}$, is not evaluated again (its second
-moments are predicted to second order, and the plan's sweep at the multipliers follows).
+The Newton steps run at loosened tolerances (a `PIDController`'s $r_{tol}, a_{tol}$
+times $10^5$, at most $10^{-7}$; $10^{-4}$ while a second moment is a factor $e$ or more
+from its bound), each sweep differentiated twice (the Hessian costs about three times
+the gradient). Where the optimality conditions hold to $10^{-5}$ the Hessian is held,
+and the steps at the solve's own tolerances take the gradient alone (chord steps: the
+held Hessian is as accurate as the loosened tolerances, and the step it errs in is
+about the loosened tolerances' error). The last step, taken where the conditions hold
+to $10^{-6}$ (and to $10^{-12}$ over the held Hessian's residual), is not evaluated
+again: its second moments are predicted to second order, and the plan's sweep at the
+multipliers follows.
 """
 
 from typing import NamedTuple
@@ -43,14 +49,19 @@ from ._problem import Penalty, Problem, weight_matrix
 from ._solution import RESULTS, BoundsReport
 from ._sweep import sweep_value
 
-# the most evaluations (each a sweep with its first and second derivatives)
+# the most evaluations (each a sweep with its first, and in a Newton step second,
+# derivatives)
 MAX_ITERATIONS = 40
-# the phase with loosened tolerances ends where the optimality conditions hold to this
-# (one Newton step from there brings them to about its square, or to the loosened
-# tolerances' error, whichever is larger)
+# the loosest tolerances of a Newton step far from the multipliers (see `_graded`)
+_FAR = 1e-4
+# the Newton steps at loosened tolerances end, their last Hessian held for the steps at
+# the solve's tolerances, where the optimality conditions hold to this ...
+_HELD = 1e-5
+# ... or hold to this and no longer fall tenfold a step (the loosened tolerances' error)
 _LOOSE_DONE = 1e-3
-# ... and the search where they hold to this at the solve's tolerances (one more Newton
-# step, not evaluated, then brings them to about its square)
+# ... and the search where they hold to this at the solve's tolerances, and their
+# product with the residual where the held Hessian was evaluated to this squared: one
+# more step, not evaluated, then brings them to about that product (or the square)
 _TIGHT_DONE = 1e-6
 # a multiplier this many times the weight that makes its bound's penalty as large as the
 # unbounded value, with the bound still violated: the dual is unbounded
@@ -194,19 +205,37 @@ def _loosened(controller, factor: float = 1e5, most: float = 1e-7):
     return loose, tight
 
 
-def _with_tolerances(controller, rtol, atol):
-    return eqx.tree_at(lambda c: (c.rtol, c.atol), controller, (rtol, atol))
+def _graded(loose, residual):
+    """The controller of a Newton step from a point whose optimality conditions hold to
+    `residual`: `loose` ([`_loosened`][]'s), its tolerances raised to $10^{-4}$ where
+    the residual is at least 1 (a second moment a factor $e$ or more from its bound: the
+    Newton step from the point evaluated then errs by far more than such a sweep).
+
+    **Returns:**
+
+    `(controller, far)`: the controller, and the tolerance it was raised to (0 where it
+    was not).
+    """
+    far = jnp.where(residual >= 1.0, _FAR, 0.0)
+    far = jnp.where(far > jnp.minimum(loose.rtol, loose.atol), far, 0.0)
+    tolerances = (jnp.maximum(loose.rtol, far), jnp.maximum(loose.atol, far))
+    return eqx.tree_at(lambda c: (c.rtol, c.atol), loose, tolerances), far
 
 
-def _derivatives(y, problem, options, formulation, where, b):
-    """$g(y)$, $\\nabla g(y)$, $\\nabla^2 g(y)$ and the sweep's result code at $y$ (forward
-    differentiation of the sweep, twice: a handful of variables)."""
+def _derivatives(y, problem, options, formulation, where, b, hessian: bool = True):
+    """$g(y)$, $\\nabla g(y)$, $\\nabla^2 g(y)$ and the sweep's result code at $y$, by
+    forward differentiation of the sweep in the handful of variables: twice, or once
+    without `hessian` (then the Hessian returned is None)."""
 
     def dual(y):
         inner = penalised(problem, multipliers(y, where), where)
         value, result = sweep_value(inner, options, formulation)
         g = value - y @ b
         return g, (g, value, result)
+
+    if not hessian:
+        grad, (g, value, result) = jax.jacfwd(dual, has_aux=True)(y)
+        return g, grad, None, value, result
 
     def gradient(y):
         grad, aux = jax.jacfwd(dual, has_aux=True)(y)
@@ -327,6 +356,7 @@ class Search(eqx.Module):
     second_moments: Float[Array, " q"]
     bounds: Float[Array, " q"]
     iterations: Array
+    newton: Array  # of the iterations, those that evaluated the Hessian (else chord steps)
     status: Array  # 1 converged, 2 unbounded, 3 stalled, 4 iterations spent, 5 failed
     first_result: RESULTS  # the sweep's code at y = 0 (a failure there is the problem's)
     residual: Array
@@ -340,6 +370,10 @@ class Search(eqx.Module):
     # the penalised problem at the multipliers, built in the program (an eager solve,
     # which needs no derivatives through it), or None
     inner: Problem | None
+    # for an eager report, made in the program: each bound's b_k, and the result code
+    # (see `result_of`)
+    values: tuple
+    result: RESULTS
 
 
 @filter_jit
@@ -351,8 +385,9 @@ def search(
     checks: tuple,
     build_inner: bool = False,
 ) -> "Search":
-    """The multiplier search, compiled: one `lax.while_loop` whose body is one sweep with
-    its derivatives.
+    """The multiplier search, compiled: `lax.while_loop`s whose bodies are one sweep
+    with its derivatives (Newton steps at loosened tolerances, then chord steps at the
+    solve's; one loop of Newton steps where the tolerances cannot be loosened).
 
     **Arguments:**
 
@@ -379,15 +414,15 @@ def search(
     loose, tight = _loosened(options.stepsize_controller)
     phased = loose is not None
 
-    def evaluate(y, phase):
-        opts = options
-        if phased:
-            rtol = jnp.where(phase == 0, loose.rtol, tight.rtol)
-            atol = jnp.where(phase == 0, loose.atol, tight.atol)
-            opts = eqx.tree_at(
-                lambda o: o.stepsize_controller, options, _with_tolerances(tight, rtol, atol)
-            )
-        return _derivatives(y, problem, opts, formulation, where, b)
+    def evaluate(y, controller, hessian):
+        opts = eqx.tree_at(lambda o: o.stepsize_controller, options, controller)
+        return _derivatives(y, problem, opts, formulation, where, b, hessian)
+
+    def graded(c):
+        return _graded(loose, c["residual"])
+
+    def fixed(controller):
+        return lambda c: (controller, jnp.zeros((), dtype))
 
     scalar = np.zeros(q, bool)
     for sl in where:
@@ -399,6 +434,7 @@ def search(
     zero = jnp.zeros((), dtype)
     init = dict(
         it=jnp.asarray(0),
+        newton=jnp.asarray(0),
         y=jnp.zeros(q, dtype),
         g=zero,
         s=jnp.zeros(q, dtype),
@@ -407,72 +443,110 @@ def search(
         alpha=jnp.ones((), dtype),
         phase=jnp.asarray(0 if phased else 1),
         g_phase=jnp.asarray(0 if phased else 1),  # the phase that evaluated `g`
+        g_far=zero,  # the tolerance `_graded` raised for `g`'s evaluation, or 0
         w0=jnp.ones(q, dtype),
         wref=jnp.ones(q, dtype),
         status=jnp.asarray(0),
         first_result=RESULTS.successful,
         residual=jnp.asarray(jnp.inf, dtype),
+        r_hessian=jnp.asarray(jnp.inf, dtype),  # the residual where `H` was evaluated
         final=jnp.zeros(q, dtype),
         s_final=jnp.zeros(q, dtype),
     )
 
-    def body(c):
-        first = c["it"] == 0
-        target = _newton_target(c["y"], c["s"], c["H"], b, c["w0"], where)
-        trial = jnp.where(first, c["y"], _project(c["y"] + c["alpha"] * (target - c["y"]), where))
-        g, grad, H, value, result = evaluate(trial, c["phase"])
-        s = grad + b
-        ok = (result == RESULTS.successful) & jnp.isfinite(g) & jnp.all(jnp.isfinite(H))
-        ok &= jnp.all(jnp.isfinite(s))
-        # the dual's values are as accurate as the tolerances of the phase; the first
-        # evaluation at the solve's tolerances is not compared with one at the loosened
-        # ones (their difference may be the loosened tolerances' error)
-        noise = 1e-6 if phased else 1e-10
-        rise = g >= c["g"] - noise * (jnp.abs(value) + jnp.abs(trial @ b))
-        accept = first | (ok & (rise | (c["g_phase"] != c["phase"])))
-        new = dict(c)
-        new["it"] = c["it"] + 1
-        new["first_result"] = RESULTS.where(first, result, c["first_result"])
-        # the scales, from the unbounded problem: the weight at which a bound's penalty
-        # is as large as the unbounded value, or (where that value is near zero, a
-        # problem whose costs are all in the penalties) the weight at which the second
-        # moment's slope would take it to zero, whichever is larger; and the offset of
-        # the log-weight steps
-        # (a second moment the weight hardly moves would make the slope's scale
-        # enormous: it is held within 1e6 of the value's, or of 1/b where that is zero)
-        slope_scale = s / jnp.maximum(jnp.abs(jnp.diag(H)), _TINY)
-        value_scale = (jnp.abs(value) + _TINY) / jnp.maximum(b, _TINY)
-        most = 1e6 * jnp.maximum(value_scale, 1.0 / jnp.maximum(b, _TINY))
-        wref = jnp.maximum(value_scale, jnp.minimum(slope_scale, most))
-        offset = jnp.clip(slope_scale, 1e-6 * wref, 1e6 * wref)
-        new["wref"] = jnp.where(first, wref, c["wref"])
-        new["w0"] = jnp.where(first, jnp.where(scalar, offset, 1.0), c["w0"])
-        new["value0"] = jnp.where(first, value, c["value0"])
-        for key, v in (("y", trial), ("g", g), ("s", s), ("H", H)):
-            new[key] = jnp.where(accept, v, c[key])
-        new["alpha"] = jnp.where(accept, 1.0, 0.25 * c["alpha"])
-        new["g_phase"] = jnp.where(accept, c["phase"], c["g_phase"])
-        residual = _residual(new["y"], new["s"], new["H"], b, where)
-        new["residual"] = residual
-        tight_phase = c["phase"] == 1  # the evaluation ran at the solve's tolerances
-        done = accept & tight_phase & (residual < _TIGHT_DONE)
-        new["phase"] = jnp.where(accept & (residual < _LOOSE_DONE), 1, c["phase"])
-        # the last Newton step, predicted to second order
-        last = _project(_newton_target(new["y"], new["s"], new["H"], b, new["w0"], where), where)
-        last = jnp.where(residual < 1e-13, new["y"], last)
-        new["final"] = jnp.where(done, last, new["y"])
-        new["s_final"] = jnp.where(done, new["s"] + new["H"] @ (last - new["y"]), new["s"])
-        violated = new["s"] > b * (1 + 1e-8)
-        unbounded = jnp.any(scalar & violated & (new["y"] > _CAP * new["wref"]))
-        status = jnp.where(done, 1, 0)
-        status = jnp.where(unbounded & ~done, 2, status)
-        status = jnp.where(~accept & (new["alpha"] < 1e-3), 3, status)
-        status = jnp.where((status == 0) & (new["it"] >= MAX_ITERATIONS), 4, status)
-        status = jnp.where(first & (~ok | invalid), 5, status)
-        new["status"] = status
-        return new
+    def iteration(controller_of, hessian: bool, tight_phase: bool):
+        """The body of one of the search's loops: a step whose sweep runs with the
+        controller `controller_of(c)` returns (with the tolerance it raised, for the
+        comparison of dual values), differentiated twice (a Newton step) or once (a
+        chord step, the last Newton step's Hessian held); `tight_phase`: the loop at the
+        solve's tolerances, in which the search ends."""
 
-    c = jax.lax.while_loop(lambda c: c["status"] == 0, body, init)
+        def body(c):
+            first = c["it"] == 0
+            target = _newton_target(c["y"], c["s"], c["H"], b, c["w0"], where)
+            step = c["y"] + c["alpha"] * (target - c["y"])
+            trial = jnp.where(first, c["y"], _project(step, where))
+            controller, far = controller_of(c)
+            g, grad, H, value, result = evaluate(trial, controller, hessian)
+            H = c["H"] if H is None else H
+            s = grad + b
+            ok = (result == RESULTS.successful) & jnp.isfinite(g) & jnp.all(jnp.isfinite(H))
+            ok &= jnp.all(jnp.isfinite(s))
+            # the dual's values are as accurate as the tolerances of the phase; the first
+            # evaluation at the solve's tolerances is not compared with one at the
+            # loosened ones (their difference may be the loosened tolerances' error)
+            noise = jnp.maximum(1e-6, 10 * jnp.maximum(far, c["g_far"])) if phased else 1e-10
+            rise = g >= c["g"] - noise * (jnp.abs(value) + jnp.abs(trial @ b))
+            phase = 1 if tight_phase else 0
+            accept = first | (ok & (rise | (c["g_phase"] != phase)))
+            new = dict(c)
+            new["it"] = c["it"] + 1
+            new["first_result"] = RESULTS.where(first, result, c["first_result"])
+            # the scales, from the unbounded problem: the weight at which a bound's
+            # penalty is as large as the unbounded value, or (where that value is near
+            # zero, a problem whose costs are all in the penalties) the weight at which
+            # the second moment's slope would take it to zero, whichever is larger; and
+            # the offset of the log-weight steps (a second moment the weight hardly
+            # moves would make the slope's scale enormous: it is held within 1e6 of the
+            # value's, or of 1/b where that is zero)
+            slope_scale = s / jnp.maximum(jnp.abs(jnp.diag(H)), _TINY)
+            value_scale = (jnp.abs(value) + _TINY) / jnp.maximum(b, _TINY)
+            most = 1e6 * jnp.maximum(value_scale, 1.0 / jnp.maximum(b, _TINY))
+            wref = jnp.maximum(value_scale, jnp.minimum(slope_scale, most))
+            offset = jnp.clip(slope_scale, 1e-6 * wref, 1e6 * wref)
+            new["wref"] = jnp.where(first, wref, c["wref"])
+            new["w0"] = jnp.where(first, jnp.where(scalar, offset, 1.0), c["w0"])
+            new["value0"] = jnp.where(first, value, c["value0"])
+            for key, v in (("y", trial), ("g", g), ("s", s), ("H", H)):
+                new[key] = jnp.where(accept, v, c[key])
+            new["alpha"] = jnp.where(accept, 1.0, 0.25 * c["alpha"])
+            new["g_phase"] = jnp.where(accept, phase, c["g_phase"])
+            new["g_far"] = jnp.where(accept, far, c["g_far"])
+            residual = _residual(new["y"], new["s"], new["H"], b, where)
+            new["residual"] = residual
+            if hessian:
+                new["newton"] = c["newton"] + 1
+                new["r_hessian"] = residual
+            if tight_phase:
+                # the last Newton step, predicted to second order: its error is about the
+                # residual times the Hessian's (a held Hessian's, about the residual where
+                # it was evaluated, or the loosened tolerances' error)
+                held = residual * jnp.maximum(new["r_hessian"], _TIGHT_DONE)
+                done = accept & (residual < _TIGHT_DONE) & (held < _TIGHT_DONE**2)
+            else:
+                # the Hessian is held from here where it is accurate enough for the steps
+                # at the solve's tolerances: where the residual is small, or no longer
+                # falls (the loosened tolerances' error)
+                settled = (residual < _LOOSE_DONE) & (residual > 0.1 * c["residual"])
+                new["phase"] = jnp.where(accept & ((residual < _HELD) | settled), 1, 0)
+                done = jnp.asarray(False)
+            last = _project(
+                _newton_target(new["y"], new["s"], new["H"], b, new["w0"], where), where
+            )
+            last = jnp.where(residual < 1e-13, new["y"], last)
+            new["final"] = jnp.where(done, last, new["y"])
+            new["s_final"] = jnp.where(done, new["s"] + new["H"] @ (last - new["y"]), new["s"])
+            violated = new["s"] > b * (1 + 1e-8)
+            unbounded = jnp.any(scalar & violated & (new["y"] > _CAP * new["wref"]))
+            status = jnp.where(done, 1, 0)
+            status = jnp.where(unbounded & ~done, 2, status)
+            status = jnp.where(~accept & (new["alpha"] < 1e-3), 3, status)
+            status = jnp.where((status == 0) & (new["it"] >= MAX_ITERATIONS), 4, status)
+            status = jnp.where(first & (~ok | invalid), 5, status)
+            new["status"] = status
+            return new
+
+        return body
+
+    if phased:
+        # Newton steps at the loosened tolerances, then chord steps at the solve's
+        c = jax.lax.while_loop(
+            lambda c: (c["status"] == 0) & (c["phase"] == 0), iteration(graded, True, False), init
+        )
+        c = jax.lax.while_loop(lambda c: c["status"] == 0, iteration(fixed(tight), False, True), c)
+    else:
+        body = iteration(fixed(options.stepsize_controller), True, True)
+        c = jax.lax.while_loop(lambda c: c["status"] == 0, body, init)
     y, s = c["final"], c["s_final"]
     weights = multipliers(y, where)
     # the plan's multipliers: a failed search's plan is the unbounded one (its result
@@ -483,6 +557,7 @@ def search(
         second_moments=s,
         bounds=b,
         iterations=c["it"],
+        newton=c["newton"],
         status=c["status"],
         first_result=c["first_result"],
         residual=c["residual"],
@@ -495,6 +570,8 @@ def search(
         gap=y @ (b - s),
         planned=planned,
         inner=penalised(problem, planned, where) if build_inner else None,
+        values=bound_values(problem, where),
+        result=result_of(c["status"], s, b, c["first_result"], where),
     )
     raise_inside, messages = checks
     if raise_inside:
@@ -544,14 +621,24 @@ def _as_matrix(v, p: int, xp):
     return half + np.triu(half, 1).T
 
 
-def result_of(out: Search, where: tuple) -> RESULTS:
+def result_of(status, second_moments, bounds, first_result: RESULTS, where) -> RESULTS:
     """The search's result code under a transform (eagerly, [`verdict`][] decides a
     failure): successful, the sweep's failure at zero multipliers, `bounds_infeasible`
-    (a multiplier past the cap with its bound violated) or `bounds_not_converged`."""
-    capped = (out.status == 2) & jnp.any(violated(out.second_moments, out.bounds, where, jnp))
+    (a multiplier past the cap with its bound violated) or `bounds_not_converged`.
+
+    **Arguments:**
+
+    - `status`, `second_moments`, `bounds`, `first_result`: as in [`Search`][].
+    - `where`: the bounds' [`Slot`][]s.
+
+    **Returns:**
+
+    The `RESULTS` code.
+    """
+    capped = (status == 2) & jnp.any(violated(second_moments, bounds, where, jnp))
     failed = RESULTS.where(capped, RESULTS.bounds_infeasible, RESULTS.bounds_not_converged)
-    result = RESULTS.where(out.status == 1, RESULTS.successful, failed)
-    return RESULTS.where(out.status == 5, out.first_result, result)
+    result = RESULTS.where(status == 1, RESULTS.successful, failed)
+    return RESULTS.where(status == 5, first_result, result)
 
 
 def report(
@@ -559,22 +646,25 @@ def report(
 ) -> BoundsReport:
     """The [`stochplan_jax.BoundsReport`][] of a search whose plan has the value `value`
     (the dual value); `result`, where given, is the search's code decided after it (by
-    its floors, see [`verdict`][]), else [`result_of`][] gives it."""
+    its floors, see [`verdict`][]), else the search's own ([`result_of`][])."""
+    bounds = tuple(problem.stages[s.k].bounds[s.j] for s in where)
     methods = tuple(
-        bound.bound if isinstance(bound, ChanceConstraint) else "second moment"
-        for bound in (problem.stages[s.k].bounds[s.j] for s in where)
+        bound.bound if isinstance(bound, ChanceConstraint) else "second moment" for bound in bounds
     )
+    # differentiable where the problem is traced; else as the search's program made them
+    # (eager operations on a few scalars cost more than the program's sweep of them)
+    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(bounds))
     return BoundsReport(
         labels=tuple(f"stages[{s.k}].bounds[{s.j}]" for s in where),
         methods=methods,
         multipliers=out.weights,
-        bounds=bound_values(problem, where),  # differentiable where the problem is
+        bounds=bound_values(problem, where) if traced else out.values,
         second_moments=out.moments,
         active=out.active,
         dual_value=value,
         gap=out.gap,
         iterations=out.iterations,
-        result=result_of(out, where) if result is None else result,
+        result=out.result if result is None else result,
     )
 
 

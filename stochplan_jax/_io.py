@@ -453,7 +453,7 @@ def _stage_from_dict(data: Any, base: dict, path: str, errors: FileErrors) -> St
         if "weight" in opt and all(v is not None for v in opt.values()):
             weight = opt.pop("weight")
             penalty = errors.attempt(rethrow, f"{path}.penalty", Penalty, weight, **opt)
-    bounds = _bounds_from_list(data["bounds"], path, errors) if "bounds" in data else ()
+    bounds = bounds_from_list(data["bounds"], path, errors) if "bounds" in data else ()
     t1 = errors.attempt(file_array, data["t"], f"{path}.t") if "t" in data else None
     failed = errors.failures > before
     arrays = {k: v for k, v in arrays.items() if v is not None}
@@ -475,7 +475,7 @@ def _stage_from_dict(data: Any, base: dict, path: str, errors: FileErrors) -> St
     return None if failed else stage
 
 
-def _bounds_from_list(data: Any, path: str, errors: FileErrors) -> list:
+def bounds_from_list(data: Any, path: str, errors: FileErrors) -> list:
     """A stage's `bounds`: a list of tables, each a second-moment bound (`C`, `beta`,
     `bound` a number or a matrix) or, with `radius` and `probability`, a chance
     constraint (`bound`: "markov", "cantelli" or "gaussian", default "markov"). A bound

@@ -83,6 +83,10 @@ class Sampled(AbstractSampled):
     - `values`: the coefficient at each knot, shape `(k, ...)`: `values[i]` is the
       coefficient at `ts[i]`.
     - `interpolation`: `"linear"` (default) or `"cubic"`.
+    - `derivatives`: with `"cubic"`, the values' time derivatives at the knots, shape
+      `(k, ...)`: the Hermite cubic then takes these slopes instead of backward
+      differences (fourth-order accurate where they are exact). None: backward
+      differences.
     """
 
     ts: Float[Array, " k"]
@@ -95,6 +99,7 @@ class Sampled(AbstractSampled):
         ts: ArrayLike,
         values: ArrayLike,
         interpolation: Literal["linear", "cubic"] = "linear",
+        derivatives: ArrayLike | None = None,
     ):
         if interpolation not in _KINDS:
             raise ValueError(f"`interpolation` must be one of {_KINDS}; got {interpolation!r}.")
@@ -125,7 +130,20 @@ class Sampled(AbstractSampled):
         self.values = values
         self.interpolation = interpolation
         self.coeffs = None
-        if interpolation == "cubic":
+        if derivatives is not None:
+            if interpolation != "cubic":
+                raise ValueError(
+                    "`derivatives` go with `interpolation=\"cubic\"` (the Hermite cubic's "
+                    f"slopes); got interpolation={interpolation!r}."
+                )
+            derivatives = real_array(derivatives, "derivatives").astype(dtype)
+            if derivatives.shape != values.shape:
+                raise ValueError(
+                    f"`derivatives` must have the shape of `values`, {tuple(values.shape)}; "
+                    f"got {tuple(derivatives.shape)}."
+                )
+            self.coeffs = hermite_coefficients(ts, values, derivatives)
+        elif interpolation == "cubic":
             self.coeffs = dfx.backward_hermite_coefficients(ts, values)
 
     def _path(self):
@@ -158,6 +176,32 @@ class Sampled(AbstractSampled):
         An array of shape `values.shape[1:]`.
         """
         return self._path().evaluate(t)
+
+
+def hermite_coefficients(
+    ts: Float[Array, " k"], values: Float[Array, "k ..."], slopes: Float[Array, "k ..."]
+) -> tuple:
+    """The coefficients of the Hermite cubic through `values` with `slopes` at the
+    knots, in the form `diffrax.CubicInterpolation` takes.
+
+    On $[t_j, t_{j+1}]$, with $s = t - t_j$, $h = t_{j+1} - t_j$ and $\\delta =
+    (y_{j+1} - y_j)/h$: $y_j + m_j s + (3\\delta - 2 m_j - m_{j+1}) s^2 / h +
+    (m_j + m_{j+1} - 2\\delta) s^3 / h^2$.
+
+    **Arguments:**
+
+    - `ts`: the knots, `(k,)`.
+    - `values`, `slopes`: the values and their derivatives at the knots, `(k, ...)`.
+
+    **Returns:**
+
+    `(d, c, b, a)`, each `(k - 1, ...)`: the cubic, quadratic, linear and constant
+    coefficients of each interval.
+    """
+    h = (ts[1:] - ts[:-1]).reshape((-1,) + (1,) * (values.ndim - 1))
+    y0, y1, m0, m1 = values[:-1], values[1:], slopes[:-1], slopes[1:]
+    delta = (y1 - y0) / h
+    return ((m0 + m1 - 2 * delta) / h**2, (3 * delta - 2 * m0 - m1) / h, m0, y0)
 
 
 def stage_knots(stage, t_start: Scalar, length: Scalar) -> Float[Array, " k"] | None:

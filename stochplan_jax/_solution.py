@@ -85,6 +85,13 @@ class RESULTS(dfx.RESULTS):
         "describe the model near the nominal (a drift or cost that is not smooth "
         "there), or the iteration has converged as far as the tolerances allow."
     )
+    non_finite_drift = (
+        "The nonlinear model's drift returned infinity or NaN along a forward pass (the "
+        "noise-free closed loop from x0): the drift is not defined, or overflows, at a "
+        "state the trajectory reached (a logarithm or square root of a quantity that "
+        "went negative, a division by a state that reached zero). Check the drift "
+        "there, or warm-start from a nominal that stays where it is defined."
+    )
 
 
 def overflowed(result: RESULTS, y, rate) -> Array:

@@ -4,6 +4,7 @@ from collections.abc import Callable
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jaxtyping import PyTree
 
@@ -11,13 +12,14 @@ from ._checks import checked_count
 from ._custom_types import as_float_array
 from ._errors import raises_solve_error
 from ._jit import filter_jit
+from ._nonlinear._model import NonlinearProblem
 from ._problem import Problem
 
 
 @raises_solve_error
 def study(
     fn: Callable[[Problem], PyTree],
-    problem: Problem,
+    problem: Problem | NonlinearProblem,
     *,
     where: Callable[[Problem], PyTree],
     values: PyTree,
@@ -45,6 +47,11 @@ def study(
     - `values`: the new leaves, matching `where(problem)` with one leading batch axis on
       every leaf (all of one length `B`).
     - `batch_size`: the most variants vmapped at once (None: all `B`).
+
+    A [`stochplan_jax.NonlinearProblem`][] is studied too, its variants one after
+    another (its iteration is a loop on the host, which `vmap` cannot batch; `batch_size`
+    is then not used): `fn` may call [`stochplan_jax.solve_nonlinear`][], e.g.
+    `lambda p: sp.solve_nonlinear(p).value`.
 
     **Returns:**
 
@@ -83,7 +90,20 @@ def study(
     # string one inside equinox, and a complex one gave a complex value)
     values = jax.tree_util.tree_map(lambda v: as_float_array(v, "values"), values)
     batch_size = checked_count(batch_size, "batch_size", none=True)
+    if isinstance(problem, NonlinearProblem):
+        return _one_by_one(fn, problem, where, values)
     return _study(fn, problem, where, values, batch_size)
+
+
+def _one_by_one(fn, problem, where, values):
+    """The variants of a nonlinear problem one after another (its iteration is a loop on
+    the host, which `vmap` cannot batch), their outputs stacked."""
+    count = jax.tree_util.tree_leaves(values)[0].shape[0]
+    outs = [
+        fn(eqx.tree_at(where, problem, jax.tree_util.tree_map(lambda v, i=i: v[i], values)))
+        for i in range(count)
+    ]
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *outs)
 
 
 @filter_jit

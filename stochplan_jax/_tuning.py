@@ -11,8 +11,10 @@ from jaxtyping import Array, Float, PyTree
 
 from ._checks import checked_count, is_nonnegative_real
 from ._custom_types import Scalar
-from ._errors import raises_solve_error
+from ._errors import SolveError, raises_solve_error
 from ._jit import filter_jit
+from ._nonlinear._iteration import solve_nonlinear
+from ._nonlinear._model import NonlinearProblem
 from ._parametrisations import (
     AbstractParametrisation,
     Unconstrained,
@@ -45,7 +47,7 @@ class Tuned(eqx.Module):
     - `message`: the error text for `"failed"`, else empty.
     """
 
-    problem: Problem
+    problem: Problem | NonlinearProblem
     params: PyTree
     value: Scalar
     objective: Float[Array, " iterates"]
@@ -58,7 +60,7 @@ class Tuned(eqx.Module):
 
 @raises_solve_error
 def tune(
-    problem: Problem,
+    problem: Problem | NonlinearProblem,
     objective: Callable[[Problem], Scalar],
     *,
     where: Callable[[Problem], PyTree],
@@ -67,6 +69,7 @@ def tune(
     steps: int = 100,
     gtol: float | None = None,
     progress: bool = False,
+    solve_options: dict | None = None,
 ) -> Tuned:
     """Minimise `objective(problem)` over some of the problem's leaves with optax.
 
@@ -98,6 +101,16 @@ def tune(
     - `steps`: the most optimiser updates.
     - `gtol`: stop when the gradient norm falls below this (None: run all steps).
     - `progress`: show a progress bar (tqdm) with the objective.
+    - `solve_options`: for a [`stochplan_jax.NonlinearProblem`][] only, the keywords
+      of its [`stochplan_jax.solve_nonlinear`][] (its `nominal` aside).
+
+    A [`stochplan_jax.NonlinearProblem`][] is tuned too. Its converged value is not a
+    traceable function of the problem (the iteration is a loop on the host), so each
+    step solves the current problem eagerly, warm-started from the previous step's
+    nominal, and `objective` takes that plan as well: `objective(problem, plan)`, e.g.
+    `lambda p, plan: sp.converged_value(p, plan)`, whose gradient is the implicit
+    derivative of the fixed point ([`stochplan_jax.converged_value`][]). The steps are
+    then not compiled as one program.
 
     **Returns:**
 
@@ -121,7 +134,16 @@ def tune(
     spec = _Spec(where, jax.tree_util.tree_structure(start), tuple(maps))
     u = spec.inverse(start)
     state = optimizer.init(u)
-    return _iterate(problem, objective, spec, optimizer, u, state, steps, gtol, progress)
+    if isinstance(problem, NonlinearProblem):
+        step = _nonlinear_step({} if solve_options is None else dict(solve_options))
+    elif solve_options is not None:
+        raise ValueError(
+            "`solve_options` go with a NonlinearProblem (the keywords of its "
+            "`solve_nonlinear`); a linear problem's objective takes its own options."
+        )
+    else:
+        step = _step
+    return _iterate(problem, objective, spec, optimizer, u, state, steps, gtol, progress, step)
 
 
 class _Spec(eqx.Module):
@@ -158,14 +180,41 @@ def _step(problem, objective, spec, optimizer, u, state):
     return value, norm, optax.apply_updates(u, updates), new_state
 
 
-def _iterate(problem, objective, spec, optimizer, u, state, steps, gtol, progress) -> Tuned:
+def _nonlinear_step(options: dict) -> Callable:
+    """The step of a nonlinear problem: solve it eagerly (warm-started from the last
+    step's nominal), then the objective of `(problem, plan)` and its gradient."""
+    if "nominal" in options:
+        raise ValueError(
+            "`solve_options` must not set `nominal`: each step starts from the previous "
+            "step's nominal."
+        )
+    last = {}
+
+    def step(problem, objective, spec, optimizer, u, state):
+        plan = solve_nonlinear(spec.substitute(problem, u), nominal=last.get("nominal"), **options)
+        last["nominal"] = plan.nominal
+
+        def value(v):
+            return objective(spec.substitute(problem, v), plan)
+
+        value, grad = jax.value_and_grad(value)(u)
+        norm = optax.tree.norm(grad)
+        updates, new_state = optimizer.update(grad, state, u)
+        return value, norm, optax.apply_updates(u, updates), new_state
+
+    return step
+
+
+def _iterate(
+    problem, objective, spec, optimizer, u, state, steps, gtol, progress, step=_step
+) -> Tuned:
     """The optimisation loop: host-side history, stopping rules and interruption."""
     values, norms, iterates = [], [], []
     status, message = "max_steps", ""
     bar = _progress_bar(steps, progress)
     try:
         for k in range(steps + 1):  # the last pass only evaluates the final iterate
-            value, norm, u_next, state_next = _step(problem, objective, spec, optimizer, u, state)
+            value, norm, u_next, state_next = step(problem, objective, spec, optimizer, u, state)
             value, norm = float(value), float(norm)
             if not (np.isfinite(value) and np.isfinite(norm)):
                 if k == 0:
@@ -191,7 +240,7 @@ def _iterate(problem, objective, spec, optimizer, u, state, steps, gtol, progres
                 bar.update(1)
     except KeyboardInterrupt:
         status = "interrupted"
-    except eqx.EquinoxRuntimeError as e:
+    except (eqx.EquinoxRuntimeError, SolveError) as e:
         if not values:
             raise
         status, message = "failed", str(e)

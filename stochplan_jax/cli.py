@@ -29,6 +29,9 @@ NORMALS = ("float32", "float64")
 # at 1e4 paths are within 3 standard errors of the exact moments, at 1e-2 a waypoint mean
 # is 4.4 off (docs/monte-carlo.md); each run checks this and names a smaller step if not
 DT = 1e-3
+# the defaults of `--knots` and `--max-iterations`: `solve_nonlinear`'s
+# `knots_per_stage` and `max_iterations` (`_nonlinear/_iteration.py`)
+KNOTS, MAX_ITERATIONS = 33, 50
 # `stochplan demo --help`: what each example is (`demo.DEMOS` holds the same names)
 DEMOS = {
     "robot": "the mobile robot of the paper's Sec. 4: a planar double integrator with "
@@ -40,14 +43,16 @@ DEMOS = {
     "V with one shared market noise; the cash value V - P meets targets at 10, 20, 30 years",
     "chemostat": "a chemostat (our model, named in the paper's Sec. 1): biomass and "
     "substrate steered by the dilution rate, the biomass lowered by 1 g/L at 12 h and "
-    "returned at 24 h",
+    "returned at 24 h; then, on the nonlinear Monod model by Monte Carlo, the linearised "
+    "plan against the nonlinear one before and after correct_mean (--nonlinear-paths)",
     "portfolio": "the mean-variance portfolio of Zhou & Li (2000) in a 3-stock market: "
     "control-dependent noise, the efficient frontier against its closed form, the "
     "probability of reaching the target, and the plan with the shortfall constraint "
     "P(x(3) <= 0.9) <= 5% (Cantelli) beside the frontier",
+    "unicycle": "a unicycle with slip proportional to its speed (ours, nonlinear): "
+    "solve_nonlinear through three position waypoints, its mean put on them by "
+    "correct_mean, both plans simulated on the nonlinear SDE (no exact moments)",
 }
-
-
 
 
 def _fmt(x) -> str:
@@ -102,12 +107,13 @@ def summary(result: dict, problem) -> str:
     return "\n".join(lines)
 
 
-def _bound_lines(bounds: dict | None) -> list[str]:
-    """The summary's lines on the bounds and chance constraints, from a `bounds_dict`."""
+def _bound_lines(bounds: dict | None, width: int = 13) -> list[str]:
+    """The summary's lines on the bounds and chance constraints, from a `bounds_dict`
+    (its first line's label `width` characters wide, as the summary's others)."""
     if bounds is None:
         return []
     lines = [
-        f"bounds       {len(bounds['entries'])}, met by multipliers found in "
+        f"{'bounds':<{width}}{len(bounds['entries'])}, met by multipliers found in "
         f"{bounds['iterations']} Newton iterations (dual value {bounds['dual_value']:.10g}, "
         f"gap {bounds['gap']:.2g})",
     ]
@@ -220,13 +226,7 @@ def monte_carlo_summary(mc: dict, result: dict) -> str:
     names = result.get("state_names")
     lines = [
         "",
-        f"Monte Carlo  {mc['paths']} paths, {mc['engine']}, dt = {mc['dt']:g}, seed {mc['seed']}"
-        + (", antithetic" if mc["antithetic"] else "")
-        + (
-            f"  (resumed {mc['resumed_chunks']} of {mc['chunks']} chunks)"
-            if mc["resumed_chunks"]
-            else ""
-        ),
+        _monte_carlo_header(mc),
         f"  cost         {mc['cost_mean']:.6g} +- {_se(mc['cost_stderr'])} "
         f"(exact {result['expected_cost']:.6g}" + (f", z = {z:+.2f})" if z is not None else ")"),
         "  (z: Monte Carlo minus exact, in standard errors; includes the O(dt) bias of the steps)"
@@ -260,6 +260,19 @@ def monte_carlo_summary(mc: dict, result: dict) -> str:
     return "\n".join(lines)
 
 
+def _monte_carlo_header(mc: dict) -> str:
+    """The first line of a Monte Carlo summary: the paths, engine, step and seed."""
+    return (
+        f"Monte Carlo  {mc['paths']} paths, {mc['engine']}, dt = {mc['dt']:g}, seed {mc['seed']}"
+        + (", antithetic" if mc["antithetic"] else "")
+        + (
+            f"  (resumed {mc['resumed_chunks']} of {mc['chunks']} chunks)"
+            if mc["resumed_chunks"]
+            else ""
+        )
+    )
+
+
 def check_lines(check: dict | None) -> list[str]:
     """The verdict of a Monte Carlo check (`_monte_carlo._check.check_dict`), wrapped.
 
@@ -275,13 +288,11 @@ def check_lines(check: dict | None) -> list[str]:
 
 
 def _solve_command(args) -> int:
-    import jax
 
     from ._io import monte_carlo_dict, result_dict
     from ._moments import moments
     from ._monte_carlo._check import check_dict, check_monte_carlo
-    from ._monte_carlo._engine.euler import EulerMaruyama
-    from ._monte_carlo._run import monte_carlo
+    from ._problem import Problem
     from ._sweep import solve
 
     # -- everything that can be refused is refused before the solve
@@ -297,6 +308,9 @@ def _solve_command(args) -> int:
                     f"`--paths` too, or leave `{flag}` out."
                 )
     name, problem, labels = _problem_arg(args.file)
+    if not isinstance(problem, Problem):  # a model file's NonlinearProblem
+        return _solve_nonlinear_command(name, problem, args)
+    _refuse_nonlinear_options(args)
     if args.paths is not None:
         _plan_monte_carlo(problem, args)
     _check_plan_memory(problem, args.formulation, args.max_steps)
@@ -311,18 +325,7 @@ def _solve_command(args) -> int:
     result["controls"] = controls_dict(plan, on_grid, stage_of)
     _say(summary(result, problem))
     if args.paths is not None:
-        mc = monte_carlo(
-            plan,
-            jax.random.key(args.seed),
-            n_paths=args.paths,
-            dt=args.dt,
-            chunk=args.chunk,
-            antithetic=args.antithetic,
-            engine=EulerMaruyama(normals=args.normals),
-            checkpoint=args.checkpoint,
-            restart=args.restart,
-            progress=True,
-        )
+        mc = _simulated(plan, args)
         result["monte_carlo"] = monte_carlo_dict(mc, args.seed, args.dt, exact=mom)
         result["monte_carlo"]["check"] = check_dict(check_monte_carlo(mc, mom, warn=False))
         _say(monte_carlo_summary(result["monte_carlo"], result))
@@ -330,22 +333,351 @@ def _solve_command(args) -> int:
     return 0
 
 
+def _refuse_nonlinear_options(args) -> None:
+    """Refuse the options of a nonlinear model on a linear problem."""
+    for dest, flag in _NONLINEAR_OPTIONS.items():
+        if getattr(args, dest) not in (None, False):
+            raise ValueError(
+                f"`{flag}` applies to a nonlinear model (a model file `FILE.py:NAME` whose "
+                "NAME is a NonlinearProblem); the problem given is linear: leave "
+                f"`{flag}` out."
+            )
+
+
+def _solve_nonlinear_command(name: str, problem, args) -> int:
+    """`stochplan solve model.py:NAME` for a NonlinearProblem: the iteration, its
+    history, and with `--paths` the Monte Carlo of the nonlinear SDE itself."""
+    import jax
+
+    from ._monte_carlo._engine.euler import EulerMaruyama
+    from ._monte_carlo._mean import correct_mean
+    from ._monte_carlo._nonlinear import simulated_plan
+    from ._nonlinear._iteration import solve_nonlinear
+
+    if args.paths is not None:  # what needs no plan, refused before the solve
+        _check_step_and_pairs(args)
+    iterations = MAX_ITERATIONS if args.max_iterations is None else args.max_iterations
+    # -- the work
+    plan = solve_nonlinear(
+        problem,
+        knots_per_stage=KNOTS if args.knots is None else args.knots,
+        formulation=args.formulation,
+        max_iterations=iterations,
+        max_steps=args.max_steps,
+        throw=False,  # the history is printed first, then the failure in the CLI's words
+    )
+    result = nonlinear_result_dict(name, plan)
+    _say(nonlinear_summary(result, plan))
+    _raise_unless_converged(plan, iterations)
+    if args.paths is None:
+        _write(result, args)
+        return 0
+    _plan_monte_carlo(simulated_plan(plan).problem, args)
+    key = jax.random.key(args.seed)
+    engine = EulerMaruyama(normals=args.normals)
+    if args.correct_mean:
+        # paths independent of the Monte Carlo below, which then checks the correction
+        correction = correct_mean(
+            plan,
+            jax.random.fold_in(key, 1),
+            n_paths=args.paths,
+            dt=args.dt,
+            engine=engine,
+            chunk=args.chunk,
+            options={"max_iterations": iterations, "max_steps": args.max_steps, "throw": False},
+        )
+        result["mean_correction"] = correction_dict(correction, args)
+        _say(correction_summary(result["mean_correction"]))
+        _raise_unless_converged(correction.plan, iterations, "`--correct-mean`: a re-solve")
+        plan = correction.plan
+    mc = _simulated(plan, args)
+    result["monte_carlo"] = nonlinear_monte_carlo_dict(mc, plan, args)
+    _say(nonlinear_monte_carlo_summary(result["monte_carlo"], float(plan.value)))
+    _write(result, args)
+    return 0
+
+
+def _check_step_and_pairs(args) -> None:
+    """The checks of `--dt` and `--antithetic` that need no plan (the rest, by
+    `_plan_monte_carlo`, need the simulated plan's stages)."""
+    from ._monte_carlo._checks import check_dt
+
+    try:
+        check_dt(args.dt)
+    except ValueError as e:
+        raise ValueError(_flag_names(str(e))) from None
+    if args.antithetic and args.paths % 2:
+        raise ValueError(f"`--paths` must be even with `--antithetic`; got {args.paths}.")
+
+
+def _raise_unless_converged(plan, iterations: int, what: str = "the nonlinear iteration") -> None:
+    """A plan that did not converge, in the command line's words (after its history)."""
+    from ._solution import RESULTS
+
+    if plan.result == RESULTS.successful:
+        return
+    if plan.result == RESULTS.max_iterations:
+        raise ValueError(
+            f"{what} reached `--max-iterations` {iterations} without converging (the last "
+            "steps and residuals are in the history above); pass a larger "
+            "`--max-iterations`."
+        )
+    raise ValueError(f"{what} failed after {plan.iterations} iterations: {RESULTS[plan.result]}")
+
+
+def _result_name(code) -> str:
+    """A `RESULTS` item's name (`"successful"`, `"max_iterations"`)."""
+    from ._solution import RESULTS
+
+    # equinox keeps an enumeration's items by name in `_name_to_item`
+    return next(k for k, item in RESULTS._name_to_item.items() if bool(item == code))
+
+
+def _plan_dict(plan) -> dict:
+    """A nonlinear plan's part of the result JSON (see `nonlinear_result_dict`)."""
+    problem, nominal = plan.problem, plan.nominal
+    history = {f: np.asarray(getattr(plan.history, f)).tolist() for f in _HISTORY}
+    history["step"][0] = None  # the first nominal: no step made it (the table's inf)
+    stages = []
+    for k, stage in enumerate(problem.stages):
+        x = np.asarray(nominal.xs[k, -1])
+        entry = {"t": float(stage.t1), "nominal_state": x.tolist()}
+        if stage.constraint is not None:
+            C, alpha = np.asarray(stage.constraint.C), np.asarray(stage.constraint.alpha)
+            entry["target"] = alpha.tolist()
+            entry["nominal_residual"] = (C @ x - alpha).tolist()
+        stages.append(entry)
+    return {
+        "formulation": plan.formulation,
+        "value": float(plan.value),
+        "iterations": plan.iterations,
+        "result": _result_name(plan.result),
+        "history": history,
+        "shift": [None if v is None else np.asarray(v).tolist() for v in plan.shift],
+        "nominal": {
+            "knots_per_stage": int(nominal.s.shape[0]),
+            "t": [np.asarray(nominal.times(problem, k)).tolist() for k in range(len(stages))],
+            "x": np.asarray(nominal.xs).tolist(),
+            "u": np.asarray(nominal.us).tolist(),
+        },
+        "stages": stages,
+    }
+
+
+# the columns of `History`
+_HISTORY = ("value", "residual", "step", "scale", "damping")
+
+
+def nonlinear_result_dict(name: str, plan) -> dict:
+    """The result JSON of `stochplan solve model.py:NAME` for a nonlinear model.
+
+    **Arguments:**
+
+    - `name`: the problem's name (the argument `model.py:NAME`).
+    - `plan`: a [`stochplan_jax.NonlinearPlan`][].
+
+    **Returns:**
+
+    A JSON-serialisable dict: `"kind": "nonlinear"`, the formulation, the value (the
+    expected cost of the model linearised around the nominal, under the plan), the
+    iterations, `"result"` (a `RESULTS` name), `t0`, `x0`, `"controls"` ($u(t_0, x_0)$),
+    `"history"` (the arrays of [`stochplan_jax.History`][], `step` null at entry 0),
+    `"shift"` (per stage, the shift of the target the nominal was aimed at, or null),
+    `"nominal"` (the knots' times `t` per stage, the state `x` and the control `u` at
+    them, `(N, K, n)` and `(N, K, m)`) and `"stages"` (each stage's end time, nominal
+    state there and, with a constraint, its target and the nominal's residual).
+    """
+    problem = plan.problem
+    out = {
+        "name": name,
+        "kind": "nonlinear",
+        "t0": float(problem.t0),
+        "x0": np.asarray(problem.x0).tolist(),
+        **_plan_dict(plan),
+    }
+    out["controls"] = None if np.isnan(out["value"]) else {"u_t0": _nonlinear_u0(plan)}
+    return out
+
+
+def _nonlinear_u0(plan) -> list:
+    """$u(t_0, x_0)$: the nominal control plus the deviation policy's, with the
+    multiplier held from $t_0$ (its first $p_0$ entries, as the engines hold it)."""
+    problem = plan.problem
+    sol = plan.deviation.stages[0]
+    lam = plan.multiplier(0, problem.x0)
+    p = 0 if sol.W0 is None else sol.W0.shape[0]
+    held = None if lam is None or p == 0 else lam[:p]
+    return np.asarray(plan.control(0, problem.t0, problem.x0, held)).tolist()
+
+
+def nonlinear_summary(result: dict, plan) -> str:
+    """A short human-readable summary of a `nonlinear_result_dict`: the value, the
+    iterations, the history table (`str(plan.history)`) and the nominal at each
+    waypoint."""
+    problem = plan.problem
+    stages = len(problem.stages)
+    lines = [
+        f"problem      {result['name']}  (nonlinear model, n={problem.x0.shape[0]}, "
+        f"m={problem.m}, d={problem.d}, {stages} stage{'s' if stages > 1 else ''})",
+        f"formulation  {result['formulation']} ({_READINGS[result['formulation']]})",
+        f"value        J_0(x0) = {result['value']:.10g}  (the expected cost of the model "
+        "linearised around the nominal, under the plan)",
+        f"iterations   {result['iterations']}, {result['result']}",
+    ]
+    if result["controls"] is not None:
+        lines.append(
+            f"control      u(t0, x0) = {_fmt(result['controls']['u_t0'])}  (the plan's "
+            "control at the start)"
+        )
+    lines += ["", "iteration history (value: the merit of each nominal; entry 0: the first)"]
+    lines += [f"  {row}" for row in str(plan.history).splitlines()]
+    lines += _largest_nominal_control(result["nominal"])
+    for k, st in enumerate(result["stages"]):
+        lines += ["", f"stage {k + 1}, ending at t = {st['t']:.6g}"]
+        lines.append(f"  nominal x(t)           {_fmt(st['nominal_state'])}")
+        if "target" in st:
+            lines.append(
+                f"  nominal residual       {_fmt(st['nominal_residual'])}  (C x - alpha of "
+                "the noise-free nominal; the SDE's mean misses at second order in the noise)"
+            )
+    return "\n".join(lines)
+
+
+def _largest_nominal_control(nominal: dict) -> list[str]:
+    """Where the nominal control is largest, per component, on the knots."""
+    u = np.asarray(nominal["u"], dtype=float)
+    t = np.asarray(nominal["t"], dtype=float)
+    flat_u, flat_t = u.reshape(-1, u.shape[-1]), t.reshape(-1)
+    lines = ["", "largest |u(t)| of the nominal per component, on its knots:"]
+    for j in range(u.shape[-1]):
+        i = int(np.argmax(np.abs(flat_u[:, j])))
+        lines.append(f"  u_{j + 1}  {flat_u[i, j]:.6g} at t = {flat_t[i]:.6g}")
+    return lines
+
+
+def correction_dict(correction, args) -> dict:
+    """The `"mean_correction"` block: each round's misses of the mean on the nonlinear
+    SDE and the corrected plan (`_plan_dict`)."""
+    rounds = [
+        {
+            "miss": [np.asarray(m).tolist() for m in miss],
+            "stderr": [np.asarray(e).tolist() for e in se],
+        }
+        for miss, se in zip(correction.miss, correction.stderr, strict=True)
+    ]
+    return {
+        "paths": args.paths,
+        "dt": args.dt,
+        "key": f"jax.random.fold_in(jax.random.key({args.seed}), 1)",
+        "tolerance_stderr": 0.5,  # `correct_mean`'s default
+        "stages": list(correction.stages),
+        "rounds": rounds,
+        "converged": correction.converged,
+        "plan": _plan_dict(correction.plan),
+    }
+
+
+def correction_summary(block: dict) -> str:
+    """The lines of `--correct-mean`: the misses before and after, per round."""
+    lines = [
+        "",
+        f"mean correction  the targets shifted until the nonlinear SDE's mean meets them: "
+        f"{block['paths']} paths per round, dt = {block['dt']:g}, on paths independent of "
+        "any Monte Carlo below",
+    ]
+    last = len(block["rounds"]) - 1
+    for i, r in enumerate(block["rounds"]):
+        label = " (before)" if i == 0 else " (after)" if i == last else ""
+        cells = []
+        for k, miss, se in zip(block["stages"], r["miss"], r["stderr"], strict=True):
+            z = [m / s if s else math.nan for m, s in zip(miss, se, strict=True)]
+            cells.append(f"stage {k + 1} miss {_fmt(miss)} ({_fmt(z)} SE)")
+        lines.append(f"  round {i}{label:<9} " + "; ".join(cells))
+    plan = block["plan"]
+    verdict = (
+        f"every miss within {block['tolerance_stderr']:g} standard errors"
+        if block["converged"]
+        else f"warning: not every miss is within {block['tolerance_stderr']:g} standard errors"
+    )
+    shift = "; ".join(
+        f"stage {k + 1} {_fmt(v)}" for k, v in enumerate(plan["shift"]) if v is not None
+    )
+    lines += [
+        f"  {verdict} after {last} re-solve{'s' if last != 1 else ''}",
+        f"  corrected plan: value {plan['value']:.10g}, {plan['iterations']} iterations, "
+        f"target shift {shift or 'none'}",
+    ]
+    return "\n".join(lines)
+
+
+def nonlinear_monte_carlo_dict(mc, plan, args) -> dict:
+    """The `"monte_carlo"` block of a nonlinear plan: `monte_carlo_dict` without exact
+    moments, each constrained stage's output mean, its standard error and target."""
+    from ._io import monte_carlo_dict
+
+    out = monte_carlo_dict(mc, args.seed, args.dt)
+    out["plan"] = "corrected (--correct-mean)" if args.correct_mean else "solved"
+    spread = "null_values" not in out
+    for k, (entry, stage) in enumerate(zip(out["stages"], plan.problem.stages, strict=True)):
+        if stage.constraint is not None:
+            entry["target"] = np.asarray(stage.constraint.alpha).tolist()
+            entry["output_mean"] = np.asarray(mc.output_mean[k]).tolist()
+            se = np.asarray(mc.output_mean_stderr[k]).tolist()
+            entry["output_mean_stderr"] = se if spread else None
+    return out
+
+
+def nonlinear_monte_carlo_summary(mc: dict, value: float) -> str:
+    """The Monte Carlo lines of a nonlinear plan: the estimates alone (a nonlinear plan
+    has no exact moments), each waypoint's mean against its target."""
+    note = (
+        "the nonlinear SDE itself under the plan's control. A nonlinear plan has no exact "
+        "moments, so the comparison with them (z-scores, the step-bias check) does not "
+        "apply: these are the Monte Carlo estimates alone."
+    )
+    lines = ["", _monte_carlo_header(mc)]
+    lines += textwrap.wrap(note, 88, initial_indent="  (", subsequent_indent="   ")
+    lines[-1] += ")"
+    lines.append(
+        f"  cost         {mc['cost_mean']:.6g} +- {_se(mc['cost_stderr'])}  (the plan's value "
+        f"{value:.6g} is the linearised model's expected cost)"
+    )
+    if "null_values" in mc:
+        lines.append(f"  (no standard errors: {mc['null_values']})")
+    for k, st in enumerate(mc["stages"]):
+        lines.append(
+            f"  stage {k + 1}      E{{X}} {_fmt(st['mean'])} +- {_fmt(st['mean_stderr'])}  "
+            f"({st['steps']} steps of {st['step_size']:.3g})"
+        )
+        if "target" in st:
+            miss, se = np.asarray(st["constraint_residual"]), st["output_mean_stderr"]
+            z = None if se is None else np.where(np.asarray(se) > 0, miss / np.asarray(se), np.nan)
+            lines.append(
+                f"    waypoint   E{{C X}} {_fmt(st['output_mean'])} +- {_fmt(se)}, target "
+                f"{_fmt(st['target'])}: miss {_fmt(miss)} = {_fmt(z)} SE"
+            )
+    return "\n".join(lines)
+
+
 def _check_outputs(args) -> None:
     """`--out` and `--checkpoint` writable, before any work."""
+    from ._model_file import model_path
     from ._output import check_writable
 
     if args.out is not None:
         check_writable(args.out, "--out")
     if getattr(args, "checkpoint", None) is not None:
         check_writable(args.checkpoint, "--checkpoint", regular=True)
+    # a model file `model.py:NAME` is the file `model.py`
+    problem_file = model_path(getattr(args, "file", None))
     same = {
-        "the problem file": getattr(args, "file", None),
+        "the problem file": problem_file,
         "`--checkpoint`": getattr(args, "checkpoint", None),
     }
     for what, other in same.items():  # one file for two roles: the result would destroy it
         if args.out is not None and other is not None and _same_file(args.out, other):
             raise ValueError(f"`--out` {args.out} is {what}; give another file.")
-    checkpoint, problem_file = getattr(args, "checkpoint", None), getattr(args, "file", None)
+    checkpoint = getattr(args, "checkpoint", None)
     if checkpoint is not None and problem_file is not None and _same_file(checkpoint, problem_file):
         raise ValueError(f"`--checkpoint` {checkpoint} is the problem file; give another file.")
 
@@ -383,6 +715,38 @@ MAX_COMPILE_SECONDS = 600.0
 # path-steps per second per device of the EulerMaruyama engine, float64, as measured on
 # one core of the 2-core CPU sandbox (benchmarks/README.md); GPUs are faster
 _RATE = 2.5e7
+
+
+def _simulated(plan, args):
+    """`monte_carlo` of a plan (linear or nonlinear) with the command's options: the
+    paths of `key(--seed)`, a progress bar.
+
+    **Arguments:**
+
+    - `plan`: the plan solved.
+    - `args`: the parsed command line.
+
+    **Returns:**
+
+    The `MonteCarlo`.
+    """
+    import jax
+
+    from ._monte_carlo._engine.euler import EulerMaruyama
+    from ._monte_carlo._run import monte_carlo
+
+    return monte_carlo(
+        plan,
+        jax.random.key(args.seed),
+        n_paths=args.paths,
+        dt=args.dt,
+        chunk=args.chunk,
+        antithetic=args.antithetic,
+        engine=EulerMaruyama(normals=args.normals),
+        checkpoint=args.checkpoint,
+        restart=args.restart,
+        progress=True,
+    )
 
 
 def _plan_monte_carlo(problem, args) -> None:
@@ -434,6 +798,7 @@ _MONTE_CARLO_OPTIONS = {
     "checkpoint": "--checkpoint",
     "restart": "--restart",
     "force": "--force",
+    "correct_mean": "--correct-mean",
 }
 _SOLVE_DEFAULTS = {
     "dt": DT,
@@ -443,6 +808,13 @@ _SOLVE_DEFAULTS = {
     "checkpoint": None,
     "restart": False,
     "force": False,
+    "correct_mean": False,
+}
+# the options of `stochplan solve` for a nonlinear model only (None: not given)
+_NONLINEAR_OPTIONS = {
+    "max_iterations": "--max-iterations",
+    "knots": "--knots",
+    "correct_mean": "--correct-mean",
 }
 
 # the library's argument names and the flags that set them
@@ -455,6 +827,8 @@ _FLAGS = {
     "restart": "--restart",
     "max_steps": "--max-steps",
     "cutoff": "--cutoff",
+    "max_iterations": "--max-iterations",
+    "knots_per_stage": "--knots",
 }
 
 
@@ -557,9 +931,15 @@ def compare_table(name: str, rows: list[dict], cutoff: float) -> str:
 def _compare_command(args) -> int:
     from ._compare import compare_policies
     from ._policies import Replanning
+    from ._problem import Problem
 
     _check_outputs(args)
     name, problem, _ = _problem_arg(args.file)
+    if not isinstance(problem, Problem):
+        raise ValueError(
+            f"`compare` takes a linear problem; `{name}` is a NonlinearProblem: solve it "
+            f"with `stochplan solve {name}`."
+        )
     rows = compare_policies(problem, replanning=Replanning(cutoff=args.cutoff))
     _say(compare_table(name, rows, args.cutoff))
     _write({"name": name, "replanning_cutoff": args.cutoff, "policies": rows}, args)
@@ -584,6 +964,9 @@ def route_summary(result: dict) -> str:
         "partial routes kept by the pruning, per stage (routes from that stage to the end "
         f"that could still be optimal): {result['survivors']} of {result['tails_total']}",
     ]
+    # a route with bounds: the chosen sequence's, as `solve` prints a problem's
+    lines += _bound_lines(result.get("bounds"), width=15)
+    lines += _infeasible_lines(result.get("infeasible"))
     mc = result.get("reselection")
     if mc is not None:
         (ol, ol_se), (fb, fb_se), (df, df_se) = (
@@ -601,6 +984,62 @@ def route_summary(result: dict) -> str:
         ]
         lines += check_lines(mc.get("check"))
     return "\n".join(lines)
+
+
+# the infeasible sequences that the route summary lists (the JSON lists them all)
+INFEASIBLE_LISTED = 10
+
+
+def _infeasible_lines(infeasible: list | None) -> list[str]:
+    """The route summary's lines on the sequences left out for a bound below its floor:
+    the first `INFEASIBLE_LISTED` of them, wrapped between sequences."""
+    if infeasible is None:
+        return []
+    if not infeasible:
+        return ["infeasible     none: every admissible sequence can meet the bounds"]
+    count = len(infeasible)
+    lines = [
+        f"infeasible     {count} sequence{'s' if count > 1 else ''} left out, a bound below "
+        "its floor (the least second moment",
+        "               any policy meeting the sequence's mean constraints reaches):",
+    ]
+    words = [str(list(seq)) for seq in infeasible[:INFEASIBLE_LISTED]]
+    words = [w + "," for w in words[:-1]] + words[-1:]
+    if count > INFEASIBLE_LISTED:
+        words.append(f'and {count - INFEASIBLE_LISTED} more (all in the JSON\'s "infeasible")')
+    lines.append(" " * 14)
+    for word in words:
+        if len(lines[-1]) + 1 + len(word) > 88:
+            lines.append(" " * 14)
+        lines[-1] += " " + word
+    return lines
+
+
+# the library's route methods, as `--method` names them
+_METHOD_FLAGS = (
+    (re.compile(r"method=Exact\(\)"), "--method exact"),
+    (re.compile(r"method=DP\(\)"), "--method dp"),
+    (re.compile(r"method=Beam\(width=(\d+)\)"), r"--method beam --beam-width \1"),
+    (re.compile(r"method=Brute\(\)"), "--method brute"),
+)
+
+
+def _method_flags(message: str) -> str:
+    """A route search's message with its methods as flags: `method=Brute()` becomes
+    `--method brute`."""
+    for pattern, flag in _METHOD_FLAGS:
+        message = pattern.sub(flag, message)
+    return message
+
+
+def _reselection_flags(message: str) -> str:
+    """The refusal of re-selection on a route with bounds, in the command line's words."""
+    message = message.replace("`route`: feedback re-selection", "`--paths`: feedback re-selection")
+    return re.sub(
+        r"Simulate the chosen route's plan instead: (`[^`]*`)\.",
+        r"Leave out `--paths`; the chosen route's plan can be simulated in Python instead: \1.",
+        message,
+    )
 
 
 def route_check(mc, engine: str) -> dict:
@@ -668,9 +1107,15 @@ def _route_command(args) -> int:
     name, route = read_route_file(args.file)
     _check_brute(route, method)
     if args.paths is not None:  # the re-selection's steps and memory, before the search
-        check_reselection(route, args.dt)
+        try:
+            check_reselection(route, args.dt)
+        except ValueError as e:  # a route with bounds: the library's advice is Python's
+            raise ValueError(_reselection_flags(str(e))) from None
     # -- the work
-    result = search_route(route, method=method)
+    try:
+        result = search_route(route, method=method)
+    except ValueError as e:  # a route with bounds refused, or none feasible: in flags
+        raise ValueError(_method_flags(str(e))) from None
     mc = None
     if args.paths is not None:
         if isinstance(result.method, Brute):
@@ -725,15 +1170,19 @@ def _demo_command(args) -> int:
         log=_flush_print,
         normals=args.normals,
         dt=args.dt,
+        nonlinear_paths=args.nonlinear_paths,
     )
-    # the plan's means are of the model's state: the chemostat's deviations are named so
-    names = {"state_names": result.example.state_names}
     example = result.example
     _say("")
-    _say(summary(result_dict(example.title, result.plan, result.moments, names), example.problem))
-    _say("\nexact moments against Monte Carlo")
+    if result.moments is not None:  # a linear plan: the summary of `solve`, exact moments
+        # the plan's means are of the model's state: the chemostat's deviations are named so
+        names = {"state_names": example.state_names}
+        result_summary = result_dict(example.title, result.plan, result.moments, names)
+        _say(summary(result_summary, example.problem))
+        _say("\nexact moments against Monte Carlo")
     _say(result.table)
-    _say(f"\nwrote {result.figure}")
+    for path in result.figures or (result.figure,):
+        _say(f"\nwrote {path}")
     return 0
 
 
@@ -770,13 +1219,19 @@ def _say(text: str, file=None, flush: bool = False) -> None:
 
 
 def _problem_arg(file):
+    """`(name, problem, labels)` of a `solve` or `compare` argument: the robot for None,
+    a model file's problem for `FILE.py:NAME`, else a problem file's."""
     from . import examples
     from ._io import read_problem
+    from ._model_file import load_model, model_spec
 
     if file is None:
         robot = examples.example("robot")
         names = {"state_names": robot.state_labels, "control_names": robot.control_labels}
         return "robot (built-in example, paper Sec. 4)", robot.problem, names
+    spec = model_spec(file)
+    if spec is not None:  # `model.py:NAME`: the file is run (see `_model_file.py`)
+        return _one_line(file), load_model(*spec), {}
     name, problem, labels = read_problem(file)
     # a name from the file is printed on one line: a newline in it cannot forge another
     labels = {k: [_one_line(x) for x in v] if isinstance(v, list) else v for k, v in labels.items()}
@@ -944,12 +1399,27 @@ def main(argv: list[str] | None = None) -> int:
         prog="stochplan", description="Stochastic trajectory planning (stochplan_jax)."
     )
     sub = parser.add_subparsers(dest="command", required=True)
-    p_solve = sub.add_parser("solve", help="solve a problem file and print a summary")
+    p_solve = sub.add_parser(
+        "solve",
+        help="solve a problem file, or a Python model file FILE.py:NAME (which it runs), "
+        "and print a summary",
+        description=textwrap.fill(
+            "Solve a problem and print a summary. FILE is a problem file (.json or .toml: "
+            "data, nothing in it is run), or FILE.py:NAME, a model file: a Python file "
+            "that this command RUNS (as `python FILE.py` would, but with __name__ not "
+            "'__main__'; run only files you trust), whose module-level NAME is a "
+            "NonlinearProblem (solved by successive linearisation, solve_nonlinear; "
+            "--paths then simulates the nonlinear SDE itself) or a linear Problem, or a "
+            "function of no arguments returning one.",
+            80,
+        ),
+    )
     p_solve.add_argument(
         "file",
         nargs="?",
         default=None,
-        help="problem file (.json or .toml); default: the built-in robot example",
+        help="problem file (.json or .toml), or FILE.py:NAME, a Python model file that is "
+        "RUN (see above); default: the built-in robot example",
     )
     p_solve.add_argument("--out", default=None, help="write the result as JSON here")
     p_solve.add_argument(
@@ -990,6 +1460,27 @@ def main(argv: list[str] | None = None) -> int:
         type=_integer(1),
         default=4096,
         help="the most ODE steps per stage of the solve and the moments (default 4096)",
+    )
+    nl = p_solve.add_argument_group("nonlinear models (FILE.py:NAME holding a NonlinearProblem)")
+    nl.add_argument(
+        "--max-iterations",
+        type=_integer(0),
+        default=None,
+        help=f"the most iterations of the successive linearisation (default {MAX_ITERATIONS}; "
+        "0: the plan of the first linearisation)",
+    )
+    nl.add_argument(
+        "--knots",
+        type=_integer(3),
+        default=None,
+        help=f"knots per stage of the nominal trajectory (default {KNOTS})",
+    )
+    nl.add_argument(
+        "--correct-mean",
+        action="store_true",
+        help="with --paths: shift the targets until the nonlinear SDE's mean meets them "
+        "(Monte Carlo rounds of --paths paths at --dt), print the misses before and after, "
+        "then simulate the corrected plan on independent paths",
     )
     p_cmp = sub.add_parser(
         "compare", help="the stagewise, precommitted and re-planning policies side by side"
@@ -1032,6 +1523,13 @@ def main(argv: list[str] | None = None) -> int:
     p_demo.add_argument("--seed", type=_SEED, default=0, help="random seed (default 0)")
     p_demo.add_argument("--dt", type=float, default=DT, help=_DT_HELP)
     p_demo.add_argument("--outdir", default="stochplan-demo", help="where to write PNGs")
+    p_demo.add_argument(
+        "--nonlinear-paths",
+        type=_integer(0),
+        default=None,
+        help="chemostat: the paths of each run of its nonlinear comparison (default the "
+        "smaller of --paths and 4000; 0: the linearised demo alone)",
+    )
     _add_normals(p_demo)
     p_route = sub.add_parser(
         "route", help="the optimal route through a layered graph of candidate waypoints"

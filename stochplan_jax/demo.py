@@ -1,12 +1,16 @@
 """The main job: solve a worked example, check it by Monte Carlo, write its figure.
 
-`stochplan demo [robot|gates|investment|chemostat|portfolio]` is this module's
+`stochplan demo [robot|gates|investment|chemostat|portfolio|unicycle]` is this module's
 [`stochplan_jax.demo.run_demo`][]; notebooks may call it too. The portfolio's demo adds
 an efficient frontier ([`stochplan_jax.demo.frontier`][]): one plan and one Monte Carlo
 run per target, against the closed form, and the plan with a shortfall constraint
 ([`stochplan_jax.demo.shortfall`][]). The gates demo is the robot with a chance
 constraint at each waypoint ([`stochplan_jax.examples.robot_gates`][]), solved in the
 precommitted formulation, with the table of [`stochplan_jax.demo.gates_table`][].
+The chemostat's demo adds its nonlinear model: the linearised and the nonlinear plans
+simulated on the nonlinear SDE ([`stochplan_jax.demo.nonlinear_chemostat`][]); the
+unicycle's is nonlinear alone ([`stochplan_jax.demo.nonlinear_unicycle`][]): its plan
+before and after the mean correction, with no exact moments to compare.
 """
 
 import dataclasses
@@ -22,12 +26,17 @@ import numpy as np
 from . import examples
 from ._moments import Moments, moments
 from ._monte_carlo import check_n_paths
+from ._monte_carlo._engine.base import AbstractEngine
 from ._monte_carlo._engine.euler import EulerMaruyama
+from ._monte_carlo._mean import MeanCorrection, correct_mean
+from ._monte_carlo._results import SavedPaths
 from ._monte_carlo._run import MonteCarlo, monte_carlo
-from ._solution import Plan
+from ._nonlinear._iteration import NonlinearPlan, solve_nonlinear
+from ._nonlinear._model import NonlinearProblem
+from ._solution import RESULTS, Plan
 from ._sweep import solve
 
-DEMOS = ("robot", "gates", "investment", "chemostat", "portfolio")
+DEMOS = ("robot", "gates", "investment", "chemostat", "portfolio", "unicycle")
 # full paths kept for the figure: the investment's and the chemostat's mean-path panels
 # average them (the chemostat's grid has 24,000 steps, so fewer); the portfolio's
 # histogram of terminal wealth takes as many as a run may save (one block)
@@ -87,23 +96,32 @@ class Demo(eqx.Module):
 
     - `example`: the [`stochplan_jax.examples.Example`][].
     - `plan`, `moments`, `monte_carlo`: its plan, exact moments on a time grid, and the
-      Monte Carlo run (with saved paths).
+      Monte Carlo run (with saved paths). The unicycle's: its corrected
+      [`stochplan_jax.NonlinearPlan`][], None (a nonlinear model has no exact moments)
+      and that plan's run on the nonlinear SDE.
     - `table`: the printed comparison of exact and Monte Carlo numbers.
     - `figure`: the path of the PNG written.
     - `frontier`: the portfolio's [`stochplan_jax.demo.Frontier`][] (None for the
       other examples).
     - `shortfall`: the portfolio's [`stochplan_jax.demo.Shortfall`][] (None for the
       other examples).
+    - `nonlinear`: the chemostat's and the unicycle's
+      [`stochplan_jax.demo.NonlinearDemo`][]: their plans on the nonlinear SDE (None
+      for the other examples, or without the chemostat's comparison).
+    - `figures`: every PNG written, `figure` first (the chemostat's comparison adds
+      its own).
     """
 
     example: examples.Example
-    plan: Plan
-    moments: Moments
+    plan: Plan | NonlinearPlan
+    moments: Moments | None
     monte_carlo: MonteCarlo
     table: str = eqx.field(static=True)
     figure: str = eqx.field(static=True)
     frontier: Frontier | None = None
     shortfall: "Shortfall | None" = None
+    nonlinear: "NonlinearDemo | None" = None
+    figures: tuple[str, ...] = eqx.field(static=True, default=())
 
 
 def _row(label: str, exact: float, mc: float | None = None, se: float | None = None) -> str:
@@ -287,6 +305,8 @@ class Shortfall(eqx.Module):
     - `n_paths`, `dt`: the Monte Carlo run.
     """
 
+    level: float = eqx.field(static=True)
+    epsilon: float = eqx.field(static=True)
     z: float
     z_max: float
     value: float
@@ -299,8 +319,6 @@ class Shortfall(eqx.Module):
     z_targets: np.ndarray
     cantelli: np.ndarray
     target_exact: np.ndarray
-    level: float = eqx.field(static=True)
-    epsilon: float = eqx.field(static=True)
     n_paths: int = eqx.field(static=True)
     dt: float = eqx.field(static=True)
 
@@ -350,6 +368,8 @@ def shortfall(
     zs = np.asarray(targets, dtype=float)
     var = examples.portfolio_frontier(zs, **full)[0]
     return Shortfall(
+        level=float(level),
+        epsilon=float(epsilon),
         z=z,
         z_max=examples.portfolio_shortfall_target(level, epsilon, **full),
         value=float(plan.value),
@@ -362,8 +382,6 @@ def shortfall(
         z_targets=zs,
         cantelli=var / (var + (zs - level) ** 2),
         target_exact=examples.portfolio_shortfall_probability(level, zs, **full),
-        level=float(level),
-        epsilon=float(epsilon),
         n_paths=n_paths,
         dt=dt,
     )
@@ -539,6 +557,283 @@ def frontier_table(front: Frontier, market: dict | None = None) -> str:
     return "\n".join(lines)
 
 
+# the nonlinear examples' demos: the paths of each plan's run unless given (the
+# chemostat's comparison and correction simulate 24 h at the demo's step, five runs or
+# more: see `nonlinear_runs`), the saved paths kept for the figures, and the most points
+# of their time grid kept
+NONLINEAR_PATHS = 4000
+_NONLINEAR_SAVED = 200
+_FIGURE_POINTS = 480
+# the iterations allowed to the nonlinear solves (the chemostat converges in 44, the
+# unicycle in 39: the iteration is Gauss-Newton, linear)
+_MAX_ITERATIONS = 100
+
+
+class NonlinearDemo(eqx.Module):
+    """A nonlinear example's plans simulated on the nonlinear SDE itself.
+
+    **Fields:**
+
+    - `problem`: the [`stochplan_jax.NonlinearProblem`][].
+    - `plans`: `{label: plan}`, each a [`stochplan_jax.NonlinearPlan`][]: `"nonlinear"`
+      (by [`stochplan_jax.solve_nonlinear`][], its nominal on the waypoints),
+      `"corrected"` (the plan of [`stochplan_jax.correct_mean`][], its mean on them)
+      and, for the chemostat, `"linearised"` (the plan of the deviation problem at the
+      steady state, `max_iterations=0`).
+    - `runs`: `{label: MonteCarlo}`, one [`stochplan_jax.MonteCarlo`][] per plan, all
+      on the same paths (key `key(seed)`: common random numbers); the runs of the
+      figure's plans keep saved paths on a coarser time grid.
+    - `correction`: the [`stochplan_jax.MeanCorrection`][], on paths of its own (key
+      `key(seed + 1)`), so that the corrected plan's miss in `runs` is an independent
+      check.
+    - `n_paths`, `dt`, `seed`: the runs.
+    - `engine`: the engine's name.
+    """
+
+    problem: NonlinearProblem
+    plans: dict[str, NonlinearPlan]
+    runs: dict[str, MonteCarlo]
+    correction: MeanCorrection
+    n_paths: int = eqx.field(static=True)
+    dt: float = eqx.field(static=True)
+    seed: int = eqx.field(static=True)
+    engine: str = eqx.field(static=True)
+
+
+def _coarse_paths(mc: MonteCarlo) -> MonteCarlo:
+    """The run with its saved paths on every `stride`-th step (a divisor of the steps,
+    at most `_FIGURE_POINTS` points kept): a figure's resolution, not the run's."""
+    if mc.paths is None:
+        return mc
+    steps = mc.paths.u.shape[1]
+    stride = max(1, steps // _FIGURE_POINTS)
+    while steps % stride:
+        stride -= 1
+    paths = mc.paths
+    coarse = SavedPaths(paths.t[::stride], paths.x[:, ::stride], paths.u[:, ::stride])
+    return eqx.tree_at(lambda m: m.paths, mc, coarse)
+
+
+def nonlinear_runs(
+    problem: NonlinearProblem,
+    plans: dict[str, NonlinearPlan],
+    *,
+    n_paths: int,
+    seed: int,
+    dt: float,
+    engine: AbstractEngine,
+    saved: tuple[str, ...] = (),
+    progress: bool = False,
+    log: Callable[[str], None] = print,
+) -> NonlinearDemo:
+    """Correct a nonlinear plan's mean, then simulate every plan on the same paths.
+
+    [`stochplan_jax.correct_mean`][] shifts the targets of `plans["nonlinear"]` on
+    `n_paths` paths of key `key(seed + 1)`; then each plan, the corrected one included,
+    is simulated on the nonlinear SDE on the `n_paths` paths of key `key(seed)`.
+
+    **Arguments:**
+
+    - `problem`: the [`stochplan_jax.NonlinearProblem`][].
+    - `plans`: `{label: NonlinearPlan}` with a `"nonlinear"` plan to correct.
+    - `n_paths`, `seed`, `dt`, `engine`, `progress`: the runs.
+    - `saved`: the labels whose runs keep saved paths (for the figures), the corrected
+      plan's `"corrected"` among them if wanted.
+    - `log`: called with each progress line.
+
+    **Returns:**
+
+    The [`stochplan_jax.demo.NonlinearDemo`][].
+    """
+    log(f"  correct_mean: the targets shifted by Monte Carlo, {n_paths} paths, seed {seed + 1} ...")
+    correction = correct_mean(
+        plans["nonlinear"],
+        jax.random.key(seed + 1),
+        n_paths=n_paths,
+        dt=dt,
+        engine=engine,
+        options={"max_iterations": _MAX_ITERATIONS},
+    )
+    plans = {**plans, "corrected": correction.plan}
+    runs = {}
+    for label, plan in plans.items():
+        log(f"  Monte Carlo of the {label} plan on the nonlinear SDE, {n_paths} paths ...")
+        keep = min(_NONLINEAR_SAVED, n_paths) if label in saved else 0
+        mc = monte_carlo(
+            plan,
+            jax.random.key(seed),
+            n_paths=n_paths,
+            dt=dt,
+            engine=engine,
+            save_paths=keep,
+            progress=progress,
+        )
+        runs[label] = _coarse_paths(mc)
+    return NonlinearDemo(problem, plans, runs, correction, n_paths, dt, seed, engine.name)
+
+
+def _solved(plan) -> str:
+    """How a nonlinear solve ended: its iterations, last step and residual."""
+    h = plan.history
+    if plan.iterations == 0:
+        return "0 iterations (the plan around its first nominal)"
+    step, residual = float(h.step[-1]), float(h.residual[-1])
+    ok = plan.result == RESULTS.successful
+    verdict = "converged" if ok else f"not converged: {RESULTS[plan.result]}"
+    return (
+        f"{plan.iterations} iterations, {verdict}; last step {step:.1e}, "
+        f"waypoint residual {residual:.1e}"
+    )
+
+
+def nonlinear_table(result: NonlinearDemo, time_unit: str, output_names, title: str) -> str:
+    """The nonlinear demos' table: each plan's miss of the mean at each waypoint, and its
+    expected cost, by Monte Carlo on the nonlinear SDE.
+
+    **Arguments:**
+
+    - `result`: the [`stochplan_jax.demo.NonlinearDemo`][].
+    - `time_unit`: the unit of $t$.
+    - `output_names`: a name for each row of the constraints' outputs (`("X",)`).
+    - `title`: the table's first line.
+
+    **Returns:**
+
+    The table as text. Per plan its solve. Then per waypoint $k$ and output $i$: the
+    target $\\alpha_k$ and, for each plan, the miss $E\\{C_k X(t_k)\\} - \\alpha_k$ with
+    its standard error (all plans on the same paths). Then per plan its `value` (the
+    expected cost of its linear model) and the Monte Carlo expected cost on the
+    nonlinear SDE with its standard error. Last, the correction's rounds (on paths of
+    its own: the corrected plan's miss above is an independent check of it; its
+    standard error does not count the error of the correction's own estimate, of the
+    same size at equal paths).
+    """
+    labels = list(result.plans)
+    problem = result.problem
+    lines = [title]
+    for label, plan in result.plans.items():
+        lines.append(f"  {label}: {_solved(plan)}")
+    lines += [
+        f"Monte Carlo: {result.n_paths} paths per plan, {result.engine}, dt = {result.dt:g} "
+        f"{time_unit}, the same paths for every plan (seed {result.seed})",
+        f"miss of the mean at each waypoint, E{{C X(t_k)}} - target, +- SE (the plans: "
+        f"{', '.join(labels)})",
+        f"  {'k':>2} {'t':>5} {'out':>4} {'target':>9}"
+        + "".join(f" {label[:11]:>11} {'+- SE':>8}" for label in labels),
+    ]
+    for k, stage in enumerate(problem.stages):
+        if stage.constraint is None:
+            continue
+        alpha = np.asarray(stage.constraint.alpha)
+        for i, name in enumerate(output_names):
+            row = f"  {k + 1:>2} {float(stage.t1):>5g} {name:>4} {alpha[i]:>9.6g}"
+            for label in labels:
+                mc = result.runs[label]
+                miss, se = np.asarray(mc.residuals[k])[i], np.asarray(mc.output_mean_stderr[k])[i]
+                row += f" {miss:>+11.3e} {se:>8.1e}"
+            lines.append(row)
+    lines += [
+        "expected cost: the plan's value (its linear model) and on the nonlinear SDE",
+        f"  {'plan':<11} {'value':>12} {'MC cost':>12} {'+- SE':>8}",
+    ]
+    for label in labels:
+        mc = result.runs[label]
+        lines.append(
+            f"  {label:<11} {float(result.plans[label].value):>12.7g}"
+            f" {float(mc.cost_mean):>12.7g} {float(mc.cost_stderr):>8.2g}"
+        )
+    corr = result.correction
+    rounds = len(corr.miss) - 1
+    verdict = "converged" if corr.converged else "NOT converged"
+    lines += [
+        f"the mean correction on paths of its own (seed {result.seed + 1}): {rounds} "
+        f"round{'s' if rounds != 1 else ''}, {verdict} (within 0.5 SE)",
+        *("  " + row for row in str(corr).splitlines()),
+    ]
+    return "\n".join(lines)
+
+
+def nonlinear_chemostat(
+    *,
+    n_paths: int = NONLINEAR_PATHS,
+    seed: int = 1,
+    dt: float = 1e-3,
+    progress: bool = False,
+    normals: str = "float32",
+    log: Callable[[str], None] = print,
+    **params,
+) -> NonlinearDemo:
+    """The chemostat's linearised and nonlinear plans on the nonlinear Monod model.
+
+    The model is `stochplan_jax.examples.chemostat(nonlinear=True)`. Its plans: the
+    linearised one (`solve_nonlinear(problem, nominal=chemostat_start(),
+    max_iterations=0)`, the plan of [`stochplan_jax.examples.chemostat`][] around the
+    steady state), the iterated one (`solve_nonlinear` from the same start) and that
+    one mean-corrected ([`stochplan_jax.correct_mean`][]); each simulated on the
+    nonlinear SDE by [`stochplan_jax.demo.nonlinear_runs`][].
+
+    **Arguments:**
+
+    - `n_paths`, `seed`, `dt`, `progress`, `normals`: the Monte Carlo runs (the
+      correction's included).
+    - `log`: called with each progress line.
+    - `params`: keyword arguments of the builder.
+
+    **Returns:**
+
+    The [`stochplan_jax.demo.NonlinearDemo`][], with plans `"linearised"`,
+    `"nonlinear"` and `"corrected"`; the saved paths of the first and the last.
+    """
+    engine = EulerMaruyama(normals=normals)
+    problem = examples.chemostat(**params, nonlinear=True)
+    start = examples.chemostat_start(D_star=float(problem.args["D_star"]))
+    log("  the nonlinear Monod model: the linearised plan (around the steady state) ...")
+    linearised = solve_nonlinear(problem, nominal=start, max_iterations=0)
+    log("  the nonlinear plan (solve_nonlinear, from the steady state) ...")
+    plan = solve_nonlinear(problem, nominal=start, max_iterations=_MAX_ITERATIONS)
+    plans = {"linearised": linearised, "nonlinear": plan}
+    runs = dict(n_paths=n_paths, seed=seed, dt=dt, engine=engine, progress=progress, log=log)
+    return nonlinear_runs(problem, plans, saved=("corrected", "linearised"), **runs)
+
+
+def nonlinear_unicycle(
+    *,
+    n_paths: int = 10_000,
+    seed: int = 0,
+    dt: float = 1e-3,
+    progress: bool = False,
+    normals: str = "float32",
+    log: Callable[[str], None] = print,
+    **params,
+) -> NonlinearDemo:
+    """The unicycle's plan, mean-corrected, on its nonlinear SDE.
+
+    [`stochplan_jax.examples.unicycle`][] solved by `solve_nonlinear` from
+    [`stochplan_jax.examples.unicycle_start`][], corrected by
+    [`stochplan_jax.correct_mean`][], both simulated by
+    [`stochplan_jax.demo.nonlinear_runs`][].
+
+    **Arguments:**
+
+    - `n_paths`, `seed`, `dt`, `progress`, `normals`: the Monte Carlo runs (the
+      correction's included).
+    - `log`: called with each progress line.
+    - `params`: keyword arguments of the builder.
+
+    **Returns:**
+
+    The [`stochplan_jax.demo.NonlinearDemo`][], with plans `"nonlinear"` and
+    `"corrected"`, the saved paths of both.
+    """
+    engine = EulerMaruyama(normals=normals)
+    problem = examples.unicycle(**params)
+    log("  solve_nonlinear: successive linearisation from straight ahead at unit speed ...")
+    start = examples.unicycle_start()
+    plan = solve_nonlinear(problem, nominal=start, max_iterations=_MAX_ITERATIONS)
+    runs = dict(n_paths=n_paths, seed=seed, dt=dt, engine=engine, progress=progress, log=log)
+    return nonlinear_runs(problem, {"nonlinear": plan}, saved=("nonlinear", "corrected"), **runs)
+
+
 def run_demo(
     name: str = "robot",
     *,
@@ -549,6 +844,7 @@ def run_demo(
     progress: bool = True,
     normals: str = "float32",
     dt: float | None = None,
+    nonlinear_paths: int | None = None,
 ) -> Demo:
     """Solve a worked example, compute its exact moments, check them by Monte Carlo, draw it.
 
@@ -557,9 +853,14 @@ def run_demo(
     - `name`: `"robot"` (paper Sec. 4), `"gates"` (the robot with a chance constraint
       at each waypoint, [`stochplan_jax.examples.robot_gates`][], solved precommitted;
       adds [`stochplan_jax.demo.gates_table`][]), `"investment"` (Sec. 3),
-      `"chemostat"` (ours) or `"portfolio"` (Zhou and Li 2000, our market; adds the
+      `"chemostat"` (ours; adds the linearised and the nonlinear plans on the nonlinear
+      Monod model, [`stochplan_jax.demo.nonlinear_chemostat`][], and their figure
+      `chemostat-nonlinear.png`), `"portfolio"` (Zhou and Li 2000, our market; adds the
       efficient frontier of [`stochplan_jax.demo.frontier`][], a plan and a Monte Carlo
-      run per target, and the shortfall plan of [`stochplan_jax.demo.shortfall`][]).
+      run per target, and the shortfall plan of [`stochplan_jax.demo.shortfall`][]) or
+      `"unicycle"` (ours, nonlinear: [`stochplan_jax.demo.nonlinear_unicycle`][], its
+      plan before and after the mean correction on the nonlinear SDE; no exact
+      moments).
     - `n_paths`: the number of Monte Carlo paths.
     - `seed`: the Monte Carlo seed.
     - `outdir`: where to write `{name}.png`.
@@ -568,8 +869,12 @@ def run_demo(
     - `normals`: the precision of the Monte Carlo's normals, `"float32"` (the default)
       or `"float64"` (the generator of earlier versions), as for
       [`stochplan_jax.EulerMaruyama`][].
-    - `dt`: the Monte Carlo step; None: the example's `dt` (1e-3 for all five, the
+    - `dt`: the Monte Carlo step; None: the example's `dt` (1e-3 for all six, the
       default step of every command of the CLI).
+    - `nonlinear_paths`: the paths of each run of the chemostat's nonlinear comparison
+      (its correction's and each plan's: five runs or more of 24 h); None:
+      `min(n_paths, NONLINEAR_PATHS)` (4000); 0: no comparison, the linearised demo
+      alone. Ignored by the other examples.
 
     **Returns:**
 
@@ -578,6 +883,16 @@ def run_demo(
     if name not in DEMOS:
         raise ValueError(f"`name` must be one of {DEMOS}; got {name!r}.")
     check_n_paths(n_paths, least=2)  # the figures' standard-error bands need two paths
+    if nonlinear_paths is None:
+        nonlinear_paths = min(n_paths, NONLINEAR_PATHS)
+    integral = isinstance(nonlinear_paths, (int, np.integer)) and not isinstance(
+        nonlinear_paths, bool
+    )
+    if not (integral and (nonlinear_paths == 0 or 2 <= nonlinear_paths <= 2**62)):
+        raise ValueError(
+            "`nonlinear_paths` must be 0 (no nonlinear comparison) or an integer from 2 to "
+            f"2**62; got {nonlinear_paths!r}."
+        )
     engine = EulerMaruyama(normals=normals)  # checked before any work
     from . import plot  # matplotlib only when a figure is drawn
 
@@ -588,6 +903,9 @@ def run_demo(
         example = dataclasses.replace(example, dt=dt)
     problem = example.problem
     log(f"demo: {example.title}")
+    out = Path(outdir)
+    if name == "unicycle":
+        return _unicycle_demo(example, n_paths, seed, out, log, progress, engine)
     log("  solving the backward sweep (Riccati, multiplier and Gramian ODEs) ...")
     if name == "gates":  # the bounds' multipliers: exact in the precommitted formulation
         log("  and the chance constraints' multipliers (precommitted, by Newton) ...")
@@ -632,10 +950,57 @@ def run_demo(
         )
         table += "\n\n" + shortfall_table(short)
     log("  drawing the figure ...")
-    out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
     fig = plot.figure(example, mom, mc, frontier=front, shortfall=short)
     path = out / f"{name}.png"
     fig.savefig(path, dpi=110)
     plot.close(fig)
-    return Demo(example, plan, mom, mc, table, str(path), front, short)
+    figures, result = (str(path),), None
+    if name == "chemostat" and nonlinear_paths:
+        result = nonlinear_chemostat(
+            n_paths=nonlinear_paths,
+            seed=seed + 1,
+            dt=example.dt,
+            progress=progress,
+            normals=normals,
+            log=log,
+        )
+        log("  drawing the nonlinear comparison's figure ...")
+        fig = plot.chemostat_nonlinear_figure(example, result)
+        second = out / f"{name}-nonlinear.png"
+        fig.savefig(second, dpi=110)
+        plot.close(fig)
+        figures += (str(second),)
+        title = (
+            "the nonlinear Monod model (examples.chemostat(nonlinear=True)): the linearised plan "
+            "against the nonlinear one"
+        )
+        table += "\n\n" + nonlinear_table(result, example.time_unit, ("X",), title)
+        table += f"\nthe comparison's figure: {second}"
+    return Demo(example, plan, mom, mc, table, str(path), front, short, result, figures)
+
+
+def _unicycle_demo(example, n_paths, seed, out: Path, log, progress, engine) -> Demo:
+    """The unicycle's demo: [`stochplan_jax.demo.nonlinear_unicycle`][], its table and
+    figure."""
+    from . import plot
+
+    result = nonlinear_unicycle(
+        n_paths=n_paths,
+        seed=seed,
+        dt=example.dt,
+        progress=progress,
+        normals=engine.normals,
+        log=log,
+    )
+    title = "the unicycle (examples.unicycle) on its nonlinear SDE: before and after correct_mean"
+    table = nonlinear_table(result, example.time_unit, ("p_x", "p_y"), title)
+    table += "\n\n" + "\n".join(textwrap.wrap("Note: " + example.note, 88))
+    log("  drawing the figure ...")
+    out.mkdir(parents=True, exist_ok=True)
+    fig = plot.unicycle_figure(example, result)
+    path = out / "unicycle.png"
+    fig.savefig(path, dpi=110)
+    plot.close(fig)
+    plan, mc = result.plans["corrected"], result.runs["corrected"]
+    return Demo(example, plan, None, mc, table, str(path), nonlinear=result, figures=(str(path),))

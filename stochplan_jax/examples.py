@@ -3,6 +3,9 @@
 `robot`, `investment`, `chemostat` and `portfolio` return the [`stochplan_jax.Problem`][] alone;
 [`stochplan_jax.examples.example`][] returns it with the metadata a figure or a table
 needs (names, units, the operating point, the robot's corridor).
+`chemostat(nonlinear=True)` and `unicycle` return a [`stochplan_jax.NonlinearProblem`][] for
+[`stochplan_jax.solve_nonlinear`][], and `chemostat_start` and `unicycle_start` their
+natural warm starts.
 """
 
 import inspect
@@ -13,6 +16,7 @@ import numpy as np
 
 from ._bounds import ChanceConstraint
 from ._monte_carlo._functionals import Event
+from ._nonlinear._model import NonlinearProblem, NonlinearStage
 from ._problem import Constraint, Penalty, Problem, Stage
 
 
@@ -175,8 +179,10 @@ def chemostat(
     D_star: float = 0.3,
     r: float = 100.0,
     weight: float = 1.0,
-) -> Problem:
-    """A chemostat with a stochastic growth rate, linearised at a steady state (ours).
+    nonlinear: bool = False,
+) -> Problem | NonlinearProblem:
+    """A chemostat with a stochastic growth rate, linearised at a steady state (ours),
+    or with `nonlinear=True` the Monod model itself.
 
     The paper names the chemostat as an application (Sec. 1) but gives no model; this
     one is our own, built from the standard Monod chemostat: biomass $X$ and substrate
@@ -206,13 +212,21 @@ def chemostat(
     - `D_star`: the steady-state dilution rate (1/h), below `mu_max`.
     - `r`: the weight of $u^2$ in the running cost.
     - `weight`: the variance-penalty weight at both waypoints.
+    - `nonlinear`: return the nonlinear Monod model instead (a
+      [`stochplan_jax.NonlinearProblem`][], see `_chemostat_nonlinear` below): in
+      absolute coordinates, whose deviation problem at the steady state is this
+      linearisation.
 
     **Returns:**
 
-    The [`stochplan_jax.Problem`][] in the state $(x, s)$.
+    The [`stochplan_jax.Problem`][] in the state $(x, s)$; with `nonlinear`, the
+    [`stochplan_jax.NonlinearProblem`][] in $(X, S)$.
     """
     if not 0 < D_star < mu_max:
         raise ValueError(f"`D_star` must be in (0, mu_max) = (0, {mu_max}); got {D_star}.")
+    values = dict(sigma=sigma, mu_max=mu_max, K_s=K_s, yield_=yield_, S_in=S_in, D_star=D_star, r=r)
+    if nonlinear:
+        return _chemostat_nonlinear(values, weight)
     X, S = _chemostat_operating_point(mu_max, K_s, yield_, S_in, D_star)
     mu, dmu = D_star, mu_max * K_s / (K_s + S) ** 2
     A = np.array([[mu - D_star, dmu * X], [-mu / yield_, -D_star - dmu * X / yield_]])
@@ -244,6 +258,99 @@ def chemostat(
         penalty=Penalty(weight),
     )
     return Problem(jnp.zeros(2), 0.0, (stage1, stage2))
+
+
+def _monod_growth(S, args):
+    """The Monod growth rate $\\mu(S) = \\mu_{max} S / (K_s + S)$."""
+    return args["mu_max"] * S / (args["K_s"] + S)
+
+
+def _chemostat_drift(t, x, u, args):
+    """$(\\mu(S) X - D X,\\ D (S_{in} - S) - \\mu(S) X / Y)$ at $x = (X, S)$, $u = D$."""
+    X, S = x[0], x[1]
+    mu, D = _monod_growth(S, args), u[0]
+    return jnp.stack([mu * X - D * X, D * (args["S_in"] - S) - mu * X / args["yield_"]])
+
+
+def _chemostat_diffusion(t, x, u, args):
+    """The growth-rate noise $\\sigma \\mu(S) X\\,(1, -1/Y)$ as an `(2, 1)` column."""
+    X, S = x[0], x[1]
+    share = jnp.stack([jnp.ones_like(X), -1.0 / args["yield_"] * jnp.ones_like(X)])
+    return (args["sigma"] * _monod_growth(S, args) * X * share)[:, None]
+
+
+def _chemostat_cost(t, x, u, args):
+    """$r (D - D^*)^2$."""
+    return args["r"] * (u[0] - args["D_star"]) ** 2
+
+
+def _chemostat_nonlinear(values: dict, weight: float) -> NonlinearProblem:
+    """The chemostat of [`stochplan_jax.examples.chemostat`][] as the nonlinear Monod
+    model itself, in absolute coordinates (`chemostat(nonlinear=True)`).
+
+    State $(X, S)$ (biomass, substrate, g/L) from the steady state $(X^*, S^*)$ of
+    $D^*$, control the dilution rate $D$ (1/h):
+
+    $dX = (\\mu(S) X - D X)\\,dt + \\sigma \\mu(S) X\\,dZ$,
+    $dS = (D (S_{in} - S) - \\mu(S) X / Y)\\,dt - \\sigma \\mu(S) X / Y\\,dZ$,
+
+    with $\\mu(S) = \\mu_{max} S / (K_s + S)$ (one Brownian motion: the diffusion is the
+    `(2, 1)` column $\\sigma \\mu(S) X (1, -1/Y)$). The running cost is
+    $r (D - D^*)^2$; stage 1 ($[0, 12]$ h) constrains $E\\{X(12)\\} = X^* - 1$ and stage
+    2 ($[12, 24]$ h) $E\\{X(24)\\} = X^*$, each penalising the biomass's variance with
+    weight `weight`. Its deviation problem at the steady state (the nominal $D = D^*$,
+    [`stochplan_jax.examples.chemostat_start`][]) is `chemostat`'s linearisation: the
+    same $A$, $B$, $G$, $G_0$, cost and targets, in the deviations $(X - X^*, S - S^*)$.
+    The model's parameters are the problem's `args` (a dict of arrays, so that
+    `jax.grad` of a converged value reaches them).
+
+    **Arguments:**
+
+    - `values`: `sigma`, `mu_max`, `K_s`, `yield_`, `S_in`, `D_star`, `r` by name, as
+      for [`stochplan_jax.examples.chemostat`][] (checked there).
+    - `weight`: the variance-penalty weight at both waypoints.
+
+    **Returns:**
+
+    The [`stochplan_jax.NonlinearProblem`][], state $(X, S)$, control $D$.
+    """
+    names = ("mu_max", "K_s", "yield_", "S_in", "D_star")
+    X, S = _chemostat_operating_point(*(values[k] for k in names))
+    x0 = jnp.array([X, S])
+    args = {name: jnp.asarray(v, x0.dtype) for name, v in values.items()}
+    stages = [
+        NonlinearStage(
+            t1,
+            _chemostat_drift,
+            _chemostat_diffusion,
+            _chemostat_cost,
+            constraint=Constraint([[1.0, 0.0]], [target]),
+            penalty=Penalty(weight),
+        )
+        for t1, target in ((12.0, X - 1.0), (24.0, X))
+    ]
+    return NonlinearProblem(x0, stages, m=1, args=args)
+
+
+def chemostat_start(knots_per_stage: int = 33, D_star: float = 0.3):
+    """The natural warm start of `chemostat(nonlinear=True)`: the
+    constant dilution rate $D^*$, which holds the steady state.
+
+    `solve_nonlinear(problem, nominal=chemostat_start(), max_iterations=0)` is the
+    linearised plan ([`stochplan_jax.examples.chemostat`][]'s, as a
+    [`stochplan_jax.NonlinearPlan`][] to simulate on the nonlinear SDE); with the default
+    `max_iterations` it is the iteration's first nominal.
+
+    **Arguments:**
+
+    - `knots_per_stage`: the knots per stage, as for `solve_nonlinear`.
+    - `D_star`: the steady-state dilution rate (1/h).
+
+    **Returns:**
+
+    The nominal control at the knots, shape `(2, knots_per_stage, 1)`.
+    """
+    return jnp.full((2, knots_per_stage, 1), float(D_star))
 
 
 # The 3-stock market of `portfolio` (ours; plausible, not fitted to data): a riskless
@@ -278,6 +385,28 @@ def _market(r, b, sigma) -> tuple[np.ndarray, np.ndarray, float]:
         )
     excess = b - r
     return b, sigma, float(excess @ np.linalg.solve(cov, excess))
+
+
+def _market_arguments(market: dict) -> tuple:
+    """The market's arguments `(r, b, sigma, T, x0)` from keywords, defaults filled in.
+
+    **Arguments:**
+
+    - `market`: keyword arguments among `r`, `b`, `sigma`, `T`, `x0`, as for
+      [`stochplan_jax.examples.portfolio`][]; those not given take the values of
+      `PORTFOLIO_MARKET`.
+
+    **Returns:**
+
+    The tuple `(r, b, sigma, T, x0)`.
+    """
+    unknown = [name for name in market if name not in PORTFOLIO_MARKET]
+    if unknown:
+        raise TypeError(
+            f"The market's keywords are {', '.join(map(repr, PORTFOLIO_MARKET))}; got "
+            f"{', '.join(map(repr, unknown))}."
+        )
+    return tuple(market.get(name, default) for name, default in PORTFOLIO_MARKET.items())
 
 
 def portfolio(
@@ -393,15 +522,7 @@ def portfolio_frontier(
     return np.asarray(c * (first + (z_mid * np.exp(r * h) - z) ** 2)), kappa
 
 
-def portfolio_shortfall_target(
-    level: float = 0.9,
-    epsilon: float = 0.05,
-    r: float = PORTFOLIO_MARKET["r"],
-    b=PORTFOLIO_MARKET["b"],
-    sigma=PORTFOLIO_MARKET["sigma"],
-    T: float = PORTFOLIO_MARKET["T"],
-    x0: float = PORTFOLIO_MARKET["x0"],
-) -> float:
+def portfolio_shortfall_target(level: float = 0.9, epsilon: float = 0.05, **market) -> float:
     """The largest target on the efficient frontier whose plan Cantelli's inequality
     guarantees $P(x(T) \\le \\text{level}) \\le \\epsilon$.
 
@@ -418,13 +539,14 @@ def portfolio_shortfall_target(
 
     - `level`: the shortfall level, below the riskless wealth $x_0 e^{rT}$.
     - `epsilon`: the shortfall probability allowed, in $(0, 1)$.
-    - `r`, `b`, `sigma`, `T`, `x0`: the market, as for
-      [`stochplan_jax.examples.portfolio`][].
+    - `market`: keyword arguments `r`, `b`, `sigma`, `T`, `x0`, the market of
+      [`stochplan_jax.examples.portfolio`][] (default: its own).
 
     **Returns:**
 
     $z_{max}$ (`inf` where $c \\le s$).
     """
+    r, b, sigma, T, x0 = _market_arguments(market)
     _, _, kappa = _market(r, b, sigma)
     if not 0 < epsilon < 1:
         raise ValueError(f"`epsilon` must be in (0, 1); got {epsilon}.")
@@ -442,14 +564,7 @@ def portfolio_shortfall_target(
 
 
 def portfolio_shortfall(
-    level: float = 0.9,
-    epsilon: float = 0.05,
-    z: float | None = None,
-    r: float = PORTFOLIO_MARKET["r"],
-    b=PORTFOLIO_MARKET["b"],
-    sigma=PORTFOLIO_MARKET["sigma"],
-    T: float = PORTFOLIO_MARKET["T"],
-    x0: float = PORTFOLIO_MARKET["x0"],
+    level: float = 0.9, epsilon: float = 0.05, z: float | None = None, **market
 ) -> Problem:
     """The portfolio of [`stochplan_jax.examples.portfolio`][] with a shortfall constraint
     on its terminal wealth: $P(x(T) \\le \\text{level}) \\le \\epsilon$.
@@ -472,13 +587,14 @@ def portfolio_shortfall(
     - `epsilon`: the shortfall probability allowed, in $(0, 1)$.
     - `z`: the target of $E\\{x(T)\\}$, above `level`; None: the largest admissible
       target less $10^{-3}$.
-    - `r`, `b`, `sigma`, `T`, `x0`: the market.
+    - `market`: keyword arguments `r`, `b`, `sigma`, `T`, `x0`, as for
+      [`stochplan_jax.examples.portfolio_shortfall_target`][].
 
     **Returns:**
 
     The [`stochplan_jax.Problem`][], one stage with one bound.
     """
-    market = {"r": r, "b": b, "sigma": sigma, "T": T, "x0": x0}
+    r, b, sigma, T, x0 = _market_arguments(market)
     if z is None:
         z_max = portfolio_shortfall_target(level, epsilon, **market)
         if not np.isfinite(z_max):
@@ -496,15 +612,7 @@ def portfolio_shortfall(
     return _portfolio_problem(r, b, sigma, T, x0, z, None, (tail,))
 
 
-def portfolio_shortfall_probability(
-    level: float,
-    z,
-    r: float = PORTFOLIO_MARKET["r"],
-    b=PORTFOLIO_MARKET["b"],
-    sigma=PORTFOLIO_MARKET["sigma"],
-    T: float = PORTFOLIO_MARKET["T"],
-    x0: float = PORTFOLIO_MARKET["x0"],
-) -> np.ndarray:
+def portfolio_shortfall_probability(level: float, z, **market) -> np.ndarray:
     """The exact probability $P(x(T) \\le \\text{level})$ under the efficient plan of
     target $z$ (ours).
 
@@ -519,7 +627,8 @@ def portfolio_shortfall_probability(
 
     - `level`: the level $L$.
     - `z`: the targets of $E\\{x(T)\\}$, above $x_0 e^{rT}$ (a scalar or an array).
-    - `r`, `b`, `sigma`, `T`, `x0`: the market.
+    - `market`: keyword arguments `r`, `b`, `sigma`, `T`, `x0`, as for
+      [`stochplan_jax.examples.portfolio_shortfall_target`][].
 
     **Returns:**
 
@@ -527,6 +636,7 @@ def portfolio_shortfall_probability(
     """
     from scipy.special import ndtr
 
+    r, b, sigma, T, x0 = _market_arguments(market)
     _, _, kappa = _market(r, b, sigma)
     z = np.asarray(z, dtype=float)
     gamma = (z - x0 * np.exp((r - kappa) * T)) / (-np.expm1(-kappa * T))
@@ -639,7 +749,8 @@ class Example(eqx.Module):
 
     **Fields:**
 
-    - `problem`: the [`stochplan_jax.Problem`][].
+    - `problem`: the [`stochplan_jax.Problem`][] (the unicycle's: a
+      [`stochplan_jax.NonlinearProblem`][]).
     - `name`, `title`: a short name (`"robot"`) and a title naming its source.
     - `time_unit`: the unit of $t$.
     - `state_labels`, `control_labels`: a label with unit for each physical state and
@@ -653,7 +764,7 @@ class Example(eqx.Module):
     - `note`: what a reader of its Monte Carlo numbers should know (may be empty).
     """
 
-    problem: Problem
+    problem: Problem | NonlinearProblem
     name: str = eqx.field(static=True)
     title: str = eqx.field(static=True)
     time_unit: str = eqx.field(static=True)
@@ -728,11 +839,12 @@ def example(name: str, **params) -> Example:
 
     **Arguments:**
 
-    - `name`: `"robot"`, `"gates"`, `"investment"`, `"chemostat"` or `"portfolio"`.
+    - `name`: `"robot"`, `"gates"`, `"investment"`, `"chemostat"`, `"portfolio"` or
+      `"unicycle"` (a nonlinear problem).
     - `params`: keyword arguments of that builder ([`stochplan_jax.examples.robot`][],
       [`stochplan_jax.examples.robot_gates`][],
       [`stochplan_jax.examples.investment`][], [`stochplan_jax.examples.chemostat`][],
-      [`stochplan_jax.examples.portfolio`][]).
+      [`stochplan_jax.examples.portfolio`][], [`stochplan_jax.examples.unicycle`][]).
 
     **Returns:**
 
@@ -809,9 +921,26 @@ def example(name: str, **params) -> Example:
                 "the Euler scheme's O(dt) bias."
             ),
         )
+    if name == "unicycle":
+        return Example(
+            unicycle(**params),
+            "unicycle",
+            "unicycle with slip proportional to its speed (ours; nonlinear)",
+            "s",
+            ("x position p_x (m)", "y position p_y (m)", "heading theta (rad)"),
+            ("speed v (m/s)", "turn rate omega (rad/s)"),
+            (0.0,) * 3,
+            (0.0,) * 2,
+            1e-3,
+            note=(
+                "The nominal is noise-free and sits on the waypoints; the mean of the "
+                "nonlinear SDE misses them at second order in the noise, which "
+                "`correct_mean` removes by shifting the targets."
+            ),
+        )
     raise ValueError(
-        "`name` must be one of 'robot', 'gates', 'investment', 'chemostat', 'portfolio'; "
-        f"got {name!r}."
+        "`name` must be one of 'robot', 'gates', 'investment', 'chemostat', 'portfolio', "
+        f"'unicycle'; got {name!r}."
     )
 
 
@@ -866,3 +995,93 @@ def robot_route(weight: float = 1.0, goal_weight: float = 0.1, noise: float = 1.
         RouteStage(8.0, A, B, C=np.eye(4), candidates=goal, G=G, weight=goal_weight)
     )
     return RouteProblem(jnp.array([-5.0, 0.0, 0.0, 0.0]), 0.0, tuple(stages))
+
+
+# the unicycle's waypoints: (t_k, (p_x, p_y)), those of tests/test_nonlinear.py
+UNICYCLE_WAYPOINTS = ((1.0, (1.0, 0.5)), (2.0, (1.5, 1.5)), (3.0, (2.5, 1.5)))
+
+
+def _unicycle_drift(t, x, u, args):
+    """$(v \\cos\\theta, v \\sin\\theta, \\omega)$ at $x = (p_x, p_y, \\theta)$,
+    $u = (v, \\omega)$."""
+    return jnp.stack([u[0] * jnp.cos(x[2]), u[0] * jnp.sin(x[2]), u[1]])
+
+
+def _unicycle_diffusion(t, x, u, args):
+    """Slip proportional to the speed: $\\sigma v$ times the lateral direction
+    $(-\\sin\\theta, \\cos\\theta, 0)$ (noise 1) and the heading $(0, 0, 1)$ (noise 2)."""
+    sin, cos = jnp.sin(x[2]), jnp.cos(x[2])
+    zero, one = jnp.zeros_like(sin), jnp.ones_like(sin)
+    directions = jnp.array([[-sin, zero], [cos, zero], [zero, one]])
+    return args["sigma"] * u[0] * directions
+
+
+def _unicycle_cost(t, x, u, args):
+    """$|u|^2 = v^2 + \\omega^2$."""
+    return u @ u
+
+
+def unicycle(sigma: float = 0.05, weight: float = 1.0) -> NonlinearProblem:
+    """A unicycle through three position waypoints, with slip proportional to its speed
+    (ours).
+
+    State $(p_x, p_y, \\theta)$ (position in m, heading in rad) from rest at the origin
+    heading along $x$, control $(v, \\omega)$ (speed in m/s, turn rate in rad/s):
+
+    $dp_x = v \\cos\\theta\\,dt - \\sigma v \\sin\\theta\\,dZ_1$,
+    $dp_y = v \\sin\\theta\\,dt + \\sigma v \\cos\\theta\\,dZ_1$,
+    $d\\theta = \\omega\\,dt + \\sigma v\\,dZ_2$:
+
+    the wheels slip sideways (noise 1, across the direction of travel) and the heading
+    wanders (noise 2), both with an intensity proportional to the speed, so that a
+    unicycle at rest does not move. Per metre travelled at speed $v$ the lateral
+    displacement gains the variance $\\sigma^2 v$ (m$^2$) and the heading $\\sigma^2 v$
+    (rad$^2$). The running cost is $|u|^2 = v^2 + \\omega^2$; stage $k$ ends at
+    $t_k = k$ s ($k = 1, 2, 3$) with the constraint $E\\{(p_x, p_y)(t_k)\\} =$
+    `UNICYCLE_WAYPOINTS[k]`, $(1, 0.5)$, $(1.5, 1.5)$, $(2.5, 1.5)$ (the deterministic
+    unicycle of `tests/test_nonlinear.py`), and the penalty $w |(p_x, p_y)(t_k) -
+    \\text{waypoint}|^2$, its variance. The noise intensity is the problem's `args`
+    (`{"sigma": ...}`). The natural warm start is straight ahead at unit speed,
+    [`stochplan_jax.examples.unicycle_start`][].
+
+    **Arguments:**
+
+    - `sigma`: the slip's intensity $\\sigma$ per unit speed (1/sqrt(m/s) for the
+      heading, sqrt(s) for the lateral slip); 0: the deterministic unicycle.
+    - `weight`: the variance-penalty weight $w$ at each waypoint (m$^{-2}$); 0: none.
+
+    **Returns:**
+
+    The [`stochplan_jax.NonlinearProblem`][], state $(p_x, p_y, \\theta)$, controls
+    $(v, \\omega)$.
+    """
+    position = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]
+    penalty = Penalty(weight) if weight != 0 else None
+    stages = [
+        NonlinearStage(
+            t1,
+            _unicycle_drift,
+            _unicycle_diffusion,
+            _unicycle_cost,
+            constraint=Constraint(position, waypoint),
+            penalty=penalty,
+        )
+        for t1, waypoint in UNICYCLE_WAYPOINTS
+    ]
+    x0 = jnp.zeros(3)
+    return NonlinearProblem(x0, stages, m=2, args={"sigma": jnp.asarray(sigma, x0.dtype)})
+
+
+def unicycle_start(knots_per_stage: int = 33):
+    """The natural warm start of [`stochplan_jax.examples.unicycle`][]: straight ahead
+    at unit speed, $(v, \\omega) = (1, 0)$, on every knot.
+
+    **Arguments:**
+
+    - `knots_per_stage`: the knots per stage, as for `solve_nonlinear`.
+
+    **Returns:**
+
+    The nominal control at the knots, shape `(3, knots_per_stage, 2)`.
+    """
+    return jnp.broadcast_to(jnp.array([1.0, 0.0]), (len(UNICYCLE_WAYPOINTS), knots_per_stage, 2))

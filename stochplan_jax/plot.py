@@ -785,6 +785,36 @@ def robot_figure(example, mom, mc, path: int = 0):
     return fig
 
 
+def _monte_carlo_points(
+    ax, x, y, se, label: str, *, ms: float, capsize: float = 3, x_se=None
+) -> None:
+    """Draw Monte Carlo estimates as orange squares with bars of two standard errors.
+
+    **Arguments:**
+
+    - `ax`: the matplotlib axes.
+    - `x`, `y`: the points.
+    - `se`: the standard errors of `y`; `x_se`: those of `x` (None: no horizontal bars).
+    - `label`: the legend's text, to which `", +- 2 SE"` is added.
+    - `ms`, `capsize`: the size of the markers and of the bars' caps.
+
+    **Returns:**
+
+    None: the points are drawn on `ax`.
+    """
+    ax.errorbar(
+        x,
+        y,
+        xerr=None if x_se is None else 2 * x_se,
+        yerr=2 * se,
+        fmt="s",
+        ms=ms,
+        color="tab:orange",
+        capsize=capsize,
+        label=f"{label}, +- 2 SE",
+    )
+
+
 def _plane_gates(problem, rows) -> list:
     """The chance constraints that are balls in the plane of `rows`: `(k, label, bound)`
     each, with `label` its place `"stages[k].bounds[j]"` (its Monte Carlo key)."""
@@ -875,16 +905,7 @@ def gates_figure(example, mom, mc, path: int = 0):
     est = np.array([float(mc.functionals[label][0]) for _, label, _ in gates])
     se = np.array([float(mc.functionals[label][1]) for _, label, _ in gates])
     promised = np.array([float(b.probability) for _, _, b in gates])
-    bx.errorbar(
-        xs,
-        est,
-        yerr=2 * se,
-        fmt="s",
-        ms=6,
-        color="tab:orange",
-        capsize=4,
-        label=f"Monte Carlo, {mc.n_paths} paths, +- 2 SE",
-    )
+    _monte_carlo_points(bx, xs, est, se, f"Monte Carlo, {mc.n_paths} paths", ms=6, capsize=4)
     bx.plot(
         xs,
         promised,
@@ -1135,6 +1156,228 @@ def chemostat_figure(example, mom, mc, path: int = 0):
     return fig
 
 
+def _path_spread(mc, j: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`(t, mean, std)` of state `j` over a run's saved paths."""
+    t, x = np.asarray(mc.paths.t), np.asarray(mc.paths.x)[:, :, j]
+    return t, x.mean(axis=0), x.std(axis=0, ddof=1)
+
+
+def _nominal_curve(plan, j: int) -> tuple[np.ndarray, np.ndarray]:
+    """A nonlinear plan's nominal state `j` at its knots, every stage, `(t, x)`."""
+    problem, nominal = plan.problem, plan.nominal
+    t = [np.asarray(nominal.times(problem, k)) for k in range(len(problem.stages))]
+    x = [np.asarray(nominal.xs[k])[:, j] for k in range(len(problem.stages))]
+    return np.concatenate(t), np.concatenate(x)
+
+
+# the nonlinear demos' plans: colour and legend name
+_NONLINEAR_STYLE = {
+    "linearised": ("tab:orange", "linearised plan (at the steady state)"),
+    "nonlinear": ("tab:orange", "nonlinear plan (nominal on the waypoints)"),
+    "corrected": ("tab:blue", "nonlinear plan, mean-corrected"),
+}
+
+
+def chemostat_nonlinear_figure(example, result):
+    """The chemostat's linearised and mean-corrected nonlinear plans on the nonlinear
+    Monod model.
+
+    **Arguments:**
+
+    - `example`: the chemostat's [`stochplan_jax.examples.Example`][], for its labels.
+    - `result`: the [`stochplan_jax.demo.NonlinearDemo`][] of
+      [`stochplan_jax.demo.nonlinear_chemostat`][] (its runs `"linearised"` and
+      `"corrected"` with saved paths).
+
+    **Returns:**
+
+    A matplotlib `Figure`, the biomass $X$ and the substrate $S$ against time: for
+    each plan the mean of its saved paths $\\pm 2$ standard deviations (their spread)
+    and the mean of all its paths at each waypoint $\\pm 2$ standard errors; the
+    corrected plan's nominal (noise-free, aimed at the shifted targets) and the
+    targets of $E\\{X(t_k)\\}$.
+    """
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5))
+    problem, unit = result.problem, example.time_unit
+    for j, ax in enumerate(axes):
+        drawn = []
+        for label in ("linearised", "corrected"):
+            color, name = _NONLINEAR_STYLE[label]
+            mc = result.runs[label]
+            t, mean, std = _path_spread(mc, j)
+            count = mc.paths.x.shape[0]
+            ax.fill_between(t, mean - 2 * std, mean + 2 * std, color=color, alpha=0.2, lw=0)
+            ax.plot(
+                t, mean, color=color, lw=1.3, label=f"{name}: {count} saved paths, mean +- 2 std"
+            )
+            times = np.asarray(mc.times)[1:]
+            m, se = np.asarray(mc.mean)[1:, j], np.asarray(mc.mean_stderr)[1:, j]
+            ax.errorbar(
+                times,
+                m,
+                yerr=2 * se,
+                fmt="o",
+                ms=4,
+                color=color,
+                capsize=3,
+                label=f"mean of all {mc.n_paths} paths at t_k, +- 2 SE",
+            )
+            drawn += [mean - 2 * std, mean + 2 * std]
+        t, x = _nominal_curve(result.plans["corrected"], j)
+        ax.plot(t, x, "--", color="k", lw=0.8, label="the corrected plan's nominal (no noise)")
+        if j == 0:
+            for k, stage in enumerate(problem.stages):
+                ax.plot(
+                    float(stage.t1),
+                    float(stage.constraint.alpha[0]),
+                    "x",
+                    color="tab:red",
+                    ms=10,
+                    mew=2,
+                    label="targets of E{X(t_k)}" if k == 0 else None,
+                )
+        _waypoint_lines(ax, np.asarray(_times(problem)))
+        lo, hi = _span(drawn + [x], right=0.35 if j == 0 else 0.3)
+        ax.set_ylim(lo, hi)
+        ax.set_xlabel(_time_label(unit))
+        ax.set_ylabel(example.state_labels[j])
+        ax.legend(fontsize=7, loc="upper right")
+    axes[0].set_title(
+        "Biomass: the linearised plan overshoots the dip, the corrected plan meets it", fontsize=10
+    )
+    axes[1].set_title("Substrate (unconstrained)", fontsize=10)
+    fig.suptitle(
+        f"The nonlinear Monod chemostat: {result.n_paths} paths per plan, the same for both, "
+        f"dt = {result.dt:g} {unit}",
+        fontsize=11,
+    )
+    fig.tight_layout()
+    return fig
+
+
+def _times(problem) -> list[float]:
+    """$(t_0, t_1, \\ldots, t_N)$ of a problem, linear or nonlinear."""
+    return [float(problem.t0), *(float(s.t1) for s in problem.stages)]
+
+
+def unicycle_figure(example, result):
+    """The unicycle's plan before and after the mean correction, on its nonlinear SDE.
+
+    **Arguments:**
+
+    - `example`: the unicycle's [`stochplan_jax.examples.Example`][], for its labels.
+    - `result`: the [`stochplan_jax.demo.NonlinearDemo`][] of
+      [`stochplan_jax.demo.nonlinear_unicycle`][] (its runs `"nonlinear"` and
+      `"corrected"` with saved paths).
+
+    **Returns:**
+
+    A matplotlib `Figure` with three panels: the plane, with the corrected plan's
+    saved paths, the mean of its saved paths, the nominal of the uncorrected plan (on
+    the waypoints) and the waypoints; the controls against time (the nominal and the
+    mean of the saved paths $\\pm 2$ standard deviations); and each waypoint's miss of
+    the mean, $E\\{(p_x, p_y)(t_k)\\}$ - waypoint, before and after the correction, with
+    bars of 2 standard errors (all paths).
+    """
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 3, figsize=(16, 5.2))
+    problem, unit = result.problem, example.time_unit
+    corrected, before = result.runs["corrected"], result.runs["nonlinear"]
+    waypoints = np.array([np.asarray(s.constraint.alpha) for s in problem.stages])
+
+    ax = axes[0]
+    x = np.asarray(corrected.paths.x)
+    shown = min(x.shape[0], 50)
+    for i in range(shown):
+        ax.plot(
+            x[i, :, 0], x[i, :, 1], color="0.75", lw=0.5, label="saved paths" if i == 0 else None
+        )
+    for label, run in (("nonlinear", before), ("corrected", corrected)):
+        color, name = _NONLINEAR_STYLE[label]
+        xs = np.asarray(run.paths.x)
+        ax.plot(
+            *xs.mean(axis=0)[:, :2].T,
+            color=color,
+            lw=1.3,
+            label=f"{name}: mean of {xs.shape[0]} saved paths",
+        )
+    nominal = np.concatenate(
+        [np.asarray(result.plans["nonlinear"].nominal.xs[k]) for k in range(len(problem.stages))]
+    )
+    ax.plot(nominal[:, 0], nominal[:, 1], "--", color="k", lw=0.9, label="nominal (no noise)")
+    ax.plot(*waypoints.T, "x", color="tab:red", ms=10, mew=2, label="waypoints at t = 1, 2, 3 s")
+    ax.plot(
+        *np.asarray(problem.x0)[:2], "o", color="tab:green", ms=7, label="start, heading along x"
+    )
+    ax.set_xlim(*_span([x[:shown, :, 0].ravel(), waypoints[:, 0]]))
+    ax.set_ylim(*_span([x[:shown, :, 1].ravel(), waypoints[:, 1]], right=0.3))
+    ax.set_aspect("equal", adjustable="box")
+    ax.set_xlabel(example.state_labels[0])
+    ax.set_ylabel(example.state_labels[1])
+    ax.set_title(f"Paths of the corrected plan ({shown} of {corrected.n_paths} shown)", fontsize=10)
+    ax.legend(fontsize=7, loc="upper left")
+
+    ax = axes[1]
+    u = np.asarray(corrected.paths.u)
+    t = np.asarray(corrected.paths.t)[:-1]
+    plan = result.plans["corrected"]
+    for j, color in zip(range(u.shape[2]), ("tab:purple", "tab:cyan"), strict=True):
+        mean, std = u[:, :, j].mean(axis=0), u[:, :, j].std(axis=0, ddof=1)
+        ax.fill_between(t, mean - 2 * std, mean + 2 * std, color=color, alpha=0.2, lw=0)
+        ax.plot(
+            t,
+            mean,
+            color=color,
+            lw=1.2,
+            label=f"{example.control_labels[j]}: saved paths' mean +- 2 std",
+        )
+        for k in range(len(problem.stages)):
+            ts = np.asarray(plan.nominal.times(problem, k))
+            ax.plot(
+                ts,
+                np.asarray(plan.nominal.us[k])[:, j],
+                "--",
+                color=color,
+                lw=0.9,
+                label="its nominal" if k == 0 else None,
+            )
+    _waypoint_lines(ax, np.asarray(_times(problem)))
+    ax.set_xlabel(_time_label(unit))
+    ax.set_ylabel("control")
+    ax.set_title("Controls of the corrected plan", fontsize=10)
+    ax.legend(fontsize=7)
+
+    ax = axes[2]
+    ks = np.arange(1, len(problem.stages) + 1)
+    for offset, (label, run) in zip(
+        (-0.12, 0.12), (("nonlinear", before), ("corrected", corrected)), strict=True
+    ):
+        color, name = _NONLINEAR_STYLE[label]
+        miss = np.array([np.asarray(r) for r in run.residuals])
+        se = np.array([np.asarray(s) for s in run.output_mean_stderr])
+        for i, marker in enumerate(("o", "s")):
+            ax.errorbar(
+                ks + offset + 0.06 * (2 * i - 1),
+                miss[:, i],
+                yerr=2 * se[:, i],
+                fmt=marker,
+                color=color,
+                ms=5,
+                capsize=3,
+                label=f"{name}: {('p_x', 'p_y')[i]}",
+            )
+    ax.axhline(0.0, color="0.5", lw=0.8)
+    ax.set_xticks(ks, [f"t = {float(s.t1):g} {unit}" for s in problem.stages])
+    ax.set_ylabel("miss of the mean, E{p(t_k)} - waypoint (m)")
+    ax.set_title(
+        f"Miss of the mean at each waypoint ({corrected.n_paths} paths, +- 2 SE)", fontsize=10
+    )
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
 def _portfolio_market(problem) -> dict:
     """The market of a portfolio problem, read back from its last stage (`A`, `B`, `H`)."""
     stage = problem.stages[-1]
@@ -1164,6 +1407,23 @@ def _terminal_density(x, z: float, kappa: float, market: dict) -> np.ndarray:
     s2 = kappa * T
     pdf = np.exp(-((np.log(gap) - mu) ** 2) / (2 * s2)) / (gap * np.sqrt(2 * np.pi * s2))
     return np.where(np.asarray(x) < gamma, pdf, 0.0)
+
+
+def _solver_points(ax, variance, z, color: str, label: str) -> None:
+    """Draw the solver's plans in the frontier's plane, as open circles.
+
+    **Arguments:**
+
+    - `ax`: the matplotlib axes, standard deviation across and mean up.
+    - `variance`: the plans' `plan.value`, their $\\mathrm{Var}\\,x(T)$.
+    - `z`: their targets $E\\{x(T)\\}$.
+    - `color`, `label`: the circles' colour and legend text.
+
+    **Returns:**
+
+    None: the circles are drawn on `ax`.
+    """
+    ax.plot(np.sqrt(variance), z, "o", color=color, ms=7, mfc="none", mew=1.5, label=label)
 
 
 def portfolio_figure(example, mom, mc, frontier, path: int = 0, *, shortfall=None):
@@ -1211,27 +1471,9 @@ def portfolio_figure(example, mom, mc, frontier, path: int = 0, *, shortfall=Non
 
     # (a) the efficient frontier: closed form, solver, Monte Carlo
     ax.plot(single, line, color="k", lw=1.2, label="closed form (Zhou & Li 2000)")
-    ax.plot(
-        np.sqrt(f.value),
-        f.z,
-        "o",
-        color="tab:blue",
-        ms=7,
-        mfc="none",
-        mew=1.5,
-        label="solver: sqrt(plan.value)",
-    )
-    ax.errorbar(
-        mc_sd,
-        f.mc_mean,
-        xerr=2 * sd_se,
-        yerr=2 * f.mc_mean_se,
-        fmt="s",
-        ms=3,
-        color="tab:orange",
-        capsize=3,
-        label=f"Monte Carlo, {f.n_paths} paths each, +- 2 SE",
-    )
+    _solver_points(ax, f.value, f.z, "tab:blue", "solver: sqrt(plan.value)")
+    label = f"Monte Carlo, {f.n_paths} paths each"
+    _monte_carlo_points(ax, mc_sd, f.mc_mean, f.mc_mean_se, label, ms=3, x_se=sd_se)
     ax.plot(
         0.0, riskless, "D", color="tab:green", ms=6, label=f"riskless: x0 e^(rT) = {riskless:.4g}"
     )
@@ -1273,16 +1515,7 @@ def portfolio_figure(example, mom, mc, frontier, path: int = 0, *, shortfall=Non
         lw=1.2,
         label="with E{x(T/2)} = sqrt(x0 z): composed closed form",
     )
-    bx.plot(
-        np.sqrt(f.mid_value),
-        f.z,
-        "o",
-        color="tab:purple",
-        ms=7,
-        mfc="none",
-        mew=1.5,
-        label="with E{x(T/2)} = sqrt(x0 z): solver",
-    )
+    _solver_points(bx, f.mid_value, f.z, "tab:purple", "with E{x(T/2)} = sqrt(x0 z): solver")
     bx.plot(
         np.sqrt(best),
         line,
@@ -1324,16 +1557,7 @@ def portfolio_figure(example, mom, mc, frontier, path: int = 0, *, shortfall=Non
     cx.set_xlabel("terminal wealth x(T)")
     cx.set_ylabel("density")
     cx.legend(fontsize=7, loc="upper left")
-    dx.errorbar(
-        f.z,
-        f.hit,
-        yerr=2 * f.hit_se,
-        fmt="s",
-        ms=4,
-        color="tab:orange",
-        capsize=3,
-        label=f"Monte Carlo (dt = {f.dt:g}), +- 2 SE",
-    )
+    _monte_carlo_points(dx, f.z, f.hit, f.hit_se, f"Monte Carlo (dt = {f.dt:g})", ms=4)
     dx.axhline(f.hit_exact, color="k", lw=1, label=f"exact, continuous time: {f.hit_exact:.4f}")
     dx.axhline(0.8072, color="tab:red", ls="--", lw=1, label="Li & Zhou (2006) lower bound 0.8072")
     low, high = float((f.hit - 3 * f.hit_se).min()), float((f.hit + 3 * f.hit_se).max())

@@ -288,3 +288,65 @@ def _one_line_error(err: str) -> str:
     lines = [x for x in err.splitlines() if x.strip()]
     assert len(lines) == 1, err
     return lines[0]
+
+
+def _cubic_drift(t, x, u, args):
+    return u - args["a"] * x**3
+
+
+def _cubic_diffusion(t, x, u, args):
+    return args["sigma"] * x[:, None]
+
+
+def _cubic_cost(t, x, u, args):
+    return u @ u + args["q"] * x @ x
+
+
+def cubic_problem(sigma: float, q: float = 0.3) -> sp.NonlinearProblem:
+    """A one-state nonlinear model, cheap to solve: dX = (u - a X^3) dt + sigma X dZ
+    from X(0) = 1, the cost u^2 + q X^2, the waypoint E{X(1)} = 0.5 with the penalty
+    |X(1) - 0.5|^2. `sigma`, `a` = 1 and `q` are `args` entries (one program for every
+    value of them)."""
+    stage = sp.NonlinearStage(
+        1.0,
+        _cubic_drift,
+        _cubic_diffusion,
+        _cubic_cost,
+        constraint=sp.Constraint([[1.0]], [0.5]),
+        penalty=sp.Penalty(1.0),
+    )
+    args = {"a": jnp.asarray(1.0), "q": jnp.asarray(q), "sigma": jnp.asarray(sigma)}
+    return sp.NonlinearProblem(jnp.array([1.0]), [stage], m=1, args=args)
+
+
+def as_nonlinear(problem: sp.Problem) -> sp.NonlinearProblem:
+    """A linear problem with constant coefficients written as a nonlinear model: f = A x
+    + B u (+ c), sigma = sum_i x_i G_i + sum_j u_j H_j + G0, l = x'Qx + 2x'Su + u'Ru +
+    2q'x + 2r'u + rho (the library's convention), the constraints and penalties as they
+    are."""
+
+    def stage_of(s):
+        A, B, G, Q, S, R = (jnp.asarray(getattr(s, k)) for k in ("A", "B", "G", "Q", "S", "R"))
+        q, r, rho = (jnp.asarray(getattr(s, k)) for k in ("q", "r", "rho"))
+        c = None if s.c is None else jnp.asarray(s.c)
+        H = None if s.H is None else jnp.asarray(s.H)
+        G0 = None if s.G0 is None else jnp.asarray(s.G0)
+
+        def drift(t, x, u, args):
+            return A @ x + B @ u + (0.0 if c is None else c)
+
+        def diffusion(t, x, u, args):
+            out = jnp.einsum("i,iac->ac", x, G)
+            if H is not None:
+                out = out + jnp.einsum("j,jac->ac", u, H)
+            return out if G0 is None else out + G0
+
+        def cost(t, x, u, args):
+            return x @ Q @ x + 2 * x @ S @ u + u @ R @ u + 2 * q @ x + 2 * r @ u + rho
+
+        return sp.NonlinearStage(
+            s.t1, drift, diffusion, cost, constraint=s.constraint, penalty=s.penalty
+        )
+
+    m = int(jnp.asarray(problem.stages[0].B).shape[1])
+    return sp.NonlinearProblem(problem.x0, [stage_of(s) for s in problem.stages], m=m, t0=problem.t0)

@@ -130,6 +130,51 @@ def test_inactive_bounds_leave_the_plan_alone(bounded, robot):
     assert float(plan.value) == pytest.approx(float(today.value), rel=1e-12)
 
 
+def test_the_search_ends_with_one_chord_step_at_the_solves_tolerances(bounded):
+    """The bounded robot's multiplier search (the program `solve` ran): Newton steps at
+    loosened tolerances, each sweep differentiated twice, then one step at the solve's
+    own tolerances that takes the gradient alone (the last Hessian held), whose
+    predicted last step meets both bounds to rounding and gives the plan's multipliers."""
+    from stochplan_jax import _dual
+    from stochplan_jax._ode_options import ODEOptions
+
+    problem, plan, _ = bounded
+    where = _dual.slots(problem)
+    options = _dual.search_options(
+        dict(
+            solver=ODEOptions.solver,
+            stepsize_controller=ODEOptions.stepsize_controller,
+            dt0=ODEOptions.dt0,
+            max_steps=ODEOptions.max_steps,
+        )
+    )
+    checks = (False, _dual.failure_messages(problem, where))
+    out = _dual.search(problem, options, PRE, where, checks, True)
+    assert int(out.status) == 1
+    newton, chord = int(out.newton), int(out.iterations) - int(out.newton)
+    assert newton <= 4 and chord == 1, (newton, chord)
+    np.testing.assert_allclose(np.asarray(out.second_moments), np.asarray(out.bounds), rtol=1e-12)
+    assert [float(w) for w in out.weights] == [float(w) for w in plan.bounds.multipliers]
+
+
+def test_far_newton_steps_run_at_looser_tolerances():
+    """A Newton step from a point whose second moments are a factor e or more from their
+    bounds sweeps at 1e-4; nearer (or at a NaN residual) at the loosened tolerances;
+    never tighter than the solve's."""
+    import diffrax as dfx
+
+    from stochplan_jax import _dual
+
+    loose, _ = _dual._loosened(dfx.PIDController(rtol=1e-12, atol=1e-12))
+    for residual, tol in ((jnp.inf, 1e-4), (2.0, 1e-4), (1.0, 1e-4), (0.5, 1e-7), (jnp.nan, 1e-7)):
+        controller, far = _dual._graded(loose, jnp.asarray(residual))
+        assert float(controller.rtol) == float(controller.atol) == pytest.approx(tol), residual
+        assert float(far) == (tol if tol > 1e-7 else 0.0)
+    loose, _ = _dual._loosened(dfx.PIDController(rtol=1e-3, atol=1e-3))
+    controller, far = _dual._graded(loose, jnp.asarray(5.0))
+    assert (float(controller.rtol), float(far)) == (1e-3, 0.0)
+
+
 @pytest.mark.extended
 def test_stagewise_plan_meets_the_bounds(robot):
     problem = _bounded(robot)

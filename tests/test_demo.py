@@ -15,7 +15,15 @@ def _printed_value(printed: str, label: str) -> list[float]:
 
 
 @pytest.mark.parametrize("name", ["robot", "investment", "chemostat"])
-def test_demo_runs_and_prints_the_librarys_numbers(name, tmp_path, capsys):
+def test_demo_runs_and_prints_the_librarys_numbers(name, tmp_path, capsys, monkeypatch):
+    from stochplan_jax import demo as demo_module
+
+    # the linearised chemostat alone: its nonlinear comparison (minutes) is the extended
+    # test `test_demo_chemostat_compares_the_linearised_and_the_nonlinear_plans`
+    def linearised_only(*args, **kwargs):
+        return run_demo(*args, **{**kwargs, "nonlinear_paths": 0})
+
+    monkeypatch.setattr(demo_module, "run_demo", linearised_only)
     paths = 2000 if name == "chemostat" else 256
     normals = "float64" if name == "robot" else "float32"  # the option reaches the engine
     args = ["demo", name, "--paths", str(paths), "--outdir", str(tmp_path)]
@@ -65,6 +73,9 @@ def test_run_demo_refuses_bad_arguments(tmp_path):
         run_demo("robot", n_paths=1, outdir=tmp_path)
     with pytest.raises(ValueError, match=r"`EulerMaruyama\(normals=...\)` must be one of"):
         run_demo("robot", normals="float16", outdir=tmp_path)
+    for bad in (1, 2.5, True):
+        with pytest.raises(ValueError, match="`nonlinear_paths` must be 0 .*; got"):
+            run_demo("chemostat", nonlinear_paths=bad, outdir=tmp_path)
 
 
 def _texts(fig) -> str:
@@ -394,3 +405,112 @@ def test_demo_gates_meets_each_promised_probability(tmp_path, capsys):
         assert se < 0.05 and estimate >= p - se
         assert f"waypoint {k + 1} at t = {float(problem.stages[k].t1):g} s (markov): Monte" in printed
     assert "NOT met" not in printed
+
+
+# -- the nonlinear examples: their plans simulated on the nonlinear SDE --
+
+
+def _miss_rows(printed: str) -> list[tuple]:
+    """The rows of a nonlinear demo's miss table: `(k, t, output, target, [(miss, se)])`."""
+    rows = []
+    lines = printed.split("miss of the mean at each waypoint", 1)[1].splitlines()
+    for line in lines[2:]:
+        tokens = line.split()
+        if not tokens or not tokens[0].isdigit():
+            break
+        k, t, name, target, *pairs = tokens
+        pairs = [(float(a), float(b)) for a, b in zip(pairs[::2], pairs[1::2], strict=True)]
+        rows.append((int(k), float(t), name, float(target), pairs))
+    return rows
+
+
+def _cost_rows(printed: str) -> dict[str, list[float]]:
+    """The rows of a nonlinear demo's cost table: `{plan: [value, MC cost, SE]}`."""
+    rows = {}
+    lines = printed.split("expected cost: the plan's value", 1)[1].splitlines()
+    for line in lines[2:]:
+        tokens = line.split()
+        if len(tokens) != 4:
+            break
+        rows[tokens[0]] = [float(v) for v in tokens[1:]]
+    return rows
+
+
+@pytest.mark.extended
+def test_demo_chemostat_compares_the_linearised_and_the_nonlinear_plans(tmp_path, capsys):
+    """On the nonlinear Monod model (the same 1000 paths for every plan): the
+    linearised plan misses the biomass dip by far, the corrected nonlinear plan meets
+    both targets within 4 SE, and costs a third of the linearised one."""
+    import numpy as np
+
+    assert cli.main(["demo", "chemostat", "--paths", "1000", "--outdir", str(tmp_path)]) == 0
+    for png in (tmp_path / "chemostat.png", tmp_path / "chemostat-nonlinear.png"):
+        assert png.exists() and png.stat().st_size > 20_000
+    printed = capsys.readouterr().out
+    plan = sp.solve(sp.examples.chemostat())  # the linearised demo's output is kept
+    assert f"J_0(x0) = {float(plan.value):.10g}" in printed
+    assert "1000 paths per plan, EulerMaruyama(normals='float32'), dt = 0.001 h" in printed
+    assert "the mean correction on paths of its own (seed 2): 1 round, converged" in printed
+    X, _ = sp.examples.example("chemostat").state_offset
+    rows = _miss_rows(printed)
+    assert [(k, t, name) for k, t, name, *_ in rows] == [(1, 12.0, "X"), (2, 24.0, "X")]
+    for (k, _, _, target, pairs), expected in zip(rows, (X - 1, X), strict=True):
+        assert target == pytest.approx(expected, abs=1e-5)
+        (lin, lin_se), (nl, _), (corr, corr_se) = pairs  # the table's order of plans
+        # the corrected mean meets the target: within 4 SE of this run and the
+        # correction's own (independent paths, as many: the same SE)
+        assert abs(corr) <= 4 * np.sqrt(2) * corr_se
+        if k == 1:  # the linearised plan misses the dip: the biomass falls further
+            assert lin < -0.2 and abs(lin) > 30 * lin_se
+            assert abs(nl) < 0.05
+    cost = _cost_rows(printed)
+    assert list(cost) == ["linearised", "nonlinear", "corrected"]
+    # the linearised plan's value is the linear chemostat's (the same deviation problem)
+    assert cost["linearised"][0] == pytest.approx(float(plan.value), rel=1e-6)
+    (_, nl_cost, nl_se), (_, lin_cost, lin_se) = cost["nonlinear"], cost["linearised"]
+    assert nl_cost < lin_cost / 2 and lin_cost - nl_cost > 10 * np.hypot(nl_se, lin_se)
+
+
+@pytest.mark.extended
+def test_demo_unicycle_corrects_the_mean_onto_the_waypoints(tmp_path):
+    """The nominal sits on the waypoints; the corrected plan's mean meets them within
+    4 SE on paths independent of the correction's; the printed numbers are the run's."""
+    import numpy as np
+
+    from stochplan_jax import plot
+
+    lines = []
+    demo = run_demo("unicycle", n_paths=2000, outdir=tmp_path, log=lines.append, progress=False)
+    png = tmp_path / "unicycle.png"
+    assert demo.figure == str(png) and png.exists() and png.stat().st_size > 20_000
+    printed = demo.table
+    result = demo.nonlinear
+    plan = result.plans["nonlinear"]
+    assert plan.result == sp.RESULTS.successful and demo.moments is None
+    assert f"nonlinear: {plan.iterations} iterations, converged" in printed
+    gates = [(1.0, [1.0, 0.5]), (2.0, [1.5, 1.5]), (3.0, [2.5, 1.5])]
+    for k, (_, gate) in enumerate(gates):  # the noise-free nominal: on the waypoints
+        np.testing.assert_allclose(plan.nominal.xs[k, -1, :2], gate, atol=1e-7)
+    rows = _miss_rows(printed)
+    assert [(k, t, name) for k, t, name, *_ in rows] == [
+        (k, t, name) for k in (1, 2, 3) for t in [float(k)] for name in ("p_x", "p_y")
+    ]
+    for k, _, name, target, (_, (after, after_se)) in rows:
+        i = ("p_x", "p_y").index(name)
+        assert target == gates[k - 1][1][i]
+        assert after == pytest.approx(float(result.runs["corrected"].residuals[k - 1][i]), abs=1e-6)
+        # the corrected miss carries the correction's own error too (its paths are
+        # independent of these): within 4 SE of the two together
+        own = float(result.correction.stderr[-1][k - 1][i])
+        assert abs(after) <= 4 * np.hypot(after_se, own), (k, name, after, after_se, own)
+    # the last waypoint's forward miss (the path's length falls short): 6 SE before
+    *_, ((before, before_se), (after, _)) = next(r for r in rows if r[:3] == (3, 3.0, "p_x"))
+    assert before < -4 * before_se and abs(after) < abs(before) / 2
+    cost = _cost_rows(printed)
+    assert list(cost) == ["nonlinear", "corrected"]
+    assert cost["nonlinear"][0] == pytest.approx(float(plan.value), rel=1e-6)
+    assert "converged (within 0.5 SE)" in printed and "Note: The nominal is noise-free" in printed
+    fig = plot.unicycle_figure(demo.example, result)
+    text = _texts(fig)
+    plot.close(fig)
+    assert "waypoints at t = 1, 2, 3 s" in text and "(50 of 2000 shown)" in text

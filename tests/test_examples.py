@@ -2,6 +2,7 @@
 form, and their metadata."""
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -65,6 +66,89 @@ def test_example_metadata_and_errors():
         sp.examples.example("pendulum")
     with pytest.raises(ValueError, match="`D_star` must be in"):
         sp.examples.chemostat(D_star=0.6)
+
+
+@pytest.mark.strict
+def test_chemostat_nonlinear_is_the_monod_model_and_linearises_to_chemostat():
+    """The model's functions against `_monod` above, and its derivatives at the steady
+    state (by `jax.jacfwd` here, no code shared with either builder) against
+    `chemostat()`'s coefficients."""
+    p = PARAMS
+    problem = sp.examples.chemostat(**p, r=100.0, weight=1.0, nonlinear=True)
+    linear = sp.examples.chemostat(**p, r=100.0, weight=1.0)
+    X, S = (float(v) for v in problem.x0)
+    D = p["D_star"]
+    assert (problem.x0.shape, problem.m, problem.d, len(problem.stages)) == ((2,), 1, 1, 2)
+    assert (X, S) == pytest.approx(sp.examples.example("chemostat", **p).state_offset)
+    args = problem.args
+    for z, d in (((X, S), D), ((3.0, 1.2), 0.45)):  # the steady state, and away from it
+        drift, noise = _monod(z, d, p)
+        x, u = jnp.array(z), jnp.array([d])
+        for stage in problem.stages:
+            np.testing.assert_allclose(stage.drift(0.0, x, u, args), drift, atol=1e-12)
+            np.testing.assert_allclose(stage.diffusion(0.0, x, u, args), noise[:, None], rtol=1e-12)
+            assert float(stage.cost(0.0, x, u, args)) == pytest.approx(100.0 * (d - D) ** 2)
+    x, u = problem.x0, jnp.array([D])
+    np.testing.assert_allclose(problem.stages[0].drift(0.0, x, u, args), 0.0, atol=1e-12)
+    for stage, lin in zip(problem.stages, linear.stages, strict=True):
+        A = jax.jacfwd(stage.drift, argnums=1)(0.0, x, u, args)
+        B = jax.jacfwd(stage.drift, argnums=2)(0.0, x, u, args)
+        G = jnp.moveaxis(jax.jacfwd(stage.diffusion, argnums=1)(0.0, x, u, args), -1, 0)
+        H = jax.jacfwd(stage.diffusion, argnums=2)(0.0, x, u, args)
+        R = jax.hessian(stage.cost, argnums=2)(0.0, x, u, args) / 2
+        np.testing.assert_allclose(A, lin.A, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(B, lin.B, rtol=1e-12)
+        np.testing.assert_allclose(G, lin.G, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(stage.diffusion(0.0, x, u, args), lin.G0, rtol=1e-12)
+        np.testing.assert_allclose(H, 0.0)  # no control-dependent noise, as `chemostat`
+        np.testing.assert_allclose(R, lin.R, rtol=1e-12)
+        # the same waypoints in absolute coordinates: X* - 1 at 12 h, X* at 24 h
+        assert float(stage.t1) == float(lin.t1)
+        np.testing.assert_allclose(stage.constraint.C, lin.constraint.C)
+        np.testing.assert_allclose(stage.constraint.alpha, lin.constraint.alpha + X, rtol=1e-14)
+        assert float(stage.penalty.weight) == float(lin.penalty.weight)
+    start = sp.examples.chemostat_start()
+    assert start.shape == (2, 33, 1) and np.all(np.asarray(start) == D)
+    assert sp.examples.chemostat_start(9, D_star=0.2).shape == (2, 9, 1)
+    with pytest.raises(ValueError, match="`D_star` must be in"):
+        sp.examples.chemostat(D_star=0.6, nonlinear=True)
+
+
+@pytest.mark.strict
+def test_unicycle_model_slips_across_its_heading_in_proportion_to_its_speed():
+    problem = sp.examples.unicycle(sigma=0.05)
+    assert (problem.x0.shape, problem.m, problem.d, len(problem.stages)) == ((3,), 2, 2, 3)
+    np.testing.assert_allclose(problem.x0, 0.0)
+    gates = [(1.0, [1.0, 0.5]), (2.0, [1.5, 1.5]), (3.0, [2.5, 1.5])]  # tests/test_nonlinear
+    for stage, (t1, gate) in zip(problem.stages, gates, strict=True):
+        assert float(stage.t1) == t1
+        np.testing.assert_allclose(stage.constraint.C, [[1, 0, 0], [0, 1, 0]])
+        np.testing.assert_allclose(stage.constraint.alpha, gate)
+        assert float(stage.penalty.weight) == 1.0
+    args = problem.args
+    stage = problem.stages[0]
+    for theta, v, w in ((0.3, 1.2, -0.4), (2.0, -0.5, 0.7)):
+        x, u = jnp.array([0.2, -0.1, theta]), jnp.array([v, w])
+        heading = np.array([np.cos(theta), np.sin(theta)])
+        np.testing.assert_allclose(stage.drift(0.0, x, u, args), [*(v * heading), w], rtol=1e-14)
+        sigma = np.asarray(stage.diffusion(0.0, x, u, args))
+        assert sigma.shape == (3, 2)
+        # noise 1 moves the position across the heading, by 0.05 |v| per unit noise;
+        # noise 2 turns the heading by 0.05 v
+        assert abs(sigma[:2, 0] @ heading) < 1e-15
+        assert np.linalg.norm(sigma[:2, 0]) == pytest.approx(0.05 * abs(v), rel=1e-14)
+        np.testing.assert_allclose(sigma[:, 1], [0.0, 0.0, 0.05 * v], atol=1e-15)
+        assert sigma[2, 0] == 0.0
+        assert float(stage.cost(0.0, x, u, args)) == pytest.approx(v**2 + w**2)
+    at_rest = stage.diffusion(0.0, jnp.array([0.0, 0.0, 1.0]), jnp.array([0.0, 1.0]), args)
+    np.testing.assert_allclose(at_rest, 0.0)  # a unicycle at rest does not slip
+    quiet = sp.examples.unicycle(sigma=0.0, weight=0.0)
+    assert all(s.penalty is None for s in quiet.stages)
+    np.testing.assert_allclose(quiet.stages[0].diffusion(0.0, x, u, quiet.args), 0.0)
+    start = sp.examples.unicycle_start()
+    assert start.shape == (3, 33, 2)
+    np.testing.assert_allclose(start, np.broadcast_to([1.0, 0.0], (3, 33, 2)))
+    assert sp.examples.unicycle_start(5).shape == (3, 5, 2)
 
 
 # The portfolio (Zhou & Li 2000): the closed forms are written here from the paper's
@@ -209,6 +293,13 @@ def test_portfolio_shortfall_closed_forms_and_builders():
         sp.examples.portfolio_shortfall_target(1.2)
     with pytest.raises(ValueError, match="`z` must be above `level`"):
         sp.examples.portfolio_shortfall(z=0.8)
+    # the market by keyword, its defaults filled in; an unknown keyword named
+    assert sp.examples.portfolio_shortfall_target(0.9, 0.05, **MARKET) == z_max
+    assert sp.examples.portfolio_shortfall_target(0.9, 0.05, T=2.0) != z_max
+    with pytest.raises(
+        TypeError, match="market's keywords are 'r', 'b', 'sigma', 'T', 'x0'; got 'rate'"
+    ):
+        sp.examples.portfolio_shortfall_probability(0.9, 1.3, rate=0.03)
     gates = sp.examples.robot_gates((1.0, 2.0), 0.8)
     assert [float(s.bounds[0].second_moment_bound()) for s in gates.stages] == pytest.approx(
         [0.2, 0.8]

@@ -7,7 +7,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import as_nonlinear, random_problem
 from scipy.optimize import minimize
+from transcriptions import unicycle_ipopt
 
 import stochplan_jax as sp
 
@@ -58,6 +60,16 @@ def test_a_linear_model_is_its_own_deviation_problem():
         rtol=1e-8,
         atol=1e-8,
     )
+    # simulated on the model's own functions (the nonlinear engine path), its paths are
+    # the linear plan's with the same noise, to the ODE tolerance of the two plans
+    key = jax.random.key(3)
+    ours = sp.monte_carlo(plan, key, n_paths=2048, dt=1e-2)
+    theirs = sp.monte_carlo(linear, key, n_paths=2048, dt=1e-2)
+    np.testing.assert_allclose(ours.cost_mean, theirs.cost_mean, rtol=1e-9)
+    np.testing.assert_allclose(ours.mean, theirs.mean, atol=1e-8)
+    np.testing.assert_allclose(ours.cov, theirs.cov, atol=1e-8)
+    for a, b in zip(ours.residuals, theirs.residuals, strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-8)
 
 
 def _unicycle_drift(t, x, u, args):
@@ -131,9 +143,15 @@ def test_the_deterministic_unicycle_meets_a_direct_transcription():
     # the nominal sits on the gates
     for k, (_, gate) in enumerate(GATES):
         np.testing.assert_allclose(POSITION @ plan.nominal.xs[k, -1], gate, atol=1e-7)
-    # measured: the planner 6.6391660; SLSQP 6.6391901 (M = 50), 6.6391732 (M = 100),
-    # converging at first order towards about 6.639156-6.639168
+    # measured: the planner 6.6391559331; SLSQP with a continuous control 6.6391901
+    # (M = 50), 6.6391732 (M = 100): first order, the optimal control jumps at the gates
     np.testing.assert_allclose(plan.value, _transcribed_unicycle(50), rtol=1e-5)
+    # IPOPT (CasADi) with a knot on each side of a gate: fourth order, 6.6391559360 at
+    # M = 100 (4.4e-10 from its limit); the planner within 1e-8 of it
+    solver, z0, _ = unicycle_ipopt(100, True, GATES)
+    ipopt = solver(x0=z0, lbg=0, ubg=0)  # every constraint an equality
+    assert solver.stats()["success"]
+    np.testing.assert_allclose(plan.value, float(ipopt["f"]), rtol=1e-8)
     # the history is a table, one row per accepted nominal
     assert str(plan.history).count("\n") == plan.history.value.shape[0]
 
@@ -193,3 +211,64 @@ def test_a_bad_nonlinear_model_is_refused_before_any_work():
         sp.solve_nonlinear(problem, nominal=jnp.zeros((1, 10, 2)))
     with pytest.raises(ValueError, match=r"`tolerance` must be a finite real number > 0"):
         sp.solve_nonlinear(problem, tolerance=0.0)
+
+
+def _cubic(**changes):
+    """A one-state model with a waypoint, on few knots (cheap to compile)."""
+    fields = dict(
+        t1=1.0,
+        drift=lambda t, x, u, a: u - x**3,
+        diffusion=None,
+        cost=_energy,
+        constraint=sp.Constraint([[1.0]], [0.5]),
+    )
+    fields |= changes
+    t1 = fields.pop("t1")
+    x0 = fields.pop("x0", jnp.array([1.0]))
+    return sp.NonlinearProblem(x0, [sp.NonlinearStage(t1, **fields)], m=1)
+
+
+def test_a_drift_that_returns_nan_is_a_result_code_not_a_value():
+    # the square root's argument goes negative as the state falls towards 0.5
+    problem = _cubic(drift=lambda t, x, u, a: u - x**3 + jnp.sqrt(x - 0.9))
+    with pytest.raises(sp.SolveError, match=r"first nominal's forward pass.*drift returned infinity or NaN"):
+        sp.solve_nonlinear(problem, knots_per_stage=5)
+    plan = sp.solve_nonlinear(problem, knots_per_stage=5, throw=False)
+    assert plan.result == sp.RESULTS.non_finite_drift
+
+
+def test_a_cost_not_convex_in_the_control_is_named_with_its_stage():
+    problem = _cubic(cost=lambda t, x, u, a: -(u @ u))
+    with pytest.raises(
+        ValueError, match=r"deviation problem of `stages\[0\]`.*`R` must be positive definite.*`damping`"
+    ):
+        sp.solve_nonlinear(problem, knots_per_stage=5)
+
+
+@pytest.mark.extended
+def test_an_unreachable_waypoint_is_a_singular_gramian():
+    # the second state does not move: no control reaches x2 = 1
+    problem = _cubic(
+        x0=jnp.array([1.0, 0.0]),
+        drift=lambda t, x, u, a: jnp.array([u[0] - x[0] ** 3, 0.0 * x[1]]),
+        constraint=sp.Constraint([[0.0, 1.0]], [1.0]),
+    )
+    with pytest.raises(sp.SolveError, match=r"Gramian W\(t_k\) of a constrained stage is singular"):
+        sp.solve_nonlinear(problem, knots_per_stage=5)
+
+
+@pytest.mark.extended
+@pytest.mark.parametrize("formulation", ["stagewise", "precommitted"])
+def test_a_linear_model_with_every_noise_term_is_solved_in_one_iteration(formulation):
+    # a random problem with state-, control-dependent and additive noise, cross terms
+    # and two constrained stages: the first iteration's value is `solve`'s, and the
+    # second iteration leaves the nominal control where it is (zero feed-forward)
+    linear = random_problem(
+        5, 3, 2, 2, 2, constraint_ranks=[1, 2], control_noise=True, additive_noise=True
+    )
+    plan = sp.solve_nonlinear(as_nonlinear(linear), formulation=formulation, knots_per_stage=9)
+    assert plan.result == sp.RESULTS.successful
+    assert float(plan.history.step[2]) < 1e-8 * (1 + float(jnp.max(jnp.abs(plan.nominal.us))))
+    np.testing.assert_allclose(
+        plan.value, sp.solve(linear, formulation=formulation).value, rtol=1e-10
+    )

@@ -19,6 +19,7 @@ from jaxtyping import PRNGKeyArray
 from .._checks import flag
 from .._custom_types import is_concrete
 from .._errors import raises_solve_error
+from .._nonlinear._iteration import NonlinearPlan
 from .._output import check_writable
 from .._policies import AbstractPolicy, Optimal
 from .._solution import Plan, check_dense, check_plan
@@ -41,6 +42,7 @@ from ._engine.base import AbstractEngine
 from ._engine.euler import EulerMaruyama
 from ._functionals import AbstractPathFunctional
 from ._layout import BLOCK, Layout, check_memory, layout
+from ._nonlinear import check_nonlinear_run, model_tables, simulated_plan
 from ._results import MonteCarlo, RunRecord, SavedPaths, assemble
 from ._statistics import zero_sums
 from ._tables import grid_steps, stage_steps, stage_tables
@@ -48,7 +50,7 @@ from ._tables import grid_steps, stage_steps, stage_tables
 
 @raises_solve_error
 def monte_carlo(
-    plan: Plan,
+    plan: Plan | NonlinearPlan,
     key: PRNGKeyArray,
     *,
     n_paths: int,
@@ -73,7 +75,11 @@ def monte_carlo(
 
     **Arguments:**
 
-    - `plan`: a successful plan from `solve(..., dense=True)`.
+    - `plan`: a successful plan from `solve(..., dense=True)`, or a converged
+      [`stochplan_jax.NonlinearPlan`][] from `solve_nonlinear`: its paths follow the
+      nonlinear SDE itself (the model's drift, diffusion and running cost) under the
+      plan's control $\\bar u(t) + v(t, X - \\bar x(t))$, and the statistics, residuals
+      and penalties are those of the model's state against the problem's targets.
     - `key`: a PRNG key (`jax.random.key(seed)`).
     - `n_paths`: the number of paths.
     - `dt`: the nominal step: stage $k$ takes the whole number of steps nearest to its
@@ -123,6 +129,12 @@ def monte_carlo(
     A [`stochplan_jax.MonteCarlo`][].
     """
     # -- arguments, checked before any work
+    # a nonlinear plan is simulated as its deviation plan in the model's coordinates,
+    # its tables carrying the model (see `_nonlinear.py`)
+    nonlinear = plan if isinstance(plan, NonlinearPlan) else None
+    if nonlinear is not None:
+        check_nonlinear_run(nonlinear, check_engine(engine))
+        plan = simulated_plan(nonlinear)
     plan = check_plan(plan, "it has no policy")
     check_dense(plan)
     antithetic = flag(antithetic, "antithetic")
@@ -152,6 +164,8 @@ def monte_carlo(
     # -- the grid and the tables
     problem = plan.problem
     tables = stage_tables(plan, steps, policy)
+    if nonlinear is not None:
+        tables = model_tables(nonlinear, tables, policy)
     q = lay.units_per_path
     impl = str(jax.random.key_impl(key))
     spec = ChunkSpec(engine=engine, functionals=functionals, units_per_path=q, key_impl=impl)
@@ -195,6 +209,10 @@ def monte_carlo(
                     for name, f in functionals
                 },
                 "key": np.asarray(inputs.key_data).tolist(),
+                # a nonlinear plan's model: what its functions compute
+                "model": None
+                if nonlinear is None
+                else [_checkpoint.functional_digest(s) for s in nonlinear.problem.stages],
                 "impl": impl,
             },
         )

@@ -11,6 +11,8 @@ table's [`stochplan_jax.AbstractBranching`][] rule: the routes' feedback re-sele
 import abc
 import dataclasses
 import math
+from collections.abc import Callable
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -113,6 +115,66 @@ class StagePolicy(eqx.Module):
         return b
 
 
+class ModelTable(eqx.Module):
+    """A nonlinear model on one stage's grid, for a plan of a
+    [`stochplan_jax.NonlinearProblem`][]: the engine simulates the model's own drift,
+    diffusion and running cost, not the linearisation the plan was made on.
+
+    The control is $u = \\bar u_j + U_u z$ in $z = (x - \\bar x_j, \\lambda, 1)$ (the
+    deviation plan's closed loop around the nominal), and the multiplier at a segment
+    start is computed from $(x - \\bar x_0, 1)$. The paths carry the states $x$ of the
+    model (`(n, P)`, paths last); the methods evaluate the model for all of them.
+
+    **Fields:**
+
+    - `drift`, `diffusion`, `cost`: the stage's functions `(t, x, u, args)` of a
+      [`stochplan_jax.NonlinearStage`][] (`diffusion` or `cost` may be None: no noise,
+      no running cost).
+    - `args`: the problem's `args`.
+    - `xbar`, `ubar`: the nominal state and control at the grid's step starts and the
+      stage's end, `(steps + 1, n)` and `(steps + 1, m)`.
+    - `Uu_end`: the control map $U_u$ at the stage's end (the trapezoidal rule's last
+      point), or None with a policy without `bounded_gain`.
+    - `d`: the noise dimension (the diffusion's columns; 1 without a diffusion).
+    """
+
+    drift: Callable = eqx.field(static=True)
+    diffusion: Callable | None = eqx.field(static=True)
+    cost: Callable | None = eqx.field(static=True)
+    args: Any
+    xbar: Float[Array, "steps1 n"]
+    ubar: Float[Array, "steps1 m"]
+    Uu_end: Float[Array, "m nz"] | None
+    d: int = eqx.field(static=True)
+
+    def deviation(self, x: Float[Array, "n P"], xbar: Float[Array, " n"]) -> Float[Array, "n P"]:
+        """$x - \\bar x$ for every path (the deviation plan's state)."""
+        return x - xbar[:, None]
+
+    def rate(
+        self, t: Scalar, x: Float[Array, "n P"], u: Float[Array, "m P"]
+    ) -> Float[Array, "n P"]:
+        """The drift $f(t, x, u)$ of every path."""
+        return jax.vmap(self.drift, in_axes=(None, 1, 1, None), out_axes=1)(t, x, u, self.args)
+
+    def noise(
+        self, t: Scalar, x: Float[Array, "n P"], u: Float[Array, "m P"], dZ: Float[Array, "d P"]
+    ) -> Float[Array, "n P"]:
+        """$\\sigma(t, x, u)\\, dZ$ of every path (zeros without a diffusion)."""
+        if self.diffusion is None:
+            return jnp.zeros_like(x)
+        sigma = jax.vmap(self.diffusion, in_axes=(None, 1, 1, None), out_axes=2)(
+            t, x, u, self.args
+        )
+        return jnp.einsum("adp,dp->ap", sigma, dZ)
+
+    def running_cost(self, t: Scalar, x: Float[Array, "n P"], u: Float[Array, "m P"]):
+        """The running cost $\\ell(t, x, u)$ of every path, `(P,)` (zeros without one)."""
+        if self.cost is None:
+            return jnp.zeros(x.shape[1:], x.dtype)
+        return jax.vmap(self.cost, in_axes=(None, 1, 1, None))(t, x, u, self.args)
+
+
 class StageTable(eqx.Module):
     """One stage's closed loop on its fixed-step grid (left points $t_j = t_k + j h$).
 
@@ -147,6 +209,12 @@ class StageTable(eqx.Module):
     - `constant_noise`: whether `G` is constant; `noise_pattern`: for a constant,
       concrete `G`, the `(i, a, c)` of its nonzero entries (the simulation skips the
       rest); None otherwise (e.g. under `grad`, where a zero entry has a derivative).
+    - `model`: None for a linear problem's plan; for a nonlinear problem's, its
+      [`stochplan_jax.ModelTable`][]: the paths' drift, noise and running cost are then the model's
+      own functions, under the control $\\bar u + U_u z$ with $z$ built from the
+      deviation $x - \\bar x$ (`F`, `cost`, `cost_end` and the noise fields describe
+      the linearisation and are not simulated). An engine without `supports_nonlinear`
+      is refused such tables.
     """
 
     ts: Float[Array, " steps"]
@@ -165,6 +233,7 @@ class StageTable(eqx.Module):
     noise_pattern: tuple[tuple[int, int, int], ...] | None = eqx.field(static=True)
     H: Float[Array, "..."] | None = None
     G0: Float[Array, "..."] | None = None
+    model: ModelTable | None = None
 
 
 def noise_tables(source: CoefficientSource, ts: Float[Array, " steps"]) -> tuple:

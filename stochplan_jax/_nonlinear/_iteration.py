@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .._checks import check_type, checked_count, flag, is_nonnegative_real
+from .._checks import check_finite, check_type, checked_count, flag, is_nonnegative_real
 from .._custom_types import ArrayLike, Scalar, as_float_array
 from .._errors import SolveError
 from .._ode_options import ODEOptions, solve_arguments
@@ -67,24 +67,32 @@ class NonlinearPlan(eqx.Module):
     - `nominal`: the converged [`stochplan_jax.Nominal`][] trajectory (noise-free, on
       the waypoints).
     - `deviation`: the deviation problem's [`stochplan_jax.Plan`][] around it (its
-      `problem` is the deviation problem).
+      `problem` is the deviation problem); None where the first forward pass failed
+      (`result` says why, and `value` is NaN).
     - `value`: its value: the expected cost of the linearised model under the plan's
       policy.
     - `iterations`: the iterations taken.
     - `result`: `RESULTS.successful`, `max_iterations`, `line_search_failed`, or a
-      failure of a sweep or a forward pass (`non_finite`, `singular_gramian`, ...).
+      failure of a sweep or a forward pass (`non_finite_drift`, `singular_gramian`, ...).
     - `history`: a [`stochplan_jax.History`][] (print it for a table).
     - `formulation`: `"stagewise"` or `"precommitted"`.
+    - `shift`: per stage, the shift of its constraint's target that the nominal was
+      aimed at ($C_k \\bar x(t_k) = \\alpha_k + $ `shift[k]`; None where the stage has
+      no constraint or no shift): see [`stochplan_jax.correct_mean`][]. `problem` keeps
+      the targets $\\alpha_k$ themselves.
+    - `options`: the ODE options of its sweeps and forward passes.
     """
 
     problem: NonlinearProblem
     nominal: Nominal
-    deviation: Plan
+    deviation: Plan | None
     value: Scalar
     iterations: int = eqx.field(static=True)
     result: RESULTS
     history: History
     formulation: str = eqx.field(static=True)
+    shift: tuple[Float[Array, " p"] | None, ...]
+    options: ODEOptions = eqx.field(static=True)
 
     def multiplier(self, k: int, x: ArrayLike):
         """The multiplier held from the start of stage `k` (a segment start), from the
@@ -126,6 +134,7 @@ def solve_nonlinear(
     *,
     knots_per_stage: int = 33,
     nominal: Nominal | ArrayLike | None = None,
+    shift: tuple | list | None = None,
     formulation: str = "stagewise",
     max_iterations: int = 50,
     tolerance: float = 1e-8,
@@ -169,8 +178,15 @@ def solve_nonlinear(
       problem, with the same knots), or the nominal control at the knots, shape
       `(N, K, m)`; default zero control. The first nominal state is the open loop of
       that control from $x_0$.
+    - `shift`: per stage, a shift of its constraint's target, `(p_k,)` or None: the
+      nominal is aimed at $\\alpha_k + $ `shift[k]` instead of $\\alpha_k$ (what
+      [`stochplan_jax.correct_mean`][] sets, so that the nonlinear SDE's *mean* meets
+      $\\alpha_k$). Default: no shift.
     - `formulation`: `"stagewise"` or `"precommitted"`, as for `solve`.
-    - `max_iterations`: the most iterations.
+    - `max_iterations`: the most iterations. 0: none: the plan of the deviation
+      problem around the first nominal itself (e.g. the linearisation at a steady state
+      as a [`stochplan_jax.NonlinearPlan`][], to simulate on the nonlinear SDE beside
+      the iterated plan), with `result` successful.
     - `tolerance`: the convergence tolerance (see above).
     - `damping`: the initial damping $\\mu \\ge 0$.
     - `solver`, `stepsize_controller`, `dt0`, `max_steps`: the ODE options of every
@@ -190,8 +206,10 @@ def solve_nonlinear(
         " (a linear Problem is solved by `solve`)",
     )
     check_formulation(formulation)
+    shift = checked_shift(problem, shift)
+    original, problem = problem, aimed(problem, shift)
     count = checked_count(knots_per_stage, "knots_per_stage", minimum=3)
-    iterations = checked_count(max_iterations, "max_iterations")
+    iterations = checked_count(max_iterations, "max_iterations", minimum=0)
     throw = flag(throw, "throw")
     for name, value in (("tolerance", tolerance), ("damping", damping)):
         if not is_nonnegative_real(value) or (name == "tolerance" and not value > 0):
@@ -210,10 +228,17 @@ def solve_nonlinear(
     # the sweeps' options are the forward passes' (a failure is a result code: the
     # line search reads it)
     sweep = solve_arguments(options, formulation=formulation)
+    # what the plan records of how it was solved (its last fields, in order)
+    settings = (formulation, shift, options)
     dtype = problem.x0.dtype
     nominal = _first_nominal(problem, nominal, count, dtype)
     nominal, code = forward(problem, nominal, None, None, jnp.asarray(1.0, dtype), options)
     _raise_if(code, "the first nominal's forward pass (the open loop of its control)", throw)
+    if code != RESULTS.successful:  # no deviation problem around a failed trajectory
+        nan = jnp.full((1,), jnp.nan, dtype)
+        history = History(nan, nan, nan, nan, nan)
+        value = jnp.asarray(jnp.nan, dtype)
+        return NonlinearPlan(original, nominal, None, value, 0, code, history, *settings)
     mu = float(damping)
     deviation, plan = _deviation(problem, nominal, mu, sweep)
     _raise_if(plan.result, "the deviation problem around the first nominal", throw)
@@ -247,7 +272,16 @@ def solve_nonlinear(
                     # merit of the last few accepted nominals, so that rounding in the
                     # merit near the fixed point does not stall the iteration
                     reference = max([float(phi), *(_phi(p, weight) for p in parts_seen[-_MEMORY:])])
-                    if phi_new <= reference - _ARMIJO * eps * max(predicted, 0.0) + slack:
+                    armijo = phi_new <= reference - _ARMIJO * eps * max(predicted, 0.0) + slack
+                    # near the fixed point with noise the merit is not quite what the
+                    # iteration lowers (the fixed point is stationary up to O(sigma^2),
+                    # notes §10): a step that contracts, and does not raise the
+                    # residuals, is taken as the fixed-point iteration's
+                    change = float(jnp.max(jnp.abs(new.us - nominal.us)))
+                    contracts = change <= _CONTRACTION * float(rows[-1][2]) and float(
+                        _residual(problem, new)
+                    ) <= max(residual, tolerance * _target_scale(problem))
+                    if armijo or contracts:
                         accepted = new, trial, phi_new, parts
                         break
             eps /= 2
@@ -269,11 +303,7 @@ def solve_nonlinear(
         rows.append((phi, residual, step, eps, mu))
         weight = _penalty_weight(plan, problem.x0.shape[0], weight)
         size = 1 + jnp.max(jnp.abs(nominal.us))
-        targets = 1 + max(
-            [float(jnp.max(jnp.abs(s.constraint.alpha))) for s in problem.stages if s.constraint]
-            or [0.0]
-        )
-        if step <= tolerance * size and residual <= tolerance * targets:
+        if step <= tolerance * size and residual <= tolerance * _target_scale(problem):
             break
         if mu > 0:
             mu = 0.0 if mu <= _MIN_DAMPING else mu / 10
@@ -281,7 +311,7 @@ def solve_nonlinear(
             result = plan.result
         phi = _phi(merit(problem, nominal, deviation, plan, options), weight)
     else:
-        if result == RESULTS.successful:
+        if result == RESULTS.successful and iterations > 0:
             result = RESULTS.max_iterations
     if result == RESULTS.successful and mu > 0:  # the value without the damping
         final = _deviation(problem, nominal, 0.0, sweep)
@@ -289,16 +319,71 @@ def solve_nonlinear(
             deviation, plan = final
     _raise_if(result, "the nonlinear iteration", throw)
     history = History(*(jnp.asarray([float(r[i]) for r in rows]) for i in range(5)))
-    return NonlinearPlan(
-        problem=problem,
-        nominal=nominal,
-        deviation=plan,
-        value=plan.value,
-        iterations=done,
-        result=result,
-        history=history,
-        formulation=formulation,
-    )
+    return NonlinearPlan(original, nominal, plan, plan.value, done, result, history, *settings)
+
+
+def checked_shift(problem: NonlinearProblem, shift) -> tuple:
+    """`shift` as one entry per stage, each None or a finite `(p_k,)` array on a
+    constrained stage, or an error naming the stage.
+
+    **Arguments:**
+
+    - `problem`: the [`stochplan_jax.NonlinearProblem`][].
+    - `shift`: the `shift` argument of `solve_nonlinear` (None: no shift).
+
+    **Returns:**
+
+    The shifts, a tuple of one entry per stage.
+    """
+    N = len(problem.stages)
+    if shift is None:
+        return (None,) * N
+    if not isinstance(shift, (tuple, list)) or len(shift) != N:
+        raise ValueError(
+            f"`shift` must list one entry per stage ({N}), each None or a target shift; "
+            f"got {type(shift).__name__}"
+            + (f" of length {len(shift)}." if isinstance(shift, (tuple, list)) else ".")
+        )
+    out = []
+    for k, (stage, entry) in enumerate(zip(problem.stages, shift, strict=True)):
+        if entry is None:
+            out.append(None)
+            continue
+        if stage.constraint is None:
+            raise ValueError(
+                f"`shift[{k}]` must be None: stage {k} has no constraint whose target it "
+                "would shift."
+            )
+        value = as_float_array(entry, f"shift[{k}]").astype(problem.x0.dtype)
+        p = stage.constraint.alpha.shape
+        if value.shape != p:
+            raise ValueError(
+                f"`shift[{k}]` must have the shape of stage {k}'s target, {p}; got "
+                f"{value.shape}."
+            )
+        check_finite(value, f"shift[{k}]")
+        out.append(value)
+    return tuple(out)
+
+
+def aimed(problem: NonlinearProblem, shift: tuple) -> NonlinearProblem:
+    """The problem whose constraints' targets are $\\alpha_k + $ `shift[k]`.
+
+    **Arguments:**
+
+    - `problem`: the [`stochplan_jax.NonlinearProblem`][].
+    - `shift`: the checked shifts ([`checked_shift`][]).
+
+    **Returns:**
+
+    The problem with shifted targets (itself where no stage is shifted).
+    """
+    stages = list(problem.stages)
+    for k, entry in enumerate(shift):
+        if entry is not None:
+            alpha = stages[k].constraint.alpha + entry
+            stages[k] = eqx.tree_at(lambda s: s.constraint.alpha, stages[k], alpha)
+    return eqx.tree_at(lambda p: p.stages, problem, tuple(stages))
 
 
 # the line search: halvings of the feed-forward's scale, the fraction of the predicted
@@ -308,6 +393,17 @@ _MEMORY = 5
 _ARMIJO = 1e-4
 _MIN_DAMPING = 1e-6
 _MAX_DAMPING = 1e8
+# a step is a contraction when the control changes by at most this fraction of the
+# previous step's change
+_CONTRACTION = 0.95
+
+
+def _target_scale(problem: NonlinearProblem) -> float:
+    """1 + the largest target's magnitude: the scale of the residuals' tolerance."""
+    return 1 + max(
+        [float(jnp.max(jnp.abs(s.constraint.alpha))) for s in problem.stages if s.constraint]
+        or [0.0]
+    )
 
 
 def _phi(parts, weight: float) -> float:
@@ -346,7 +442,8 @@ def _first_nominal(problem, nominal, count: int, dtype) -> Nominal:
                 f"`nominal` must be the control at the knots, shape ({N}, {count}, {m}) "
                 f"(stages, knots_per_stage, m); got {us.shape}."
             )
-    return Nominal(s, jnp.zeros((N, count, n), dtype), us)
+    zeros = jnp.zeros((N, count, n), dtype)  # the first forward pass makes them
+    return Nominal(s, zeros, us, zeros)
 
 
 def _deviation(problem, nominal, mu: float, sweep: dict):

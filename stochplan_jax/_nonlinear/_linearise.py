@@ -149,7 +149,16 @@ def deviation_problem(problem: NonlinearProblem, nominal: Nominal, damping: floa
         penalty = stage.penalty
         if penalty is not None and penalty.C is not None:
             penalty = Penalty(penalty.weight, penalty.C, penalty.beta - penalty.C @ end)
-        stages.append(Stage(stage.t1, constraint=constraint, penalty=penalty, **fields))
+        try:
+            stages.append(Stage(stage.t1, constraint=constraint, penalty=penalty, **fields))
+        except ValueError as error:
+            raise ValueError(
+                f"The deviation problem of `stages[{k}]` around the nominal is not one the "
+                f"linear library solves: {error} Its coefficients are the model's "
+                "derivatives on the nominal (Q, S, R = l_xx/2, l_xu/2, l_uu/2 of the "
+                "stage's `cost`, plus the damping on Q and R): a cost that is not strictly "
+                "convex in u along the nominal needs `damping` > 0, or a cost that is."
+            ) from None
     return Problem(jnp.zeros_like(problem.x0), problem.t0, tuple(stages))
 
 

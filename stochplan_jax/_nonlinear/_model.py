@@ -9,7 +9,14 @@ import jax
 import numpy as np
 from jaxtyping import Array, Float
 
-from .._checks import check_finite, check_shape, checked_count, checked_entries, increasing_times
+from .._checks import (
+    check_finite,
+    check_shape,
+    check_type,
+    checked_count,
+    checked_entries,
+    increasing_times,
+)
 from .._custom_types import ArrayLike, Scalar, as_float_array, is_concrete
 from .._problem import Constraint, Penalty
 
@@ -38,53 +45,42 @@ class NonlinearStage(eqx.Module):
     - `penalty`: a [`stochplan_jax.Penalty`][] at $t_{k+1}$, or None.
     """
 
-    t1: Scalar
+    t1: Scalar = eqx.field(converter=lambda t: _time(t, "t1"))
     drift: Callable = eqx.field(static=True)
-    diffusion: Callable | None = eqx.field(static=True)
-    cost: Callable | None = eqx.field(static=True)
-    constraint: Constraint | None
-    penalty: Penalty | None
+    diffusion: Callable | None = eqx.field(static=True, default=None)
+    cost: Callable | None = eqx.field(static=True, default=None)
+    constraint: Constraint | None = eqx.field(default=None, kw_only=True)
+    penalty: Penalty | None = eqx.field(default=None, kw_only=True)
 
-    def __init__(
-        self,
-        t1: ArrayLike,
-        drift: Callable,
-        diffusion: Callable | None = None,
-        cost: Callable | None = None,
-        *,
-        constraint: Constraint | None = None,
-        penalty: Penalty | None = None,
-    ):
-        self.t1 = as_float_array(t1, "t1")
-        check_shape(self.t1.shape, (), "t1", "(a scalar time)")
-        check_finite(self.t1, "t1")
-        for name, fn, optional in (
-            ("drift", drift, False),
-            ("diffusion", diffusion, True),
-            ("cost", cost, True),
-        ):
+    def __check_init__(self):
+        for name, optional in (("drift", False), ("diffusion", True), ("cost", True)):
+            fn = getattr(self, name)
             if (fn is None and not optional) or (fn is not None and not callable(fn)):
                 raise ValueError(
                     f"`{name}` must be a function `(t, x, u, args) -> ...`"
                     + (" or None" if optional else "")
                     + f"; got {type(fn).__name__}."
                 )
-        if constraint is not None and not isinstance(constraint, Constraint):
-            raise ValueError(
-                f"`constraint` must be a stochplan_jax.Constraint or None; got "
-                f"{type(constraint).__name__}."
+        for name, kind in (("constraint", Constraint), ("penalty", Penalty)):
+            check_type(
+                getattr(self, name),
+                (kind, type(None)),
+                name,
+                f"a stochplan_jax.{kind.__name__} or None",
             )
-        if penalty is not None and not isinstance(penalty, Penalty):
-            raise ValueError(
-                f"`penalty` must be a stochplan_jax.Penalty or None; got {type(penalty).__name__}."
-            )
-        if penalty is not None and penalty.C is None and constraint is None:
+        if self.penalty is not None and self.penalty.C is None and self.constraint is None:
             raise ValueError(
                 "`penalty` follows the stage's constraint (it has no `C` of its own), but "
                 "the stage has no `constraint`: give `Penalty(weight, C, beta)`."
             )
-        self.drift, self.diffusion, self.cost = drift, diffusion, cost
-        self.constraint, self.penalty = constraint, penalty
+
+
+def _time(t: ArrayLike, name: str) -> Scalar:
+    """`t` as a finite scalar time, or an error naming it."""
+    t = as_float_array(t, name)
+    check_shape(t.shape, (), name, "(a scalar time)")
+    check_finite(t, name)
+    return t
 
 
 class NonlinearProblem(eqx.Module):
@@ -126,9 +122,7 @@ class NonlinearProblem(eqx.Module):
         if self.x0.ndim != 1:
             raise ValueError(f"`x0` must be a state vector, shape (n,); got {self.x0.shape}.")
         check_finite(self.x0, "x0")
-        self.t0 = as_float_array(t0, "t0")
-        check_shape(self.t0.shape, (), "t0", "(a scalar time)")
-        check_finite(self.t0, "t0")
+        self.t0 = _time(t0, "t0")
         self.m = checked_count(m, "m")
         stages = checked_entries(
             stages,

@@ -21,18 +21,25 @@ class Nominal(eqx.Module):
 
     Stage $k$'s knots are $t_k (1 - s_j) + t_{k+1} s_j$ for the normalised knots
     $s_j$ (so the first and last are the stage's ends exactly); between knots both are
-    interpolated by diffrax's Hermite cubic ([`stochplan_jax.Sampled`][]).
+    interpolated by Hermite cubics ([`stochplan_jax.Sampled`][]): the state with its
+    own rate $f(t_j, \\bar x_j, \\bar u_j)$ as the slope at each knot (so that the
+    interpolant is fourth-order accurate and the deviation problem's affine drift
+    $c = f - d\\bar x/dt$ vanishes at the knots), the control with centred
+    differences.
 
     **Fields:**
 
     - `s`: the normalised knots, `(K,)`, from 0 to 1.
     - `xs`: $\\bar x$ at the knots, `(N, K, n)`.
     - `us`: $\\bar u$ at the knots, `(N, K, m)`.
+    - `rates`: $d\\bar x/dt$ at the knots, `(N, K, n)`: the drift there, as the
+      forward pass computes it.
     """
 
     s: Float[Array, " K"]
     xs: Float[Array, "N K n"]
     us: Float[Array, "N K m"]
+    rates: Float[Array, "N K n"]
 
     def times(self, problem: NonlinearProblem, k: int) -> Float[Array, " K"]:
         """Stage `k`'s knots in $t$."""
@@ -41,11 +48,33 @@ class Nominal(eqx.Module):
 
     def state(self, problem: NonlinearProblem, k: int) -> Sampled:
         """$\\bar x(t)$ on stage `k`, interpolated."""
-        return Sampled(self.times(problem, k), self.xs[k], "cubic")
+        return Sampled(self.times(problem, k), self.xs[k], "cubic", self.rates[k])
 
     def control(self, problem: NonlinearProblem, k: int) -> Sampled:
         """$\\bar u(t)$ on stage `k`, interpolated."""
-        return Sampled(self.times(problem, k), self.us[k], "cubic")
+        ts = self.times(problem, k)
+        return Sampled(ts, self.us[k], "cubic", centred_slopes(ts, self.us[k]))
+
+
+def centred_slopes(ts: Float[Array, " K"], values: Float[Array, "K ..."]) -> Float[Array, "K ..."]:
+    """Second-order slopes at the knots: centred differences inside, the one-sided
+    three-point differences at the ends (exact for quadratics on equal spacing).
+
+    **Arguments:**
+
+    - `ts`: the knots, `(K,)` with `K >= 3`.
+    - `values`: the values at the knots, `(K, ...)`.
+
+    **Returns:**
+
+    The slopes, `(K, ...)`.
+    """
+    shape = (-1,) + (1,) * (values.ndim - 1)
+    inner = (values[2:] - values[:-2]) / (ts[2:] - ts[:-2]).reshape(shape)
+    h0, h1 = ts[1] - ts[0], ts[-1] - ts[-2]
+    first = (-3 * values[0] + 4 * values[1] - values[2]) / (2 * h0)
+    last = (3 * values[-1] - 4 * values[-2] + values[-3]) / (2 * h1)
+    return jnp.concatenate([first[None], inner, last[None]])
 
 
 def knots(count: int, dtype) -> Float[Array, " K"]:
@@ -114,11 +143,11 @@ def forward(
     **Returns:**
 
     `(nominal, result)`: the new nominal at the same knots, and the solve's code
-    (`RESULTS.non_finite` where the drift overflowed).
+    (`RESULTS.non_finite_drift` where the drift returned infinity or NaN).
     """
     n = problem.x0.shape[0]
     x = problem.x0
-    xs, us = [], []
+    xs, us, rates = [], [], []
     result = RESULTS.successful
     lam = None
     for k, stage in enumerate(problem.stages):
@@ -152,9 +181,12 @@ def forward(
         code = RESULTS.promote(out.result)
         blown = overflowed(code, last, rate(out.ts[-1], last, problem.args))
         blown |= (code == RESULTS.successful) & ~jnp.all(jnp.isfinite(X))
-        code = RESULTS.where(blown, RESULTS.non_finite, code)
+        code = RESULTS.where(blown, RESULTS.non_finite_drift, code)
         result = RESULTS.where(result == RESULTS.successful, code, result)
+        U = jax.vmap(control)(ts, X)
         xs.append(X)
-        us.append(jax.vmap(control)(ts, X))
+        us.append(U)
+        rates.append(jax.vmap(stage.drift, in_axes=(0, 0, 0, None))(ts, X, U, problem.args))
         x = X[-1]
-    return Nominal(nominal.s, jnp.stack(xs), jnp.stack(us)), result
+    new = Nominal(nominal.s, jnp.stack(xs), jnp.stack(us), jnp.stack(rates))
+    return new, result

@@ -16,6 +16,10 @@ re-selection (or, for the open-loop route, the tail's fixed child). Both use the
 grid rule, cost rule (trapezoidal) and noise (the same keys, so the same normals path by
 path) as [`stochplan_jax.monte_carlo`][]; the open-loop route's paths are exactly those
 of `monte_carlo` on the sequence problem with the same key.
+
+A route whose stages carry bounds is refused: its sequences' plans come from multipliers
+that couple their stages (see `_search`), so its tails have no cost-to-go forms to
+re-select by.
 """
 
 import math
@@ -126,8 +130,10 @@ def check_reselection(
     **Returns:**
 
     The steps per stage; raises `ValueError` naming `dt` where the tables and the saved
-    paths would take more than half of the device's free memory.
+    paths would take more than half of the device's free memory, and naming `route`
+    where its stages carry bounds (see [`stochplan_jax.reselect_route`][]).
     """
+    _refuse_bounds(route)
     dt = check_dt(dt)
     steps = _grid(route, dt)
     device = jax.local_devices()[0]
@@ -146,6 +152,20 @@ def check_reselection(
             + "."
         )
     return steps
+
+
+def _refuse_bounds(route: RouteProblem) -> None:
+    """Refuse a route with bounds: re-selection compares tails' cost-to-go forms."""
+    if route.has_bounds:
+        raise ValueError(
+            "`route`: feedback re-selection cannot run on a route whose stages carry "
+            "bounds: it switches, at each waypoint, to the kept tail of least cost-to-go "
+            "at the realised state, a quadratic form per tail, but a bound's multiplier "
+            "couples a sequence's stages (the bounded solve finds it for the whole "
+            "sequence from x0), so no tail has a cost-to-go of its own and no re-selection "
+            "among tails is exact. Simulate the chosen route's plan instead: "
+            "`sp.monte_carlo(sp.solve(sp.sequence_problem(route, result.route)), key)`."
+        )
 
 
 def _grid(route: RouteProblem, dt: float) -> list[int]:
@@ -374,20 +394,19 @@ def reselect_route(
     [`stochplan_jax.monte_carlo`][], the result has no `result` code, and a failed
     sweep raises (the search swept the same tails already).
 
+    A route whose stages carry bounds is refused (a `ValueError` naming `route`): its
+    sequences' plans come from the bounds' multipliers, which couple their stages, so
+    its tails have no cost-to-go forms to re-select by. Simulate the chosen sequence's
+    bounded plan with [`stochplan_jax.monte_carlo`][] instead.
+
     **Returns:**
 
     A [`stochplan_jax.RouteMonteCarlo`][].
     """
     check_route(route)
+    _refuse_bounds(route)
     # every ODE argument checked first, naming it (as `solve` and `search_route` check them)
-    options = route_options(
-        route.x0.dtype,
-        solver=solver,
-        stepsize_controller=stepsize_controller,
-        adjoint=adjoint,
-        dt0=dt0,
-        max_steps=max_steps,
-    )
+    options = route_options(route, solver, stepsize_controller, adjoint, dt0, max_steps)
     refuse_backsolve(
         adjoint,
         "re-selection's sweeps",

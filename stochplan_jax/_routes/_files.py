@@ -6,6 +6,8 @@ from typing import Any
 
 from .._io import (
     FileErrors,
+    bounds_dict,
+    bounds_from_list,
     brief,
     check_keys,
     check_times,
@@ -17,10 +19,10 @@ from .._io import (
     stage_arrays,
     stage_error,
 )
-from ._problem import RouteProblem, RouteStage
+from ._problem import RouteProblem, RouteStage, sequence_problem
 from ._search import Beam
 
-_ROUTE_STAGE_KEYS = {"t", "C", "candidates", "successors", "penalty", "dynamics", "cost"}
+_ROUTE_STAGE_KEYS = {"t", "C", "candidates", "successors", "penalty", "bounds", "dynamics", "cost"}
 
 
 def load_route(path: str | os.PathLike) -> RouteProblem:
@@ -29,8 +31,9 @@ def load_route(path: str | os.PathLike) -> RouteProblem:
     Like a problem file (see [`stochplan_jax.load_problem`][]), but each stage has
     `"t"`, `"C"`, `"candidates"` (a list of targets), optional `"successors"` (per
     candidate, indices into the next stage's candidates), optional
-    `"penalty": {"weight": w}` and optional `"dynamics"` / `"cost"` overrides. The
-    checks and their errors are a problem file's: every error at once, each with its
+    `"penalty": {"weight": w}`, optional `"bounds"` (a list of bounds, as in a problem
+    file: the same for every candidate) and optional `"dynamics"` / `"cost"` overrides.
+    The checks and their errors are a problem file's: every error at once, each with its
     key path.
 
     **Arguments:**
@@ -93,13 +96,20 @@ def _route_stage_from_dict(data: Any, base: dict, path: str, errors: FileErrors)
             errors.add(f"Missing required key `{path}.penalty.weight`.")
         else:
             weight = errors.attempt(file_array, pen["weight"], f"{path}.penalty.weight")
+    bounds = bounds_from_list(data["bounds"], path, errors) if "bounds" in data else ()
     t1 = errors.attempt(file_array, data["t"], f"{path}.t") if "t" in data else None
     C = errors.attempt(file_array, data["C"], f"{path}.C") if "C" in data else None
     if errors.failures > before:
         return None  # the stage cannot be built; its errors are recorded
     try:
         return RouteStage(
-            t1, C=C, candidates=cands, successors=data.get("successors"), weight=weight, **arrays
+            t1,
+            C=C,
+            candidates=cands,
+            successors=data.get("successors"),
+            weight=weight,
+            bounds=tuple(bounds),
+            **arrays,
         )
     except ValueError as e:
         errors.add(stage_error(e, fields, path))
@@ -121,7 +131,9 @@ def route_result_dict(name: str, result, mc=None, route=None) -> dict:
 
     A JSON-serialisable dict with `"route"`, `"value"`, `"method"` (the method's
     name), `"beam_width"` (None but for `Beam`), `"sequences_total"`,
-    `"sequences_evaluated"` and the search's statistics.
+    `"sequences_evaluated"` and the search's statistics; for a route with bounds,
+    `"infeasible"` (the sequences left out) and, with a route chosen, `"bounds"` (its
+    bounds' report, as `stochplan solve` writes it).
     """
     method = result.method
     out = {
@@ -137,6 +149,11 @@ def route_result_dict(name: str, result, mc=None, route=None) -> dict:
         "tails_total": list(result.tails_total),
         "survivors": list(result.survivors),
     }
+    if result.bounds is not None or result.infeasible:
+        out["infeasible"] = [list(seq) for seq in result.infeasible]
+    if result.bounds is not None:
+        problem = None if route is None else sequence_problem(route, result.route)
+        out["bounds"] = bounds_dict(result.bounds, problem)
     if route is not None:
         out["waypoints"] = [
             {"t": float(stage.t1), "candidate": int(j), "target": stage.candidates[j].tolist()}

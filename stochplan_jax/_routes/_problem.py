@@ -5,14 +5,18 @@ Stage $k$ ends at $t_{k+1}$ with the constraint $E\\{C_k X(t_{k+1}) \\mid X(t_k)
 restricts the candidates at stage $k+1$ to its successors. A node sequence
 $(j_0, \\ldots, j_{N-1})$ turns the route problem into an ordinary stagewise
 [`stochplan_jax.Problem`][] ([`sequence_problem`][]), whose value
-$J_0(x_0; j_0, \\ldots, j_{N-1})$ the route search minimises.
+$J_0(x_0; j_0, \\ldots, j_{N-1})$ the route search minimises. A stage may carry bounds
+(second-moment bounds, chance constraints), the same for every candidate: a sequence's
+value is then that of [`stochplan_jax.solve`][] with its bounds.
 """
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from .._bounds import AnyBound, needs_pinned_mean, pinned_mean_failure
 from .._checks import as_index
 from .._custom_types import (
     COEFFICIENTS,
@@ -68,6 +72,14 @@ class RouteStage(eqx.Module):
       the last stage.
     - `weight`: an optional variance-penalty weight $w_k \\ge 0$: the stage then adds
       $w_k |C_k X(t_{k+1}) - \\alpha_{k,j}|^2$. None: no penalty.
+    - `bounds`: bounds at `t1`, as for [`stochplan_jax.Stage`][]: a
+      [`stochplan_jax.SecondMomentBound`][] or a [`stochplan_jax.ChanceConstraint`][],
+      or a tuple of them (default none). Each bound's `C` and `beta` are its own, the
+      same whichever candidate the stage targets: a bound on a region of the state at
+      `t1`, not on the distance to the target (that is `weight`'s). A Cantelli bound,
+      which bounds a variance, needs every candidate's target to fix its output's mean
+      at its `beta`. Only [`stochplan_jax.Brute`][]`()` searches a route with bounds
+      (see [`stochplan_jax.search_route`][]).
     """
 
     template: Stage
@@ -84,6 +96,7 @@ class RouteStage(eqx.Module):
         candidates,
         successors=None,
         weight: ArrayLike | None = None,
+        bounds: AnyBound | tuple[AnyBound, ...] | None = None,
         **coefficients: CoefficientLike | None,
     ):
         # the coefficients are `Stage`'s keywords, passed on as they are
@@ -91,8 +104,8 @@ class RouteStage(eqx.Module):
         if unknown:
             raise ValueError(
                 f"`{unknown[0]}` is not an argument of RouteStage: it takes `C`, "
-                "`candidates`, `successors`, `weight` and the coefficients of a Stage "
-                f"({', '.join(f'`{k}`' for k in COEFFICIENTS[2:])}) as keywords."
+                "`candidates`, `successors`, `weight`, `bounds` and the coefficients of a "
+                f"Stage ({', '.join(f'`{k}`' for k in COEFFICIENTS[2:])}) as keywords."
             )
         C = as_float_array(C, "C")
         if C.ndim != 2 or C.shape[0] == 0:
@@ -105,7 +118,10 @@ class RouteStage(eqx.Module):
                 f"`weight` must be a scalar (a route's penalty is w |C X - alpha|^2); got "
                 f"shape {penalty.weight.shape}."
             )
-        self.template = Stage(t1, A, B, **coefficients, constraint=constraint, penalty=penalty)
+        self.template = Stage(
+            t1, A, B, **coefficients, constraint=constraint, penalty=penalty, bounds=bounds
+        )
+        _check_pinned_means(self.template.bounds, C, alphas)
         self.candidates = jnp.asarray(alphas)
         self.successors = None if successors is None else _successor_lists(successors, len(alphas))
 
@@ -113,6 +129,11 @@ class RouteStage(eqx.Module):
     def C(self) -> Float[Array, "p n"]:
         """The constrained output $C_k$."""
         return self.template.constraint.C
+
+    @property
+    def bounds(self) -> tuple[AnyBound, ...]:
+        """The stage's bounds at `t1` (empty without bounds), the same for every candidate."""
+        return self.template.bounds
 
     @property
     def n_candidates(self) -> int:
@@ -132,6 +153,25 @@ class RouteStage(eqx.Module):
         if is_concrete(j):
             j = _index(j, self.n_candidates, "j", "a candidate index")
         return with_target(self.template, self.candidates[j])
+
+
+def _check_pinned_means(bounds, C, alphas: np.ndarray) -> None:
+    """Refuse a Cantelli bound whose output's mean some candidate's target does not fix
+    at its `beta` (the stage's constraint is checked for candidate 0 alone otherwise)."""
+    for i, bound in enumerate(bounds):
+        if not needs_pinned_mean(bound) or not all(map(is_concrete, jax.tree.leaves(bound))):
+            continue  # a traced bound is checked by `solve`, naming the stage
+        for j, alpha in enumerate(alphas):
+            if bool(pinned_mean_failure(bound, Constraint(C, alpha))):
+                raise ValueError(
+                    f"`bounds[{i}]` is a ChanceConstraint with bound='cantelli', which bounds "
+                    "a variance: it needs the mean of C X(t1) fixed at its `beta` by the "
+                    "target of every candidate (C a combination of the rows of the stage's "
+                    "`C`, beta the same combination of the target), and `candidates"
+                    f"[{j}]` = {alpha.tolist()} does not fix it. A bound's `C` and `beta` "
+                    "are the same for every candidate: use bound='markov' (a second moment "
+                    "about `beta`), or give the candidates one value in that combination."
+                )
 
 
 def check_route(route) -> "RouteProblem":
@@ -209,6 +249,11 @@ class RouteProblem(eqx.Module):
     def n(self) -> int:
         """State dimension."""
         return self.x0.shape[0]
+
+    @property
+    def has_bounds(self) -> bool:
+        """Whether a stage carries bounds (then only `Brute()` searches the route)."""
+        return any(s.bounds for s in self.stages)
 
     @property
     def sizes(self) -> tuple[int, ...]:
@@ -291,7 +336,8 @@ def sequence_problem(route: RouteProblem, sequence) -> Problem:
     **Returns:**
 
     The [`stochplan_jax.Problem`][] whose stage $k$ constrains
-    $E\\{C_k X(t_{k+1}) \\mid X(t_k)\\} = \\alpha_{k, j_k}$.
+    $E\\{C_k X(t_{k+1}) \\mid X(t_k)\\} = \\alpha_{k, j_k}$, with the route stage's
+    penalty and bounds.
     """
     sequence = check_sequence(route, sequence)
     stages = tuple(s.stage(j) for s, j in zip(route.stages, sequence, strict=True))

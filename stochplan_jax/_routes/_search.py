@@ -16,6 +16,13 @@ its own parameters (as diffrax's `adjoint=BacksolveAdjoint()`):
   largest surviving group it is `Exact`.
 
 All use the stagewise formulation.
+
+**Bounds.** A route whose stages carry bounds ([`stochplan_jax.SecondMomentBound`][],
+[`stochplan_jax.ChanceConstraint`][]) is searched by `Brute()` alone: a sequence's value
+is then that of [`stochplan_jax.solve`][] with its bounds, the dual value at multipliers
+that couple all the sequence's stages, so no tail from a stage has a cost-to-go form of
+its own, and the backward search, which compares and prunes tails by those forms, has
+nothing exact to compare. The backward methods refuse such a route.
 """
 
 import abc
@@ -34,7 +41,7 @@ from .._errors import raises_solve_error
 from .._jit import filter_jit
 from .._ode_options import ODEOptions, solve_arguments
 from .._problem import Problem
-from .._solution import RESULTS
+from .._solution import RESULTS, BoundsReport
 from .._sweep import solve
 from ._problem import RouteProblem, check_route, sequence_batches, with_target
 from ._prune import PRUNINGS, node_frame, prune
@@ -102,7 +109,8 @@ class AbstractRouteMethod(eqx.Module):
 
         **Returns:**
 
-        A [`stochplan_jax.RouteResult`][].
+        A [`stochplan_jax.RouteResult`][]. A route with bounds is refused (a
+        `ValueError` naming `Brute()`): see the module's docstring.
         """
         return _backward(route, self, options)
 
@@ -214,6 +222,17 @@ class Brute(AbstractRouteMethod):
     more than `max_sequences` is refused before any is enumerated, with the count and
     the methods that scale ([`stochplan_jax.Exact`][] finds the same optimum).
 
+    The one method for a route whose stages carry bounds: each sequence is solved with
+    its bounds (the multipliers' search of `solve`, vmapped), and its value is
+    `sp.solve(sp.sequence_problem(route, seq)).value`. A sequence whose search fails in
+    the batch is solved again eagerly, where `solve` decides by the bound's floor (the
+    smallest second moment any policy meeting the sequence's mean constraints reaches):
+    one whose bound is below its floor is infeasible, left out of the minimum and listed
+    in `result.infeasible` (each costs an eager solve, so a route with many infeasible
+    sequences is slow); if none is feasible the search raises a `ValueError` naming a
+    bound and its floor (with `throw=False`, `result.result` is
+    `RESULTS.bounds_infeasible`).
+
     **Arguments:**
 
     - `max_sequences`: the most sequences to solve (a positive integer), or None for no
@@ -283,11 +302,20 @@ class RouteResult(eqx.Module):
     - `survivors`: per stage $k$, the number of tails from stage $k$ that were kept (and
       swept); for `Brute()` all of them.
     - `values`: the values at $x_0$ of the complete sequences evaluated
-      (`tails[0].nodes` in the same order).
+      (`tails[0].nodes` in the same order); NaN for a sequence that failed (with
+      `throw=False`) or is infeasible.
     - `tails`: one [`stochplan_jax.RouteTails`][] per stage (for `Brute()`, stage 0 only).
+      With bounds, a sequence's form is that of its penalised problem at its own
+      multipliers, and its value is the dual value, not $\\hat x_0^T \\hat J_0 \\hat x_0$.
     - `result`: a [`stochplan_jax.RESULTS`][] code: successful, or (with `throw=False`)
-      the cause of the first sweep that failed, or `RESULTS.non_finite` for a value
-      that overflowed.
+      the cause of the first sweep that failed, `RESULTS.non_finite` for a value
+      that overflowed, or `RESULTS.bounds_infeasible` where no sequence meets the bounds.
+    - `bounds`: for a route with bounds, the chosen sequence's
+      [`stochplan_jax.BoundsReport`][] (the `plan.bounds` of `sp.solve` on
+      `sp.sequence_problem(route, result.route)`, which gives its plan too); None
+      without bounds or without a route.
+    - `infeasible`: the sequences left out because a bound is below its floor (a route
+      with bounds only; `()` otherwise).
     """
 
     route: tuple[int, ...] = eqx.field(static=True)
@@ -301,6 +329,8 @@ class RouteResult(eqx.Module):
     values: Float[Array, " S"]
     tails: tuple[RouteTails, ...]
     result: RESULTS
+    bounds: BoundsReport | None = None
+    infeasible: tuple[tuple[int, ...], ...] = eqx.field(static=True, default=())
 
 
 @raises_solve_error
@@ -339,6 +369,12 @@ def search_route(
 
     There is no `dense`: the search keeps each tail's cost-to-go form alone.
 
+    A route whose stages carry bounds is searched by `Brute()` only (the other methods
+    refuse it with a `ValueError`): the bounds' multipliers couple a sequence's stages,
+    so its tails have no cost-to-go forms to compare. Its infeasible sequences (a bound
+    below its floor) are left out and listed in `result.infeasible`; `result.bounds`
+    reports the chosen sequence's bounds.
+
     **Returns:**
 
     A [`stochplan_jax.RouteResult`][]. Among sequences of equal value (to rounding) the
@@ -350,15 +386,7 @@ def search_route(
             "`method` must be one of `stochplan_jax.Exact()`, `Brute()`, `DP()` or "
             f"`Beam(width)`; got {method!r}."
         )
-    options = route_options(
-        route.x0.dtype,
-        solver=solver,
-        stepsize_controller=stepsize_controller,
-        adjoint=adjoint,
-        dt0=dt0,
-        max_steps=max_steps,
-        throw=throw,
-    )
+    options = route_options(route, solver, stepsize_controller, adjoint, dt0, max_steps, throw)
     method.check(route)
     return method.search(route, options)
 
@@ -393,35 +421,66 @@ def _where(problem):
 def _brute_chunk(problem, values, options: ODEOptions):
     def one(v):
         plan = solve(eqx.tree_at(_where, problem, v), **solve_arguments(options, dense=False))
-        return plan.value, plan.stages[0].Jhat, plan.result
+        return plan.value, plan.stages[0].Jhat, plan.result, plan.bounds
 
     return jax.vmap(one)(values)
 
 
-def _brute_force(route, options, method: "Brute") -> RouteResult:
-    seqs = sequence_batches(route)
+def _solve_all(route, seqs, options):
+    """Every sequence of `seqs` solved, in vmapped chunks of one padded size: the
+    values, the forms at $t_0$, the result codes and the bounds' reports (None without
+    bounds), one row per sequence."""
     problem0 = _problem_of(route, seqs[0])
     chunk = padded_size(min(len(seqs), 256))
-    values, forms, results = [], [], []
+    parts = []
     for start in range(0, len(seqs), chunk):
         block = seqs[start : start + chunk]
         padded = np.concatenate([block, np.repeat(block[-1:], chunk - len(block), axis=0)])
         alphas = [np.asarray(s.candidates)[padded[:, k]] for k, s in enumerate(route.stages)]
-        v, f, r = _brute_chunk(problem0, tuple(jnp.asarray(a) for a in alphas), flagging(options))
-        values.append(np.asarray(v[: len(block)]))
-        forms.append(np.asarray(f[: len(block)]))
-        results.append(_code_at(r, slice(len(block))))
-    values, forms = np.concatenate(values), np.concatenate(forms)
-    codes = jax.tree.map(lambda *c: jnp.concatenate(c), *results)
-    failed = np.asarray(codes != RESULTS.successful)
+        out = _brute_chunk(problem0, tuple(jnp.asarray(a) for a in alphas), flagging(options))
+        parts.append(_rows(out, slice(len(block))))
+    values, forms, codes, reports = jax.tree.map(lambda *c: jnp.concatenate(c), *parts)
+    return np.array(values), np.array(forms), codes, reports  # copies: rows are set
+
+
+def _solved_again(route, seqs, codes, options) -> dict:
+    """The sequences whose bounds' search failed in the batch (its multipliers past
+    their cap, or not converged), each solved again eagerly, where `solve` decides by the
+    bound's floor whether it can be met: `{row: plan}`."""
+    failed = (codes == RESULTS.bounds_infeasible) | (codes == RESULTS.bounds_not_converged)
+    arguments = solve_arguments(flagging(options), dense=False)
+    return {
+        int(i): solve(_problem_of(route, seqs[i]), **arguments)
+        for i in np.flatnonzero(np.asarray(failed))
+    }
+
+
+def _brute_force(route, options, method: "Brute") -> RouteResult:
+    seqs = sequence_batches(route)
+    values, forms, codes, reports = _solve_all(route, seqs, options)
+    again = _solved_again(route, seqs, codes, options) if route.has_bounds else {}
+    failed = np.array(codes != RESULTS.successful)  # a copy: rows are set
+    infeasible = np.zeros(len(seqs), bool)
+    for i, plan in again.items():
+        infeasible[i] = bool(plan.result == RESULTS.bounds_infeasible)
+        failed[i] = bool(plan.result != RESULTS.successful) and not infeasible[i]
+        values[i], forms[i] = float(plan.value), np.asarray(plan.stages[0].Jhat)
     result = RESULTS.successful
     if failed.any():  # the first failure, as the backward search reports it
         first = int(np.flatnonzero(failed)[0])
-        result = _code_at(codes, first)
+        result = again[first].result if first in again else _rows(codes, first)
         if options.throw:
             raise ValueError(_sequence_failed(seqs[first], result))
         values = np.where(failed, np.nan, values)  # no plausible number
-    best, result = _best(values, seqs, result, options.throw)
+    values = np.where(infeasible, np.nan, values)
+    best, result = _best(values, seqs, result, options.throw, infeasible)
+    if best is None and infeasible.all():
+        if options.throw:
+            raise ValueError(_none_feasible(route, seqs, options))
+        result = RESULTS.bounds_infeasible
+    report = None
+    if best is not None and reports is not None:
+        report = again[best].bounds if best in again else _rows(reports, best)
     N = len(route.stages)
     return RouteResult(
         route=() if best is None else tuple(int(j) for j in seqs[best]),
@@ -442,6 +501,8 @@ def _brute_force(route, options, method: "Brute") -> RouteResult:
             ),
         ),
         result=result,
+        bounds=report,
+        infeasible=tuple(tuple(int(j) for j in seqs[i]) for i in np.flatnonzero(infeasible)),
     )
 
 
@@ -452,27 +513,57 @@ def _problem_of(route, seq):
     return Problem(route.x0, route.t0, stages)
 
 
-def _code_at(codes: RESULTS, i: int | slice) -> RESULTS:
-    """Entry (or entries) `i` of a batch of result codes."""
-    return jax.tree.map(lambda c: c[i], codes)
+def _rows(batch, i: int | slice):
+    """Row (or rows) `i` of a batch: of result codes, or any pytree of batched arrays."""
+    return jax.tree.map(lambda c: c[i], batch)
 
 
 def _sequence_failed(seq, code: RESULTS) -> str:
+    seq = list(map(int, seq))
+    if bool(code == RESULTS.bounds_not_converged):
+        return (
+            f"the bounds' multiplier search of node sequence {seq} failed: {RESULTS[code]} "
+            f"`sp.solve(sp.sequence_problem(route, {seq}))` gives the numbers. Pass "
+            "`throw=False` to get `result.result` instead of this error."
+        )
     return (
-        f"the sweep of node sequence {list(map(int, seq))} failed: {RESULTS[code]} Pass "
+        f"the sweep of node sequence {seq} failed: {RESULTS[code]} Pass "
         "`throw=False` to get `result.result` instead of this error."
     )
 
 
-def _best(values, seqs, result: RESULTS, throw: bool) -> tuple[int | None, RESULTS]:
+# the eager solve's last sentence, which the route's own replaces
+_PLAN_RESULT = " Pass `throw=False` to get `plan.result` instead of this error."
+
+
+def _none_feasible(route, seqs, options) -> str:
+    """The error of a route none of whose sequences meets its bounds: the first
+    sequence's, from its eager solve (the bound and its floor)."""
+    seq = list(map(int, seqs[0]))
+    try:
+        solve(_problem_of(route, seqs[0]), **solve_arguments(options, dense=False))
+        why = ""  # not reached: the sequence's bounds were found infeasible
+    except ValueError as e:
+        why = f" For sequence {seq}: {str(e).removesuffix(_PLAN_RESULT)}"
+    return (
+        f"`method=Brute()`: no admissible node sequence meets the route's bounds: each of "
+        f"the {len(seqs)} has a bound below its floor (the smallest second moment any "
+        f"policy meeting the sequence's mean constraints reaches).{why} Pass "
+        "`throw=False` to get `result.result` instead of this error."
+    )
+
+
+def _best(values, seqs, result: RESULTS, throw: bool, skipped=None) -> tuple[int | None, RESULTS]:
     """The row of the least finite value (None if there is none), and the result code:
     with `throw`, a non-finite value raises; without, it is `RESULTS.non_finite` (after
-    an earlier failure, that failure's code)."""
+    an earlier failure, that failure's code). Rows in `skipped` (infeasible sequences,
+    NaN) are passed over."""
     finite = np.isfinite(values)
-    if not finite.all() and bool(result == RESULTS.successful):
+    counted = finite if skipped is None else finite | skipped
+    if not counted.all() and bool(result == RESULTS.successful):
         # the sweeps succeeded, but a value at x0 overflowed
         if throw:
-            seq = list(map(int, seqs[np.flatnonzero(~finite)[0]]))
+            seq = list(map(int, seqs[np.flatnonzero(~counted)[0]]))
             raise ValueError(
                 f"the value of node sequence {seq} from x0 came out infinite or NaN, from "
                 f"finite forms: {RESULTS[RESULTS.non_finite]} Pass `throw=False` to get "
@@ -488,7 +579,23 @@ def _best(values, seqs, result: RESULTS, throw: bool) -> tuple[int | None, RESUL
 # -- backward search (exact, dp, beam) -----------------------------------------------------
 
 
+def _refuse_bounds(route, method) -> None:
+    """Refuse a route with bounds: the backward search has no exact forms to compare."""
+    if not route.has_bounds:
+        return
+    where = ", ".join(f"stages[{k}].bounds" for k, s in enumerate(route.stages) if s.bounds)
+    raise ValueError(
+        f"`method={method!r}` cannot search a route whose stages carry "
+        f"bounds ({where}): the backward search compares and prunes tails by their "
+        "cost-to-go, a quadratic form per tail, but a bound's multiplier, which the "
+        "bounded solve finds for the whole sequence, couples its stages, so a tail has no "
+        "cost-to-go of its own and the comparison would not be exact. Use "
+        "`method=Brute()`, which solves every admissible sequence with its bounds."
+    )
+
+
 def _backward(route, method, options) -> RouteResult:
+    _refuse_bounds(route, method)
     N, n = len(route.stages), route.n
     starts = [route.t0] + [s.t1 for s in route.stages[:-1]]
     x0hat = np.asarray(hat(route.x0))
@@ -526,7 +633,7 @@ def _backward(route, method, options) -> RouteResult:
         if np.any(failed):
             row = int(np.flatnonzero(failed)[0])
             j, i = pairs[row]
-            code = _code_at(codes, row)
+            code = _rows(codes, row)
             if options.throw:
                 raise ValueError(
                     f"`stages[{k}]` candidate {j}: the stage's sweep failed (a singular "

@@ -24,7 +24,7 @@ from .._precision import check_tolerances
 from .._problem import Stage
 from .._solution import RESULTS
 from .._sweep import sweep_stage, terminal_values
-from ._problem import with_target
+from ._problem import RouteProblem, with_target
 
 # solve()'s defaults, so that route values agree with solve() on the sequence problems;
 # no dense output, and failures are flagged per target instead of raised
@@ -32,24 +32,27 @@ ROUTE_OPTIONS = ODEOptions(dense=False, throw=False)
 
 
 def route_options(
-    dtype,
-    *,
+    route: RouteProblem,
     solver: dfx.AbstractSolver,
     stepsize_controller: dfx.AbstractStepSizeController,
     adjoint: dfx.AbstractAdjoint,
     dt0: float | None,
     max_steps: int | None,
     throw: bool = ODEOptions.throw,
+    /,
 ) -> ODEOptions:
     """The options of a route entry point's one-stage sweeps, from its ODE arguments.
 
-    Each argument is checked here, before anything is traced: by [`ODEOptions`][] (a
-    `ValueError` naming it), and `stepsize_controller`'s tolerances against `dtype`, as
-    [`stochplan_jax.solve`][] checks them.
+    Both entry points ([`stochplan_jax.search_route`][], [`stochplan_jax.reselect_route`][])
+    take the same ODE keywords, with `ODEOptions`' defaults, and build their options here
+    alone: the arguments are passed in the order of their signatures (that of
+    [`ODEOptions`][]' fields). Each argument is checked here, before anything is traced:
+    by `ODEOptions` (a `ValueError` naming it), and `stepsize_controller`'s tolerances
+    against the route's dtype, as [`stochplan_jax.solve`][] checks them.
 
     **Arguments:**
 
-    - `dtype`: the route's floating dtype.
+    - `route`: the [`stochplan_jax.RouteProblem`][] (its floating dtype).
     - `solver`, `stepsize_controller`, `adjoint`, `dt0`, `max_steps`, `throw`: as for
       [`stochplan_jax.solve`][].
 
@@ -59,16 +62,11 @@ def route_options(
     sweeps themselves never raise (see [`stage_forms`][]), and the entry point raises
     or reports what they flag.
     """
+    # the five diffrax arguments are ODEOptions' first five fields, in this order
     options = ODEOptions(
-        solver=solver,
-        stepsize_controller=stepsize_controller,
-        adjoint=adjoint,
-        dt0=dt0,
-        max_steps=max_steps,
-        dense=False,
-        throw=throw,
+        solver, stepsize_controller, adjoint, dt0, max_steps, dense=False, throw=throw
     )
-    check_tolerances(dtype, stepsize_controller)
+    check_tolerances(route.x0.dtype, stepsize_controller)
     return options
 
 

@@ -7,6 +7,7 @@ engine to the exact moments on a problem with every term).
 """
 
 import abc
+from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -82,6 +83,10 @@ class AbstractEngine(eqx.Module):
     - `blocks_per_device`: how many blocks of paths a chunk gives each CPU device by
       default (32 times more on an accelerator): a fast engine wants wide chunks, a
       memory-hungry one narrow chunks.
+    - `supports_nonlinear` (default False, not abstract): whether it simulates tables
+      with a `model` (a [`stochplan_jax.NonlinearPlan`][]'s: the model's own drift,
+      diffusion and running cost, see [`stochplan_jax.ModelTable`][]); `monte_carlo`
+      refuses a nonlinear plan on an engine without it.
     - `simulate(...)`: the paths' waypoint states, costs and functionals.
     - `bytes_per_path(...)`: an upper estimate of one path's working memory, for the
       check that a chunk fits in memory.
@@ -106,6 +111,7 @@ class AbstractEngine(eqx.Module):
     supports_replanning: eqx.AbstractClassVar[bool]
     supports_branches: eqx.AbstractClassVar[bool]
     blocks_per_device: eqx.AbstractClassVar[int]
+    supports_nonlinear: ClassVar[bool] = False
 
     @abc.abstractmethod
     def simulate(

@@ -136,6 +136,7 @@ class EulerMaruyama(AbstractEngine):
     supports_replanning = True
     supports_branches = True
     blocks_per_device = 32
+    supports_nonlinear = True
 
     @property
     def name(self) -> str:
@@ -247,33 +248,47 @@ def _stage(
     dtype = x.dtype
     n, paths = x.shape
     ones = jnp.ones((1, paths), dtype)
+    model = table.model
+
+    def planned(x, at: int):
+        """The plan's state: `x` itself, or its deviation from the nominal at grid
+        point `at` (a nonlinear model's table)."""
+        return x if model is None else model.deviation(x, model.xbar[at])
+
     if table.segment_start:
         Lam = table.multiplier_map
-        lam = None if Lam is None else matvec(_per_path(Lam, here), jnp.concatenate([x, ones]))
+        xi = planned(x, 0)
+        lam = None if Lam is None else matvec(_per_path(Lam, here), jnp.concatenate([xi, ones]))
     elif lam is not None:  # held: the first p_k entries (precommitted: fewer ahead)
         p_k = table.F.shape[-1] - n - 1
         lam = lam[:p_k] if p_k else None
     held = [] if lam is None else [lam]
     G = table.G
-    d = G.shape[-1]
+    d = G.shape[-1] if model is None else model.d
 
     def body(carry, xs):
         x, cost, fstate, Z = carry
-        j, t, F, Uu, C, Gj, Hj, G0j = xs
+        j, t, F, Uu, C, Gj, Hj, G0j, xb, ub = xs
         F, Uu, C = (_per_path(M, here) for M in (F, Uu, C))
         if table.constant_noise:
             Gj, Hj, G0j = table.G, table.H, table.G0
-        z = jnp.concatenate([x, *held, ones])
         h = table.h
-        cost = cost + h * quadratic(C, z)
-        x_new = x + h * matvec(F, z)
-        u = matvec(Uu, z) if (functionals or save or Hj is not None) else None
         dZ = jnp.sqrt(h) * Z
-        x_new = x_new + noise(Gj, x, dZ, table.noise_pattern)
-        if Hj is not None:  # control-dependent noise: sum_j u_j H_j dZ
-            x_new = x_new + noise(Hj, u, dZ)
-        if G0j is not None:  # additive noise: G0 dZ
-            x_new = x_new + matvec(G0j, dZ)
+        if model is not None:  # the model's own drift, noise and cost (see ModelTable)
+            z = jnp.concatenate([model.deviation(x, xb), *held, ones])
+            u = ub[:, None] + matvec(Uu, z)
+            cost = cost + h * model.running_cost(t, x, u)
+            x_new = x + h * model.rate(t, x, u) + model.noise(t, x, u, dZ)
+        else:
+            z = jnp.concatenate([x, *held, ones])
+            cost = cost + h * quadratic(C, z)
+            x_new = x + h * matvec(F, z)
+            u = matvec(Uu, z) if (functionals or save or Hj is not None) else None
+            x_new = x_new + noise(Gj, x, dZ, table.noise_pattern)
+            if Hj is not None:  # control-dependent noise: sum_j u_j H_j dZ
+                x_new = x_new + noise(Hj, u, dZ)
+            if G0j is not None:  # additive noise: G0 dZ
+                x_new = x_new + matvec(G0j, dZ)
         # the next step's normals, drawn here so that they enter the next step as a
         # loop-carried buffer: XLA would otherwise fuse the generator into each of
         # the loops that read the normals, computing them n times over
@@ -288,7 +303,8 @@ def _stage(
     n_steps = table.ts.shape[0]
     idx = step0 + jnp.arange(n_steps)
     per_step = (None, None, None) if table.constant_noise else (G, table.H, table.G0)
-    xs = (idx, table.ts, table.F, table.Uu, table.cost, *per_step)
+    nominal = (None, None) if model is None else (model.xbar[:-1], model.ubar[:-1])
+    xs = (idx, table.ts, table.F, table.Uu, table.cost, *per_step, *nominal)
     Z = normals(keys, step0, d, block, antithetic, dtype, drawn)
     x_start = x
     (x, cost, fstate, _), out = jax.lax.scan(body, (x, cost, fstate, Z), xs)
@@ -296,9 +312,17 @@ def _stage(
         # the left-point sums above plus this end correction are the trapezoidal
         # rule: the left rule alone is off by (h/2)(f(t_k) - f(t_{k+1})), which
         # dominates the error where the control grows towards a waypoint
-        z0, z1 = (jnp.concatenate([y, *held, ones]) for y in (x_start, x))
-        C0 = _per_path(table.cost[0], here)
-        end = quadratic(_per_path(table.cost_end, here), z1) - quadratic(C0, z0)
+        z0, z1 = (
+            jnp.concatenate([planned(y, at), *held, ones]) for y, at in ((x_start, 0), (x, -1))
+        )
+        if model is not None:
+            t_end = table.ts[-1] + table.h
+            u0 = model.ubar[0][:, None] + matvec(table.Uu[0], z0)
+            u1 = model.ubar[-1][:, None] + matvec(model.Uu_end, z1)
+            end = model.running_cost(t_end, x, u1) - model.running_cost(table.ts[0], x_start, u0)
+        else:
+            C0 = _per_path(table.cost[0], here)
+            end = quadratic(_per_path(table.cost_end, here), z1) - quadratic(C0, z0)
         cost = cost + 0.5 * table.h * end
     if table.penalty is not None:
         pen = table.penalty
