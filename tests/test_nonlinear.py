@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from helpers import as_nonlinear, random_problem
 from scipy.optimize import minimize
-from transcriptions import unicycle_ipopt
+from transcriptions import pendulum_ipopt, unicycle_ipopt
 
 import stochplan_jax as sp
 
@@ -156,6 +156,40 @@ def test_the_deterministic_unicycle_meets_a_direct_transcription():
     assert str(plan.history).count("\n") == plan.history.value.shape[0]
 
 
+PENDULUM_DAMPING = 0.1
+# half way up at t = 1.5, upright and at rest at t = 3
+SWING = [
+    (1.5, np.array([[1.0, 0.0]]), np.array([np.pi / 2])),
+    (3.0, np.eye(2), np.array([np.pi, 0.0])),
+]
+
+
+def _pendulum_drift(t, x, u, args):
+    """x = (angle from hanging down, its rate), u = (torque,)."""
+    return jnp.array([x[1], -jnp.sin(x[0]) - PENDULUM_DAMPING * x[1] + u[0]])
+
+
+@pytest.mark.slow
+def test_the_deterministic_pendulum_swing_meets_a_direct_transcription():
+    """The pendulum swung up through a waypoint half way and held upright at rest, from
+    no torque at all (the planner's default start): its value equals IPOPT's on a
+    transcription whose control may jump at the waypoints, and the nominal sits on the
+    waypoints to 1e-9."""
+    stages = [
+        sp.NonlinearStage(t, _pendulum_drift, None, _energy, constraint=sp.Constraint(C, a))
+        for t, C, a in SWING
+    ]
+    problem = sp.NonlinearProblem(jnp.zeros(2), stages, m=1)
+    plan = sp.solve_nonlinear(problem, max_iterations=80, tolerance=1e-10)
+    assert plan.result == sp.RESULTS.successful
+    for k, (_, C, target) in enumerate(SWING):
+        np.testing.assert_allclose(C @ plan.nominal.xs[k, -1], target, rtol=0, atol=1e-9)
+    solver, z0, _ = pendulum_ipopt(100, True, SWING, PENDULUM_DAMPING)
+    ipopt = solver(x0=z0, lbg=0, ubg=0)
+    assert solver.stats()["success"]
+    np.testing.assert_allclose(plan.value, float(ipopt["f"]), rtol=1e-6)
+
+
 def _stage(**changes):
     fields = dict(t1=1.0, drift=_unicycle_drift, diffusion=None, cost=_energy)
     fields |= changes
@@ -231,7 +265,9 @@ def _cubic(**changes):
 def test_a_drift_that_returns_nan_is_a_result_code_not_a_value():
     # the square root's argument goes negative as the state falls towards 0.5
     problem = _cubic(drift=lambda t, x, u, a: u - x**3 + jnp.sqrt(x - 0.9))
-    with pytest.raises(sp.SolveError, match=r"first nominal's forward pass.*drift returned infinity or NaN"):
+    with pytest.raises(
+        sp.SolveError, match=r"first nominal's forward pass.*drift returned infinity or NaN"
+    ):
         sp.solve_nonlinear(problem, knots_per_stage=5)
     plan = sp.solve_nonlinear(problem, knots_per_stage=5, throw=False)
     assert plan.result == sp.RESULTS.non_finite_drift
@@ -240,7 +276,8 @@ def test_a_drift_that_returns_nan_is_a_result_code_not_a_value():
 def test_a_cost_not_convex_in_the_control_is_named_with_its_stage():
     problem = _cubic(cost=lambda t, x, u, a: -(u @ u))
     with pytest.raises(
-        ValueError, match=r"deviation problem of `stages\[0\]`.*`R` must be positive definite.*`damping`"
+        ValueError,
+        match=r"deviation problem of `stages\[0\]`.*`R` must be positive definite.*`damping`",
     ):
         sp.solve_nonlinear(problem, knots_per_stage=5)
 

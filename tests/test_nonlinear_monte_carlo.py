@@ -13,6 +13,7 @@ import stochplan_jax as sp
 
 jax.config.update("jax_enable_x64", True)
 
+
 # a cubic drift with state-multiplicative noise (sigma = 0.3): the SDE's mean falls below
 # the noise-free nominal (E x^3 > x^3 where x > 0), by a few hundredths at t = 1
 @pytest.fixture(scope="module")
@@ -111,3 +112,38 @@ def test_a_bad_shift_is_refused_before_any_work():
         sp.solve_nonlinear(two, shift=[None, [0.1]])
     with pytest.raises(ValueError, match=r"`shift\[0\]` must be finite"):
         sp.solve_nonlinear(problem, shift=[[np.nan]])
+
+
+def _chemostat_plan():
+    start = sp.examples.chemostat_start()
+    return sp.solve_nonlinear(sp.examples.chemostat(nonlinear=True), nominal=start)
+
+
+def _unicycle_plan():
+    return sp.solve_nonlinear(sp.examples.unicycle(), nominal=sp.examples.unicycle_start())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("build, dt", [(_chemostat_plan, 0.02), (_unicycle_plan, 0.01)])
+def test_at_a_hundred_thousand_paths_the_corrected_mean_meets_every_waypoint(build, dt):
+    """The criterion of the worked examples: at 10^5 paths on the nonlinear SDE, the
+    corrected plan's mean of every constrained output within 4 SE of its target, on
+    paths independent of the correction's (its own error counted: as many paths); the
+    uncorrected plan misses some waypoint by more than 4 SE at that many paths (the
+    second-order miss the correction removes). Printed for the record."""
+    n = 100_000
+    plan = build()
+    assert plan.result == sp.RESULTS.successful
+    fit = sp.correct_mean(plan, jax.random.key(10), n_paths=n, dt=dt)
+    assert fit.converged
+    before = sp.monte_carlo(plan, jax.random.key(11), n_paths=n, dt=dt)
+    after = sp.monte_carlo(fit.plan, jax.random.key(11), n_paths=n, dt=dt)
+    z_before, z_after = [], []
+    for i, k in enumerate(fit.stages):
+        own = np.asarray(fit.stderr[-1][i])
+        miss, se = np.asarray(after.residuals[i]), np.asarray(after.output_mean_stderr[i])
+        z_after.append(miss / np.hypot(se, own))
+        z_before.append(np.asarray(before.residuals[i]) / np.asarray(before.output_mean_stderr[i]))
+        print(f"stage {k}: uncorrected miss {z_before[-1]} SE, corrected {z_after[-1]} SE")
+    assert np.all(np.abs(np.concatenate(z_after)) <= 4), z_after
+    assert np.max(np.abs(np.concatenate(z_before))) > 4, z_before

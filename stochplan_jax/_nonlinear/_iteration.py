@@ -10,10 +10,11 @@ from jaxtyping import Array, Float
 from .._checks import check_finite, check_type, checked_count, flag, is_nonnegative_real
 from .._custom_types import ArrayLike, Scalar, as_float_array
 from .._errors import SolveError
+from .._jit import filter_jit
 from .._ode_options import ODEOptions, solve_arguments
 from .._solution import RESULTS, Plan
 from .._sweep import check_formulation, solve
-from ._linearise import deviation_problem
+from ._linearise import NOISE, Linearised, deviation_problem, noise_terms, refreshed
 from ._merit import merit
 from ._model import NonlinearProblem
 from ._nominal import Nominal, forward, knots
@@ -243,9 +244,10 @@ def solve_nonlinear(
     deviation, plan = _deviation(problem, nominal, mu, sweep)
     _raise_if(plan.result, "the deviation problem around the first nominal", throw)
     weight = _penalty_weight(plan, problem.x0.shape[0], 0.0)
-    phi = _phi(merit(problem, nominal, deviation, plan, options), weight)
+    parts = merit(problem, nominal, deviation, plan, options)
+    phi = _phi(parts, weight)
     rows = [(phi, _residual(problem, nominal), jnp.inf, 1.0, mu)]
-    parts_seen = [merit(problem, nominal, deviation, plan, options)]
+    parts_seen = [parts]
     result = plan.result
     done = 0
     while result == RESULTS.successful and done < iterations:
@@ -253,68 +255,66 @@ def solve_nonlinear(
         # the fall the model promises for the full step (the exact penalty's weight
         # raised until it is positive where the residuals are not zero)
         predicted = float(phi - plan.value)
-        residual = float(_residual(problem, nominal))
+        residual = float(rows[-1][1])
         if predicted <= 0 and residual > 0:
             weight = weight + 2 * (-predicted + 1e-8 * (1 + abs(float(phi)))) / residual
-            phi = _phi(merit(problem, nominal, deviation, plan, options), weight)
+            phi = _phi(parts, weight)
             predicted = float(phi - plan.value)
         accepted = None
         eps = 1.0
         for _ in range(_HALVINGS):
-            new, code = forward(problem, nominal, deviation, plan, jnp.asarray(eps, dtype), options)
-            if code == RESULTS.successful:
-                trial = _deviation(problem, new, mu, sweep)
-                if trial[1].result == RESULTS.successful:
-                    parts = merit(problem, new, *trial, options)
-                    phi_new = _phi(parts, weight)
-                    slack = 1e-12 * (1 + abs(float(phi)))
-                    # non-monotone (Grippo, Lampariello and Lucidi): against the largest
-                    # merit of the last few accepted nominals, so that rounding in the
-                    # merit near the fixed point does not stall the iteration
-                    reference = max([float(phi), *(_phi(p, weight) for p in parts_seen[-_MEMORY:])])
-                    armijo = phi_new <= reference - _ARMIJO * eps * max(predicted, 0.0) + slack
-                    # near the fixed point with noise the merit is not quite what the
-                    # iteration lowers (the fixed point is stationary up to O(sigma^2),
-                    # notes §10): a step that contracts, and does not raise the
-                    # residuals, is taken as the fixed-point iteration's
-                    change = float(jnp.max(jnp.abs(new.us - nominal.us)))
-                    contracts = change <= _CONTRACTION * float(rows[-1][2]) and float(
-                        _residual(problem, new)
-                    ) <= max(residual, tolerance * _target_scale(problem))
-                    if armijo or contracts:
-                        accepted = new, trial, phi_new, parts
-                        break
+            trial = _trial(problem, nominal, deviation, plan, eps, mu, sweep, options)
+            if trial is not None:
+                new, trial_deviation, trial_plan, trial_parts, change, new_residual = trial
+                phi_new = _phi(trial_parts, weight)
+                slack = 1e-12 * (1 + abs(float(phi)))
+                # non-monotone (Grippo, Lampariello and Lucidi): against the largest
+                # merit of the last few accepted nominals, so that rounding in the
+                # merit near the fixed point does not stall the iteration
+                reference = max([float(phi), *(_phi(p, weight) for p in parts_seen[-_MEMORY:])])
+                armijo = phi_new <= reference - _ARMIJO * eps * max(predicted, 0.0) + slack
+                # near the fixed point with noise the merit is not quite what the
+                # iteration lowers (the fixed point is stationary up to O(sigma^2),
+                # notes §10): a step that contracts, and does not raise the residuals,
+                # is taken as the fixed-point iteration's
+                contracts = change <= _CONTRACTION * float(rows[-1][2]) and new_residual <= max(
+                    residual, tolerance * _target_scale(problem)
+                )
+                if armijo or contracts:
+                    accepted = new, trial_deviation, trial_plan, trial_parts, change, new_residual
+                    break
             eps /= 2
         if accepted is None:
             if mu >= _MAX_DAMPING:
                 result = RESULTS.line_search_failed
                 break
             mu = max(10 * mu, _MIN_DAMPING)
-            deviation, plan = _deviation(problem, nominal, mu, sweep)
+            deviation, plan = _deviation(problem, nominal, mu, sweep, deviation)
             result = plan.result
             if result == RESULTS.successful:
-                phi = _phi(merit(problem, nominal, deviation, plan, options), weight)
+                parts = merit(problem, nominal, deviation, plan, options)
+                phi = _phi(parts, weight)
             continue
-        new, (deviation, plan), phi, parts = accepted
+        nominal, deviation, plan, parts, step, residual = accepted
         parts_seen.append(parts)
-        step = jnp.max(jnp.abs(new.us - nominal.us))
-        nominal = new
-        residual = _residual(problem, nominal)
+        phi = _phi(parts, weight)
         rows.append((phi, residual, step, eps, mu))
         weight = _penalty_weight(plan, problem.x0.shape[0], weight)
-        size = 1 + jnp.max(jnp.abs(nominal.us))
+        size = 1 + float(jnp.max(jnp.abs(nominal.us)))
         if step <= tolerance * size and residual <= tolerance * _target_scale(problem):
             break
         if mu > 0:
             mu = 0.0 if mu <= _MIN_DAMPING else mu / 10
-            deviation, plan = _deviation(problem, nominal, mu, sweep)
+            deviation, plan = _deviation(problem, nominal, mu, sweep, deviation)
             result = plan.result
-        phi = _phi(merit(problem, nominal, deviation, plan, options), weight)
+            if result == RESULTS.successful:
+                parts = merit(problem, nominal, deviation, plan, options)
+        phi = _phi(parts, weight)  # the penalty's weight may have risen
     else:
         if result == RESULTS.successful and iterations > 0:
             result = RESULTS.max_iterations
     if result == RESULTS.successful and mu > 0:  # the value without the damping
-        final = _deviation(problem, nominal, 0.0, sweep)
+        final = _deviation(problem, nominal, 0.0, sweep, deviation)
         if final[1].result == RESULTS.successful:
             deviation, plan = final
     _raise_if(result, "the nonlinear iteration", throw)
@@ -358,8 +358,7 @@ def checked_shift(problem: NonlinearProblem, shift) -> tuple:
         p = stage.constraint.alpha.shape
         if value.shape != p:
             raise ValueError(
-                f"`shift[{k}]` must have the shape of stage {k}'s target, {p}; got "
-                f"{value.shape}."
+                f"`shift[{k}]` must have the shape of stage {k}'s target, {p}; got {value.shape}."
             )
         check_finite(value, f"shift[{k}]")
         out.append(value)
@@ -446,9 +445,75 @@ def _first_nominal(problem, nominal, count: int, dtype) -> Nominal:
     return Nominal(s, zeros, us, zeros)
 
 
-def _deviation(problem, nominal, mu: float, sweep: dict):
-    deviation = deviation_problem(problem, nominal, mu)
-    return deviation, solve(deviation, **sweep)
+def _deviation(problem, nominal, mu: float, sweep: dict, template=None):
+    """The deviation problem around `nominal` with the damping `mu`, and its plan: built
+    and checked ([`deviation_problem`][]), or made from `template`, one around an
+    earlier nominal ([`refreshed`][]), where its noise terms are those the nominal
+    needs."""
+    if template is None or not _has_noise_terms(template, problem, nominal):
+        deviation = deviation_problem(problem, nominal, mu)
+    else:
+        deviation = refreshed(template, problem, nominal, mu)
+    return deviation, _solved(deviation, sweep)
+
+
+def _has_noise_terms(deviation, problem, nominal) -> bool:
+    """Whether `deviation` carries every noise term the deviation problem around
+    `nominal` needs (one that it carries and the nominal does not need costs time, not
+    accuracy)."""
+    for k, stage in enumerate(deviation.stages):
+        missing = [name for name in NOISE if not isinstance(getattr(stage, name), Linearised)]
+        if problem.stages[k].diffusion is None or not missing:
+            continue
+        if any(name in missing for name in noise_terms(problem, nominal, k)):
+            return False
+    return True
+
+
+@filter_jit
+def _solved(deviation, sweep: dict) -> Plan:
+    """`solve(deviation, **sweep)` as one program: its checks at tracing (the deviation
+    problems of one nominal's knots share it), its plan's dense buffers of `max_steps`
+    (those of every deviation plan the same, for the forward passes' program)."""
+    return solve(deviation, **sweep)
+
+
+@filter_jit
+def _step(problem, nominal, deviation, plan, eps, mu, sweep: dict, options: ODEOptions):
+    """One trial of the line search as one program: the forward pass with the
+    feed-forward scaled by `eps`, the deviation problem around the new nominal (made
+    from `deviation`, [`refreshed`][]) and its plan, the merit, the largest change of the
+    control, and the new nominal's residual."""
+    new, code = forward(problem, nominal, deviation, plan, eps, options)
+    trial = refreshed(deviation, problem, new, mu)
+    trial_plan = solve(trial, **sweep)
+    parts = merit(problem, new, trial, trial_plan, options)
+    change = jnp.max(jnp.abs(new.us - nominal.us))
+    return new, code, trial, trial_plan, parts, change, _residual(problem, new)
+
+
+def _trial(problem, nominal, deviation, plan, eps: float, mu: float, sweep, options):
+    """One trial of the line search ([`_step`][]), or None where its forward pass or
+    sweep failed. A trial whose nominal needs a noise term `deviation` left out is
+    built and solved again with it.
+
+    **Returns:**
+
+    `(nominal, deviation, plan, merit_parts, change, residual)`, the last two floats.
+    """
+    dtype = problem.x0.dtype
+    eps_, mu_ = jnp.asarray(eps, dtype), jnp.asarray(mu, dtype)
+    new, code, trial, trial_plan, parts, change, residual = _step(
+        problem, nominal, deviation, plan, eps_, mu_, sweep, options
+    )
+    if code != RESULTS.successful:
+        return None
+    if not _has_noise_terms(trial, problem, new):
+        trial, trial_plan = _deviation(problem, new, mu, sweep)
+        parts = merit(problem, new, trial, trial_plan, options)
+    if trial_plan.result != RESULTS.successful:
+        return None
+    return new, trial, trial_plan, parts, float(change), float(residual)
 
 
 def _raise_if(code, what: str, throw: bool) -> None:

@@ -19,7 +19,7 @@ from ._nominal import Nominal
 
 # the deviation problem's coefficients, each a derivative of the model
 _DYNAMICS = ("A", "B", "c")
-_NOISE = ("G", "H", "G0")
+NOISE = ("G", "H", "G0")
 _COSTS = ("Q", "S", "R", "q", "r", "rho")
 
 
@@ -100,7 +100,7 @@ def _noise_at_knots(stage: NonlinearStage, ts, xs, us, args) -> dict:
     """The noise coefficients at every knot (to leave out those that are zero)."""
 
     def at(t, x, u):
-        return {k: _coefficient(stage, k, t, x, u, args, 0.0) for k in _NOISE}
+        return {k: _coefficient(stage, k, t, x, u, args, 0.0) for k in NOISE}
 
     return jax.vmap(at)(ts, xs, us)
 
@@ -138,9 +138,7 @@ def deviation_problem(problem: NonlinearProblem, nominal: Nominal, damping: floa
             return Linearised(ts, xbar, ubar, stage, problem.args, mu, name)
 
         fields = {name: coefficient(name) for name in _DYNAMICS + _COSTS}
-        if stage.diffusion is not None:
-            noise = _noise_at_knots(stage, ts, nominal.xs[k], nominal.us[k], problem.args)
-            fields |= {k: coefficient(k) for k in _NOISE if not _zero(noise[k])}
+        fields |= {name: coefficient(name) for name in noise_terms(problem, nominal, k)}
         end = nominal.xs[k, -1]
         constraint = None
         if stage.constraint is not None:
@@ -160,6 +158,71 @@ def deviation_problem(problem: NonlinearProblem, nominal: Nominal, damping: floa
                 "convex in u along the nominal needs `damping` > 0, or a cost that is."
             ) from None
     return Problem(jnp.zeros_like(problem.x0), problem.t0, tuple(stages))
+
+
+def noise_terms(problem: NonlinearProblem, nominal: Nominal, k: int) -> tuple:
+    """The noise terms of stage `k`'s deviation problem around `nominal` that are not
+    zero at every knot (those [`deviation_problem`][] keeps).
+
+    **Arguments:**
+
+    - `problem`, `nominal`: as for [`deviation_problem`][].
+    - `k`: the stage.
+
+    **Returns:**
+
+    A tuple of names, of `"G"`, `"H"`, `"G0"`.
+    """
+    stage = problem.stages[k]
+    if stage.diffusion is None:
+        return ()
+    ts = nominal.times(problem, k)
+    noise = _noise_at_knots(stage, ts, nominal.xs[k], nominal.us[k], problem.args)
+    return tuple(name for name in NOISE if not _zero(noise[name]))
+
+
+def refreshed(deviation: Problem, problem: NonlinearProblem, nominal: Nominal, damping) -> Problem:
+    """The deviation problem around `nominal`, made from `deviation`, one around an
+    earlier nominal of the same knots: its [`Linearised`][] coefficients, constraint
+    targets and penalty centres replaced, nothing else rebuilt.
+
+    What [`deviation_problem`][] gives, with the noise terms of `deviation` (a term it
+    left out is left out here too: [`noise_terms`][] says whether the new nominal needs
+    it) and without the checks of its construction, which `deviation` passed: the
+    shapes are those of the same functions, and the convexity of $Q, S, R$ along the
+    new nominal is checked by the sweep (a `RESULTS` code). It runs under `jit`, as
+    one step of the iteration's program.
+
+    **Arguments:**
+
+    - `deviation`: the deviation problem around an earlier nominal.
+    - `problem`, `nominal`, `damping`: as for [`deviation_problem`][].
+
+    **Returns:**
+
+    The deviation [`stochplan_jax.Problem`][] around `nominal`.
+    """
+    mu = jnp.asarray(damping, problem.x0.dtype)
+    stages = []
+    for k, (stage, old) in enumerate(zip(problem.stages, deviation.stages, strict=True)):
+        ts = nominal.times(problem, k)
+        xbar, ubar = nominal.state(problem, k), nominal.control(problem, k)
+        names = [
+            name
+            for name in _DYNAMICS + NOISE + _COSTS
+            if isinstance(getattr(old, name), Linearised)
+        ]
+        new = [Linearised(ts, xbar, ubar, stage, problem.args, mu, name) for name in names]
+        old = eqx.tree_at(lambda s, names=names: [getattr(s, n) for n in names], old, new)
+        end = nominal.xs[k, -1]
+        if stage.constraint is not None:
+            c = stage.constraint
+            old = eqx.tree_at(lambda s: s.constraint.alpha, old, c.alpha - c.C @ end)
+        penalty = stage.penalty
+        if penalty is not None and penalty.C is not None:
+            old = eqx.tree_at(lambda s: s.penalty.beta, old, penalty.beta - penalty.C @ end)
+        stages.append(old)
+    return eqx.tree_at(lambda p: p.stages, deviation, tuple(stages))
 
 
 def _zero(values) -> bool:
