@@ -8,7 +8,8 @@ a table or a paragraph, or inside a sentence:
     <!-- /numbers -->
 
 This script computes every block and rewrites the text between its markers; `--check`
-writes nothing and fails, with a diff, where a page differs. Blocks drawn from Monte
+writes nothing and fails, with a diff, where a page differs (a last printed digit one
+unit off, as another machine rounds it, is not a difference). Blocks drawn from Monte
 Carlo runs, or that compile many programs, are *extended* (minutes). `--exact` computes
 the cheap blocks only, and of a Monte Carlo table only its exact columns, keeping the
 page's Monte Carlo cells. `tests/test_docs.py` checks the cheap blocks in the default
@@ -534,6 +535,37 @@ def update(text: str, generated: dict[str, str], page: str = "") -> tuple[str, l
     return MARK.sub(replace, text), problems
 
 
+# a printed decimal number (a point or an exponent): the rounding of its last digit may
+# differ between machines (XLA's code for another CPU rounds otherwise), which a check
+# forgives: one unit of the last printed digit
+_DECIMAL = re.compile(r"(\d+\.\d+(?:e[-+]?\d+)?|\d+e[-+]?\d+)")
+
+
+def _last_unit(token: str) -> float:
+    mantissa, _, exponent = token.partition("e")
+    decimals = len(mantissa.partition(".")[2])
+    return 10.0 ** (int(exponent or 0) - decimals)
+
+
+def agrees(old: str, new: str) -> bool:
+    """Whether two renderings of a page say the same: equal but for printed decimal
+    numbers of the same form whose last digits differ by at most one unit."""
+    old_lines, new_lines = old.splitlines(), new.splitlines()
+    if len(old_lines) != len(new_lines):
+        return False
+    for a, b in zip(old_lines, new_lines, strict=True):
+        if a == b:
+            continue
+        pa, pb = _DECIMAL.split(a), _DECIMAL.split(b)
+        if len(pa) != len(pb) or pa[::2] != pb[::2]:  # the text between the numbers
+            return False
+        for x, y in zip(pa[1::2], pb[1::2], strict=True):
+            unit = _last_unit(x)
+            if unit != _last_unit(y) or abs(float(x) - float(y)) > 1.001 * unit:
+                return False
+    return True
+
+
 def run(names, *, exact: bool, check: bool, docs: Path = DOCS, log=print) -> int:
     """Compute the blocks, then rewrite or check their pages; the exit status."""
     unknown = [n for n in names if n not in BLOCKS]
@@ -552,7 +584,9 @@ def run(names, *, exact: bool, check: bool, docs: Path = DOCS, log=print) -> int
         for problem in problems:
             log(problem)
             status = 1
-        if new != old:
+        if new != old and check and agrees(old, new):
+            log(f"{page}: the same numbers, a last printed digit rounded otherwise")
+        elif new != old:
             if check:
                 log(f"{page} differs from docs/generate_numbers.py:")
                 diff = difflib.unified_diff(

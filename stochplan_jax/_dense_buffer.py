@@ -12,10 +12,15 @@ same whatever the buffer's length. The length that sufficed is remembered for th
 problem's structure, so that the next solve of the same structure starts there.
 
 Under `jax.jit`, `jax.grad` or `jax.vmap` the steps are not known while tracing, and
-the buffer keeps `max_steps` steps: pass a smaller `max_steps` to bound it.
+the buffer keeps `max_steps` steps: pass a smaller `max_steps` to bound it. A program
+of the library's own that sweeps many times (the nonlinear iteration's) traces its
+solves inside [`traced_buffer`][], with a length that it grows itself where a stage
+fills it.
 """
 
 import collections
+import contextlib
+import contextvars
 from collections.abc import Callable
 
 import jax
@@ -32,6 +37,29 @@ GROWTH = 4
 # the most structures whose buffer length is remembered
 _MAX_HINTS = 256
 _hints: collections.OrderedDict = collections.OrderedDict()
+
+
+# the dense buffer's length of the solves traced inside `traced_buffer`, or None
+_traced_length: contextvars.ContextVar = contextvars.ContextVar("traced_length", default=None)
+
+
+@contextlib.contextmanager
+def traced_buffer(length: int):
+    """Solves traced inside this context keep a dense buffer of `length` steps per stage
+    (at most `max_steps`) instead of `max_steps`: a stage that fills it reports
+    `RESULTS.max_steps_reached` in its plan's result, and the caller traces again with
+    a longer one. The caller's program must depend on `length` (a static argument), so
+    that a program traced with one length is not reused for another.
+
+    **Arguments:**
+
+    - `length`: the buffer's length, in steps per stage.
+    """
+    token = _traced_length.set(int(length))
+    try:
+        yield
+    finally:
+        _traced_length.reset(token)
 
 
 def may_fill(options: ODEOptions) -> bool:
@@ -116,8 +144,13 @@ def sized_solve(
     `max_steps`.
     """
     max_steps = options["max_steps"]
-    if not options["dense"] or max_steps is None or inside_a_transform((problem,), {}):
+    if not options["dense"] or max_steps is None:
         return solve_once(ODEOptions(**options))[0]
+    if inside_a_transform((problem,), {}):
+        traced = _traced_length.get()
+        if traced is None or traced >= max_steps:
+            return solve_once(ODEOptions(**options))[0]
+        return solve_once(ODEOptions(**options, dense_steps=traced))[0]
     key = _key(problem, options, formulation)
     length = min(_hints.get(key, FIRST_LENGTH) if key else FIRST_LENGTH, max_steps)
     while True:

@@ -162,8 +162,12 @@ def test_the_pages_show_the_numbers_of_today():
 def test_a_stale_page_fails_the_numbers_check(tmp_path):
     page = (ROOT / "docs" / "portfolio.md").read_text()
     current = gen.blocks_in(page)["portfolio-market"]
-    stale = current.replace("0.191052", "0.191053")
+    stale = current.replace("0.191052", "0.191055")
     assert stale != current
+    # a last digit one unit off is a machine's rounding, not a stale page
+    assert gen.agrees(current, current.replace("0.191052", "0.191053"))
+    assert not gen.agrees(current, stale)
+    assert not gen.agrees(current, current.replace("0.191052", "0.19105"))
     (tmp_path / "portfolio.md").write_text(page.replace(current, stale))
     lines = []
     assert (

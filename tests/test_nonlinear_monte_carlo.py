@@ -73,6 +73,22 @@ def test_the_engine_simulates_the_nonlinear_sde_under_the_plan(cubic):
 
 
 @pytest.mark.extended
+def test_a_sweep_that_fills_the_iterations_dense_buffer_is_run_again(cubic, monkeypatch):
+    """The iteration's sweeps keep a short dense buffer, grown fourfold where a stage
+    fills it: from a buffer of 4 steps (this problem's stages take more) the plan is
+    the same, to rounding, as from the default one."""
+    from stochplan_jax._nonlinear import _iteration
+
+    steps = max(int(s.num_steps) for s in cubic.deviation.stages)
+    assert steps > 4
+    monkeypatch.setattr(_iteration, "FIRST_LENGTH", 4)
+    again = sp.solve_nonlinear(cubic.problem, knots_per_stage=9)
+    assert again.result == sp.RESULTS.successful and again.iterations == cubic.iterations
+    np.testing.assert_allclose(again.value, cubic.value, rtol=1e-12)
+    np.testing.assert_allclose(again.nominal.us, cubic.nominal.us, rtol=0, atol=1e-12)
+
+
+@pytest.mark.extended
 def test_the_corrected_plan_puts_the_mean_on_the_waypoint(cubic):
     fit = sp.correct_mean(cubic, jax.random.key(2), n_paths=8192, dt=0.02)
     assert fit.converged

@@ -9,6 +9,7 @@ from jaxtyping import Array, Float
 
 from .._checks import check_finite, check_type, checked_count, flag, is_nonnegative_real
 from .._custom_types import ArrayLike, Scalar, as_float_array
+from .._dense_buffer import FIRST_LENGTH, GROWTH, traced_buffer
 from .._errors import SolveError
 from .._jit import filter_jit
 from .._ode_options import ODEOptions, solve_arguments
@@ -241,7 +242,8 @@ def solve_nonlinear(
         value = jnp.asarray(jnp.nan, dtype)
         return NonlinearPlan(original, nominal, None, value, 0, code, history, *settings)
     mu = float(damping)
-    deviation, plan = _deviation(problem, nominal, mu, sweep)
+    buffer = _Buffer(max_steps)
+    deviation, plan = _deviation(problem, nominal, mu, sweep, buffer)
     _raise_if(plan.result, "the deviation problem around the first nominal", throw)
     weight = _penalty_weight(plan, problem.x0.shape[0], 0.0)
     parts = merit(problem, nominal, deviation, plan, options)
@@ -263,7 +265,7 @@ def solve_nonlinear(
         accepted = None
         eps = 1.0
         for _ in range(_HALVINGS):
-            trial = _trial(problem, nominal, deviation, plan, eps, mu, sweep, options)
+            trial = _trial(problem, nominal, deviation, plan, eps, mu, sweep, options, buffer)
             if trial is not None:
                 new, trial_deviation, trial_plan, trial_parts, change, new_residual = trial
                 phi_new = _phi(trial_parts, weight)
@@ -289,7 +291,7 @@ def solve_nonlinear(
                 result = RESULTS.line_search_failed
                 break
             mu = max(10 * mu, _MIN_DAMPING)
-            deviation, plan = _deviation(problem, nominal, mu, sweep, deviation)
+            deviation, plan = _deviation(problem, nominal, mu, sweep, buffer, deviation)
             result = plan.result
             if result == RESULTS.successful:
                 parts = merit(problem, nominal, deviation, plan, options)
@@ -305,7 +307,7 @@ def solve_nonlinear(
             break
         if mu > 0:
             mu = 0.0 if mu <= _MIN_DAMPING else mu / 10
-            deviation, plan = _deviation(problem, nominal, mu, sweep, deviation)
+            deviation, plan = _deviation(problem, nominal, mu, sweep, buffer, deviation)
             result = plan.result
             if result == RESULTS.successful:
                 parts = merit(problem, nominal, deviation, plan, options)
@@ -314,7 +316,7 @@ def solve_nonlinear(
         if result == RESULTS.successful and iterations > 0:
             result = RESULTS.max_iterations
     if result == RESULTS.successful and mu > 0:  # the value without the damping
-        final = _deviation(problem, nominal, 0.0, sweep, deviation)
+        final = _deviation(problem, nominal, 0.0, sweep, buffer, deviation)
         if final[1].result == RESULTS.successful:
             deviation, plan = final
     _raise_if(result, "the nonlinear iteration", throw)
@@ -445,7 +447,52 @@ def _first_nominal(problem, nominal, count: int, dtype) -> Nominal:
     return Nominal(s, zeros, us, zeros)
 
 
-def _deviation(problem, nominal, mu: float, sweep: dict, template=None):
+@filter_jit
+def _solved(deviation, sweep: dict, length: int) -> Plan:
+    """`solve(deviation, **sweep)` as one program, its dense buffers `length` steps per
+    stage ([`traced_buffer`][]): its checks at tracing (the deviation problems of one
+    nominal's knots share it), its plan's shapes those of every deviation plan of that
+    length (for the trials' program)."""
+    with traced_buffer(length):
+        return solve(deviation, **sweep)
+
+
+@filter_jit
+def _step(problem, nominal, deviation, plan, eps, mu, sweep: dict, options, length: int):
+    """One trial of the line search as one program: the forward pass with the
+    feed-forward scaled by `eps`, the deviation problem around the new nominal (made
+    from `deviation`, [`refreshed`][]) and its plan (dense buffers of `length` steps),
+    the merit, the largest change of the control, and the new nominal's residual."""
+    new, code = forward(problem, nominal, deviation, plan, eps, options)
+    trial = refreshed(deviation, problem, new, mu)
+    with traced_buffer(length):
+        trial_plan = solve(trial, **sweep)
+    parts = merit(problem, new, trial, trial_plan, options)
+    change = jnp.max(jnp.abs(new.us - nominal.us))
+    return new, code, trial, trial_plan, parts, change, _residual(problem, new)
+
+
+class _Buffer:
+    """The dense buffer's length of the iteration's sweeps, in steps per stage: short
+    (a deviation problem's stage takes a few dozen steps), grown fourfold, up to
+    `max_steps`, where a sweep fills it (its plan's result `max_steps_reached`), and
+    kept for the rest of the iteration."""
+
+    def __init__(self, max_steps: int | None):
+        self.max_steps = max_steps
+        self.length = FIRST_LENGTH if max_steps is None else min(FIRST_LENGTH, max_steps)
+
+    def grows(self, plan: Plan) -> bool:
+        """Whether `plan` filled the buffer and a longer one may hold it (then it is
+        grown: solve again)."""
+        full = plan.result == RESULTS.max_steps_reached
+        if not full or self.max_steps is None or self.length >= self.max_steps:
+            return False
+        self.length = min(GROWTH * self.length, self.max_steps)
+        return True
+
+
+def _deviation(problem, nominal, mu: float, sweep: dict, buffer: _Buffer, template=None):
     """The deviation problem around `nominal` with the damping `mu`, and its plan: built
     and checked ([`deviation_problem`][]), or made from `template`, one around an
     earlier nominal ([`refreshed`][]), where its noise terms are those the nominal
@@ -454,7 +501,10 @@ def _deviation(problem, nominal, mu: float, sweep: dict, template=None):
         deviation = deviation_problem(problem, nominal, mu)
     else:
         deviation = refreshed(template, problem, nominal, mu)
-    return deviation, _solved(deviation, sweep)
+    plan = _solved(deviation, sweep, buffer.length)
+    while buffer.grows(plan):
+        plan = _solved(deviation, sweep, buffer.length)
+    return deviation, plan
 
 
 def _has_noise_terms(deviation, problem, nominal) -> bool:
@@ -470,32 +520,11 @@ def _has_noise_terms(deviation, problem, nominal) -> bool:
     return True
 
 
-@filter_jit
-def _solved(deviation, sweep: dict) -> Plan:
-    """`solve(deviation, **sweep)` as one program: its checks at tracing (the deviation
-    problems of one nominal's knots share it), its plan's dense buffers of `max_steps`
-    (those of every deviation plan the same, for the forward passes' program)."""
-    return solve(deviation, **sweep)
-
-
-@filter_jit
-def _step(problem, nominal, deviation, plan, eps, mu, sweep: dict, options: ODEOptions):
-    """One trial of the line search as one program: the forward pass with the
-    feed-forward scaled by `eps`, the deviation problem around the new nominal (made
-    from `deviation`, [`refreshed`][]) and its plan, the merit, the largest change of the
-    control, and the new nominal's residual."""
-    new, code = forward(problem, nominal, deviation, plan, eps, options)
-    trial = refreshed(deviation, problem, new, mu)
-    trial_plan = solve(trial, **sweep)
-    parts = merit(problem, new, trial, trial_plan, options)
-    change = jnp.max(jnp.abs(new.us - nominal.us))
-    return new, code, trial, trial_plan, parts, change, _residual(problem, new)
-
-
-def _trial(problem, nominal, deviation, plan, eps: float, mu: float, sweep, options):
+def _trial(problem, nominal, deviation, plan, eps: float, mu: float, sweep, options, buffer):
     """One trial of the line search ([`_step`][]), or None where its forward pass or
-    sweep failed. A trial whose nominal needs a noise term `deviation` left out is
-    built and solved again with it.
+    sweep failed. A trial whose sweep filled the dense buffer runs again with a longer
+    one; one whose nominal needs a noise term `deviation` left out is built and solved
+    again with it.
 
     **Returns:**
 
@@ -503,13 +532,16 @@ def _trial(problem, nominal, deviation, plan, eps: float, mu: float, sweep, opti
     """
     dtype = problem.x0.dtype
     eps_, mu_ = jnp.asarray(eps, dtype), jnp.asarray(mu, dtype)
-    new, code, trial, trial_plan, parts, change, residual = _step(
-        problem, nominal, deviation, plan, eps_, mu_, sweep, options
-    )
+    while True:
+        new, code, trial, trial_plan, parts, change, residual = _step(
+            problem, nominal, deviation, plan, eps_, mu_, sweep, options, buffer.length
+        )
+        if code != RESULTS.successful or not buffer.grows(trial_plan):
+            break
     if code != RESULTS.successful:
         return None
     if not _has_noise_terms(trial, problem, new):
-        trial, trial_plan = _deviation(problem, new, mu, sweep)
+        trial, trial_plan = _deviation(problem, new, mu, sweep, buffer)
         parts = merit(problem, new, trial, trial_plan, options)
     if trial_plan.result != RESULTS.successful:
         return None
