@@ -21,10 +21,9 @@ line and skips that part. Prints markdown tables to stdout, all in float64:
    (formulation, ODE options; the program the iteration compiled), the median of
    repeated calls, timed alternately with the warm calls. The ratio is an iteration's
    time in linear solves (issue 36's goal: at most 3).
-2. Where an iteration's time goes: every call of the iteration's parts (the line
-   search's trials, each one program of a forward pass, a deviation problem, its sweep
-   and its merit; the deviation problems built with their checks; the merits outside
-   the trials) timed in the same calls,
+2. Where an iteration's time goes: every call of the iteration's parts (the forward
+   passes; the deviation problems with their sweeps and merits, one program; the
+   deviation problems built with their checks) timed in the same calls,
    and the line search's rejected trials (trials beyond one per iteration).
 3. CasADi + IPOPT on the deterministic unicycle: a direct transcription by multiple
    shooting, one RK4 step per interval, M intervals per second, the control piecewise
@@ -72,9 +71,9 @@ KNOTS = 33
 
 # the iteration's parts, by their names in `stochplan_jax._nonlinear._iteration`
 PARTS = {
-    "_step": "line-search trials (one program each: forward, deviation problem, sweep, merit)",
-    "_deviation": "deviation problems built, checked and solved (the first; at damping changes)",
-    "merit": "merits outside the trials",
+    "forward": "forward passes (the first nominal's open loop, then one a trial)",
+    "_linearised": "deviation problems, their sweeps and merits (one program)",
+    "deviation_problem": "deviation problems built and checked (the first)",
 }
 
 
@@ -144,7 +143,7 @@ class Parts:
             out = jax.block_until_ready(out)
             self.time[name] += time.perf_counter() - t
             self.calls[name] += 1
-            if name == "_step":
+            if name == "forward":
                 self.scales.append(float(args[4]))
             return out
 
@@ -286,8 +285,9 @@ def planner_tables(results: list[dict]) -> None:
         "first call's total (compilation included) and the warm calls' per iteration "
         "(median over rounds) with its share of the warm call. 'the rest' = the warm call "
         "less the parts (the host's Python: eager residuals, weights, the line search's "
-        "logic). Rejected trials = trials beyond one per iteration: the line search's extra "
-        "passes.\n"
+        "logic). Rejected trials = forward passes beyond the first nominal's and one per "
+        "iteration: the line search's extra trials, each a forward pass and a deviation "
+        "problem's sweep and merit.\n"
     )
     print("| problem | part | calls per call | first call | warm, per iteration | share of warm |")
     print("|---|---|---|---|---|---|")
@@ -309,8 +309,11 @@ def planner_tables(results: list[dict]) -> None:
             f"| {fmt_s(rest / its)} | {rest / warm:.0%} |"
         )
         calls = snap[0]["calls"]
-        rejected = calls["_step"] - r["iterations"]
-        trial = statistics.median(s["time"]["_step"] for s in snap) / max(calls["_step"], 1)
+        rejected = calls["forward"] - 1 - r["iterations"]
+        trial = sum(
+            statistics.median(s["time"][k] for s in snap) / max(calls[k], 1)
+            for k in ("forward", "_linearised")
+        )
         halved = sum(1 for eps in snap[0]["scales"] if eps < 1)
         print(
             f"| {r['name']} | rejected trials ({halved} passes at eps < 1) | {rejected} | "

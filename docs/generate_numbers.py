@@ -13,7 +13,7 @@ unit off, as another machine rounds it, is not a difference). Blocks drawn from 
 Carlo runs, or that compile many programs, are *extended* (minutes). `--exact` computes
 the cheap blocks only, and of a Monte Carlo table only its exact columns, keeping the
 page's Monte Carlo cells. `tests/test_docs.py` checks the cheap blocks in the default
-test run and every block under `-m extended`.
+test run and every block under `-m slow` (minutes, outside CI).
 
     python docs/generate_numbers.py                  # rewrite every block (a few minutes)
     python docs/generate_numbers.py --check          # exit status 1 where a page differs

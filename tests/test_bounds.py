@@ -536,8 +536,15 @@ def _random_bounded(seed, tight, matrix=False):
     return sp.Problem(problem.x0, problem.t0, tuple(stages))
 
 
-@pytest.mark.extended
-@pytest.mark.parametrize("seed, tight", [(0, (0.5, 0.7)), (1, (2.0, 0.6))])
+@pytest.mark.parametrize(
+    "seed, tight",
+    [
+        # the first compiles its transcription's largest programs (two active bounds):
+        # slow, outside CI's time; the second (one active, one inactive) runs there
+        pytest.param(0, (0.5, 0.7), marks=pytest.mark.slow),
+        pytest.param(1, (2.0, 0.6), marks=pytest.mark.extended),
+    ],
+)
 def test_matches_the_convex_transcription_on_random_problems(seed, tight):
     """Random problems with G, H and G0, active and inactive bounds on two of three
     stages: the library's value with the bounds is the optimum of the transcription."""

@@ -142,7 +142,7 @@ def test_the_pages_show_the_exact_numbers_of_today(name):
     _check(name, monte_carlo=False)
 
 
-@pytest.mark.extended
+@pytest.mark.slow  # a few minutes in one process; the cheap blocks run in the default run
 def test_the_pages_show_the_numbers_of_today():
     """Every costly block as `docs/generate_numbers.py --check` computes it, in a process
     of its own: with the compiler options a user has, not the harness's (LLVM -O0, see

@@ -36,7 +36,7 @@ def test_identity_and_unconditional_residuals(name, robot):
     assert float(plan.value) < float(stagewise.value)  # two or more constraints: lower
 
 
-@pytest.mark.extended
+@pytest.mark.slow
 def test_never_above_stagewise_and_equal_for_one_stage():
     """Six random 3-stage problems of one structure (one compilation), then the cases."""
     for seed in range(6):

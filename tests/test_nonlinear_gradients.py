@@ -41,7 +41,8 @@ def _resolved(problem, plan, where, h):
 def test_the_gradient_of_the_converged_value_is_that_of_re_solved_values(sigma):
     problem = cubic_problem(sigma)
     plan = sp.solve_nonlinear(problem, knots_per_stage=9, tolerance=1e-10, max_iterations=200)
-    assert float(sp.converged_value(problem, plan)) == float(plan.value)
+    # the same sweep as the iteration's last, compiled in another program: to rounding
+    assert float(sp.converged_value(problem, plan)) == pytest.approx(float(plan.value), rel=1e-13)
     grad = jax.grad(sp.converged_value)(problem, plan)
     for name, where in LEAVES.items():
         h = 1e-4

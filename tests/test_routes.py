@@ -165,7 +165,7 @@ def test_prune_removes_only_dominated_convex_combinations():
     assert len(prune(np.stack([ends[0], ends[0] * (1 + 1e-14), ends[1]]), eye)) == 2
 
 
-@pytest.mark.extended
+@pytest.mark.slow
 def test_feedback_reselection_is_no_worse_than_the_open_loop_route(tmp_path):
     route = examples.robot_route()
     result = sp.search_route(route)

@@ -47,7 +47,7 @@ def _spread(problem):
     return sp.position_spread(sp.moments(sp.solve(problem, max_steps=256)), 2, POSITION)
 
 
-@pytest.mark.extended
+@pytest.mark.slow
 def test_final_spread_meets_a_target_like_bisection(robot):
     """(ii) Tune w_2 until the final position's RMS spread equals a target.
 

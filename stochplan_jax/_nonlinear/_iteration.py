@@ -243,10 +243,9 @@ def solve_nonlinear(
         return NonlinearPlan(original, nominal, None, value, 0, code, history, *settings)
     mu = float(damping)
     buffer = _Buffer(max_steps)
-    deviation, plan = _deviation(problem, nominal, mu, sweep, buffer)
+    deviation, plan, parts = _deviation(problem, nominal, mu, sweep, options, buffer)
     _raise_if(plan.result, "the deviation problem around the first nominal", throw)
     weight = _penalty_weight(plan, problem.x0.shape[0], 0.0)
-    parts = merit(problem, nominal, deviation, plan, options)
     phi = _phi(parts, weight)
     rows = [(phi, _residual(problem, nominal), jnp.inf, 1.0, mu)]
     parts_seen = [parts]
@@ -291,11 +290,11 @@ def solve_nonlinear(
                 result = RESULTS.line_search_failed
                 break
             mu = max(10 * mu, _MIN_DAMPING)
-            deviation, plan = _deviation(problem, nominal, mu, sweep, buffer, deviation)
+            deviation, plan, parts = _deviation(
+                problem, nominal, mu, sweep, options, buffer, deviation
+            )
             result = plan.result
-            if result == RESULTS.successful:
-                parts = merit(problem, nominal, deviation, plan, options)
-                phi = _phi(parts, weight)
+            phi = _phi(parts, weight)
             continue
         nominal, deviation, plan, parts, step, residual = accepted
         parts_seen.append(parts)
@@ -307,18 +306,18 @@ def solve_nonlinear(
             break
         if mu > 0:
             mu = 0.0 if mu <= _MIN_DAMPING else mu / 10
-            deviation, plan = _deviation(problem, nominal, mu, sweep, buffer, deviation)
+            deviation, plan, parts = _deviation(
+                problem, nominal, mu, sweep, options, buffer, deviation
+            )
             result = plan.result
-            if result == RESULTS.successful:
-                parts = merit(problem, nominal, deviation, plan, options)
         phi = _phi(parts, weight)  # the penalty's weight may have risen
     else:
         if result == RESULTS.successful and iterations > 0:
             result = RESULTS.max_iterations
     if result == RESULTS.successful and mu > 0:  # the value without the damping
-        final = _deviation(problem, nominal, 0.0, sweep, buffer, deviation)
+        final = _deviation(problem, nominal, 0.0, sweep, options, buffer, deviation)
         if final[1].result == RESULTS.successful:
-            deviation, plan = final
+            deviation, plan, _ = final
     _raise_if(result, "the nonlinear iteration", throw)
     history = History(*(jnp.asarray([float(r[i]) for r in rows]) for i in range(5)))
     return NonlinearPlan(original, nominal, plan, plan.value, done, result, history, *settings)
@@ -448,28 +447,23 @@ def _first_nominal(problem, nominal, count: int, dtype) -> Nominal:
 
 
 @filter_jit
-def _solved(deviation, sweep: dict, length: int) -> Plan:
-    """`solve(deviation, **sweep)` as one program, its dense buffers `length` steps per
-    stage ([`traced_buffer`][]): its checks at tracing (the deviation problems of one
-    nominal's knots share it), its plan's shapes those of every deviation plan of that
-    length (for the trials' program)."""
-    with traced_buffer(length):
-        return solve(deviation, **sweep)
+def _linearised(problem, nominal, template, mu, sweep: dict, options, length: int):
+    """The deviation problem around `nominal` (made from `template`, [`refreshed`][]),
+    its plan and its merit, as one program: the first nominal's, each line-search
+    trial's and each change of the damping's (one program for all, so that the sweep
+    and the merit are compiled once). The plan's dense buffers hold `length` steps per
+    stage ([`traced_buffer`][]).
 
+    **Returns:**
 
-@filter_jit
-def _step(problem, nominal, deviation, plan, eps, mu, sweep: dict, options, length: int):
-    """One trial of the line search as one program: the forward pass with the
-    feed-forward scaled by `eps`, the deviation problem around the new nominal (made
-    from `deviation`, [`refreshed`][]) and its plan (dense buffers of `length` steps),
-    the merit, the largest change of the control, and the new nominal's residual."""
-    new, code = forward(problem, nominal, deviation, plan, eps, options)
-    trial = refreshed(deviation, problem, new, mu)
+    `(deviation, plan, merit_parts, residual)`: the last the nominal's largest waypoint
+    residual.
+    """
+    deviation = refreshed(template, problem, nominal, mu)
     with traced_buffer(length):
-        trial_plan = solve(trial, **sweep)
-    parts = merit(problem, new, trial, trial_plan, options)
-    change = jnp.max(jnp.abs(new.us - nominal.us))
-    return new, code, trial, trial_plan, parts, change, _residual(problem, new)
+        plan = solve(deviation, **sweep)
+    parts = merit(problem, nominal, deviation, plan, options)
+    return deviation, plan, parts, _residual(problem, nominal)
 
 
 class _Buffer:
@@ -492,19 +486,25 @@ class _Buffer:
         return True
 
 
-def _deviation(problem, nominal, mu: float, sweep: dict, buffer: _Buffer, template=None):
-    """The deviation problem around `nominal` with the damping `mu`, and its plan: built
-    and checked ([`deviation_problem`][]), or made from `template`, one around an
-    earlier nominal ([`refreshed`][]), where its noise terms are those the nominal
-    needs."""
+def _deviation(problem, nominal, mu: float, sweep, options, buffer: _Buffer, template=None):
+    """The deviation problem around `nominal` with the damping `mu`, its plan and its
+    merit ([`_linearised`][]); the deviation problem made from `template`, one around
+    an earlier nominal, where it carries the noise terms the nominal needs, else built
+    and checked ([`deviation_problem`][]).
+
+    **Returns:**
+
+    `(deviation, plan, merit_parts)`.
+    """
     if template is None or not _has_noise_terms(template, problem, nominal):
-        deviation = deviation_problem(problem, nominal, mu)
-    else:
-        deviation = refreshed(template, problem, nominal, mu)
-    plan = _solved(deviation, sweep, buffer.length)
-    while buffer.grows(plan):
-        plan = _solved(deviation, sweep, buffer.length)
-    return deviation, plan
+        template = deviation_problem(problem, nominal, mu)
+    mu_ = jnp.asarray(mu, problem.x0.dtype)
+    while True:
+        deviation, plan, parts, _ = _linearised(
+            problem, nominal, template, mu_, sweep, options, buffer.length
+        )
+        if not buffer.grows(plan):
+            return deviation, plan, parts
 
 
 def _has_noise_terms(deviation, problem, nominal) -> bool:
@@ -521,31 +521,34 @@ def _has_noise_terms(deviation, problem, nominal) -> bool:
 
 
 def _trial(problem, nominal, deviation, plan, eps: float, mu: float, sweep, options, buffer):
-    """One trial of the line search ([`_step`][]), or None where its forward pass or
-    sweep failed. A trial whose sweep filled the dense buffer runs again with a longer
-    one; one whose nominal needs a noise term `deviation` left out is built and solved
-    again with it.
+    """One trial of the line search: the forward pass with the feed-forward scaled by
+    `eps`, then the deviation problem around the new nominal, its plan and its merit
+    ([`_linearised`][], from `deviation` where it carries the noise terms the new
+    nominal needs). None where the forward pass or the sweep failed.
 
     **Returns:**
 
-    `(nominal, deviation, plan, merit_parts, change, residual)`, the last two floats.
+    `(nominal, deviation, plan, merit_parts, change, residual)`, the last two floats:
+    the largest change of the control, and the new nominal's largest residual.
     """
     dtype = problem.x0.dtype
-    eps_, mu_ = jnp.asarray(eps, dtype), jnp.asarray(mu, dtype)
-    while True:
-        new, code, trial, trial_plan, parts, change, residual = _step(
-            problem, nominal, deviation, plan, eps_, mu_, sweep, options, buffer.length
-        )
-        if code != RESULTS.successful or not buffer.grows(trial_plan):
-            break
+    new, code = forward(problem, nominal, deviation, plan, jnp.asarray(eps, dtype), options)
     if code != RESULTS.successful:
         return None
-    if not _has_noise_terms(trial, problem, new):
-        trial, trial_plan = _deviation(problem, new, mu, sweep, buffer)
-        parts = merit(problem, new, trial, trial_plan, options)
+    template = deviation if _has_noise_terms(deviation, problem, new) else None
+    mu_ = jnp.asarray(mu, dtype)
+    if template is None:
+        template = deviation_problem(problem, new, mu)
+    while True:
+        trial, trial_plan, parts, residual = _linearised(
+            problem, new, template, mu_, sweep, options, buffer.length
+        )
+        if not buffer.grows(trial_plan):
+            break
     if trial_plan.result != RESULTS.successful:
         return None
-    return new, trial, trial_plan, parts, float(change), float(residual)
+    change = float(jnp.max(jnp.abs(new.us - nominal.us)))
+    return new, trial, trial_plan, parts, change, float(residual)
 
 
 def _raise_if(code, what: str, throw: bool) -> None:
